@@ -1,0 +1,1 @@
+"""Subcommands of the ``facestream`` console command, one module each."""
