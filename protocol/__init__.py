@@ -1,0 +1,62 @@
+"""facestream wire formats, sans-IO: bytes in, frames out, and back.
+
+This package defines and implements every byte format facestream speaks
+(``docs/protocol.md`` is the normative text):
+
+* the version-1 **marker packet** a device sends per frame, with its serial
+  (COBS + 0x00) and UDP (bare datagram) framings: :mod:`protocol.marker_packet`,
+  :mod:`protocol.cobs`, the streaming decoder :mod:`protocol.stream` and the
+  frame-counter bookkeeping :mod:`protocol.sequence`;
+* **replay logs**, the append-only, CRC-checked files of received bytes:
+  :mod:`protocol.replay_log`;
+* **OSC** output bundles and the OSC input layout: :mod:`protocol.osc`;
+* the four articulatory **features** sent over OSC: :mod:`protocol.features`.
+
+What it must never do: perform or import IO. No sockets, serial ports,
+asyncio, files, clocks or threads, and no python-osc: the service owns those
+and feeds bytes in. Every decoder here is a state machine that buffers bytes,
+caps its buffer, and returns events; errors come from one family
+(:mod:`protocol.errors`) that says whether the local caller or the remote peer
+is at fault. A test imports this package in a fresh interpreter and checks
+that no IO module was loaded.
+"""
+
+from __future__ import annotations
+
+from .cobs import cobs_decode, cobs_encode
+from .errors import CorruptReason, LocalProtocolError, ProtocolError, RemoteProtocolError
+from .frames import MAX_MARKERS, MarkerFrame, frames_equal
+from .marker_packet import (
+    MAX_PACKET_SIZE,
+    MAX_SERIAL_FRAME_SIZE,
+    decode_packet,
+    decode_serial,
+    encode_packet,
+    encode_serial,
+)
+from .sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
+from .stream import CorruptFrame, StreamDecoder, decode_datagram
+
+__all__ = [
+    "MAX_MARKERS",
+    "MAX_PACKET_SIZE",
+    "MAX_SERIAL_FRAME_SIZE",
+    "CorruptFrame",
+    "CorruptReason",
+    "FrameSequenceTracker",
+    "LocalProtocolError",
+    "MarkerFrame",
+    "ProtocolError",
+    "RemoteProtocolError",
+    "SequenceEvent",
+    "SequenceEventKind",
+    "StreamDecoder",
+    "cobs_decode",
+    "cobs_encode",
+    "decode_datagram",
+    "decode_packet",
+    "decode_serial",
+    "encode_packet",
+    "encode_serial",
+    "frames_equal",
+]

@@ -1,0 +1,185 @@
+"""How stable is a marker selection between two recordings of one talker?
+
+Lucero & Munhall recorded the same 50 sentences twice (S2a, S2b) and argued
+that CPQR is the more robust selector because 8 of its first 10 markers
+recur across the two sessions, against 4 for FSSR. A bare overlap count says
+little without a baseline, and it ignores that a neighbouring marker is
+almost as good a choice, so this module reports several measures:
+
+``overlap``                  |S_a ∩ S_b|.
+``overlap_p_value``          P(X ≥ overlap) for X hypergeometric: the chance
+                             that two random k-subsets of n markers share at
+                             least that many.
+``jaccard``                  |S_a ∩ S_b| / |S_a ∪ S_b|.
+``kuncheva``                 Kuncheva's consistency index
+                             (r n − k²) / (k (n − k)): 0 for chance agreement,
+                             1 for identical subsets, corrected for k and n.
+``mean_matched_distance_mm`` the markers of S_a and S_b paired one-to-one by
+                             optimal assignment (Hungarian, minimising total
+                             distance between rest positions); the mean
+                             distance of a pair. 0 when identical; small when
+                             the sessions chose neighbours.
+``transfer_regret``          residual on session b of the model with S_a
+                             (coefficients refitted on b), divided by the
+                             residual of b's own selection by the same method;
+                             ``transfer_regret_ba`` the other way round; and
+                             ``transfer_regret_vs_best`` dividing instead by
+                             the smallest residual on b found by any method.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+from scipy.stats import hypergeom
+
+from calibration.matrix import CalibrationError
+from calibration.selection import residual_fro
+
+__all__ = [
+    "SelectionStability",
+    "overlap",
+    "overlap_p_value",
+    "jaccard",
+    "kuncheva",
+    "mean_matched_distance_mm",
+    "transfer_regret",
+    "compare_selections",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def overlap(a: Sequence[int], b: Sequence[int]) -> int:
+    """Number of markers common to both selections."""
+    return len(set(a) & set(b))
+
+
+def overlap_p_value(r: int, n: int, k_a: int, k_b: int) -> float:
+    """P(overlap ≥ r) when k_b markers are drawn at random from n, k_a marked.
+
+    Examples
+    --------
+    >>> f"{overlap_p_value(8, 57, 10, 10):.3g}"
+    '1.14e-06'
+    """
+    if not 0 <= k_a <= n or not 0 <= k_b <= n:
+        raise CalibrationError(f"subset sizes {k_a}, {k_b} do not fit in n={n}")
+    return float(hypergeom.sf(r - 1, n, k_a, k_b))
+
+
+def jaccard(a: Sequence[int], b: Sequence[int]) -> float:
+    """Jaccard index |a ∩ b| / |a ∪ b| (1.0 for two empty sets)."""
+    sa, sb = set(a), set(b)
+    union = sa | sb
+    return len(sa & sb) / len(union) if union else 1.0
+
+
+def kuncheva(a: Sequence[int], b: Sequence[int], n: int) -> float:
+    """Kuncheva's consistency index for two k-subsets of n features.
+
+    Raises
+    ------
+    CalibrationError
+        Subsets of different sizes, or k in {0, n} (the index is undefined).
+    """
+    k = len(set(a))
+    if len(set(b)) != k:
+        raise CalibrationError("Kuncheva's index needs subsets of the same size")
+    if k == 0 or k >= n:
+        raise CalibrationError(f"Kuncheva's index is undefined for k={k}, n={n}")
+    r = overlap(a, b)
+    return (r * n - k * k) / (k * (n - k))
+
+
+def mean_matched_distance_mm(
+    a: Sequence[int], b: Sequence[int], positions_mm: FloatArray
+) -> float:
+    """Mean distance of optimally paired markers of two selections.
+
+    Parameters
+    ----------
+    a, b : sequence of int
+        Column indices into ``positions_mm``.
+    positions_mm : ndarray, shape (n, 3)
+        Marker rest positions, mm.
+    """
+    pa = np.asarray(positions_mm, dtype=np.float64)[list(a)]
+    pb = np.asarray(positions_mm, dtype=np.float64)[list(b)]
+    cost = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
+    rows, cols = linear_sum_assignment(cost)
+    return float(cost[rows, cols].mean())
+
+
+def transfer_regret(r_b: FloatArray, s_from_a: Sequence[int], s_own_b: Sequence[int]) -> float:
+    """Residual on b of the selection made on a, over that of b's own selection."""
+    own = residual_fro(r_b, list(s_own_b))
+    moved = residual_fro(r_b, list(s_from_a))
+    return moved / own if own > 0 else (math.inf if moved > 0 else 1.0)
+
+
+@dataclass(frozen=True)
+class SelectionStability:
+    """Stability figures of one method between sessions a and b (see module doc)."""
+
+    overlap: int
+    k: int
+    n: int
+    overlap_p_value: float
+    jaccard: float
+    kuncheva: float
+    mean_matched_distance_mm: float
+    transfer_regret: float
+    transfer_regret_ba: float
+    transfer_regret_vs_best: float | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def compare_selections(
+    s_a: Sequence[int],
+    s_b: Sequence[int],
+    *,
+    r_a: FloatArray,
+    r_b: FloatArray,
+    positions_mm: FloatArray,
+    best_residual_b: float | None = None,
+) -> SelectionStability:
+    """All stability figures for selections ``s_a`` (session a), ``s_b`` (b).
+
+    Parameters
+    ----------
+    s_a, s_b : sequence of int
+        Column indices selected on each session, same k.
+    r_a, r_b : ndarray, shape (n, n)
+        Triangular factors of each session's training matrix.
+    positions_mm : ndarray, shape (n, 3)
+        Positions used for matching (e.g. the layout's nominal rest pose).
+    best_residual_b : float, optional
+        Smallest residual on b over all methods, for ``transfer_regret_vs_best``.
+    """
+    n = r_a.shape[1]
+    k = len(s_a)
+    r = overlap(s_a, s_b)
+    moved_b = residual_fro(r_b, list(s_a))
+    return SelectionStability(
+        overlap=r,
+        k=k,
+        n=n,
+        overlap_p_value=overlap_p_value(r, n, k, len(s_b)),
+        jaccard=jaccard(s_a, s_b),
+        kuncheva=kuncheva(s_a, s_b, n),
+        mean_matched_distance_mm=mean_matched_distance_mm(s_a, s_b, positions_mm),
+        transfer_regret=transfer_regret(r_b, s_a, s_b),
+        transfer_regret_ba=transfer_regret(r_a, s_b, s_a),
+        transfer_regret_vs_best=None
+        if best_residual_b is None or best_residual_b <= 0
+        else moved_b / best_residual_b,
+    )

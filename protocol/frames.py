@@ -1,0 +1,242 @@
+"""The marker frame: what one device sample is, independent of any framing.
+
+A :class:`MarkerFrame` is the event every decoder in this package produces and
+every encoder consumes. It carries only the markers the device measured (the
+model's selected markers, maybe plus head-fixed reference markers), each named
+by its *layout id*, so the device never needs to know the model's order.
+
+Frames validate themselves when built: the field ranges are exactly the ones
+the version-1 packet can carry (``frame_number`` u32, ``device_time_us`` u64,
+at most 255 markers, ids u16 and unique). A frame that exists can therefore
+always be encoded; encoding can only fail on a coordinate too large for f32.
+
+NaN in a coordinate means "occluded". NaN never equals itself, so
+``frame_a == frame_b`` is ``False`` whenever a marker is occluded even if both
+frames came from the same bytes; use :func:`frames_equal` to compare frames
+with NaN treated as equal to NaN.
+
+Decoders build frames through :meth:`MarkerFrame._trusted`, which skips the
+checks they have already made on the wire, because validation costs about as
+much as decoding.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import LocalProtocolError
+
+__all__ = ["MAX_MARKERS", "MarkerFrame", "Position", "frames_equal"]
+
+MAX_MARKERS = 255
+"""Largest marker count a version-1 packet may carry."""
+_U16_MAX = 0xFFFF
+_U32_MAX = 0xFFFFFFFF
+_U64_MAX = 0xFFFFFFFFFFFFFFFF
+
+Position = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerFrame:
+    """One sample of the streamed markers.
+
+    Parameters
+    ----------
+    frame_number : int
+        Device frame counter, u32 (0..4294967295). It wraps to 0 after
+        4294967295; :class:`protocol.sequence.FrameSequenceTracker` tells wraps
+        from gaps and resets.
+    device_time_us : int
+        Capture time on the device clock, microseconds, u64. Its epoch is the
+        device's own (time since power-on is fine).
+    marker_ids : tuple of int, length k
+        Layout ids of the markers in this frame, unique, each in 0..65535.
+        0 <= k <= 255.
+    positions_mm : tuple of (float, float, float), length k
+        x, y, z of each marker in mm (head coordinates unless the frame also
+        carries head reference markers). NaN means occluded.
+
+    Raises
+    ------
+    LocalProtocolError
+        If a field is out of the range the packet can carry.
+
+    Examples
+    --------
+    >>> f = MarkerFrame(7, 58_333, (36, 40), ((0.0, -56.0, 103.2), (0.0, -68.0, 101.3)))
+    >>> f.positions_array().shape
+    (2, 3)
+    """
+
+    frame_number: int
+    device_time_us: int
+    marker_ids: tuple[int, ...]
+    positions_mm: tuple[Position, ...]
+
+    def __post_init__(self) -> None:
+        # Normalise what callers commonly pass (lists, numpy scalars) so that
+        # equality and hashing behave, then check the wire ranges.
+        try:
+            frame_number = operator.index(self.frame_number)
+            device_time_us = operator.index(self.device_time_us)
+            ids = tuple(operator.index(i) for i in self.marker_ids)
+        except TypeError as exc:
+            raise LocalProtocolError(
+                f"frame numbers, times and ids must be integers: {exc}"
+            ) from None
+        if not 0 <= frame_number <= _U32_MAX:
+            raise LocalProtocolError(f"frame_number {frame_number} is outside u32 (0..{_U32_MAX})")
+        if not 0 <= device_time_us <= _U64_MAX:
+            raise LocalProtocolError(f"device_time_us {device_time_us} is outside u64")
+        positions: list[Position] = []
+        for j, p in enumerate(self.positions_mm):
+            try:
+                x, y, z = p
+                positions.append((float(x), float(y), float(z)))
+            except (TypeError, ValueError):
+                raise LocalProtocolError(
+                    f"position {j} of frame {frame_number} is not three numbers: {p!r}"
+                ) from None
+        if len(ids) != len(positions):
+            raise LocalProtocolError(
+                f"frame {frame_number}: {len(ids)} marker ids but {len(positions)} positions"
+            )
+        if len(ids) > MAX_MARKERS:
+            raise LocalProtocolError(
+                f"frame {frame_number} has {len(ids)} markers; "
+                f"a packet carries at most {MAX_MARKERS}"
+            )
+        if ids and (min(ids) < 0 or max(ids) > _U16_MAX):
+            bad = [i for i in ids if not 0 <= i <= _U16_MAX]
+            raise LocalProtocolError(f"frame {frame_number}: marker id(s) {bad} outside u16")
+        if len(set(ids)) != len(ids):
+            seen: set[int] = set()
+            dups = sorted({i for i in ids if i in seen or seen.add(i)})  # type: ignore[func-returns-value]
+            raise LocalProtocolError(f"frame {frame_number}: duplicate marker id(s) {dups}")
+        object.__setattr__(self, "frame_number", frame_number)
+        object.__setattr__(self, "device_time_us", device_time_us)
+        object.__setattr__(self, "marker_ids", ids)
+        object.__setattr__(self, "positions_mm", tuple(positions))
+
+    @classmethod
+    def _trusted(
+        cls,
+        frame_number: int,
+        device_time_us: int,
+        marker_ids: tuple[int, ...],
+        positions_mm: tuple[Position, ...],
+    ) -> MarkerFrame:
+        """Build a frame without validation (decoders that already checked the wire)."""
+        self = object.__new__(cls)
+        # The slot descriptors' own setters bypass the frozen __setattr__ and
+        # cost less than object.__setattr__ with a name lookup.
+        _SET_FRAME_NUMBER(self, frame_number)
+        _SET_DEVICE_TIME(self, device_time_us)
+        _SET_IDS(self, marker_ids)
+        _SET_POSITIONS(self, positions_mm)
+        return self
+
+    @classmethod
+    def from_arrays(
+        cls,
+        frame_number: int,
+        device_time_us: int,
+        marker_ids: ArrayLike,
+        positions_mm: ArrayLike,
+    ) -> MarkerFrame:
+        """Build a frame from numpy arrays.
+
+        Parameters
+        ----------
+        frame_number : int
+            u32 frame counter.
+        device_time_us : int
+            u64 capture time, microseconds.
+        marker_ids : array_like of int, shape (k,)
+            Layout ids.
+        positions_mm : array_like of float, shape (k, 3)
+            Positions in mm, NaN = occluded.
+        """
+        ids = np.asarray(marker_ids)
+        pos = np.asarray(positions_mm, dtype=np.float64)
+        if ids.ndim != 1 or pos.shape != (ids.shape[0], 3):
+            raise LocalProtocolError(
+                f"frame {frame_number}: marker_ids shape {ids.shape} and positions_mm shape "
+                f"{pos.shape} do not match (expected (k,) and (k, 3))"
+            )
+        if ids.size and not np.issubdtype(ids.dtype, np.integer):
+            raise LocalProtocolError(f"frame {frame_number}: marker_ids must be integers")
+        id_list: list[Any] = ids.tolist()
+        pos_list: list[Any] = pos.tolist()
+        return cls(frame_number, device_time_us, tuple(id_list), tuple(map(tuple, pos_list)))
+
+    @property
+    def n_markers(self) -> int:
+        """k, the number of markers in the frame."""
+        return len(self.marker_ids)
+
+    def positions_array(self) -> NDArray[np.float64]:
+        """Positions as a new array.
+
+        Returns
+        -------
+        ndarray, shape (k, 3), float64
+            Positions in mm, NaN = occluded.
+        """
+        return np.array(self.positions_mm, dtype=np.float64).reshape(len(self.marker_ids), 3)
+
+    def ids_array(self) -> NDArray[np.int64]:
+        """Marker ids as a new array of shape (k,), int64."""
+        return np.array(self.marker_ids, dtype=np.int64).reshape(len(self.marker_ids))
+
+
+_SET_FRAME_NUMBER = MarkerFrame.__dict__["frame_number"].__set__
+_SET_DEVICE_TIME = MarkerFrame.__dict__["device_time_us"].__set__
+_SET_IDS = MarkerFrame.__dict__["marker_ids"].__set__
+_SET_POSITIONS = MarkerFrame.__dict__["positions_mm"].__set__
+
+
+def _same_float(a: float, b: float) -> bool:
+    if a != a:  # NaN
+        return b != b
+    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
+
+
+def _same_positions(a: Iterable[Sequence[float]], b: Iterable[Sequence[float]]) -> bool:
+    for pa, pb in zip(a, b, strict=True):
+        if not all(_same_float(x, y) for x, y in zip(pa, pb, strict=True)):
+            return False
+    return True
+
+
+def frames_equal(a: MarkerFrame, b: MarkerFrame) -> bool:
+    """Compare two frames field by field, with NaN equal to NaN.
+
+    Non-NaN coordinates must be identical, sign of zero included (what a
+    bit-exact round trip through f32 gives); any NaN equals any NaN, because
+    decoders accept every NaN bit pattern as "occluded".
+
+    Parameters
+    ----------
+    a, b : MarkerFrame
+        The frames to compare.
+
+    Returns
+    -------
+    bool
+    """
+    return (
+        a.frame_number == b.frame_number
+        and a.device_time_us == b.device_time_us
+        and a.marker_ids == b.marker_ids
+        and len(a.positions_mm) == len(b.positions_mm)
+        and _same_positions(a.positions_mm, b.positions_mm)
+    )

@@ -1,0 +1,304 @@
+"""``facestream calibrate``: fit the region model and write the model file.
+
+Loads the training sentences (files or folders), splits them into training
+and held-out sentences (default 1-30 / 31-50, the paper's split, clipped to
+shorter sessions), estimates the rest pose from the training sentences, fits
+:class:`calibration.regions.KinematicRegions`, optionally builds the dense
+mesh (``calibration.mesh``, imported only when asked for), and writes the
+model file (``docs/model-format.md``) and a JSON report.
+
+The helpers here (loading a session, splitting it, file provenance) are
+shared with ``compare``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.layout import Layout, LayoutError, load_layout
+from calibration.matrix import (
+    DEFAULT_HELDOUT_RANGE,
+    DEFAULT_TRAIN_RANGE,
+    CalibrationError,
+    split_sentences,
+)
+from calibration.model_file import ModelFileError, RegionModelFile, save_model
+from calibration.selection import METHODS
+
+DEFAULT_HEAD_MARKERS = ("FH_R", "FH_C", "FH_L", "NBR")
+
+
+class CommandError(Exception):
+    """A user-facing failure of a command: printed as one line, exit code 1."""
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "calibrate",
+        help="fit the independent-region model from training sentences",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("train", nargs="+", metavar="TRAIN", help="sentence files or session folders")
+    p.add_argument("--k", type=int, default=10, help="number of selected markers (default 10)")
+    p.add_argument("--method", choices=METHODS, default="cpqr", help="selector (default cpqr)")
+    p.add_argument("--out", default="model.npz", help="model file to write (default model.npz)")
+    p.add_argument("--json", dest="json_path", default=None, help="write the JSON report here")
+    p.add_argument("--train", dest="train_range", default=None,
+                   help=f"training sentence numbers (default {DEFAULT_TRAIN_RANGE})")
+    p.add_argument("--heldout", dest="heldout_range", default=None,
+                   help=f"held-out sentence numbers, or 'none' (default {DEFAULT_HELDOUT_RANGE})")
+    p.add_argument("--k-rule", default="fixed",
+                   help="fixed | gap | tolerance:MM (smallest k with held-out RMS below MM)")
+    p.add_argument("--max-k", type=int, default=None, help="largest k on the error curve")
+    p.add_argument("--srrqr-f", type=float, default=2.0, help="strong RRQR parameter f (> 1)")
+    p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma")
+    p.add_argument("--head-markers", default=None,
+                   help="comma-separated head-fixed marker names (default FH_R,FH_C,FH_L,NBR)")
+    p.add_argument("--mesh", default="default", help="default | none | PATH to an OBJ/PLY mesh")
+    p.add_argument("--layout", default=None, help="layout CSV (default: the 57-marker face)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+# --------------------------------------------------------------------------- shared helpers
+
+
+def load_sentences(paths: Sequence[str], layout: Layout, **kw: Any) -> list[Any]:
+    """Load sentence recordings from files and/or folders, in a stable order."""
+    try:
+        from calibration.recordings import load_session
+    except ImportError as exc:
+        raise CommandError(
+            f"calibration.recordings is not available in this build ({exc}); cannot load sentences"
+        ) from None
+    missing = [p for p in paths if not Path(p).exists()]
+    if missing:
+        raise CommandError(f"no such file or folder: {', '.join(missing)}")
+    folders = [p for p in paths if Path(p).is_dir()]
+    if len(paths) == 1:
+        recs = list(load_session(paths[0], layout, **kw))
+    elif not folders:
+        recs = list(load_session([Path(p) for p in paths], layout, **kw))
+    else:
+        # Several folders (or a mix): each folder's sentences in its own sorted order.
+        recs = []
+        files = [Path(p) for p in paths if not Path(p).is_dir()]
+        for p in paths:
+            if Path(p).is_dir():
+                recs.extend(load_session(p, layout, **kw))
+        if files:
+            recs.extend(load_session(files, layout, **kw))
+    if not recs:
+        raise CommandError(f"no sentence files found in {', '.join(paths)}")
+    return recs
+
+
+def split_recordings(
+    recs: Sequence[Any], train: str | None, heldout: str | None
+) -> tuple[list[Any], list[Any], tuple[int, ...], tuple[int, ...]]:
+    """Split by sentence numbers; the defaults are clipped to short sessions."""
+    clip = train is None and heldout is None
+    ho: str | None = heldout if heldout is not None else DEFAULT_HELDOUT_RANGE
+    if heldout is not None and heldout.strip().lower() == "none":
+        ho = None
+    return split_sentences(recs, train or DEFAULT_TRAIN_RANGE, ho, clip=clip)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_provenance(recs: Sequence[Any]) -> list[dict[str, Any]]:
+    out = []
+    for r in recs:
+        path = getattr(r, "path", None)
+        entry: dict[str, Any] = {"name": r.name}
+        if path is not None and Path(path).is_file():
+            entry["path"] = str(path)
+            entry["sha256"] = sha256_file(Path(path))
+        out.append(entry)
+    return out
+
+
+def facestream_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("facestream")
+    except Exception:  # noqa: BLE001 - an uninstalled checkout has no metadata
+        return "unknown"
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exception types that are the user's input problem, not a bug."""
+    errs: list[type[BaseException]] = [
+        CalibrationError, ModelFileError, LayoutError, CommandError, OSError,
+    ]
+    try:
+        from calibration.recordings import RecordingError
+
+        errs.append(RecordingError)
+    except ImportError:
+        pass
+    try:
+        from calibration.c3d_io import RecordingError as C3DError
+
+        errs.append(C3DError)
+    except ImportError:
+        pass
+    return tuple(errs)
+
+
+def head_marker_names(text: str | None, layout: Layout) -> tuple[str, ...]:
+    if text is None:
+        return tuple(n for n in DEFAULT_HEAD_MARKERS if n in layout.names)
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    unknown = [n for n in names if n not in layout.names]
+    if unknown:
+        raise CommandError(f"--head-markers: {', '.join(unknown)} not in layout {layout.name!r}")
+    return names
+
+
+def progress_bar(total: int, desc: str, quiet: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=quiet, leave=False)
+
+
+# --------------------------------------------------------------------------- run
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except user_errors() as exc:
+        print(f"facestream calibrate: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from calibration.regions import KinematicRegions, parse_k_rule
+
+    layout = load_layout(args.layout)
+    heads = head_marker_names(args.head_markers, layout)
+    rule = parse_k_rule(args.k_rule)
+    if args.k > layout.n_markers:
+        raise CommandError(f"--k {args.k} is larger than the {layout.n_markers} layout markers")
+    kw: dict[str, Any] = {}
+    if args.head_markers is not None:
+        kw["head_marker_names"] = list(heads)
+    recs = load_sentences(args.train, layout, **kw)
+    train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range, args.heldout_range)
+    from calibration.recordings import estimate_rest_pose
+
+    rest = np.asarray(estimate_rest_pose(train), dtype=np.float64)
+    params: dict[str, Any] = {}
+    if args.method == "srrqr":
+        params["f"] = args.srrqr_f
+    if args.method == "exhaustive":
+        params["objective"] = args.exhaustive_objective
+    bar = progress_bar(0, "error vs k", args.quiet)
+
+    def tick(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    est = KinematicRegions(
+        k=args.k, method=args.method, k_rule=str(rule), max_k=args.max_k,
+        method_params=params, progress=tick,
+    )
+    try:
+        est.fit(train, rest_positions_mm=rest, heldout=heldout or None, marker_ids=layout.ids)
+    finally:
+        bar.close()
+    metrics = est.metrics()
+    provenance = {
+        "created_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "facestream_version": facestream_version(),
+        "train_sentences": list(tr_nums),
+        "heldout_sentences": list(ho_nums),
+        "train_files": file_provenance(train),
+        "heldout_files": file_provenance(heldout),
+        "method_params": params,
+        "k_rule": str(rule),
+        "rest_pose": "estimate_rest_pose(training sentences)",
+        "command": " ".join(["facestream", "calibrate", *sys.argv[2:]]) if sys.argv else "",
+    }
+    mesh = build_mesh(args.mesh, layout, rest, est.selected_indices_, est.coefficients_)
+    model = RegionModelFile(
+        layout=layout,
+        rest_positions_mm=rest,
+        selected_ids=est.selected_ids_,
+        coefficients=est.coefficients_,
+        head_marker_ids=tuple(layout.ids[layout.index_of_name(n)] for n in heads),
+        rate_hz=float(getattr(train[0], "rate_hz", 120.0)),
+        method=args.method,
+        metrics=metrics,
+        provenance=provenance,
+        mesh=mesh,
+    )
+    out = Path(args.out)
+    save_model(out, model)
+    report = {
+        "model_id": model.model_id,
+        "model_file": str(out),
+        "method": args.method,
+        "k": est.k_,
+        "selected_ids": list(est.selected_ids_),
+        "selected_names": [layout.names[i] for i in est.selected_indices_],
+        "coefficients": est.coefficients_.tolist(),
+        "marker_ids": list(layout.ids),
+        **{k: v for k, v in metrics.items() if k not in ("selected_ids", "k", "method")},
+        "mesh": None if mesh is None else {"source": mesh.source,
+                                           "vertices": int(mesh.vertices_mm.shape[0]),
+                                           "registration_residual_mm":
+                                               mesh.registration_residual_mm},
+        "provenance": provenance,
+    }
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+    print_summary(est, layout, model.model_id, out)
+    return 0
+
+
+def build_mesh(spec: str, layout: Layout, rest: Any, indices: Any, coefficients: Any) -> Any:
+    """The dense mesh for the model, or None (``--mesh none`` or mesh unavailable)."""
+    if spec.strip().lower() == "none":
+        return None
+    try:
+        from calibration.mesh import mesh_for_model
+    except ImportError as exc:
+        print(f"note: calibration.mesh is not available ({exc}); the model is saved without a "
+              "dense mesh", file=sys.stderr)
+        return None
+    try:
+        return mesh_for_model(spec, layout, rest, list(indices), coefficients)
+    except (ValueError, OSError) as exc:
+        raise CommandError(f"--mesh {spec}: {exc}") from None
+
+
+def print_summary(est: Any, layout: Layout, model_id: str, out: Path) -> None:
+    names = [f"{layout.ids[i]}:{layout.names[i]}" for i in est.selected_indices_]
+    ho = "n/a" if est.heldout_rms_mm_ is None else f"{est.heldout_rms_mm_:.3f} mm"
+    print(f"model {model_id} -> {out}")
+    print(f"method {est.method}, k={est.k_} ({est.k_rule_}), "
+          f"{est.n_frames_train_} training frames, {est.n_frames_dropped_} dropped")
+    print("selected (order): " + ", ".join(names))
+    print(f"sigma_k {est.sigma_k_:.2f} mm   residual {est.residual_fro_mm_:.1f} mm "
+          f"(relative {est.relative_residual_:.4f})")
+    print(f"RMS error: train {est.train_rms_mm_:.3f} mm, held-out {ho}")

@@ -1,0 +1,250 @@
+"""``facestream compare``: every selector on two sessions, as the paper's Table 1.
+
+For each session the training sentences (default 1-30) give the displacement
+matrix and its n x n factor R, once. Each selector then runs on R at the
+given k; per method and session the table shows the first k markers in
+order, σ_k and the residual ‖A − A_S C‖_F (mm). Per method the stability
+between the sessions follows (see :mod:`calibration.stability`): overlap and
+its hypergeometric p-value, Jaccard, Kuncheva, the mean distance between
+optimally matched markers (mm, nominal layout positions) and the transfer
+regret. Exhaustive search is run with a node budget and reported as skipped
+when it cannot certify within it (it is meant for small k).
+
+The JSON has ``methods.<name>.a|b.selected_ids|sigma_k|residual_fro_mm`` and
+``methods.<name>.stability.{overlap,...}``, plus the paper's published
+figures for CPQR and FSSR at k = 10 under ``paper``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.layout import load_layout
+from calibration.matrix import build_displacement_matrix
+from calibration.selection import METHODS, SelectionError, select, triangular_factor
+from service.commands.calibrate import (
+    load_sentences,
+    progress_bar,
+    split_recordings,
+    user_errors,
+)
+
+# Lucero & Munhall, Table 1 and section 4 (S2a / S2b, first 30 sentences, k = 10).
+PAPER = {
+    "cpqr": {
+        "a": {"selected_ids": [40, 34, 13, 38, 47, 42, 6, 56, 11, 36], "sigma_k": 92.2,
+              "residual_fro_mm": 578.7},
+        "b": {"selected_ids": [40, 34, 13, 38, 48, 47, 11, 36, 42, 49], "sigma_k": 88.5,
+              "residual_fro_mm": 531.5},
+        "overlap": 8,
+    },
+    "fssr": {
+        "a": {"selected_ids": [39, 52, 35, 47, 7, 11, 43, 56, 38, 13], "sigma_k": 91.7,
+              "residual_fro_mm": 532.7},
+        "b": {"selected_ids": [35, 41, 50, 11, 20, 43, 56, 37, 7, 13], "sigma_k": 74.3,
+              "residual_fro_mm": 496.0},
+        "overlap": 4,
+    },
+}
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "compare",
+        help="run every selector on two sessions and compare (the paper's Table 1)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("session_a", metavar="SESSION_A", help="folder (or file) of session a")
+    p.add_argument("session_b", metavar="SESSION_B", help="folder (or file) of session b")
+    p.add_argument("--k", type=int, default=10)
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help=f"comma-separated selectors (default all: {','.join(METHODS)})")
+    p.add_argument("--train", dest="train_range", default=None,
+                   help="training sentence numbers in both sessions (default 1-30)")
+    p.add_argument("--srrqr-f", type=float, default=2.0)
+    p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma")
+    p.add_argument("--exhaustive-max-nodes", type=int, default=200_000,
+                   help="node budget of the exhaustive search (default 200000)")
+    p.add_argument("--json", dest="json_path", default=None)
+    p.add_argument("--plots", default=None, help="folder for selection and region PNGs")
+    p.add_argument("--layout", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except user_errors() as exc:
+        print(f"facestream compare: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _session_factor(path: str, layout: Any, train_range: str | None) -> dict[str, Any]:
+    from calibration.recordings import estimate_rest_pose
+
+    recs = load_sentences([path], layout)
+    train, _, nums, _ = split_recordings(recs, train_range, "none" if train_range else None)
+    rest = np.asarray(estimate_rest_pose(train), dtype=np.float64)
+    dm = build_displacement_matrix(train, rest)
+    return {"r": triangular_factor(dm.matrix_mm), "rest": rest, "sentences": list(nums),
+            "frames": dm.n_frames_used, "dropped": dm.n_frames_dropped,
+            "fro_mm": float(np.linalg.norm(dm.matrix_mm))}
+
+
+def _run(args: argparse.Namespace) -> int:
+    from calibration.stability import compare_selections
+
+    layout = load_layout(args.layout)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise SelectionError(
+            f"unknown method(s) {', '.join(bad)}; choose from {', '.join(METHODS)}"
+        )
+    k = int(args.k)
+    sessions = {"a": args.session_a, "b": args.session_b}
+    bar = progress_bar(2 + 2 * len(methods), "compare", args.quiet)
+    fac: dict[str, dict[str, Any]] = {}
+    for name, path in sessions.items():
+        bar.set_postfix_str(f"loading {name}")
+        fac[name] = _session_factor(path, layout, args.train_range)
+        bar.update(1)
+    results: dict[str, dict[str, Any]] = {}
+    for m in methods:
+        params: dict[str, Any] = {}
+        if m == "srrqr":
+            params["f"] = args.srrqr_f
+        if m == "exhaustive":
+            params = {"objective": args.exhaustive_objective,
+                      "max_nodes": args.exhaustive_max_nodes}
+        entry: dict[str, Any] = {}
+        for name in sessions:
+            bar.set_postfix_str(f"{m} on {name}")
+            try:
+                res = select(m, fac[name]["r"], k, **params)
+            except SelectionError as exc:
+                if m != "exhaustive":
+                    raise
+                entry = {"skipped": str(exc)}
+                bar.update(2 if name == "a" else 1)
+                break
+            entry[name] = {
+                "selected_indices": list(res.indices),
+                "selected_ids": [layout.ids[i] for i in res.indices],
+                "selected_names": [layout.names[i] for i in res.indices],
+                "sigma_k": res.sigma_k,
+                "residual_fro_mm": res.residual_fro,
+                "relative_residual": res.residual_fro / fac[name]["fro_mm"],
+                "time_s": res.time_s,
+            }
+            bar.update(1)
+        results[m] = entry
+    bar.close()
+    ok = {m: e for m, e in results.items() if "skipped" not in e}
+    best_b = min(e["b"]["residual_fro_mm"] for e in ok.values()) if ok else None
+    for e in ok.values():
+        st = compare_selections(
+            e["a"]["selected_indices"], e["b"]["selected_indices"], r_a=fac["a"]["r"],
+            r_b=fac["b"]["r"], positions_mm=layout.rest_positions_mm, best_residual_b=best_b,
+        )
+        e["stability"] = st.as_dict()
+    report = {
+        "k": k,
+        "sessions": {n: {"path": p, "train_sentences": fac[n]["sentences"],
+                         "frames": fac[n]["frames"], "dropped_frames": fac[n]["dropped"]}
+                     for n, p in sessions.items()},
+        "methods": results,
+        "paper": PAPER if k == 10 else None,
+    }
+    print(format_table(report))
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+    if args.plots:
+        write_plots(Path(args.plots), report, fac, layout)
+    return 0
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """The terminal table: per method and session, then stability."""
+    k = report["k"]
+    lines = [f"first {k} markers (layout ids, in selection order), sigma_k and residual (mm)"]
+    head = f"{'method':<11}{'ses':<4}{'selected ids':<{4 * k + 2}}{'sigma_k':>9}{'residual':>10}"
+    lines.append(head)
+    lines.append("-" * len(head))
+    paper = report.get("paper") or {}
+    for m, e in report["methods"].items():
+        if "skipped" in e:
+            lines.append(f"{m:<11}skipped: {e['skipped']}")
+            continue
+        for ses in ("a", "b"):
+            s = e[ses]
+            ids = " ".join(f"{i:>3}" for i in s["selected_ids"])
+            lines.append(f"{m:<11}{ses:<4}{ids:<{4 * k + 2}}{s['sigma_k']:>9.1f}"
+                         f"{s['residual_fro_mm']:>10.1f}")
+            if m in paper:
+                p = paper[m][ses]
+                pids = " ".join(f"{i:>3}" for i in p["selected_ids"])
+                lines.append(f"{'  paper':<11}{ses:<4}{pids:<{4 * k + 2}}{p['sigma_k']:>9.1f}"
+                             f"{p['residual_fro_mm']:>10.1f}")
+    lines.append("")
+    sh = (f"{'method':<11}{'overlap':>8}{'p(hyper)':>11}{'Jaccard':>9}{'Kuncheva':>10}"
+          f"{'match mm':>10}{'regret':>8}{'regret/best':>12}")
+    lines.append("stability between sessions a and b")
+    lines.append(sh)
+    lines.append("-" * len(sh))
+    for m, e in report["methods"].items():
+        st = e.get("stability")
+        if st is None:
+            continue
+        vb = st["transfer_regret_vs_best"]
+        paper_ov = f"  (paper {paper[m]['overlap']}/{k})" if m in paper else ""
+        lines.append(
+            f"{m:<11}{st['overlap']:>5}/{k:<2}{st['overlap_p_value']:>11.2e}{st['jaccard']:>9.3f}"
+            f"{st['kuncheva']:>10.3f}{st['mean_matched_distance_mm']:>10.1f}"
+            f"{st['transfer_regret']:>8.3f}{(vb if vb is not None else float('nan')):>12.3f}"
+            f"{paper_ov}"
+        )
+    return "\n".join(lines)
+
+
+def write_plots(
+    folder: Path, report: dict[str, Any], fac: dict[str, dict[str, Any]], layout: Any
+) -> None:
+    from calibration.plots import plot_region_map, plot_selection_map
+    from calibration.regions import fit_coefficients
+
+    folder.mkdir(parents=True, exist_ok=True)
+    labels = [str(i) for i in layout.ids]
+    for m, e in report["methods"].items():
+        if "skipped" in e:
+            continue
+        plot_selection_map(
+            folder / f"selection_{m}.png", layout.rest_positions_mm,
+            {"a": e["a"]["selected_indices"], "b": e["b"]["selected_indices"]},
+            labels=labels, title=f"{m}: selected markers, sessions a and b (k={report['k']})",
+        )
+    # Regions of the paper's Figs. 2-3 (lower-lip centre, lip corners, upper-lip centre)
+    # for CPQR, where those markers were selected; else the first four selected.
+    if "cpqr" in report["methods"] and "skipped" not in report["methods"]["cpqr"]:
+        for ses in ("a", "b"):
+            s = report["methods"]["cpqr"][ses]["selected_indices"]
+            c = fit_coefficients(fac[ses]["r"], s)
+            wanted = [layout.ids.index(i) for i in (40, 34, 38, 36) if i in layout.ids]
+            show = [i for i in wanted if i in s] or list(s[:4])
+            for idx in show:
+                row = s.index(idx)
+                plot_region_map(
+                    folder / f"region_cpqr_{ses}_{layout.ids[idx]:02d}_{layout.names[idx]}.png",
+                    fac[ses]["rest"], c[row], selected_index=idx, other_selected=s,
+                    title=f"session {ses}, CPQR region of marker {layout.ids[idx]} "
+                          f"{layout.names[idx]} (order {row + 1})",
+                )
+    print(f"plots written to {folder}", file=sys.stderr)

@@ -1,0 +1,100 @@
+"""``facestream regions``: draw a model's independent regions.
+
+Writes one PNG per selected marker (``region_<order>_<id>_<name>.png``): the
+frontal face layout at the model's rest pose, coloured by that marker's
+coefficients (red positive, blue negative, as Lucero & Munhall's Figs. 2-3),
+and ``error_vs_k.png`` from the error-against-k curve stored in the model's
+metrics. When the renderer's ``render_region_views`` is importable and a
+headless GL context can be made, 3-D views of the dense mesh are written as
+well; otherwise a note says why they were skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from calibration.layout import load_layout
+from calibration.model_file import load_model
+from service.commands.calibrate import user_errors
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "regions",
+        help="write PNG maps of a model's independent regions and its error-vs-k curve",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("model", metavar="MODEL", help="model file (.npz) from 'facestream calibrate'")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--layout", default=None, help="check the model against this layout CSV")
+    p.add_argument("--no-3d", action="store_true", help="skip the 3-D mesh views")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except user_errors() as exc:
+        print(f"facestream regions: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from calibration.plots import plot_error_curve, plot_region_map
+
+    layout = load_layout(args.layout) if args.layout else None
+    model = load_model(args.model, layout=layout)
+    lay = model.layout
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sel = list(model.selected_indices)
+    written: list[Path] = []
+    for order, idx in enumerate(sel, start=1):
+        mid, name = lay.ids[idx], lay.names[idx]
+        written.append(plot_region_map(
+            out / f"region_{order:02d}_{mid:02d}_{name}.png",
+            model.rest_positions_mm, model.coefficients[order - 1],
+            selected_index=idx, other_selected=sel, labels=[str(i) for i in lay.ids],
+            title=f"model {model.model_id}: region of marker {mid} {name} "
+                  f"(order {order}, {model.method})",
+        ))
+    curve = model.metrics.get("k_curve") or []
+    if curve:
+        written.append(plot_error_curve(
+            out / "error_vs_k.png", curve, chosen_k=model.k,
+            title=f"model {model.model_id}: RMS error against k ({curve[0].get('method')})",
+        ))
+    else:
+        print("note: the model stores no error-vs-k curve; error_vs_k.png not written",
+              file=sys.stderr)
+    if not args.no_3d:
+        written.extend(_views_3d(model, out))
+    for p in written:
+        print(p)
+    return 0
+
+
+def _views_3d(model: Any, out: Path) -> list[Path]:
+    if model.mesh is None:
+        print("note: the model has no dense mesh; 3-D views skipped", file=sys.stderr)
+        return []
+    try:
+        from renderer.region_view import render_region_views
+    except ImportError as exc:
+        print(f"note: 3-D region views unavailable ({exc}); wrote the 2-D maps only",
+              file=sys.stderr)
+        return []
+    try:
+        from renderer.context import RendererUnavailable
+    except ImportError:  # pragma: no cover - renderer without context module
+        RendererUnavailable = RuntimeError  # type: ignore[assignment,misc]  # noqa: N806
+    try:
+        paths = render_region_views(model, out)
+    except (RendererUnavailable, ImportError) as exc:
+        print(f"note: no headless OpenGL context ({exc}); 3-D views skipped", file=sys.stderr)
+        return []
+    return [Path(p) for p in (paths or [])]

@@ -1,0 +1,334 @@
+"""``facestream render``: animate the dense face driven by the selected markers only.
+
+As the paper animates held-out sentences 31-50 by driving only the selected
+markers, this command renders the model's dense mesh (``rest + W d``) frame
+by frame into an MP4 (or a folder of PNGs). With ``--side-by-side`` the
+ground truth stands to its right: the same surface driven by all recorded
+markers (``rest + W_all d_all``, see :func:`calibration.mesh.all_marker_weights`);
+``--heatmap`` colours the model's face by its distance to that ground truth.
+
+Inputs
+    * one sentence file (``.c3d``/``.trc``), loaded through
+      :mod:`calibration.recordings` in head coordinates;
+    * a session folder: its sentences ``--sentences`` (default 31-50, clipped
+      to what the folder holds, 1-based positions in the sorted file list);
+    * a replay log (``.log``): payloads decoded through :mod:`protocol`
+      (serial, UDP or OSC framing), then head motion removed and occlusions
+      filled by :class:`service.pipeline.FramePipeline`, as the live service
+      does. A log carries only what the device streamed, usually the
+      selected markers, so ``--side-by-side`` needs a log with every marker.
+
+Frames are decimated from the data rate to ``--fps`` (default 30). A model
+without a stored mesh gets the default surface built on the fly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["register", "run", "parse_sentence_range"]
+
+DEFAULT_SENTENCES = "31-50"
+LOG_SUFFIXES = (".log",)
+
+
+class RenderCommandError(ValueError):
+    """Bad arguments or input for ``facestream render``."""
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "render",
+        help="render the dense face driven by the selected markers (MP4 or PNG frames)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", required=True, help="model file from 'facestream calibrate'")
+    p.add_argument("--input", required=True, help="SENTENCE.c3d | SESSION_FOLDER | REPLAY.log")
+    p.add_argument("--out", required=True, help="anim.mp4, or a folder for PNG frames")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="put the ground truth (all recorded markers) to the right")
+    p.add_argument("--heatmap", action="store_true",
+                   help="colour the model's face by its error against the ground truth (mm)")
+    p.add_argument("--heatmap-range", type=float, default=3.0, metavar="MM",
+                   help="error shown at the top of the heat-map colours (default 3 mm)")
+    p.add_argument("--markers", action="store_true", help="draw the selected markers as dots")
+    p.add_argument("--camera", default="front", choices=["front", "three-quarter", "profile"])
+    p.add_argument("--size", type=int, default=512, help="height and width of each view, px")
+    p.add_argument("--sentences", default=None,
+                   help=f"sentences of a folder, e.g. 31-50 or 1,3,5 (default {DEFAULT_SENTENCES})")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the output (default 30)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def parse_sentence_range(text: str) -> list[int]:
+    """``"31-50"`` or ``"1,3,5-7"`` to sorted 1-based sentence numbers."""
+    out: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = (int(s) for s in part.split("-", 1))
+                if a > b:
+                    raise ValueError
+                out.update(range(a, b + 1))
+            else:
+                out.add(int(part))
+        except ValueError:
+            raise RenderCommandError(
+                f"--sentences: cannot read {part!r} (use e.g. 31-50)"
+            ) from None
+    if not out or min(out) < 1:
+        raise RenderCommandError(f"--sentences: {text!r} names no sentence (they count from 1)")
+    return sorted(out)
+
+
+def run(args: argparse.Namespace) -> int:
+    from renderer.context import RendererError
+
+    errors: tuple[type[BaseException], ...] = (RenderCommandError, RendererError, OSError)
+    try:
+        from service.commands.calibrate import user_errors
+
+        errors = errors + user_errors()
+    except ImportError:
+        pass
+    try:
+        return _run(args)
+    except errors as exc:
+        print(f"facestream render: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from calibration.model_file import load_model
+    from renderer.context import create_context
+    from renderer.face import FaceRenderer
+    from renderer.region_view import model_mesh
+    from renderer.video import open_writer
+
+    if args.size < 16 or args.size > 4096:
+        raise RenderCommandError(f"--size must be 16..4096 pixels, got {args.size}")
+    if not args.fps > 0:
+        raise RenderCommandError(f"--fps must be positive, got {args.fps}")
+    model = load_model(args.model)
+    selected = np.asarray(model.layout.indices_of_ids(list(model.selected_ids)), dtype=np.intp)
+    mesh = model_mesh(model)
+    needs_truth = bool(args.side_by_side or args.heatmap)
+    clips, rate_hz = _load_clips(args, model, selected, needs_truth)
+    step = max(1, int(round(rate_hz / args.fps)))
+    n_frames = sum((len(sel) + step - 1) // step for sel, _ in clips)
+    if n_frames == 0:
+        raise RenderCommandError(f"{args.input}: no frames to render")
+
+    size = (args.size, args.size)
+    ctx = create_context()
+    try:
+        marker_cols = [int(i) for i in selected] if args.markers else None
+        with (
+            FaceRenderer(ctx, mesh, size=size, camera=args.camera, show_markers=args.markers,
+                         marker_indices=marker_cols, heatmap_range_mm=args.heatmap_range) as face,
+            open_writer(args.out, rate_hz / step) as writer,
+        ):
+            truth = None
+            if args.side_by_side:
+                truth = FaceRenderer(ctx, mesh, size=size, camera=args.camera,
+                                     show_markers=args.markers, marker_indices=marker_cols)
+            try:
+                bar = _progress(n_frames, args.quiet)
+                for disp_sel, disp_all in clips:
+                    for t in range(0, len(disp_sel), step):
+                        ref = disp_all[t] if (args.heatmap and disp_all is not None) else None
+                        image = face.render(disp_sel[t], reference_disp_all_mm=ref)
+                        if truth is not None and disp_all is not None:
+                            right = truth.render_all_markers(disp_all[t])
+                            image = np.concatenate([image, right], axis=1)
+                        writer.write(image)
+                        bar.update(1)
+                bar.close()
+            finally:
+                if truth is not None:
+                    truth.release()
+            written = writer.frames_written
+    finally:
+        ctx.release()
+    print(f"wrote {written} frames ({rate_hz / step:.4g} fps) to {args.out}")
+    return 0
+
+
+def _progress(total: int, quiet: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="render", unit="frame", file=sys.stderr,
+                disable=quiet or total < 50, leave=False)
+
+
+Clip = tuple[NDArray[np.float64], "NDArray[np.float64] | None"]
+
+
+def _load_clips(
+    args: argparse.Namespace, model: Any, selected: NDArray[np.intp], needs_truth: bool
+) -> tuple[list[Clip], float]:
+    """Per clip: selected displacements (T, k, 3) and all-marker ones (T, n, 3) or None."""
+    path = Path(args.input)
+    if not path.exists():
+        raise RenderCommandError(f"--input {path}: no such file or folder")
+    if path.is_file() and path.suffix.lower() in LOG_SUFFIXES:
+        if args.sentences:
+            raise RenderCommandError("--sentences applies to a session folder, not a replay log")
+        return _clips_from_log(path, model, needs_truth)
+    recordings = _load_recordings(path, model, args.sentences)
+    rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
+    clips: list[Clip] = []
+    rates = {float(r.rate_hz) for r in recordings}
+    if len(rates) > 1:
+        raise RenderCommandError(f"{path}: sentences have different rates {sorted(rates)} Hz")
+    for rec in recordings:
+        disp_all = _hold_gaps(np.asarray(rec.positions_mm, dtype=np.float64) - rest)
+        clips.append((np.ascontiguousarray(disp_all[:, selected]), disp_all))
+    return clips, rates.pop()
+
+
+def _load_recordings(path: Path, model: Any, sentences: str | None) -> list[Any]:
+    try:
+        from calibration.recordings import load_recording, load_session
+    except ImportError as exc:
+        raise RenderCommandError(
+            f"calibration.recordings is not available in this build ({exc}); "
+            "cannot read C3D input"
+        ) from None
+    if path.is_file():
+        if sentences:
+            raise RenderCommandError(
+                "--sentences applies to a session folder, not one sentence file"
+            )
+        return [load_recording(path, model.layout)]
+    recs = list(load_session(path, model.layout))
+    if not recs:
+        raise RenderCommandError(f"{path}: no sentence files in the folder")
+    wanted = parse_sentence_range(sentences or DEFAULT_SENTENCES)
+    if sentences is None:
+        wanted = [i for i in wanted if i <= len(recs)] or [len(recs)]
+    missing = [i for i in wanted if i > len(recs)]
+    if missing:
+        raise RenderCommandError(
+            f"{path}: holds {len(recs)} sentences; --sentences asks for {missing[0]}"
+        )
+    return [recs[i - 1] for i in wanted]
+
+
+def _hold_gaps(disp: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Fill NaN (occluded) samples with the marker's last value, else 0 (rest)."""
+    out = disp.copy()
+    bad: NDArray[np.bool_] = np.asarray(np.isnan(out).any(axis=2))
+    if not bad.any():
+        return out
+    for m in np.flatnonzero(bad.any(axis=0)):
+        last = np.zeros(3)
+        for t in range(out.shape[0]):
+            if bad[t, m]:
+                out[t, m] = last
+            else:
+                last = out[t, m]
+    return out
+
+
+def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
+    """The header and the MarkerFrames of a replay log, through protocol's decoders."""
+    from protocol.errors import ProtocolError
+    from protocol.frames import MarkerFrame
+    from protocol.marker_packet import decode_packet
+    from protocol.replay_log import LogHeader
+    from protocol.stream import StreamDecoder
+    from service.logfile import iter_log
+
+    events = iter_log(path)
+    header = next(events)
+    if not isinstance(header, LogHeader):
+        raise RenderCommandError(f"{path}: not a replay log")
+
+    def frames() -> Iterator[Any]:
+        decoder = StreamDecoder() if header.framing == "serial" else None
+        for rec in events:
+            if isinstance(rec, LogHeader):
+                continue
+            payload = bytes(rec.payload)
+            if decoder is not None:
+                decoder.feed(payload)
+                for ev in decoder.events():
+                    if isinstance(ev, MarkerFrame):
+                        yield ev
+            elif header.framing == "udp":
+                try:
+                    yield decode_packet(payload)
+                except ProtocolError:
+                    continue  # a damaged datagram: the service skips it too
+            else:
+                from protocol.osc import decode_osc_input
+
+                try:
+                    yield decode_osc_input(payload)
+                except ProtocolError:
+                    continue
+
+    return header, frames()
+
+
+def _clips_from_log(path: Path, model: Any, needs_truth: bool) -> tuple[list[Clip], float]:
+    from service.pipeline import FramePipeline
+
+    header, frames = _log_frames(path)
+    pipe = FramePipeline(model, compute_mesh=False)
+    layout = model.layout
+    col_of = {int(i): j for j, i in enumerate(layout.ids)}
+    sel_rows: list[NDArray[np.float64]] = []
+    all_rows: list[NDArray[np.float64]] = []
+    rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
+    for frame in frames:
+        result = pipe.process(frame)
+        sel_rows.append(result.disp_selected_mm.copy())
+        if needs_truth:
+            cols = [col_of.get(int(i)) for i in frame.marker_ids]
+            present = {c for c in cols if c is not None}
+            if len(present) < layout.n_markers:
+                raise RenderCommandError(
+                    f"{path}: frame {frame.frame_number} carries {len(present)} of the "
+                    f"{layout.n_markers} layout markers; --side-by-side/--heatmap need every "
+                    "marker (render the C3D sentence instead)"
+                )
+            pos = np.full((layout.n_markers, 3), np.nan)
+            for c, p in zip(cols, frame.positions_mm, strict=True):
+                if c is not None:
+                    pos[c] = p
+            all_rows.append(_head_correct(pos, model, rest) - rest)
+    if not sel_rows:
+        raise RenderCommandError(f"{path}: the log holds no decodable marker frames")
+    disp_all = _hold_gaps(np.stack(all_rows)) if needs_truth else None
+    return [(np.stack(sel_rows), disp_all)], float(header.rate_hz)
+
+
+def _head_correct(
+    pos: NDArray[np.float64], model: Any, rest: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Map a frame into head coordinates with the model's head reference markers."""
+    head_ids = list(model.head_marker_ids or ())
+    if len(head_ids) < 3:
+        return pos
+    from calibration.kabsch import fit_rigid
+
+    cols = model.layout.indices_of_ids(head_ids)
+    ok = [c for c in cols if np.all(np.isfinite(pos[c]))]
+    if len(ok) < 3:
+        return pos
+    tf = fit_rigid(pos[ok], rest[ok])
+    return np.asarray(pos @ np.asarray(tf.rotation).T + np.asarray(tf.translation_mm))

@@ -1,0 +1,262 @@
+"""``facestream stream-log``: turn a C3D session into a replayable stream log.
+
+A device streams only the model's selected markers (plus its head-fixed
+reference markers). This command plays that device from a full recording:
+it loads every sentence of a session (``calibration.recordings.load_session``,
+resampled to 120 Hz, head coordinates, NaN where a marker is missing), keeps
+the model's ``selected_ids`` followed by its ``head_marker_ids``, and writes
+one version-1 marker packet per frame into a replay log
+(``protocol.replay_log`` format, via ``service.logfile.LogWriter``).
+
+Frame numbers run on across sentences without a break, from ``--first-frame``;
+``device_time_us`` is the frame index at 120 Hz
+(``round(frame_index * 1e6 / 120)``), and each record's receive time equals
+its frame's device time, so a replay paces the frames exactly as captured.
+With ``--framing serial`` each record holds one COBS frame with its 0x00
+delimiter; with ``--framing udp`` one bare packet (a datagram).
+
+Example::
+
+    facestream stream-log --model model.npz --input data/synth/b \\
+        --out replay_logs/b.log --sentences 31-50
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.errors import ProtocolError
+from protocol.frames import MarkerFrame
+from protocol.marker_packet import encode_packet, encode_serial
+from protocol.replay_log import LogHeader
+
+RATE_HZ = 120.0
+
+__all__ = ["build_stream_log", "parse_sentence_range", "register", "run"]
+
+
+class StreamLogError(ValueError):
+    """A user-facing problem with the stream-log inputs."""
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "stream-log",
+        help="write a replay log of the selected markers from a C3D session",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", required=True, help="region model file (facestream calibrate)")
+    p.add_argument("--input", required=True, help="folder (or file) of sentence recordings")
+    p.add_argument("--out", required=True, help="replay log to create")
+    p.add_argument(
+        "--framing",
+        choices=("serial", "udp"),
+        default="serial",
+        help="record payloads as COBS serial frames (default) or bare UDP packets",
+    )
+    p.add_argument(
+        "--sentences",
+        default=None,
+        help="sentence numbers to include, 1-based (e.g. '31-50', '1,3,5-7'); default all",
+    )
+    p.add_argument("--first-frame", type=int, default=0, help="frame number of the first frame")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    p.add_argument("--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=run)
+
+
+def parse_sentence_range(text: str | None, n_sentences: int) -> list[int]:
+    """1-based sentence numbers from ``'31-50'``, ``'1,3,5-7'`` or ``None`` (all).
+
+    Raises
+    ------
+    StreamLogError
+        On malformed text or numbers outside 1..n_sentences.
+    """
+    if text is None or text.strip().lower() in ("", "all"):
+        return list(range(1, n_sentences + 1))
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                lo_s, hi_s = part.split("-", 1)
+                lo, hi = int(lo_s), int(hi_s)
+            else:
+                lo = hi = int(part)
+        except ValueError:
+            raise StreamLogError(f"--sentences: cannot read {part!r} (use e.g. 31-50)") from None
+        if lo > hi:
+            raise StreamLogError(f"--sentences: range {part!r} runs backwards")
+        if lo < 1 or hi > n_sentences:
+            raise StreamLogError(
+                f"--sentences: {part!r} is outside 1..{n_sentences} "
+                f"(the session has {n_sentences} sentences)"
+            )
+        out.extend(n for n in range(lo, hi + 1) if n not in out)
+    return out
+
+
+def streamed_ids(model: Any) -> tuple[int, ...]:
+    """Selected ids, then the head marker ids not already selected."""
+    ids = list(model.selected_ids)
+    ids.extend(i for i in model.head_marker_ids if i not in ids)
+    return tuple(int(i) for i in ids)
+
+
+def build_stream_log(
+    model: Any,
+    recordings: list[Any],
+    out: Path,
+    *,
+    framing: str = "serial",
+    sentence_numbers: list[int] | None = None,
+    first_frame: int = 0,
+    source: str = "",
+    overwrite: bool = False,
+    start_unix_ns: int | None = None,
+) -> dict[str, Any]:
+    """Write the stream log; return a summary (frames, bytes, sentences).
+
+    Parameters
+    ----------
+    model : RegionModelFile
+        Supplies the layout, ``selected_ids``, ``head_marker_ids`` and ``model_id``.
+    recordings : list of Recording
+        The session's sentences in sentence order (positions (n_frames, n, 3), mm).
+    out : Path
+        Log file to create.
+    framing : {"serial", "udp"}
+    sentence_numbers : list of int, optional
+        1-based sentence numbers to include (default all).
+    first_frame : int
+        Frame number of the first frame written.
+    source : str
+        The header's ``source`` field.
+    overwrite : bool
+        Replace an existing file.
+    start_unix_ns : int, optional
+        Header start time (default: now).
+    """
+    from service.logfile import LogWriter
+
+    layout = model.layout
+    ids = streamed_ids(model)
+    cols = np.array(layout.indices_of_ids(list(ids)), dtype=np.intp)
+    numbers = sentence_numbers or list(range(1, len(recordings) + 1))
+    for rec in (recordings[n - 1] for n in numbers):
+        if abs(float(rec.rate_hz) - RATE_HZ) > 1e-6:
+            raise StreamLogError(f"{rec.name}: recorded at {rec.rate_hz} Hz, expected {RATE_HZ}")
+        if rec.positions_mm.ndim != 3 or rec.positions_mm.shape[1:] != (layout.n_markers, 3):
+            raise StreamLogError(
+                f"{rec.name}: positions of shape {rec.positions_mm.shape} do not match "
+                f"layout {layout.name!r} ({layout.n_markers} markers)"
+            )
+    encode = encode_serial if framing == "serial" else encode_packet
+    # The header is written first, so the sentence table is computed up front.
+    sentences: list[dict[str, Any]] = []
+    start = first_frame
+    for n in numbers:
+        rec = recordings[n - 1]
+        n_frames = int(rec.positions_mm.shape[0])
+        sentences.append(
+            {"number": n, "name": rec.name, "first_frame": start & 0xFFFFFFFF, "n_frames": n_frames}
+        )
+        start += n_frames
+    header = LogHeader(
+        layout_name=layout.name,
+        rate_hz=RATE_HZ,
+        source=source,
+        framing=framing,
+        start_unix_ns=time.time_ns() if start_unix_ns is None else start_unix_ns,
+        model_id=str(model.model_id) or None,
+        layout_csv=layout.to_csv_text(),
+        extra={
+            "generator": "facestream stream-log",
+            "marker_ids": list(ids),
+            "selected_ids": [int(i) for i in model.selected_ids],
+            "head_marker_ids": [int(i) for i in model.head_marker_ids],
+            "sentences": sentences,
+        },
+    )
+    index = 0  # frames written: frame number offset and time base
+    n_bytes = 0
+    with LogWriter(out, header, overwrite=overwrite, flush_interval_s=None) as log:
+        for n in numbers:
+            sel = np.ascontiguousarray(recordings[n - 1].positions_mm[:, cols, :], dtype=np.float64)
+            for frame_pos in sel.tolist():
+                time_us = round(index * 1_000_000 / RATE_HZ)
+                frame = MarkerFrame(
+                    (first_frame + index) & 0xFFFFFFFF, time_us, ids, tuple(map(tuple, frame_pos))
+                )
+                payload = encode(frame)
+                log.append(time_us, payload)
+                n_bytes += len(payload)
+                index += 1
+    return {
+        "frames": index,
+        "payload_bytes": n_bytes,
+        "sentences": sentences,
+        "marker_ids": ids,
+        "out": str(out),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except (StreamLogError, ProtocolError, OSError) as exc:
+        print(f"facestream stream-log: error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:  # RecordingError, ModelFileError, LayoutError, LogFileError
+        print(f"facestream stream-log: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from calibration.model_file import load_model
+
+    model_path = Path(args.model)
+    if not model_path.is_file():
+        raise StreamLogError(f"model file {model_path} not found")
+    inp = Path(args.input)
+    if not inp.exists():
+        raise StreamLogError(f"input {inp} not found")
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise StreamLogError(f"{out} already exists (use --force to overwrite)")
+    model = load_model(model_path)
+    try:
+        from calibration.recordings import load_session
+    except ImportError as exc:
+        raise StreamLogError(f"calibration.recordings is not available ({exc})") from None
+    recordings = list(load_session(inp, model.layout, target_rate_hz=RATE_HZ))
+    if not recordings:
+        raise StreamLogError(f"no sentence recordings found in {inp}")
+    numbers = parse_sentence_range(args.sentences, len(recordings))
+    summary = build_stream_log(
+        model,
+        recordings,
+        out,
+        framing=args.framing,
+        sentence_numbers=numbers,
+        first_frame=args.first_frame,
+        source=f"c3d:{inp}",
+        overwrite=args.force,
+    )
+    if not args.quiet:
+        seconds = summary["frames"] / RATE_HZ
+        print(
+            f"wrote {out}: {summary['frames']} frames ({seconds:.1f} s at {RATE_HZ:g} Hz) "
+            f"from {len(numbers)} sentence(s), {len(summary['marker_ids'])} markers "
+            f"{list(summary['marker_ids'])}, {args.framing} framing, "
+            f"{summary['payload_bytes']} payload bytes"
+        )
+    return 0

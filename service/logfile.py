@@ -1,0 +1,293 @@
+"""Replay-log files on disk: the thin IO wrapper around ``protocol.replay_log``.
+
+The byte format and its parser live in :mod:`protocol.replay_log` (sans-IO);
+this module only opens, writes, flushes and reads files.
+
+Writing. :class:`LogWriter` creates the file atomically: the header is
+written to a temporary file in the same folder, fsynced and renamed into
+place, so a file at the log's path always starts with a complete header.
+Records are then appended through a buffered file. The caller flushes at
+least once a second (:meth:`LogWriter.flush`, or ``flush_interval_s`` for an
+automatic flush on append), so a crash loses at most about a second of data;
+only the last, partially written record can be damaged, and the reader
+recovers everything before it. :meth:`LogWriter.close` flushes and fsyncs.
+
+Reading. :func:`read_log` feeds the file through
+:class:`protocol.replay_log.LogDecoder` in chunks and returns a
+:class:`ReadLogResult` with the header, the records, whether the last record
+was cut short, and how many damaged regions were skipped. Damage after the
+header never raises; a file that is not a replay log raises
+:class:`LogFileError` with a message naming the file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+
+from protocol.errors import ProtocolError
+from protocol.replay_log import (
+    CorruptRecord,
+    LogDecoder,
+    LogHeader,
+    LogRecord,
+    encode_header,
+    encode_record,
+)
+
+__all__ = ["LogFileError", "LogWriter", "ReadLogResult", "iter_log", "read_log"]
+
+_READ_CHUNK = 1 << 16
+
+
+class LogFileError(ValueError):
+    """A replay-log file cannot be created or read; the message names the file."""
+
+
+class LogWriter:
+    """Append records to a new replay log.
+
+    Parameters
+    ----------
+    path : str or Path
+        The log file to create.
+    header : LogHeader
+        Metadata written once, atomically, at the start of the file.
+    overwrite : bool, optional
+        Replace an existing file (default: refuse).
+    flush_interval_s : float or None, optional
+        When set, :meth:`append` flushes to the OS once this many seconds
+        passed since the last flush (default 1.0). ``None`` leaves flushing
+        to the caller.
+
+    Examples
+    --------
+    >>> with LogWriter("x.log", header) as log:          # doctest: +SKIP
+    ...     log.append(receive_time_us, payload)
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        header: LogHeader,
+        *,
+        overwrite: bool = False,
+        flush_interval_s: float | None = 1.0,
+    ) -> None:
+        self.path = Path(path)
+        self.header = header
+        self.records = 0
+        self._flush_interval_s = flush_interval_s
+        if self.path.exists() and not overwrite:
+            raise LogFileError(f"{self.path}: already exists (pass overwrite=True to replace it)")
+        folder = self.path.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=folder)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(encode_header(header))
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, self.path)
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+            self._file = open(self.path, "ab")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise LogFileError(f"{self.path}: cannot create replay log: {exc}") from exc
+        self._last_flush = time.monotonic()
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+    def append(self, receive_time_us: int, payload: bytes | bytearray | memoryview) -> None:
+        """Append one record.
+
+        Parameters
+        ----------
+        receive_time_us : int
+            Microseconds since ``header.start_unix_ns``.
+        payload : bytes-like
+            The received bytes (at most 65536).
+        """
+        if self._file.closed:
+            raise LogFileError(f"{self.path}: append() after close()")
+        self._file.write(encode_record(receive_time_us, bytes(payload)))
+        self.records += 1
+        if self._flush_interval_s is not None:
+            now = time.monotonic()
+            if now - self._last_flush >= self._flush_interval_s:
+                self._file.flush()
+                self._last_flush = now
+
+    def flush(self) -> None:
+        """Hand buffered records to the OS (call at least once a second)."""
+        if not self._file.closed:
+            self._file.flush()
+            self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Flush, fsync and close. Idempotent."""
+        if self._file.closed:
+            return
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+@dataclass
+class ReadLogResult:
+    """What :func:`read_log` found in a file.
+
+    Attributes
+    ----------
+    header : LogHeader
+    records : list of LogRecord
+        Every intact record, in file order.
+    truncated : bool
+        The last record was cut short (a crash mid-write); it is not in ``records``.
+    corrupt_records : int
+        Damaged regions skipped between intact records.
+    errors : list of str
+        One message per damaged region or truncation, each naming the file.
+    path : Path
+    """
+
+    header: LogHeader
+    records: list[LogRecord]
+    truncated: bool
+    corrupt_records: int
+    errors: list[str] = field(default_factory=list)
+    path: Path | None = None
+
+
+class _Reader:
+    """Drive a LogDecoder over a file, collecting the damage report."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.decoder = LogDecoder()
+        self.errors: list[str] = []
+        self.corrupt_records = 0
+        self.truncated = False
+
+    def __iter__(self) -> Iterator[LogHeader | LogRecord]:
+        p = self.path
+        try:
+            f = open(p, "rb")  # noqa: SIM115 - closed in finally
+        except OSError as exc:
+            raise LogFileError(f"{p}: cannot open replay log: {exc}") from exc
+        try:
+            while True:
+                try:
+                    chunk = f.read(_READ_CHUNK)
+                except OSError as exc:
+                    raise LogFileError(f"{p}: read error: {exc}") from exc
+                if not chunk:
+                    break
+                self.decoder.feed(chunk)
+                yield from self._events()
+            try:
+                end = self.decoder.close()
+            except ProtocolError as exc:
+                raise LogFileError(f"{p}: not a valid facestream replay log: {exc}") from None
+            yield from self._events()
+            if self.decoder.header is None:
+                raise LogFileError(f"{p}: not a valid facestream replay log: no header")
+            if end.truncated:
+                self.truncated = True
+                self.errors.append(f"{p}: {end.detail}")
+        finally:
+            f.close()
+
+    def _events(self) -> Iterator[LogHeader | LogRecord]:
+        try:
+            for ev in self.decoder.events():
+                if isinstance(ev, CorruptRecord):
+                    self.corrupt_records += 1
+                    self.errors.append(
+                        f"{self.path}: damaged record at offset {ev.offset} ({ev.reason.value}): "
+                        f"{ev.detail}"
+                    )
+                    continue
+                yield ev
+        except ProtocolError as exc:
+            raise LogFileError(f"{self.path}: not a valid facestream replay log: {exc}") from None
+
+
+def iter_log(
+    path: str | os.PathLike[str], *, errors: list[str] | None = None
+) -> Iterator[LogHeader | LogRecord]:
+    """Stream a log: yield its header first, then its intact records, reading in chunks.
+
+    Parameters
+    ----------
+    path : str or Path
+    errors : list of str, optional
+        Receives one message per damaged region and one for a truncated end,
+        each naming the file.
+
+    Raises
+    ------
+    LogFileError
+        If the file cannot be opened or does not start with a valid header.
+    """
+    reader = _Reader(Path(path))
+    for ev in reader:
+        if errors is not None and reader.errors:
+            errors.extend(reader.errors)
+            reader.errors.clear()
+        yield ev
+    if errors is not None:
+        errors.extend(reader.errors)
+
+
+def read_log(path: str | os.PathLike[str]) -> ReadLogResult:
+    """Read a whole replay log, recovering what a crash or damage left intact.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    ReadLogResult
+
+    Raises
+    ------
+    LogFileError
+        If the file cannot be read or has no valid header. Damage after the
+        header is reported in the result, never raised.
+    """
+    reader = _Reader(Path(path))
+    header: LogHeader | None = None
+    records: list[LogRecord] = []
+    for ev in reader:
+        if isinstance(ev, LogHeader):
+            header = ev
+        else:
+            records.append(ev)
+    assert header is not None  # _Reader raises when the header is missing
+    return ReadLogResult(
+        header, records, reader.truncated, reader.corrupt_records, reader.errors, reader.path
+    )

@@ -1,0 +1,689 @@
+"""The per-frame reconstruction engine: streamed markers in, all markers and the mesh out.
+
+A device streams only the model's *selected* markers (maybe plus head-fixed
+reference markers and markers the model does not use). For each frame the
+pipeline
+
+1. maps the frame's marker ids onto the model's selected slots. The mapping is
+   computed once per distinct marker set and cached, and every change of the
+   marker set is reported, naming the selected markers the stream lacks;
+2. removes rigid head motion when the frame carries the model's head
+   reference markers: a Kabsch fit (:func:`calibration.kabsch.fit_rigid`) of
+   the observed reference markers onto their rest positions maps the frame
+   into head coordinates, and the inverse is the head pose forwarded to sinks;
+3. fills occluded (NaN) or absent selected markers from the observed ones by
+   least squares (below). If too few remain it holds the last good frame;
+4. reconstructs every marker as ``rest + Cᵀ·disp_selected`` and, when the
+   model carries a dense mesh, every vertex as ``rest_mesh + W·disp_selected``.
+
+Occlusion fill. The region model says nothing about how the selected markers
+co-vary (they are, by construction, the independent ones), so the fill uses a
+prior covariance Σ (k × k, one scalar per pair, like the model's own
+coefficients, shared by x, y and z). With observed set o and missing set m,
+the least-squares (kriging / Gaussian conditional mean) estimate is
+``disp_m = Σ_mo (Σ_oo + λI)⁻¹ disp_o``. Σ comes from the model's metrics
+(``metrics["selected_covariance"]``, k × k, when calibration stored one) or
+otherwise from a squared-exponential kernel on the selected markers' rest
+positions, length scale twice the median nearest-neighbour distance: near
+neighbours move together, far markers contribute little. The matrix
+``Σ_mo (Σ_oo + λI)⁻¹`` depends only on the occlusion pattern, so it is solved
+once per pattern and cached in a dict keyed by the pattern's bytes.
+
+Cost. The common path (all selected markers present, no head markers) is a
+handful of numpy calls on preallocated buffers (``np.dot(..., out=)``), with
+no per-frame allocation beyond the ones numpy makes internally for the input
+conversion. The result object is reused: sinks that keep data beyond the call
+must copy it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "fast_rigid",
+    "FLAG_FILLED",
+    "FLAG_HELD",
+    "FLAG_HEAD_POSE",
+    "FramePipeline",
+    "FrameResult",
+    "MarkerSetReport",
+]
+
+FLAG_FILLED = 1
+"""Bit 0 (as in the OSC ``/face/frame`` flags): an occluded selected marker was filled in."""
+FLAG_HELD = 2
+"""Bit 1: too few selected markers were observed; the last good frame is repeated."""
+FLAG_HEAD_POSE = 4
+"""Bit 2: head motion was removed with the reference markers; ``head_pose`` is valid."""
+
+_RIDGE = 1e-6  # relative ridge on Σ_oo: keeps the per-pattern solve well posed
+
+
+@dataclass(frozen=True)
+class MarkerSetReport:
+    """What the pipeline found when the stream's marker set changed.
+
+    Parameters
+    ----------
+    frame_number : int
+        The first frame with this marker set.
+    marker_ids : tuple of int
+        The ids in the frame, in stream order.
+    missing_selected : tuple of str
+        Names (with ids) of the model's selected markers the stream lacks.
+    head_markers_present : int
+        How many of the model's head reference markers the stream carries.
+    ignored_ids : tuple of int
+        Ids the model does not use (neither selected nor head reference).
+    """
+
+    frame_number: int
+    marker_ids: tuple[int, ...]
+    missing_selected: tuple[str, ...]
+    head_markers_present: int
+    ignored_ids: tuple[int, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.missing_selected
+
+    def message(self, model_id: str = "") -> str:
+        """One human-readable line for the operator."""
+        model = f" of model {model_id}" if model_id else ""
+        if self.missing_selected:
+            text = (
+                f"frame {self.frame_number}: the stream lacks {len(self.missing_selected)} "
+                f"selected marker(s){model}: {', '.join(self.missing_selected)}; they are filled "
+                "from the others (or the last good frame is held)"
+            )
+        else:
+            text = f"frame {self.frame_number}: all selected markers{model} present"
+        if self.head_markers_present:
+            text += f"; {self.head_markers_present} head reference marker(s)"
+        if self.ignored_ids:
+            text += f"; ignoring {len(self.ignored_ids)} extra marker(s)"
+        return text
+
+
+class FrameResult:
+    """The reconstruction of one frame (a reused, mutable view on the pipeline's buffers).
+
+    Attributes
+    ----------
+    frame_number : int
+        Device frame counter of the input frame.
+    device_time_us : int
+        Device capture time, microseconds.
+    flags : int
+        ``FLAG_FILLED | FLAG_HELD | FLAG_HEAD_POSE`` bits.
+    positions_mm : ndarray, shape (n, 3), float64
+        All layout markers in head coordinates, mm, layout order.
+    disp_selected_mm : ndarray, shape (k, 3), float64
+        Displacement of the selected markers from rest, mm, selection order.
+    mesh_vertices_mm : ndarray, shape (V, 3), float64, or None
+        Dense mesh vertices (when the model has a mesh and mesh output is on);
+        a transposed view of a (3, V) buffer.
+    head_pose : ndarray, shape (7,), float64
+        Head position (mm) and orientation quaternion (w, x, y, z) in the
+        stream's coordinates; valid only when ``flags & FLAG_HEAD_POSE``.
+    n_missing : int
+        Selected markers that were occluded or absent in this frame.
+    """
+
+    __slots__ = (
+        "frame_number",
+        "device_time_us",
+        "flags",
+        "positions_mm",
+        "disp_selected_mm",
+        "mesh_vertices_mm",
+        "head_pose",
+        "n_missing",
+    )
+
+    def __init__(self, n: int, k: int, n_vertices: int | None) -> None:
+        self.frame_number = 0
+        self.device_time_us = 0
+        self.flags = 0
+        self.positions_mm = np.zeros((n, 3))
+        self.disp_selected_mm = np.zeros((k, 3))
+        self.mesh_vertices_mm = None if n_vertices is None else np.zeros((n_vertices, 3))
+        self.head_pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        self.n_missing = 0
+
+    @property
+    def head_pose_valid(self) -> bool:
+        return bool(self.flags & FLAG_HEAD_POSE)
+
+
+class _Mapping:
+    """Where each selected and head marker sits in frames with one marker set."""
+
+    __slots__ = ("ids", "sel_rows", "head_rows", "head_rest", "n_absent", "report")
+
+    def __init__(
+        self,
+        ids: tuple[int, ...],
+        sel_rows: NDArray[np.intp],
+        head_rows: NDArray[np.intp],
+        head_rest: NDArray[np.float64],
+        n_absent: int,
+        report: MarkerSetReport,
+    ) -> None:
+        self.ids = ids
+        self.sel_rows = sel_rows
+        self.head_rows = head_rows
+        self.head_rest = head_rest
+        self.n_absent = n_absent
+        self.report = report
+
+
+class FramePipeline:
+    """Reconstruct all markers (and the dense mesh) from streamed selected markers.
+
+    Parameters
+    ----------
+    model : RegionModelFile
+        The loaded model (:func:`calibration.model_file.load_model`).
+    compute_mesh : bool
+        Compute the dense mesh vertices when the model has a mesh.
+    min_observed_fraction : float
+        Smallest fraction of the k selected markers that must be observed for
+        a frame to be reconstructed; below it the last good frame is held.
+    fill_covariance : ndarray, shape (k, k), optional
+        Prior covariance of the selected displacements used by the occlusion
+        fill (see the module docstring). Default: from the model.
+    on_marker_set : callable, optional
+        Called with a :class:`MarkerSetReport` at the first frame and whenever
+        the stream's marker set changes.
+    fit_rigid : callable, optional
+        ``fit_rigid(source_mm (m,3), target_mm (m,3)) -> transform`` with
+        ``rotation`` (3,3) and ``translation_mm`` (3,), e.g.
+        :func:`calibration.kabsch.fit_rigid`; default the built-in
+        :func:`fast_rigid`, equal to it to rounding.
+
+    Examples
+    --------
+    >>> pipe = FramePipeline(model)                      # doctest: +SKIP
+    >>> result = pipe.process(frame)                     # doctest: +SKIP
+    >>> result.positions_mm.shape                        # doctest: +SKIP
+    (57, 3)
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        compute_mesh: bool = True,
+        min_observed_fraction: float = 0.5,
+        fill_covariance: NDArray[np.float64] | None = None,
+        on_marker_set: Callable[[MarkerSetReport], None] | None = None,
+        fit_rigid: Callable[..., Any] | None = None,
+    ) -> None:
+        layout = model.layout
+        self.model = model
+        self.model_id = str(getattr(model, "model_id", ""))
+        self.names: tuple[str, ...] = tuple(layout.names)
+        self.layout_ids: tuple[int, ...] = tuple(int(i) for i in layout.ids)
+        self.selected_ids: tuple[int, ...] = tuple(int(i) for i in model.selected_ids)
+        self.head_ids: tuple[int, ...] = tuple(int(i) for i in (model.head_marker_ids or ()))
+        id_to_col = {mid: j for j, mid in enumerate(self.layout_ids)}
+        self.selected_cols = np.array([id_to_col[i] for i in self.selected_ids], dtype=np.intp)
+        self.n = len(self.layout_ids)
+        self.k = len(self.selected_ids)
+        rest = np.ascontiguousarray(model.rest_positions_mm, dtype=np.float64)
+        self.rest_all_mm = rest
+        self.rest_sel_mm = np.ascontiguousarray(rest[self.selected_cols])
+        self.rest_by_id = {mid: rest[j] for j, mid in enumerate(self.layout_ids)}
+        coeff = np.asarray(model.coefficients, dtype=np.float64)
+        if coeff.shape != (self.k, self.n):
+            raise ValueError(
+                f"model {self.model_id}: coefficients have shape {coeff.shape}, "
+                f"expected ({self.k}, {self.n})"
+            )
+        self._ct = np.ascontiguousarray(coeff.T)  # (n, k)
+        mesh = getattr(model, "mesh", None)
+        self.has_mesh = mesh is not None and compute_mesh
+        if self.has_mesh:
+            # Stored transposed: (3, k) @ (k, V) is twice as fast in BLAS as
+            # (V, k) @ (k, 3), whose inner dimension 3 defeats blocking.
+            self._wt = np.ascontiguousarray(np.asarray(mesh.weights, dtype=np.float64).T)
+            self._rest_mesh_t = np.ascontiguousarray(
+                np.asarray(mesh.vertices_mm, dtype=np.float64).T
+            )
+            n_vertices: int | None = self._rest_mesh_t.shape[1]
+        else:
+            n_vertices = None
+        self.min_observed = max(1, int(np.ceil(min_observed_fraction * self.k)))
+        self._cov = self._fill_covariance(model, fill_covariance)
+        self._fill_cache: dict[bytes, tuple[NDArray[np.intp], NDArray[np.intp], Any] | None] = {}
+        self._on_marker_set = on_marker_set
+        # None selects the built-in Horn/Kabsch solver (_fast_rigid), which gives
+        # the same transform as calibration.kabsch.fit_rigid (a test checks it)
+        # at a third of the cost, because the hot path cannot afford validation.
+        self._fit_rigid = fit_rigid
+
+        self.result = FrameResult(self.n, self.k, n_vertices)
+        self.result.positions_mm[:] = rest
+        if self.has_mesh:
+            self._mesh_t = self._rest_mesh_t.copy()  # (3, V); the result holds its .T view
+            self.result.mesh_vertices_mm = self._mesh_t.T
+        # Input rows are copied into a buffer whose last row stays NaN: an
+        # absent selected marker indexes that row and becomes "occluded".
+        self._in_cap = 0
+        self._in = np.empty((0, 3))
+        self._mapping: _Mapping | None = None
+        self._mappings: dict[tuple[int, ...], _Mapping] = {}
+        self._grow_input(max(16, self.k + len(self.head_ids)))
+        self._sel = np.empty((self.k, 3))
+        self._disp = np.empty((self.k, 3))
+        self._nan = np.empty(self.k, dtype=bool)
+        self.has_good_frame = False
+        # Counters the status line reads.
+        self.frames = 0
+        self.filled_frames = 0
+        self.held_frames = 0
+        self.head_frames = 0
+        self.last_report: MarkerSetReport | None = None
+
+    # ----------------------------------------------------------------- setup
+    def _fill_covariance(
+        self, model: Any, explicit: NDArray[np.float64] | None
+    ) -> NDArray[np.float64]:
+        k = self.k
+        cov = explicit
+        if cov is None:
+            metrics = getattr(model, "metrics", None) or {}
+            stored = metrics.get("selected_covariance") if isinstance(metrics, dict) else None
+            if stored is not None and np.shape(stored) == (k, k):
+                cov = np.asarray(stored, dtype=np.float64)
+        if cov is None:
+            pts = self.rest_sel_mm
+            d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+            if k > 1:
+                nn = np.sqrt(np.where(np.eye(k, dtype=bool), np.inf, d2).min(axis=1))
+                length_mm = max(2.0 * float(np.median(nn)), 1e-3)
+            else:
+                length_mm = 1.0
+            cov = np.exp(-d2 / (2.0 * length_mm**2))
+        cov = np.asarray(cov, dtype=np.float64)
+        if cov.shape != (k, k):
+            raise ValueError(f"fill covariance has shape {cov.shape}, expected ({k}, {k})")
+        return cov
+
+    def _grow_input(self, rows: int) -> None:
+        self._in_cap = rows
+        self._in = np.full((rows + 1, 3), np.nan)
+        self._mappings.clear()  # rows of the NaN sentinel moved
+        self._mapping = None
+
+    def _build_mapping(self, frame_number: int, ids: tuple[int, ...]) -> _Mapping:
+        if len(ids) > self._in_cap:
+            self._grow_input(len(ids))
+        row_of = {mid: r for r, mid in enumerate(ids)}
+        sentinel = self._in_cap
+        sel_rows = np.array([row_of.get(i, sentinel) for i in self.selected_ids], dtype=np.intp)
+        head_present = [i for i in self.head_ids if i in row_of]
+        head_rows = np.array([row_of[i] for i in head_present], dtype=np.intp)
+        head_rest = (
+            np.array([self.rest_by_id[i] for i in head_present]).reshape(-1, 3)
+            if head_present
+            else np.empty((0, 3))
+        )
+        id_to_name = dict(zip(self.layout_ids, self.names, strict=True))
+        missing = tuple(f"{id_to_name[i]} ({i})" for i in self.selected_ids if i not in row_of)
+        used = set(self.selected_ids) | set(self.head_ids)
+        ignored = tuple(i for i in ids if i not in used)
+        report = MarkerSetReport(frame_number, ids, missing, len(head_present), ignored)
+        return _Mapping(ids, sel_rows, head_rows, head_rest, len(missing), report)
+
+    def _fill_matrix(
+        self, nan_mask: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.intp], NDArray[np.intp], Any] | None:
+        key = nan_mask.tobytes()
+        try:
+            return self._fill_cache[key]
+        except KeyError:
+            pass
+        miss = np.flatnonzero(nan_mask)
+        obs = np.flatnonzero(~nan_mask)
+        entry: tuple[NDArray[np.intp], NDArray[np.intp], Any] | None
+        if obs.size < self.min_observed:
+            entry = None
+        else:
+            cov = self._cov
+            s_oo = cov[np.ix_(obs, obs)]
+            ridge = _RIDGE * max(float(np.trace(s_oo)) / obs.size, 1e-12)
+            s_mo = cov[np.ix_(miss, obs)]
+            gain = np.linalg.solve(s_oo + ridge * np.eye(obs.size), s_mo.T).T  # (m, o)
+            entry = (obs, miss, np.ascontiguousarray(gain))
+        self._fill_cache[key] = entry
+        return entry
+
+    # ---------------------------------------------------------------- per frame
+    def check_marker_set(self, frame_number: int, marker_ids: tuple[int, ...]) -> MarkerSetReport:
+        """Map a marker set (and report it) without processing a frame."""
+        mapping = self._select_mapping(frame_number, marker_ids)
+        return mapping.report
+
+    def _select_mapping(self, frame_number: int, ids: tuple[int, ...]) -> _Mapping:
+        mapping = self._mappings.get(ids)
+        if mapping is None:
+            mapping = self._build_mapping(frame_number, ids)
+            self._mappings[ids] = mapping
+            if len(self._mappings) > 64:  # a stream cycling marker sets: keep the cache small
+                self._mappings = {ids: mapping}
+        if mapping is not self._mapping:
+            self._mapping = mapping
+            report = MarkerSetReport(
+                frame_number,
+                mapping.report.marker_ids,
+                mapping.report.missing_selected,
+                mapping.report.head_markers_present,
+                mapping.report.ignored_ids,
+            )
+            self.last_report = report
+            if self._on_marker_set is not None:
+                self._on_marker_set(report)
+        return mapping
+
+    def process(self, frame: Any) -> FrameResult:
+        """Reconstruct one frame.
+
+        Parameters
+        ----------
+        frame : MarkerFrame
+            ``frame_number``, ``device_time_us``, ``marker_ids`` (m,) and
+            ``positions_mm`` (m, 3) in mm, NaN = occluded.
+
+        Returns
+        -------
+        FrameResult
+            The pipeline's reused result object (valid until the next call).
+        """
+        ids = frame.marker_ids
+        mapping = self._mapping
+        if mapping is None or (ids is not mapping.ids and ids != mapping.ids):
+            mapping = self._select_mapping(frame.frame_number, ids)
+        m = len(ids)
+        inp = self._in
+        if m:
+            inp[:m] = frame.positions_mm
+        res = self.result
+        res.frame_number = frame.frame_number
+        res.device_time_us = frame.device_time_us
+        flags = 0
+        sel = self._sel
+        np.take(inp, mapping.sel_rows, axis=0, out=sel)
+        if mapping.head_rows.size >= 3 and self._apply_head(inp, mapping, sel):
+            flags |= FLAG_HEAD_POSE
+        disp = self._disp
+        np.subtract(sel, self.rest_sel_mm, out=disp)
+        total = disp.sum()
+        n_missing = 0
+        if total != total:  # NaN somewhere: occluded or absent selected markers
+            nan = self._nan
+            np.isnan(disp[:, 0], out=nan)
+            nan |= np.isnan(disp[:, 1])
+            nan |= np.isnan(disp[:, 2])
+            n_missing = int(nan.sum())
+            entry = self._fill_matrix(nan)
+            if entry is None:
+                self.frames += 1
+                self.held_frames += 1
+                res.flags = flags | FLAG_HELD
+                res.n_missing = n_missing
+                return res  # buffers still hold the last good frame
+            obs, miss, gain = entry
+            disp[miss] = gain @ disp[obs]
+            flags |= FLAG_FILLED
+            self.filled_frames += 1
+        res.disp_selected_mm[...] = disp
+        np.dot(self._ct, disp, out=res.positions_mm)
+        res.positions_mm += self.rest_all_mm
+        if self.has_mesh:
+            mesh_t = self._mesh_t
+            np.dot(disp.T, self._wt, out=mesh_t)
+            mesh_t += self._rest_mesh_t
+        res.flags = flags
+        res.n_missing = n_missing
+        self.has_good_frame = True
+        self.frames += 1
+        if flags & FLAG_HEAD_POSE:
+            self.head_frames += 1
+        return res
+
+    def _apply_head(
+        self, inp: NDArray[np.float64], mapping: _Mapping, sel: NDArray[np.float64]
+    ) -> bool:
+        head = inp[mapping.head_rows]
+        if head.sum() != head.sum():  # an occluded reference marker
+            good = ~np.isnan(head).any(axis=1)
+            if int(good.sum()) < 3:
+                return False
+            head = head[good]
+            rest = mapping.head_rest[good]
+        else:
+            rest = mapping.head_rest
+        if self._fit_rigid is not None:
+            try:
+                tf = self._fit_rigid(head, rest)
+            except ValueError:  # degenerate (collinear) reference markers: no pose this frame
+                return False
+            rot = np.asarray(tf.rotation)
+            trans = np.asarray(tf.translation_mm)
+            quat = _quaternion_of(rot)
+        else:
+            fitted = _fast_rigid(head, rest)
+            if fitted is None:
+                return False
+            rot, trans, quat = fitted
+        # Stream coordinates -> head coordinates for the selected markers.
+        np.dot(sel, rot.T, out=sel)
+        sel += trans
+        # Head pose in the stream frame is the inverse transform.
+        pose = self.result.head_pose
+        pose[:3] = -(rot.T @ trans)
+        w, x, y, z = quat
+        pose[3:] = (w, -x, -y, -z)  # the inverse rotation
+        return True
+
+    def results_labels(self) -> list[str]:
+        """Channel labels ``NAME_x, NAME_y, NAME_z`` for all markers in layout order."""
+        return [f"{nm}_{ax}" for nm in self.names for ax in "xyz"]
+
+
+def fast_rigid(
+    source_mm: NDArray[np.float64], target_mm: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Least-squares rigid motion ``x -> R x + t`` mapping source onto target (Horn 1987).
+
+    The same minimiser as :func:`calibration.kabsch.fit_rigid` (Kabsch), solved
+    as the top eigenvector of Horn's symmetric 4 × 4 matrix so that the
+    per-frame cost is one small ``eigh`` and a few scalar operations.
+
+    Parameters
+    ----------
+    source_mm, target_mm : ndarray, shape (m, 3)
+        Corresponding points, m >= 3, mm.
+
+    Returns
+    -------
+    (ndarray (3, 3), ndarray (3,)) or None
+        Rotation and translation (mm); None when the points are degenerate
+        (collinear), where the rotation is not determined.
+    """
+    fitted = _fast_rigid(source_mm, target_mm)
+    return None if fitted is None else (fitted[0], fitted[1])
+
+
+def _det3(a: float, b: float, c: float, d: float, e: float, f: float, g: float, h: float,
+          i: float) -> float:
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
+def _fast_rigid(
+    src: NDArray[np.float64], tgt: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float, float, float]] | None:
+    # Horn's quaternion method with Theobald's QCP trick: the largest
+    # eigenvalue of the traceless 4x4 key matrix K comes from Newton steps on
+    # its characteristic polynomial λ⁴ + c2 λ² + c1 λ + c0 (c2 = -2 ΣS²,
+    # c1 = -8 det S, c0 = det K) started at the upper bound (|a|² + |b|²)/2,
+    # and its eigenvector is a row of adj(K - λI). All scalar arithmetic: no
+    # LAPACK call, which costs more than the whole solve for a 3 x 3 problem.
+    ps = src.tolist()
+    pt = tgt.tolist()
+    inv_m = 1.0 / len(ps)
+    csx = sum(p[0] for p in ps) * inv_m
+    csy = sum(p[1] for p in ps) * inv_m
+    csz = sum(p[2] for p in ps) * inv_m
+    ctx = sum(p[0] for p in pt) * inv_m
+    cty = sum(p[1] for p in pt) * inv_m
+    ctz = sum(p[2] for p in pt) * inv_m
+    sxx = sxy = sxz = syx = syy = syz = szx = szy = szz = 0.0
+    g = 0.0
+    for (ax, ay, az), (bx, by, bz) in zip(ps, pt, strict=True):
+        ax -= csx
+        ay -= csy
+        az -= csz
+        bx -= ctx
+        by -= cty
+        bz -= ctz
+        g += ax * ax + ay * ay + az * az + bx * bx + by * by + bz * bz
+        sxx += ax * bx
+        sxy += ax * by
+        sxz += ax * bz
+        syx += ay * bx
+        syy += ay * by
+        syz += ay * bz
+        szx += az * bx
+        szy += az * by
+        szz += az * bz
+    e0 = 0.5 * g
+    k00, k01, k02, k03 = sxx + syy + szz, syz - szy, szx - sxz, sxy - syx
+    k11, k12, k13 = sxx - syy - szz, sxy + syx, szx + sxz
+    k22, k23 = -sxx + syy - szz, syz + szy
+    k33 = -sxx - syy + szz
+    c2 = -2.0 * (sxx * sxx + sxy * sxy + sxz * sxz + syx * syx + syy * syy + syz * syz
+                 + szx * szx + szy * szy + szz * szz)
+    c1 = -8.0 * _det3(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
+    # det K by Laplace expansion over the 2 x 2 minors of rows (0, 1) and (2, 3).
+    s0 = k00 * k11 - k01 * k01
+    s1 = k00 * k12 - k02 * k01
+    s2 = k00 * k13 - k03 * k01
+    s3 = k01 * k12 - k02 * k11
+    s4 = k01 * k13 - k03 * k11
+    s5 = k02 * k13 - k03 * k12
+    t5 = k22 * k33 - k23 * k23
+    t4 = k12 * k33 - k13 * k23
+    t3 = k12 * k23 - k13 * k22
+    t2 = k02 * k33 - k03 * k23
+    t1 = k02 * k23 - k03 * k22
+    t0 = k02 * k13 - k03 * k12
+    c0 = s0 * t5 - s1 * t4 + s2 * t3 + s3 * t2 - s4 * t1 + s5 * t0
+    lam = e0
+    for _ in range(60):
+        lam2 = lam * lam
+        poly = (lam2 + c2) * lam2 + c1 * lam + c0
+        slope = (4.0 * lam2 + 2.0 * c2) * lam + c1
+        if slope == 0.0:
+            break
+        step = poly / slope
+        lam -= step
+        if abs(step) <= 1e-13 * abs(lam):
+            break
+    m00, m11, m22, m33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
+    rows = (
+        (m00, k01, k02, k03),
+        (k01, m11, k12, k13),
+        (k02, k12, m22, k23),
+        (k03, k13, k23, m33),
+    )
+    # Row 0 of adj(K - λI); the other rows only when row 0 vanishes.
+    best = [
+        _det3(m11, k12, k13, k12, m22, k23, k13, k23, m33),
+        -_det3(k01, k12, k13, k02, m22, k23, k03, k23, m33),
+        _det3(k01, m11, k13, k02, k12, k23, k03, k13, m33),
+        -_det3(k01, m11, k12, k02, k12, m22, k03, k13, k23),
+    ]
+    best_norm = sum(v * v for v in best)
+    if best_norm <= 1e-6 * (abs(lam) + 1e-300) ** 6:
+        for r in range(1, 4):
+            others = [rows[j] for j in range(4) if j != r]
+            q = []
+            for col in range(4):
+                cols = [c for c in range(4) if c != col]
+                minor = _det3(*(others[i][c] for i in range(3) for c in cols))
+                q.append(minor if (r + col) % 2 == 0 else -minor)
+            norm = sum(v * v for v in q)
+            if norm > best_norm:
+                best, best_norm = q, norm
+    scale = (abs(lam) + 1e-300) ** 6
+    if best_norm <= 1e-16 * scale:  # double eigenvalue: collinear points
+        return None
+    inv = 1.0 / best_norm**0.5
+    w, x, y, z = best[0] * inv, best[1] * inv, best[2] * inv, best[3] * inv
+    rot = np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    return rot, np.array([ctx, cty, ctz]) - rot @ np.array([csx, csy, csz]), (w, x, y, z)
+
+
+def _quaternion_of(rot: NDArray[np.float64]) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of a 3×3 rotation matrix (Shepperd's method)."""
+    m = rot
+    tr = float(m[0, 0] + m[1, 1] + m[2, 2])
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        w, x, y, z = (
+            0.25 * s,
+            (m[2, 1] - m[1, 2]) / s,
+            (m[0, 2] - m[2, 0]) / s,
+            (m[1, 0] - m[0, 1]) / s,
+        )
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        w, x, y, z = (
+            (m[2, 1] - m[1, 2]) / s,
+            0.25 * s,
+            (m[0, 1] + m[1, 0]) / s,
+            (m[0, 2] + m[2, 0]) / s,
+        )
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        w, x, y, z = (
+            (m[0, 2] - m[2, 0]) / s,
+            (m[0, 1] + m[1, 0]) / s,
+            0.25 * s,
+            (m[1, 2] + m[2, 1]) / s,
+        )
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        w, x, y, z = (
+            (m[1, 0] - m[0, 1]) / s,
+            (m[0, 2] + m[2, 0]) / s,
+            (m[1, 2] + m[2, 1]) / s,
+            0.25 * s,
+        )
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    return float(w), float(x), float(y), float(z)
+
+
+def selected_names(model: Any) -> Sequence[str]:
+    """Names of the model's selected markers, in selection order."""
+    layout = model.layout
+    by_id = dict(zip(layout.ids, layout.names, strict=True))
+    return [by_id[i] for i in model.selected_ids]

@@ -1,0 +1,517 @@
+"""Where packets come from: serial devices, UDP, OSC bridges, replay logs.
+
+A source only moves bytes. It stamps each chunk or datagram with
+``time.perf_counter_ns()`` the moment its transport hands it over and passes
+``(kind, payload, receive_ns)`` to a :class:`PacketHandler` (the server's
+ingest), which records it, decodes it with :mod:`protocol` and runs the
+pipeline. ``kind`` selects the framing: ``"serial"`` (COBS stream, chunks of
+any size), ``"udp"`` (one packet per datagram) or ``"osc"`` (one OSC input
+datagram). A replay log remembers the kind of the source it was recorded
+from, so replay runs exactly the decoder that live input ran.
+
+Serial. The port is opened with ``serial.serial_for_url`` in the default
+executor (opening a real port can block for a long time), and the open port is
+wrapped in ``serial_asyncio_fast.SerialTransport``. Ports without a file
+descriptor (pyserial's ``loop://``) get a polling variant of that transport.
+When the device disappears (the transport reports ``connection_lost`` with a
+``SerialException``, or the open fails) the source waits with capped
+exponential backoff (0.1 s doubling up to ``reconnect_max_s``) and tries
+again, forever; the outage is visible in the status line and counted.
+
+UDP and OSC. A datagram endpoint bound to 127.0.0.1 unless the operator asks
+for another interface *and* passes ``allow_remote`` (a lab network is not a
+place to open a port by accident). An optional allow-list of sender IP
+addresses drops (and counts) everything else.
+
+Replay. Records are dispatched at ``t0 + (rec_time - rec_t0) / speed`` on the
+loop clock, each deadline computed from the start, never by chaining sleeps,
+so errors cannot accumulate. Because the selector's timeout is rounded up to
+whole milliseconds, the source sleeps until about 1 ms before the deadline
+and then yields to the loop (``sleep(0)``) until the deadline has passed;
+the dispatch error is recorded per record. ``speed=0`` dispatches as fast as
+possible and yields to the loop every few hundred records.
+
+URLs (:func:`parse_source_url`)::
+
+    serial:///dev/ttyUSB0?baud=921600   serial://COM3?baud=115200
+    loop://   socket://127.0.0.1:7000   (raw pyserial URLs, for tests)
+    udp://127.0.0.1:9100   osc://127.0.0.1:9101   (host defaults to 127.0.0.1)
+    replay://replay_logs/b.log?speed=1.0   (speed=0: as fast as possible)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import time
+import urllib.parse
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from service.config import ConfigError, SourceError, parse_host_port
+from service.status import LatencyRecorder, ServerStats
+
+__all__ = [
+    "PacketHandler",
+    "ReplaySource",
+    "SerialSource",
+    "SourceSpec",
+    "UdpSource",
+    "parse_source_url",
+]
+
+_SERIAL_RAW_SCHEMES = ("loop", "socket", "rfc2217", "spy", "alt", "hwgrep")
+
+
+class PacketHandler(Protocol):
+    def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None: ...
+
+    def on_source_state(self, source: str, state: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """A parsed ``--source`` URL.
+
+    Parameters
+    ----------
+    kind : str
+        ``serial``, ``udp``, ``osc`` or ``replay``.
+    target : str
+        Serial: the pyserial URL or device path. Replay: the log path.
+        UDP/OSC: the host.
+    port : int
+        UDP/OSC port (0 = any free port); 0 otherwise.
+    baud : int
+        Serial baud rate.
+    speed : float
+        Replay speed factor (0 = as fast as possible).
+    text : str
+        The URL as given.
+    """
+
+    kind: str
+    target: str
+    port: int = 0
+    baud: int = 921600
+    speed: float = 1.0
+    text: str = ""
+
+
+def parse_source_url(text: str) -> SourceSpec:
+    """Parse a source URL (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Unknown scheme, missing path or port, or a bad query value.
+    """
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        raise ConfigError(
+            f"source {text!r} is not a URL; use serial://DEVICE, udp://HOST:PORT, "
+            "osc://HOST:PORT or replay://PATH"
+        )
+    scheme = scheme.lower()
+    body, _, query_text = rest.partition("?")
+    query = dict(urllib.parse.parse_qsl(query_text, keep_blank_values=True))
+    if scheme in _SERIAL_RAW_SCHEMES:
+        return SourceSpec("serial", text, baud=_int_query(text, query, "baud", 921600), text=text)
+    if scheme == "serial":
+        if not body:
+            raise ConfigError(f"source {text!r}: no device (serial:///dev/ttyUSB0?baud=921600)")
+        target = body
+        # serial://socket://host:port or serial://loop:// pass through to pyserial.
+        inner = body.partition("://")[0].lower()
+        if inner in _SERIAL_RAW_SCHEMES:
+            target = body if not query_text else f"{body}?{query_text}"
+            query = {k: v for k, v in query.items() if k == "baud"}
+        return SourceSpec("serial", target, baud=_int_query(text, query, "baud", 921600), text=text)
+    if scheme in ("udp", "osc"):
+        host, port = parse_host_port(body or "127.0.0.1:0", what=f"source {text!r}")
+        return SourceSpec(scheme, host, port=port, text=text)
+    if scheme == "replay":
+        if not body:
+            raise ConfigError(f"source {text!r}: no log path (replay://path/to/session.log)")
+        speed_text = query.get("speed", "1.0")
+        try:
+            speed = float(speed_text)
+        except ValueError:
+            raise ConfigError(f"source {text!r}: speed {speed_text!r} is not a number") from None
+        if speed < 0 or speed != speed:
+            raise ConfigError(f"source {text!r}: speed must be >= 0 (0 = as fast as possible)")
+        return SourceSpec("replay", body, speed=speed, text=text)
+    raise ConfigError(
+        f"source {text!r}: unknown scheme {scheme!r} (serial, udp, osc, replay, loop, socket)"
+    )
+
+
+def _int_query(text: str, query: dict[str, str], key: str, default: int) -> int:
+    value = query.get(key)
+    if value is None:
+        return default
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError(f"source {text!r}: {key}={value!r} is not an integer") from None
+
+
+# ------------------------------------------------------------------------ serial
+
+
+class _SerialProtocol(asyncio.Protocol):
+    def __init__(self, source: SerialSource) -> None:
+        self.source = source
+        self.lost: asyncio.Future[Exception | None] = asyncio.get_running_loop().create_future()
+        self._on_data = source.handler.on_data
+        self._name = source.name
+
+    def data_received(self, data: bytes) -> None:
+        self._on_data("serial", data, time.perf_counter_ns(), self._name)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(exc)
+
+
+def _serial_transport_class() -> Any:
+    import serial_asyncio_fast
+
+    base = serial_asyncio_fast.SerialTransport
+
+    class PollingSerialTransport(base):  # type: ignore[misc, valid-type]
+        """SerialTransport for ports without a file descriptor (``loop://``): poll every 1 ms."""
+
+        _poll_s = 0.001
+
+        def _poll_read(self) -> None:
+            if self._has_reader and not self._closing:
+                try:
+                    if self._serial.in_waiting:
+                        self._read_ready()
+                except Exception as exc:
+                    self._fatal_error(exc, "serial poll failed")
+                    return
+                if self._has_reader and not self._closing:
+                    self._has_reader = self._loop.call_later(self._poll_s, self._poll_read)
+
+        def _ensure_reader(self) -> None:
+            if not self._has_reader and not self._closing:
+                self._has_reader = self._loop.call_later(self._poll_s, self._poll_read)
+
+        def _remove_reader(self) -> None:
+            if self._has_reader:
+                self._has_reader.cancel()
+            self._has_reader = False
+
+        def _poll_write(self) -> None:
+            if self._has_writer and not self._closing:
+                self._has_writer = self._loop.call_later(self._poll_s, self._poll_write)
+                self._write_ready()
+
+        def _ensure_writer(self) -> None:
+            if not self._has_writer and not self._closing:
+                self._has_writer = self._loop.call_later(self._poll_s, self._poll_write)
+
+        def _remove_writer(self) -> None:
+            if self._has_writer:
+                self._has_writer.cancel()
+            self._has_writer = False
+
+    return base, PollingSerialTransport
+
+
+class SerialSource:
+    """A serial device (or pyserial URL) that reconnects when it disappears.
+
+    Parameters
+    ----------
+    spec : SourceSpec
+        Kind ``serial``.
+    handler : PacketHandler
+        Receives the chunks.
+    stats : ServerStats
+        Outages are counted here.
+    reconnect_max_s : float
+        Cap of the exponential backoff, seconds.
+    """
+
+    def __init__(
+        self,
+        spec: SourceSpec,
+        handler: PacketHandler,
+        stats: ServerStats,
+        *,
+        reconnect_max_s: float = 5.0,
+        reconnect_min_s: float = 0.1,
+    ) -> None:
+        self.spec = spec
+        self.handler = handler
+        self.stats = stats
+        self.name = f"serial {spec.target}"
+        self.reconnect_max_s = reconnect_max_s
+        self.reconnect_min_s = reconnect_min_s
+        self.port: Any = None  # the open pyserial object (tests write into loop://)
+        self.connected = asyncio.Event()
+        self.connections = 0
+        self.outages = 0
+        self.last_error = ""
+        self._transport: Any = None
+
+    def _open(self) -> Any:
+        import serial
+
+        return serial.serial_for_url(self.spec.target, baudrate=self.spec.baud, timeout=0)
+
+    async def run(self) -> None:
+        """Open, read until lost, back off, reopen; forever (until cancelled)."""
+        import serial
+
+        loop = asyncio.get_running_loop()
+        base, polling = _serial_transport_class()
+        delay = self.reconnect_min_s
+        first = True
+        try:
+            while True:
+                try:
+                    port = await loop.run_in_executor(None, self._open)
+                except (serial.SerialException, OSError, ValueError) as exc:
+                    self.last_error = str(exc)
+                    state = f"{self.name}: cannot open ({exc}); retrying in {delay:.1f} s"
+                    if first and isinstance(exc, ValueError):
+                        raise SourceError(f"{self.name}: {exc}") from None
+                    self.handler.on_source_state(self.name, state)
+                    await asyncio.sleep(delay)
+                    delay = min(delay * 2.0, self.reconnect_max_s)
+                    continue
+                first = False
+                proto = _SerialProtocol(self)
+                try:
+                    port.fileno()
+                    cls = base
+                except Exception:  # loop:// and friends have no descriptor
+                    cls = polling
+                self.port = port
+                self._transport = cls(loop, proto, port)
+                self.connections += 1
+                self.connected.set()
+                delay = self.reconnect_min_s
+                self.handler.on_source_state(self.name, f"{self.name}: connected")
+                exc = await proto.lost
+                self.connected.clear()
+                self.port = None
+                self._transport = None
+                self.outages += 1
+                self.stats.outages += 1
+                self.last_error = str(exc) if exc else "closed"
+                self.handler.on_source_state(
+                    self.name,
+                    f"{self.name}: DEVICE LOST ({self.last_error}); reconnecting "
+                    f"(outage {self.outages})",
+                )
+                await asyncio.sleep(delay)
+                delay = min(delay * 2.0, self.reconnect_max_s)
+        finally:
+            if self._transport is not None:
+                with contextlib.suppress(Exception):
+                    self._transport.close()
+                await asyncio.sleep(0)  # let the transport's close callbacks run
+
+
+# --------------------------------------------------------------------------- UDP
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def __init__(self, source: UdpSource) -> None:
+        self.source = source
+        self._on_data = source.handler.on_data
+        self._kind = source.spec.kind
+        self._name = source.name
+        self._allowed = source.allowed_senders
+
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        receive_ns = time.perf_counter_ns()
+        allowed = self._allowed
+        if allowed is not None and addr[0] not in allowed:
+            self.source.stats.rejected_senders += 1
+            return
+        self._on_data(self._kind, data, receive_ns, self._name)
+
+    def error_received(self, exc: Exception) -> None:
+        self.source.errors += 1
+
+
+class UdpSource:
+    """A UDP (marker packets) or OSC (``/face/in/markers``) datagram source.
+
+    Parameters
+    ----------
+    spec : SourceSpec
+        Kind ``udp`` or ``osc``.
+    handler : PacketHandler
+        Receives the datagrams.
+    stats : ServerStats
+        Rejected senders are counted here.
+    allow_remote : bool
+        Permit binding an address other than loopback.
+    allow_senders : iterable of str
+        Sender IP addresses to accept (empty = all).
+    """
+
+    def __init__(
+        self,
+        spec: SourceSpec,
+        handler: PacketHandler,
+        stats: ServerStats,
+        *,
+        allow_remote: bool = False,
+        allow_senders: Iterable[str] = (),
+    ) -> None:
+        self.spec = spec
+        self.handler = handler
+        self.stats = stats
+        self.name = f"{spec.kind} {spec.target}:{spec.port}"
+        senders = tuple(allow_senders)
+        for s in senders:
+            try:
+                ipaddress.ip_address(s)
+            except ValueError:
+                raise ConfigError(f"allow_sender {s!r} is not an IP address") from None
+        self.allowed_senders: frozenset[str] | None = frozenset(senders) if senders else None
+        if not allow_remote and not _is_loopback(spec.target):
+            raise ConfigError(
+                f"source {spec.text or self.name}: binding {spec.target!r} would accept packets "
+                "from the network; pass --allow-remote (allow_remote = true) to do that, "
+                "ideally with --allow-sender ADDRESS"
+            )
+        self.errors = 0
+        self.transport: asyncio.DatagramTransport | None = None
+        self.bound = asyncio.Event()
+        self.address: tuple[str, int] | None = None
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _DatagramProtocol(self), local_addr=(self.spec.target, self.spec.port)
+            )
+        except OSError as exc:
+            raise SourceError(f"{self.name}: cannot bind ({exc.strerror or exc})") from None
+        self.transport = transport
+        sockname = transport.get_extra_info("sockname")
+        self.address = (sockname[0], sockname[1])
+        self.name = f"{self.spec.kind} {sockname[0]}:{sockname[1]}"
+        self.handler.on_source_state(self.name, f"{self.name}: listening")
+        self.bound.set()
+        try:
+            await asyncio.Event().wait()  # until cancelled
+        finally:
+            transport.close()
+
+
+def _is_loopback(host: str) -> bool:
+    if host in ("localhost", ""):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+# ------------------------------------------------------------------------ replay
+
+
+class ReplaySource:
+    """Play a replay log at its original timing, at a speed factor, or as fast as possible.
+
+    Parameters
+    ----------
+    spec : SourceSpec
+        Kind ``replay``; ``speed`` 0 = as fast as possible.
+    handler : PacketHandler
+        Receives the payloads, as the kind the log was recorded from.
+    records : iterable of (int, bytes)
+        ``(receive_time_us, payload)`` in file order.
+    kind : str
+        ``serial``, ``udp`` or ``osc``: the framing of the payloads.
+    repeat : int
+        Play the records this many times (benchmarks); the timeline continues.
+    spin_s : float
+        How long before a deadline to stop sleeping and start yielding.
+    batch : int
+        At speed 0, records dispatched between two yields to the loop.
+    """
+
+    def __init__(
+        self,
+        spec: SourceSpec,
+        handler: PacketHandler,
+        records: list[tuple[int, bytes]],
+        *,
+        kind: str,
+        repeat: int = 1,
+        spin_s: float = 0.001,
+        batch: int = 256,
+    ) -> None:
+        self.spec = spec
+        self.handler = handler
+        self.records = records
+        self.kind = kind
+        self.repeat = repeat
+        self.spin_s = spin_s
+        self.batch = batch
+        self.name = f"replay {spec.target}"
+        self.timing_error = LatencyRecorder()  # dispatch - deadline, per record
+        self.dispatched = 0
+        self.done = asyncio.Event()
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        on_data = self.handler.on_data
+        kind = self.kind
+        name = self.name
+        records = self.records
+        perf = time.perf_counter_ns
+        self.handler.on_source_state(name, f"{name}: playing at speed {self.spec.speed:g}")
+        if not records:
+            self.done.set()
+            return
+        speed = self.spec.speed
+        if speed == 0:
+            batch = self.batch
+            count = 0
+            for _ in range(self.repeat):
+                for _t, payload in records:
+                    on_data(kind, payload, perf(), name)
+                    count += 1
+                    if count % batch == 0:
+                        await asyncio.sleep(0)
+            self.dispatched = count
+        else:
+            rec_t0 = records[0][0]
+            span_us = records[-1][0] - rec_t0
+            period_us = span_us / max(len(records) - 1, 1)
+            t0 = loop.time() + 0.002  # a little head room for the first deadline
+            spin_s = self.spin_s
+            clock = loop.time
+            sleep = asyncio.sleep
+            errors = self.timing_error
+            count = 0
+            for lap in range(self.repeat):
+                lap_us = lap * (span_us + period_us)
+                for rec_time_us, payload in records:
+                    target = t0 + (rec_time_us - rec_t0 + lap_us) * 1e-6 / speed
+                    wait = target - clock()
+                    if wait > spin_s:
+                        await sleep(wait - spin_s)
+                    while clock() < target:
+                        await sleep(0)
+                    now = clock()
+                    on_data(kind, payload, perf(), name)
+                    errors.add_ns(int((now - target) * 1e9))
+                    count += 1
+            self.dispatched = count
+        self.handler.on_source_state(name, f"{name}: end of replay ({self.dispatched} records)")
+        self.done.set()

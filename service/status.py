@@ -1,0 +1,238 @@
+"""Counters, latency percentiles and the status line the server prints.
+
+The server runs for hours, so everything here is bounded: counters are plain
+ints, and latencies go into two fixed-size structures that never grow:
+
+* a ring of the most recent latencies (float64 µs) for the periodic status
+  line, so that p50/p99 describe the last few seconds, not the whole run;
+* a histogram with 1 µs bins up to 100 ms (plus one overflow bin) for the
+  end-of-run summary, so that session percentiles are exact to 1 µs without
+  keeping every sample.
+
+Latency is measured from the moment a packet was handed to the server by its
+transport (``time.perf_counter_ns()`` in ``data_received`` /
+``datagram_received``, or the replay dispatch time) to the moment the last OSC
+datagram of that frame was passed to ``transport.sendto``.
+
+The status line is built by :func:`format_status` from a :class:`StatusSnapshot`
+so that tests can check its content without a running server.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "LatencyRecorder",
+    "ServerStats",
+    "SinkStatus",
+    "StatusSnapshot",
+    "format_status",
+    "format_summary",
+]
+
+_HIST_MAX_US = 100_000
+
+
+class LatencyRecorder:
+    """Bounded latency statistics in microseconds.
+
+    Parameters
+    ----------
+    window : int
+        Size of the ring of recent samples used for the status line.
+    """
+
+    def __init__(self, window: int = 8192) -> None:
+        self._ring = np.zeros(window)
+        self._window = window
+        self._pos = 0
+        self._filled = 0
+        self._since_status = 0
+        self.hist = np.zeros(_HIST_MAX_US + 1, dtype=np.int64)
+        self.count = 0
+        self.max_us = 0.0
+
+    def add_ns(self, latency_ns: int) -> None:
+        """Record one latency given in nanoseconds."""
+        us = latency_ns * 1e-3
+        pos = self._pos
+        self._ring[pos] = us
+        pos += 1
+        self._pos = 0 if pos == self._window else pos
+        if self._filled < self._window:
+            self._filled += 1
+        self._since_status += 1
+        b = int(us)
+        self.hist[b if b < _HIST_MAX_US else _HIST_MAX_US] += 1
+        self.count += 1
+        if us > self.max_us:
+            self.max_us = us
+
+    def recent_percentiles(self) -> tuple[float, float, int]:
+        """p50, p99 (µs) and count of the samples since the last call (at most ``window``).
+
+        Returns NaNs when there were none.
+        """
+        n = min(self._since_status, self._filled)
+        self._since_status = 0
+        if n == 0:
+            return math.nan, math.nan, 0
+        end = self._pos
+        if n <= end:
+            vals = self._ring[end - n : end]
+        else:
+            vals = np.concatenate((self._ring[self._window - (n - end) :], self._ring[:end]))
+        p50, p99 = np.percentile(vals, [50.0, 99.0])
+        return float(p50), float(p99), n
+
+    def session_percentiles(self, qs: tuple[float, ...] = (50.0, 99.0)) -> list[float]:
+        """Percentiles (µs, 1 µs resolution, upper bin edge) over the whole run."""
+        if self.count == 0:
+            return [math.nan for _ in qs]
+        cum = np.cumsum(self.hist)
+        out = []
+        for q in qs:
+            rank = max(1, math.ceil(q / 100.0 * self.count))
+            b = int(np.searchsorted(cum, rank))
+            out.append(min(float(b + 1), self.max_us) if b < _HIST_MAX_US else self.max_us)
+        return out
+
+    def session_values(self) -> NDArray[np.int64]:
+        """The histogram counts (bin i = [i, i+1) µs; the last bin is ≥ 100 ms)."""
+        return self.hist
+
+
+@dataclass
+class ServerStats:
+    """Mutable counters shared by the sources, the pipeline and the status printer."""
+
+    packets_in: int = 0
+    bytes_in: int = 0
+    frames_in: int = 0
+    frames_out: int = 0
+    corrupt: int = 0
+    corrupt_by_reason: dict[str, int] = field(default_factory=dict)
+    rejected_senders: int = 0
+    processing_errors: int = 0
+    sequence_events: dict[str, int] = field(default_factory=dict)
+    last_sequence_event: str = ""
+    source_state: str = "starting"
+    outages: int = 0
+    marker_set_message: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    def count_corrupt(self, reason: str) -> None:
+        self.corrupt += 1
+        self.corrupt_by_reason[reason] = self.corrupt_by_reason.get(reason, 0) + 1
+
+    def count_sequence(self, kind: str, text: str) -> None:
+        self.sequence_events[kind] = self.sequence_events.get(kind, 0) + 1
+        self.last_sequence_event = text
+
+
+@dataclass(frozen=True)
+class SinkStatus:
+    """One sink's counters as shown on the status line."""
+
+    name: str
+    sent: int
+    dropped: int
+    errors: int
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class StatusSnapshot:
+    """Everything one status line shows."""
+
+    elapsed_s: float
+    frames_in: int
+    frames_out: int
+    rate_in_hz: float
+    corrupt: int
+    sequence_events: dict[str, int]
+    filled: int
+    held: int
+    latency_p50_us: float
+    latency_p99_us: float
+    sinks: tuple[SinkStatus, ...]
+    source_state: str
+    rejected_senders: int = 0
+    processing_errors: int = 0
+
+
+def _ms(us: float) -> str:
+    return "-" if us != us else f"{us / 1000.0:.3f}"
+
+
+def format_status(s: StatusSnapshot) -> str:
+    """The periodic status line.
+
+    Examples
+    --------
+    >>> snap = StatusSnapshot(2.0, 240, 240, 120.0, 0, {}, 0, 0, 210.0, 450.0, (), "replay")
+    >>> format_status(snap).split(" | ")[0]
+    '[serve 2.0s] in 240 (120.0/s) out 240'
+    """
+    seq = " ".join(f"{k} {v}" for k, v in sorted(s.sequence_events.items())) or "none"
+    parts = [
+        f"[serve {s.elapsed_s:.1f}s] in {s.frames_in} ({s.rate_in_hz:.1f}/s) out {s.frames_out}",
+        f"corrupt {s.corrupt}",
+        f"seq {seq}",
+        f"filled {s.filled} held {s.held}",
+        f"latency p50 {_ms(s.latency_p50_us)} ms p99 {_ms(s.latency_p99_us)} ms",
+    ]
+    for sink in s.sinks:
+        text = f"{sink.name}: sent {sink.sent} dropped {sink.dropped} errors {sink.errors}"
+        if sink.note:
+            text += f" ({sink.note})"
+        parts.append(text)
+    if s.rejected_senders:
+        parts.append(f"rejected senders {s.rejected_senders}")
+    if s.processing_errors:
+        parts.append(f"processing errors {s.processing_errors}")
+    parts.append(f"source {s.source_state}")
+    return " | ".join(parts)
+
+
+def format_summary(
+    snapshot: StatusSnapshot,
+    *,
+    reason: str,
+    session_p50_us: float,
+    session_p99_us: float,
+    max_us: float,
+    corrupt_by_reason: dict[str, int],
+    outages: int,
+    extra: list[str] | None = None,
+) -> str:
+    """The multi-line summary printed when the server stops."""
+    lines = [
+        f"facestream serve stopped: {reason}",
+        f"  ran {snapshot.elapsed_s:.2f} s; frames in {snapshot.frames_in}, "
+        f"out {snapshot.frames_out}",
+        f"  latency (packet received -> datagram sent): p50 {_ms(session_p50_us)} ms, "
+        f"p99 {_ms(session_p99_us)} ms, max {_ms(max_us)} ms",
+        f"  corrupt packets {snapshot.corrupt}"
+        + (
+            " (" + ", ".join(f"{k} {v}" for k, v in sorted(corrupt_by_reason.items())) + ")"
+            if corrupt_by_reason
+            else ""
+        ),
+        "  sequence events "
+        + (" ".join(f"{k} {v}" for k, v in sorted(snapshot.sequence_events.items())) or "none"),
+        f"  frames filled {snapshot.filled}, held {snapshot.held}; source outages {outages}",
+    ]
+    for sink in snapshot.sinks:
+        line = f"  sink {sink.name}: sent {sink.sent}, dropped {sink.dropped}, errors {sink.errors}"
+        if sink.note:
+            line += f" ({sink.note})"
+        lines.append(line)
+    for e in extra or []:
+        lines.append(f"  {e}")
+    return "\n".join(lines)

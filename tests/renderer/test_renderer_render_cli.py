@@ -1,0 +1,101 @@
+"""``facestream render`` end to end: C3D sentence, session folder and replay log."""
+
+from __future__ import annotations
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from calibration.layout import default_layout
+from calibration.model_file import save_model
+from service.cli import main
+
+LAYOUT = default_layout()
+REST = LAYOUT.rest_positions_mm
+LOWER_LIP = LAYOUT.index_of_name("LIP_LCN")
+N_FRAMES = 12
+
+
+def _sentence_positions() -> np.ndarray:
+    """Every marker at rest, the lower lip opening 0..6 mm (head coordinates)."""
+    pos = np.repeat(REST[None], N_FRAMES, axis=0).copy()
+    pos[:, LOWER_LIP, 1] -= np.linspace(0.0, 6.0, N_FRAMES)
+    return pos
+
+
+def _frame_count(path) -> int:
+    reader = imageio.get_reader(path)
+    try:
+        return reader.count_frames()
+    finally:
+        reader.close()
+
+
+@pytest.fixture
+def model_path(tmp_path, lip_model):
+    path = tmp_path / "model.npz"
+    save_model(path, lip_model)
+    return path
+
+
+def test_side_by_side_of_one_c3d_sentence(tmp_path, model_path, gl_session, capsys) -> None:
+    from calibration.c3d_io import write_c3d
+
+    sentence = tmp_path / "s01.c3d"
+    write_c3d(sentence, LAYOUT.names, _sentence_positions(), 120.0)
+    out = tmp_path / "anim.mp4"
+    rc = main(["render", "--model", str(model_path), "--input", str(sentence), "--out", str(out),
+               "--side-by-side", "--size", "64", "--fps", "120", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    assert _frame_count(out) == N_FRAMES
+    frame = imageio.get_reader(out).get_data(0)
+    assert frame.shape == (64, 128, 3)  # model | ground truth
+
+
+def test_folder_renders_the_requested_sentences_as_png(tmp_path, model_path, gl_session) -> None:
+    from calibration.c3d_io import write_c3d
+
+    folder = tmp_path / "session"
+    folder.mkdir()
+    for i in range(1, 4):
+        write_c3d(folder / f"s{i:02d}.c3d", LAYOUT.names, _sentence_positions(), 120.0)
+    out = tmp_path / "frames"
+    rc = main(["render", "--model", str(model_path), "--input", str(folder), "--out", str(out),
+               "--sentences", "2-3", "--size", "32", "--fps", "40", "--quiet"])
+    assert rc == 0
+    assert len(list(out.glob("frame_*.png"))) == 2 * (N_FRAMES // 3)
+
+
+def test_replay_log_is_decoded_through_protocol(tmp_path, model_path, gl_session) -> None:
+    from protocol.frames import MarkerFrame
+    from protocol.marker_packet import encode_packet
+    from protocol.replay_log import LogHeader
+    from service.logfile import LogWriter
+
+    log = tmp_path / "b.log"
+    header = LogHeader(layout_name=LAYOUT.name, rate_hz=120.0, source="test", framing="udp",
+                       start_unix_ns=0)
+    with LogWriter(log, header) as writer:
+        for t, pos in enumerate(_sentence_positions()):
+            frame = MarkerFrame(frame_number=t, device_time_us=t * 8333,
+                                marker_ids=(LAYOUT.ids[LOWER_LIP],),
+                                positions_mm=(tuple(float(v) for v in pos[LOWER_LIP]),))
+            writer.append(t * 8333, encode_packet(frame))
+    out = tmp_path / "log.mp4"
+    rc = main(["render", "--model", str(model_path), "--input", str(log), "--out", str(out),
+               "--size", "32", "--fps", "60", "--quiet"])
+    assert rc == 0
+    assert _frame_count(out) == N_FRAMES // 2
+
+
+def test_bad_arguments_give_one_line_errors(tmp_path, model_path, capsys) -> None:
+    rc = main(["render", "--model", str(model_path), "--input", str(tmp_path / "nope.c3d"),
+               "--out", str(tmp_path / "x.mp4")])
+    assert rc == 1
+    assert "no such file or folder" in capsys.readouterr().err
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    rc = main(["render", "--model", str(model_path), "--input", str(folder),
+               "--out", str(tmp_path / "x.mp4"), "--sentences", "x-y"])
+    assert rc == 1
+    assert "facestream render:" in capsys.readouterr().err

@@ -1,0 +1,542 @@
+"""The server end to end: sources in, OSC out with values checked against the model, faults.
+
+Every test runs the real :class:`service.server.StreamServer` on the test's
+loop with real sockets on 127.0.0.1 (port 0), real pyserial ports (``loop://``,
+a pty pair, ``socket://``) and checks what a local OSC receiver got. Each test
+body runs under ``asyncio.timeout`` so nothing can hang.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import socket
+
+import numpy as np
+import pytest
+from conftest import (
+    build_model,
+    expected_positions,
+    make_frame,
+    osc_messages,
+    start_collector,
+)
+
+from protocol.frames import MarkerFrame
+from protocol.marker_packet import encode_packet, encode_serial
+from protocol.replay_log import LogHeader
+from service.config import ConfigError, ServeConfig
+from service.logfile import LogWriter, read_log
+from service.server import StreamServer
+
+pytestmark = pytest.mark.asyncio
+TIMEOUT_S = 15
+
+
+def markers_of(datagram: bytes) -> np.ndarray:
+    return np.array(osc_messages(datagram)["/face/markers"]).reshape(-1, 3)
+
+
+def frame_of(datagram: bytes) -> tuple[int, int]:
+    number, flags = osc_messages(datagram)["/face/frame"]
+    return number, flags
+
+
+def check_values(model, datagrams, first_index=0):
+    for j, d in enumerate(datagrams):
+        number, _ = frame_of(d)
+        np.testing.assert_allclose(markers_of(d), expected_positions(model, number), atol=1e-3)
+    return [frame_of(d)[0] for d in datagrams]
+
+
+async def start_server(model, *, sources, osc_ports=(), **options):
+    cfg = ServeConfig(
+        model="in-memory",
+        source=tuple(sources),
+        osc=tuple(f"127.0.0.1:{p}" for p in osc_ports),
+        status_interval=options.pop("status_interval", 0.1),
+        **options,
+    ).validate()
+    out = io.StringIO()
+    server = StreamServer(cfg, model, out=out)
+    task = asyncio.create_task(server.run(install_signals=False))
+    await asyncio.wait_for(server.running.wait(), 5)
+    return server, task, out
+
+
+async def stop_server(server, task):
+    server.request_stop("test done")
+    return await asyncio.wait_for(task, 5)
+
+
+async def udp_sender(addr):
+    loop = asyncio.get_running_loop()
+    transport, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=addr)
+    return transport
+
+
+async def wait_until(predicate, timeout=5.0):
+    async def _poll():
+        while not predicate():
+            await asyncio.sleep(0.005)
+
+    await asyncio.wait_for(_poll(), timeout)
+
+
+# ----------------------------------------------------------------------------- UDP
+
+
+async def test_udp_input_to_osc_values(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, out = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                               osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        for i in range(20):
+            tx.sendto(encode_packet(make_frame(model, i)))
+            await asyncio.sleep(0.002)
+        await coll.wait_for(20)
+        assert check_values(model, coll.datagrams) == list(range(20))
+        await asyncio.sleep(0.15)  # at least one status line
+        summary = await stop_server(server, task)
+        tx.close()
+        rx.close()
+    assert summary.frames_in == 20 and summary.frames_out == 20
+    text = out.getvalue()
+    assert "[serve " in text and "in 20" in text
+    assert f"osc 127.0.0.1:{port}: sent 20 dropped 0 errors 0" in text
+    assert "facestream serve stopped: test done" in text
+    assert summary.latency_p50_ms > 0
+
+
+async def test_udp_allow_list_and_remote_bind(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, out = await start_server(
+            model, sources=["udp://127.0.0.1:0"], osc_ports=[port], allow_sender=("127.0.0.2",)
+        )
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        for i in range(5):
+            tx.sendto(encode_packet(make_frame(model, i)))
+        await wait_until(lambda: server.stats.rejected_senders == 5)
+        summary = await stop_server(server, task)
+        tx.close()
+        rx.close()
+    assert summary.frames_in == 0 and coll.datagrams == []
+    assert "datagrams from senders not allowed: 5" in summary.text
+    with pytest.raises(ConfigError, match="pass --allow-remote"):
+        StreamServer(ServeConfig(model="m", source=("udp://0.0.0.0:0",)).validate(), model)
+
+
+async def test_busy_udp_port_is_a_clear_error(model):
+    from service.config import SourceError
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    port = busy.getsockname()[1]
+    try:
+        async with asyncio.timeout(TIMEOUT_S):
+            cfg = ServeConfig(model="m", source=(f"udp://127.0.0.1:{port}",), status_interval=0)
+            server = StreamServer(cfg.validate(), model, out=io.StringIO())
+            with pytest.raises(SourceError, match=f"udp 127.0.0.1:{port}: cannot bind"):
+                await server.run(install_signals=False)
+    finally:
+        busy.close()
+
+
+# -------------------------------------------------------------------------- serial
+
+
+async def test_serial_loop_url_to_osc(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, _ = await start_server(model, sources=["loop://"], osc_ports=[port])
+        source = server.sources[0]
+        await source.connected.wait()
+        source.port.write_timeout = None  # loop:// simulates baud-rate timing otherwise
+        stream = b"".join(encode_serial(make_frame(model, i)) for i in range(12))
+        # Arbitrary chunking: the decoder must not care.
+        for start in range(0, len(stream), 37):
+            source.port.write(stream[start : start + 37])
+            await asyncio.sleep(0.001)
+        await coll.wait_for(12)
+        assert check_values(model, coll.datagrams) == list(range(12))
+        await stop_server(server, task)
+        rx.close()
+
+
+async def test_serial_pty_pair_to_osc(model):
+    master, slave = os.openpty()
+    name = os.ttyname(slave)
+    try:
+        async with asyncio.timeout(TIMEOUT_S):
+            rx, coll, port = await start_collector()
+            server, task, _ = await start_server(model, sources=[f"serial://{name}?baud=921600"],
+                                                 osc_ports=[port])
+            await server.sources[0].connected.wait()
+            for i in range(10):
+                os.write(master, encode_serial(make_frame(model, i)))
+                await asyncio.sleep(0.002)
+            await coll.wait_for(10)
+            assert check_values(model, coll.datagrams) == list(range(10))
+            await stop_server(server, task)
+            rx.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_garbage_and_half_packets_on_the_line(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, out = await start_server(model, sources=["loop://"], osc_ports=[port])
+        source = server.sources[0]
+        await source.connected.wait()
+        source.port.write_timeout = None
+        good = [encode_serial(make_frame(model, i)) for i in range(6)]
+        source.port.write(b"\x13\x37garbage\xff\x00")  # noise then a delimiter
+        source.port.write(good[0])
+        source.port.write(good[1][: len(good[1]) // 2])  # half a packet, then a new one
+        source.port.write(good[2])
+        flipped = bytearray(good[3])
+        flipped[10] ^= 0x40  # CRC failure
+        source.port.write(bytes(flipped))
+        source.port.write(good[4] + good[5])
+        await coll.wait_for(3)
+        await asyncio.sleep(0.05)
+        # The half packet has no delimiter, so it swallows the packet after it.
+        assert check_values(model, coll.datagrams) == [0, 4, 5]
+        assert server.stats.corrupt >= 3
+        await asyncio.sleep(0.15)
+        summary = await stop_server(server, task)
+        rx.close()
+    assert "corrupt packets" in summary.text and summary.corrupt == server.stats.corrupt
+    assert "seq gap" in out.getvalue()  # frames 1 and 3 lost: reported as gaps
+
+
+class _Device:
+    """A socket:// serial device: a TCP server that can vanish and come back on its port."""
+
+    def __init__(self) -> None:
+        self.writers: list[asyncio.StreamWriter] = []
+        self.server: asyncio.base_events.Server | None = None
+        self.port = 0
+
+    async def start(self) -> None:
+        async def on_client(reader, writer):
+            self.writers.append(writer)
+
+        self.server = await asyncio.start_server(on_client, "127.0.0.1", self.port,
+                                                 reuse_address=True)
+        self.port = self.server.sockets[0].getsockname()[1]
+
+    async def send(self, data: bytes) -> None:
+        for w in self.writers:
+            w.write(data)
+            await w.drain()
+
+    async def vanish(self) -> None:
+        assert self.server is not None
+        self.server.close()
+        for w in self.writers:
+            w.close()
+        self.writers.clear()
+        await self.server.wait_closed()
+
+
+async def test_device_disappears_and_reappears(model):
+    device = _Device()
+    await device.start()
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, out = await start_server(
+            model, sources=[f"socket://127.0.0.1:{device.port}"], osc_ports=[port],
+            reconnect_max_s=0.2,
+        )
+        source = server.sources[0]
+        await source.connected.wait()
+        await wait_until(lambda: device.writers)
+        await device.send(b"".join(encode_serial(make_frame(model, i)) for i in range(5)))
+        await coll.wait_for(5)
+        await device.vanish()
+        await wait_until(lambda: source.outages == 1)
+        assert "DEVICE LOST" in out.getvalue()
+        await asyncio.sleep(0.3)  # a few failed reconnects while the device is away
+        assert server.stats.outages == 1
+        await device.start()
+        await wait_until(lambda: source.connections == 2 and device.writers)
+        await device.send(b"".join(encode_serial(make_frame(model, i)) for i in range(5, 10)))
+        await coll.wait_for(10)
+        assert check_values(model, coll.datagrams) == list(range(10))
+        await asyncio.sleep(0.15)
+        summary = await stop_server(server, task)
+        await device.vanish()
+        rx.close()
+    assert "source outages 1" in summary.text
+    assert "2 connection(s), 1 outage(s)" in summary.text
+
+
+# --------------------------------------------------------------------------- faults
+
+
+async def test_receiver_down_then_back(model):
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()  # nobody listens: ICMP port unreachable
+    async with asyncio.timeout(TIMEOUT_S):
+        server, task, out = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                               osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        for i in range(10):
+            tx.sendto(encode_packet(make_frame(model, i)))
+            await asyncio.sleep(0.003)
+        target = server.osc_targets[0]
+        await wait_until(lambda: target.errors > 0)
+        rx, coll, _ = await start_collector(port)  # the receiver comes back
+        for i in range(10, 20):
+            tx.sendto(encode_packet(make_frame(model, i)))
+            await asyncio.sleep(0.003)
+        await coll.wait_for(10)
+        numbers = check_values(model, coll.datagrams)
+        assert numbers[-1] == 19
+        await asyncio.sleep(0.15)
+        summary = await stop_server(server, task)
+        tx.close()
+        rx.close()
+    assert summary.frames_out == 20
+    assert "ConnectionRefusedError" in out.getvalue()  # the status line names the error
+    assert summary.sinks[f"osc 127.0.0.1:{port}"]["errors"] >= 1
+
+
+async def test_occluded_selected_marker_flagged_and_reconstructed(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, _ = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                             osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        tx.sendto(encode_packet(make_frame(model, 1)))
+        tx.sendto(encode_packet(make_frame(model, 2, occlude=1)))
+        await coll.wait_for(2)
+        summary = await stop_server(server, task)
+        tx.close()
+        rx.close()
+    assert frame_of(coll.datagrams[0]) == (1, 0)
+    assert frame_of(coll.datagrams[1]) == (2, 1)  # bit 0: a selected marker was filled
+    got = markers_of(coll.datagrams[1])
+    assert np.all(np.isfinite(got))
+    want = expected_positions(model, 2)
+    occluded_col = model.layout.index_of_id(model.selected_ids[1])
+    assert np.linalg.norm(got[occluded_col] - want[occluded_col]) < 5.0  # filled, near truth
+    assert summary.filled == 1
+
+
+async def test_wrong_model_names_missing_markers(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, out = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                               osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        other = MarkerFrame(0, 0, (11, 13, 21), ((1.0, 2.0, 3.0),) * 3)  # eyelids and nose
+        tx.sendto(encode_packet(other))
+        await coll.wait_for(1)
+        await asyncio.sleep(0.15)
+        summary = await stop_server(server, task)
+        tx.close()
+        rx.close()
+    text = out.getvalue()
+    assert "WRONG MODEL OR MISSING MARKERS?" in text
+    for name in ("LIP_LCN (40)", "LIP_UC (36)", "LIP_LC (34)", "LIP_RC (38)"):
+        assert name in text
+    assert summary.held == 1  # server kept running and reported
+    assert "missing LIP_LCN (40)" in text  # also on the status line
+
+
+async def test_head_pose_is_forwarded(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, _ = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                             osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        frame = make_frame(model, 4, extra_ids=(1, 2, 3))
+        shifted = MarkerFrame(4, 0, frame.marker_ids,
+                              tuple((x + 10.0, y, z) for x, y, z in frame.positions_mm))
+        tx.sendto(encode_packet(shifted))
+        await coll.wait_for(1)
+        await stop_server(server, task)
+        tx.close()
+        rx.close()
+    msgs = osc_messages(coll.datagrams[0])
+    np.testing.assert_allclose(msgs["/face/head"], [10, 0, 0, 1, 0, 0, 0], atol=1e-3)
+    np.testing.assert_allclose(markers_of(coll.datagrams[0]), expected_positions(model, 4),
+                               atol=1e-3)
+
+
+# -------------------------------------------------------------------------- replay
+
+
+def write_log(path, model, frames, *, framing="udp", period_us=8333):
+    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+                       framing=framing, start_unix_ns=1_700_000_000_000_000_000)
+    with LogWriter(path, header) as log:
+        for i, f in enumerate(frames):
+            payload = encode_packet(f) if framing == "udp" else encode_serial(f)
+            log.append(i * period_us, payload)
+
+
+async def test_golden_replay_to_osc(model, tmp_path):
+    log = tmp_path / "golden.log"
+    write_log(log, model, [make_frame(model, i) for i in range(30)])
+    from service.protocol_adapters import read_replay
+
+    replay = read_replay(log)
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        cfg = ServeConfig(model="m", source=(f"replay://{log}?speed=4",),
+                          osc=(f"127.0.0.1:{port}",), status_interval=0).validate()
+        out = io.StringIO()
+        server = StreamServer(cfg, model, out=out)
+        summary = await server.run(install_signals=False)  # ends by itself
+        await coll.wait_for(30)
+        rx.close()
+    assert len(replay.records) == 30
+    assert summary.reason == "end of replay"
+    assert check_values(model, coll.datagrams) == list(range(30))
+    assert summary.replay_timing_error_ms["max"] < 50  # recorded, not a timing assertion
+    assert "replay timing error" in summary.text
+
+
+async def test_replay_of_a_serial_log_as_fast_as_possible(model, tmp_path):
+    log = tmp_path / "serial.log"
+    write_log(log, model, [make_frame(model, i) for i in range(300)], framing="serial")
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        cfg = ServeConfig(model="m", source=(f"replay://{log}?speed=0",),
+                          osc=(f"127.0.0.1:{port}",), status_interval=0, loop_replay=2)
+        server = StreamServer(cfg.validate(), model, out=io.StringIO())
+        summary = await server.run(install_signals=False)
+        await coll.wait_for(300)
+        rx.close()
+    assert summary.frames_in == 600
+    assert summary.sinks[f"osc 127.0.0.1:{port}"]["sent"] == 600
+    assert summary.sequence_events.get("reset") == 1  # the second lap restarts at 0
+    check_values(model, coll.datagrams[:300])
+
+
+async def test_recorder_keeps_every_received_packet(model, tmp_path):
+    log = tmp_path / "rec.log"
+    async with asyncio.timeout(TIMEOUT_S):
+        server, task, _ = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                             record=str(log))
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        sent = [encode_packet(make_frame(model, i)) for i in range(8)] + [b"not a packet"]
+        for d in sent:
+            tx.sendto(d)
+        await wait_until(lambda: server.stats.packets_in == len(sent))
+        summary = await stop_server(server, task)
+        tx.close()
+    result = read_log(log)
+    assert [r.payload for r in result.records] == sent  # garbage too: recorded before decoding
+    assert result.header.framing == "udp" and not result.truncated
+    assert summary.corrupt == 1
+    times = [r.receive_time_us for r in result.records]
+    assert times == sorted(times)
+
+
+async def test_multiple_osc_targets_get_the_same_frames(model):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx1, c1, p1 = await start_collector()
+        rx2, c2, p2 = await start_collector()
+        server, task, _ = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                             osc_ports=[p1, p2], osc_layout="per-marker")
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        for i in range(3):
+            tx.sendto(encode_packet(make_frame(model, i)))
+        await wait_until(lambda: server.osc_targets[1].sent == 3)
+        await asyncio.sleep(0.05)
+        await stop_server(server, task)
+        tx.close()
+        rx1.close()
+        rx2.close()
+    assert c1.datagrams == c2.datagrams
+    msgs: dict = {}
+    for d in c1.datagrams:  # 57 per-marker messages span several datagrams; the last win
+        msgs.update(osc_messages(d))
+    assert msgs["/face/frame"][0] == 2
+    col = model.layout.index_of_name("LIP_LCN")
+    np.testing.assert_allclose(msgs["/face/marker/LIP_LCN"], expected_positions(model, 2)[col],
+                               atol=1e-3)
+
+
+async def test_slow_sink_drops_oldest_and_never_blocks(model):
+    from service.sinks import DropOldestQueue
+
+    q = DropOldestQueue(3)
+    for i in range(10):
+        q.put(i)
+    assert q.dropped == 7 and [q.popleft() for _ in range(3)] == [7, 8, 9]
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, _ = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                             osc_ports=[port], queue_size=4)
+        await server.sources[0].bound.wait()
+        target = server.osc_targets[0]
+        target.paused = True  # as if the kernel buffer were full
+        for i in range(10):
+            server.ingest.on_data("udp", encode_packet(make_frame(model, i)), 0, "test")
+        assert target.queue.dropped == 6 and server.stats.frames_out == 10
+        target.paused = False
+        target.queue._wake.set()
+        await coll.wait_for(4)
+        summary = await stop_server(server, task)
+        rx.close()
+    assert [frame_of(d)[0] for d in coll.datagrams] == [6, 7, 8, 9]  # the newest survive
+    assert summary.sinks[f"osc 127.0.0.1:{port}"]["dropped"] == 6
+
+
+async def test_mesh_model_runs(tmp_path):
+    model = build_model(mesh_vertices=300)
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, _ = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                             osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        tx.sendto(encode_packet(make_frame(model, 3)))
+        await coll.wait_for(1)
+        await stop_server(server, task)
+        tx.close()
+        rx.close()
+    mesh = server.pipeline.result.mesh_vertices_mm
+    np.testing.assert_allclose(
+        mesh, model.mesh.vertices_mm + model.mesh.weights @ server.pipeline.result.disp_selected_mm
+    )
+
+
+async def test_osc_input_source(model):
+    from protocol.osc import encode_osc_input
+
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, _ = await start_server(model, sources=["osc://127.0.0.1:0"],
+                                             osc_ports=[port])
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        for i in range(4):
+            tx.sendto(encode_osc_input(make_frame(model, i)))
+        tx.sendto(b"/face/in/markers\x00\x00\x00\x00,s\x00\x00x\x00\x00\x00")  # wrong tags
+        await coll.wait_for(4)
+        await wait_until(lambda: server.stats.corrupt == 1)
+        await stop_server(server, task)
+        tx.close()
+        rx.close()
+    assert check_values(model, coll.datagrams) == [0, 1, 2, 3]
