@@ -103,13 +103,39 @@ def prepare(workdir: Path) -> tuple[Path, Path]:
     exe = [sys.executable, "-m", "service"]
     if not model.exists():
         print("calibrating on data/synth/a (with the default dense mesh) ...", flush=True)
-        subprocess.run([*exe, "calibrate", str(REPO / "data/synth/a"), "--k", "10", "--mesh",
-                        "default", "--out", str(model), "--json", str(workdir / "report.json"),
-                        "--quiet"], check=True)
+        subprocess.run(
+            [
+                *exe,
+                "calibrate",
+                str(REPO / "data/synth/a"),
+                "--k",
+                "10",
+                "--mesh",
+                "default",
+                "--out",
+                str(model),
+                "--json",
+                str(workdir / "report.json"),
+                "--quiet",
+            ],
+            check=True,
+        )
     if not log.exists():
         print("writing the replay log of session a ...", flush=True)
-        subprocess.run([*exe, "stream-log", "--model", str(model), "--input",
-                        str(REPO / "data/synth/a"), "--out", str(log), "--quiet"], check=True)
+        subprocess.run(
+            [
+                *exe,
+                "stream-log",
+                "--model",
+                str(model),
+                "--input",
+                str(REPO / "data/synth/a"),
+                "--out",
+                str(log),
+                "--quiet",
+            ],
+            check=True,
+        )
     return model, log
 
 
@@ -124,20 +150,36 @@ def truncate_log(src: Path, dst: Path, seconds: float) -> Path:
     return dst
 
 
-def run_server(model, log: Path, port: int, *, speed: float, mesh: bool, repeat: int = 1,
-               rss_probe: list | None = None):
-    cfg = ServeConfig(model="bench", source=(f"replay://{log}?speed={speed}",),
-                      osc=(f"127.0.0.1:{port}",), status_interval=0, mesh=mesh,
-                      loop_replay=repeat, queue_size=4096).validate()
+def run_server(
+    model,
+    log: Path,
+    port: int,
+    *,
+    speed: float,
+    mesh: bool,
+    repeat: int = 1,
+    rss_probe: list | None = None,
+):
+    cfg = ServeConfig(
+        model="bench",
+        source=(f"replay://{log}?speed={speed}",),
+        osc=(f"127.0.0.1:{port}",),
+        status_interval=0,
+        mesh=mesh,
+        loop_replay=repeat,
+        queue_size=4096,
+    ).validate()
     server = StreamServer(cfg, model, out=io.StringIO())
 
     async def main():
         probe = None
         if rss_probe is not None:
+
             async def sample():
                 while True:
                     rss_probe.append((server.stats.frames_in, rss_mb()))
                     await asyncio.sleep(0.25)
+
             probe = asyncio.ensure_future(sample())
         t0 = time.perf_counter()
         summary = await server.run(install_signals=False)
@@ -162,7 +204,8 @@ def run_baseline(log: Path, port: int, *, speed: float):
     async def main():
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(
-            asyncio.DatagramProtocol, remote_addr=("127.0.0.1", port))
+            asyncio.DatagramProtocol, remote_addr=("127.0.0.1", port)
+        )
         dec = StreamDecoder()
         perf = time.perf_counter_ns
         sent = 0
@@ -219,10 +262,18 @@ def fmt_ms(us: float) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--latency-seconds", type=float, default=0.0,
-                    help="seconds of the session to play at 120 Hz (0 = all of it)")
-    ap.add_argument("--memory-frames", type=int, default=216_000,
-                    help="frames for the memory test (216,000 = 30 min at 120 Hz)")
+    ap.add_argument(
+        "--latency-seconds",
+        type=float,
+        default=0.0,
+        help="seconds of the session to play at 120 Hz (0 = all of it)",
+    )
+    ap.add_argument(
+        "--memory-frames",
+        type=int,
+        default=216_000,
+        help="frames for the memory test (216,000 = 30 min at 120 Hz)",
+    )
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
     if not (REPO / "data/synth/a").is_dir():
@@ -236,8 +287,10 @@ def main() -> int:
     model = load_model(model_path)
     n_records = len(read_log(log).records)
     mesh_v = model.mesh.vertices_mm.shape[0] if model.mesh is not None else 0
-    print(f"session a: {n_records} frames at 120 Hz, k = {model.k}, n = {model.layout.n_markers}, "
-          f"head markers {len(model.head_marker_ids)}, mesh {mesh_v} vertices")
+    print(
+        f"session a: {n_records} frames at 120 Hz, k = {model.k}, n = {model.layout.n_markers}, "
+        f"head markers {len(model.head_marker_ids)}, mesh {mesh_v} vertices"
+    )
     rx = Receiver()
     try:
         # 1. latency at 120 Hz
@@ -245,24 +298,35 @@ def main() -> int:
         if args.latency_seconds > 0:
             lat_log = truncate_log(log, workdir / "a_short.log", args.latency_seconds)
         lat_frames = len(read_log(lat_log).records)
-        print(f"\n[1] latency at 120 Hz over {lat_frames} frames ({lat_frames / 120:.0f} s), "
-              "markers + mesh ...", flush=True)
+        print(
+            f"\n[1] latency at 120 Hz over {lat_frames} frames ({lat_frames / 120:.0f} s), "
+            "markers + mesh ...",
+            flush=True,
+        )
         summary, _ = run_server(model, lat_log, rx.port, speed=1.0, mesh=True)
         got = rx.take_count()
         sent = summary.sinks[f"osc 127.0.0.1:{rx.port}"]["sent"]
         b_sent, _, b50, b99, bmax = run_baseline(lat_log, rx.port, speed=1.0)
         b_got = rx.take_count()
-        print(f"    serve:    p50 {summary.latency_p50_ms:.3f} ms  p99 {summary.latency_p99_ms:.3f}"
-              f" ms  max {summary.latency_max_ms:.3f} ms  frames lost {lat_frames - got} "
-              f"(replayed {lat_frames}, sent {sent}, received {got})")
-        print(f"    baseline: p50 {fmt_ms(b50)}  p99 {fmt_ms(b99)}  max {fmt_ms(bmax)}  "
-              f"frames lost {b_sent - b_got}")
-        print(f"    ratio serve/baseline p50 {summary.latency_p50_ms * 1000 / b50:.1f}x, "
-              f"p99 {summary.latency_p99_ms * 1000 / b99:.1f}x   (targets p50 < 0.5 ms, "
-              "p99 < 2 ms, 0 lost)")
+        print(
+            f"    serve:    p50 {summary.latency_p50_ms:.3f} ms  p99 {summary.latency_p99_ms:.3f}"
+            f" ms  max {summary.latency_max_ms:.3f} ms  frames lost {lat_frames - got} "
+            f"(replayed {lat_frames}, sent {sent}, received {got})"
+        )
+        print(
+            f"    baseline: p50 {fmt_ms(b50)}  p99 {fmt_ms(b99)}  max {fmt_ms(bmax)}  "
+            f"frames lost {b_sent - b_got}"
+        )
+        print(
+            f"    ratio serve/baseline p50 {summary.latency_p50_ms * 1000 / b50:.1f}x, "
+            f"p99 {summary.latency_p99_ms * 1000 / b99:.1f}x   (targets p50 < 0.5 ms, "
+            "p99 < 2 ms, 0 lost)"
+        )
         te = summary.replay_timing_error_ms
-        print(f"[4] replay timing error (dispatch - deadline): p50 {te['p50']:.3f} ms, "
-              f"p99 {te['p99']:.3f} ms, max {te['max']:.3f} ms   (target < 1 ms)")
+        print(
+            f"[4] replay timing error (dispatch - deadline): p50 {te['p50']:.3f} ms, "
+            f"p99 {te['p99']:.3f} ms, max {te['max']:.3f} ms   (target < 1 ms)"
+        )
 
         # 2. throughput at speed 0
         print("\n[2] throughput at speed 0 ...", flush=True)
@@ -275,26 +339,34 @@ def main() -> int:
             fps = summary.frames_out / wall
             label = f"with {mesh_v}-vertex mesh" if mesh else "markers only"
             target = 5000 if mesh else 20000
-            print(f"    serve {label:>22}: {fps:9.0f} frames/s  (target >= {target}; "
-                  f"received {got} of {summary.frames_out}, dropped in sink "
-                  f"{summary.sinks[f'osc 127.0.0.1:{rx.port}']['dropped']})")
+            print(
+                f"    serve {label:>22}: {fps:9.0f} frames/s  (target >= {target}; "
+                f"received {got} of {summary.frames_out}, dropped in sink "
+                f"{summary.sinks[f'osc 127.0.0.1:{rx.port}']['dropped']})"
+            )
         print(f"    baseline decode+forward: {base_fps:9.0f} frames/s")
 
         # 3. memory over 30 minutes of frames
         repeat = max(2, math.ceil(args.memory_frames / n_records))
-        print(f"\n[3] memory: {repeat} laps = {repeat * n_records} frames at speed 0, "
-              "markers + mesh ...", flush=True)
+        print(
+            f"\n[3] memory: {repeat} laps = {repeat * n_records} frames at speed 0, "
+            "markers + mesh ...",
+            flush=True,
+        )
         probe: list = []
-        summary, wall = run_server(model, log, rx.port, speed=0, mesh=True, repeat=repeat,
-                                   rss_probe=probe)
+        summary, wall = run_server(
+            model, log, rx.port, speed=0, mesh=True, repeat=repeat, rss_probe=probe
+        )
         rx.take_count()
         after_lap1 = [r for f, r in probe if f >= n_records]
         first = after_lap1[0] if after_lap1 else probe[0][1]
         last = probe[-1][1]
         peak = max(r for _, r in probe)
-        print(f"    RSS after lap 1 {first:.1f} MiB, at the end {last:.1f} MiB, peak {peak:.1f} MiB:"
-              f" growth {last - first:+.1f} MiB over {summary.frames_in - n_records} frames "
-              f"({summary.frames_in / wall:.0f} frames/s)")
+        print(
+            f"    RSS after lap 1 {first:.1f} MiB, at the end {last:.1f} MiB, peak {peak:.1f} MiB:"
+            f" growth {last - first:+.1f} MiB over {summary.frames_in - n_records} frames "
+            f"({summary.frames_in / wall:.0f} frames/s)"
+        )
     finally:
         rx.close()
     return 0

@@ -250,7 +250,7 @@ class FramePipeline:
         self._ct = np.ascontiguousarray(coeff.T)  # (n, k)
         mesh = getattr(model, "mesh", None)
         self.has_mesh = mesh is not None and compute_mesh
-        if self.has_mesh:
+        if mesh is not None and compute_mesh:
             # Stored transposed: (3, k) @ (k, V) is twice as fast in BLAS as
             # (V, k) @ (k, 3), whose inner dimension 3 defeats blocking.
             self._wt = np.ascontiguousarray(np.asarray(mesh.weights, dtype=np.float64).T)
@@ -537,24 +537,19 @@ def _fast_rigid(
     # c1 = -8 det S, c0 = det K) started at the upper bound (|a|² + |b|²)/2,
     # and its eigenvector is a row of adj(K - λI). All scalar arithmetic: no
     # LAPACK call, which costs more than the whole solve for a 3 x 3 problem.
-    ps = src.tolist()
-    pt = tgt.tolist()
-    inv_m = 1.0 / len(ps)
-    csx = sum(p[0] for p in ps) * inv_m
-    csy = sum(p[1] for p in ps) * inv_m
-    csz = sum(p[2] for p in ps) * inv_m
-    ctx = sum(p[0] for p in pt) * inv_m
-    cty = sum(p[1] for p in pt) * inv_m
-    ctz = sum(p[2] for p in pt) * inv_m
+    # One pass over raw sums: S = Σ a bᵀ - m·c_a c_bᵀ (centred cross-covariance).
+    sax = say = saz = sbx = sby = sbz = 0.0
     sxx = sxy = sxz = syx = syy = syz = szx = szy = szz = 0.0
     g = 0.0
-    for (ax, ay, az), (bx, by, bz) in zip(ps, pt, strict=True):
-        ax -= csx
-        ay -= csy
-        az -= csz
-        bx -= ctx
-        by -= cty
-        bz -= ctz
+    m = 0
+    for (ax, ay, az), (bx, by, bz) in zip(src.tolist(), tgt.tolist(), strict=True):
+        m += 1
+        sax += ax
+        say += ay
+        saz += az
+        sbx += bx
+        sby += by
+        sbz += bz
         g += ax * ax + ay * ay + az * az + bx * bx + by * by + bz * bz
         sxx += ax * bx
         sxy += ax * by
@@ -565,6 +560,19 @@ def _fast_rigid(
         szx += az * bx
         szy += az * by
         szz += az * bz
+    inv_m = 1.0 / m
+    csx, csy, csz = sax * inv_m, say * inv_m, saz * inv_m
+    ctx, cty, ctz = sbx * inv_m, sby * inv_m, sbz * inv_m
+    sxx -= m * csx * ctx
+    sxy -= m * csx * cty
+    sxz -= m * csx * ctz
+    syx -= m * csy * ctx
+    syy -= m * csy * cty
+    syz -= m * csy * ctz
+    szx -= m * csz * ctx
+    szy -= m * csz * cty
+    szz -= m * csz * ctz
+    g -= m * (csx * csx + csy * csy + csz * csz + ctx * ctx + cty * cty + ctz * ctz)
     e0 = 0.5 * g
     k00, k01, k02, k03 = sxx + syy + szz, syz - szy, szx - sxz, sxy - syx
     k11, k12, k13 = sxx - syy - szz, sxy + syx, szx + sxz

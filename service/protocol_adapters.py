@@ -214,7 +214,7 @@ class _FrameEncoder:
         if self._features is not None:
             features = self._features.compute(result.positions_mm, out=self._features_out)
         head = result.head_pose if (self._has_head and result.flags & 4) else None
-        return self._encoder.encode(
+        datagrams: list[bytes] = self._encoder.encode(
             result.frame_number,
             result.positions_mm,
             timetag=capture,
@@ -222,6 +222,7 @@ class _FrameEncoder:
             features_mm=features,
             head_pose=head,
         )
+        return datagrams
 
 
 def osc_encoder_for(

@@ -439,6 +439,8 @@ class StreamServer:
                 source=",".join(s.text for s in self.specs),
                 kind=self._record_kind,
             )
+            # Record times count from the header's start_unix_ns, taken just now.
+            self.ingest._t0_ns = time.perf_counter_ns()
             self.recorder = RecorderSink(writer, self.config.record)
             self.ingest.recorder = self.recorder
             self.say(f"recording every received packet to {self.config.record}")
@@ -450,7 +452,7 @@ class StreamServer:
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._t_start = time.perf_counter()
-        installed: list[int] = []
+        installed: list[signal.Signals] = []
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):

@@ -185,6 +185,8 @@ def _serial_transport_class() -> Any:
         """SerialTransport for ports without a file descriptor (``loop://``): poll every 1 ms."""
 
         _poll_s = 0.001
+        _has_reader: Any
+        _has_writer: Any
 
         def _poll_read(self) -> None:
             if self._has_reader and not self._closing:
@@ -299,13 +301,13 @@ class SerialSource:
                 self.connected.set()
                 delay = self.reconnect_min_s
                 self.handler.on_source_state(self.name, f"{self.name}: connected")
-                exc = await proto.lost
+                lost_exc = await proto.lost
                 self.connected.clear()
                 self.port = None
                 self._transport = None
                 self.outages += 1
                 self.stats.outages += 1
-                self.last_error = str(exc) if exc else "closed"
+                self.last_error = str(lost_exc) if lost_exc else "closed"
                 self.handler.on_source_state(
                     self.name,
                     f"{self.name}: DEVICE LOST ({self.last_error}); reconnecting "

@@ -52,8 +52,9 @@ def test_fill_solve_is_cached_per_pattern(model):
 
 
 def test_fill_matches_gaussian_conditional_mean(model):
-    cov = np.array([[2.0, 1.0, 0.2, 0.1], [1.0, 2.0, 0.3, 0.1], [0.2, 0.3, 2.0, 0.5],
-                    [0.1, 0.1, 0.5, 2.0]])
+    cov = np.array(
+        [[2.0, 1.0, 0.2, 0.1], [1.0, 2.0, 0.3, 0.1], [0.2, 0.3, 2.0, 0.5], [0.1, 0.1, 0.5, 2.0]]
+    )
     pipe = FramePipeline(model, fill_covariance=cov)
     res = pipe.process(make_frame(model, 4, occlude=0))
     obs = [1, 2, 3]
@@ -99,7 +100,9 @@ def test_wrong_model_names_every_missing_marker(model):
 
 def test_head_motion_is_removed_and_pose_reported(model):
     angle = np.deg2rad(10.0)
-    rot = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    rot = np.array(
+        [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    )
     motion = RigidTransform(rot, np.array([5.0, -3.0, 20.0]))
     clean = make_frame(model, 7, extra_ids=(1, 2, 3))
     moved = motion.apply(np.array(clean.positions_mm))
@@ -135,11 +138,13 @@ def test_fast_rigid_equals_calibration_kabsch():
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         w, x, y, z = q
-        rot = np.array([
-            [w*w + x*x - y*y - z*z, 2*(x*y - w*z), 2*(x*z + w*y)],
-            [2*(x*y + w*z), w*w - x*x + y*y - z*z, 2*(y*z - w*x)],
-            [2*(x*z - w*y), 2*(y*z + w*x), w*w - x*x - y*y + z*z],
-        ])
+        rot = np.array(
+            [
+                [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+            ]
+        )
         tgt = src @ rot.T + rng.normal(0, 20, 3) + rng.normal(0, 0.5, size=(4, 3))
         ref = fit_rigid(src, tgt)
         got = fast_rigid(src, tgt)

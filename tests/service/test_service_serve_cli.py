@@ -94,8 +94,8 @@ def test_config_file_drives_a_replay(tmp_path):
         for i in range(50):
             w.append(i * 8333, encode_packet(make_frame(model, i)))
     (tmp_path / "serve.toml").write_text(
-        'model = "model.npz"\nsource = "replay://%s?speed=0"\nosc = ["127.0.0.1:%d"]\n'
-        "status_interval = 0\n" % (tmp_path / "s.log", free_udp_port())
+        f'model = "model.npz"\nsource = "replay://{tmp_path / "s.log"}?speed=0"\n'
+        f'osc = ["127.0.0.1:{free_udp_port()}"]\nstatus_interval = 0\n'
     )
     proc = subprocess.run(
         [*FACESTREAM, "serve", "--config", str(tmp_path / "serve.toml")],

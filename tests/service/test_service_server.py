@@ -44,7 +44,7 @@ def frame_of(datagram: bytes) -> tuple[int, int]:
 
 
 def check_values(model, datagrams, first_index=0):
-    for j, d in enumerate(datagrams):
+    for d in datagrams:
         number, _ = frame_of(d)
         np.testing.assert_allclose(markers_of(d), expected_positions(model, number), atol=1e-3)
     return [frame_of(d)[0] for d in datagrams]
@@ -540,3 +540,44 @@ async def test_osc_input_source(model):
         tx.close()
         rx.close()
     assert check_values(model, coll.datagrams) == [0, 1, 2, 3]
+
+
+async def test_render_without_mesh_says_so_and_keeps_running(model, tmp_path):
+    async with asyncio.timeout(TIMEOUT_S):
+        rx, coll, port = await start_collector()
+        server, task, out = await start_server(model, sources=["udp://127.0.0.1:0"],
+                                               osc_ports=[port], render=str(tmp_path / "x.mp4"))
+        await server.sources[0].bound.wait()
+        tx = await udp_sender(server.sources[0].address)
+        tx.sendto(encode_packet(make_frame(model, 0)))
+        await coll.wait_for(1)
+        await stop_server(server, task)
+        tx.close()
+        rx.close()
+    assert "renderer off: model has no dense mesh" in out.getvalue()
+    assert not (tmp_path / "x.mp4").exists()
+
+
+async def test_lsl_outlet_channels(model):
+    pylsl = pytest.importorskip("pylsl")
+    from service.sinks import LslSink
+
+    try:
+        sink = LslSink([f"{n}_{a}" for n in model.layout.names for a in "xyz"], 120.0,
+                       name="facestream-test", model_id=model.model_id)
+    except Exception as exc:  # liblsl missing from the wheel's platform
+        pytest.skip(f"liblsl not usable here: {exc}")
+    from service.pipeline import FramePipeline
+
+    res = FramePipeline(model).process(make_frame(model, 1))
+    sink.offer(res, 0)
+    info = sink.outlet.get_info()
+    assert info.channel_count() == 3 * model.layout.n_markers
+    assert info.channel_format() == pylsl.cf_float32
+    assert info.nominal_srate() == 120.0
+    ch = info.desc().child("channels").child("channel")
+    assert ch.child_value("label") == "FH_R_x"
+    task = asyncio.create_task(sink.run())
+    await wait_until(lambda: sink.sent == 1)
+    task.cancel()
+    sink.close()
