@@ -24,15 +24,15 @@ a half-written file under the final name.
 from __future__ import annotations
 
 import math
-import os
 import struct
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from calibration.atomic_file import atomic_path, atomic_write_bytes
 
 __all__ = [
     "MarkerFileError",
@@ -48,8 +48,6 @@ __all__ = [
 ]
 
 _BLOCK = 512
-# mkstemp creates 0600 files; finished files get the usual rw-r--r--.
-_FILE_MODE = 0o644
 _PROCESSORS = {84: "intel", 85: "dec", 86: "mips"}
 
 
@@ -347,20 +345,6 @@ def read_c3d(path: str | Path) -> RawMarkers:
     )
 
 
-def atomic_write_bytes(path: Path, payload: bytes) -> None:
-    """Write ``payload`` to ``path`` through a temporary file and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(payload)
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _check_positions(labels: Sequence[str], positions: ArrayLike) -> NDArray[np.float64]:
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim != 3 or pos.shape[2] != 3 or pos.shape[1] != len(labels):
@@ -401,16 +385,8 @@ def write_c3d(
     pts = np.ones((4, pos.shape[1], pos.shape[0]))
     pts[:3] = np.transpose(pos, (2, 1, 0))
     c["data"]["points"] = pts
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".c3d", dir=p.parent)
-    os.close(fd)
-    try:
-        c.write(tmp)
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(p, suffix=".c3d") as tmp:
+        c.write(str(tmp))
 
 
 # --------------------------------------------------------------------------- TRC

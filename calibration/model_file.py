@@ -28,13 +28,10 @@ never sees half a model.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import io
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -43,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration.atomic_file import atomic_write_bytes
 from calibration.layout import Layout, LayoutError
 
 __all__ = [
@@ -294,21 +292,10 @@ def save_model(path: str | Path, model: RegionModelFile) -> None:
     arrays["metadata"] = np.array([_canonical_json(meta)], dtype=np.str_)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
-    folder = p.parent if str(p.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=folder)
+        atomic_write_bytes(p, buf.getvalue())
     except OSError as exc:
         raise ModelFileError(f"{p}: cannot write model file: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 def load_model(path: str | Path, *, layout: Layout | None = None) -> RegionModelFile:

@@ -23,13 +23,13 @@ header never raises; a file that is not a replay log raises
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
+from calibration.atomic_file import atomic_write_bytes
 from protocol.errors import ProtocolError
 from protocol.replay_log import (
     CorruptRecord,
@@ -88,16 +88,7 @@ class LogWriter:
         folder = self.path.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=folder)
-            try:
-                with os.fdopen(fd, "wb") as f:
-                    f.write(encode_header(header))
-                    f.flush()
-                    os.fsync(f.fileno())
-                os.replace(tmp, self.path)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
+            atomic_write_bytes(self.path, encode_header(header))
             self._file = open(self.path, "ab")  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise LogFileError(f"{self.path}: cannot create replay log: {exc}") from exc

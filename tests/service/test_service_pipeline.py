@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import build_model, disp_at, expected_positions, make_frame
+from service_helpers import build_model, disp_at, expected_positions, make_frame
 
 from calibration.kabsch import RigidTransform
 from protocol.frames import MarkerFrame

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import build_model, expected_positions, make_frame
+from service_helpers import build_model, expected_positions, make_frame
 
 from calibration.model_file import save_model
 from protocol.marker_packet import encode_packet

@@ -15,7 +15,7 @@ import socket
 
 import numpy as np
 import pytest
-from conftest import (
+from service_helpers import (
     build_model,
     expected_positions,
     make_frame,
