@@ -6,9 +6,24 @@ shaders and read every frame back into a numpy array:
 * GPU path (``renderer.face.FaceRenderer``): per frame the CPU writes k x 3
   floats; compute shaders blend the vertices and their normals, the draw
   pass reads them as vertex attributes.
+* GPU path, one draw: the same, with the surface drawn in a single call
+  (``renderer.face.DRAW_SLICES = 1``), to show what the sliced draw buys.
 * naive path: per frame numpy computes ``rest + W d`` and the area-weighted
   vertex normals (a sparse vertex-face incidence product), and rewrites the
   vertex buffers.
+
+Where the time goes on llvmpipe (2 cores, 512 x 512, each stage timed
+alone with glFinish): the two compute passes ~1.0 ms, the
+vertex stage and binning ~2.1 ms on the main thread alone, rasterisation
+~2.6 ms on the worker threads, the read-back ~0.3 ms. Python glue is
+~0.05 ms. So the renderer (a) draws the triangles in a locality order
+(``renderer.face.locality_order``: fewer vertex-shader re-runs, -0.5 ms)
+and (b) draws in slices with a ``glFlush`` after each, so the workers
+rasterise slice i while the main thread bins slice i + 1. (b) only pays
+when the second core is free: under a competing load the rows converge.
+
+The machine is shared, so the paths run interleaved in many short rounds
+and each keeps its best round; the load average is printed with the result.
 
 Printed per path: frames per second (wall), wall ms/frame, CPU ms/frame of
 the whole process (llvmpipe's raster threads included), CPU ms/frame of the
@@ -22,12 +37,14 @@ Run: ``.venv/bin/python benchmarks/render_bench.py [--frames 300] [--size 512]``
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import moderngl
 import numpy as np
 import scipy.sparse as sp
 
+import renderer.face as face_module
 from calibration.layout import default_layout
 from calibration.mesh import mesh_for_model
 from renderer.context import create_context
@@ -117,7 +134,7 @@ class NaiveRenderer:
 
 
 def measure(render, disps: np.ndarray) -> dict[str, float]:
-    for d in disps[:10]:  # warm-up: shader compilation, first allocations
+    for d in disps[:2]:  # warm-up: caches, and a quiet start after the other path
         render(d)
     wall0, proc0, thr0 = time.perf_counter(), time.process_time(), time.thread_time()
     for d in disps:
@@ -134,9 +151,9 @@ def measure(render, disps: np.ndarray) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--frames", type=int, default=60, help="frames per round")
     parser.add_argument("--size", type=int, default=512)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=12)
     args = parser.parse_args()
     size = (args.size, args.size)
     t0 = time.perf_counter()
@@ -150,31 +167,47 @@ def main() -> None:
           f"{args.frames} frames")
 
     gpu = FaceRenderer(ctx, mesh, size=size)
+    slices, face_module.DRAW_SLICES = face_module.DRAW_SLICES, 1
+    gpu_one = FaceRenderer(ctx, mesh, size=size)
+    face_module.DRAW_SLICES = slices
     naive = NaiveRenderer(ctx, mesh, size)
-    # Other processes share the 2 cores: interleave the two paths in rounds
-    # and keep each path's best round, so both see the same background load.
-    rounds_g, rounds_n = [], []
+    for r in (gpu.render, gpu_one.render, naive.render):  # shader compilation
+        for d in disps[:10]:
+            r(d)
+    # Other processes share the 2 cores: interleave the paths in short rounds
+    # and keep each path's best round, so all see the same background load.
+    load_before = os.getloadavg()[0]
+    rounds_g, rounds_1, rounds_n = [], [], []
     for _ in range(args.rounds):
         rounds_g.append(measure(gpu.render, disps))
+        rounds_1.append(measure(gpu_one.render, disps))
         rounds_n.append(measure(naive.render, disps))
+    load_after = os.getloadavg()[0]
     g = max(rounds_g, key=lambda r: r["fps"])
+    one = max(rounds_1, key=lambda r: r["fps"])
     n = max(rounds_n, key=lambda r: r["fps"])
     # Python-side cost of the GPU path: the k x 3 staging before GL is called.
     t = time.perf_counter()
     for d in disps:
         gpu._basis._staging[: d.shape[0], :3] = np.nan_to_num(d)
     g["python_ms"] = 1e3 * (time.perf_counter() - t) / len(disps)
+    one["python_ms"] = g["python_ms"]  # the same Python work per frame
     gpu.release()
+    gpu_one.release()
 
-    n["python_ms"] = 1e3 * naive.python_s / (args.rounds * (len(disps) + 10))
+    n["python_ms"] = 1e3 * naive.python_s / (args.rounds * (len(disps) + 2) + 10)
 
     header = (f"{'path':<22}{'fps':>8}{'wall ms':>10}{'proc CPU ms':>13}"
               f"{'main CPU ms':>13}{'numpy ms':>10}")
     print(header)
-    for name, r in (("GPU blend (compute)", g), ("naive (numpy+rewrite)", n)):
+    rows = (("GPU blend, sliced", g), ("GPU blend, one draw", one), ("naive (numpy+rewrite)", n))
+    for name, r in rows:
         print(f"{name:<22}{r['fps']:>8.1f}{r['wall_ms']:>10.2f}{r['process_cpu_ms']:>13.2f}"
               f"{r['main_thread_cpu_ms']:>13.2f}{r['python_ms']:>10.3f}")
-    print(f"speed-up GPU/naive: {g['fps'] / n['fps']:.2f}x; target >= 120 fps: "
+    print(f"load average (1 min) {load_before:.2f} before, {load_after:.2f} after; "
+          f"best of {args.rounds} interleaved rounds of {args.frames} frames")
+    print(f"speed-up GPU/naive: {g['fps'] / n['fps']:.2f}x, sliced/one draw: "
+          f"{g['fps'] / one['fps']:.2f}x; target >= 120 fps: "
           f"{'met' if g['fps'] >= 120 else 'NOT met'} ({g['fps']:.0f} fps)")
     ctx.release()
 

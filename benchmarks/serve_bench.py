@@ -35,11 +35,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import io
 import math
 import multiprocessing as mp
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -159,6 +161,8 @@ def run_server(
     mesh: bool,
     repeat: int = 1,
     rss_probe: list | None = None,
+    head: bool = True,
+    every_frame: bool | None = None,
 ):
     cfg = ServeConfig(
         model="bench",
@@ -166,9 +170,15 @@ def run_server(
         osc=(f"127.0.0.1:{port}",),
         status_interval=0,
         mesh=mesh,
+        # "With the mesh" means the vertices are computed for every frame, even
+        # though no sink of this benchmark reads them (the server computes them
+        # on demand otherwise).
+        mesh_every_frame=mesh if every_frame is None else every_frame,
         loop_replay=repeat,
         queue_size=4096,
     ).validate()
+    if not head:
+        model = dataclasses.replace(model, head_marker_ids=())
     server = StreamServer(cfg, model, out=io.StringIO())
 
     async def main():
@@ -200,6 +210,7 @@ def run_baseline(log: Path, port: int, *, speed: float):
     framing = result.header.framing
     records = [(r.receive_time_us, r.payload) for r in result.records]
     latency = LatencyRecorder()
+    timing = LatencyRecorder()
 
     async def main():
         loop = asyncio.get_running_loop()
@@ -239,6 +250,7 @@ def run_baseline(log: Path, port: int, *, speed: float):
                     await asyncio.sleep(wait - 0.001)
                 while loop.time() < target:
                     await asyncio.sleep(0)
+                timing.add_ns(int((loop.time() - target) * 1e9))
                 forward(payload, perf())
         wall = time.perf_counter() - t0
         await asyncio.sleep(0.05)
@@ -247,6 +259,7 @@ def run_baseline(log: Path, port: int, *, speed: float):
 
     sent, wall = asyncio.run(main())
     p50, p99 = latency.session_percentiles()
+    run_baseline.timing = timing  # type: ignore[attr-defined]
     return sent, wall, p50, p99, latency.max_us
 
 
@@ -275,7 +288,16 @@ def main() -> int:
         help="frames for the memory test (216,000 = 30 min at 120 Hz)",
     )
     ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument(
+        "--parts",
+        default="latency,throughput,memory",
+        help="comma-separated subset of latency,throughput,memory",
+    )
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="interleaved rounds of the throughput runs"
+    )
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     if not (REPO / "data/synth/a").is_dir():
         print("data/synth/a not found: run 'facestream synth --out data/synth' first")
         return 2
@@ -293,80 +315,119 @@ def main() -> int:
     )
     rx = Receiver()
     try:
-        # 1. latency at 120 Hz
-        lat_log = log
-        if args.latency_seconds > 0:
-            lat_log = truncate_log(log, workdir / "a_short.log", args.latency_seconds)
-        lat_frames = len(read_log(lat_log).records)
-        print(
-            f"\n[1] latency at 120 Hz over {lat_frames} frames ({lat_frames / 120:.0f} s), "
-            "markers + mesh ...",
-            flush=True,
-        )
-        summary, _ = run_server(model, lat_log, rx.port, speed=1.0, mesh=True)
-        got = rx.take_count()
-        sent = summary.sinks[f"osc 127.0.0.1:{rx.port}"]["sent"]
-        b_sent, _, b50, b99, bmax = run_baseline(lat_log, rx.port, speed=1.0)
-        b_got = rx.take_count()
-        print(
-            f"    serve:    p50 {summary.latency_p50_ms:.3f} ms  p99 {summary.latency_p99_ms:.3f}"
-            f" ms  max {summary.latency_max_ms:.3f} ms  frames lost {lat_frames - got} "
-            f"(replayed {lat_frames}, sent {sent}, received {got})"
-        )
-        print(
-            f"    baseline: p50 {fmt_ms(b50)}  p99 {fmt_ms(b99)}  max {fmt_ms(bmax)}  "
-            f"frames lost {b_sent - b_got}"
-        )
-        print(
-            f"    ratio serve/baseline p50 {summary.latency_p50_ms * 1000 / b50:.1f}x, "
-            f"p99 {summary.latency_p99_ms * 1000 / b99:.1f}x   (targets p50 < 0.5 ms, "
-            "p99 < 2 ms, 0 lost)"
-        )
-        te = summary.replay_timing_error_ms
-        print(
-            f"[4] replay timing error (dispatch - deadline): p50 {te['p50']:.3f} ms, "
-            f"p99 {te['p99']:.3f} ms, max {te['max']:.3f} ms   (target < 1 ms)"
-        )
+        if "latency" in parts:
+            # 1. latency at 120 Hz
+            lat_log = log
+            if args.latency_seconds > 0:
+                lat_log = truncate_log(log, workdir / "a_short.log", args.latency_seconds)
+            lat_frames = len(read_log(lat_log).records)
+            print(
+                f"\n[1] latency at 120 Hz over {lat_frames} frames ({lat_frames / 120:.0f} s), "
+                "markers + mesh ...",
+                flush=True,
+            )
+            runs = []
+            for every in (False, True):
+                summary, _ = run_server(
+                    model, lat_log, rx.port, speed=1.0, mesh=True, every_frame=every
+                )
+                got = rx.take_count()
+                runs.append((every, summary, got))
+            b_sent, _, b50, b99, bmax = run_baseline(lat_log, rx.port, speed=1.0)
+            b_got = rx.take_count()
+            for every, summary, got in runs:
+                sent = summary.sinks[f"osc 127.0.0.1:{rx.port}"]["sent"]
+                label = "mesh every frame" if every else "mesh on demand (default)"
+                print(
+                    f"    serve, {label}: p50 {summary.latency_p50_ms:.3f} ms  "
+                    f"p99 {summary.latency_p99_ms:.3f} ms  max {summary.latency_max_ms:.3f} ms  "
+                    f"frames lost {lat_frames - got} (replayed {lat_frames}, sent {sent}, "
+                    f"received {got})"
+                )
+                te = summary.replay_timing_error_ms
+                print(
+                    f"        replay timing error (dispatch - deadline): p50 {te['p50']:.3f} ms, "
+                    f"p99 {te['p99']:.3f} ms, max {te['max']:.3f} ms   (target < 1 ms)"
+                )
+            summary = runs[0][1]
+            print(
+                f"    baseline: p50 {fmt_ms(b50)}  p99 {fmt_ms(b99)}  max {fmt_ms(bmax)}  "
+                f"frames lost {b_sent - b_got}"
+            )
+            bt = run_baseline.timing  # type: ignore[attr-defined]
+            t50, t99 = bt.session_percentiles()
+            print(
+                f"        baseline scheduling error (same sleep-then-yield loop, no work): "
+                f"p50 {fmt_ms(t50)}, p99 {fmt_ms(t99)}, max {fmt_ms(bt.max_us)}"
+            )
+            print(
+                f"    ratio serve(default)/baseline p50 {summary.latency_p50_ms * 1000 / b50:.1f}x,"
+                f" p99 {summary.latency_p99_ms * 1000 / b99:.1f}x   (targets p50 < 0.5 ms, "
+                "p99 < 2 ms, 0 lost)"
+            )
 
         # 2. throughput at speed 0
-        print("\n[2] throughput at speed 0 ...", flush=True)
-        b_sent, b_wall, *_ = run_baseline(log, rx.port, speed=0)
-        rx.take_count()
-        base_fps = b_sent / b_wall
-        for mesh in (False, True):
-            summary, wall = run_server(model, log, rx.port, speed=0, mesh=mesh)
-            got = rx.take_count()
-            fps = summary.frames_out / wall
-            label = f"with {mesh_v}-vertex mesh" if mesh else "markers only"
-            target = 5000 if mesh else 20000
+        if "throughput" in parts:
             print(
-                f"    serve {label:>22}: {fps:9.0f} frames/s  (target >= {target}; "
-                f"received {got} of {summary.frames_out}, dropped in sink "
-                f"{summary.sinks[f'osc 127.0.0.1:{rx.port}']['dropped']})"
+                f"\n[2] throughput at speed 0, {args.repeats} interleaved rounds "
+                "(best / median of the rounds) ...",
+                flush=True,
             )
-        print(f"    baseline decode+forward: {base_fps:9.0f} frames/s")
+            cases = [
+                ("markers only, head removal", False, True, 20000),
+                ("markers only, no head markers", False, False, 20000),
+                (f"with {mesh_v}-vertex mesh, head removal", True, True, 5000),
+            ]
+            fps_of: dict[str, list[float]] = {c[0]: [] for c in cases}
+            base: list[float] = []
+            notes: dict[str, str] = {}
+            for _round in range(args.repeats):
+                b_sent, b_wall, *_ = run_baseline(log, rx.port, speed=0)
+                rx.take_count(0.2)
+                base.append(b_sent / b_wall)
+                for label, mesh, head, _target in cases:
+                    summary, wall = run_server(model, log, rx.port, speed=0, mesh=mesh, head=head)
+                    got = rx.take_count(0.2)
+                    fps_of[label].append(summary.frames_out / wall)
+                    notes[label] = (
+                        f"received {got} of {summary.frames_out}, dropped in sink "
+                        f"{summary.sinks[f'osc 127.0.0.1:{rx.port}']['dropped']}"
+                    )
+            for label, _mesh, _head, target in cases:
+                vals = fps_of[label]
+                print(
+                    f"    serve {label:>34}: best {max(vals):7.0f}  median "
+                    f"{statistics.median(vals):7.0f} frames/s  (target >= {target}; "
+                    f"{notes[label]})"
+                )
+            print(
+                f"    baseline decode+forward {'':>16}: best {max(base):7.0f}  median "
+                f"{statistics.median(base):7.0f} frames/s"
+            )
 
-        # 3. memory over 30 minutes of frames
-        repeat = max(2, math.ceil(args.memory_frames / n_records))
-        print(
-            f"\n[3] memory: {repeat} laps = {repeat * n_records} frames at speed 0, "
-            "markers + mesh ...",
-            flush=True,
-        )
-        probe: list = []
-        summary, wall = run_server(
-            model, log, rx.port, speed=0, mesh=True, repeat=repeat, rss_probe=probe
-        )
-        rx.take_count()
-        after_lap1 = [r for f, r in probe if f >= n_records]
-        first = after_lap1[0] if after_lap1 else probe[0][1]
-        last = probe[-1][1]
-        peak = max(r for _, r in probe)
-        print(
-            f"    RSS after lap 1 {first:.1f} MiB, at the end {last:.1f} MiB, peak {peak:.1f} MiB:"
-            f" growth {last - first:+.1f} MiB over {summary.frames_in - n_records} frames "
-            f"({summary.frames_in / wall:.0f} frames/s)"
-        )
+        if "memory" in parts:
+            # 3. memory over 30 minutes of frames
+            repeat = max(2, math.ceil(args.memory_frames / n_records))
+            print(
+                f"\n[3] memory: {repeat} laps = {repeat * n_records} frames at speed 0, "
+                "markers + mesh ...",
+                flush=True,
+            )
+            probe: list = []
+            summary, wall = run_server(
+                model, log, rx.port, speed=0, mesh=True, repeat=repeat, rss_probe=probe
+            )
+            rx.take_count()
+            after_lap1 = [r for f, r in probe if f >= n_records]
+            first = after_lap1[0] if after_lap1 else probe[0][1]
+            last = probe[-1][1]
+            peak = max(r for _, r in probe)
+            print(
+                f"    RSS after lap 1 {first:.1f} MiB, at the end {last:.1f} MiB, "
+                f"peak {peak:.1f} MiB:"
+                f" growth {last - first:+.1f} MiB over {summary.frames_in - n_records} frames "
+                f"({summary.frames_in / wall:.0f} frames/s)"
+            )
     finally:
         rx.close()
     return 0

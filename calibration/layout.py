@@ -90,7 +90,7 @@ class Layout:
         except ValueError:
             raise LayoutError(f"marker {name!r} is not in layout {self.name!r}") from None
 
-    def indices_of_ids(self, marker_ids: "list[int] | tuple[int, ...]") -> list[int]:
+    def indices_of_ids(self, marker_ids: list[int] | tuple[int, ...]) -> list[int]:
         return [self.index_of_id(i) for i in marker_ids]
 
     def to_csv_text(self) -> str:
@@ -98,11 +98,12 @@ class Layout:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(REQUIRED_COLUMNS)
-        for i, nm, rg, p in zip(self.ids, self.names, self.regions, self.rest_positions_mm):
+        rows = zip(self.ids, self.names, self.regions, self.rest_positions_mm, strict=True)
+        for i, nm, rg, p in rows:
             w.writerow([i, nm, rg, *(f"{v:.6g}" for v in p)])
         return buf.getvalue()
 
-    def same_as(self, other: "Layout") -> bool:
+    def same_as(self, other: Layout) -> bool:
         """True when both layouts have the same ids, names and rest positions."""
         return (
             self.ids == other.ids

@@ -17,6 +17,14 @@ costs the CPU only a k x 3 upload, a few dispatches and the read-back:
    coloured by one region's weights (red positive, blue negative) or by the
    error (a heat map, 0 to ``heatmap_range_mm``), with marker dots on top.
 
+On llvmpipe the draw, not the blend, is the cost: vertex processing and
+binning run on the calling thread, rasterisation on the worker threads, one
+after the other. So the mesh is renumbered once for locality
+(:func:`locality_order`: fewer vertex-shader re-runs) and the surface is
+drawn in a few slices with a ``glFlush`` between them, which lets the
+workers rasterise one slice while the calling thread bins the next. Both
+leave the image unchanged (up to 1/255 where float sums reorder).
+
 Camera presets look at the rest mesh from the front, at three-quarter
 (40 degrees toward the subject's right) and in profile (the subject's
 right side), with a 24 degree perspective fitted to the mesh's bounding
@@ -39,15 +47,30 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calibration.model_file import MeshData
-from renderer.context import RendererError
+from renderer.context import RendererError, gl_flush
 
-__all__ = ["FaceRenderer", "CAMERAS", "Camera", "camera_matrices", "vertex_one_rings"]
+__all__ = [
+    "FaceRenderer",
+    "CAMERAS",
+    "Camera",
+    "camera_matrices",
+    "vertex_one_rings",
+    "locality_order",
+]
 
 Camera = Literal["front", "three-quarter", "profile"]
 CAMERAS: dict[str, float] = {"front": 0.0, "three-quarter": 40.0, "profile": 90.0}
 FOV_DEG = 24.0
 BACKGROUND = (0.09, 0.09, 0.11)
 WORKGROUP = 64
+# The surface is drawn in this many slices with a glFlush after each but the
+# last, so that llvmpipe rasterises slice i on its worker threads while the
+# main thread transforms and bins slice i + 1 (default face at 512 px: up to
+# ~20 % shorter frames when the second core is free, ~5 % when another
+# process keeps it busy; 3-4 slices is the plateau, more only adds tile
+# reloads). Slices below MIN_SLICE_TRIANGLES are not worth the reload.
+DRAW_SLICES = 4
+MIN_SLICE_TRIANGLES = 2000
 
 BLEND_SHADER = """
 #version 430
@@ -258,6 +281,59 @@ def vertex_one_rings(
     return offsets, others[order].astype(np.int32)
 
 
+def _morton_2d(xy: NDArray[np.float64], bits: int = 10) -> NDArray[np.uint64]:
+    span = float(np.ptp(xy, axis=0).max()) or 1.0
+    q = ((xy - xy.min(axis=0)) / span * (2**bits - 1)).astype(np.uint64)
+
+    def spread(v: NDArray[np.uint64]) -> NDArray[np.uint64]:
+        v = v & np.uint64(0x3FF)
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+        return v
+
+    return spread(q[:, 0]) | (spread(q[:, 1]) << np.uint64(1))
+
+
+def locality_order(
+    vertices_mm: NDArray[np.floating[Any]], faces: NDArray[np.integer]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """A triangle order and vertex numbering with good locality for drawing.
+
+    A Delaunay or imported mesh lists its triangles in no spatial order, so
+    consecutive triangles share few vertices and a software rasteriser's
+    small post-transform vertex cache (llvmpipe's is direct-mapped on the
+    index) re-runs the vertex shader for most corners. Sorting the
+    triangles along a Z-order (Morton) curve of their centroids, on the two
+    widest axes of the rest mesh, and numbering the vertices in order of
+    first use makes neighbours close in index as well as in space; it also
+    makes each draw slice a compact patch of the image. Measured on the
+    default face: the vertex stage drops from ~2.6 to ~2.1 ms per frame.
+
+    Parameters
+    ----------
+    vertices_mm : ndarray, shape (V, 3)
+    faces : ndarray, shape (F, 3)
+
+    Returns
+    -------
+    triangle_order : ndarray, shape (F,), int64
+        ``faces[triangle_order]`` is the drawing order.
+    vertex_order : ndarray, shape (V,), int64
+        New vertex ``i`` is old vertex ``vertex_order[i]``; vertices that no
+        triangle uses come last, in their old order.
+    """
+    v = np.asarray(vertices_mm, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    axes = np.argsort(np.ptp(v, axis=0))[::-1][:2]
+    centroids = v[f].mean(axis=1)[:, axes]
+    triangle_order = np.argsort(_morton_2d(centroids), kind="stable")
+    corners = f[triangle_order].ravel()
+    used, first = np.unique(corners, return_index=True)
+    by_first_use = used[np.argsort(first, kind="stable")]
+    unused = np.setdiff1d(np.arange(v.shape[0]), used, assume_unique=True)
+    return triangle_order, np.concatenate([by_first_use, unused])
+
+
 class _Basis:
     """A blend basis on the GPU: W (V x m) as a float storage buffer."""
 
@@ -356,6 +432,17 @@ class FaceRenderer:
         self._all_basis: _Basis | None = None
         self._default_fbo: moderngl.Framebuffer | None = None
         self._groups = (n_vert + WORKGROUP - 1) // WORKGROUP
+        # The GPU holds the mesh renumbered for locality (see locality_order);
+        # everything that crosses the API stays in the caller's numbering.
+        triangle_order, self._vertex_order = locality_order(vertices, faces)
+        self._new_index = np.empty(n_vert, dtype=np.int64)
+        self._new_index[self._vertex_order] = np.arange(n_vert)
+        faces = self._new_index[faces[triangle_order]]
+        vertices = vertices[self._vertex_order]
+        weights = weights[self._vertex_order]
+        n_slices = max(1, min(DRAW_SLICES, faces.shape[0] // MIN_SLICE_TRIANGLES))
+        cuts = [faces.shape[0] * i // n_slices * 3 for i in range(n_slices + 1)]
+        self._slices = [(a, b - a) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
         try:
             self._build(
                 vertices, faces, weights, show_markers, marker_indices, region, point_size_px
@@ -435,6 +522,7 @@ class FaceRenderer:
         if show_markers:
             markers = np.asarray(self.mesh.marker_vertex_indices, dtype=np.int64)
             chosen = markers if marker_indices is None else markers[list(marker_indices)]
+            chosen = self._new_index[chosen]
             self._marker_program = self._keep(
                 ctx.program(vertex_shader=MARKER_VERTEX, fragment_shader=MARKER_FRAGMENT)
             )
@@ -517,13 +605,14 @@ class FaceRenderer:
         """The vertex positions (V, 3) mm of the last rendered frame, read back from the GPU."""
         self._check_alive()
         data = np.frombuffer(self._pos.read(), dtype=np.float32).reshape(-1, 4)
-        return data[:, :3].copy()
+        return data[self._new_index, :3]
 
     def _ground_truth_basis(self) -> _Basis:
         if self._all_basis is None:
             from calibration.mesh import all_marker_weights  # scipy: only when needed
 
-            self._all_basis = _Basis(self.ctx, all_marker_weights(self.mesh))
+            w_all = np.asarray(all_marker_weights(self.mesh))[self._vertex_order]
+            self._all_basis = _Basis(self.ctx, w_all)
             self._objects.append(self._all_basis)
         return self._all_basis
 
@@ -559,7 +648,11 @@ class FaceRenderer:
         if colour_mode != self._colour_mode:
             self._surface["colour_mode"] = colour_mode
             self._colour_mode = colour_mode
-        self._surface_vao.render(moderngl.TRIANGLES)
+        last = len(self._slices) - 1
+        for i, (first, count) in enumerate(self._slices):
+            self._surface_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
+            if i < last:
+                gl_flush()  # rasterise this slice while the next one is transformed
         if self._marker_vao is not None:
             self._marker_vao.render(moderngl.POINTS)
         image = np.empty((self.size[1], self.size[0], 3), dtype=np.uint8)

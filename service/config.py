@@ -98,7 +98,11 @@ class ServeConfig:
     min_observed_fraction : float
         Fraction of selected markers needed to reconstruct a frame (else hold).
     mesh : bool
-        Compute the dense mesh per frame when the model has one.
+        Offer the dense mesh when the model has one (``--no-mesh``: never).
+    mesh_every_frame : bool
+        Compute the mesh vertices for every frame even though no built-in
+        sink reads them (benchmarks; embedding code that reads them). By
+        default they are computed on demand.
     reconnect_max_s : float
         Cap of the serial reconnect backoff, seconds.
     speed : float or None
@@ -126,6 +130,7 @@ class ServeConfig:
     allow_sender: tuple[str, ...] = ()
     min_observed_fraction: float = 0.5
     mesh: bool = True
+    mesh_every_frame: bool = False
     reconnect_max_s: float = 5.0
     speed: float | None = None
     loop_replay: int = 1

@@ -61,9 +61,10 @@ class LogWriter:
     overwrite : bool, optional
         Replace an existing file (default: refuse).
     flush_interval_s : float or None, optional
-        When set, :meth:`append` flushes to the OS once this many seconds
-        passed since the last flush (default 1.0). ``None`` leaves flushing
-        to the caller.
+        When set, :meth:`append` fsyncs the file once this many seconds
+        passed since the last sync (default 1.0). ``None`` leaves
+        :meth:`sync` to the caller. Records reach the OS on every append
+        either way (the file is unbuffered).
 
     Examples
     --------
@@ -89,7 +90,9 @@ class LogWriter:
         try:
             folder.mkdir(parents=True, exist_ok=True)
             atomic_write_bytes(self.path, encode_header(header))
-            self._file = open(self.path, "ab")  # noqa: SIM115 - closed in close()
+            # Unbuffered: each record reaches the OS in one write() as soon as it is
+            # appended, so a killed process loses at most the record being written.
+            self._file = open(self.path, "ab", buffering=0)  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise LogFileError(f"{self.path}: cannot create replay log: {exc}") from exc
         self._last_flush = time.monotonic()
@@ -110,18 +113,24 @@ class LogWriter:
         """
         if self._file.closed:
             raise LogFileError(f"{self.path}: append() after close()")
-        self._file.write(encode_record(receive_time_us, bytes(payload)))
+        data = memoryview(encode_record(receive_time_us, bytes(payload)))
+        while data:  # a raw write may be short; finish the record before returning
+            written = self._file.write(data)
+            data = data[written or 0 :]
         self.records += 1
         if self._flush_interval_s is not None:
             now = time.monotonic()
             if now - self._last_flush >= self._flush_interval_s:
-                self._file.flush()
-                self._last_flush = now
+                self.sync()
 
     def flush(self) -> None:
-        """Hand buffered records to the OS (call at least once a second)."""
+        """Kept for writers that buffer; records already reach the OS on append."""
+
+    def sync(self) -> None:
+        """fsync the file, so records survive a power loss too (blocking: call it
+        from an executor in asyncio code)."""
         if not self._file.closed:
-            self._file.flush()
+            os.fsync(self._file.fileno())
             self._last_flush = time.monotonic()
 
     def close(self) -> None:
@@ -129,7 +138,6 @@ class LogWriter:
         if self._file.closed:
             return
         try:
-            self._file.flush()
             os.fsync(self._file.fileno())
         finally:
             self._file.close()

@@ -51,6 +51,7 @@ __all__ = [
     "FLAG_HELD",
     "FLAG_HEAD_POSE",
     "FramePipeline",
+    "BatchResult",
     "FrameResult",
     "MarkerSetReport",
 ]
@@ -128,7 +129,11 @@ class FrameResult:
         Displacement of the selected markers from rest, mm, selection order.
     mesh_vertices_mm : ndarray, shape (V, 3), float64, or None
         Dense mesh vertices (when the model has a mesh and mesh output is on);
-        a transposed view of a (3, V) buffer.
+        a transposed view of a (3, V) buffer. Computed from
+        ``disp_selected_mm`` on first access unless the pipeline computes it
+        for every frame (``mesh_every_frame``): no sink of the server reads
+        it (the renderer blends on the GPU from ``disp_selected_mm``), so
+        paying 240 kB of memory traffic per frame for nobody is avoided.
     head_pose : ndarray, shape (7,), float64
         Head position (mm) and orientation quaternion (w, x, y, z) in the
         stream's coordinates; valid only when ``flags & FLAG_HEAD_POSE``.
@@ -142,9 +147,11 @@ class FrameResult:
         "flags",
         "positions_mm",
         "disp_selected_mm",
-        "mesh_vertices_mm",
         "head_pose",
         "n_missing",
+        "_mesh_t",
+        "_mesh_fresh",
+        "_mesh_fn",
     )
 
     def __init__(self, n: int, k: int, n_vertices: int | None) -> None:
@@ -153,13 +160,72 @@ class FrameResult:
         self.flags = 0
         self.positions_mm = np.zeros((n, 3))
         self.disp_selected_mm = np.zeros((k, 3))
-        self.mesh_vertices_mm = None if n_vertices is None else np.zeros((n_vertices, 3))
+        self._mesh_t: NDArray[np.float64] | None = (
+            None if n_vertices is None else np.zeros((3, n_vertices))
+        )
+        self._mesh_fresh = True
+        self._mesh_fn: Callable[[NDArray[np.float64], NDArray[np.float64]], None] | None = None
         self.head_pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
         self.n_missing = 0
 
     @property
+    def mesh_vertices_mm(self) -> NDArray[np.float64] | None:
+        mesh_t = self._mesh_t
+        if mesh_t is None:
+            return None
+        if not self._mesh_fresh and self._mesh_fn is not None:
+            self._mesh_fn(self.disp_selected_mm, mesh_t)
+            self._mesh_fresh = True
+        return mesh_t.T
+
+    @property
     def head_pose_valid(self) -> bool:
         return bool(self.flags & FLAG_HEAD_POSE)
+
+
+class BatchResult:
+    """The reconstruction of N consecutive frames (reused buffers, valid until the next batch).
+
+    Attributes
+    ----------
+    count : int
+        N, frames in the batch.
+    frame_numbers, device_times_us : list of int
+        Per frame, as in :class:`FrameResult`.
+    flags : ndarray, shape (N,), int64
+    positions_mm : ndarray, shape (N, n, 3), float64
+        All markers, head coordinates, mm.
+    disp_selected_mm : ndarray, shape (N, k, 3), float64
+    head_pose : ndarray, shape (N, 7), float64
+        Valid where ``flags & FLAG_HEAD_POSE``.
+    n_missing : ndarray, shape (N,), int64
+    mesh_t_mm : ndarray, shape (N, 3, V), float64, or None
+        Mesh vertices (transposed) when the pipeline computes the mesh for
+        every frame; otherwise None (see :meth:`FramePipeline.frame_view`).
+    """
+
+    __slots__ = (
+        "count",
+        "frame_numbers",
+        "device_times_us",
+        "flags",
+        "positions_mm",
+        "disp_selected_mm",
+        "head_pose",
+        "n_missing",
+        "mesh_t_mm",
+    )
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.frame_numbers: list[int] = []
+        self.device_times_us: list[int] = []
+        self.flags = np.zeros(0, dtype=np.int64)
+        self.positions_mm = np.zeros((0, 0, 3))
+        self.disp_selected_mm = np.zeros((0, 0, 3))
+        self.head_pose = np.zeros((0, 7))
+        self.n_missing = np.zeros(0, dtype=np.int64)
+        self.mesh_t_mm: NDArray[np.float64] | None = None
 
 
 class _Mapping:
@@ -207,6 +273,11 @@ class FramePipeline:
         ``rotation`` (3,3) and ``translation_mm`` (3,), e.g.
         :func:`calibration.kabsch.fit_rigid`; default the built-in
         :func:`fast_rigid`, equal to it to rounding.
+    mesh_every_frame : bool
+        Compute the mesh vertices for every frame as it is processed. By
+        default they are computed only when a consumer reads
+        ``FrameResult.mesh_vertices_mm`` (no built-in sink does; the renderer
+        blends on the GPU from ``disp_selected_mm``).
 
     Examples
     --------
@@ -225,6 +296,7 @@ class FramePipeline:
         fill_covariance: NDArray[np.float64] | None = None,
         on_marker_set: Callable[[MarkerSetReport], None] | None = None,
         fit_rigid: Callable[..., Any] | None = None,
+        mesh_every_frame: bool = False,
     ) -> None:
         layout = model.layout
         self.model = model
@@ -269,11 +341,20 @@ class FramePipeline:
         # at a third of the cost, because the hot path cannot afford validation.
         self._fit_rigid = fit_rigid
 
+        self.mesh_every_frame = bool(mesh_every_frame) and self.has_mesh
         self.result = FrameResult(self.n, self.k, n_vertices)
         self.result.positions_mm[:] = rest
         if self.has_mesh:
             self._mesh_t = self._rest_mesh_t.copy()  # (3, V); the result holds its .T view
-            self.result.mesh_vertices_mm = self._mesh_t.T
+            self.result._mesh_t = self._mesh_t
+            self.result._mesh_fn = self._mesh_into
+            # One GEMM per batch with the rest mesh folded in: row (frame, axis c)
+            # of the left factor is [disp[:, c], e_c], the right factor is
+            # [Wᵀ; rest_mesh_t], so the add costs no second pass over 3V floats.
+            self._w_aug = np.ascontiguousarray(np.vstack((self._wt, self._rest_mesh_t)))
+        self._batch = BatchResult()
+        self._view: FrameResult | None = None
+        self._batch_cap = 0
         # Input rows are copied into a buffer whose last row stays NaN: an
         # absent selected marker indexes that row and becomes "occluded".
         self._in_cap = 0
@@ -448,9 +529,11 @@ class FramePipeline:
         np.dot(self._ct, disp, out=res.positions_mm)
         res.positions_mm += self.rest_all_mm
         if self.has_mesh:
-            mesh_t = self._mesh_t
-            np.dot(disp.T, self._wt, out=mesh_t)
-            mesh_t += self._rest_mesh_t
+            if self.mesh_every_frame:
+                self._mesh_into(disp, self._mesh_t)
+                res._mesh_fresh = True
+            else:
+                res._mesh_fresh = False
         res.flags = flags
         res.n_missing = n_missing
         self.has_good_frame = True
@@ -458,6 +541,252 @@ class FramePipeline:
         if flags & FLAG_HEAD_POSE:
             self.head_frames += 1
         return res
+
+    # ------------------------------------------------------------- mesh, batch
+    def _mesh_into(self, disp: NDArray[np.float64], mesh_t: NDArray[np.float64]) -> None:
+        """``mesh_t (3, V) = rest_mesh_t + dispᵀ·Wᵀ`` for one frame."""
+        np.dot(disp.T, self._wt, out=mesh_t)
+        mesh_t += self._rest_mesh_t
+
+    def _ensure_batch(self, count: int) -> BatchResult:
+        b = self._batch
+        if count > self._batch_cap:
+            cap = max(count, 2 * self._batch_cap, 64)
+            self._batch_cap = cap
+            b.flags = np.zeros(cap, dtype=np.int64)
+            b.positions_mm = np.empty((cap, self.n, 3))
+            b.disp_selected_mm = np.empty((cap, self.k, 3))
+            b.head_pose = np.zeros((cap, 7))
+            b.n_missing = np.zeros(cap, dtype=np.int64)
+            self._sel_b = np.empty((cap, self.k, 3))
+            self._disp_t_flat = np.empty(self.k * cap * 3)
+            self._pos_t_flat = np.empty(self.n * cap * 3)
+            if self.mesh_every_frame:
+                v = self._rest_mesh_t.shape[1]
+                self._mesh_b = np.empty((cap * 3, v))
+                aug = np.zeros((cap, 3, self.k + 3))
+                aug[:, 0, self.k] = aug[:, 1, self.k + 1] = aug[:, 2, self.k + 2] = 1.0
+                self._mesh_lhs = aug
+        b.count = count
+        return b
+
+    def process_batch(
+        self,
+        frame_numbers: list[int],
+        device_times_us: list[int],
+        marker_ids: tuple[int, ...],
+        positions_mm: NDArray[np.float64],
+    ) -> BatchResult:
+        """Reconstruct N consecutive frames that share one marker set.
+
+        The same result, frame by frame, as N calls of :meth:`process` (to
+        rounding; a test checks it), at a fraction of the per-frame cost: the
+        head fits, the occlusion test, the reconstruction and the mesh are
+        each one stacked numpy operation over the batch.
+
+        Parameters
+        ----------
+        frame_numbers, device_times_us : list of int, length N
+            Per-frame counter and capture time (µs).
+        marker_ids : tuple of int, length m
+            The marker ids of every frame in the batch, stream order.
+        positions_mm : ndarray, shape (N, m, 3), float64
+            Marker positions in mm, NaN = occluded.
+
+        Returns
+        -------
+        BatchResult
+            Reused buffers, valid until the next call. :attr:`result` holds
+            the batch's last frame afterwards, as after :meth:`process`.
+        """
+        count = len(frame_numbers)
+        mapping = self._mapping
+        if mapping is None or (marker_ids is not mapping.ids and marker_ids != mapping.ids):
+            mapping = self._select_mapping(frame_numbers[0], marker_ids)
+        b = self._ensure_batch(count)
+        b.frame_numbers = frame_numbers
+        b.device_times_us = device_times_us
+        inp = positions_mm
+        if mapping.n_absent:
+            # Absent selected markers index the NaN sentinel row, as in process().
+            pad = np.full((count, self._in_cap + 1, 3), np.nan)
+            pad[:, : inp.shape[1]] = inp
+            inp = pad
+        sel = self._sel_b[:count]
+        np.take(inp, mapping.sel_rows, axis=1, out=sel)
+        flags = b.flags[:count]
+        flags[:] = 0
+        if mapping.head_rows.size >= 3:
+            self._apply_head_batch(inp, mapping, sel, flags, b.head_pose[:count])
+        disp = b.disp_selected_mm[:count]
+        np.subtract(sel, self.rest_sel_mm, out=disp)
+        n_missing = b.n_missing[:count]
+        n_missing[:] = 0
+        last_disp = self.result.disp_selected_mm
+        good = self.has_good_frame
+        if np.isnan(disp.sum()):
+            nan = np.isnan(disp).any(axis=2)  # (N, k)
+            bad_frames = np.flatnonzero(nan.any(axis=1))
+            n_missing[:] = nan.sum(axis=1)
+            bad_set = set(bad_frames.tolist())
+            for i in range(count):
+                if i in bad_set:
+                    entry = self._fill_matrix(nan[i])
+                    if entry is None:  # too few observed: repeat the last good frame
+                        disp[i] = last_disp
+                        flags[i] |= FLAG_HELD
+                        self.held_frames += 1
+                        continue
+                    obs, miss, gain = entry
+                    row = disp[i]
+                    row[miss] = gain @ row[obs]
+                    flags[i] |= FLAG_FILLED
+                    self.filled_frames += 1
+                last_disp = disp[i]
+                good = True
+        else:
+            good = True
+        # positions (N, n, 3) = rest + Cᵀ·disp as one GEMM, (n, k) @ (k, N·3),
+        # rather than N tiny products.
+        k3 = count * 3
+        disp_t = self._disp_t_flat[: self.k * k3].reshape(self.k, count, 3)
+        np.copyto(disp_t, disp.transpose(1, 0, 2))
+        pos_t = self._pos_t_flat[: self.n * k3].reshape(self.n, k3)
+        np.dot(self._ct, disp_t.reshape(self.k, k3), out=pos_t)
+        pos = b.positions_mm[:count]
+        np.copyto(pos, pos_t.reshape(self.n, count, 3).transpose(1, 0, 2))
+        pos += self.rest_all_mm
+        if self.mesh_every_frame:
+            lhs = self._mesh_lhs[:count]
+            lhs[:, :, : self.k] = disp.transpose(0, 2, 1)
+            mesh = self._mesh_b[: count * 3]
+            np.dot(lhs.reshape(count * 3, self.k + 3), self._w_aug, out=mesh)
+            b.mesh_t_mm = mesh.reshape(count, 3, -1)
+        else:
+            b.mesh_t_mm = None
+        self.frames += count
+        # As in process(): a held frame does not count as a head-pose frame.
+        self.head_frames += int(
+            np.count_nonzero((flags & (FLAG_HEAD_POSE | FLAG_HELD)) == FLAG_HEAD_POSE)
+        )
+        self.has_good_frame = good
+        # The single-frame result mirrors the batch's last frame.
+        res = self.result
+        last = count - 1
+        res.frame_number = frame_numbers[last]
+        res.device_time_us = device_times_us[last]
+        res.flags = int(flags[last])
+        res.n_missing = int(n_missing[last])
+        res.disp_selected_mm[...] = disp[last]
+        res.positions_mm[...] = pos[last]
+        if flags[last] & FLAG_HEAD_POSE:
+            res.head_pose[...] = b.head_pose[last]
+        if self.has_mesh:
+            if b.mesh_t_mm is not None:
+                self._mesh_t[...] = b.mesh_t_mm[last]
+                res._mesh_fresh = True
+            else:
+                res._mesh_fresh = False
+        return b
+
+    def frame_view(self, batch: BatchResult, i: int) -> FrameResult:
+        """Frame ``i`` of a batch as a :class:`FrameResult` (one reused object of views).
+
+        Sinks take this exactly like the result of :meth:`process`; its
+        arrays are views into the batch buffers, valid until the next batch
+        (or the next call of this method).
+        """
+        view = self._view
+        if view is None:
+            view = self._view = FrameResult(0, 0, None)
+            if self.has_mesh:
+                view._mesh_fn = self._mesh_into
+                self._view_mesh_t = np.empty_like(self._rest_mesh_t)
+        view.frame_number = batch.frame_numbers[i]
+        view.device_time_us = batch.device_times_us[i]
+        view.flags = int(batch.flags[i])
+        view.n_missing = int(batch.n_missing[i])
+        view.positions_mm = batch.positions_mm[i]
+        view.disp_selected_mm = batch.disp_selected_mm[i]
+        view.head_pose = batch.head_pose[i]
+        if self.has_mesh:
+            if batch.mesh_t_mm is not None:
+                view._mesh_t = batch.mesh_t_mm[i]
+                view._mesh_fresh = True
+            else:
+                view._mesh_t = self._view_mesh_t
+                view._mesh_fresh = False
+        return view
+
+    def _apply_head_batch(
+        self,
+        inp: NDArray[np.float64],
+        mapping: _Mapping,
+        sel: NDArray[np.float64],
+        flags: NDArray[np.int64],
+        poses: NDArray[np.float64],
+    ) -> None:
+        """Remove rigid head motion from every frame of a batch (stacked Kabsch).
+
+        Frames whose reference markers are all observed are solved together:
+        cross-covariances (N, 3, 3), one stacked SVD, reflections corrected
+        with ``diag(1, 1, sign det)``. Frames with an occluded reference
+        marker go through the single-frame path (fewer markers each).
+        """
+        head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
+        rest = mapping.head_rest  # (h, 3)
+        occluded = np.isnan(head).any(axis=(1, 2))
+        if occluded.any():
+            full = np.flatnonzero(~occluded)
+            one = np.empty((sel.shape[1], 3))
+            for i in np.flatnonzero(occluded).tolist():
+                one[...] = sel[i]
+                if self._apply_head(inp[i], mapping, one):
+                    sel[i] = one
+                    flags[i] |= FLAG_HEAD_POSE
+                    poses[i] = self.result.head_pose
+            if full.size == 0:
+                return
+            head = head[full]
+        else:
+            full = None
+        if self._fit_rigid is not None:  # an injected solver: frame by frame
+            idx = range(head.shape[0]) if full is None else full.tolist()
+            one = np.empty((sel.shape[1], 3))
+            for i in idx:
+                one[...] = sel[i]
+                if self._apply_head(inp[i], mapping, one):
+                    sel[i] = one
+                    flags[i] |= FLAG_HEAD_POSE
+                    poses[i] = self.result.head_pose
+            return
+        c_src = head.mean(axis=1)  # (G, 3)
+        c_tgt = rest.mean(axis=0)  # (3,)
+        cov = np.matmul((head - c_src[:, None, :]).transpose(0, 2, 1), rest - c_tgt)  # (G, 3, 3)
+        u, sv, vt = np.linalg.svd(cov)
+        v = vt.transpose(0, 2, 1)
+        ut = u.transpose(0, 2, 1)
+        d = np.sign(np.linalg.det(np.matmul(v, ut)))
+        d[d == 0] = 1.0
+        v[:, :, 2] *= d[:, None]
+        rot = np.matmul(v, ut)  # (G, 3, 3), x_head = R x_stream + t
+        trans = c_tgt - np.einsum("gij,gj->gi", rot, c_src)
+        # Collinear reference markers leave the rotation about their line free:
+        # no pose for those frames, as in the single-frame solver.
+        ok = sv[:, 1] > 1e-9 * np.maximum(sv[:, 0], 1e-300)
+        rows = np.arange(head.shape[0]) if full is None else full
+        if not ok.all():
+            rows, rot, trans = rows[ok], rot[ok], trans[ok]
+        if rows.size == 0:
+            return
+        s_rows = sel[rows]
+        sel[rows] = np.matmul(s_rows, rot.transpose(0, 2, 1)) + trans[:, None, :]
+        flags[rows] |= FLAG_HEAD_POSE
+        # Pose in the stream frame: the inverse transform.
+        poses[rows, :3] = -np.einsum("gji,gj->gi", rot, trans)
+        q = _quaternions_of(rot)
+        poses[rows, 3] = q[:, 0]
+        poses[rows, 4:] = -q[:, 1:]
 
     def _apply_head(
         self, inp: NDArray[np.float64], mapping: _Mapping, sel: NDArray[np.float64]
@@ -688,6 +1017,40 @@ def _quaternion_of(rot: NDArray[np.float64]) -> tuple[float, float, float, float
     if w < 0:
         w, x, y, z = -w, -x, -y, -z
     return float(w), float(x), float(y), float(z)
+
+
+def _quaternions_of(rot: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit quaternions (G, 4) (w, x, y, z), w >= 0, of rotations (G, 3, 3): Shepperd, stacked.
+
+    The same branch choice as :func:`_quaternion_of`, so both give the same
+    numbers to rounding.
+    """
+    m = rot
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    c0 = tr > 0.0
+    c1 = ~c0 & (m00 > m11) & (m00 > m22)
+    c2 = ~c0 & ~c1 & (m11 > m22)
+    q = np.empty((m.shape[0], 4))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s0 = 2.0 * np.sqrt(tr + 1.0)
+        s1 = 2.0 * np.sqrt(1.0 + m00 - m11 - m22)
+        s2 = 2.0 * np.sqrt(1.0 + m11 - m00 - m22)
+        s3 = 2.0 * np.sqrt(1.0 + m22 - m00 - m11)
+        a21, a12 = m[:, 2, 1] - m[:, 1, 2], m[:, 2, 1] + m[:, 1, 2]
+        a02, a20 = m[:, 0, 2] - m[:, 2, 0], m[:, 0, 2] + m[:, 2, 0]
+        a10, a01 = m[:, 1, 0] - m[:, 0, 1], m[:, 1, 0] + m[:, 0, 1]
+        cand = (
+            np.stack((0.25 * s0, a21 / s0, a02 / s0, a10 / s0), axis=1),
+            np.stack((a21 / s1, 0.25 * s1, a01 / s1, a20 / s1), axis=1),
+            np.stack((a02 / s2, a01 / s2, 0.25 * s2, a12 / s2), axis=1),
+            np.stack((a10 / s3, a20 / s3, a12 / s3, 0.25 * s3), axis=1),
+        )
+    c3 = ~(c0 | c1 | c2)
+    for mask, value in zip((c0, c1, c2, c3), cand, strict=True):
+        q[mask] = value[mask]
+    q[q[:, 0] < 0] *= -1.0
+    return q
 
 
 def selected_names(model: Any) -> Sequence[str]:

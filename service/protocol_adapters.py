@@ -22,6 +22,7 @@ start-up, and returns a plain callable).
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -198,18 +199,20 @@ class _FrameEncoder:
         self._has_head = has_head
         self._offset_s = math.inf
         self._time = time.time
+        self._batch_parts = self._batch_templates(encoder)
 
-    def __call__(self, result: Any) -> list[bytes]:
-        now = self._time()
-        dev_s = result.device_time_us * 1e-6
+    def _capture_time(self, device_time_us: int, now: float) -> float:
+        dev_s = device_time_us * 1e-6
         seen = now - dev_s
         offset = self._offset_s + 1e-5
         if seen < offset or seen - offset > 0.5:
             offset = seen
         self._offset_s = offset
         capture = dev_s + offset
-        if capture > now:
-            capture = now
+        return now if capture > now else capture
+
+    def __call__(self, result: Any) -> list[bytes]:
+        capture = self._capture_time(result.device_time_us, self._time())
         features = None
         if self._features is not None:
             features = self._features.compute(result.positions_mm, out=self._features_out)
@@ -223,6 +226,96 @@ class _FrameEncoder:
             head_pose=head,
         )
         return datagrams
+
+    # ------------------------------------------------------------------ batches
+    def _batch_templates(self, encoder: Any) -> tuple[bytes, bytes, bytes, bytes, bytes] | None:
+        """Prebuilt message heads for :meth:`encode_batch`, or None where it cannot be used.
+
+        Batch encoding covers the common case only: one bundle per frame with
+        ``/frame``, compact ``/markers`` and optionally ``/features`` and
+        ``/head``, all in one datagram. Any other layout is encoded frame by
+        frame with :class:`protocol.osc.OscFrameEncoder`. A test checks that
+        both give the same datagrams.
+        """
+        from protocol.osc import osc_string
+
+        lay = getattr(encoder, "layout", None)
+        n = getattr(encoder, "n_markers", None)
+        if lay is None or n is None:
+            return None
+        if not (lay.bundle and lay.frame and lay.markers == "compact") or lay.regions:
+            return None
+        p = lay.prefix
+        u32 = struct.Struct(">I").pack
+
+        def head(address: str, tags: str, payload_bytes: int) -> bytes:
+            h = osc_string(address) + osc_string(tags)
+            return u32(len(h) + payload_bytes) + h
+
+        frame = head(p + "/frame", ",ii", 8)
+        markers = head(p + "/markers", "," + "f" * (3 * n), 12 * n)
+        features = head(p + "/features", ",ffff", 16) if lay.features else b""
+        pose = head(p + "/head", ",fffffff", 28) if lay.head else b""
+        size = 16 + len(frame) + 8 + len(markers) + 12 * n + len(features) + 16 + len(pose) + 28
+        if size > lay.max_datagram_bytes:
+            return None
+        return frame, markers, features, pose, b"#bundle\x00"
+
+    @property
+    def batch_capable(self) -> bool:
+        return self._batch_parts is not None
+
+    def encode_batch(self, batch: Any) -> list[list[bytes]]:
+        """Datagrams of every frame of a :class:`service.pipeline.BatchResult`.
+
+        The float payloads of the whole batch are converted to big-endian f32
+        in one call each, then every frame's bundle is joined from prebuilt
+        pieces: no per-frame numpy conversion, no per-message packing.
+        """
+        from protocol.osc import unix_to_ntp
+
+        parts = self._batch_parts
+        assert parts is not None
+        frame_head, markers_head, features_head, head_head, tag = parts
+        count = batch.count
+        positions = batch.positions_mm[:count]
+        pos_be = positions.astype(">f4")
+        feats_be = None
+        if features_head and self._features is not None:
+            feats_be = self._features.compute_many(positions).astype(">f4")
+        send_head = bool(head_head) and self._has_head
+        head_be = batch.head_pose[:count].astype(">f4") if send_head else None
+        flags = batch.flags[:count].tolist()
+        frame_numbers = batch.frame_numbers
+        device_times = batch.device_times_us
+        pack_u64 = _U64.pack
+        pack_frame = _FRAME.pack
+        capture_time = self._capture_time
+        now = self._time()
+        out: list[list[bytes]] = []
+        for i in range(count):
+            ntp = unix_to_ntp(capture_time(device_times[i], now))
+            f = flags[i]
+            pieces = [
+                tag,
+                pack_u64(ntp),
+                frame_head,
+                pack_frame(frame_numbers[i], f & 1),
+                markers_head,
+                pos_be[i].tobytes(),
+            ]
+            if feats_be is not None:
+                pieces.append(features_head)
+                pieces.append(feats_be[i].tobytes())
+            if head_be is not None and f & 4:
+                pieces.append(head_head)
+                pieces.append(head_be[i].tobytes())
+            out.append([b"".join(pieces)])
+        return out
+
+
+_U64 = struct.Struct(">Q")
+_FRAME = struct.Struct(">Ii")
 
 
 def osc_encoder_for(

@@ -37,6 +37,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
+import numpy as np
+
+from service.blas import limit_blas_threads
 from service.config import ServeConfig, ServeError, parse_host_port
 from service.pipeline import FramePipeline, MarkerSetReport
 from service.sinks import LslSink, OscFanout, OscTargetSink, RecorderSink, RendererSink
@@ -101,6 +104,18 @@ class ServeSummary:
     text: str = ""
 
 
+class _ArrayFrame:
+    """A decoded frame as the pipeline reads it: ids tuple, positions (m, 3) array (reused)."""
+
+    __slots__ = ("frame_number", "device_time_us", "marker_ids", "positions_mm")
+
+    def __init__(self) -> None:
+        self.frame_number = 0
+        self.device_time_us = 0
+        self.marker_ids: tuple[int, ...] = ()
+        self.positions_mm: Any = None
+
+
 class Ingest:
     """Record, decode and process every received packet; feed the sinks.
 
@@ -132,6 +147,7 @@ class Ingest:
     ) -> None:
         from protocol.sequence import FrameSequenceTracker
         from protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
+        from service.fastpath import RECORD_DTYPE, PacketBatchDecoder, RawPacket, stack_run
         from service.protocol_adapters import decode_osc_event
 
         self.pipeline = pipeline
@@ -147,6 +163,14 @@ class Ingest:
         self._corrupt_cls = CorruptFrame
         self._decode_datagram = decode_datagram
         self._decode_osc = decode_osc_event
+        self._batch_decoder_cls = PacketBatchDecoder
+        self._raw_cls = RawPacket
+        self._stack_run = stack_run
+        self._record_dtype = RECORD_DTYPE
+        self._np_frombuffer = np.frombuffer
+        self._ids_cache: dict[bytes, tuple[int, ...]] = {}
+        self._frame: _ArrayFrame | None = None
+        self._now_ns = time.perf_counter_ns
         self._t0_ns = time.perf_counter_ns()
         self._last_error = ""
 
@@ -159,34 +183,132 @@ class Ingest:
         self.say(state)
 
     def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None:
+        """One transport callback's bytes: record, decode, process, fan out."""
+        self.on_batch(kind, [payload], receive_ns, source)
+
+    def on_batch(
+        self, kind: str, payloads: list[bytes], receive_ns: int | list[int], source: str
+    ) -> None:
+        """Several payloads at once (a replay at speed 0); the same as ``on_data`` for each.
+
+        Every payload is recorded first. Runs of consecutive valid packets
+        with one marker set are then reconstructed and encoded as one batch
+        (:meth:`FramePipeline.process_batch`); a lone packet takes the
+        single-frame path, whose latency is lower.
+        """
         stats = self.stats
-        stats.packets_in += 1
-        stats.bytes_in += len(payload)
+        stats.packets_in += len(payloads)
         recorder = self.recorder
-        if recorder is not None:
-            recorder.record((receive_ns - self._t0_ns) // 1000, payload)
+        same_time = isinstance(receive_ns, int)
+        t0 = self._t0_ns
+        nbytes = 0
+        for j, payload in enumerate(payloads):
+            nbytes += len(payload)
+            if recorder is not None:
+                rns = receive_ns if same_time else receive_ns[j]  # type: ignore[index]
+                recorder.record((rns - t0) // 1000, payload)
+        stats.bytes_in += nbytes
         try:
-            if kind == "serial":
-                dec = self._decoders.get(source)
-                if dec is None:
-                    dec = self._decoders[source] = self._stream_decoder()
-                dec.feed(payload)
-                for event in dec.events():
-                    self._event(event, receive_ns, source)
-            elif kind == "udp":
-                self._event(self._decode_datagram(payload), receive_ns, source)
-            else:
-                self._event(
-                    self._decode_osc(payload, max(0, (receive_ns - self._t0_ns) // 1000)),
-                    receive_ns,
-                    source,
-                )
+            if kind == "osc":
+                for j, payload in enumerate(payloads):
+                    rns = receive_ns if same_time else receive_ns[j]  # type: ignore[index]
+                    self._event(self._decode_osc(payload, max(0, (rns - t0) // 1000)), rns, source)
+                return
+            dec = self._decoders.get(source)
+            if dec is None:
+                dec = self._decoders[source] = self._batch_decoder_cls(kind)
+            self._dispatch(dec.decode(payloads, receive_ns), source)
         except Exception as exc:  # a bug in processing must not lose the stream
-            stats.processing_errors += 1
-            text = f"{type(exc).__name__}: {exc}"
-            if text != self._last_error:
-                self._last_error = text
-                self.say(f"processing error (frame skipped, stream continues): {text}")
+            self._processing_error(exc)
+
+    def _processing_error(self, exc: Exception) -> None:
+        self.stats.processing_errors += 1
+        text = f"{type(exc).__name__}: {exc}"
+        if text != self._last_error:
+            self._last_error = text
+            self.say(f"processing error (frame skipped, stream continues): {text}")
+
+    def _dispatch(self, items: list[Any], source: str) -> None:
+        raw_cls = self._raw_cls
+        pending: list[Any] = []
+        for item in items:
+            if type(item) is raw_cls:
+                pending.append(item)
+                continue
+            if pending:
+                self._raw_frames(pending, source)
+                pending = []
+            self._event(item, getattr(item, "receive_ns", 0) or self._now_ns(), source)
+        if pending:
+            self._raw_frames(pending, source)
+
+    def _raw_frames(self, packets: list[Any], source: str) -> None:
+        if len(packets) == 1:
+            p = packets[0]
+            k = p.k
+            rec = self._np_frombuffer(p.data, self._record_dtype, k, 16)
+            key = rec["id"].tobytes()
+            ids = self._ids_cache.get(key)
+            if ids is None:
+                as_tuple = tuple(rec["id"].tolist())
+                if len(set(as_tuple)) != k:  # a repeated id: the protocol's report
+                    self._event(self._decode_datagram(p.data), p.receive_ns, source)
+                    return
+                if len(self._ids_cache) > 256:
+                    self._ids_cache.clear()
+                ids = self._ids_cache[key] = as_tuple
+            self._frame = frame = self._frame or _ArrayFrame()
+            frame.frame_number = p.frame_number
+            frame.device_time_us = p.device_time_us
+            frame.marker_ids = ids
+            frame.positions_mm = rec["xyz"]
+            self._event(frame, p.receive_ns, source)
+            return
+        for run in self._stack_run(packets):
+            if type(run) is not tuple:
+                self._event(run, self._now_ns(), source)
+                continue
+            try:
+                self._batch(run[0], run[1], run[2], source)
+            except Exception as exc:
+                self._processing_error(exc)
+
+    def _batch(self, ids: tuple[int, ...], packets: list[Any], xyz: Any, source: str) -> None:
+        stats = self.stats
+        count = len(packets)
+        stats.frames_in += count
+        tracker = self._trackers.get(source)
+        if tracker is None:
+            tracker = self._trackers[source] = self._tracker_cls()
+        frame_numbers = [p.frame_number for p in packets]
+        observe = tracker.observe
+        for fn in frame_numbers:
+            seq = observe(fn)
+            if seq is not None:
+                self._sequence_event(seq)
+        pipeline = self.pipeline
+        batch = pipeline.process_batch(
+            frame_numbers, [p.device_time_us for p in packets], ids, xyz
+        )
+        receive_ns = [p.receive_ns for p in packets]
+        view = pipeline.frame_view
+        fanout = self.fanout
+        if fanout is not None:
+            fanout.offer_batch(batch, receive_ns, view)
+        for sink in self.sinks:
+            offer_batch = getattr(sink, "offer_batch", None)
+            if offer_batch is not None:
+                offer_batch(batch, receive_ns, view)
+            else:
+                for i in range(count):
+                    sink.offer(view(batch, i), receive_ns[i])
+        stats.frames_out += count
+
+    def _sequence_event(self, seq: Any) -> None:
+        kind = seq.kind.value
+        text = f"{kind} at frame {seq.frame_number} (previous {seq.previous}"
+        text += f", {seq.missing} missing)" if seq.missing else ")"
+        self.stats.count_sequence(kind, text)
 
     def _event(self, event: Any, receive_ns: int, source: str) -> None:
         stats = self.stats
@@ -199,10 +321,7 @@ class Ingest:
             tracker = self._trackers[source] = self._tracker_cls()
         seq = tracker.observe(event.frame_number)
         if seq is not None:
-            kind = seq.kind.value
-            text = f"{kind} at frame {seq.frame_number} (previous {seq.previous}"
-            text += f", {seq.missing} missing)" if seq.missing else ")"
-            stats.count_sequence(kind, text)
+            self._sequence_event(seq)
         result = self.pipeline.process(event)
         fanout = self.fanout
         if fanout is not None:
@@ -237,6 +356,7 @@ class StreamServer:
             compute_mesh=config.mesh,
             min_observed_fraction=config.min_observed_fraction,
             on_marker_set=self._on_marker_set,
+            mesh_every_frame=config.mesh_every_frame,
         )
         self.osc_targets: list[OscTargetSink] = []
         for i, text in enumerate(config.osc):
@@ -452,6 +572,8 @@ class StreamServer:
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._t_start = time.perf_counter()
+        # Small products on one BLAS thread: faster and steadier here (service.blas).
+        blas_before = limit_blas_threads(1)
         installed: list[signal.Signals] = []
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -494,6 +616,8 @@ class StreamServer:
                 with contextlib.suppress(Exception):
                     loop.remove_signal_handler(sig)
             await self._shutdown()
+            if blas_before is not None:
+                limit_blas_threads(blas_before)
         if error is not None:
             raise error
         assert self.summary is not None

@@ -192,6 +192,37 @@ class OscTargetSink:
         if self.latency is not None:
             self.latency.add_ns(time.perf_counter_ns() - receive_ns)
 
+    def offer_batch(
+        self, datagram_lists: Sequence[Sequence[bytes]], receive_ns: Sequence[int]
+    ) -> None:
+        """:meth:`offer` for consecutive frames, with one latency stamp for the batch."""
+        transport = self.transport
+        queue = self.queue
+        sent = 0
+        n_dgrams = 0
+        for i, datagrams in enumerate(datagram_lists):
+            if transport is None or self.paused or queue:
+                queue.put((datagrams, receive_ns[i]))
+                continue
+            try:
+                for d in datagrams:
+                    transport.sendto(d)
+            except (OSError, RuntimeError) as exc:
+                self.errors += 1
+                self.last_error = str(exc)
+                continue
+            sent += 1
+            n_dgrams += len(datagrams)
+        if not sent:
+            return
+        self.sent += sent
+        self.datagrams += n_dgrams
+        if self.latency is not None:
+            if sent == len(datagram_lists):
+                self.latency.add_many_ns(time.perf_counter_ns(), receive_ns)
+            else:  # some were queued: stamp the first `sent` (sent in order, before any queued)
+                self.latency.add_many_ns(time.perf_counter_ns(), receive_ns[:sent])
+
     async def run(self) -> None:
         """Drain the queue whenever the transport accepts data again."""
         queue = self.queue
@@ -242,6 +273,23 @@ class OscFanout:
             return
         for t in self.targets:
             t.offer(datagrams, receive_ns)
+
+    def offer_batch(
+        self, batch: Any, receive_ns: Sequence[int], frame_view: Callable[..., Any]
+    ) -> None:
+        """Encode every frame of a batch once and offer the datagrams to every target."""
+        encode = self.encode
+        try:
+            if getattr(encode, "batch_capable", False):
+                lists = encode.encode_batch(batch)  # type: ignore[attr-defined]
+            else:
+                lists = [encode(frame_view(batch, i)) for i in range(batch.count)]
+        except Exception as exc:  # an encoder bug must not stop the stream
+            self.encode_errors += batch.count
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return
+        for t in self.targets:
+            t.offer_batch(lists, receive_ns)
 
 
 # ---------------------------------------------------------------------- recorder
@@ -383,6 +431,15 @@ class RendererSink:
             self._slot = buf
             self._cond.notify()
 
+    def offer_batch(
+        self, batch: Any, receive_ns: Sequence[int], frame_view: Callable[..., Any]
+    ) -> None:
+        """Only the batch's last frame can win the mailbox; the others count as dropped."""
+        if not self.available or batch.count == 0:
+            return
+        self.dropped += batch.count - 1
+        self.offer(frame_view(batch, batch.count - 1), receive_ns[-1])
+
     def _run(self) -> None:
         try:
             from renderer.context import RendererUnavailable, create_context
@@ -400,6 +457,7 @@ class RendererSink:
             self._fail(f"renderer unavailable: {type(exc).__name__}: {exc}")
             return
         writer = None
+        face = None
         try:
             face = FaceRenderer(ctx, self.model.mesh, size=(self.size, self.size))
             writer = open_writer(self.path, self.fps)
@@ -423,10 +481,17 @@ class RendererSink:
             self._fail(f"renderer stopped: {type(exc).__name__}: {exc}")
         finally:
             if writer is not None:
+                try:
+                    writer.close()  # the MP4 is only complete after this
+                except Exception as exc:
+                    self.errors += 1
+                    self._on_message(f"renderer: closing {self.path} failed: {exc}")
+            if face is not None:
                 with contextlib.suppress(Exception):
-                    writer.close()
+                    face.release()
             with contextlib.suppress(Exception):
                 ctx.release()
+            self.state = f"stopped after {self.rendered} frames"
 
     def _fail(self, message: str) -> None:
         self.available = False
@@ -505,6 +570,14 @@ class LslSink:
 
     def offer(self, result: Any, receive_ns: int) -> None:
         self.queue.put(result.positions_mm.astype(np.float32).ravel())
+
+    def offer_batch(
+        self, batch: Any, receive_ns: Sequence[int], frame_view: Callable[..., Any]
+    ) -> None:
+        samples = batch.positions_mm[: batch.count].astype(np.float32).reshape(batch.count, -1)
+        put = self.queue.put
+        for row in samples:
+            put(row)
 
     async def run(self) -> None:
         queue = self.queue

@@ -444,6 +444,9 @@ class ReplaySource:
         How long before a deadline to stop sleeping and start yielding.
     batch : int
         At speed 0, records dispatched between two yields to the loop.
+    chunk : int
+        At speed 0, records handed to the handler's ``on_batch`` at once
+        (when it has one): the batched pipeline's batch size.
     """
 
     def __init__(
@@ -454,8 +457,9 @@ class ReplaySource:
         *,
         kind: str,
         repeat: int = 1,
-        spin_s: float = 0.001,
+        spin_s: float = 0.0015,
         batch: int = 256,
+        chunk: int = 64,
     ) -> None:
         self.spec = spec
         self.handler = handler
@@ -464,6 +468,7 @@ class ReplaySource:
         self.repeat = repeat
         self.spin_s = spin_s
         self.batch = batch
+        self.chunk = max(1, int(chunk))
         self.name = f"replay {spec.target}"
         self.timing_error = LatencyRecorder()  # dispatch - deadline, per record
         self.dispatched = 0
@@ -483,9 +488,23 @@ class ReplaySource:
         speed = self.spec.speed
         if speed == 0:
             batch = self.batch
+            on_batch = getattr(self.handler, "on_batch", None)
+            payloads = [payload for _t, payload in records]
             count = 0
             for _ in range(self.repeat):
-                for _t, payload in records:
+                if on_batch is not None:
+                    # Chunks of `chunk` packets go through the batched pipeline;
+                    # the loop gets a turn every `batch` records as before.
+                    chunk = self.chunk
+                    for start in range(0, len(payloads), chunk):
+                        part = payloads[start : start + chunk]
+                        on_batch(kind, part, perf(), name)
+                        before = count
+                        count += len(part)
+                        if count // batch != before // batch:
+                            await asyncio.sleep(0)
+                    continue
+                for payload in payloads:
                     on_data(kind, payload, perf(), name)
                     count += 1
                     if count % batch == 0:

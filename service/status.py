@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,6 +73,32 @@ class LatencyRecorder:
         self.count += 1
         if us > self.max_us:
             self.max_us = us
+
+    def add_many_ns(self, now_ns: int, receive_ns: Any) -> None:
+        """Record ``now_ns - receive_ns[i]`` for each i (a batch sent at ``now_ns``)."""
+        lat_us = (now_ns - np.asarray(receive_ns, dtype=np.int64)) * 1e-3
+        count = lat_us.shape[0]
+        if count == 0:
+            return
+        w = self._window
+        if count >= w:
+            self._ring[:] = lat_us[-w:]
+            self._pos = 0
+        else:
+            pos = self._pos
+            first = min(count, w - pos)
+            self._ring[pos : pos + first] = lat_us[:first]
+            if first < count:
+                self._ring[: count - first] = lat_us[first:]
+            self._pos = (pos + count) % w
+        self._filled = min(w, self._filled + count)
+        self._since_status += count
+        bins = np.minimum(lat_us.astype(np.int64), _HIST_MAX_US)
+        np.add.at(self.hist, bins, 1)
+        self.count += count
+        top = float(lat_us.max())
+        if top > self.max_us:
+            self.max_us = top
 
     def recent_percentiles(self) -> tuple[float, float, int]:
         """p50, p99 (µs) and count of the samples since the last call (at most ``window``).

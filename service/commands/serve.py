@@ -87,6 +87,13 @@ def register(subparsers: Any) -> None:
         help="do not compute the dense mesh per frame",
     )
     p.add_argument(
+        "--mesh-every-frame",
+        dest="mesh_every_frame",
+        action="store_const",
+        const=True,
+        help="compute the mesh vertices for every frame (default: only when a sink reads them)",
+    )
+    p.add_argument(
         "--reconnect-max-s", type=float, help="cap of the serial reconnect backoff (default 5 s)"
     )
     p.add_argument(

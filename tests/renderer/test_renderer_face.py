@@ -143,3 +143,31 @@ def test_missing_gl_names_the_debian_packages(monkeypatch) -> None:
     monkeypatch.setattr(moderngl, "create_context", no_gl)
     with pytest.raises(RendererUnavailable, match="libegl1 libgl1 libgl1-mesa-dri"):
         create_context()
+
+
+def test_sliced_draw_renders_exactly_like_one_draw(ctx, lip_mesh, monkeypatch) -> None:
+    import renderer.face as face
+
+    d = np.array([[0.5, -5.0, 1.0]])
+    with FaceRenderer(ctx, lip_mesh, size=SIZE, show_markers=True) as sliced:
+        assert len(sliced._slices) > 1, "the test mesh should be drawn in several slices"
+        many = sliced.render(d)
+    monkeypatch.setattr(face, "DRAW_SLICES", 1)
+    with FaceRenderer(ctx, lip_mesh, size=SIZE, show_markers=True) as whole:
+        assert len(whole._slices) == 1
+        one = whole.render(d)
+    np.testing.assert_array_equal(many, one)
+
+
+def test_locality_order_is_a_permutation_with_unused_vertices_last() -> None:
+    from renderer.face import locality_order
+
+    rng = np.random.default_rng(3)
+    vertices = rng.normal(size=(7, 3))
+    faces = np.array([[4, 1, 6], [6, 1, 0], [0, 1, 2]])  # vertices 3 and 5 unused
+    tri, vert = locality_order(vertices, faces)
+    assert sorted(tri.tolist()) == [0, 1, 2]
+    assert sorted(vert.tolist()) == list(range(7))
+    assert vert[-2:].tolist() == [3, 5]
+    # Numbered by first use: the first drawn triangle's corners come first.
+    assert set(vert[:3].tolist()) == set(faces[tri[0]].tolist())

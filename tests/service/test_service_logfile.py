@@ -134,3 +134,39 @@ def test_fuzzed_files_never_crash_the_reader(tmp_path: Path, edits, cut: int) ->
         return
     for r in result.records:
         assert r in RECORDS
+
+
+def test_killed_writer_loses_no_appended_record(tmp_path: Path) -> None:
+    """SIGKILL right after appends: every appended record is in the file (no user-space buffer)."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    path = tmp_path / "killed.log"
+    child = textwrap.dedent(
+        f"""
+        import sys, time
+        from protocol.replay_log import LogHeader
+        from service.logfile import LogWriter
+        header = LogHeader(layout_name="face57", rate_hz=120.0, source="test://kill",
+                           framing="udp", model_id=None, start_unix_ns=0)
+        log = LogWriter({str(path)!r}, header, flush_interval_s=None)
+        for i in range(250):
+            log.append(i * 8333, bytes([i % 256]) * 40)
+        print("appended", flush=True)
+        time.sleep(60)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "appended"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    result = read_log(path)
+    assert not result.truncated
+    assert len(result.records) == 250
+    assert result.records[-1].payload == bytes([249]) * 40
