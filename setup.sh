@@ -54,8 +54,14 @@ want_stamp="$(sha256sum pyproject.toml | cut -c1-16)"
 if [ ! -x .venv/bin/python ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want_stamp" ]; then
   say "creating .venv and installing facestream with its dependencies"
   [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
-  .venv/bin/python -m pip install -q --upgrade "pip>=23.1"
-  .venv/bin/python -m pip install -q -e '.[dev]'
+  # pip's own chatter goes to a log; it is shown only if the install fails.
+  log=.venv/pip-install.log
+  if ! { .venv/bin/python -m pip install --upgrade "pip>=23.1" \
+         && .venv/bin/python -m pip install -e '.[dev]'; } > "$log" 2>&1; then
+    tail -n 40 "$log" >&2
+    echo "setup.sh: pip install failed (full log: $log)" >&2
+    exit 1
+  fi
   echo "$want_stamp" > "$stamp"
 else
   say ".venv up to date"

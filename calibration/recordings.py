@@ -28,7 +28,14 @@ marker is missing. The steps, in order:
 6. Head alignment (data in lab coordinates): with ``head_marker_names``, each
    frame is moved by the rigid transform (Kabsch, ``calibration.kabsch``)
    that maps its head-fixed markers onto their layout rest positions. Frames
-   with fewer than three valid head markers become NaN (and dropped).
+   with fewer than three valid head markers become NaN (and dropped). With
+   ``head_alignment="auto"`` (what the commands use for their default head
+   markers) the file is aligned only when it needs it
+   (:func:`head_alignment_needed`): when its head markers move by more than
+   ``HEAD_MOTION_THRESHOLD_MM`` over the file, or sit more than
+   ``HEAD_OFFSET_THRESHOLD_MM`` from the layout (another coordinate frame).
+   Data already in head coordinates is then left untouched, so marker noise
+   on the head markers is not spread over the face by a needless fit.
 
 ``estimate_rest_pose`` then gives the neutral face: the median over a given
 frame range, or over the quiet opening segment (the first ``quiet_ms``) of
@@ -65,8 +72,22 @@ __all__ = [
     "inspect_file",
     "estimate_rest_pose",
     "sentence_files",
+    "head_alignment_needed",
     "UNIT_SCALE_TO_MM",
+    "HEAD_MOTION_THRESHOLD_MM",
+    "HEAD_OFFSET_THRESHOLD_MM",
 ]
+
+#: Head-marker motion (largest per-frame RMS distance from their median
+#: position in the file, mm) above which ``head_alignment="auto"`` aligns.
+#: Five to ten times the 0.1-0.2 mm marker noise, far below real head motion
+#: (degrees of rotation move forehead markers by several mm).
+HEAD_MOTION_THRESHOLD_MM = 1.0
+#: Median RMS distance (mm) of the head markers from the layout's rest
+#: positions above which the data is taken to be in another (lab) frame.
+#: A subject's face differs from the nominal layout by a few mm, a lab origin
+#: by tens or hundreds.
+HEAD_OFFSET_THRESHOLD_MM = 10.0
 
 UNIT_SCALE_TO_MM = {
     "mm": 1.0,
@@ -130,9 +151,12 @@ class LoadReport:
     resampled : bool
     resample_method : str
     head_markers : tuple of str
+        Head markers the frames were aligned on (empty: not aligned).
     head_alignment_rms_mm : float
         Median per-frame RMS of the head alignment (NaN without alignment).
     warnings : tuple of str
+    head_alignment_note : str
+        Why the file was or was not aligned (``"auto"`` mode), else empty.
     """
 
     path: Path | None
@@ -153,6 +177,7 @@ class LoadReport:
     head_markers: tuple[str, ...] = ()
     head_alignment_rms_mm: float = float("nan")
     warnings: tuple[str, ...] = ()
+    head_alignment_note: str = ""
 
     def format_text(self, *, layout_name: str = "layout", n_layout: int | None = None) -> str:
         """A human-readable multi-line report."""
@@ -210,6 +235,8 @@ class LoadReport:
                 f"  head alignment on {', '.join(self.head_markers)}: "
                 f"median RMS {self.head_alignment_rms_mm:.3f} mm"
             )
+        if self.head_alignment_note:
+            lines.append(f"  head alignment: {self.head_alignment_note}")
         for w in self.warnings:
             lines.append(f"  warning: {w}")
         return "\n".join(lines)
@@ -471,6 +498,44 @@ def _align_head(
 # ------------------------------------------------------------------ public API
 
 
+def head_alignment_needed(
+    positions_mm: NDArray[np.float64], reference_mm: NDArray[np.float64]
+) -> tuple[bool, str]:
+    """Whether head-marker data needs rigid alignment, and why.
+
+    Parameters
+    ----------
+    positions_mm : ndarray, shape (n_frames, m, 3)
+        The head-fixed markers as recorded, mm; NaN = missing.
+    reference_mm : ndarray, shape (m, 3)
+        Their rest positions in head coordinates (the layout), mm.
+
+    Returns
+    -------
+    needed : bool
+        True when the head markers move by more than
+        ``HEAD_MOTION_THRESHOLD_MM`` (largest per-frame RMS distance from
+        their median positions) or sit more than ``HEAD_OFFSET_THRESHOLD_MM``
+        (median per-frame RMS) from ``reference_mm``.
+    reason : str
+        The measured figures, for reports.
+    """
+    pos = np.asarray(positions_mm, dtype=np.float64)
+    ok = np.all(np.isfinite(pos), axis=(1, 2))
+    if not ok.any():
+        return False, "no frame has every head marker; cannot judge head motion"
+    p = pos[ok]
+    med = np.median(p, axis=0)
+    motion = float(np.max(np.sqrt(np.mean(np.sum((p - med) ** 2, axis=2), axis=1))))
+    offset = float(np.median(np.sqrt(np.mean(np.sum((p - reference_mm) ** 2, axis=2), axis=1))))
+    figures = f"head markers move up to {motion:.2f} mm, sit {offset:.1f} mm from the layout"
+    if motion > HEAD_MOTION_THRESHOLD_MM:
+        return True, f"{figures} (motion > {HEAD_MOTION_THRESHOLD_MM:g} mm)"
+    if offset > HEAD_OFFSET_THRESHOLD_MM:
+        return True, f"{figures} (offset > {HEAD_OFFSET_THRESHOLD_MM:g} mm)"
+    return False, f"not needed: {figures}"
+
+
 def inspect_file(
     path: str | Path, layout: Layout, *, label_map: Mapping[str, str] | None = None
 ) -> tuple[RawMarkers, LoadReport]:
@@ -513,6 +578,7 @@ def load_recording(
     resample: bool = True,
     max_gap_ms: float = 100.0,
     head_marker_names: Sequence[str] | None = None,
+    head_alignment: str = "always",
 ) -> Recording:
     """Load one sentence file into layout order, mm, model rate and head coordinates.
 
@@ -531,8 +597,12 @@ def load_recording(
     max_gap_ms : float
         Longest gap filled by interpolation, ms.
     head_marker_names : sequence of str, optional
-        Layout names of head-fixed markers; when given, every frame is
-        rigidly aligned on them to their layout rest positions.
+        Layout names of head-fixed markers (at least 3); when given, frames
+        are rigidly aligned on them to their layout rest positions.
+    head_alignment : {"always", "auto"}
+        ``"always"`` aligns every file on ``head_marker_names``; ``"auto"``
+        only a file that needs it (:func:`head_alignment_needed`), and the
+        report's ``head_alignment_note`` says which.
 
     Returns
     -------
@@ -586,6 +656,9 @@ def load_recording(
     pos, filled = _fill_gaps(pos, rate, max_gap_ms)
     head_names: tuple[str, ...] = ()
     head_rms = float("nan")
+    head_note = ""
+    if head_alignment not in ("always", "auto"):
+        raise RecordingError(f"head_alignment must be 'always' or 'auto', got {head_alignment!r}")
     if head_marker_names:
         unknown = [h for h in head_marker_names if h not in layout.names]
         if unknown:
@@ -594,8 +667,16 @@ def load_recording(
             )
         if len(head_marker_names) < 3:
             raise RecordingError(f"{src}: head alignment needs at least 3 head-fixed markers")
-        head_names = tuple(head_marker_names)
-        pos, head_rms = _align_head(pos, layout, [layout.index_of_name(h) for h in head_names])
+        head_idx = [layout.index_of_name(h) for h in head_marker_names]
+        needed = True
+        if head_alignment == "auto":
+            needed, head_note = head_alignment_needed(
+                pos[:, head_idx], layout.rest_positions_mm[head_idx]
+            )
+            head_note = (f"aligned ({head_note})" if needed else head_note)
+        if needed:
+            head_names = tuple(head_marker_names)
+            pos, head_rms = _align_head(pos, layout, head_idx)
     dropped = int(np.count_nonzero(~np.all(np.isfinite(pos), axis=(1, 2))))
     if dropped == pos.shape[0]:
         raise RecordingError(
@@ -620,6 +701,7 @@ def load_recording(
         head_markers=head_names,
         head_alignment_rms_mm=head_rms,
         warnings=report.warnings,
+        head_alignment_note=head_note,
     )
     return Recording(
         name=Path(path).stem,

@@ -19,12 +19,23 @@ almost as good a choice, so this module reports several measures:
                              distance between rest positions); the mean
                              distance of a pair. 0 when identical; small when
                              the sessions chose neighbours.
-``transfer_regret``          residual on session b of the model with S_a
-                             (coefficients refitted on b), divided by the
-                             residual of b's own selection by the same method;
-                             ``transfer_regret_ba`` the other way round; and
-                             ``transfer_regret_vs_best`` dividing instead by
-                             the smallest residual on b found by any method.
+``transfer_regret``          the issue's definition: the residual on session
+                             b of the selection made on a (coefficients
+                             refitted on b), divided by the best residual on
+                             b. "Best" is ``best_residual_b`` when the caller
+                             gives it (``facestream compare`` passes the
+                             smallest residual on b over every method it ran,
+                             FSSR and exhaustive search included), else b's
+                             own selection by the same method.
+``transfer_regret_same_method``
+                             the same numerator over the residual of b's own
+                             selection by the same method (≥ 1 only for
+                             residual-optimal methods); ``transfer_regret_ba``
+                             is that ratio the other way round (a's
+                             residual with S_b over a's own).
+``transfer_regret_vs_best``  kept for old readers: equal to
+                             ``transfer_regret`` when a best residual is given,
+                             else None.
 """
 
 from __future__ import annotations
@@ -118,7 +129,23 @@ def mean_matched_distance_mm(
 
 
 def transfer_regret(r_b: FloatArray, s_from_a: Sequence[int], s_own_b: Sequence[int]) -> float:
-    """Residual on b of the selection made on a, over that of b's own selection."""
+    """Residual on b of the selection made on a, over that of a reference selection on b.
+
+    Parameters
+    ----------
+    r_b : ndarray, shape (p, n)
+        Triangular factor of session b's training matrix A_b (mm).
+    s_from_a : sequence of int
+        Column indices selected on session a.
+    s_own_b : sequence of int
+        The reference selection on b (its own, or the best one known).
+
+    Returns
+    -------
+    float
+        ‖A_b − A_b[:, S_a] X‖_F / ‖A_b − A_b[:, S_ref] Y‖_F (dimensionless),
+        coefficients refitted on b in both; inf when only the reference is exact.
+    """
     own = residual_fro(r_b, list(s_own_b))
     moved = residual_fro(r_b, list(s_from_a))
     return moved / own if own > 0 else (math.inf if moved > 0 else 1.0)
@@ -126,7 +153,12 @@ def transfer_regret(r_b: FloatArray, s_from_a: Sequence[int], s_own_b: Sequence[
 
 @dataclass(frozen=True)
 class SelectionStability:
-    """Stability figures of one method between sessions a and b (see module doc)."""
+    """Stability figures of one method between sessions a and b (see module doc).
+
+    Residuals are ‖·‖_F in mm; ``best_residual_b_mm`` is the denominator of
+    ``transfer_regret`` and ``best_residual_source`` says where it came from
+    (``"given"`` or ``"same method"``).
+    """
 
     overlap: int
     k: int
@@ -138,6 +170,9 @@ class SelectionStability:
     transfer_regret: float
     transfer_regret_ba: float
     transfer_regret_vs_best: float | None
+    transfer_regret_same_method: float = float("nan")
+    best_residual_b_mm: float = float("nan")
+    best_residual_source: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -154,6 +189,10 @@ def compare_selections(
 ) -> SelectionStability:
     """All stability figures for selections ``s_a`` (session a), ``s_b`` (b).
 
+    Returns
+    -------
+    SelectionStability
+
     Parameters
     ----------
     s_a, s_b : sequence of int
@@ -163,12 +202,18 @@ def compare_selections(
     positions_mm : ndarray, shape (n, 3)
         Positions used for matching (e.g. the layout's nominal rest pose).
     best_residual_b : float, optional
-        Smallest residual on b over all methods, for ``transfer_regret_vs_best``.
+        Smallest residual on b over all methods (mm), the denominator of
+        ``transfer_regret``; default: the residual of ``s_b``.
     """
     n = r_a.shape[1]
     k = len(s_a)
     r = overlap(s_a, s_b)
     moved_b = residual_fro(r_b, list(s_a))
+    own_b = residual_fro(r_b, list(s_b))
+    given = best_residual_b is not None and best_residual_b > 0
+    best = float(best_residual_b) if best_residual_b is not None and given else own_b
+    same = transfer_regret(r_b, s_a, s_b)
+    regret = moved_b / best if best > 0 else (math.inf if moved_b > 0 else 1.0)
     return SelectionStability(
         overlap=r,
         k=k,
@@ -177,9 +222,10 @@ def compare_selections(
         jaccard=jaccard(s_a, s_b),
         kuncheva=kuncheva(s_a, s_b, n),
         mean_matched_distance_mm=mean_matched_distance_mm(s_a, s_b, positions_mm),
-        transfer_regret=transfer_regret(r_b, s_a, s_b),
+        transfer_regret=regret,
         transfer_regret_ba=transfer_regret(r_a, s_b, s_a),
-        transfer_regret_vs_best=None
-        if best_residual_b is None or best_residual_b <= 0
-        else moved_b / best_residual_b,
+        transfer_regret_vs_best=regret if given else None,
+        transfer_regret_same_method=same,
+        best_residual_b_mm=best,
+        best_residual_source="given" if given else "same method",
     )

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from calibration.layout import Layout, LayoutError, load_layout
+from calibration.atomic_file import atomic_write_bytes
+from calibration.layout import Layout, LayoutError
 from calibration.matrix import (
     DEFAULT_HELDOUT_RANGE,
     DEFAULT_TRAIN_RANGE,
@@ -33,8 +34,14 @@ from calibration.matrix import (
 )
 from calibration.model_file import ModelFileError, RegionModelFile, save_model
 from calibration.selection import METHODS
+from service.commands._loader_options import (
+    DEFAULT_HEAD_MARKERS,
+    LoaderOptionError,
+    add_loader_arguments,
+    loader_options,
+)
 
-DEFAULT_HEAD_MARKERS = ("FH_R", "FH_C", "FH_L", "NBR")
+__all__ = ["DEFAULT_HEAD_MARKERS", "CommandError", "register", "run"]
 
 
 class CommandError(Exception):
@@ -61,12 +68,12 @@ def register(subparsers: Any) -> None:
                    help="fixed | gap | tolerance:MM (smallest k with held-out RMS below MM)")
     p.add_argument("--max-k", type=int, default=None, help="largest k on the error curve")
     p.add_argument("--srrqr-f", type=float, default=2.0, help="strong RRQR parameter f (> 1)")
-    p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma")
-    p.add_argument("--head-markers", default=None,
-                   help="comma-separated head-fixed marker names (default FH_R,FH_C,FH_L,NBR)")
+    p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma",
+                   help="what --method exhaustive maximises/minimises: sigma_k (default) or "
+                        "the residual")
     p.add_argument("--mesh", default="default", help="default | none | PATH to an OBJ/PLY mesh")
-    p.add_argument("--layout", default=None, help="layout CSV (default: the 57-marker face)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_loader_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -107,6 +114,9 @@ def split_recordings(
     recs: Sequence[Any], train: str | None, heldout: str | None
 ) -> tuple[list[Any], list[Any], tuple[int, ...], tuple[int, ...]]:
     """Split by sentence numbers; the defaults are clipped to short sessions."""
+    for opt, text in (("--train", train), ("--heldout", heldout)):
+        if text is not None and not text.strip():
+            raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
     clip = train is None and heldout is None
     ho: str | None = heldout if heldout is not None else DEFAULT_HELDOUT_RANGE
     if heldout is not None and heldout.strip().lower() == "none":
@@ -146,7 +156,7 @@ def facestream_version() -> str:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that are the user's input problem, not a bug."""
     errs: list[type[BaseException]] = [
-        CalibrationError, ModelFileError, LayoutError, CommandError, OSError,
+        CalibrationError, ModelFileError, LayoutError, CommandError, LoaderOptionError, OSError,
     ]
     try:
         from calibration.recordings import RecordingError
@@ -161,16 +171,6 @@ def user_errors() -> tuple[type[BaseException], ...]:
     except ImportError:
         pass
     return tuple(errs)
-
-
-def head_marker_names(text: str | None, layout: Layout) -> tuple[str, ...]:
-    if text is None:
-        return tuple(n for n in DEFAULT_HEAD_MARKERS if n in layout.names)
-    names = tuple(s.strip() for s in text.split(",") if s.strip())
-    unknown = [n for n in names if n not in layout.names]
-    if unknown:
-        raise CommandError(f"--head-markers: {', '.join(unknown)} not in layout {layout.name!r}")
-    return names
 
 
 def progress_bar(total: int, desc: str, quiet: bool) -> Any:
@@ -193,19 +193,22 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from calibration.regions import KinematicRegions, parse_k_rule
 
-    layout = load_layout(args.layout)
-    heads = head_marker_names(args.head_markers, layout)
+    opts = loader_options(args)
+    layout = opts.layout
+    heads = opts.head_marker_names
     rule = parse_k_rule(args.k_rule)
     if args.k > layout.n_markers:
         raise CommandError(f"--k {args.k} is larger than the {layout.n_markers} layout markers")
-    kw: dict[str, Any] = {}
-    if args.head_markers is not None:
-        kw["head_marker_names"] = list(heads)
-    recs = load_sentences(args.train, layout, **kw)
+    # Validate the ranges before the (slow) loading.
+    for opt, text in (("--train", args.train_range), ("--heldout", args.heldout_range)):
+        if text is not None and not text.strip():
+            raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
+    recs = load_sentences(args.train, layout, **opts.load_kwargs())
     train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range, args.heldout_range)
     from calibration.recordings import estimate_rest_pose
 
-    rest = np.asarray(estimate_rest_pose(train), dtype=np.float64)
+    rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
+    aligned = sum(1 for r in recs if r.report.head_markers)
     params: dict[str, Any] = {}
     if args.method == "srrqr":
         params["f"] = args.srrqr_f
@@ -236,7 +239,15 @@ def _run(args: argparse.Namespace) -> int:
         "heldout_files": file_provenance(heldout),
         "method_params": params,
         "k_rule": str(rule),
-        "rest_pose": "estimate_rest_pose(training sentences)",
+        "rest_pose": "estimate_rest_pose(training sentences"
+                     + (f", frames {opts.rest_frame_range[0]}:{opts.rest_frame_range[1]})"
+                        if opts.rest_frame_range else ", first 250 ms)"),
+        "loader": {
+            "label_map": args.label_map, "max_gap_ms": opts.max_gap_ms,
+            "resample": opts.resample, "head_markers": list(heads),
+            "head_alignment": opts.head_alignment,
+            "head_aligned_files": aligned, "files": len(recs),
+        },
         "command": " ".join(["facestream", "calibrate", *sys.argv[2:]]) if sys.argv else "",
     }
     mesh = build_mesh(args.mesh, layout, rest, est.selected_indices_, est.coefficients_)
@@ -271,8 +282,14 @@ def _run(args: argparse.Namespace) -> int:
         "provenance": provenance,
     }
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+        atomic_write_bytes(args.json_path,
+                           (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
     print_summary(est, layout, model.model_id, out)
+    if opts.head_alignment == "off":
+        print("head alignment: off")
+    else:
+        print(f"head alignment on {','.join(heads)} ({opts.head_alignment}): "
+              f"{aligned} of {len(recs)} files aligned")
     return 0
 
 

@@ -1,17 +1,23 @@
 """``facestream compare``: every selector on two sessions, as the paper's Table 1.
 
 For each session the training sentences (default 1-30) give the displacement
-matrix and its n x n factor R, once. Each selector then runs on R at the
-given k; per method and session the table shows the first k markers in
-order, σ_k and the residual ‖A − A_S C‖_F (mm). Per method the stability
+matrix and its n x n factor R, once; the held-out sentences (default 31-50;
+both defaults clipped to shorter sessions as ``calibrate`` does) give a
+second factor. Each selector then runs on the training R at the given k; per
+method and session the table shows the first k markers in order, σ_k, the
+residual ‖A − A_S C‖_F (mm), the held-out RMS reconstruction error (mm, the
+model fitted on the training sentences) and the selection time. Per method the stability
 between the sessions follows (see :mod:`calibration.stability`): overlap and
 its hypergeometric p-value, Jaccard, Kuncheva, the mean distance between
 optimally matched markers (mm, nominal layout positions) and the transfer
-regret. Exhaustive search is run with a node budget and reported as skipped
+regret: the residual on b of the selection made on a over the *best*
+residual on b, the smallest over every method run here (FSSR and exhaustive
+search included); the ratio to the same method's own selection on b is
+``transfer_regret_same_method``. Exhaustive search is run with a node budget and reported as skipped
 when it cannot certify within it (it is meant for small k).
 
-The JSON has ``methods.<name>.a|b.selected_ids|sigma_k|residual_fro_mm`` and
-``methods.<name>.stability.{overlap,...}``, plus the paper's published
+The JSON has ``methods.<name>.a|b.selected_ids|sigma_k|residual_fro_mm|
+heldout_rms_mm|time_s`` and ``methods.<name>.stability.{overlap,...}``, plus the paper's published
 figures for CPQR and FSSR at k = 10 under ``paper``.
 """
 
@@ -25,10 +31,12 @@ from typing import Any
 
 import numpy as np
 
-from calibration.layout import load_layout
-from calibration.matrix import build_displacement_matrix
+from calibration.atomic_file import atomic_write_bytes
+from calibration.matrix import DEFAULT_HELDOUT_RANGE, DEFAULT_TRAIN_RANGE, build_displacement_matrix
 from calibration.selection import METHODS, SelectionError, select, triangular_factor
+from service.commands._loader_options import LoaderOptions, add_loader_arguments, loader_options
 from service.commands.calibrate import (
+    CommandError,
     load_sentences,
     progress_bar,
     split_recordings,
@@ -63,19 +71,28 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("session_a", metavar="SESSION_A", help="folder (or file) of session a")
     p.add_argument("session_b", metavar="SESSION_B", help="folder (or file) of session b")
-    p.add_argument("--k", type=int, default=10)
+    p.add_argument("--k", type=int, default=10,
+                   help="number of markers every selector picks (default 10, as in the paper)")
     p.add_argument("--methods", default=",".join(METHODS),
                    help=f"comma-separated selectors (default all: {','.join(METHODS)})")
     p.add_argument("--train", dest="train_range", default=None,
-                   help="training sentence numbers in both sessions (default 1-30)")
-    p.add_argument("--srrqr-f", type=float, default=2.0)
-    p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma")
+                   help=f"training sentence numbers in both sessions (default "
+                        f"{DEFAULT_TRAIN_RANGE}, clipped to shorter sessions)")
+    p.add_argument("--heldout", dest="heldout_range", default=None,
+                   help=f"held-out sentence numbers for the held-out RMS error, or 'none' "
+                        f"(default {DEFAULT_HELDOUT_RANGE}, clipped to shorter sessions)")
+    p.add_argument("--srrqr-f", type=float, default=2.0,
+                   help="strong RRQR bound f > 1 on |R11^-1 R12| (default 2)")
+    p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma",
+                   help="what exhaustive search certifies: the largest sigma_k (default) or "
+                        "the smallest residual")
     p.add_argument("--exhaustive-max-nodes", type=int, default=200_000,
                    help="node budget of the exhaustive search (default 200000)")
-    p.add_argument("--json", dest="json_path", default=None)
+    p.add_argument("--json", dest="json_path", default=None, metavar="FILE",
+                   help="write the full comparison as JSON (written atomically)")
     p.add_argument("--plots", default=None, help="folder for selection and region PNGs")
-    p.add_argument("--layout", default=None)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_loader_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -87,22 +104,48 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
 
-def _session_factor(path: str, layout: Any, train_range: str | None) -> dict[str, Any]:
+def _session_factor(
+    path: str, opts: LoaderOptions, train_range: str | None, heldout_range: str | None
+) -> dict[str, Any]:
+    """Training factor R, rest pose and held-out factor of one session."""
     from calibration.recordings import estimate_rest_pose
 
-    recs = load_sentences([path], layout)
-    train, _, nums, _ = split_recordings(recs, train_range, "none" if train_range else None)
-    rest = np.asarray(estimate_rest_pose(train), dtype=np.float64)
+    recs = load_sentences([path], opts.layout, **opts.load_kwargs())
+    train, heldout, nums, ho_nums = split_recordings(recs, train_range, heldout_range)
+    rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
     dm = build_displacement_matrix(train, rest)
-    return {"r": triangular_factor(dm.matrix_mm), "rest": rest, "sentences": list(nums),
-            "frames": dm.n_frames_used, "dropped": dm.n_frames_dropped,
-            "fro_mm": float(np.linalg.norm(dm.matrix_mm))}
+    out: dict[str, Any] = {
+        "r": triangular_factor(dm.matrix_mm), "rest": rest, "sentences": list(nums),
+        "frames": dm.n_frames_used, "dropped": dm.n_frames_dropped,
+        "fro_mm": float(np.linalg.norm(dm.matrix_mm)), "heldout_sentences": list(ho_nums),
+        "r_heldout": None, "heldout_frames": 0,
+        "head_aligned_files": sum(1 for r in recs if r.report.head_markers),
+    }
+    if heldout:
+        dh = build_displacement_matrix(heldout, rest)
+        out["r_heldout"] = triangular_factor(dh.matrix_mm)
+        out["heldout_frames"] = dh.n_frames_used
+    return out
+
+
+def _heldout_rms(fac: dict[str, Any], indices: list[int]) -> float | None:
+    """Held-out RMS error (mm) of the model fitted on the training factor."""
+    from calibration.regions import fit_coefficients, rms_errors
+
+    if fac["r_heldout"] is None:
+        return None
+    c = fit_coefficients(fac["r"], indices)
+    return float(rms_errors(fac["r_heldout"], fac["heldout_frames"], indices, c)[0])
 
 
 def _run(args: argparse.Namespace) -> int:
     from calibration.stability import compare_selections
 
-    layout = load_layout(args.layout)
+    opts = loader_options(args)
+    layout = opts.layout
+    for opt, text in (("--train", args.train_range), ("--heldout", args.heldout_range)):
+        if text is not None and not text.strip():
+            raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
     if bad:
@@ -115,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
     fac: dict[str, dict[str, Any]] = {}
     for name, path in sessions.items():
         bar.set_postfix_str(f"loading {name}")
-        fac[name] = _session_factor(path, layout, args.train_range)
+        fac[name] = _session_factor(path, opts, args.train_range, args.heldout_range)
         bar.update(1)
     results: dict[str, dict[str, Any]] = {}
     for m in methods:
@@ -143,30 +186,41 @@ def _run(args: argparse.Namespace) -> int:
                 "sigma_k": res.sigma_k,
                 "residual_fro_mm": res.residual_fro,
                 "relative_residual": res.residual_fro / fac[name]["fro_mm"],
+                "heldout_rms_mm": _heldout_rms(fac[name], list(res.indices)),
                 "time_s": res.time_s,
             }
             bar.update(1)
         results[m] = entry
     bar.close()
     ok = {m: e for m, e in results.items() if "skipped" not in e}
+    # The issue's "best residual on b": the smallest over every method run here.
     best_b = min(e["b"]["residual_fro_mm"] for e in ok.values()) if ok else None
+    best_method = (min(ok, key=lambda m: ok[m]["b"]["residual_fro_mm"]) if ok else None)
     for e in ok.values():
         st = compare_selections(
             e["a"]["selected_indices"], e["b"]["selected_indices"], r_a=fac["a"]["r"],
             r_b=fac["b"]["r"], positions_mm=layout.rest_positions_mm, best_residual_b=best_b,
         )
-        e["stability"] = st.as_dict()
+        e["stability"] = st.as_dict() | {"best_residual_method": best_method}
     report = {
         "k": k,
         "sessions": {n: {"path": p, "train_sentences": fac[n]["sentences"],
-                         "frames": fac[n]["frames"], "dropped_frames": fac[n]["dropped"]}
+                         "heldout_sentences": fac[n]["heldout_sentences"],
+                         "frames": fac[n]["frames"], "dropped_frames": fac[n]["dropped"],
+                         "heldout_frames": fac[n]["heldout_frames"],
+                         "head_aligned_files": fac[n]["head_aligned_files"]}
                      for n, p in sessions.items()},
+        "transfer_regret_definition": (
+            "residual on b of the selection made on a (refitted on b) / the smallest residual "
+            f"on b over the methods run ({best_method}); transfer_regret_same_method divides "
+            "by the same method's own residual on b"),
         "methods": results,
         "paper": PAPER if k == 10 else None,
     }
     print(format_table(report))
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+        atomic_write_bytes(args.json_path,
+                           (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
     if args.plots:
         write_plots(Path(args.plots), report, fac, layout)
     return 0
@@ -175,8 +229,10 @@ def _run(args: argparse.Namespace) -> int:
 def format_table(report: dict[str, Any]) -> str:
     """The terminal table: per method and session, then stability."""
     k = report["k"]
-    lines = [f"first {k} markers (layout ids, in selection order), sigma_k and residual (mm)"]
-    head = f"{'method':<11}{'ses':<4}{'selected ids':<{4 * k + 2}}{'sigma_k':>9}{'residual':>10}"
+    lines = [f"first {k} markers (layout ids, in selection order), sigma_k and residual (mm), "
+             "held-out RMS error (mm) and selection time (ms)"]
+    head = (f"{'method':<11}{'ses':<4}{'selected ids':<{4 * k + 2}}{'sigma_k':>9}{'residual':>10}"
+            f"{'heldout':>9}{'ms':>9}")
     lines.append(head)
     lines.append("-" * len(head))
     paper = report.get("paper") or {}
@@ -187,8 +243,10 @@ def format_table(report: dict[str, Any]) -> str:
         for ses in ("a", "b"):
             s = e[ses]
             ids = " ".join(f"{i:>3}" for i in s["selected_ids"])
+            ho = s.get("heldout_rms_mm")
+            ho_txt = "n/a" if ho is None else f"{ho:.3f}"
             lines.append(f"{m:<11}{ses:<4}{ids:<{4 * k + 2}}{s['sigma_k']:>9.1f}"
-                         f"{s['residual_fro_mm']:>10.1f}")
+                         f"{s['residual_fro_mm']:>10.1f}{ho_txt:>9}{1e3 * s['time_s']:>9.2f}")
             if m in paper:
                 p = paper[m][ses]
                 pids = " ".join(f"{i:>3}" for i in p["selected_ids"])
@@ -196,20 +254,23 @@ def format_table(report: dict[str, Any]) -> str:
                              f"{p['residual_fro_mm']:>10.1f}")
     lines.append("")
     sh = (f"{'method':<11}{'overlap':>8}{'p(hyper)':>11}{'Jaccard':>9}{'Kuncheva':>10}"
-          f"{'match mm':>10}{'regret':>8}{'regret/best':>12}")
-    lines.append("stability between sessions a and b")
+          f"{'match mm':>10}{'regret':>8}{'same-meth':>10}")
+    best_m = next((e["stability"].get("best_residual_method") for e in report["methods"].values()
+                   if "stability" in e), None)
+    lines.append("stability between sessions a and b (regret: residual on b with a's selection "
+                 f"/ best residual on b, from {best_m}; same-meth: / the method's own on b)")
     lines.append(sh)
     lines.append("-" * len(sh))
     for m, e in report["methods"].items():
         st = e.get("stability")
         if st is None:
             continue
-        vb = st["transfer_regret_vs_best"]
+        same = st["transfer_regret_same_method"]
         paper_ov = f"  (paper {paper[m]['overlap']}/{k})" if m in paper else ""
         lines.append(
             f"{m:<11}{st['overlap']:>5}/{k:<2}{st['overlap_p_value']:>11.2e}{st['jaccard']:>9.3f}"
             f"{st['kuncheva']:>10.3f}{st['mean_matched_distance_mm']:>10.1f}"
-            f"{st['transfer_regret']:>8.3f}{(vb if vb is not None else float('nan')):>12.3f}"
+            f"{st['transfer_regret']:>8.3f}{same:>10.3f}"
             f"{paper_ov}"
         )
     return "\n".join(lines)

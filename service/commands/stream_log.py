@@ -8,6 +8,15 @@ the model's ``selected_ids`` followed by its ``head_marker_ids``, and writes
 one version-1 marker packet per frame into a replay log
 (``protocol.replay_log`` format, via ``service.logfile.LogWriter``).
 
+The sentences are *not* head-aligned here: a device streams lab coordinates,
+so the log carries them as recorded, with the head markers, and the server
+removes head motion on the model's ``head_marker_ids`` as it would live.
+There is therefore no ``--head-markers`` (nor ``--rest-frames``: the rest
+pose is the model's); the other loader options (``--label-map``,
+``--max-gap-ms``, ``--no-resample``, ``--layout``; see ``docs/loading.md``)
+are the same as for ``calibrate``. A session whose head markers move while
+the model has none gets a warning: the server could not remove that motion.
+
 Frame numbers run on across sentences without a break, from ``--first-frame``;
 ``device_time_us`` is the frame index at 120 Hz
 (``round(frame_index * 1e6 / 120)``), and each record's receive time equals
@@ -35,6 +44,7 @@ from protocol.errors import ProtocolError
 from protocol.frames import MarkerFrame
 from protocol.marker_packet import encode_packet, encode_serial
 from protocol.replay_log import LogHeader
+from service.commands._loader_options import add_loader_arguments, loader_options
 
 RATE_HZ = 120.0
 
@@ -69,6 +79,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--first-frame", type=int, default=0, help="frame number of the first frame")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
+    add_loader_arguments(
+        p, rest_frames=False, head_markers=False,
+        layout_help="layout CSV; must match the model's layout (default: the model's)",
+    )
     p.set_defaults(func=run)
 
 
@@ -209,6 +223,27 @@ def build_stream_log(
     }
 
 
+def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
+    """Warn when the data moves rigidly but the model streams no head markers."""
+    if len(model.head_marker_ids) >= 3:
+        return
+    from calibration.recordings import head_alignment_needed
+    from service.commands._loader_options import DEFAULT_HEAD_MARKERS
+
+    layout = model.layout
+    cols = [layout.index_of_name(n) for n in DEFAULT_HEAD_MARKERS if n in layout.names]
+    if len(cols) < 3:
+        return
+    for rec in recordings:
+        needed, why = head_alignment_needed(rec.positions_mm[:, cols],
+                                            layout.rest_positions_mm[cols])
+        if needed:
+            print(f"facestream stream-log: warning: {rec.path or rec.name}: {why}, but the "
+                  "model has no head markers, so the server cannot remove the head motion "
+                  "(calibrate without --head-markers none)", file=sys.stderr)
+            return
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         return _run(args)
@@ -237,10 +272,12 @@ def _run(args: argparse.Namespace) -> int:
         from calibration.recordings import load_session
     except ImportError as exc:
         raise StreamLogError(f"calibration.recordings is not available ({exc})") from None
-    recordings = list(load_session(inp, model.layout, target_rate_hz=RATE_HZ))
+    opts = loader_options(args, model.layout)
+    recordings = list(load_session(inp, model.layout, **opts.load_kwargs()))
     if not recordings:
         raise StreamLogError(f"no sentence recordings found in {inp}")
     numbers = parse_sentence_range(args.sentences, len(recordings))
+    _warn_head_motion(model, [recordings[n - 1] for n in numbers])
     summary = build_stream_log(
         model,
         recordings,

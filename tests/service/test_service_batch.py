@@ -235,3 +235,21 @@ def test_batch_osc_encoding_matches_frame_encoder(layout):
             else:  # features: stacked and scalar maths may differ in the last f32 bit
                 assert len(g) == len(w) and g[:20] == w[:20]
     assert any(b"/face/head" in d for frame in got for d in frame)
+
+
+def test_latency_recorder_batch_add_equals_one_by_one():
+    from service.status import LatencyRecorder
+
+    rng = np.random.default_rng(3)
+    receive = [int(v) for v in rng.integers(0, 3_000_000, size=150)]
+    now = 5_000_000
+    one, many = LatencyRecorder(window=64), LatencyRecorder(window=64)
+    for r in receive:
+        one.add_ns(now - r)
+    for start in range(0, 150, 37):  # batches that wrap the ring
+        many.add_many_ns(now, receive[start : start + 37])
+    assert one.count == many.count == 150
+    np.testing.assert_array_equal(one.hist, many.hist)
+    assert one.max_us == pytest.approx(many.max_us)
+    np.testing.assert_allclose(one.recent_percentiles()[:2], many.recent_percentiles()[:2])
+    assert one.session_percentiles() == many.session_percentiles()
