@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration.atomic_file import atomic_path
+
 __all__ = ["plot_region_map", "plot_error_curve", "plot_selection_map"]
 
 FloatArray = NDArray[np.float64]
@@ -35,6 +37,12 @@ def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig: Any, out: Path, dpi: int) -> None:
+    """Save a PNG atomically: a reader never sees a half-written image."""
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
 
 
 def plot_region_map(
@@ -104,7 +112,7 @@ def plot_region_map(
         ax.set_ylabel("y (mm)")
         ax.set_title(title, fontsize=9)
         out = Path(path)
-        fig.savefig(out, dpi=dpi, bbox_inches="tight")
+        _save(fig, out, dpi)
     finally:
         plt.close(fig)
     return out
@@ -152,7 +160,7 @@ def plot_error_curve(
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
         out = Path(path)
-        fig.savefig(out, dpi=dpi, bbox_inches="tight")
+        _save(fig, out, dpi)
     finally:
         plt.close(fig)
     return out
@@ -201,7 +209,7 @@ def plot_selection_map(
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
         out = Path(path)
-        fig.savefig(out, dpi=dpi, bbox_inches="tight")
+        _save(fig, out, dpi)
     finally:
         plt.close(fig)
     return out

@@ -292,6 +292,11 @@ def load_label_map(path: str | Path) -> dict[str, str]:
         JSON (an object ``{"vendor label": "layout name"}``) or CSV with two
         columns (an optional header ``label,name`` or ``vendor_label,layout_name``).
 
+    Returns
+    -------
+    dict of str to str
+        Vendor label -> layout name, whitespace stripped.
+
     Raises
     ------
     RecordingError
@@ -347,6 +352,23 @@ def match_labels(
     source: str = "file",
 ) -> LabelMatch:
     """Match file labels to layout names (see the module docstring for the order).
+
+    Parameters
+    ----------
+    labels : sequence of str
+        The file's marker labels, file order.
+    layout : Layout
+    label_map : mapping, optional
+        Vendor label (with or without a ``Subject:`` prefix) -> layout name;
+        tried first.
+    source : str
+        Name used in error messages (the file).
+
+    Returns
+    -------
+    LabelMatch
+        Matched ``(layout name, file label)`` pairs in layout order, how each
+        matched, and what is missing or unmatched.
 
     Raises
     ------
@@ -541,6 +563,23 @@ def inspect_file(
 ) -> tuple[RawMarkers, LoadReport]:
     """Read a file and report its markers and their match to ``layout``, without refusing.
 
+    Parameters
+    ----------
+    path : str or Path
+        ``.c3d`` or ``.trc``.
+    layout : Layout
+    label_map : mapping, optional
+        Vendor label -> layout name.
+
+    Returns
+    -------
+    raw : RawMarkers
+        The file as read: ``positions`` (n_frames, n_file_markers, 3) in the
+        file's units, NaN = missing.
+    report : LoadReport
+        Rate (Hz), frames, units and mm scale, gaps per file label and the
+        label match; no resampling, filling or alignment is done here.
+
     Raises
     ------
     RecordingError
@@ -646,7 +685,8 @@ def load_recording(
         if not resample:
             raise RecordingError(
                 f"{src}: recorded at {rate:g} Hz, the model rate is {target_rate_hz:g} Hz; "
-                "pass resample=True to resample it (cubic spline per marker)"
+                "pass resample=True to resample it (cubic spline per marker; on the command "
+                "line, leave out --no-resample)"
             )
         if raw.n_frames < 2:
             raise RecordingError(f"{src}: a single frame cannot be resampled from {rate:g} Hz")
@@ -719,7 +759,22 @@ def _natural_key(p: Path) -> list[object]:
 
 
 def sentence_files(folder: str | Path) -> list[Path]:
-    """The sentence files (``*.c3d``, ``*.trc``) of a folder in natural sort order."""
+    """The sentence files (``*.c3d``, ``*.trc``) of a folder in natural sort order.
+
+    Parameters
+    ----------
+    folder : str or Path
+
+    Returns
+    -------
+    list of Path
+        ``s2`` before ``s10``; hidden files left out.
+
+    Raises
+    ------
+    RecordingError
+        ``folder`` is not a folder.
+    """
     f = Path(folder)
     if not f.is_dir():
         raise RecordingError(f"{f}: not a folder")

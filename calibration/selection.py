@@ -70,6 +70,7 @@ __all__ = [
     "triangular_factor",
     "factor_from_gram",
     "numerical_rank",
+    "RANK_RTOL",
     "select",
     "select_columns",
     "sigma_min",
@@ -277,28 +278,81 @@ def factor_from_gram(gram: FloatArray) -> FloatArray:
     return f
 
 
-def numerical_rank(r: FloatArray, *, rtol: float | None = None) -> int:
-    """Numerical rank of A from its factor R (singular values above tolerance).
+#: Relative tolerance (to σ_max) of the numerical rank. C3D stores float32
+#: coordinates: a position of magnitude P carries a rounding error up to
+#: P · 2⁻²⁴ ≈ 6e-8 · P. A column that is an exact combination of others
+#: before storage therefore keeps a spurious independent part after it:
+#: measured on a rank-6 57-marker set written with ``write_c3d`` and read
+#: back, σ_7/σ_1 is 4e-7 in head coordinates and 5e-6 with a 1.5 m lab
+#: offset (positions ~300x the displacements). The float64 rule
+#: max(shape) · eps · σ_max (≈ 1e-14) counts that rounding as rank. 1e-5
+#: (≈ 170 float32 eps) sits above both, and far below the σ_10/σ_1 ≈ 0.03
+#: of facial data (the paper's 92 mm against ~3000 mm) or the ~1e-4 that
+#: 0.1 mm marker noise alone gives. Data that rounds worse (offsets of many
+#: metres) should be moved near the origin, or pass ``rtol``.
+RANK_RTOL = 1e-5
 
-    The default tolerance is ``max(shape) * eps * σ_max``, as in
-    ``numpy.linalg.matrix_rank``.
+
+def numerical_rank(r: FloatArray, *, rtol: float | None = None) -> int:
+    """Numerical rank of A from its factor R: singular values above ``rtol · σ_max``.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        A factor of A (``RᵀR = AᵀA``), or A itself, mm.
+    rtol : float, optional
+        Relative tolerance; default ``RANK_RTOL`` (1e-5), chosen for float32
+        C3D storage (see its comment), not float64 round-off.
+
+    Returns
+    -------
+    int
+        The number of singular values of R above ``rtol · σ_max``.
     """
     s = np.linalg.svd(r, compute_uv=False)
     if s.size == 0 or s[0] == 0.0:
         return 0
-    tol = (rtol if rtol is not None else max(r.shape) * np.finfo(np.float64).eps) * s[0]
+    tol = (RANK_RTOL if rtol is None else rtol) * s[0]
     return int(np.count_nonzero(s > tol))
 
 
 def sigma_min(r: FloatArray, indices: Sequence[int]) -> float:
-    """σ_k of the selected columns, from R (equal to σ_k(A_S))."""
+    """σ_k of the selected columns, from R (equal to σ_k(A_S)).
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    indices : sequence of int
+        Selected columns S.
+
+    Returns
+    -------
+    float
+        The smallest singular value of A_S, mm (0 for an empty S).
+    """
     if len(indices) == 0:
         return 0.0
     return float(np.linalg.svd(r[:, list(indices)], compute_uv=False)[-1])
 
 
 def residual_fro(r: FloatArray, indices: Sequence[int]) -> float:
-    """‖A − A_S X‖_F with least-squares X, computed on R."""
+    """‖A − A_S X‖_F with least-squares X, computed on R.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    indices : sequence of int
+        Selected columns S.
+
+    Returns
+    -------
+    float
+        min_X ‖A − A_S X‖_F, mm.
+    """
     return math.sqrt(max(_residual_sq(r, list(indices)), 0.0))
 
 
@@ -331,9 +385,13 @@ def _check(r: FloatArray, k: int) -> FloatArray:
         raise SelectionError(f"k={k} is larger than the number of markers n={n}")
     rank = numerical_rank(r)
     if rank < k:
+        sv = np.linalg.svd(r, compute_uv=False)
         raise RankDeficientError(
-            f"A has only {rank} linearly independent marker column(s), fewer than k={k}: "
-            f"choose k <= {rank} or train on sentences with more varied motion"
+            f"A has only {rank} linearly independent marker column(s) of {n}, fewer than "
+            f"k={k} (singular value {rank + 1} is {sv[rank]:.3g} mm, "
+            f"{sv[rank] / sv[0]:.1e} of the largest {sv[0]:.4g} mm, below the relative "
+            f"tolerance {RANK_RTOL:g} for float32 marker data): choose k <= {rank} or train "
+            "on sentences with more varied motion"
         )
     return r
 
@@ -358,6 +416,21 @@ def cpqr(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]:
 
     Returns the first k pivots and, in ``details["r_diag"]``, the |R| diagonal
     of the pivoted factor (used by the gap rule for k).
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+
+    Returns
+    -------
+    indices : list of int
+        The first k pivots (0-based columns of A), in pivot order.
+    details : dict
+        ``r_diag``: |diag R| of the pivoted factor, all n, mm.
     """
     rp, piv = sla.qr(r, mode="r", pivoting=True, check_finite=False)
     diag = np.abs(np.diag(rp))
@@ -369,6 +442,21 @@ def gks(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]:
 
     SVD of R (same right singular vectors as A), then CPQR on V_kᵀ (k x n):
     the k columns that best span the dominant k-dimensional right subspace.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``singular_values``: the first k + 1 of R, mm).
     """
     _, s, vt = np.linalg.svd(r)
     piv = _cpqr_order(vt[:k])
@@ -393,8 +481,21 @@ def strong_rrqr(r: FloatArray, k: int, *, f: float = 2.0, max_swaps: int = 1000)
 
     Parameters
     ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``), mm.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
     f : float
         Must be > 1. Larger f means fewer swaps and weaker bounds.
+    max_swaps : int
+        Safety bound on the number of swaps.
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based): the final R11 columns, in pivot order.
+    details : dict
+        ``f``, the number of ``swaps`` and ``max_rho``, the largest √ρ_ij left (≤ f).
     """
     if not f > 1.0:
         raise SelectionError(f"strong RRQR needs f > 1, got {f}")
@@ -443,6 +544,21 @@ def forward_selection(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]
     Each step adds the column with the largest gain ‖G_res e_j‖²/G_res,jj,
     where G_res = E_SᵀE_S is the Gram of the current residual; the residual
     itself is refreshed from an n x n QR, so errors do not accumulate.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (empty for this method).
     """
     tol = _drop_tol(r)
     s: list[int] = []
@@ -499,6 +615,23 @@ def fssr(r: FloatArray, k: int, *, max_swaps: int = 10_000) -> tuple[list[int], 
     intermediate and the final subset are 1-swap optimal. All candidate
     swaps of a pass are scored at once from one k-column QR of the n x n R
     and rank-one updates (see :func:`_swap_table`).
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+    max_swaps : int
+        Safety bound on replacements over the whole run.
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``swaps`` and ``passes`` of the replacement loop).
     """
     tol = _drop_tol(r)
     s: list[int] = []
@@ -531,6 +664,21 @@ def backward_elimination(r: FloatArray, k: int) -> tuple[list[int], dict[str, An
     (when A has rank < n) cost nothing to remove and go first, in reverse
     CPQR order. The result is returned in the order of the remaining
     columns' original indices; ``details["removed"]`` lists the removals.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``removed``, the columns in removal order).
     """
     n = r.shape[1]
     rank = numerical_rank(r)
@@ -583,6 +731,27 @@ def exhaustive(
 
     The incumbent starts from strong RRQR (sigma) or FSSR (residual).
     Subsets are visited in increasing index order, each once.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+    objective : {"sigma", "residual"}
+    max_nodes : int
+        Node budget; exceeding it raises rather than returning an uncertified subset.
+    progress : callable, optional
+        Called with the node count now and then.
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``objective``, ``nodes`` visited, the certified
+        ``optimum`` in mm, ``certified``).
 
     Raises
     ------
@@ -713,5 +882,21 @@ def select(method: str, r: FloatArray, k: int, **params: Any) -> SelectionResult
 
 
 def select_columns(a: FloatArray, k: int, method: str = "cpqr", **params: Any) -> SelectionResult:
-    """Convenience: factor A (TSQR) and run :func:`select`."""
+    """Convenience: factor A (TSQR) and run :func:`select`.
+
+    Parameters
+    ----------
+    a : ndarray, shape (3T, n)
+        The displacement matrix, mm.
+    k : int
+        Number of columns to select.
+    method : str
+        One of ``METHODS``.
+    **params
+        Passed to :func:`select`.
+
+    Returns
+    -------
+    SelectionResult
+    """
     return select(method, triangular_factor(a), k, **params)

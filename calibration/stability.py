@@ -68,7 +68,18 @@ FloatArray = NDArray[np.float64]
 
 
 def overlap(a: Sequence[int], b: Sequence[int]) -> int:
-    """Number of markers common to both selections."""
+    """Number of markers common to both selections.
+
+    Parameters
+    ----------
+    a, b : sequence of int
+        Selected column (marker) indices of the two sessions.
+
+    Returns
+    -------
+    int
+        |a ∩ b|.
+    """
     return len(set(a) & set(b))
 
 
@@ -79,6 +90,21 @@ def overlap_p_value(r: int, n: int, k_a: int, k_b: int) -> float:
     --------
     >>> f"{overlap_p_value(8, 57, 10, 10):.3g}"
     '1.14e-06'
+
+    Parameters
+    ----------
+    r : int
+        Observed overlap.
+    n : int
+        Number of markers to choose from.
+    k_a, k_b : int
+        Subset sizes.
+
+    Returns
+    -------
+    float
+        P(X ≥ r), X hypergeometric(n, k_a, k_b): two random subsets sharing at
+        least r markers.
     """
     if not 0 <= k_a <= n or not 0 <= k_b <= n:
         raise CalibrationError(f"subset sizes {k_a}, {k_b} do not fit in n={n}")
@@ -86,7 +112,18 @@ def overlap_p_value(r: int, n: int, k_a: int, k_b: int) -> float:
 
 
 def jaccard(a: Sequence[int], b: Sequence[int]) -> float:
-    """Jaccard index |a ∩ b| / |a ∪ b| (1.0 for two empty sets)."""
+    """Jaccard index |a ∩ b| / |a ∪ b| (1.0 for two empty sets).
+
+    Parameters
+    ----------
+    a, b : sequence of int
+        Selected column (marker) indices of the two sessions.
+
+    Returns
+    -------
+    float
+        |a ∩ b| / |a ∪ b|, in [0, 1].
+    """
     sa, sb = set(a), set(b)
     union = sa | sb
     return len(sa & sb) / len(union) if union else 1.0
@@ -99,6 +136,18 @@ def kuncheva(a: Sequence[int], b: Sequence[int], n: int) -> float:
     ------
     CalibrationError
         Subsets of different sizes, or k in {0, n} (the index is undefined).
+
+    Parameters
+    ----------
+    a, b : sequence of int
+        Selected column (marker) indices of the two sessions.
+    n : int
+        Number of markers to choose from.
+
+    Returns
+    -------
+    float
+        (r n − k²) / (k (n − k)): 0 for chance agreement, 1 for identical sets.
     """
     k = len(set(a))
     if len(set(b)) != k:
@@ -120,6 +169,11 @@ def mean_matched_distance_mm(
         Column indices into ``positions_mm``.
     positions_mm : ndarray, shape (n, 3)
         Marker rest positions, mm.
+
+    Returns
+    -------
+    float
+        Mean distance of the optimally paired markers, mm.
     """
     pa = np.asarray(positions_mm, dtype=np.float64)[list(a)]
     pb = np.asarray(positions_mm, dtype=np.float64)[list(b)]
@@ -158,6 +212,18 @@ class SelectionStability:
     Residuals are ‖·‖_F in mm; ``best_residual_b_mm`` is the denominator of
     ``transfer_regret`` and ``best_residual_source`` says where it came from
     (``"given"`` or ``"same method"``).
+
+    Parameters
+    ----------
+    overlap, k, n : int
+        |S_a ∩ S_b|, the subset size and the number of markers.
+    overlap_p_value, jaccard, kuncheva : float
+    mean_matched_distance_mm : float
+    transfer_regret, transfer_regret_ba, transfer_regret_same_method : float
+        Dimensionless ratios of residuals (see the module docstring).
+    transfer_regret_vs_best : float or None
+    best_residual_b_mm : float
+    best_residual_source : str
     """
 
     overlap: int

@@ -23,6 +23,7 @@ header never raises; a file that is not a replay log raises
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -96,6 +97,8 @@ class LogWriter:
         except OSError as exc:
             raise LogFileError(f"{self.path}: cannot create replay log: {exc}") from exc
         self._last_flush = time.monotonic()
+        # sync() may run in an executor thread while the loop closes the file.
+        self._sync_lock = threading.Lock()
 
     @property
     def closed(self) -> bool:
@@ -129,18 +132,20 @@ class LogWriter:
     def sync(self) -> None:
         """fsync the file, so records survive a power loss too (blocking: call it
         from an executor in asyncio code)."""
-        if not self._file.closed:
-            os.fsync(self._file.fileno())
-            self._last_flush = time.monotonic()
+        with self._sync_lock:
+            if not self._file.closed:
+                os.fsync(self._file.fileno())
+                self._last_flush = time.monotonic()
 
     def close(self) -> None:
         """Flush, fsync and close. Idempotent."""
-        if self._file.closed:
-            return
-        try:
-            os.fsync(self._file.fileno())
-        finally:
-            self._file.close()
+        with self._sync_lock:
+            if self._file.closed:
+                return
+            try:
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
 
     def __enter__(self) -> LogWriter:
         return self

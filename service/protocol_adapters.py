@@ -110,12 +110,13 @@ def read_replay(path: str | Path) -> Replay:
 class _RecorderWriter:
     """``service.logfile.LogWriter`` behind the recorder sink's write/flush/close."""
 
-    __slots__ = ("_log", "write", "flush", "close")
+    __slots__ = ("_log", "write", "flush", "sync", "close")
 
     def __init__(self, log: Any) -> None:
         self._log = log
         self.write = log.append  # bound once: no attribute lookup per packet
         self.flush = log.flush
+        self.sync = log.sync
         self.close = log.close
 
 
@@ -147,7 +148,7 @@ def open_log_writer(path: str | Path, *, model: Any, source: str, kind: str) -> 
         extra={"recorder": "facestream serve"},
     )
     try:
-        # The recorder sink flushes on its own timer; no flush check per packet.
+        # The recorder sink syncs on its own timer, off the loop; no check per packet.
         return _RecorderWriter(LogWriter(p, header, flush_interval_s=None))
     except LogFileError as exc:
         raise ServeError(f"--record: {exc}") from None

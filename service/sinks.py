@@ -302,11 +302,12 @@ class RecorderSink:
     ----------
     writer : object
         An open log writer with ``write(receive_time_us, payload)``,
-        ``flush()`` and ``close()`` (:func:`service.logfile_adapter.open_log_writer`).
+        ``flush()``, ``close()`` and optionally ``sync()`` (fsync)
+        (:func:`service.protocol_adapters.open_log_writer`).
     path : str
         The log path (for messages).
     flush_interval_s : float
-        Longest time between flushes.
+        Longest time between flushes and fsyncs, s.
     """
 
     def __init__(self, writer: Any, path: str, *, flush_interval_s: float = 0.5) -> None:
@@ -331,9 +332,19 @@ class RecorderSink:
         self.records += 1
 
     async def run(self) -> None:
+        # Records reach the OS on every write; this timer makes them durable
+        # (fsync) at least once a second, in an executor since fsync can block.
+        loop = asyncio.get_running_loop()
+        sync = getattr(self.writer, "sync", None)
         while True:
             await asyncio.sleep(self.flush_interval_s)
             self.flush()
+            if sync is not None and not self._closed:
+                try:
+                    await loop.run_in_executor(None, sync)
+                except Exception as exc:
+                    self.errors += 1
+                    self.last_error = f"{type(exc).__name__}: {exc}"
 
     def flush(self) -> None:
         if self._closed:

@@ -41,7 +41,17 @@ from service.commands._loader_options import (
     loader_options,
 )
 
-__all__ = ["DEFAULT_HEAD_MARKERS", "CommandError", "register", "run"]
+__all__ = [
+    "DEFAULT_HEAD_MARKERS",  # re-exported from _loader_options for old importers
+    "CommandError",
+    "file_provenance",
+    "load_sentences",
+    "progress_bar",
+    "register",
+    "run",
+    "split_recordings",
+    "user_errors",
+]
 
 
 class CommandError(Exception):
@@ -65,7 +75,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--heldout", dest="heldout_range", default=None,
                    help=f"held-out sentence numbers, or 'none' (default {DEFAULT_HELDOUT_RANGE})")
     p.add_argument("--k-rule", default="fixed",
-                   help="fixed | gap | tolerance:MM (smallest k with held-out RMS below MM)")
+                   help="fixed (use --k) | gap[:KMIN] (largest drop |R_kk|/|R_k+1,k+1| of the CPQR "
+                        "diagonal for KMIN (default 2) <= k <= --max-k) | tolerance:MM "
+                        "(smallest k with held-out RMS below MM)")
     p.add_argument("--max-k", type=int, default=None, help="largest k on the error curve")
     p.add_argument("--srrqr-f", type=float, default=2.0, help="strong RRQR parameter f (> 1)")
     p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma",
@@ -113,15 +125,28 @@ def load_sentences(paths: Sequence[str], layout: Layout, **kw: Any) -> list[Any]
 def split_recordings(
     recs: Sequence[Any], train: str | None, heldout: str | None
 ) -> tuple[list[Any], list[Any], tuple[int, ...], tuple[int, ...]]:
-    """Split by sentence numbers; the defaults are clipped to short sessions."""
+    """Split by sentence numbers (``--train`` / ``--heldout`` text).
+
+    The defaults (1-30 / 31-50) are clipped to short sessions. A given
+    ``--train`` with no ``--heldout`` keeps the default held-out range,
+    clipped and minus the training sentences (none left: no held-out set).
+    Empty text is an error, not "the default".
+    """
     for opt, text in (("--train", train), ("--heldout", heldout)):
         if text is not None and not text.strip():
             raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
-    clip = train is None and heldout is None
-    ho: str | None = heldout if heldout is not None else DEFAULT_HELDOUT_RANGE
     if heldout is not None and heldout.strip().lower() == "none":
-        ho = None
-    return split_sentences(recs, train or DEFAULT_TRAIN_RANGE, ho, clip=clip)
+        return split_sentences(recs, train or DEFAULT_TRAIN_RANGE, None, clip=train is None)
+    if heldout is None and train is not None:
+        tr, _, tr_nums, _ = split_sentences(recs, train, None)
+        _, ho_all, _, ho_nums = split_sentences(
+            recs, DEFAULT_TRAIN_RANGE, DEFAULT_HELDOUT_RANGE, clip=True
+        )
+        keep = [i for i, num in enumerate(ho_nums) if num not in tr_nums]
+        return tr, [ho_all[i] for i in keep], tr_nums, tuple(ho_nums[i] for i in keep)
+    clip = train is None and heldout is None
+    return split_sentences(recs, train or DEFAULT_TRAIN_RANGE, heldout or DEFAULT_HELDOUT_RANGE,
+                           clip=clip)
 
 
 def sha256_file(path: Path) -> str:
@@ -285,6 +310,8 @@ def _run(args: argparse.Namespace) -> int:
         atomic_write_bytes(args.json_path,
                            (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
     print_summary(est, layout, model.model_id, out)
+    if rule.kind == "gap":
+        note_gap(est.r_diag_, est.k_)
     if opts.head_alignment == "off":
         print("head alignment: off")
     else:
@@ -307,6 +334,21 @@ def build_mesh(spec: str, layout: Layout, rest: Any, indices: Any, coefficients:
         return mesh_for_model(spec, layout, rest, list(indices), coefficients)
     except (ValueError, OSError) as exc:
         raise CommandError(f"--mesh {spec}: {exc}") from None
+
+
+#: Below this |r_kk| / |r_k+1,k+1| the gap rule's answer is reported as weak.
+CLEAR_GAP_RATIO = 2.0
+
+
+def note_gap(r_diag: Sequence[float], k: int) -> None:
+    """Print the drop the gap rule found, and say so when it is not a clear gap."""
+    d = list(r_diag)
+    ratio = d[k - 1] / d[k] if k < len(d) and d[k] > 0 else float("inf")
+    print(f"gap rule: |r_kk|/|r_k+1,k+1| = {ratio:.3g} at k={k}")
+    if ratio < CLEAR_GAP_RATIO:
+        print(f"note: no clear gap in the CPQR diagonal (largest drop {ratio:.3g} < "
+              f"{CLEAR_GAP_RATIO:g}); the data has no sharp rank, so prefer "
+              "--k-rule tolerance:MM or a fixed --k")
 
 
 def print_summary(est: Any, layout: Layout, model_id: str, out: Path) -> None:

@@ -1,12 +1,14 @@
 """``facestream regions``: draw a model's independent regions.
 
-Writes one PNG per selected marker (``region_<order>_<id>_<name>.png``): the
-frontal face layout at the model's rest pose, coloured by that marker's
-coefficients (red positive, blue negative, as Lucero & Munhall's Figs. 2-3),
-and ``error_vs_k.png`` from the error-against-k curve stored in the model's
-metrics. When the renderer's ``render_region_views`` is importable and a
-headless GL context can be made, 3-D views of the dense mesh are written as
-well; otherwise a note says why they were skipped.
+Writes one PNG per selected marker (``region_<order>_<id>_<name>_map.png``,
+e.g. ``region_02_40_LIP_LCN_map.png``): the frontal face layout at the
+model's rest pose, coloured by that marker's coefficients (red positive,
+blue negative, as Lucero & Munhall's Figs. 2-3), and ``error_vs_k.png`` from
+the error-against-k curve stored in the model's metrics. When the
+renderer's ``render_region_views`` is importable and a headless GL context
+can be made, 3-D views of the dense mesh are written beside each map as
+``region_<order>_<id>_<name>_3d.png``; otherwise a note says why they were
+skipped.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ def _run(args: argparse.Namespace) -> int:
     for order, idx in enumerate(sel, start=1):
         mid, name = lay.ids[idx], lay.names[idx]
         written.append(plot_region_map(
-            out / f"region_{order:02d}_{mid:02d}_{name}.png",
+            out / f"region_{order:02d}_{mid:02d}_{name}_map.png",
             model.rest_positions_mm, model.coefficients[order - 1],
             selected_index=idx, other_selected=sel, labels=[str(i) for i in lay.ids],
             title=f"model {model.model_id}: region of marker {mid} {name} "
@@ -92,9 +94,23 @@ def _views_3d(model: Any, out: Path) -> list[Path]:
         from renderer.context import RendererUnavailable
     except ImportError:  # pragma: no cover - renderer without context module
         RendererUnavailable = RuntimeError  # type: ignore[assignment,misc]  # noqa: N806
-    try:
-        paths = render_region_views(model, out)
-    except (RendererUnavailable, ImportError) as exc:
-        print(f"note: no headless OpenGL context ({exc}); 3-D views skipped", file=sys.stderr)
-        return []
-    return [Path(p) for p in (paths or [])]
+    import os
+    import tempfile
+
+    lay = model.layout
+    with tempfile.TemporaryDirectory(prefix=".region_3d.", dir=out) as tmp:
+        try:
+            paths = [Path(p) for p in (render_region_views(model, tmp) or [])]
+        except (RendererUnavailable, ImportError) as exc:
+            print(f"note: no headless OpenGL context ({exc}); 3-D views skipped",
+                  file=sys.stderr)
+            return []
+        # The renderer names its files region_<order>_<name>.png, in selection order;
+        # renamed beside the 2-D maps so the pair differs only in _map / _3d.
+        final: list[Path] = []
+        for order, (src, idx) in enumerate(zip(paths, model.selected_indices, strict=True),
+                                           start=1):
+            dst = out / f"region_{order:02d}_{lay.ids[idx]:02d}_{lay.names[idx]}_3d.png"
+            os.replace(src, dst)
+            final.append(dst)
+    return final

@@ -18,6 +18,18 @@ Inputs
       does. A log carries only what the device streamed, usually the
       selected markers, so ``--side-by-side`` needs a log with every marker.
 
+Sentence files go through the shared loader options (``--label-map``,
+``--max-gap-ms``, ``--no-resample``, ``--layout``, ``--head-markers``; see
+``docs/loading.md``). Their head motion is removed like ``calibrate`` does:
+on the model's head markers (or ``--head-markers``), for files that need it;
+``--head-markers none`` turns that off. A replay log is aligned by the
+pipeline on the model's head markers instead.
+
+Output: ``--out NAME.mp4`` is a video; a path without a suffix,
+or one ending in ``/``, is a folder of PNG frames; any other suffix is
+refused. Side by side, each panel is labelled ("model: k selected markers",
+"ground truth: all n"), drawn into the frame with Pillow.
+
 Frames are decimated from the data rate to ``--fps`` (default 30). A model
 without a stored mesh gets the default surface built on the fly.
 """
@@ -33,10 +45,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from service.commands._loader_options import add_loader_arguments, loader_options
+
 __all__ = ["register", "run", "parse_sentence_range"]
 
 DEFAULT_SENTENCES = "31-50"
 LOG_SUFFIXES = (".log",)
+VIDEO_SUFFIXES = (".mp4",)
 
 
 class RenderCommandError(ValueError):
@@ -52,7 +67,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--model", required=True, help="model file from 'facestream calibrate'")
     p.add_argument("--input", required=True, help="SENTENCE.c3d | SESSION_FOLDER | REPLAY.log")
-    p.add_argument("--out", required=True, help="anim.mp4, or a folder for PNG frames")
+    p.add_argument("--out", required=True,
+                   help="anim.mp4, or a folder (no suffix, or a trailing /) "
+                        "for PNG frames")
     p.add_argument("--side-by-side", action="store_true",
                    help="put the ground truth (all recorded markers) to the right")
     p.add_argument("--heatmap", action="store_true",
@@ -66,7 +83,66 @@ def register(subparsers: Any) -> None:
                    help=f"sentences of a folder, e.g. 31-50 or 1,3,5 (default {DEFAULT_SENTENCES})")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the output (default 30)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_loader_arguments(
+        p, rest_frames=False,
+        layout_help="layout CSV; must match the model's layout (default: the model's)",
+    )
     p.set_defaults(func=run)
+
+
+def check_out_path(text: str) -> str:
+    """``"video"`` (.mp4) or ``"frames"`` (a folder) for ``--out``.
+
+    Raises
+    ------
+    RenderCommandError
+        Any other suffix, or a file where a folder is meant.
+    """
+    p = Path(text)
+    suffix = p.suffix.lower()
+    if text.endswith(("/", "\\")) or not suffix:
+        if p.exists() and not p.is_dir():
+            raise RenderCommandError(f"--out {text}: exists and is not a folder for PNG frames")
+        return "frames"
+    if suffix in VIDEO_SUFFIXES:
+        return "video"
+    raise RenderCommandError(
+        f"--out {text}: unsupported suffix {p.suffix!r}; use .mp4 for a video, or a "
+        "folder path (no suffix, or ending in /) for PNG frames"
+    )
+
+
+def label_panel(image: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
+    """Draw ``text`` in the top-left corner of an RGB(A) frame (Pillow, not GL).
+
+    Parameters
+    ----------
+    image : ndarray of uint8, shape (height, width, 3 or 4)
+    text : str
+
+    Returns
+    -------
+    ndarray of uint8, same shape
+        A labelled copy: white text on a dark box, sized to the frame height.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    arr = np.ascontiguousarray(image)
+    pil = Image.fromarray(arr)
+    draw = ImageDraw.Draw(pil)
+    draw.fontmode = "1"  # crisp, no anti-aliasing: survives video compression better
+    size = max(10, arr.shape[0] // 28)
+    try:
+        font: Any = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1 has one bitmap size
+        font = ImageFont.load_default()
+    pad = max(2, size // 3)
+    box = draw.textbbox((pad, pad), text, font=font)
+    fill = (0, 0, 0, 255) if arr.shape[2] == 4 else (0, 0, 0)
+    ink = (255, 255, 255, 255) if arr.shape[2] == 4 else (255, 255, 255)
+    draw.rectangle((box[0] - pad, box[1] - pad, box[2] + pad, box[3] + pad), fill=fill)
+    draw.text((pad, pad), text, font=font, fill=ink)
+    return np.asarray(pil, dtype=np.uint8)
 
 
 def parse_sentence_range(text: str) -> list[int]:
@@ -121,6 +197,7 @@ def _run(args: argparse.Namespace) -> int:
         raise RenderCommandError(f"--size must be 16..4096 pixels, got {args.size}")
     if not args.fps > 0:
         raise RenderCommandError(f"--fps must be positive, got {args.fps}")
+    check_out_path(args.out)
     model = load_model(args.model)
     selected = np.asarray(model.layout.indices_of_ids(list(model.selected_ids)), dtype=np.intp)
     mesh = model_mesh(model)
@@ -152,7 +229,11 @@ def _run(args: argparse.Namespace) -> int:
                         image = face.render(disp_sel[t], reference_disp_all_mm=ref)
                         if truth is not None and disp_all is not None:
                             right = truth.render_all_markers(disp_all[t])
-                            image = np.concatenate([image, right], axis=1)
+                            image = np.concatenate([
+                                label_panel(image, f"model: {len(selected)} selected markers"),
+                                label_panel(right,
+                                            f"ground truth: all {model.layout.n_markers}"),
+                            ], axis=1)
                         writer.write(image)
                         bar.update(1)
                 bar.close()
@@ -187,7 +268,7 @@ def _load_clips(
         if args.sentences:
             raise RenderCommandError("--sentences applies to a session folder, not a replay log")
         return _clips_from_log(path, model, needs_truth)
-    recordings = _load_recordings(path, model, args.sentences)
+    recordings = _load_recordings(path, model, args.sentences, _load_kwargs(args, model))
     rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
     clips: list[Clip] = []
     rates = {float(r.rate_hz) for r in recordings}
@@ -199,7 +280,17 @@ def _load_clips(
     return clips, rates.pop()
 
 
-def _load_recordings(path: Path, model: Any, sentences: str | None) -> list[Any]:
+def _load_kwargs(args: argparse.Namespace, model: Any) -> dict[str, Any]:
+    """Loader keyword arguments; default head markers are the model's."""
+    layout = model.layout
+    heads = tuple(layout.names[i] for i in layout.indices_of_ids(list(model.head_marker_ids)))
+    opts = loader_options(args, layout, default_head_markers=heads)
+    return opts.load_kwargs()
+
+
+def _load_recordings(
+    path: Path, model: Any, sentences: str | None, load_kw: dict[str, Any] | None = None
+) -> list[Any]:
     try:
         from calibration.recordings import load_recording, load_session
     except ImportError as exc:
@@ -212,8 +303,8 @@ def _load_recordings(path: Path, model: Any, sentences: str | None) -> list[Any]
             raise RenderCommandError(
                 "--sentences applies to a session folder, not one sentence file"
             )
-        return [load_recording(path, model.layout)]
-    recs = list(load_session(path, model.layout))
+        return [load_recording(path, model.layout, **(load_kw or {}))]
+    recs = list(load_session(path, model.layout, **(load_kw or {})))
     if not recs:
         raise RenderCommandError(f"{path}: no sentence files in the folder")
     wanted = parse_sentence_range(sentences or DEFAULT_SENTENCES)

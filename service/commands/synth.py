@@ -28,7 +28,7 @@ def register(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="data/synth", help="output folder (default data/synth)")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="master seed, an integer >= 0 (default 0)")
     p.add_argument(
         "--sessions",
         nargs="+",
@@ -50,6 +50,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.sentences < 1:
         print("facestream synth: --sentences must be at least 1", file=sys.stderr)
+        return 2
+    # numpy seeds must be non-negative (SeedSequence entropy); say so plainly.
+    if args.seed < 0:
+        print(f"facestream synth: --seed must be a non-negative integer, got {args.seed}",
+              file=sys.stderr)
         return 2
     bad = [s for s in args.sessions if not s or "/" in s or s.startswith(".")]
     if bad:

@@ -453,3 +453,51 @@ def test_synth_command_then_inspect_folder(
     assert cli_main(["inspect", str(tmp_path / "a"), "--brief"]) == 0
     out = capsys.readouterr().out
     assert out.count("57/57 layout markers matched") == 2 and "120 Hz" in out
+
+
+# ------------------------------------------------------------------ automatic head alignment
+
+
+def _rotation_x(deg: float) -> np.ndarray:
+    a = np.deg2rad(deg)
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def test_head_alignment_auto_aligns_only_files_that_need_it(tmp_path: Path) -> None:
+    from calibration.recordings import HEAD_MOTION_THRESHOLD_MM, head_alignment_needed
+
+    lay = default_layout()
+    heads = ["FH_R", "FH_C", "FH_L", "NBR"]
+    idx = [lay.index_of_name(h) for h in heads]
+    rng = np.random.default_rng(0)
+    t = np.arange(120) / 120.0
+    still = lay.rest_positions_mm[None] + rng.normal(0, 0.15, size=(120, lay.n_markers, 3))
+    # Known rigid motion: a 3-degree nod and a 400 mm lab offset.
+    rot = np.stack([_rotation_x(3.0 * np.sin(2 * np.pi * s)) for s in t])
+    moving = np.einsum("tij,tmj->tmi", rot, still) + np.array([0.0, 0.0, 400.0])
+    write_c3d(tmp_path / "still.c3d", lay.names, still, 120.0)
+    write_c3d(tmp_path / "moving.c3d", lay.names, moving, 120.0)
+
+    need, why = head_alignment_needed(still[:, idx], lay.rest_positions_mm[idx])
+    assert not need and why.startswith("not needed")
+    need, why = head_alignment_needed(moving[:, idx], lay.rest_positions_mm[idx])
+    assert need
+    assert f"motion > {HEAD_MOTION_THRESHOLD_MM:g} mm" in why
+    # A still head in another frame (lab offset only) needs alignment too.
+    need, why = head_alignment_needed(still[:, idx] + 400.0, lay.rest_positions_mm[idx])
+    assert need and "offset >" in why
+
+    kw = {"head_marker_names": heads, "head_alignment": "auto"}
+    r_still = load_recording(tmp_path / "still.c3d", lay, **kw)
+    assert r_still.report.head_markers == ()
+    assert "not needed" in r_still.report.head_alignment_note
+    np.testing.assert_allclose(r_still.positions_mm, still, atol=1e-3)  # untouched
+    r_moving = load_recording(tmp_path / "moving.c3d", lay, **kw)
+    assert r_moving.report.head_markers == tuple(heads)
+    # Aligned back to head coordinates: within noise of the still recording.
+    err = np.sqrt(np.mean((r_moving.positions_mm - still) ** 2))
+    assert err < 0.3
+    assert "aligned" in r_moving.report.format_text()
+    with pytest.raises(RecordingError, match="head_alignment must be"):
+        load_recording(tmp_path / "still.c3d", lay, head_marker_names=heads,
+                       head_alignment="sometimes")

@@ -246,3 +246,40 @@ def test_recordings_need_a_rest_pose_for_heldout_score():
     est = KinematicRegions(k=4).fit(a)
     with pytest.raises(CalibrationError, match="need a rest pose"):
         est.heldout_score(recs)
+
+
+# ------------------------------------------------------------------ the gap rule
+
+
+def test_gap_k_skips_the_first_ratio_and_respects_bounds():
+    from calibration.regions import gap_k
+
+    # |r11|/|r22| = 10 is the largest ratio, the real gap is after k = 4 (ratio 5).
+    diag = [100.0, 10.0, 8.0, 7.0, 1.4, 1.2, 1.0]
+    assert gap_k(diag, 6) == 4
+    assert gap_k(diag, 6, k_min=1) == 1
+    assert gap_k(diag, 3) == 2  # the gap lies beyond max_k: best ratio within bounds
+    assert gap_k(diag, 2) == 2  # max_k <= k_min: max_k
+    assert gap_k([5.0, 4.0, 0.0], 2) == 2  # an exact zero after k = 2
+
+
+def test_gap_rule_with_one_dominant_motion_finds_the_rank_gap():
+    # One selected marker moves 100x more (a jaw-like source) and the noise is
+    # 0.3 mm: the first ratio of the R diagonal dwarfs the others, yet the rank
+    # gap is after k = 4.
+    recs, rest, s, c = known_recordings(noise=0.01, seed=3)
+    rng = np.random.default_rng(5)
+    for r in recs:
+        d = r.positions_mm - rest
+        d_sel = d[:, s] * 1.0
+        d_sel[:, 0] *= 100.0
+        r.positions_mm = rest + np.einsum("kn,tkc->tnc", c, d_sel) + 0.3 * rng.normal(
+            size=d.shape)
+    est = KinematicRegions(k=10, k_rule="gap", max_k=10).fit(recs, rest_positions_mm=rest)
+    diag = est.r_diag_
+    assert diag[0] / diag[1] > diag[3] / diag[4]  # the old rule would answer k = 1
+    assert est.k_ == 4 and sorted(est.selected_indices_) == s
+    assert est.k_rule_ == "gap:2"
+    assert parse_k_rule("gap:3").k_min == 3
+    with pytest.raises(CalibrationError, match="KMIN must be"):
+        parse_k_rule("gap:x")

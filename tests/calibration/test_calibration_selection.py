@@ -382,3 +382,38 @@ def test_unknown_parameter_is_refused():
     r = triangular_factor(np.random.default_rng(0).normal(size=(30, 5)))
     with pytest.raises(SelectionError, match="bad parameter"):
         select("cpqr", r, 2, f=3.0)
+
+
+# ------------------------------------------------------------------ rank of float32 C3D data
+
+
+@pytest.mark.parametrize("lab_offset_mm", [0.0, 1500.0])
+def test_rank_deficient_c3d_data_is_refused(tmp_path, lab_offset_mm):
+    # Six markers move freely; the other 51 are exact combinations of them
+    # (scalar coefficients, as in the model). Written as float32 C3D, rounding
+    # leaves the dependent columns a tiny independent part, which must not
+    # count as rank.
+    from calibration.c3d_io import write_c3d
+    from calibration.layout import default_layout
+    from calibration.matrix import build_displacement_matrix
+    from calibration.recordings import estimate_rest_pose, load_session
+    from calibration.selection import RANK_RTOL, RankDeficientError, numerical_rank
+
+    lay = default_layout()
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(6, lay.n_markers)) * 0.5
+    for i in range(3):
+        base = np.cumsum(rng.normal(size=(240, 6, 3)), axis=0) * 0.3
+        base[:30] = 0.0
+        pos = lay.rest_positions_mm[None] + np.einsum("tsd,sn->tnd", base, c) + lab_offset_mm
+        write_c3d(tmp_path / f"s{i + 1}.c3d", lay.names, pos, 120.0)
+    recs = load_session(tmp_path, lay)
+    a = build_displacement_matrix(recs, estimate_rest_pose(recs)).matrix_mm
+    r = triangular_factor(a)
+    sv = np.linalg.svd(r, compute_uv=False)
+    assert sv[6] / sv[0] > 1e3 * np.finfo(np.float64).eps  # the float64 rule would say 57
+    assert sv[6] / sv[0] < RANK_RTOL
+    assert numerical_rank(r) == 6
+    with pytest.raises(RankDeficientError, match=r"only 6 linearly independent .* k=10"):
+        select("cpqr", r, 10)
+    assert len(select("cpqr", r, 6).indices) == 6

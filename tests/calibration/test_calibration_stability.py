@@ -93,3 +93,25 @@ def test_compare_selections_collects_everything():
     assert d["transfer_regret_vs_best"] == pytest.approx(d["transfer_regret"])
     assert set(d) >= {"overlap_p_value", "jaccard", "kuncheva", "mean_matched_distance_mm",
                       "transfer_regret_ba"}
+
+
+def test_transfer_regret_divides_by_the_best_residual_on_b():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(80, 9)) @ rng.normal(size=(9, 9))
+    b = a + 0.4 * rng.normal(size=a.shape)
+    ra, rb = triangular_factor(a), triangular_factor(b)
+    sa, sb = select("cpqr", ra, 3).indices, select("cpqr", rb, 3).indices
+    best = select("exhaustive", rb, 3, objective="residual").indices
+    best_res = residual_fro(rb, best)
+    moved = residual_fro(rb, sa)
+    st = compare_selections(sa, sb, r_a=ra, r_b=rb, positions_mm=rng.normal(size=(9, 3)),
+                            best_residual_b=best_res)
+    assert st.transfer_regret == pytest.approx(moved / best_res)
+    assert st.transfer_regret >= 1.0 - 1e-12  # the certified optimum is the floor
+    assert st.transfer_regret_same_method == pytest.approx(moved / residual_fro(rb, sb))
+    assert st.best_residual_b_mm == pytest.approx(best_res)
+    assert st.best_residual_source == "given"
+    # Without a best residual, "best" falls back to the same method's own on b.
+    st2 = compare_selections(sa, sb, r_a=ra, r_b=rb, positions_mm=rng.normal(size=(9, 3)))
+    assert st2.transfer_regret == pytest.approx(st2.transfer_regret_same_method)
+    assert st2.best_residual_source == "same method" and st2.transfer_regret_vs_best is None

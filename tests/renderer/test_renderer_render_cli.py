@@ -99,3 +99,72 @@ def test_bad_arguments_give_one_line_errors(tmp_path, model_path, capsys) -> Non
                "--out", str(tmp_path / "x.mp4"), "--sentences", "x-y"])
     assert rc == 1
     assert "facestream render:" in capsys.readouterr().err
+
+
+def test_out_suffix_is_checked(tmp_path, model_path, capsys) -> None:
+    from service.commands.render import RenderCommandError, check_out_path
+
+    assert check_out_path("anim.mp4") == "video"
+    assert check_out_path(str(tmp_path / "frames")) == "frames"
+    assert check_out_path(str(tmp_path / "frames.d") + "/") == "frames"
+    with pytest.raises(RenderCommandError, match=r"unsupported suffix '\.avi'.*\.mp4"):
+        check_out_path("x.avi")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(RenderCommandError, match="not a folder"):
+        check_out_path(str(tmp_path / "afile"))
+    out = tmp_path / "x.avi"
+    rc = main(["render", "--model", str(model_path), "--input", str(tmp_path),
+               "--out", str(out)])
+    assert rc == 1
+    assert "unsupported suffix" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_label_panel_draws_into_the_corner_only() -> None:
+    from service.commands.render import label_panel
+
+    image = np.full((128, 128, 3), 90, dtype=np.uint8)
+    out = label_panel(image, "model: 3 selected markers")
+    assert out.shape == image.shape and out.dtype == np.uint8
+    changed = np.any(out != image, axis=2)
+    rows, cols = np.nonzero(changed)
+    assert rows.max() < 32 and cols.min() < 8  # a strip along the top
+    assert np.any(np.all(out == 255, axis=2))  # white text
+    assert not changed[64:].any()
+    assert np.all(image == 90)  # the input is not modified
+
+
+def test_side_by_side_panels_are_labelled(tmp_path, model_path, gl_session) -> None:
+    from calibration.c3d_io import write_c3d
+
+    sentence = tmp_path / "s01.c3d"
+    write_c3d(sentence, LAYOUT.names, _sentence_positions(), 120.0)
+    out = tmp_path / "frames"
+    assert main(["render", "--model", str(model_path), "--input", str(sentence), "--out",
+                 str(out), "--side-by-side", "--size", "96", "--fps", "10", "--quiet"]) == 0
+    frame = imageio.imread(sorted(out.glob("frame_*.png"))[0])[..., :3]
+    for half in (frame[:, :96], frame[:, 96:]):
+        corner = half[:12, :60]
+        assert np.any(np.all(corner == 255, axis=2)) and np.any(np.all(corner == 0, axis=2))
+
+
+def test_c3d_input_uses_the_models_head_markers(tmp_path) -> None:
+    import argparse
+    from types import SimpleNamespace
+
+    from service.commands._loader_options import add_loader_arguments
+    from service.commands.render import _load_kwargs
+
+    parser = argparse.ArgumentParser()
+    add_loader_arguments(parser, rest_frames=False)
+    heads = ("FH_R", "FH_C", "FH_L", "NBR")
+    model = SimpleNamespace(layout=LAYOUT, head_marker_ids=tuple(
+        LAYOUT.ids[LAYOUT.index_of_name(n)] for n in heads))
+    kw = _load_kwargs(parser.parse_args([]), model)
+    assert kw["head_marker_names"] == list(heads) and kw["head_alignment"] == "auto"
+    assert "head_marker_names" not in _load_kwargs(
+        parser.parse_args(["--head-markers", "none"]), model)
+    kw = _load_kwargs(parser.parse_args(["--head-markers", "FH_R,FH_L,NBR"]), model)
+    assert kw["head_alignment"] == "always"
+    no_heads = SimpleNamespace(layout=LAYOUT, head_marker_ids=())
+    assert "head_marker_names" not in _load_kwargs(parser.parse_args([]), no_heads)

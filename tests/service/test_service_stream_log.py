@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,3 +173,45 @@ def test_cli_end_to_end_from_c3d_files(tmp_path: Path, capsys) -> None:
     assert len(result.records) == sum(r.positions_mm.shape[0] for r in recs[1:])
     assert main(argv) == 1  # refuses to overwrite
     assert "already exists" in capsys.readouterr().err
+
+
+def test_cli_keeps_lab_coordinates_and_takes_the_loader_options(tmp_path: Path, capsys) -> None:
+    from calibration.c3d_io import write_c3d
+    from calibration.model_file import RegionModelFile, save_model
+    from service.cli import main
+
+    session = tmp_path / "session"
+    session.mkdir()
+    rng = np.random.default_rng(1)
+    n_frames = 40
+    # Head motion: the whole face translates 5 mm along x over the sentence.
+    shift = np.linspace(0.0, 5.0, n_frames)[:, None, None] * np.array([1.0, 0.0, 0.0])
+    pos = LAYOUT.rest_positions_mm[None] + shift + rng.normal(0, 0.05, (n_frames, 57, 3))
+    labels = [f"Sub:{n}" for n in LAYOUT.names]
+    labels[0] = "weird_label"
+    write_c3d(session / "s01.c3d", labels, pos, 120.0)
+    label_map = tmp_path / "map.json"
+    label_map.write_text(json.dumps({"weird_label": LAYOUT.names[0]}))
+    selected = (40, 34, 13)
+    coefficients = np.zeros((3, 57))
+    coefficients[[0, 1, 2], LAYOUT.indices_of_ids(list(selected))] = 1.0
+    model = RegionModelFile(
+        layout=LAYOUT, rest_positions_mm=LAYOUT.rest_positions_mm.copy(), selected_ids=selected,
+        coefficients=coefficients, head_marker_ids=(), rate_hz=120.0, method="test",
+    )
+    model_path = tmp_path / "model.npz"
+    save_model(model_path, model)
+    out = tmp_path / "replay.log"
+    argv = ["stream-log", "--model", str(model_path), "--input", str(session), "--out", str(out),
+            "--framing", "udp", "--quiet"]
+    assert main(argv) == 1
+    assert "no label" in capsys.readouterr().err  # LAYOUT.names[0] is unmatched
+    assert main([*argv, "--label-map", str(label_map)]) == 0
+    assert "cannot remove the head motion" in capsys.readouterr().err
+    frames = [decode_datagram(r.payload) for r in read_log(out).records]
+    col = LAYOUT.indices_of_ids([40])[0]
+    # Streamed as recorded (lab coordinates): the 5 mm drift is still there.
+    np.testing.assert_allclose(frames[-1].positions_mm[0], pos[-1, col], atol=1e-3)
+    assert main([*argv, "--label-map", str(label_map), "--force", "--no-resample",
+                 "--max-gap-ms", "-1"]) == 1
+    assert "--max-gap-ms" in capsys.readouterr().err
