@@ -7,17 +7,20 @@
 #   5. convert held-out sentences of session b into a replay log
 #   6. replay it through `facestream serve` into a local OSC receiver (oscdump)
 #   7. render a side-by-side clip of a held-out sentence
-# Everything lands in out/ (and the replay log in replay_logs/).
+# Everything lands in out/.
 set -euo pipefail
 cd "$(dirname "$0")"
 ./setup.sh
 fs=.venv/bin/facestream
+# out/ belongs to the demo: start clean so every run writes the same files.
+rm -rf out
 mkdir -p out
 
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
 
 step "1. inspect the synthetic sessions"
-$fs inspect data/synth/a/s01.c3d data/synth/b/s01.c3d
+$fs inspect --brief data/synth/a data/synth/b
+$fs inspect data/synth/a/s01.c3d
 
 step "2. calibrate on session a (sentences 1-30 train, 31-50 held out)"
 $fs calibrate data/synth/a --k 10 --method cpqr --out out/model.npz --json out/report.json
@@ -29,7 +32,7 @@ step "4. region maps"
 $fs regions out/model.npz --out out/regions
 
 step "5. replay log of session b, held-out sentences 31-50"
-$fs stream-log --model out/model.npz --input data/synth/b --sentences 31-50 --out replay_logs/session_b_31-50.log
+$fs stream-log --model out/model.npz --input data/synth/b --sentences 31-50 --out out/session_b_31-50.log
 
 step "6. replay through the server into a local OSC receiver"
 osc_port=9000
@@ -41,7 +44,7 @@ if command -v oscdump >/dev/null 2>&1; then
 else
   echo "oscdump (liblo-tools) not found: sending to 127.0.0.1:$osc_port without a receiver"
 fi
-$fs serve --model out/model.npz --source "replay://replay_logs/session_b_31-50.log?speed=4" \
+$fs serve --model out/model.npz --source "replay://out/session_b_31-50.log?speed=4" \
   --osc 127.0.0.1:$osc_port --record out/served_session.log
 if [ -n "$receiver_pid" ]; then
   sleep 0.3; kill "$receiver_pid" 2>/dev/null || true; wait "$receiver_pid" 2>/dev/null || true
