@@ -182,6 +182,40 @@ class Ingest:
         self.stats.source_state = state.split(": ", 1)[-1] if ": " in state else state
         self.say(state)
 
+    def warm(self) -> None:
+        """Run the last frame's per-frame work again, sending, counting and recording nothing.
+
+        A source that knows when its next packet is due (the replay) calls this
+        a moment before the deadline. On a machine that idles between 120 Hz
+        frames, the first frame after a sleep runs on cold caches and branch
+        predictors: measured here, the same reconstruction took ~110 us after
+        an 8 ms sleep and ~15 us when warmed 1.5 ms before. The result buffers
+        are rewritten with the values they already hold.
+        """
+        frame = self._frame
+        if frame is None:
+            return
+        pipeline = self.pipeline
+        counters = (
+            pipeline.frames,
+            pipeline.filled_frames,
+            pipeline.held_frames,
+            pipeline.head_frames,
+        )
+        try:
+            result = pipeline.process(frame)
+            if self.fanout is not None:
+                self.fanout.encode(result)
+        except Exception:  # warming is best effort; the real frame reports errors
+            pass
+        finally:
+            (
+                pipeline.frames,
+                pipeline.filled_frames,
+                pipeline.held_frames,
+                pipeline.head_frames,
+            ) = counters
+
     def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None:
         """One transport callback's bytes: record, decode, process, fan out."""
         self.on_batch(kind, [payload], receive_ns, source)

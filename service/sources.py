@@ -519,6 +519,8 @@ class ReplaySource:
             clock = loop.time
             sleep = asyncio.sleep
             errors = self.timing_error
+            # Warm the caches just before each deadline (see Ingest.warm).
+            warm = getattr(self.handler, "warm", None)
             count = 0
             for lap in range(self.repeat):
                 lap_us = lap * (span_us + period_us)
@@ -527,6 +529,8 @@ class ReplaySource:
                     wait = target - clock()
                     if wait > spin_s:
                         await sleep(wait - spin_s)
+                        if warm is not None:
+                            warm()
                     while clock() < target:
                         await sleep(0)
                     now = clock()
