@@ -110,15 +110,14 @@ class PacketBatchDecoder:
         """
         out: list[Any] = []
         append = out.append
-        same = isinstance(receive_ns, int)
         if self.kind == "udp":
             for j, payload in enumerate(payloads):
-                rns = receive_ns if same else receive_ns[j]  # type: ignore[index]
+                rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
                 raw = self._check(payload, rns)
                 append(raw if raw is not None else decode_datagram(payload))
             return out
         for j, payload in enumerate(payloads):
-            rns = receive_ns if same else receive_ns[j]  # type: ignore[index]
+            rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
             delegate = self._delegate
             if delegate is not None:
                 delegate.feed(payload)

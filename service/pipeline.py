@@ -625,7 +625,7 @@ class FramePipeline:
         last_disp = self.result.disp_selected_mm
         good = self.has_good_frame
         if np.isnan(disp.sum()):
-            nan = np.isnan(disp).any(axis=2)  # (N, k)
+            nan: NDArray[np.bool_] = np.asarray(np.isnan(disp).any(axis=2))  # (N, k)
             bad_frames = np.flatnonzero(nan.any(axis=1))
             n_missing[:] = nan.sum(axis=1)
             bad_set = set(bad_frames.tolist())

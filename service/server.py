@@ -233,19 +233,18 @@ class Ingest:
         stats = self.stats
         stats.packets_in += len(payloads)
         recorder = self.recorder
-        same_time = isinstance(receive_ns, int)
         t0 = self._t0_ns
         nbytes = 0
         for j, payload in enumerate(payloads):
             nbytes += len(payload)
             if recorder is not None:
-                rns = receive_ns if same_time else receive_ns[j]  # type: ignore[index]
+                rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
                 recorder.record((rns - t0) // 1000, payload)
         stats.bytes_in += nbytes
         try:
             if kind == "osc":
                 for j, payload in enumerate(payloads):
-                    rns = receive_ns if same_time else receive_ns[j]  # type: ignore[index]
+                    rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
                     self._event(self._decode_osc(payload, max(0, (rns - t0) // 1000)), rns, source)
                 return
             dec = self._decoders.get(source)
