@@ -77,6 +77,9 @@ class ServeConfig:
         Address prefix of the OSC messages.
     osc_bundles : bool
         Wrap each frame's messages in a bundle (off for receivers without bundles).
+    osc_regions : bool
+        Also send ``/face/regions`` (3k f): the region drivers, i.e. the
+        selected markers' displacements from rest, mm.
     record : str or None
         Replay-log path: every received packet is recorded before processing.
     render : str or None
@@ -119,6 +122,7 @@ class ServeConfig:
     osc_layout: str = "compact"
     osc_prefix: str = "/face"
     osc_bundles: bool = True
+    osc_regions: bool = False
     record: str | None = None
     render: str | None = None
     render_size: int = 512

@@ -158,7 +158,12 @@ def open_log_writer(path: str | Path, *, model: Any, source: str, kind: str) -> 
 
 
 def make_frame_encoder(
-    model: Any, *, layout: str = "compact", prefix: str = "/face", bundles: bool = True
+    model: Any,
+    *,
+    layout: str = "compact",
+    prefix: str = "/face",
+    bundles: bool = True,
+    regions: bool = False,
 ) -> Callable[[Any], list[bytes]]:
     """Build ``encode(result) -> list[bytes]`` for a :class:`service.pipeline.FrameResult`.
 
@@ -172,10 +177,14 @@ def make_frame_encoder(
         Address prefix.
     bundles : bool
         One bundle per frame, or bare messages.
+    regions : bool
+        Also send ``/face/regions`` with the k driver displacements (mm).
     """
     from protocol import osc
 
-    return osc_encoder_for(osc, model, layout=layout, prefix=prefix, bundles=bundles)
+    return osc_encoder_for(
+        osc, model, layout=layout, prefix=prefix, bundles=bundles, regions=regions
+    )
 
 
 _LAYOUTS = {"compact": "compact", "per-marker": "per_marker", "features": "features_only"}
@@ -198,6 +207,7 @@ class _FrameEncoder:
         self._features = features
         self._features_out = np.empty(4)
         self._has_head = has_head
+        self._regions = bool(getattr(getattr(encoder, "layout", None), "regions", False))
         self._offset_s = math.inf
         self._time = time.time
         self._batch_parts = self._batch_templates(encoder)
@@ -225,6 +235,7 @@ class _FrameEncoder:
             flags=result.flags & 1,
             features_mm=features,
             head_pose=head,
+            regions_mm=result.disp_selected_mm if self._regions else None,
         )
         return datagrams
 
@@ -320,7 +331,7 @@ _FRAME = struct.Struct(">Ii")
 
 
 def osc_encoder_for(
-    osc: Any, model: Any, *, layout: str, prefix: str, bundles: bool
+    osc: Any, model: Any, *, layout: str, prefix: str, bundles: bool, regions: bool = False
 ) -> Callable[[Any], list[bytes]]:
     """The frame encoder for one of the CLI's layout names (see :func:`make_frame_encoder`)."""
     from protocol.errors import LocalProtocolError
@@ -337,7 +348,9 @@ def osc_encoder_for(
             raise
         features = None  # a layout without the lip/jaw markers: no /face/features
     try:
-        out_layout = factory(prefix=prefix, bundle=bundles, features=features is not None)
+        out_layout = factory(
+            prefix=prefix, bundle=bundles, features=features is not None, regions=regions
+        )
         encoder = osc.OscFrameEncoder(out_layout, model.layout.names, n_regions=model.k)
     except LocalProtocolError as exc:
         raise ServeError(f"OSC layout {layout!r}: {exc}") from None

@@ -411,6 +411,7 @@ class StreamServer:
                 layout=config.osc_layout,
                 prefix=config.osc_prefix,
                 bundles=config.osc_bundles,
+                regions=config.osc_regions,
             )
             self.fanout = OscFanout(encode, self.osc_targets)
         self.recorder: RecorderSink | None = None

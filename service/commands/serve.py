@@ -52,6 +52,13 @@ def register(subparsers: Any) -> None:
         const=False,
         help="send bare OSC messages instead of one bundle per frame",
     )
+    p.add_argument(
+        "--osc-regions",
+        dest="osc_regions",
+        action="store_const",
+        const=True,
+        help="also send /face/regions: the k region drivers' displacements (mm)",
+    )
     p.add_argument("--record", metavar="LOG", help="record every received packet to a replay log")
     p.add_argument("--render", metavar="OUT", help="render the mesh to OUT.mp4 or a PNG folder")
     p.add_argument("--render-size", type=int, help="rendered image size in pixels (default 512)")

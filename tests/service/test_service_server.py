@@ -409,7 +409,9 @@ async def test_golden_replay_to_osc(model, tmp_path):
     assert len(replay.records) == 30
     assert summary.reason == "end of replay"
     assert check_values(model, coll.datagrams) == list(range(30))
-    assert summary.replay_timing_error_ms["max"] < 50  # recorded, not a timing assertion
+    # Recorded and reported; its size is the machine's business (benchmarks/serve_bench.py).
+    timing = summary.replay_timing_error_ms
+    assert set(timing) >= {"p50", "p99", "max"} and all(v >= 0 for v in timing.values())
     assert "replay timing error" in summary.text
 
 
