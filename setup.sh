@@ -70,8 +70,22 @@ fi
 # --- 3. Default data: the synthetic talker, sessions a and b --------------------
 # Generated (deterministic from the seed), not committed: the repo stays light.
 if [ "$want_data" -eq 1 ]; then
-  if [ ! -f data/synth/a/manifest.json ] || [ ! -f data/synth/b/manifest.json ]; then
+  # Regenerate when missing or made by another version of the generator.
+  if ! .venv/bin/python - <<'PY'
+import json, sys
+from calibration.synth import GENERATOR_VERSION
+try:
+    ok = all(
+        json.load(open(f"data/synth/{s}/manifest.json"))["generator_version"] == GENERATOR_VERSION
+        for s in ("a", "b")
+    )
+except (OSError, ValueError, KeyError):
+    ok = False
+sys.exit(0 if ok else 1)
+PY
+  then
     say "generating the synthetic talker (sessions a and b, 50 sentences each)"
+    rm -rf data/synth
     .venv/bin/facestream synth --out data/synth --seed 0
   else
     say "synthetic sessions present in data/synth"

@@ -74,7 +74,7 @@ __all__ = [
     "write_sessions",
 ]
 
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"
 RATE_HZ = 120.0
 NOISE_MM = 0.18
 # Soft-tissue transmission: low-pass corner of the lagged share, Hz, and the
@@ -89,6 +89,16 @@ CONDYLE_YZ_MM = (-20.0, 20.0)
 # it (the corners) are shared by the upper and lower lip.
 LIP_LINE_Y_MM = -62.0
 LIP_LINE_TOL_MM = 2.0
+# Jaw carriage of the skin: the share of the mandible's rotation rises from
+# 0 at this height (just above the lip line) to 1 at the lower lip, over
+# JAW_CARRY_SPAN_MM; below the lower lip the soft tissue over the chin loses up
+# to JAW_CHIN_ATTENUATION of it (reached 36 mm below the lip, at the chin), and
+# lateral cheek/masseter tissue up to JAW_LATERAL_ATTENUATION.
+JAW_CARRY_TOP_Y_MM = -58.0
+JAW_CARRY_SPAN_MM = 10.0
+LOWER_LIP_Y_MM = -68.0
+JAW_CHIN_ATTENUATION = 0.25
+JAW_LATERAL_ATTENUATION = 0.4
 # Head-fixed markers are recognised by name in the layout, or, for other
 # layouts, as markers above this height (forehead) are treated as rigid.
 _FOREHEAD_Y_MM = 45.0
@@ -413,9 +423,21 @@ def make_talker(layout: Layout | None = None, *, seed: int = 0) -> Talker:
     movable = ~head_fixed
 
     sources: list[Source] = []
-    # Jaw: weight rises smoothly from the lip line to the chin (smoothstep).
-    q = np.clip((-56.0 - y) / 22.0, 0.0, 1.0)
-    jaw_w = (q * q * (3.0 - 2.0 * q)) * lower * movable
+    # Jaw: how much of the mandible's rotation each skin marker follows.
+    # The lower lip sits on the lower incisors and rides the jaw almost
+    # fully; the share rises over the 10 mm from just above the lip line to
+    # the lower lip, so the shared corners follow about a third of it. Below
+    # the lip the skin over the mentum and the jaw line slides over the bone
+    # (soft tissue attenuates), and laterally the cheek and masseter tissue is
+    # only partly carried, so chin and jaw-line markers move less than the
+    # lower lip, as in real speech.
+    q = np.clip((JAW_CARRY_TOP_Y_MM - y) / JAW_CARRY_SPAN_MM, 0.0, 1.0)
+    carry = q * q * (3.0 - 2.0 * q)
+    below_lip = np.clip((LOWER_LIP_Y_MM - y) / 36.0, 0.0, 1.0)
+    lateral = np.clip((np.abs(base[:, 0]) - 20.0) / 35.0, 0.0, 1.0)
+    lateral = lateral * lateral * (3.0 - 2.0 * lateral)
+    transmit = (1.0 - JAW_CHIN_ATTENUATION * below_lip) * (1.0 - JAW_LATERAL_ATTENUATION * lateral)
+    jaw_w = carry * transmit * lower * movable
     jaw_w = jaw_w * rng.uniform(0.95, 1.05)
     dy = rest[:, 1] - CONDYLE_YZ_MM[0]
     dz = rest[:, 2] - CONDYLE_YZ_MM[1]
@@ -459,19 +481,19 @@ def make_talker(layout: Layout | None = None, *, seed: int = 0) -> Talker:
 # jaw deg, protrusion, spread (both corners), upper-lip raise, lower-lip
 # depression, mentalis.
 _VOWELS = {
-    "a": (11.0, 0.0, 0.3, 0.4, 0.8, 0.0),
-    "e": (7.0, 0.0, 0.7, 0.3, 0.4, 0.0),
-    "i": (4.0, -0.2, 1.0, 0.2, 0.1, 0.1),
-    "o": (8.0, 0.7, -0.3, 0.1, 0.3, 0.0),
-    "u": (4.0, 1.0, -0.6, 0.0, 0.0, 0.2),
-    "schwa": (5.0, 0.1, 0.1, 0.1, 0.2, 0.0),
+    "a": (6.0, 0.0, 0.3, 0.4, 0.8, 0.0),
+    "e": (4.0, 0.0, 0.7, 0.3, 0.4, 0.0),
+    "i": (2.2, -0.2, 1.0, 0.2, 0.1, 0.1),
+    "o": (4.5, 0.7, -0.3, 0.1, 0.3, 0.0),
+    "u": (2.2, 1.0, -0.6, 0.0, 0.0, 0.2),
+    "schwa": (2.8, 0.1, 0.1, 0.1, 0.2, 0.0),
 }
 _CONSONANTS = {
-    "bilabial": (2.0, 0.1, 0.0, -0.6, -0.9, 0.5),
-    "labiodental": (2.5, -0.1, 0.1, 0.3, -0.6, 0.3),
-    "alveolar": (3.0, 0.0, 0.2, 0.1, 0.1, 0.0),
-    "velar": (4.0, 0.0, 0.0, 0.0, 0.2, 0.0),
-    "postalveolar": (3.0, 0.8, -0.2, 0.2, 0.1, 0.0),
+    "bilabial": (1.1, 0.1, 0.0, -0.6, -0.9, 0.5),
+    "labiodental": (1.4, -0.1, 0.1, 0.3, -0.6, 0.3),
+    "alveolar": (1.7, 0.0, 0.2, 0.1, 0.1, 0.0),
+    "velar": (2.2, 0.0, 0.0, 0.0, 0.2, 0.0),
+    "postalveolar": (1.7, 0.8, -0.2, 0.2, 0.1, 0.0),
 }
 # Cheek bulge from intraoral pressure during the consonant closure.
 _PUFF = {"bilabial": 1.0, "labiodental": 0.5, "alveolar": 0.3, "velar": 0.4, "postalveolar": 0.2}

@@ -168,7 +168,9 @@ def _realism(session_folder: Path, layout):  # type: ignore[no-untyped-def]
     residual = float(np.linalg.norm(a - a[:, sel] @ coef))
     ll = layout.index_of_name("LIP_LCN")
     peak = float(np.max(np.linalg.norm(d[:, ll], axis=1)))
-    return sigma10, residual, peak, [layout.ids[i] for i in sel]
+    rms = np.sqrt(np.mean(np.sum(d**2, axis=2), axis=0))
+    lip_over_chin = float(rms[ll] / rms[layout.index_of_name("CHIN_C")])
+    return sigma10, residual, peak, lip_over_chin, [layout.ids[i] for i in sel]
 
 
 @pytest.mark.slow
@@ -177,10 +179,11 @@ def test_realism_targets_hold_for_both_sessions(tmp_path: Path) -> None:
     lay = default_layout()
     ids = {}
     for name in ("a", "b"):
-        sigma10, residual, peak, ids[name] = _realism(tmp_path / name, lay)
+        sigma10, residual, peak, lip_over_chin, ids[name] = _realism(tmp_path / name, lay)
         assert 50 <= sigma10 <= 150, f"session {name}: sigma_10 {sigma10:.1f}"
         assert 300 <= residual <= 900, f"session {name}: residual {residual:.1f}"
         assert 10 <= peak <= 20, f"session {name}: peak lower-lip displacement {peak:.1f}"
+        assert lip_over_chin > 1.0, f"session {name}: lower-lip/chin rms {lip_over_chin:.2f}"
     assert len(set(ids["a"]) & set(ids["b"])) >= 6
 
 
@@ -247,3 +250,18 @@ def test_occlusions_make_gaps_that_loading_fills_or_drops(tmp_path: Path) -> Non
             if g["n_frames"] > 12:
                 long_frames |= set(range(g["start_frame"], g["start_frame"] + g["n_frames"]))
         assert r.dropped_frames == len(long_frames)
+
+
+@pytest.mark.parametrize("session", ["a", "b"])
+def test_lower_lip_moves_more_than_the_chin(talker, session: str) -> None:  # type: ignore[no-untyped-def]
+    # The lower lip rides the jaw and adds its own depression, elevation and
+    # protrusion, while the soft tissue over the chin attenuates the jaw's
+    # rotation: in speech the lower lip's displacement exceeds the chin's.
+    ses = generate_session(talker, session, n_sentences=6)
+    lip, chin = _idx(talker, ("LIP_LCN", "CHIN_C"))
+    d = np.concatenate([s.positions_mm - talker.rest_positions_mm for s in ses.sentences])
+    norm = np.linalg.norm(d, axis=2)
+    rms = np.sqrt(np.mean(norm**2, axis=0))
+    assert rms[lip] > 1.15 * rms[chin], f"lower lip {rms[lip]:.2f} mm, chin {rms[chin]:.2f} mm"
+    # Jaw opening at the chin skin stays within conversational range.
+    assert 5.0 <= float(norm[:, chin].max()) <= 15.0
