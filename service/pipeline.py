@@ -38,6 +38,7 @@ must copy it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -63,7 +64,12 @@ FLAG_HELD = 2
 FLAG_HEAD_POSE = 4
 """Bit 2: head motion was removed with the reference markers; ``head_pose`` is valid."""
 
+_isfinite = math.isfinite
 _RIDGE = 1e-6  # relative ridge on Σ_oo: keeps the per-pattern solve well posed
+
+
+# Occlusion patterns whose least-squares fill is kept (each is a small matrix).
+_MAX_FILL_PATTERNS = 1024
 
 
 @dataclass(frozen=True)
@@ -444,6 +450,8 @@ class FramePipeline:
             s_mo = cov[np.ix_(miss, obs)]
             gain = np.linalg.solve(s_oo + ridge * np.eye(obs.size), s_mo.T).T  # (m, o)
             entry = (obs, miss, np.ascontiguousarray(gain))
+        if len(self._fill_cache) >= _MAX_FILL_PATTERNS:  # up to 2^k patterns: bound it
+            self._fill_cache.clear()
         self._fill_cache[key] = entry
         return entry
 
@@ -508,11 +516,14 @@ class FramePipeline:
         np.subtract(sel, self.rest_sel_mm, out=disp)
         total = disp.sum()
         n_missing = 0
-        if total != total:  # NaN somewhere: occluded or absent selected markers
+        # A non-finite sum means a NaN or +-inf somewhere: a hidden, absent or
+        # garbage selected marker, all treated as hidden.
+        if not _isfinite(total):
             nan = self._nan
-            np.isnan(disp[:, 0], out=nan)
-            nan |= np.isnan(disp[:, 1])
-            nan |= np.isnan(disp[:, 2])
+            np.isfinite(disp[:, 0], out=nan)
+            nan &= np.isfinite(disp[:, 1])
+            nan &= np.isfinite(disp[:, 2])
+            np.logical_not(nan, out=nan)
             n_missing = int(nan.sum())
             entry = self._fill_matrix(nan)
             if entry is None:
@@ -624,8 +635,8 @@ class FramePipeline:
         n_missing[:] = 0
         last_disp = self.result.disp_selected_mm
         good = self.has_good_frame
-        if np.isnan(disp.sum()):
-            nan: NDArray[np.bool_] = np.asarray(np.isnan(disp).any(axis=2))  # (N, k)
+        if not np.isfinite(disp.sum()):  # NaN or +-inf: treated alike, as hidden
+            nan: NDArray[np.bool_] = np.asarray(~np.isfinite(disp).all(axis=2))  # (N, k)
             bad_frames = np.flatnonzero(nan.any(axis=1))
             n_missing[:] = nan.sum(axis=1)
             bad_set = set(bad_frames.tolist())
@@ -735,7 +746,7 @@ class FramePipeline:
         """
         head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
         rest = mapping.head_rest  # (h, 3)
-        occluded = np.isnan(head).any(axis=(1, 2))
+        occluded = ~np.isfinite(head).all(axis=(1, 2))
         if occluded.any():
             full = np.flatnonzero(~occluded)
             one = np.empty((sel.shape[1], 3))
@@ -793,7 +804,7 @@ class FramePipeline:
     ) -> bool:
         head = inp[mapping.head_rows]
         if head.sum() != head.sum():  # an occluded reference marker
-            good = ~np.isnan(head).any(axis=1)
+            good = np.isfinite(head).all(axis=1)
             if int(good.sum()) < 3:
                 return False
             head = head[good]

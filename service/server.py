@@ -202,10 +202,14 @@ class Ingest:
             pipeline.held_frames,
             pipeline.head_frames,
         )
+        # The OSC encoder's clock (device time -> wall time offset) must not see
+        # an old frame again at a later wall time.
+        encode = self.fanout.encode if self.fanout is not None else None
+        clock_state = getattr(encode, "_offset_s", None)
         try:
             result = pipeline.process(frame)
-            if self.fanout is not None:
-                self.fanout.encode(result)
+            if encode is not None:
+                encode(result)
         except Exception:  # warming is best effort; the real frame reports errors
             pass
         finally:
@@ -215,6 +219,8 @@ class Ingest:
                 pipeline.held_frames,
                 pipeline.head_frames,
             ) = counters
+            if clock_state is not None:
+                encode._offset_s = clock_state  # type: ignore[union-attr]
 
     def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None:
         """One transport callback's bytes: record, decode, process, fan out."""
@@ -245,7 +251,11 @@ class Ingest:
             if kind == "osc":
                 for j, payload in enumerate(payloads):
                     rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
-                    self._event(self._decode_osc(payload, max(0, (rns - t0) // 1000)), rns, source)
+                    try:
+                        event = self._decode_osc(payload, max(0, (rns - t0) // 1000))
+                        self._event(event, rns, source)
+                    except Exception as exc:
+                        self._processing_error(exc)
                 return
             dec = self._decoders.get(source)
             if dec is None:
@@ -262,6 +272,8 @@ class Ingest:
             self.say(f"processing error (frame skipped, stream continues): {text}")
 
     def _dispatch(self, items: list[Any], source: str) -> None:
+        # Each item (or run of raw packets) has its own guard: a processing bug
+        # costs the frames it is in, never the rest of the chunk.
         raw_cls = self._raw_cls
         pending: list[Any] = []
         for item in items:
@@ -269,11 +281,20 @@ class Ingest:
                 pending.append(item)
                 continue
             if pending:
-                self._raw_frames(pending, source)
+                self._raw_frames_guarded(pending, source)
                 pending = []
-            self._event(item, getattr(item, "receive_ns", 0) or self._now_ns(), source)
+            try:
+                self._event(item, getattr(item, "receive_ns", 0) or self._now_ns(), source)
+            except Exception as exc:
+                self._processing_error(exc)
         if pending:
-            self._raw_frames(pending, source)
+            self._raw_frames_guarded(pending, source)
+
+    def _raw_frames_guarded(self, packets: list[Any], source: str) -> None:
+        try:
+            self._raw_frames(packets, source)
+        except Exception as exc:  # runs of several packets have their own guard inside
+            self._processing_error(exc)
 
     def _raw_frames(self, packets: list[Any], source: str) -> None:
         if len(packets) == 1:

@@ -183,6 +183,9 @@ def user_errors() -> tuple[type[BaseException], ...]:
     errs: list[type[BaseException]] = [
         CalibrationError, ModelFileError, LayoutError, CommandError, LoaderOptionError, OSError,
     ]
+    from calibration.kabsch import KabschError
+
+    errs.append(KabschError)
     try:
         from calibration.recordings import RecordingError
 

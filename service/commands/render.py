@@ -368,7 +368,8 @@ def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
                 from protocol.osc import decode_osc_input
 
                 try:
-                    yield decode_osc_input(payload)
+                    # A bare message carries no time of its own: use the receive time.
+                    yield decode_osc_input(payload, receive_time_us=rec.receive_time_us)
                 except ProtocolError:
                     continue
 
@@ -415,11 +416,14 @@ def _head_correct(
     head_ids = list(model.head_marker_ids or ())
     if len(head_ids) < 3:
         return pos
-    from calibration.kabsch import fit_rigid
+    from calibration.kabsch import KabschError, fit_rigid
 
     cols = model.layout.indices_of_ids(head_ids)
     ok = [c for c in cols if np.all(np.isfinite(pos[c]))]
     if len(ok) < 3:
         return pos
-    tf = fit_rigid(pos[ok], rest[ok])
-    return np.asarray(pos @ np.asarray(tf.rotation).T + np.asarray(tf.translation_mm))
+    try:
+        tf = fit_rigid(pos[ok], rest[ok])
+    except KabschError:
+        return pos  # degenerate (collinear) head markers in this frame: leave it as recorded
+    return np.asarray(tf.apply(pos))

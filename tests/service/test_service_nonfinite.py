@@ -1,0 +1,53 @@
+"""Non-finite values from a peer are hidden markers; a processing bug is reported, not fatal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from service_helpers import build_model, expected_positions, make_frame
+
+from protocol.frames import MarkerFrame
+from protocol.marker_packet import encode_packet
+from service.pipeline import FLAG_FILLED, FramePipeline
+from service.server import Ingest
+from service.status import ServerStats
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_non_finite_selected_marker_is_filled_not_forwarded(bad: float) -> None:
+    model = build_model(head=())
+    frame = make_frame(model, 5)
+    positions = [list(p) for p in frame.positions_mm]
+    positions[2][1] = bad
+    frame = MarkerFrame(frame.frame_number, frame.device_time_us, frame.marker_ids,
+                        tuple(tuple(p) for p in positions))
+    result = FramePipeline(model).process(frame)
+    assert result.flags & FLAG_FILLED
+    assert np.all(np.isfinite(result.positions_mm))
+
+
+class ExplodingOnce:
+    def __init__(self) -> None:
+        self.seen: list[int] = []
+
+    def offer(self, result, receive_ns: int) -> None:
+        self.seen.append(result.frame_number)
+        if len(self.seen) == 2:
+            raise RuntimeError("sink bug")
+
+
+def test_a_processing_error_is_reported_and_the_stream_continues() -> None:
+    model = build_model(head=())
+    sink = ExplodingOnce()
+    messages: list[str] = []
+    stats = ServerStats()
+    ingest = Ingest(FramePipeline(model), stats, sinks=[sink], say=messages.append)
+    # Five UDP datagrams handed over at once, each one a separate frame event.
+    for i in range(5):
+        ingest.on_data("udp", encode_packet(make_frame(model, i)), 0, "test")
+    assert sink.seen == [0, 1, 2, 3, 4]
+    assert stats.processing_errors == 1
+    assert any("sink bug" in m for m in messages)
+    np.testing.assert_allclose(
+        ingest.pipeline.result.positions_mm, expected_positions(model, 4), atol=1e-3
+    )
