@@ -146,27 +146,15 @@ def label_panel(image: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
 
 
 def parse_sentence_range(text: str) -> list[int]:
-    """``"31-50"`` or ``"1,3,5-7"`` to sorted 1-based sentence numbers."""
-    out: set[int] = set()
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                a, b = (int(s) for s in part.split("-", 1))
-                if a > b:
-                    raise ValueError
-                out.update(range(a, b + 1))
-            else:
-                out.add(int(part))
-        except ValueError:
-            raise RenderCommandError(
-                f"--sentences: cannot read {part!r} (use e.g. 31-50)"
-            ) from None
-    if not out or min(out) < 1:
-        raise RenderCommandError(f"--sentences: {text!r} names no sentence (they count from 1)")
-    return sorted(out)
+    """``"31-50"`` or ``"1,3,5-7"`` to sorted 1-based sentence numbers
+    (:func:`calibration.matrix.parse_sentence_range`, with this command's error)."""
+    from calibration.matrix import SentenceRangeError
+    from calibration.matrix import parse_sentence_range as parse
+
+    try:
+        return list(parse(text))
+    except SentenceRangeError as exc:
+        raise RenderCommandError(f"--sentences: {exc} (use e.g. 31-50)") from None
 
 
 def run(args: argparse.Namespace) -> int:
