@@ -154,7 +154,7 @@ def parse_sentence_range(text: str) -> list[int]:
     try:
         return list(parse(text))
     except SentenceRangeError as exc:
-        raise RenderCommandError(f"--sentences: {exc} (use e.g. 31-50)") from None
+        raise RenderCommandError(f"--sentences: {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
