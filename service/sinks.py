@@ -198,8 +198,8 @@ class OscTargetSink:
         """:meth:`offer` for consecutive frames, with one latency stamp for the batch."""
         transport = self.transport
         queue = self.queue
-        sent = 0
         n_dgrams = 0
+        sent_ns: list[int] = []  # receive times of exactly the frames that went out
         for i, datagrams in enumerate(datagram_lists):
             if transport is None or self.paused or queue:
                 queue.put((datagrams, receive_ns[i]))
@@ -211,17 +211,14 @@ class OscTargetSink:
                 self.errors += 1
                 self.last_error = str(exc)
                 continue
-            sent += 1
+            sent_ns.append(receive_ns[i])
             n_dgrams += len(datagrams)
-        if not sent:
+        if not sent_ns:
             return
-        self.sent += sent
+        self.sent += len(sent_ns)
         self.datagrams += n_dgrams
         if self.latency is not None:
-            if sent == len(datagram_lists):
-                self.latency.add_many_ns(time.perf_counter_ns(), receive_ns)
-            else:  # some were queued: stamp the first `sent` (sent in order, before any queued)
-                self.latency.add_many_ns(time.perf_counter_ns(), receive_ns[:sent])
+            self.latency.add_many_ns(time.perf_counter_ns(), sent_ns)
 
     async def run(self) -> None:
         """Drain the queue whenever the transport accepts data again."""
