@@ -818,7 +818,7 @@ class FramePipeline:
                 return False
             rot = np.asarray(tf.rotation)
             trans = np.asarray(tf.translation_mm)
-            quat = _quaternion_of(rot)
+            quat = tuple(float(v) for v in tf.as_quaternion())
         else:
             fitted = _fast_rigid(head, rest)
             if fitted is None:
@@ -989,52 +989,11 @@ def _fast_rigid(
     return rot, np.array([ctx, cty, ctz]) - rot @ np.array([csx, csy, csz]), (w, x, y, z)
 
 
-def _quaternion_of(rot: NDArray[np.float64]) -> tuple[float, float, float, float]:
-    """Unit quaternion (w, x, y, z) of a 3×3 rotation matrix (Shepperd's method)."""
-    m = rot
-    tr = float(m[0, 0] + m[1, 1] + m[2, 2])
-    if tr > 0.0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        w, x, y, z = (
-            0.25 * s,
-            (m[2, 1] - m[1, 2]) / s,
-            (m[0, 2] - m[2, 0]) / s,
-            (m[1, 0] - m[0, 1]) / s,
-        )
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        w, x, y, z = (
-            (m[2, 1] - m[1, 2]) / s,
-            0.25 * s,
-            (m[0, 1] + m[1, 0]) / s,
-            (m[0, 2] + m[2, 0]) / s,
-        )
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        w, x, y, z = (
-            (m[0, 2] - m[2, 0]) / s,
-            (m[0, 1] + m[1, 0]) / s,
-            0.25 * s,
-            (m[1, 2] + m[2, 1]) / s,
-        )
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        w, x, y, z = (
-            (m[1, 0] - m[0, 1]) / s,
-            (m[0, 2] + m[2, 0]) / s,
-            (m[1, 2] + m[2, 1]) / s,
-            0.25 * s,
-        )
-    if w < 0:
-        w, x, y, z = -w, -x, -y, -z
-    return float(w), float(x), float(y), float(z)
-
-
 def _quaternions_of(rot: NDArray[np.float64]) -> NDArray[np.float64]:
     """Unit quaternions (G, 4) (w, x, y, z), w >= 0, of rotations (G, 3, 3): Shepperd, stacked.
 
-    The same branch choice as :func:`_quaternion_of`, so both give the same
-    numbers to rounding.
+    The same branch choice as :meth:`calibration.kabsch.RigidTransform.as_quaternion`,
+    so both give the same numbers to rounding.
     """
     m = rot
     m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
