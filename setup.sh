@@ -73,7 +73,7 @@ if [ "$want_data" -eq 1 ]; then
   # Regenerate when missing or made by another version of the generator.
   if ! .venv/bin/python - <<'PY'
 import json, sys
-from calibration.synth import GENERATOR_VERSION
+from facestream.calibration.synth import GENERATOR_VERSION
 try:
     ok = all(
         json.load(open(f"data/synth/{s}/manifest.json"))["generator_version"] == GENERATOR_VERSION

@@ -12,15 +12,19 @@ import random
 import timeit
 
 import numpy as np
+from facestream.protocol.features import FeatureExtractor
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import (
+    decode_packet,
+    decode_serial,
+    encode_packet,
+    encode_serial,
+)
+from facestream.protocol.osc import OscFrameEncoder, OscOutputLayout, unix_to_ntp
+from facestream.protocol.replay_log import LogDecoder, LogHeader, encode_header, encode_record
+from facestream.protocol.stream import StreamDecoder
 from pythonosc.osc_bundle_builder import OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
-
-from protocol.features import FeatureExtractor
-from protocol.frames import MarkerFrame
-from protocol.marker_packet import decode_packet, decode_serial, encode_packet, encode_serial
-from protocol.osc import OscFrameEncoder, OscOutputLayout, unix_to_ntp
-from protocol.replay_log import LogDecoder, LogHeader, encode_header, encode_record
-from protocol.stream import StreamDecoder
 
 
 def per_call_us(fn, number: int) -> float:

@@ -3,11 +3,11 @@
 Both paths draw the default ~10k-vertex face at 512 x 512 with the same
 shaders and read every frame back into a numpy array:
 
-* GPU path (``renderer.face.FaceRenderer``): per frame the CPU writes k x 3
+* GPU path (``facestream.renderer.face.FaceRenderer``): per frame the CPU writes k x 3
   floats; compute shaders blend the vertices and their normals, the draw
   pass reads them as vertex attributes.
 * GPU path, one draw: the same, with the surface drawn in a single call
-  (``renderer.face.DRAW_SLICES = 1``), to show what the sliced draw buys.
+  (``facestream.renderer.face.DRAW_SLICES = 1``), to show what the sliced draw buys.
 * naive path: per frame numpy computes ``rest + W d`` and the area-weighted
   vertex normals (a sparse vertex-face incidence product), and rewrites the
   vertex buffers.
@@ -17,7 +17,7 @@ alone with glFinish): the two compute passes ~1.0 ms, the
 vertex stage and binning ~2.1 ms on the main thread alone, rasterisation
 ~2.6 ms on the worker threads, the read-back ~0.3 ms. Python glue is
 ~0.05 ms. So the renderer (a) draws the triangles in a locality order
-(``renderer.face.locality_order``: fewer vertex-shader re-runs, -0.5 ms)
+(``facestream.renderer.face.locality_order``: fewer vertex-shader re-runs, -0.5 ms)
 and (b) draws in slices with a ``glFlush`` after each, so the workers
 rasterise slice i while the main thread bins slice i + 1. (b) only pays
 when the second core is free: under a competing load the rows converge.
@@ -40,15 +40,14 @@ import argparse
 import os
 import time
 
+import facestream.renderer.face as face_module
 import moderngl
 import numpy as np
 import scipy.sparse as sp
-
-import renderer.face as face_module
-from calibration.layout import default_layout
-from calibration.mesh import mesh_for_model
-from renderer.context import create_context
-from renderer.face import (
+from facestream.calibration.layout import default_layout
+from facestream.calibration.mesh import mesh_for_model
+from facestream.renderer.context import create_context
+from facestream.renderer.face import (
     BACKGROUND,
     SURFACE_FRAGMENT,
     SURFACE_VERTEX,

@@ -30,16 +30,15 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-
-from calibration.selection import fssr, select, triangular_factor
+from facestream.calibration.selection import fssr, select, triangular_factor
 
 
 def load_matrix(folder: Path | None) -> tuple[np.ndarray, str]:
     if folder is not None and folder.is_dir():
         try:
-            from calibration.layout import default_layout
-            from calibration.matrix import build_displacement_matrix
-            from calibration.recordings import estimate_rest_pose, load_session
+            from facestream.calibration.layout import default_layout
+            from facestream.calibration.matrix import build_displacement_matrix
+            from facestream.calibration.recordings import estimate_rest_pose, load_session
 
             recs = load_session(folder, default_layout())
             rest = estimate_rest_pose(recs)

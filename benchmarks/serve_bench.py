@@ -2,10 +2,10 @@
 
 Replays session ``a`` of the synthetic talker (``data/synth/a``, turned into a
 replay log with ``facestream stream-log``) through the whole server
-(:class:`service.server.StreamServer`, the code ``facestream serve`` runs) into
+(:class:`facestream.service.server.StreamServer`, the code ``facestream serve`` runs) into
 a local OSC receiver on 127.0.0.1 that runs in a separate process and counts
 datagrams. Beside each figure it prints the same figure for a baseline that
-only decodes each packet (``protocol.stream.StreamDecoder``) and forwards the
+only decodes each packet (``facestream.protocol.stream.StreamDecoder``) and forwards the
 raw packet with ``transport.sendto``: the floor any Python server pays.
 
 Figures:
@@ -51,10 +51,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service.config import ServeConfig  # noqa: E402
-from service.logfile import LogWriter, read_log  # noqa: E402
-from service.server import StreamServer  # noqa: E402
-from service.status import LatencyRecorder  # noqa: E402
+from facestream.service.config import ServeConfig  # noqa: E402
+from facestream.service.logfile import LogWriter, read_log  # noqa: E402
+from facestream.service.server import StreamServer  # noqa: E402
+from facestream.service.status import LatencyRecorder  # noqa: E402
 
 
 def _receiver(port_conn, stop_evt) -> None:  # runs in a child process
@@ -102,7 +102,7 @@ class Receiver:
 def prepare(workdir: Path) -> tuple[Path, Path]:
     model = workdir / "model.npz"
     log = workdir / "a.log"
-    exe = [sys.executable, "-m", "service"]
+    exe = [sys.executable, "-m", "facestream.service"]
     if not model.exists():
         print("calibrating on data/synth/a (with the default dense mesh) ...", flush=True)
         subprocess.run(
@@ -204,7 +204,7 @@ def run_server(
 
 def run_baseline(log: Path, port: int, *, speed: float):
     """Decode and forward: the same replay scheduling, no pipeline, no OSC encoding."""
-    from protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
+    from facestream.protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
 
     result = read_log(log)
     framing = result.header.framing
@@ -304,7 +304,7 @@ def main() -> int:
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="serve_bench_"))
     workdir.mkdir(parents=True, exist_ok=True)
     model_path, log = prepare(workdir)
-    from calibration.model_file import load_model
+    from facestream.calibration.model_file import load_model
 
     model = load_model(model_path)
     n_records = len(read_log(log).records)

@@ -8,8 +8,14 @@ layout, the deterministic synthetic talker, the C3D/TRC loaders, the model
 file and the dense-mesh weights.
 
 It must never import ``service`` or ``renderer``. It imports nothing heavy at
-package level: ``calibration.model_file`` and ``calibration.kabsch`` are
+package level: ``facestream.calibration.model_file`` and ``facestream.calibration.kabsch`` are
 numpy-only so that the online service can load a model without scipy.
 Import the submodules directly, e.g. ``from calibration.layout import
 default_layout``.
 """
+
+if not __name__.startswith("facestream."):
+    # The folder sits at the top of the repository, but the package is
+    # installed as facestream.calibration: a bare "import calibration" (from a source
+    # checkout on sys.path) would load a second copy under a generic name.
+    raise ImportError(f"import facestream.calibration, not {__name__}")

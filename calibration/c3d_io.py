@@ -2,7 +2,7 @@
 
 This module reads and writes *raw* marker tables, in the file's own labels,
 units and rate; matching to a layout, unit conversion, resampling and gap
-filling live in ``calibration.recordings``.
+filling live in ``facestream.calibration.recordings``.
 
 C3D safety. ezc3d is a C++ library; a badly truncated or corrupt file can
 crash the interpreter instead of raising. So before a file reaches ezc3d,
@@ -30,9 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from facestream.calibration.atomic_file import atomic_path, atomic_write_bytes
 from numpy.typing import ArrayLike, NDArray
-
-from calibration.atomic_file import atomic_path, atomic_write_bytes
 
 __all__ = [
     "MarkerFileError",
@@ -54,7 +53,7 @@ _PROCESSORS = {84: "intel", 85: "dec", 86: "mips"}
 class RecordingError(ValueError):
     """A recording cannot be used: bad file, unknown label, no data. Names the file.
 
-    Re-exported as ``calibration.recordings.RecordingError``.
+    Re-exported as ``facestream.calibration.recordings.RecordingError``.
     """
 
 

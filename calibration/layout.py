@@ -183,5 +183,5 @@ def load_layout(path: str | Path | None = None) -> Layout:
 
 def default_layout() -> Layout:
     """The embedded 57-marker face layout (``calibration/data/face57.csv``)."""
-    text = resources.files("calibration").joinpath("data/face57.csv").read_text("utf-8")
+    text = resources.files("facestream.calibration").joinpath("data/face57.csv").read_text("utf-8")
     return parse_layout_csv(text, name=DEFAULT_LAYOUT_NAME, source="face57.csv")

@@ -61,7 +61,7 @@ class SentenceRangeError(CalibrationError):
 
 
 class RecordingLike(Protocol):
-    """What the matrix builder needs of a ``calibration.recordings.Recording``."""
+    """What the matrix builder needs of a ``facestream.calibration.recordings.Recording``."""
 
     @property
     def name(self) -> str: ...

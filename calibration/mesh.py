@@ -49,14 +49,13 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
+from facestream.calibration.layout import Layout
+from facestream.calibration.model_file import MeshData
 from numpy.typing import NDArray
 from scipy.interpolate import RBFInterpolator
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 from scipy.spatial import ConvexHull, Delaunay, cKDTree
-
-from calibration.layout import Layout
-from calibration.model_file import MeshData
 
 __all__ = [
     "MeshError",

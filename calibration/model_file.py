@@ -38,10 +38,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.calibration.layout import Layout, LayoutError
 from numpy.typing import NDArray
-
-from calibration.atomic_file import atomic_write_bytes
-from calibration.layout import Layout, LayoutError
 
 __all__ = [
     "FORMAT_VERSION",

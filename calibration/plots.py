@@ -21,9 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from facestream.calibration.atomic_file import atomic_path
 from numpy.typing import NDArray
-
-from calibration.atomic_file import atomic_path
 
 __all__ = ["plot_region_map", "plot_error_curve", "plot_selection_map"]
 

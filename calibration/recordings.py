@@ -5,7 +5,7 @@ A sentence is one file (C3D or TRC). ``load_recording`` turns it into a
 order, millimetres, at the model rate, in head coordinates, with NaN where a
 marker is missing. The steps, in order:
 
-1. Read the file (``calibration.c3d_io``; C3D framing is checked before
+1. Read the file (``facestream.calibration.c3d_io``; C3D framing is checked before
    ezc3d sees it).
 2. Match labels to layout names: an explicit label map first (vendor label ->
    layout name, from a CSV or JSON file), then the exact label, then the label
@@ -26,7 +26,7 @@ marker is missing. The steps, in order:
    *dropped* from fits (they stay in the array as NaN) and counted in
    ``Recording.dropped_frames``.
 6. Head alignment (data in lab coordinates): with ``head_marker_names``, each
-   frame is moved by the rigid transform (Kabsch, ``calibration.kabsch``)
+   frame is moved by the rigid transform (Kabsch, ``facestream.calibration.kabsch``)
    that maps its head-fixed markers onto their layout rest positions. Frames
    with fewer than three valid head markers become NaN (and dropped). With
    ``head_alignment="auto"`` (what the commands use for their default head
@@ -53,11 +53,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from facestream.calibration.c3d_io import (
+    MarkerFileError,
+    RawMarkers,
+    RecordingError,
+    read_marker_file,
+)
+from facestream.calibration.kabsch import fit_rigid_frames
+from facestream.calibration.layout import Layout
 from numpy.typing import NDArray
-
-from calibration.c3d_io import MarkerFileError, RawMarkers, RecordingError, read_marker_file
-from calibration.kabsch import fit_rigid_frames
-from calibration.layout import Layout
 
 __all__ = [
     "Recording",

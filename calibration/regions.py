@@ -1,8 +1,8 @@
 """The independent-kinematic-region model (Lucero & Munhall), as an estimator.
 
 Given training sentences, :class:`KinematicRegions` builds the displacement
-matrix A (3T x n, see :mod:`calibration.matrix`), picks k marker columns S
-with a selector from :mod:`calibration.selection` (CPQR by default, the
+matrix A (3T x n, see :mod:`facestream.calibration.matrix`), picks k marker columns S
+with a selector from :mod:`facestream.calibration.selection` (CPQR by default, the
 paper's method) and fits the coefficients
 
     C (k x n) = argmin ‖A − A_S C‖_F,   with C[:, S] = I exactly,
@@ -55,15 +55,13 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-from numpy.typing import NDArray
-
-from calibration.matrix import (
+from facestream.calibration.matrix import (
     CalibrationError,
     DisplacementMatrix,
     RecordingLike,
     build_displacement_matrix,
 )
-from calibration.selection import (
+from facestream.calibration.selection import (
     METHODS,
     SelectionError,
     SelectionResult,
@@ -71,6 +69,7 @@ from calibration.selection import (
     select,
     triangular_factor,
 )
+from numpy.typing import NDArray
 
 __all__ = [
     "KinematicRegions",
@@ -300,7 +299,7 @@ class KinematicRegions:
             if rest is None:
                 raise CalibrationError(
                     f"{what}: recordings need a rest pose (pass rest_positions_mm, e.g. from "
-                    "calibration.recordings.estimate_rest_pose)"
+                    "facestream.calibration.recordings.estimate_rest_pose)"
                 )
             dm = build_displacement_matrix(recs, rest)
         a = dm.matrix_mm
@@ -328,7 +327,7 @@ class KinematicRegions:
             Training data.
         rest_positions_mm : ndarray, shape (n, 3), optional
             Rest pose; required for recordings. If recordings are given and
-            this is None, ``calibration.recordings.estimate_rest_pose`` is
+            this is None, ``facestream.calibration.recordings.estimate_rest_pose`` is
             used.
         heldout : like ``x``, optional
             Held-out sentences for the held-out error (and the tolerance rule).
@@ -353,7 +352,7 @@ class KinematicRegions:
         rule = parse_k_rule(self.k_rule)
         is_recs = not isinstance(x, (np.ndarray, DisplacementMatrix))
         if is_recs and rest_positions_mm is None:
-            from calibration.recordings import estimate_rest_pose  # colleague's module
+            from facestream.calibration.recordings import estimate_rest_pose  # colleague's module
 
             rest_positions_mm = np.asarray(estimate_rest_pose(list(x)), dtype=np.float64)  # type: ignore[arg-type]
         rest = None if rest_positions_mm is None else np.asarray(rest_positions_mm, np.float64)

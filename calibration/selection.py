@@ -58,9 +58,8 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from facestream.calibration.matrix import CalibrationError
 from numpy.typing import NDArray
-
-from calibration.matrix import CalibrationError
 
 __all__ = [
     "METHODS",

@@ -46,12 +46,11 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+from facestream.calibration.matrix import CalibrationError
+from facestream.calibration.selection import residual_fro
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import hypergeom
-
-from calibration.matrix import CalibrationError
-from calibration.selection import residual_fro
 
 __all__ = [
     "SelectionStability",

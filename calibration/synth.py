@@ -54,11 +54,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from facestream.calibration.c3d_io import atomic_write_bytes, write_c3d
+from facestream.calibration.layout import Layout, default_layout
 from numpy.typing import NDArray
 from scipy.signal import lfilter
-
-from calibration.c3d_io import atomic_write_bytes, write_c3d
-from calibration.layout import Layout, default_layout
 
 __all__ = [
     "GENERATOR_VERSION",

@@ -4,24 +4,30 @@ This package defines and implements every byte format facestream speaks
 (``docs/protocol.md`` is the normative text):
 
 * the version-1 **marker packet** a device sends per frame, with its serial
-  (COBS + 0x00) and UDP (bare datagram) framings: :mod:`protocol.marker_packet`,
-  :mod:`protocol.cobs`, the streaming decoder :mod:`protocol.stream` and the
-  frame-counter bookkeeping :mod:`protocol.sequence`;
+  (COBS + 0x00) and UDP (bare datagram) framings: :mod:`facestream.protocol.marker_packet`,
+  :mod:`facestream.protocol.cobs`, the streaming decoder :mod:`facestream.protocol.stream` and the
+  frame-counter bookkeeping :mod:`facestream.protocol.sequence`;
 * **replay logs**, the append-only, CRC-checked files of received bytes:
-  :mod:`protocol.replay_log`;
-* **OSC** output bundles and the OSC input layout: :mod:`protocol.osc`;
-* the four articulatory **features** sent over OSC: :mod:`protocol.features`.
+  :mod:`facestream.protocol.replay_log`;
+* **OSC** output bundles and the OSC input layout: :mod:`facestream.protocol.osc`;
+* the four articulatory **features** sent over OSC: :mod:`facestream.protocol.features`.
 
 What it must never do: perform or import IO. No sockets, serial ports,
 asyncio, files, clocks or threads, and no python-osc: the service owns those
 and feeds bytes in. Every decoder here is a state machine that buffers bytes,
 caps its buffer, and returns events; errors come from one family
-(:mod:`protocol.errors`) that says whether the local caller or the remote peer
+(:mod:`facestream.protocol.errors`) that says whether the local caller or the remote peer
 is at fault. A test imports this package in a fresh interpreter and checks
 that no IO module was loaded.
 """
 
 from __future__ import annotations
+
+if not __name__.startswith("facestream."):
+    # The folder sits at the top of the repository, but the package is
+    # installed as facestream.protocol: a bare "import protocol" (from a source
+    # checkout on sys.path) would load a second copy under a generic name.
+    raise ImportError(f"import facestream.protocol, not {__name__}")
 
 from .cobs import cobs_decode, cobs_encode
 from .errors import CorruptReason, LocalProtocolError, ProtocolError, RemoteProtocolError

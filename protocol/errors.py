@@ -12,7 +12,7 @@ everything this package raises on purpose. Anything else escaping from
 ``protocol`` is a bug.
 
 Remote errors carry a :class:`CorruptReason` so that the stream decoder can
-turn an exception from :func:`protocol.marker_packet.decode_packet` into a
+turn an exception from :func:`facestream.protocol.marker_packet.decode_packet` into a
 ``CorruptFrame`` event without parsing the message text.
 """
 

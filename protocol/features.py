@@ -45,7 +45,7 @@ FEATURE_MARKERS = ("LIP_UC", "LIP_LC", "NBR", "LIP_LCN", "LIP_RC", "CHIN_C")
 
 
 class LayoutLike(Protocol):
-    """Anything with marker names and rest positions (e.g. ``calibration.layout.Layout``)."""
+    """Anything with marker names and rest positions (e.g. a calibration Layout)."""
 
     @property
     def names(self) -> tuple[str, ...]: ...

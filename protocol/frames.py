@@ -52,7 +52,7 @@ class MarkerFrame:
     ----------
     frame_number : int
         Device frame counter, u32 (0..4294967295). It wraps to 0 after
-        4294967295; :class:`protocol.sequence.FrameSequenceTracker` tells wraps
+        4294967295; :class:`facestream.protocol.sequence.FrameSequenceTracker` tells wraps
         from gaps and resets.
     device_time_us : int
         Capture time on the device clock, microseconds, u64. Its epoch is the

@@ -26,7 +26,7 @@ Why this shape:
   corruption.
 * **No pickle.** Metadata is JSON; payloads are opaque bytes.
 
-:class:`LogDecoder` is sans-IO like :class:`protocol.stream.StreamDecoder`:
+:class:`LogDecoder` is sans-IO like :class:`facestream.protocol.stream.StreamDecoder`:
 ``feed(bytes)``, then ``events()`` yields the :class:`LogHeader` once, then
 :class:`LogRecord` and :class:`CorruptRecord` events. ``close()`` marks the
 end of the file, resolves a trailing incomplete record and returns a

@@ -33,7 +33,7 @@ Usage::
         ...
 
 Frame-number continuity is a separate concern: feed the frames to
-:class:`protocol.sequence.FrameSequenceTracker`.
+:class:`facestream.protocol.sequence.FrameSequenceTracker`.
 """
 
 from __future__ import annotations

@@ -1,12 +1,12 @@
 """Offscreen drawing of the dense face mesh (moderngl, headless EGL).
 
 What it does: creates a standalone OpenGL context on EGL
-(:func:`renderer.context.create_context`), uploads a
-:class:`calibration.model_file.MeshData` once and renders it driven by the
+(:func:`facestream.renderer.context.create_context`), uploads a
+:class:`facestream.calibration.model_file.MeshData` once and renders it driven by the
 selected markers' displacements, with the blending and the normals computed
-on the GPU (:class:`renderer.face.FaceRenderer`); writes the frames to MP4,
-PNG folders or memory (:func:`renderer.video.open_writer`); draws the
-regions of a model (:func:`renderer.region_view.render_region_views`).
+on the GPU (:class:`facestream.renderer.face.FaceRenderer`); writes the frames to MP4,
+PNG folders or memory (:func:`facestream.renderer.video.open_writer`); draws the
+regions of a model (:func:`facestream.renderer.region_view.render_region_views`).
 
 What it never does: no asyncio, no sockets, no threads of its own, no
 window or X server, and no global GL context: the caller passes a context
@@ -20,3 +20,9 @@ renderer.face: ``FaceRenderer``, ``CAMERAS``, ``camera_matrices``
 renderer.video: ``open_writer``, ``Mp4Writer``, ``PngFolderWriter``, ``ArrayWriter``
 renderer.region_view: ``render_region_views``, ``model_mesh``
 """
+
+if not __name__.startswith("facestream."):
+    # The folder sits at the top of the repository, but the package is
+    # installed as facestream.renderer: a bare "import renderer" (from a source
+    # checkout on sys.path) would load a second copy under a generic name.
+    raise ImportError(f"import facestream.renderer, not {__name__}")

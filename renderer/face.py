@@ -44,10 +44,9 @@ from typing import Any, Literal
 
 import moderngl
 import numpy as np
+from facestream.calibration.model_file import MeshData
+from facestream.renderer.context import RendererError, gl_flush
 from numpy.typing import NDArray
-
-from calibration.model_file import MeshData
-from renderer.context import RendererError, gl_flush
 
 __all__ = [
     "FaceRenderer",
@@ -363,7 +362,7 @@ class FaceRenderer:
     Parameters
     ----------
     ctx : moderngl.Context
-        A context from :func:`renderer.context.create_context` (GL 4.3+).
+        A context from :func:`facestream.renderer.context.create_context` (GL 4.3+).
     mesh : MeshData
         Rest vertices (V, 3) mm, faces (F, 3) and weights (V, k).
     size : (int, int), optional
@@ -584,7 +583,7 @@ class FaceRenderer:
     def render_all_markers(self, disp_all_mm: NDArray[np.floating[Any]]) -> NDArray[np.uint8]:
         """Render the ground truth: the same surface driven by every marker.
 
-        The basis is ``calibration.mesh.all_marker_weights(mesh)`` (V x n),
+        The basis is ``facestream.calibration.mesh.all_marker_weights(mesh)`` (V x n),
         computed on first use and cached.
 
         Parameters
@@ -609,7 +608,7 @@ class FaceRenderer:
 
     def _ground_truth_basis(self) -> _Basis:
         if self._all_basis is None:
-            from calibration.mesh import all_marker_weights  # scipy: only when needed
+            from facestream.calibration.mesh import all_marker_weights  # scipy: only when needed
 
             w_all = np.asarray(all_marker_weights(self.mesh))[self._vertex_order]
             self._all_basis = _Basis(self.ctx, w_all)

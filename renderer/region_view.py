@@ -16,10 +16,9 @@ from pathlib import Path
 
 import moderngl
 import numpy as np
-
-from calibration.model_file import MeshData, RegionModelFile
-from renderer.context import create_context
-from renderer.face import FaceRenderer
+from facestream.calibration.model_file import MeshData, RegionModelFile
+from facestream.renderer.context import create_context
+from facestream.renderer.face import FaceRenderer
 
 __all__ = ["render_region_views", "model_mesh"]
 
@@ -28,7 +27,7 @@ def model_mesh(model: RegionModelFile) -> MeshData:
     """The model's stored mesh, or the default surface built for it."""
     if model.mesh is not None:
         return model.mesh
-    from calibration.mesh import mesh_for_model
+    from facestream.calibration.mesh import mesh_for_model
 
     selected = model.layout.indices_of_ids(list(model.selected_ids))
     return mesh_for_model(

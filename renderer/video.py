@@ -5,7 +5,7 @@ H.264 through imageio-ffmpeg (whose wheel ships an ffmpeg binary, so no
 system ffmpeg is needed); any other path is a folder that receives
 ``frame_000000.png``, ``frame_000001.png``... Every writer takes RGB
 ``uint8`` arrays of shape (h, w, 3), exactly what
-:meth:`renderer.face.FaceRenderer.render` returns, and is a context manager
+:meth:`facestream.renderer.face.FaceRenderer.render` returns, and is a context manager
 that closes (flushes the encoder) on exit. :class:`ArrayWriter` keeps the
 frames in memory: the raw RGB arrays the service's render sink hands on.
 """
@@ -16,9 +16,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from facestream.renderer.context import RendererError
 from numpy.typing import NDArray
-
-from renderer.context import RendererError
 
 __all__ = ["FrameWriter", "Mp4Writer", "PngFolderWriter", "ArrayWriter", "open_writer"]
 

@@ -56,9 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
-            module = importlib.import_module(f"service.commands.{name}")
+            module = importlib.import_module(f"facestream.service.commands.{name}")
         except ModuleNotFoundError as exc:
-            if exc.name == f"service.commands.{name}":
+            if exc.name == f"facestream.service.commands.{name}":
                 continue  # command not installed in this build
             raise
         module.register(sub)

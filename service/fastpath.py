@@ -2,14 +2,14 @@
 
 At speed 0 (a replay as fast as possible), or whenever one transport callback
 hands over several packets (a serial chunk holding a burst), the server works
-on *batches*. Building one :class:`protocol.frames.MarkerFrame` per packet
+on *batches*. Building one :class:`facestream.protocol.frames.MarkerFrame` per packet
 (a ``Struct.unpack`` into 4k Python floats, then tuples of tuples) costs
 about as much as the whole reconstruction; here a run of packets that carry
 the same marker set becomes one ``np.frombuffer`` over their joined record
 bytes, an (N, k, 3) float64 array.
 
 Equivalence with :mod:`protocol`. The wire checks of
-:func:`protocol.marker_packet.decode_packet` are repeated here in the same
+:func:`facestream.protocol.marker_packet.decode_packet` are repeated here in the same
 order (length, version, type, marker count, length for k, CRC residue,
 repeated ids), and *anything* that fails them is handed to the protocol's own
 decoder (``decode_datagram`` for a datagram; a fresh ``StreamDecoder`` for a
@@ -27,12 +27,10 @@ import zlib
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
-
-from protocol.cobs import cobs_decode
-from protocol.errors import RemoteProtocolError
-from protocol.frames import MarkerFrame
-from protocol.marker_packet import (
+from facestream.protocol.cobs import cobs_decode
+from facestream.protocol.errors import RemoteProtocolError
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import (
     CRC_SIZE,
     HEADER_SIZE,
     MAX_SERIAL_FRAME_SIZE,
@@ -40,7 +38,8 @@ from protocol.marker_packet import (
     PACKET_VERSION,
     RECORD_SIZE,
 )
-from protocol.stream import StreamDecoder, decode_datagram
+from facestream.protocol.stream import StreamDecoder, decode_datagram
+from numpy.typing import NDArray
 
 __all__ = ["PacketBatchDecoder", "RawPacket", "RECORD_DTYPE", "stack_run"]
 

@@ -1,6 +1,6 @@
-"""Replay-log files on disk: the thin IO wrapper around ``protocol.replay_log``.
+"""Replay-log files on disk: the thin IO wrapper around ``facestream.protocol.replay_log``.
 
-The byte format and its parser live in :mod:`protocol.replay_log` (sans-IO);
+The byte format and its parser live in :mod:`facestream.protocol.replay_log` (sans-IO);
 this module only opens, writes, flushes and reads files.
 
 Writing. :class:`LogWriter` creates the file atomically: the header is
@@ -13,7 +13,7 @@ only the last, partially written record can be damaged, and the reader
 recovers everything before it. :meth:`LogWriter.close` flushes and fsyncs.
 
 Reading. :func:`read_log` feeds the file through
-:class:`protocol.replay_log.LogDecoder` in chunks and returns a
+:class:`facestream.protocol.replay_log.LogDecoder` in chunks and returns a
 :class:`ReadLogResult` with the header, the records, whether the last record
 was cut short, and how many damaged regions were skipped. Damage after the
 header never raises; a file that is not a replay log raises
@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
-from calibration.atomic_file import atomic_write_bytes
-from protocol.errors import ProtocolError
-from protocol.replay_log import (
+from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.protocol.errors import ProtocolError
+from facestream.protocol.replay_log import (
     CorruptRecord,
     LogDecoder,
     LogHeader,

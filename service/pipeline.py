@@ -8,7 +8,7 @@ pipeline
    computed once per distinct marker set and cached, and every change of the
    marker set is reported, naming the selected markers the stream lacks;
 2. removes rigid head motion when the frame carries the model's head
-   reference markers: a Kabsch fit (:func:`calibration.kabsch.fit_rigid`) of
+   reference markers: a Kabsch fit (:func:`facestream.calibration.kabsch.fit_rigid`) of
    the observed reference markers onto their rest positions maps the frame
    into head coordinates, and the inverse is the head pose forwarded to sinks;
 3. fills occluded (NaN) or absent selected markers from the observed ones by
@@ -262,7 +262,7 @@ class FramePipeline:
     Parameters
     ----------
     model : RegionModelFile
-        The loaded model (:func:`calibration.model_file.load_model`).
+        The loaded model (:func:`facestream.calibration.model_file.load_model`).
     compute_mesh : bool
         Compute the dense mesh vertices when the model has a mesh.
     min_observed_fraction : float
@@ -277,7 +277,7 @@ class FramePipeline:
     fit_rigid : callable, optional
         ``fit_rigid(source_mm (m,3), target_mm (m,3)) -> transform`` with
         ``rotation`` (3,3) and ``translation_mm`` (3,), e.g.
-        :func:`calibration.kabsch.fit_rigid`; default the built-in
+        :func:`facestream.calibration.kabsch.fit_rigid`; default the built-in
         :func:`fast_rigid`, equal to it to rounding.
     mesh_every_frame : bool
         Compute the mesh vertices for every frame as it is processed. By
@@ -844,7 +844,7 @@ def fast_rigid(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """Least-squares rigid motion ``x -> R x + t`` mapping source onto target (Horn 1987).
 
-    The same minimiser as :func:`calibration.kabsch.fit_rigid` (Kabsch), solved
+    The same minimiser as :func:`facestream.calibration.kabsch.fit_rigid` (Kabsch), solved
     as the top eigenvector of Horn's symmetric 4 × 4 matrix so that the
     per-frame cost is one small ``eigh`` and a few scalar operations.
 
@@ -992,7 +992,7 @@ def _fast_rigid(
 def _quaternions_of(rot: NDArray[np.float64]) -> NDArray[np.float64]:
     """Unit quaternions (G, 4) (w, x, y, z), w >= 0, of rotations (G, 3, 3): Shepperd, stacked.
 
-    The same branch choice as :meth:`calibration.kabsch.RigidTransform.as_quaternion`,
+    The same branch choice as :meth:`facestream.calibration.kabsch.RigidTransform.as_quaternion`,
     so both give the same numbers to rounding.
     """
     m = rot

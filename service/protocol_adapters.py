@@ -6,15 +6,15 @@ signature is fixed in one place and the hot path never pays for a
 compatibility check per frame (each adapter resolves what it needs once, at
 start-up, and returns a plain callable).
 
-* :func:`load_model_for_serving`: :func:`calibration.model_file.load_model`
-  with its errors turned into :class:`service.config.ServeError`.
+* :func:`load_model_for_serving`: :func:`facestream.calibration.model_file.load_model`
+  with its errors turned into :class:`facestream.service.config.ServeError`.
 * :func:`read_replay`: the records of a replay log, through
-  ``service.logfile.read_log`` when it exists, otherwise through the sans-IO
-  :class:`protocol.replay_log.LogDecoder`; both report truncation.
+  ``facestream.service.logfile.read_log`` when it exists, otherwise through the sans-IO
+  :class:`facestream.protocol.replay_log.LogDecoder`; both report truncation.
 * :func:`open_log_writer`: a replay-log writer with ``write(time_us, payload)``,
-  ``flush()`` and ``close()`` (``service.logfile.LogWriter`` when present).
+  ``flush()`` and ``close()`` (``facestream.service.logfile.LogWriter`` when present).
 * :func:`make_frame_encoder`: ``encode(result) -> list[bytes]`` from
-  :mod:`protocol.osc`'s encoder for the chosen OSC layout.
+  :mod:`facestream.protocol.osc`'s encoder for the chosen OSC layout.
 * :func:`decode_osc_event`: an OSC input datagram to a ``MarkerFrame`` or a
   ``CorruptFrame``, never raising on peer bytes.
 """
@@ -30,8 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from service.config import ServeError
+from facestream.service.config import ServeError
 
 __all__ = [
     "Replay",
@@ -45,7 +44,7 @@ __all__ = [
 
 def load_model_for_serving(path: str | Path) -> Any:
     """Load a model file, with a clear :class:`ServeError` on any problem."""
-    from calibration.model_file import ModelFileError, load_model
+    from facestream.calibration.model_file import ModelFileError, load_model
 
     p = Path(path)
     if not p.is_file():
@@ -84,14 +83,14 @@ class Replay:
 
 
 def read_replay(path: str | Path) -> Replay:
-    """Read every record of a replay log (``service.logfile.read_log``), tail recovered.
+    """Read every record of a replay log (``facestream.service.logfile.read_log``), tail recovered.
 
     Raises
     ------
     ServeError
         The file is missing or is not a facestream replay log.
     """
-    from service.logfile import LogFileError, read_log
+    from facestream.service.logfile import LogFileError, read_log
 
     p = Path(path)
     if not p.is_file():
@@ -108,7 +107,7 @@ def read_replay(path: str | Path) -> Replay:
 
 
 class _RecorderWriter:
-    """``service.logfile.LogWriter`` behind the recorder sink's write/flush/close."""
+    """``facestream.service.logfile.LogWriter`` behind the recorder sink's write/flush/close."""
 
     __slots__ = ("_log", "write", "flush", "sync", "close")
 
@@ -132,8 +131,8 @@ def open_log_writer(path: str | Path, *, model: Any, source: str, kind: str) -> 
     object
         With ``write(receive_time_us, payload)``, ``flush()``, ``close()``.
     """
-    from protocol.replay_log import LogHeader
-    from service.logfile import LogFileError, LogWriter
+    from facestream.protocol.replay_log import LogHeader
+    from facestream.service.logfile import LogFileError, LogWriter
 
     p = Path(path)
     layout = model.layout
@@ -165,7 +164,7 @@ def make_frame_encoder(
     bundles: bool = True,
     regions: bool = False,
 ) -> Callable[[Any], list[bytes]]:
-    """Build ``encode(result) -> list[bytes]`` for a :class:`service.pipeline.FrameResult`.
+    """Build ``encode(result) -> list[bytes]`` for a FrameResult.
 
     Parameters
     ----------
@@ -180,7 +179,7 @@ def make_frame_encoder(
     regions : bool
         Also send ``/face/regions`` with the k driver displacements (mm).
     """
-    from protocol import osc
+    from facestream.protocol import osc
 
     return osc_encoder_for(
         osc, model, layout=layout, prefix=prefix, bundles=bundles, regions=regions
@@ -191,7 +190,7 @@ _LAYOUTS = {"compact": "compact", "per-marker": "per_marker", "features": "featu
 
 
 class _FrameEncoder:
-    """``encode(result) -> list[bytes]`` around :class:`protocol.osc.OscFrameEncoder`.
+    """``encode(result) -> list[bytes]`` around :class:`facestream.protocol.osc.OscFrameEncoder`.
 
     Timetags. The bundle's timetag must be the frame's capture time and never
     in the future. The device clock has its own epoch, so the capture time is
@@ -246,10 +245,10 @@ class _FrameEncoder:
         Batch encoding covers the common case only: one bundle per frame with
         ``/frame``, compact ``/markers`` and optionally ``/features`` and
         ``/head``, all in one datagram. Any other layout is encoded frame by
-        frame with :class:`protocol.osc.OscFrameEncoder`. A test checks that
+        frame with :class:`facestream.protocol.osc.OscFrameEncoder`. A test checks that
         both give the same datagrams.
         """
-        from protocol.osc import osc_string
+        from facestream.protocol.osc import osc_string
 
         lay = getattr(encoder, "layout", None)
         n = getattr(encoder, "n_markers", None)
@@ -278,13 +277,13 @@ class _FrameEncoder:
         return self._batch_parts is not None
 
     def encode_batch(self, batch: Any) -> list[list[bytes]]:
-        """Datagrams of every frame of a :class:`service.pipeline.BatchResult`.
+        """Datagrams of every frame of a :class:`facestream.service.pipeline.BatchResult`.
 
         The float payloads of the whole batch are converted to big-endian f32
         in one call each, then every frame's bundle is joined from prebuilt
         pieces: no per-frame numpy conversion, no per-message packing.
         """
-        from protocol.osc import unix_to_ntp
+        from facestream.protocol.osc import unix_to_ntp
 
         parts = self._batch_parts
         assert parts is not None
@@ -334,8 +333,8 @@ def osc_encoder_for(
     osc: Any, model: Any, *, layout: str, prefix: str, bundles: bool, regions: bool = False
 ) -> Callable[[Any], list[bytes]]:
     """The frame encoder for one of the CLI's layout names (see :func:`make_frame_encoder`)."""
-    from protocol.errors import LocalProtocolError
-    from protocol.features import FeatureExtractor
+    from facestream.protocol.errors import LocalProtocolError
+    from facestream.protocol.features import FeatureExtractor
 
     try:
         factory = getattr(osc.OscOutputLayout, _LAYOUTS[layout])
@@ -363,9 +362,9 @@ def decode_osc_event(datagram: bytes, receive_time_us: int) -> Any:
     ``receive_time_us`` stands in for the capture time of a bare message
     (one without a bundle timetag).
     """
-    from protocol.errors import CorruptReason, RemoteProtocolError
-    from protocol.osc import decode_osc_input
-    from protocol.stream import CorruptFrame
+    from facestream.protocol.errors import CorruptReason, RemoteProtocolError
+    from facestream.protocol.osc import decode_osc_input
+    from facestream.protocol.stream import CorruptFrame
 
     try:
         return decode_osc_input(datagram, receive_time_us=receive_time_us)

@@ -38,19 +38,18 @@ from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 import numpy as np
-
-from service.blas import limit_blas_threads
-from service.config import ServeConfig, ServeError, parse_host_port
-from service.pipeline import FramePipeline, MarkerSetReport
-from service.sinks import LslSink, OscFanout, OscTargetSink, RecorderSink, RendererSink
-from service.sources import (
+from facestream.service.blas import limit_blas_threads
+from facestream.service.config import ServeConfig, ServeError, parse_host_port
+from facestream.service.pipeline import FramePipeline, MarkerSetReport
+from facestream.service.sinks import LslSink, OscFanout, OscTargetSink, RecorderSink, RendererSink
+from facestream.service.sources import (
     ReplaySource,
     SerialSource,
     SourceSpec,
     UdpSource,
     parse_source_url,
 )
-from service.status import (
+from facestream.service.status import (
     LatencyRecorder,
     ServerStats,
     StatusSnapshot,
@@ -145,10 +144,15 @@ class Ingest:
         sinks: list[Any] | None = None,
         say: Callable[[str], None] = print,
     ) -> None:
-        from protocol.sequence import FrameSequenceTracker
-        from protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
-        from service.fastpath import RECORD_DTYPE, PacketBatchDecoder, RawPacket, stack_run
-        from service.protocol_adapters import decode_osc_event
+        from facestream.protocol.sequence import FrameSequenceTracker
+        from facestream.protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
+        from facestream.service.fastpath import (
+            RECORD_DTYPE,
+            PacketBatchDecoder,
+            RawPacket,
+            stack_run,
+        )
+        from facestream.service.protocol_adapters import decode_osc_event
 
         self.pipeline = pipeline
         self.stats = stats
@@ -425,7 +429,7 @@ class StreamServer:
             )
         self.fanout: OscFanout | None = None
         if self.osc_targets:
-            from service.protocol_adapters import make_frame_encoder
+            from facestream.service.protocol_adapters import make_frame_encoder
 
             encode = make_frame_encoder(
                 model,
@@ -512,7 +516,7 @@ class StreamServer:
                 allow_remote=cfg.allow_remote,
                 allow_senders=cfg.allow_sender,
             )
-        from service.protocol_adapters import read_replay
+        from facestream.service.protocol_adapters import read_replay
 
         if cfg.speed is not None:
             spec = SourceSpec(spec.kind, spec.target, speed=cfg.speed, text=spec.text)
@@ -606,7 +610,7 @@ class StreamServer:
                     f"OSC target {t.host}:{t.port}: cannot create the endpoint ({exc})"
                 ) from None
         if self.config.record:
-            from service.protocol_adapters import open_log_writer
+            from facestream.service.protocol_adapters import open_log_writer
 
             writer = open_log_writer(
                 self.config.record,
@@ -766,7 +770,7 @@ def build_server(config: ServeConfig, *, out: TextIO | None = None) -> StreamSer
     ServeError
         The model cannot be loaded, or an option is invalid.
     """
-    from service.protocol_adapters import load_model_for_serving
+    from facestream.service.protocol_adapters import load_model_for_serving
 
     assert config.model is not None
     model = load_model_for_serving(config.model)

@@ -18,7 +18,7 @@ OSC. Each target gets a *connected* UDP datagram endpoint
 (``create_datagram_endpoint(remote_addr=...)``): on Linux only a connected
 socket reports ICMP port-unreachable, which asyncio delivers to
 ``error_received`` and we count. The frame is encoded once
-(:class:`OscFanout`, using :mod:`protocol.osc`'s encoder) and the same
+(:class:`OscFanout`, using :mod:`facestream.protocol.osc`'s encoder) and the same
 datagrams go to every target. On the fast path (the target's queue is empty
 and the transport is not paused) the datagrams are handed to
 ``transport.sendto`` right away, which is one ``sendto`` system call; only when
@@ -27,12 +27,12 @@ the bounded queue. No python-osc dispatcher is involved anywhere (its
 ``strict_timing`` sleeps inside the event loop).
 
 Recorder. It is the one sink that must not drop: every received raw packet is
-written (``service.logfile.LogWriter``) *before* the packet is decoded, so a
+written (``facestream.service.logfile.LogWriter``) *before* the packet is decoded, so a
 decoding or processing bug cannot lose data. Writes go to a buffered file (a
 memory copy) and a periodic task flushes at least every second; close flushes
 and closes, so SIGINT leaves a log readable to its last record.
 
-Renderer. :class:`renderer.face.FaceRenderer` needs its own GL context, which
+Renderer. :class:`facestream.renderer.face.FaceRenderer` needs its own GL context, which
 is bound to the thread that made it, so the sink runs one dedicated thread and
 hands frames over through a one-slot mailbox: the latest frame wins and every
 overwritten frame is counted as dropped. If no GL context can be made
@@ -54,8 +54,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from service.status import LatencyRecorder, SinkStatus
+from facestream.service.status import LatencyRecorder, SinkStatus
 
 __all__ = [
     "DropOldestQueue",
@@ -248,7 +247,7 @@ class OscFanout:
     ----------
     encode : callable
         ``encode(result) -> list[bytes]``, built by
-        :func:`service.osc_adapter.make_frame_encoder` from :mod:`protocol.osc`.
+        built by make_frame_encoder from facestream.protocol.osc.
     targets : sequence of OscTargetSink
         The receivers.
     """
@@ -300,7 +299,7 @@ class RecorderSink:
     writer : object
         An open log writer with ``write(receive_time_us, payload)``,
         ``flush()``, ``close()`` and optionally ``sync()`` (fsync)
-        (:func:`service.protocol_adapters.open_log_writer`).
+        (:func:`facestream.service.protocol_adapters.open_log_writer`).
     path : str
         The log path (for messages).
     flush_interval_s : float
@@ -379,7 +378,7 @@ class RendererSink:
     model : RegionModelFile
         A model with a mesh.
     path : str
-        ``.mp4`` file or a folder for PNG frames (``renderer.video.open_writer``).
+        ``.mp4`` file or a folder for PNG frames (``facestream.renderer.video.open_writer``).
     fps : float
         Frame rate written into the video.
     size : int
@@ -450,9 +449,9 @@ class RendererSink:
 
     def _run(self) -> None:
         try:
-            from renderer.context import RendererUnavailable, create_context
-            from renderer.face import FaceRenderer
-            from renderer.video import open_writer
+            from facestream.renderer.context import RendererUnavailable, create_context
+            from facestream.renderer.face import FaceRenderer
+            from facestream.renderer.video import open_writer
         except ImportError as exc:
             self._fail(f"renderer not available ({exc})")
             return

@@ -50,8 +50,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from service.config import ConfigError, SourceError, parse_host_port
-from service.status import LatencyRecorder, ServerStats
+from facestream.service.config import ConfigError, SourceError, parse_host_port
+from facestream.service.status import LatencyRecorder, ServerStats
 
 __all__ = [
     "PacketHandler",

@@ -1,19 +1,19 @@
 """The loader options shared by every command that reads sentence files.
 
 ``calibrate``, ``compare``, ``stream-log`` and ``render`` all turn marker
-files into :class:`calibration.recordings.Recording` objects. The options that
+files into :class:`facestream.calibration.recordings.Recording` objects. The options that
 steer that step (layout, label map, gap limit, resampling, rest frames, head
 alignment) are declared here once, so the commands cannot drift apart in
 names, defaults or meaning. :func:`add_loader_arguments` adds them to a
 parser; :func:`loader_options` reads them back into a frozen
 :class:`LoaderOptions`, whose :meth:`LoaderOptions.load_kwargs` are the
-keyword arguments of :func:`calibration.recordings.load_session`.
+keyword arguments of :func:`facestream.calibration.recordings.load_session`.
 
 Head markers. By default the layout's head-fixed markers
 (``DEFAULT_HEAD_MARKERS`` that the layout has) are used in ``auto`` mode: a
 file is rigidly aligned on them only when it needs it (its head markers move,
 or sit in another coordinate frame; see
-:func:`calibration.recordings.head_alignment_needed`). ``--head-markers
+:func:`facestream.calibration.recordings.head_alignment_needed`). ``--head-markers
 none`` turns alignment off; an explicit list aligns every file. The loader
 behaviour as a whole is described in ``docs/loading.md``.
 """
@@ -24,7 +24,7 @@ import argparse
 from dataclasses import dataclass
 from typing import Any
 
-from calibration.layout import Layout, load_layout
+from facestream.calibration.layout import Layout, load_layout
 
 __all__ = [
     "DEFAULT_HEAD_MARKERS",
@@ -228,7 +228,7 @@ def loader_options(
     LoaderOptionError, RecordingError, LayoutError
         Malformed options, an unreadable label map or layout.
     """
-    from calibration.recordings import load_label_map
+    from facestream.calibration.recordings import load_label_map
 
     given = getattr(args, "layout", None)
     if layout is None:

@@ -3,8 +3,8 @@
 Loads the training sentences (files or folders), splits them into training
 and held-out sentences (default 1-30 / 31-50, the paper's split, clipped to
 shorter sessions), estimates the rest pose from the training sentences, fits
-:class:`calibration.regions.KinematicRegions`, optionally builds the dense
-mesh (``calibration.mesh``, imported only when asked for), and writes the
+:class:`facestream.calibration.regions.KinematicRegions`, optionally builds the dense
+mesh (``facestream.calibration.mesh``, imported only when asked for), and writes the
 model file (``docs/model-format.md``) and a JSON report.
 
 The helpers here (loading a session, splitting it, file provenance) are
@@ -23,18 +23,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from calibration.atomic_file import atomic_write_bytes
-from calibration.layout import Layout, LayoutError
-from calibration.matrix import (
+from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.calibration.layout import Layout, LayoutError
+from facestream.calibration.matrix import (
     DEFAULT_HELDOUT_RANGE,
     DEFAULT_TRAIN_RANGE,
     CalibrationError,
     split_sentences,
 )
-from calibration.model_file import ModelFileError, RegionModelFile, save_model
-from calibration.selection import METHODS
-from service.commands._loader_options import (
+from facestream.calibration.model_file import ModelFileError, RegionModelFile, save_model
+from facestream.calibration.selection import METHODS
+from facestream.service.commands._loader_options import (
     DEFAULT_HEAD_MARKERS,
     LoaderOptionError,
     add_loader_arguments,
@@ -95,10 +94,10 @@ def register(subparsers: Any) -> None:
 def load_sentences(paths: Sequence[str], layout: Layout, **kw: Any) -> list[Any]:
     """Load sentence recordings from files and/or folders, in a stable order."""
     try:
-        from calibration.recordings import load_session
+        from facestream.calibration.recordings import load_session
     except ImportError as exc:
         raise CommandError(
-            f"calibration.recordings is not available in this build ({exc}); cannot load sentences"
+            f"the C3D/TRC loader is not available in this build ({exc}); cannot load sentences"
         ) from None
     missing = [p for p in paths if not Path(p).exists()]
     if missing:
@@ -183,17 +182,17 @@ def user_errors() -> tuple[type[BaseException], ...]:
     errs: list[type[BaseException]] = [
         CalibrationError, ModelFileError, LayoutError, CommandError, LoaderOptionError, OSError,
     ]
-    from calibration.kabsch import KabschError
+    from facestream.calibration.kabsch import KabschError
 
     errs.append(KabschError)
     try:
-        from calibration.recordings import RecordingError
+        from facestream.calibration.recordings import RecordingError
 
         errs.append(RecordingError)
     except ImportError:
         pass
     try:
-        from calibration.c3d_io import RecordingError as C3DError
+        from facestream.calibration.c3d_io import RecordingError as C3DError
 
         errs.append(C3DError)
     except ImportError:
@@ -219,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from calibration.regions import KinematicRegions, parse_k_rule
+    from facestream.calibration.regions import KinematicRegions, parse_k_rule
 
     opts = loader_options(args)
     layout = opts.layout
@@ -233,7 +232,7 @@ def _run(args: argparse.Namespace) -> int:
             raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
     recs = load_sentences(args.train, layout, **opts.load_kwargs())
     train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range, args.heldout_range)
-    from calibration.recordings import estimate_rest_pose
+    from facestream.calibration.recordings import estimate_rest_pose
 
     rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
     aligned = sum(1 for r in recs if r.report.head_markers)
@@ -328,7 +327,7 @@ def build_mesh(spec: str, layout: Layout, rest: Any, indices: Any, coefficients:
     if spec.strip().lower() == "none":
         return None
     try:
-        from calibration.mesh import mesh_for_model
+        from facestream.calibration.mesh import mesh_for_model
     except ImportError as exc:
         print(f"note: calibration.mesh is not available ({exc}); the model is saved without a "
               "dense mesh", file=sys.stderr)

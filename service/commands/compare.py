@@ -7,7 +7,7 @@ second factor. Each selector then runs on the training R at the given k; per
 method and session the table shows the first k markers in order, σ_k, the
 residual ‖A − A_S C‖_F (mm), the held-out RMS reconstruction error (mm, the
 model fitted on the training sentences) and the selection time. Per method the stability
-between the sessions follows (see :mod:`calibration.stability`): overlap and
+between the sessions follows (see :mod:`facestream.calibration.stability`): overlap and
 its hypergeometric p-value, Jaccard, Kuncheva, the mean distance between
 optimally matched markers (mm, nominal layout positions) and the transfer
 regret: the residual on b of the selection made on a over the *best*
@@ -30,12 +30,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from calibration.atomic_file import atomic_write_bytes
-from calibration.matrix import DEFAULT_HELDOUT_RANGE, DEFAULT_TRAIN_RANGE, build_displacement_matrix
-from calibration.selection import METHODS, SelectionError, select, triangular_factor
-from service.commands._loader_options import LoaderOptions, add_loader_arguments, loader_options
-from service.commands.calibrate import (
+from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.calibration.matrix import (
+    DEFAULT_HELDOUT_RANGE,
+    DEFAULT_TRAIN_RANGE,
+    build_displacement_matrix,
+)
+from facestream.calibration.selection import METHODS, SelectionError, select, triangular_factor
+from facestream.service.commands._loader_options import (
+    LoaderOptions,
+    add_loader_arguments,
+    loader_options,
+)
+from facestream.service.commands.calibrate import (
     CommandError,
     load_sentences,
     progress_bar,
@@ -108,7 +115,7 @@ def _session_factor(
     path: str, opts: LoaderOptions, train_range: str | None, heldout_range: str | None
 ) -> dict[str, Any]:
     """Training factor R, rest pose and held-out factor of one session."""
-    from calibration.recordings import estimate_rest_pose
+    from facestream.calibration.recordings import estimate_rest_pose
 
     recs = load_sentences([path], opts.layout, **opts.load_kwargs())
     train, heldout, nums, ho_nums = split_recordings(recs, train_range, heldout_range)
@@ -130,7 +137,7 @@ def _session_factor(
 
 def _heldout_rms(fac: dict[str, Any], indices: list[int]) -> float | None:
     """Held-out RMS error (mm) of the model fitted on the training factor."""
-    from calibration.regions import fit_coefficients, rms_errors
+    from facestream.calibration.regions import fit_coefficients, rms_errors
 
     if fac["r_heldout"] is None:
         return None
@@ -139,7 +146,7 @@ def _heldout_rms(fac: dict[str, Any], indices: list[int]) -> float | None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from calibration.stability import compare_selections
+    from facestream.calibration.stability import compare_selections
 
     opts = loader_options(args)
     layout = opts.layout
@@ -279,8 +286,8 @@ def format_table(report: dict[str, Any]) -> str:
 def write_plots(
     folder: Path, report: dict[str, Any], fac: dict[str, dict[str, Any]], layout: Any
 ) -> None:
-    from calibration.plots import plot_region_map, plot_selection_map
-    from calibration.regions import fit_coefficients
+    from facestream.calibration.plots import plot_region_map, plot_selection_map
+    from facestream.calibration.regions import fit_coefficients
 
     folder.mkdir(parents=True, exist_ok=True)
     labels = [str(i) for i in layout.ids]

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from calibration.layout import LayoutError, load_layout
+from facestream.calibration.layout import LayoutError, load_layout
 
 
 def register(subparsers: Any) -> None:
@@ -38,7 +38,7 @@ def register(subparsers: Any) -> None:
 
 
 def _expand(paths: list[str]) -> list[Path]:
-    from calibration.recordings import sentence_files
+    from facestream.calibration.recordings import sentence_files
 
     out: list[Path] = []
     for s in paths:
@@ -48,7 +48,7 @@ def _expand(paths: list[str]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration.recordings import RecordingError, inspect_file, load_label_map
+    from facestream.calibration.recordings import RecordingError, inspect_file, load_label_map
 
     try:
         layout = load_layout(args.layout)

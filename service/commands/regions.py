@@ -18,9 +18,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from calibration.layout import load_layout
-from calibration.model_file import load_model
-from service.commands.calibrate import user_errors
+from facestream.calibration.layout import load_layout
+from facestream.calibration.model_file import load_model
+from facestream.service.commands.calibrate import user_errors
 
 
 def register(subparsers: Any) -> None:
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from calibration.plots import plot_error_curve, plot_region_map
+    from facestream.calibration.plots import plot_error_curve, plot_region_map
 
     layout = load_layout(args.layout) if args.layout else None
     model = load_model(args.model, layout=layout)
@@ -85,13 +85,13 @@ def _views_3d(model: Any, out: Path) -> list[Path]:
         print("note: the model has no dense mesh; 3-D views skipped", file=sys.stderr)
         return []
     try:
-        from renderer.region_view import render_region_views
+        from facestream.renderer.region_view import render_region_views
     except ImportError as exc:
         print(f"note: 3-D region views unavailable ({exc}); wrote the 2-D maps only",
               file=sys.stderr)
         return []
     try:
-        from renderer.context import RendererUnavailable
+        from facestream.renderer.context import RendererUnavailable
     except ImportError:  # pragma: no cover - renderer without context module
         RendererUnavailable = RuntimeError  # type: ignore[assignment,misc]  # noqa: N806
     import os

@@ -4,17 +4,17 @@ As the paper animates held-out sentences 31-50 by driving only the selected
 markers, this command renders the model's dense mesh (``rest + W d``) frame
 by frame into an MP4 (or a folder of PNGs). With ``--side-by-side`` the
 ground truth stands to its right: the same surface driven by all recorded
-markers (``rest + W_all d_all``, see :func:`calibration.mesh.all_marker_weights`);
+markers (``rest + W_all d_all``, see :func:`facestream.calibration.mesh.all_marker_weights`);
 ``--heatmap`` colours the model's face by its distance to that ground truth.
 
 Inputs
     * one sentence file (``.c3d``/``.trc``), loaded through
-      :mod:`calibration.recordings` in head coordinates;
+      :mod:`facestream.calibration.recordings` in head coordinates;
     * a session folder: its sentences ``--sentences`` (default 31-50, clipped
       to what the folder holds, 1-based positions in the sorted file list);
     * a replay log (``.log``): payloads decoded through :mod:`protocol`
       (serial, UDP or OSC framing), then head motion removed and occlusions
-      filled by :class:`service.pipeline.FramePipeline`, as the live service
+      filled by :class:`facestream.service.pipeline.FramePipeline`, as the live service
       does. A log carries only what the device streamed, usually the
       selected markers, so ``--side-by-side`` needs a log with every marker.
 
@@ -43,9 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from facestream.service.commands._loader_options import add_loader_arguments, loader_options
 from numpy.typing import NDArray
-
-from service.commands._loader_options import add_loader_arguments, loader_options
 
 __all__ = ["register", "run", "parse_sentence_range"]
 
@@ -147,9 +146,9 @@ def label_panel(image: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
 
 def parse_sentence_range(text: str) -> list[int]:
     """``"31-50"`` or ``"1,3,5-7"`` to sorted 1-based sentence numbers
-    (:func:`calibration.matrix.parse_sentence_range`, with this command's error)."""
-    from calibration.matrix import SentenceRangeError
-    from calibration.matrix import parse_sentence_range as parse
+    (:func:`facestream.calibration.matrix.parse_sentence_range`, with this command's error)."""
+    from facestream.calibration.matrix import SentenceRangeError
+    from facestream.calibration.matrix import parse_sentence_range as parse
 
     try:
         return list(parse(text))
@@ -158,11 +157,11 @@ def parse_sentence_range(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from renderer.context import RendererError
+    from facestream.renderer.context import RendererError
 
     errors: tuple[type[BaseException], ...] = (RenderCommandError, RendererError, OSError)
     try:
-        from service.commands.calibrate import user_errors
+        from facestream.service.commands.calibrate import user_errors
 
         errors = errors + user_errors()
     except ImportError:
@@ -175,11 +174,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from calibration.model_file import load_model
-    from renderer.context import create_context
-    from renderer.face import FaceRenderer
-    from renderer.region_view import model_mesh
-    from renderer.video import open_writer
+    from facestream.calibration.model_file import load_model
+    from facestream.renderer.context import create_context
+    from facestream.renderer.face import FaceRenderer
+    from facestream.renderer.region_view import model_mesh
+    from facestream.renderer.video import open_writer
 
     if args.size < 16 or args.size > 4096:
         raise RenderCommandError(f"--size must be 16..4096 pixels, got {args.size}")
@@ -280,10 +279,10 @@ def _load_recordings(
     path: Path, model: Any, sentences: str | None, load_kw: dict[str, Any] | None = None
 ) -> list[Any]:
     try:
-        from calibration.recordings import load_recording, load_session
+        from facestream.calibration.recordings import load_recording, load_session
     except ImportError as exc:
         raise RenderCommandError(
-            f"calibration.recordings is not available in this build ({exc}); "
+            f"facestream.calibration.recordings is not available in this build ({exc}); "
             "cannot read C3D input"
         ) from None
     if path.is_file():
@@ -324,12 +323,12 @@ def _hold_gaps(disp: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
     """The header and the MarkerFrames of a replay log, through protocol's decoders."""
-    from protocol.errors import ProtocolError
-    from protocol.frames import MarkerFrame
-    from protocol.marker_packet import decode_packet
-    from protocol.replay_log import LogHeader
-    from protocol.stream import StreamDecoder
-    from service.logfile import iter_log
+    from facestream.protocol.errors import ProtocolError
+    from facestream.protocol.frames import MarkerFrame
+    from facestream.protocol.marker_packet import decode_packet
+    from facestream.protocol.replay_log import LogHeader
+    from facestream.protocol.stream import StreamDecoder
+    from facestream.service.logfile import iter_log
 
     events = iter_log(path)
     header = next(events)
@@ -353,7 +352,7 @@ def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
                 except ProtocolError:
                     continue  # a damaged datagram: the service skips it too
             else:
-                from protocol.osc import decode_osc_input
+                from facestream.protocol.osc import decode_osc_input
 
                 try:
                     # A bare message carries no time of its own: use the receive time.
@@ -365,7 +364,7 @@ def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
 
 
 def _clips_from_log(path: Path, model: Any, needs_truth: bool) -> tuple[list[Clip], float]:
-    from service.pipeline import FramePipeline
+    from facestream.service.pipeline import FramePipeline
 
     header, frames = _log_frames(path)
     pipe = FramePipeline(model, compute_mesh=False)
@@ -404,7 +403,7 @@ def _head_correct(
     head_ids = list(model.head_marker_ids or ())
     if len(head_ids) < 3:
         return pos
-    from calibration.kabsch import KabschError, fit_rigid
+    from facestream.calibration.kabsch import KabschError, fit_rigid
 
     cols = model.layout.indices_of_ids(head_ids)
     ok = [c for c in cols if np.all(np.isfinite(pos[c]))]

@@ -14,7 +14,7 @@ import asyncio
 import sys
 from typing import Any
 
-from service.config import OSC_LAYOUTS, ServeError, merge_config
+from facestream.service.config import OSC_LAYOUTS, ServeError, merge_config
 
 HELP = "stream markers from a device or a replay log; reconstruct; send OSC/LSL; record; render"
 
@@ -112,7 +112,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.server import build_server
+    from facestream.service.server import build_server
 
     cli = {k: v for k, v in vars(args).items() if k not in ("func", "command")}
     try:

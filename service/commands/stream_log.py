@@ -2,11 +2,11 @@
 
 A device streams only the model's selected markers (plus its head-fixed
 reference markers). This command plays that device from a full recording:
-it loads every sentence of a session (``calibration.recordings.load_session``,
+it loads every sentence of a session (``facestream.calibration.recordings.load_session``,
 resampled to 120 Hz, head coordinates, NaN where a marker is missing), keeps
 the model's ``selected_ids`` followed by its ``head_marker_ids``, and writes
 one version-1 marker packet per frame into a replay log
-(``protocol.replay_log`` format, via ``service.logfile.LogWriter``).
+(``facestream.protocol.replay_log`` format, via ``facestream.service.logfile.LogWriter``).
 
 The sentences are *not* head-aligned here: a device streams lab coordinates,
 so the log carries them as recorded, with the head markers, and the server
@@ -39,12 +39,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from protocol.errors import ProtocolError
-from protocol.frames import MarkerFrame
-from protocol.marker_packet import encode_packet, encode_serial
-from protocol.replay_log import LogHeader
-from service.commands._loader_options import add_loader_arguments, loader_options
+from facestream.protocol.errors import ProtocolError
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import encode_packet, encode_serial
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.commands._loader_options import add_loader_arguments, loader_options
 
 RATE_HZ = 120.0
 
@@ -159,7 +158,7 @@ def build_stream_log(
     start_unix_ns : int, optional
         Header start time (default: now).
     """
-    from service.logfile import LogWriter
+    from facestream.service.logfile import LogWriter
 
     layout = model.layout
     ids = streamed_ids(model)
@@ -227,8 +226,8 @@ def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
     """Warn when the data moves rigidly but the model streams no head markers."""
     if len(model.head_marker_ids) >= 3:
         return
-    from calibration.recordings import head_alignment_needed
-    from service.commands._loader_options import DEFAULT_HEAD_MARKERS
+    from facestream.calibration.recordings import head_alignment_needed
+    from facestream.service.commands._loader_options import DEFAULT_HEAD_MARKERS
 
     layout = model.layout
     cols = [layout.index_of_name(n) for n in DEFAULT_HEAD_MARKERS if n in layout.names]
@@ -256,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from calibration.model_file import load_model
+    from facestream.calibration.model_file import load_model
 
     model_path = Path(args.model)
     if not model_path.is_file():
@@ -269,9 +268,9 @@ def _run(args: argparse.Namespace) -> int:
         raise StreamLogError(f"{out} already exists (use --force to overwrite)")
     model = load_model(model_path)
     try:
-        from calibration.recordings import load_session
+        from facestream.calibration.recordings import load_session
     except ImportError as exc:
-        raise StreamLogError(f"calibration.recordings is not available ({exc})") from None
+        raise StreamLogError(f"the C3D/TRC loader is not available ({exc})") from None
     opts = loader_options(args, model.layout)
     recordings = list(load_session(inp, model.layout, **opts.load_kwargs()))
     if not recordings:

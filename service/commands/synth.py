@@ -1,6 +1,6 @@
 """``facestream synth``: write the synthetic talker's sessions.
 
-Generates sessions of one synthetic talker (``calibration.synth``; the model
+Generates sessions of one synthetic talker (``facestream.calibration.synth``; the model
 is described in ``docs/synthetic-talker.md``) as one C3D file per sentence,
 ``<out>/<session>/s01.c3d ... sNN.c3d``, 120 Hz, mm, labelled with the layout
 names, plus ``<out>/<session>/manifest.json`` with the seed, the generator
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from calibration.layout import LayoutError, load_layout
+from facestream.calibration.layout import LayoutError, load_layout
 
 
 def register(subparsers: Any) -> None:
@@ -46,7 +46,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration.synth import write_sessions
+    from facestream.calibration.synth import write_sessions
 
     if args.sentences < 1:
         print("facestream synth: --sentences must be at least 1", file=sys.stderr)

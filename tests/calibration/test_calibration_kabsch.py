@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from facestream.calibration.kabsch import KabschError, RigidTransform, fit_rigid, fit_rigid_frames
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from calibration.kabsch import KabschError, RigidTransform, fit_rigid, fit_rigid_frames
 
 
 def _rotation_from_quaternion(q: np.ndarray) -> np.ndarray:

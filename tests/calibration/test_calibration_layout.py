@@ -6,8 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from calibration.layout import Layout, LayoutError, default_layout, load_layout, parse_layout_csv
+from facestream.calibration.layout import (
+    Layout,
+    LayoutError,
+    default_layout,
+    load_layout,
+    parse_layout_csv,
+)
 
 HEADER = "id,name,region,x_mm,y_mm,z_mm\n"
 

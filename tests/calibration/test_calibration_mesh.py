@@ -6,9 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
-from calibration.layout import default_layout
-from calibration.mesh import (
+from facestream.calibration.layout import default_layout
+from facestream.calibration.mesh import (
     MeshError,
     all_marker_weights,
     boundary_loops,
@@ -17,7 +16,7 @@ from calibration.mesh import (
     mesh_for_model,
     register_mesh,
 )
-from calibration.model_file import MeshData
+from facestream.calibration.model_file import MeshData
 
 LAYOUT = default_layout()
 REST = LAYOUT.rest_positions_mm

@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from calibration.layout import Layout, default_layout
-from calibration.model_file import (
+from facestream.calibration.layout import Layout, default_layout
+from facestream.calibration.model_file import (
     FORMAT_VERSION,
     MeshData,
     ModelFileError,
@@ -180,7 +179,7 @@ def test_loading_a_model_does_not_import_scipy(tmp_path: Path) -> None:
     save_model(p, make_model(with_mesh=True))
     code = (
         "import sys\n"
-        "import calibration.model_file as mf\n"
+        "import facestream.calibration.model_file as mf\n"
         f"m = mf.load_model({str(p)!r})\n"
         "assert m.k == 3\n"
         "bad = sorted(x for x in sys.modules if x == 'scipy' or x.startswith('scipy.'))\n"

@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from calibration.c3d_io import MarkerFileError, read_c3d, read_trc, write_c3d, write_trc
-from calibration.layout import Layout, default_layout, load_layout
-from calibration.recordings import (
+from facestream.calibration.c3d_io import MarkerFileError, read_c3d, read_trc, write_c3d, write_trc
+from facestream.calibration.layout import Layout, default_layout, load_layout
+from facestream.calibration.recordings import (
     RecordingError,
     estimate_rest_pose,
     inspect_file,
@@ -22,7 +21,7 @@ from calibration.recordings import (
     load_session,
     match_labels,
 )
-from service.cli import main as cli_main
+from facestream.service.cli import main as cli_main
 
 VENDOR_DIR = Path(__file__).resolve().parents[2].parent / "shared/data/c3d"
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
@@ -306,8 +305,8 @@ def test_corrupt_files_never_crash_the_interpreter(tmp_path: Path) -> None:
     script = textwrap.dedent(f"""
         import sys
         from pathlib import Path
-        from calibration.layout import Layout
-        from calibration.recordings import RecordingError, load_recording
+        from facestream.calibration.layout import Layout
+        from facestream.calibration.recordings import RecordingError, load_recording
         import numpy as np
         lay = Layout((1, 2), ("A", "B"), ("r", "r"), np.zeros((2, 3)))
         for p in sorted(Path({str(tmp_path)!r}).glob("*.c3d")):
@@ -464,7 +463,7 @@ def _rotation_x(deg: float) -> np.ndarray:
 
 
 def test_head_alignment_auto_aligns_only_files_that_need_it(tmp_path: Path) -> None:
-    from calibration.recordings import HEAD_MOTION_THRESHOLD_MM, head_alignment_needed
+    from facestream.calibration.recordings import HEAD_MOTION_THRESHOLD_MM, head_alignment_needed
 
     lay = default_layout()
     heads = ["FH_R", "FH_C", "FH_L", "NBR"]

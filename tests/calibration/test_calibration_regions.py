@@ -6,16 +6,15 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-from calibration.matrix import (
+from facestream.calibration.matrix import (
     CalibrationError,
     SentenceRangeError,
     build_displacement_matrix,
     parse_sentence_range,
     split_sentences,
 )
-from calibration.regions import KinematicRegions, NotFittedError, parse_k_rule
-from calibration.selection import RankDeficientError, SelectionError
+from facestream.calibration.regions import KinematicRegions, NotFittedError, parse_k_rule
+from facestream.calibration.selection import RankDeficientError, SelectionError
 
 
 def known_recordings(n=15, k=4, n_sent=6, frames=200, noise=0.01, seed=0):
@@ -252,7 +251,7 @@ def test_recordings_need_a_rest_pose_for_heldout_score():
 
 
 def test_gap_k_skips_the_first_ratio_and_respects_bounds():
-    from calibration.regions import gap_k
+    from facestream.calibration.regions import gap_k
 
     # |r11|/|r22| = 10 is the largest ratio, the real gap is after k = 4 (ratio 5).
     diag = [100.0, 10.0, 8.0, 7.0, 1.4, 1.2, 1.0]

@@ -8,10 +8,7 @@ import math
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from calibration.selection import (
+from facestream.calibration.selection import (
     METHODS,
     RankDeficientError,
     SelectionError,
@@ -26,6 +23,8 @@ from calibration.selection import (
     strong_rrqr,
     triangular_factor,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 def known_answer(n=24, k=5, frames=600, noise=0.02, seed=0):
@@ -393,11 +392,11 @@ def test_rank_deficient_c3d_data_is_refused(tmp_path, lab_offset_mm):
     # (scalar coefficients, as in the model). Written as float32 C3D, rounding
     # leaves the dependent columns a tiny independent part, which must not
     # count as rank.
-    from calibration.c3d_io import write_c3d
-    from calibration.layout import default_layout
-    from calibration.matrix import build_displacement_matrix
-    from calibration.recordings import estimate_rest_pose, load_session
-    from calibration.selection import RANK_RTOL, RankDeficientError, numerical_rank
+    from facestream.calibration.c3d_io import write_c3d
+    from facestream.calibration.layout import default_layout
+    from facestream.calibration.matrix import build_displacement_matrix
+    from facestream.calibration.recordings import estimate_rest_pose, load_session
+    from facestream.calibration.selection import RANK_RTOL, RankDeficientError, numerical_rank
 
     lay = default_layout()
     rng = np.random.default_rng(0)

@@ -7,10 +7,9 @@ from math import comb
 
 import numpy as np
 import pytest
-
-from calibration.matrix import CalibrationError
-from calibration.selection import residual_fro, select, triangular_factor
-from calibration.stability import (
+from facestream.calibration.matrix import CalibrationError
+from facestream.calibration.selection import residual_fro, select, triangular_factor
+from facestream.calibration.stability import (
     compare_selections,
     jaccard,
     kuncheva,

@@ -8,10 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.linalg
-
-from calibration.layout import default_layout
-from calibration.recordings import estimate_rest_pose, load_recording, load_session
-from calibration.synth import (
+from facestream.calibration.layout import default_layout
+from facestream.calibration.recordings import estimate_rest_pose, load_recording, load_session
+from facestream.calibration.synth import (
     HEAD_FIXED_NAMES,
     SOURCE_NAMES,
     generate_session,

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import pytest
+from facestream.protocol.cobs import cobs_decode, cobs_encode, max_encoded_length
+from facestream.protocol.errors import CorruptReason, RemoteProtocolError
 from hypothesis import given
 from hypothesis import strategies as st
-
-from protocol.cobs import cobs_decode, cobs_encode, max_encoded_length
-from protocol.errors import CorruptReason, RemoteProtocolError
 
 RUN_254 = bytes(range(1, 255))
 # The examples of the COBS article (Wikipedia, "Consistent Overhead Byte Stuffing").

@@ -6,9 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
-from protocol.errors import LocalProtocolError
-from protocol.features import FEATURE_NAMES, FeatureExtractor
+from facestream.protocol.errors import LocalProtocolError
+from facestream.protocol.features import FEATURE_NAMES, FeatureExtractor
 
 NAMES = ["FH", "NBR", "LIP_LC", "LIP_UC", "LIP_RC", "LIP_LCN", "CHIN_C"]
 REST = np.array(
@@ -78,7 +77,7 @@ def test_missing_names_are_refused_at_construction() -> None:
 
 
 def test_default_layout_ids() -> None:
-    layout_mod = pytest.importorskip("calibration.layout")
+    layout_mod = pytest.importorskip("facestream.calibration.layout")
     layout = layout_mod.default_layout()
     ex = FeatureExtractor.from_layout(layout)
     ids = [layout.ids[i] for i in ex.indices]

@@ -6,9 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
-from protocol.errors import LocalProtocolError, ProtocolError
-from protocol.frames import MarkerFrame, frames_equal
+from facestream.protocol.errors import LocalProtocolError, ProtocolError
+from facestream.protocol.frames import MarkerFrame, frames_equal
 
 P = (1.0, 2.0, 3.0)
 

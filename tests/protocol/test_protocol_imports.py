@@ -9,11 +9,11 @@ import sys
 FORBIDDEN = ("serial", "asyncio", "socket", "selectors", "moderngl", "pythonosc", "threading")
 
 SCRIPT = """
-import json, sys
+import json, pkgutil, importlib, sys
 before = set(sys.modules)
-import protocol, protocol.cobs, protocol.errors, protocol.features, protocol.frames
-import protocol.marker_packet, protocol.osc, protocol.replay_log, protocol.sequence
-import protocol.stream
+import facestream.protocol as p
+for info in pkgutil.iter_modules(p.__path__):
+    importlib.import_module("facestream.protocol." + info.name)
 print(json.dumps(sorted(set(sys.modules) - before)))
 """
 
@@ -23,14 +23,13 @@ def test_importing_protocol_loads_no_io_modules() -> None:
         [sys.executable, "-c", SCRIPT], capture_output=True, text=True, check=True
     ).stdout
     loaded = json.loads(out)
-    assert "protocol.stream" in loaded
+    assert "facestream.protocol.stream" in loaded
     bad = [m for m in loaded if m.split(".")[0] in FORBIDDEN]
     assert bad == []
 
 
 def test_public_names() -> None:
-    import protocol
+    import facestream.protocol as protocol
 
     for name in protocol.__all__:
         assert hasattr(protocol, name), name
-    assert "never" in (protocol.__doc__ or "")

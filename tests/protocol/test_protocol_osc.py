@@ -8,12 +8,9 @@ import struct
 
 import numpy as np
 import pytest
-from pythonosc.osc_bundle import OscBundle
-from pythonosc.osc_message import OscMessage
-
-from protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
-from protocol.frames import MarkerFrame, frames_equal
-from protocol.osc import (
+from facestream.protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+from facestream.protocol.frames import MarkerFrame, frames_equal
+from facestream.protocol.osc import (
     OscFrameEncoder,
     OscOutputLayout,
     decode_osc_input,
@@ -24,6 +21,8 @@ from protocol.osc import (
     osc_string,
     unix_to_ntp,
 )
+from pythonosc.osc_bundle import OscBundle
+from pythonosc.osc_message import OscMessage
 
 NAMES57 = [f"M{i:02d}" for i in range(57)]
 RNG = np.random.default_rng(3)

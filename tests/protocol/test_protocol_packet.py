@@ -7,12 +7,9 @@ import struct
 import zlib
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
-from protocol.frames import MarkerFrame, frames_equal
-from protocol.marker_packet import (
+from facestream.protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+from facestream.protocol.frames import MarkerFrame, frames_equal
+from facestream.protocol.marker_packet import (
     MAX_PACKET_SIZE,
     MAX_SERIAL_FRAME_SIZE,
     decode_packet,
@@ -21,6 +18,8 @@ from protocol.marker_packet import (
     encode_serial,
     packet_size,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 FRAME = MarkerFrame(5, 1000, (36, 40), ((0.5, -56.25, 103.125), (-0.25, -68.0, 101.5)))
 

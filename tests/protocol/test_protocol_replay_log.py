@@ -5,11 +5,8 @@ from __future__ import annotations
 import contextlib
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
-from protocol.replay_log import (
+from facestream.protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+from facestream.protocol.replay_log import (
     RECORD_SYNC,
     CorruptRecord,
     LogDecoder,
@@ -19,6 +16,8 @@ from protocol.replay_log import (
     encode_header,
     encode_record,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 HEADER = LogHeader(
     layout_name="face57",

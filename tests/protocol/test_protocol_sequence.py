@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import pytest
-
-from protocol.errors import LocalProtocolError
-from protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
+from facestream.protocol.errors import LocalProtocolError
+from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
 
 K = SequenceEventKind
 TOP = 2**32 - 1

@@ -6,18 +6,17 @@ import math
 import random
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from protocol.errors import CorruptReason, LocalProtocolError
-from protocol.frames import MarkerFrame, frames_equal
-from protocol.marker_packet import (
+from facestream.protocol.errors import CorruptReason, LocalProtocolError
+from facestream.protocol.frames import MarkerFrame, frames_equal
+from facestream.protocol.marker_packet import (
     MAX_SERIAL_FRAME_SIZE,
     decode_packet,
     encode_packet,
     encode_serial,
 )
-from protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
+from facestream.protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 def make_frames(n: int, k: int = 10, seed: int = 0) -> list[MarkerFrame]:

@@ -11,20 +11,21 @@ import struct
 
 import numpy as np
 import pytest
-from protocol_spec_vectors import floats, load_vectors
-from pythonosc.osc_bundle import OscBundle
-from pythonosc.osc_message import OscMessage
-
-from protocol.frames import MarkerFrame, frames_equal
-from protocol.marker_packet import decode_packet, decode_serial, encode_packet, encode_serial
-from protocol.osc import (
+from facestream.protocol.frames import MarkerFrame, frames_equal
+from facestream.protocol.marker_packet import (
+    decode_packet,
+    decode_serial,
+    encode_packet,
+    encode_serial,
+)
+from facestream.protocol.osc import (
     OscFrameEncoder,
     OscOutputLayout,
     decode_osc_input,
     encode_osc_bundle,
     encode_osc_input,
 )
-from protocol.replay_log import (
+from facestream.protocol.replay_log import (
     LogDecoder,
     LogHeader,
     LogRecord,
@@ -32,7 +33,10 @@ from protocol.replay_log import (
     encode_header,
     encode_record,
 )
-from protocol.stream import CorruptFrame, StreamDecoder
+from facestream.protocol.stream import CorruptFrame, StreamDecoder
+from protocol_spec_vectors import floats, load_vectors
+from pythonosc.osc_bundle import OscBundle
+from pythonosc.osc_message import OscMessage
 
 PACKETS = load_vectors("vector")
 LOGS = load_vectors("log-vector")

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from calibration.layout import default_layout
+from facestream.calibration.layout import default_layout
 
 LAYOUT = default_layout()
 REST = LAYOUT.rest_positions_mm
@@ -20,7 +19,7 @@ UPPER_LIP = LAYOUT.index_of_name("LIP_UC")
 
 @pytest.fixture(scope="session")
 def gl_session():
-    from renderer.context import RendererUnavailable, create_context
+    from facestream.renderer.context import RendererUnavailable, create_context
 
     try:
         ctx = create_context()
@@ -41,7 +40,7 @@ def ctx(gl_session):
 @pytest.fixture(scope="session")
 def lip_mesh():
     """A mesh whose only driver is the lower-lip marker (C = e_lower_lip)."""
-    from calibration.mesh import mesh_for_model
+    from facestream.calibration.mesh import mesh_for_model
 
     c = np.zeros((1, LAYOUT.n_markers))
     c[0, LOWER_LIP] = 1.0
@@ -50,7 +49,7 @@ def lip_mesh():
 
 @pytest.fixture(scope="session")
 def lip_model(lip_mesh):
-    from calibration.model_file import RegionModelFile
+    from facestream.calibration.model_file import RegionModelFile
 
     c = np.zeros((1, LAYOUT.n_markers))
     c[0, LOWER_LIP] = 1.0

@@ -7,10 +7,9 @@ import dataclasses
 import moderngl
 import numpy as np
 import pytest
-
-from calibration.layout import default_layout
-from renderer.context import RendererError, RendererUnavailable, create_context
-from renderer.face import FaceRenderer, camera_matrices
+from facestream.calibration.layout import default_layout
+from facestream.renderer.context import RendererError, RendererUnavailable, create_context
+from facestream.renderer.face import FaceRenderer, camera_matrices
 
 SIZE = (96, 96)
 LAYOUT = default_layout()
@@ -146,7 +145,7 @@ def test_missing_gl_names_the_debian_packages(monkeypatch) -> None:
 
 
 def test_sliced_draw_renders_exactly_like_one_draw(ctx, lip_mesh, monkeypatch) -> None:
-    import renderer.face as face
+    import facestream.renderer.face as face
 
     d = np.array([[0.5, -5.0, 1.0]])
     with FaceRenderer(ctx, lip_mesh, size=SIZE, show_markers=True) as sliced:
@@ -160,7 +159,7 @@ def test_sliced_draw_renders_exactly_like_one_draw(ctx, lip_mesh, monkeypatch) -
 
 
 def test_locality_order_is_a_permutation_with_unused_vertices_last() -> None:
-    from renderer.face import locality_order
+    from facestream.renderer.face import locality_order
 
     rng = np.random.default_rng(3)
     vertices = rng.normal(size=(7, 3))

@@ -5,10 +5,9 @@ from __future__ import annotations
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-
-from calibration.layout import default_layout
-from calibration.model_file import save_model
-from service.cli import main
+from facestream.calibration.layout import default_layout
+from facestream.calibration.model_file import save_model
+from facestream.service.cli import main
 
 LAYOUT = default_layout()
 REST = LAYOUT.rest_positions_mm
@@ -39,7 +38,7 @@ def model_path(tmp_path, lip_model):
 
 
 def test_side_by_side_of_one_c3d_sentence(tmp_path, model_path, gl_session, capsys) -> None:
-    from calibration.c3d_io import write_c3d
+    from facestream.calibration.c3d_io import write_c3d
 
     sentence = tmp_path / "s01.c3d"
     write_c3d(sentence, LAYOUT.names, _sentence_positions(), 120.0)
@@ -53,7 +52,7 @@ def test_side_by_side_of_one_c3d_sentence(tmp_path, model_path, gl_session, caps
 
 
 def test_folder_renders_the_requested_sentences_as_png(tmp_path, model_path, gl_session) -> None:
-    from calibration.c3d_io import write_c3d
+    from facestream.calibration.c3d_io import write_c3d
 
     folder = tmp_path / "session"
     folder.mkdir()
@@ -67,10 +66,10 @@ def test_folder_renders_the_requested_sentences_as_png(tmp_path, model_path, gl_
 
 
 def test_replay_log_is_decoded_through_protocol(tmp_path, model_path, gl_session) -> None:
-    from protocol.frames import MarkerFrame
-    from protocol.marker_packet import encode_packet
-    from protocol.replay_log import LogHeader
-    from service.logfile import LogWriter
+    from facestream.protocol.frames import MarkerFrame
+    from facestream.protocol.marker_packet import encode_packet
+    from facestream.protocol.replay_log import LogHeader
+    from facestream.service.logfile import LogWriter
 
     log = tmp_path / "b.log"
     header = LogHeader(layout_name=LAYOUT.name, rate_hz=120.0, source="test", framing="udp",
@@ -102,7 +101,7 @@ def test_bad_arguments_give_one_line_errors(tmp_path, model_path, capsys) -> Non
 
 
 def test_out_suffix_is_checked(tmp_path, model_path, capsys) -> None:
-    from service.commands.render import RenderCommandError, check_out_path
+    from facestream.service.commands.render import RenderCommandError, check_out_path
 
     assert check_out_path("anim.mp4") == "video"
     assert check_out_path(str(tmp_path / "frames")) == "frames"
@@ -121,7 +120,7 @@ def test_out_suffix_is_checked(tmp_path, model_path, capsys) -> None:
 
 
 def test_label_panel_draws_into_the_corner_only() -> None:
-    from service.commands.render import label_panel
+    from facestream.service.commands.render import label_panel
 
     image = np.full((128, 128, 3), 90, dtype=np.uint8)
     out = label_panel(image, "model: 3 selected markers")
@@ -135,7 +134,7 @@ def test_label_panel_draws_into_the_corner_only() -> None:
 
 
 def test_side_by_side_panels_are_labelled(tmp_path, model_path, gl_session) -> None:
-    from calibration.c3d_io import write_c3d
+    from facestream.calibration.c3d_io import write_c3d
 
     sentence = tmp_path / "s01.c3d"
     write_c3d(sentence, LAYOUT.names, _sentence_positions(), 120.0)
@@ -152,8 +151,8 @@ def test_c3d_input_uses_the_models_head_markers(tmp_path) -> None:
     import argparse
     from types import SimpleNamespace
 
-    from service.commands._loader_options import add_loader_arguments
-    from service.commands.render import _load_kwargs
+    from facestream.service.commands._loader_options import add_loader_arguments
+    from facestream.service.commands.render import _load_kwargs
 
     parser = argparse.ArgumentParser()
     add_loader_arguments(parser, rest_frames=False)

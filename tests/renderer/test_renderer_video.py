@@ -5,10 +5,9 @@ from __future__ import annotations
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-
-from renderer.context import RendererError
-from renderer.face import FaceRenderer
-from renderer.video import ArrayWriter, Mp4Writer, PngFolderWriter, open_writer
+from facestream.renderer.context import RendererError
+from facestream.renderer.face import FaceRenderer
+from facestream.renderer.video import ArrayWriter, Mp4Writer, PngFolderWriter, open_writer
 
 
 def _frames(n: int, size=(48, 64)) -> list[np.ndarray]:
@@ -80,7 +79,7 @@ def test_writers_reject_bad_frames_and_rates(tmp_path) -> None:
 
 
 def test_region_views_are_rendered_per_selected_marker(tmp_path, ctx, lip_model) -> None:
-    from renderer.region_view import render_region_views
+    from facestream.renderer.region_view import render_region_views
 
     paths = render_region_views(lip_model, tmp_path / "regions", ctx=ctx, size=(128, 128))
     assert [p.name for p in paths] == ["region_01_LIP_LCN.png"]

@@ -38,7 +38,7 @@ def model():
 @pytest.fixture
 def model_path(tmp_path: Path, model) -> Path:
     p = tmp_path / "model.npz"
-    from calibration.model_file import save_model
+    from facestream.calibration.model_file import save_model
 
     save_model(p, model)
     return p

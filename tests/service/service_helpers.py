@@ -19,10 +19,9 @@ import asyncio
 import socket
 
 import numpy as np
-
-from calibration.layout import default_layout
-from calibration.model_file import MeshData, RegionModelFile
-from protocol.frames import MarkerFrame
+from facestream.calibration.layout import default_layout
+from facestream.calibration.model_file import MeshData, RegionModelFile
+from facestream.protocol.frames import MarkerFrame
 
 __all__ = [
     "HEAD_IDS",

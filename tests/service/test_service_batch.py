@@ -3,7 +3,7 @@
 ``FramePipeline.process_batch`` (stacked Kabsch, one GEMM for all markers and
 the mesh), the batch packet decoder and the batch OSC encoder are checked
 frame by frame against ``FramePipeline.process``, ``protocol`` decoding and
-``protocol.osc.OscFrameEncoder``: head motion, occluded and absent markers,
+``facestream.protocol.osc.OscFrameEncoder``: head motion, occluded and absent markers,
 held frames, corrupt packets in the middle of a batch.
 """
 
@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from facestream.protocol.frames import MarkerFrame
+from facestream.service.pipeline import FLAG_HEAD_POSE, FLAG_HELD, FramePipeline
 from service_helpers import build_model, disp_at, make_frame, osc_messages
-
-from protocol.frames import MarkerFrame
-from service.pipeline import FLAG_HEAD_POSE, FLAG_HELD, FramePipeline
 
 
 def _rot(angle_rad: float, axis: int) -> np.ndarray:
@@ -128,15 +127,15 @@ def test_batch_held_first_frame_repeats_rest():
 
 
 def _packets(model, frames, *, serial: bool):
-    from protocol.marker_packet import encode_packet, encode_serial
+    from facestream.protocol.marker_packet import encode_packet, encode_serial
 
     return [encode_serial(f) if serial else encode_packet(f) for f in frames]
 
 
 @pytest.mark.parametrize("serial", [True, False])
 def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
-    from protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
-    from service.fastpath import PacketBatchDecoder, RawPacket, stack_run
+    from facestream.protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
+    from facestream.service.fastpath import PacketBatchDecoder, RawPacket, stack_run
 
     model = build_model()
     frames = _moving_head_frames(model, 30, occlude_every=4)
@@ -152,7 +151,7 @@ def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
         import struct
         import zlib
 
-        from protocol.marker_packet import encode_packet
+        from facestream.protocol.marker_packet import encode_packet
 
         # A well-formed packet whose two records carry the same id (40).
         ok = encode_packet(MarkerFrame(99, 1, (40, 41), ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))))
@@ -204,7 +203,7 @@ def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
 
 @pytest.mark.parametrize("layout", ["compact", "per-marker", "features"])
 def test_batch_osc_encoding_matches_frame_encoder(layout):
-    from service.protocol_adapters import make_frame_encoder
+    from facestream.service.protocol_adapters import make_frame_encoder
 
     model = build_model()
     frames = _moving_head_frames(model, 24, occlude_every=5)
@@ -238,7 +237,7 @@ def test_batch_osc_encoding_matches_frame_encoder(layout):
 
 
 def test_latency_recorder_batch_add_equals_one_by_one():
-    from service.status import LatencyRecorder
+    from facestream.service.status import LatencyRecorder
 
     rng = np.random.default_rng(3)
     receive = [int(v) for v in rng.integers(0, 3_000_000, size=150)]

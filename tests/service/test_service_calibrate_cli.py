@@ -1,7 +1,7 @@
 """End-to-end tests of ``facestream calibrate``, ``compare`` and ``regions``.
 
-Small synthetic sessions (6 sentences each, ``calibration.synth``) loaded
-through ``calibration.recordings`` keep this fast.
+Small synthetic sessions (6 sentences each, ``facestream.calibration.synth``) loaded
+through ``facestream.calibration.recordings`` keep this fast.
 """
 
 from __future__ import annotations
@@ -11,15 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from calibration.layout import default_layout
-from calibration.model_file import load_model
-from service.cli import main
+from facestream.calibration.layout import default_layout
+from facestream.calibration.model_file import load_model
+from facestream.service.cli import main
 
 
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory) -> Path:
-    from calibration.synth import write_sessions
+    from facestream.calibration.synth import write_sessions
 
     out = tmp_path_factory.mktemp("synth")
     write_sessions(out, n_sentences=6)
@@ -119,7 +118,7 @@ HEADS = ("FH_R", "FH_C", "FH_L", "NBR")
 @pytest.fixture(scope="module")
 def moving_head(tmp_path_factory) -> Path:
     """Four sentences in lab coordinates with rigid head motion."""
-    from calibration.synth import write_sessions
+    from facestream.calibration.synth import write_sessions
 
     out = tmp_path_factory.mktemp("synth_head")
     write_sessions(out, sessions=("a",), n_sentences=4, head_motion=True)
@@ -167,7 +166,7 @@ def test_calibrate_rejects_an_empty_train_range(sessions: Path, tmp_path: Path, 
 
 
 def test_no_resample_refuses_another_rate(tmp_path: Path, capsys) -> None:
-    from calibration.c3d_io import write_c3d
+    from facestream.calibration.c3d_io import write_c3d
 
     lay = default_layout()
     rng = np.random.default_rng(0)
@@ -184,7 +183,7 @@ def test_no_resample_refuses_another_rate(tmp_path: Path, capsys) -> None:
 
 def test_label_map_and_rest_frames_reach_calibrate(sessions: Path, tmp_path: Path,
                                                    capsys) -> None:
-    from calibration.c3d_io import read_marker_file, write_c3d
+    from facestream.calibration.c3d_io import read_marker_file, write_c3d
 
     lay = default_layout()
     folder = tmp_path / "renamed"
@@ -212,7 +211,7 @@ def test_label_map_and_rest_frames_reach_calibrate(sessions: Path, tmp_path: Pat
 
 
 def test_every_loading_command_has_the_same_loader_options() -> None:
-    from service.cli import build_parser
+    from facestream.service.cli import build_parser
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
@@ -268,7 +267,7 @@ def test_regions_map_and_3d_names_differ_only_in_suffix(sessions: Path, tmp_path
 
 def test_regions_3d_views_are_renamed_beside_the_maps(sessions: Path, tmp_path: Path,
                                                      monkeypatch) -> None:
-    import renderer.region_view as region_view
+    import facestream.renderer.region_view as region_view
 
     def fake_views(model, out_dir, **_):  # what the renderer writes: region_<order>_<name>.png
         paths = []

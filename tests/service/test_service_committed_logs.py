@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from protocol.frames import MarkerFrame
-from protocol.stream import StreamDecoder
-from service.logfile import read_log
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.stream import StreamDecoder
+from facestream.service.logfile import read_log
 
 LOG_DIR = Path(__file__).resolve().parents[2] / "replay_logs"
 LOGS = sorted(LOG_DIR.glob("*.log"))

@@ -5,10 +5,15 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from service.config import ConfigError, ServeConfig, load_toml, merge_config, parse_host_port
-from service.sources import parse_source_url
-from service.status import LatencyRecorder, SinkStatus, StatusSnapshot, format_status
+from facestream.service.config import (
+    ConfigError,
+    ServeConfig,
+    load_toml,
+    merge_config,
+    parse_host_port,
+)
+from facestream.service.sources import parse_source_url
+from facestream.service.status import LatencyRecorder, SinkStatus, StatusSnapshot, format_status
 
 
 def test_toml_then_command_line(tmp_path):

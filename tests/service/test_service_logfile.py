@@ -1,4 +1,4 @@
-"""service.logfile: atomic creation, appending, crash recovery, fuzzed files."""
+"""facestream.service.logfile: atomic creation, appending, crash recovery, fuzzed files."""
 
 from __future__ import annotations
 
@@ -6,11 +6,10 @@ import os
 from pathlib import Path
 
 import pytest
+from facestream.protocol.replay_log import LogHeader, LogRecord
+from facestream.service.logfile import LogFileError, LogWriter, iter_log, read_log
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from protocol.replay_log import LogHeader, LogRecord
-from service.logfile import LogFileError, LogWriter, iter_log, read_log
 
 HEADER = LogHeader(
     layout_name="face57",
@@ -147,8 +146,8 @@ def test_killed_writer_loses_no_appended_record(tmp_path: Path) -> None:
     child = textwrap.dedent(
         f"""
         import sys, time
-        from protocol.replay_log import LogHeader
-        from service.logfile import LogWriter
+        from facestream.protocol.replay_log import LogHeader
+        from facestream.service.logfile import LogWriter
         header = LogHeader(layout_name="face57", rate_hz=120.0, source="test://kill",
                            framing="udp", model_id=None, start_unix_ns=0)
         log = LogWriter({str(path)!r}, header, flush_interval_s=None)

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import encode_packet
+from facestream.service.pipeline import FLAG_FILLED, FramePipeline
+from facestream.service.server import Ingest
+from facestream.service.status import ServerStats
 from service_helpers import build_model, expected_positions, make_frame
-
-from protocol.frames import MarkerFrame
-from protocol.marker_packet import encode_packet
-from service.pipeline import FLAG_FILLED, FramePipeline
-from service.server import Ingest
-from service.status import ServerStats
 
 
 @pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])

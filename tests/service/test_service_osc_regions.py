@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from facestream.service.commands.serve import register
+from facestream.service.pipeline import FramePipeline
+from facestream.service.protocol_adapters import make_frame_encoder
 from service_helpers import build_model, disp_at, make_frame, osc_messages
-
-from service.commands.serve import register
-from service.pipeline import FramePipeline
-from service.protocol_adapters import make_frame_encoder
 
 
 @pytest.mark.parametrize("regions", [False, True])

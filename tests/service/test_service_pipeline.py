@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from facestream.calibration.kabsch import RigidTransform
+from facestream.protocol.frames import MarkerFrame
+from facestream.service.pipeline import FLAG_FILLED, FLAG_HEAD_POSE, FLAG_HELD, FramePipeline
 from service_helpers import build_model, disp_at, expected_positions, make_frame
-
-from calibration.kabsch import RigidTransform
-from protocol.frames import MarkerFrame
-from service.pipeline import FLAG_FILLED, FLAG_HEAD_POSE, FLAG_HELD, FramePipeline
 
 
 def test_reconstruction_is_rest_plus_ct_disp(model):
@@ -129,8 +128,8 @@ def test_coefficient_shape_mismatch_is_a_clear_error(model):
 
 
 def test_fast_rigid_equals_calibration_kabsch():
-    from calibration.kabsch import fit_rigid
-    from service.pipeline import fast_rigid
+    from facestream.calibration.kabsch import fit_rigid
+    from facestream.service.pipeline import fast_rigid
 
     rng = np.random.default_rng(3)
     for _ in range(20):
@@ -156,7 +155,7 @@ def test_fast_rigid_equals_calibration_kabsch():
 
 
 def test_pipeline_accepts_calibration_kabsch(model):
-    from calibration.kabsch import fit_rigid
+    from facestream.calibration.kabsch import fit_rigid
 
     frame = make_frame(model, 7, extra_ids=(1, 2, 3))
     a = FramePipeline(model).process(frame).positions_mm.copy()

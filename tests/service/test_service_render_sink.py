@@ -1,7 +1,7 @@
 """``facestream serve --render``: the GL renderer sink writes real frames.
 
 Needs a headless OpenGL context (EGL); skipped cleanly without one. The
-model's mesh comes from :func:`calibration.mesh.mesh_for_model` (the same
+model's mesh comes from :func:`facestream.calibration.mesh.mesh_for_model` (the same
 default face surface ``facestream calibrate --mesh default`` stores).
 """
 
@@ -13,21 +13,20 @@ import io
 
 import numpy as np
 import pytest
+from facestream.calibration.model_file import save_model
+from facestream.protocol.marker_packet import encode_packet
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.config import ServeConfig
+from facestream.service.logfile import LogWriter
+from facestream.service.server import StreamServer
 from service_helpers import build_model, make_frame
-
-from calibration.model_file import save_model
-from protocol.marker_packet import encode_packet
-from protocol.replay_log import LogHeader
-from service.config import ServeConfig
-from service.logfile import LogWriter
-from service.server import StreamServer
 
 pytestmark = pytest.mark.gl
 
 
 @pytest.fixture(scope="module")
 def egl():
-    context = pytest.importorskip("renderer.context")
+    context = pytest.importorskip("facestream.renderer.context")
     try:
         ctx = context.create_context()
     except context.RendererUnavailable as exc:
@@ -37,7 +36,7 @@ def egl():
 
 @pytest.fixture(scope="module")
 def mesh_model():
-    from calibration.mesh import mesh_for_model
+    from facestream.calibration.mesh import mesh_for_model
 
     model = build_model()
     cols = [model.layout.index_of_id(i) for i in model.selected_ids]
@@ -96,7 +95,7 @@ async def test_serve_renders_a_replay(egl, mesh_model, tmp_path, target):
 
 
 def test_serve_cli_render_to_frames(egl, mesh_model, tmp_path):
-    from service.cli import main
+    from facestream.service.cli import main
 
     model_path = tmp_path / "model.npz"
     save_model(model_path, mesh_model)

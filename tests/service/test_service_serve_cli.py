@@ -13,14 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from facestream.calibration.model_file import save_model
+from facestream.protocol.marker_packet import encode_packet
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.logfile import LogWriter, read_log
 from service_helpers import build_model, expected_positions, make_frame
 
-from calibration.model_file import save_model
-from protocol.marker_packet import encode_packet
-from protocol.replay_log import LogHeader
-from service.logfile import LogWriter, read_log
-
-FACESTREAM = [sys.executable, "-m", "service"]
+FACESTREAM = [sys.executable, "-m", "facestream.service"]
 
 
 def free_udp_port() -> int:

@@ -1,6 +1,6 @@
 """The server end to end: sources in, OSC out with values checked against the model, faults.
 
-Every test runs the real :class:`service.server.StreamServer` on the test's
+Every test runs the real :class:`facestream.service.server.StreamServer` on the test's
 loop with real sockets on 127.0.0.1 (port 0), real pyserial ports (``loop://``,
 a pty pair, ``socket://``) and checks what a local OSC receiver got. Each test
 body runs under ``asyncio.timeout`` so nothing can hang.
@@ -15,6 +15,12 @@ import socket
 
 import numpy as np
 import pytest
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import encode_packet, encode_serial
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.config import ConfigError, ServeConfig
+from facestream.service.logfile import LogWriter, read_log
+from facestream.service.server import StreamServer
 from service_helpers import (
     build_model,
     expected_positions,
@@ -22,13 +28,6 @@ from service_helpers import (
     osc_messages,
     start_collector,
 )
-
-from protocol.frames import MarkerFrame
-from protocol.marker_packet import encode_packet, encode_serial
-from protocol.replay_log import LogHeader
-from service.config import ConfigError, ServeConfig
-from service.logfile import LogWriter, read_log
-from service.server import StreamServer
 
 pytestmark = pytest.mark.asyncio
 TIMEOUT_S = 15
@@ -132,7 +131,7 @@ async def test_udp_allow_list_and_remote_bind(model):
 
 
 async def test_busy_udp_port_is_a_clear_error(model):
-    from service.config import SourceError
+    from facestream.service.config import SourceError
 
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     busy.bind(("127.0.0.1", 0))
@@ -394,7 +393,7 @@ def write_log(path, model, frames, *, framing="udp", period_us=8333):
 async def test_golden_replay_to_osc(model, tmp_path):
     log = tmp_path / "golden.log"
     write_log(log, model, [make_frame(model, i) for i in range(30)])
-    from service.protocol_adapters import read_replay
+    from facestream.service.protocol_adapters import read_replay
 
     replay = read_replay(log)
     async with asyncio.timeout(TIMEOUT_S):
@@ -480,7 +479,7 @@ async def test_multiple_osc_targets_get_the_same_frames(model):
 
 
 async def test_slow_sink_drops_oldest_and_never_blocks(model):
-    from service.sinks import DropOldestQueue
+    from facestream.service.sinks import DropOldestQueue
 
     q = DropOldestQueue(3)
     for i in range(10):
@@ -525,7 +524,7 @@ async def test_mesh_model_runs(tmp_path):
 
 
 async def test_osc_input_source(model):
-    from protocol.osc import encode_osc_input
+    from facestream.protocol.osc import encode_osc_input
 
     async with asyncio.timeout(TIMEOUT_S):
         rx, coll, port = await start_collector()
@@ -562,14 +561,14 @@ async def test_render_without_mesh_says_so_and_keeps_running(model, tmp_path):
 
 async def test_lsl_outlet_channels(model):
     pylsl = pytest.importorskip("pylsl")
-    from service.sinks import LslSink
+    from facestream.service.sinks import LslSink
 
     try:
         sink = LslSink([f"{n}_{a}" for n in model.layout.names for a in "xyz"], 120.0,
                        name="facestream-test", model_id=model.model_id)
     except Exception as exc:  # liblsl missing from the wheel's platform
         pytest.skip(f"liblsl not usable here: {exc}")
-    from service.pipeline import FramePipeline
+    from facestream.service.pipeline import FramePipeline
 
     res = FramePipeline(model).process(make_frame(model, 1))
     sink.offer(res, 0)

@@ -9,18 +9,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from protocol.frames import MarkerFrame
-from protocol.stream import StreamDecoder, decode_datagram
-from service.commands.stream_log import (
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.stream import StreamDecoder, decode_datagram
+from facestream.service.commands.stream_log import (
     StreamLogError,
     build_stream_log,
     parse_sentence_range,
     streamed_ids,
 )
-from service.logfile import read_log
+from facestream.service.logfile import read_log
 
-layout_mod = pytest.importorskip("calibration.layout")
+layout_mod = pytest.importorskip("facestream.calibration.layout")
 LAYOUT = layout_mod.default_layout()
 
 
@@ -125,7 +124,7 @@ def test_wrong_rate_is_refused(tmp_path: Path) -> None:
 
 
 def test_cli_reports_errors_without_traceback(tmp_path: Path, capsys) -> None:
-    from service.cli import main
+    from facestream.service.cli import main
 
     code = main(
         [
@@ -143,10 +142,10 @@ def test_cli_reports_errors_without_traceback(tmp_path: Path, capsys) -> None:
 
 
 def test_cli_end_to_end_from_c3d_files(tmp_path: Path, capsys) -> None:
-    c3d_io = pytest.importorskip("calibration.c3d_io")
-    pytest.importorskip("calibration.recordings")
-    model_file = pytest.importorskip("calibration.model_file")
-    from service.cli import main
+    c3d_io = pytest.importorskip("facestream.calibration.c3d_io")
+    pytest.importorskip("facestream.calibration.recordings")
+    model_file = pytest.importorskip("facestream.calibration.model_file")
+    from facestream.service.cli import main
 
     session = tmp_path / "session"
     session.mkdir()
@@ -176,9 +175,9 @@ def test_cli_end_to_end_from_c3d_files(tmp_path: Path, capsys) -> None:
 
 
 def test_cli_keeps_lab_coordinates_and_takes_the_loader_options(tmp_path: Path, capsys) -> None:
-    from calibration.c3d_io import write_c3d
-    from calibration.model_file import RegionModelFile, save_model
-    from service.cli import main
+    from facestream.calibration.c3d_io import write_c3d
+    from facestream.calibration.model_file import RegionModelFile, save_model
+    from facestream.service.cli import main
 
     session = tmp_path / "session"
     session.mkdir()

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+from facestream.protocol.marker_packet import encode_packet
+from facestream.service.pipeline import FramePipeline
+from facestream.service.server import Ingest
+from facestream.service.status import ServerStats
 from service_helpers import build_model, expected_positions, make_frame
-
-from protocol.marker_packet import encode_packet
-from service.pipeline import FramePipeline
-from service.server import Ingest
-from service.status import ServerStats
 
 
 class CountingSink:
