@@ -6,11 +6,12 @@ this module only opens, writes, flushes and reads files.
 Writing. :class:`LogWriter` creates the file atomically: the header is
 written to a temporary file in the same folder, fsynced and renamed into
 place, so a file at the log's path always starts with a complete header.
-Records are then appended through a buffered file. The caller flushes at
-least once a second (:meth:`LogWriter.flush`, or ``flush_interval_s`` for an
-automatic flush on append), so a crash loses at most about a second of data;
-only the last, partially written record can be damaged, and the reader
-recovers everything before it. :meth:`LogWriter.close` flushes and fsyncs.
+Records are then appended unbuffered: each one reaches the OS in one write,
+so a killed process loses no appended record, and only the last, partially
+written record can be damaged (the reader recovers everything before it).
+Durability against a power cut needs fsync: the server's recorder calls
+:meth:`LogWriter.sync` every 0.5 s off the event loop; :meth:`LogWriter.close`
+fsyncs too.
 
 Reading. :func:`read_log` feeds the file through
 :class:`facestream.protocol.replay_log.LogDecoder` in chunks and returns a
@@ -41,7 +42,16 @@ from facestream.protocol.replay_log import (
     encode_record,
 )
 
-__all__ = ["LogFileError", "LogWriter", "ReadLogResult", "iter_log", "read_log"]
+__all__ = [
+    "LogFileError",
+    "LogWriter",
+    "ReadLogResult",
+    "Replay",
+    "iter_log",
+    "open_recording",
+    "read_log",
+    "read_replay",
+]
 
 _READ_CHUNK = 1 << 16
 
@@ -295,3 +305,55 @@ def read_log(path: str | os.PathLike[str]) -> ReadLogResult:
     return ReadLogResult(
         header, records, reader.truncated, reader.corrupt_records, reader.errors, reader.path
     )
+
+
+@dataclass
+class Replay:
+    """A replay log read into memory for ``serve --source replay://``.
+
+    Attributes
+    ----------
+    kind : str
+        Framing of the payloads: ``serial``, ``udp`` or ``osc``.
+    records : list of (int, bytes)
+        ``(receive_time_us, payload)`` in file order.
+    header : LogHeader
+        The log's metadata.
+    notes : list of str
+        Truncation and corruption reports for the operator.
+    """
+
+    kind: str
+    records: list[tuple[int, bytes]]
+    header: LogHeader
+    notes: list[str] = field(default_factory=list)
+
+
+def read_replay(path: str | os.PathLike[str]) -> Replay:
+    """Read every record of a replay log, its damaged tail recovered.
+
+    Raises
+    ------
+    LogFileError
+        The file is missing or is not a facestream replay log.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise LogFileError(f"replay log {p} not found")
+    result = read_log(p)
+    records = [(r.receive_time_us, r.payload) for r in result.records]
+    notes = list(result.errors)
+    if result.truncated and not notes:
+        notes.append(f"{p}: last record cut short; replaying the {len(records)} complete records")
+    return Replay(result.header.framing, records, result.header, notes)
+
+
+def open_recording(path: str | os.PathLike[str], header: LogHeader) -> LogWriter:
+    """Create a replay log for the server's recorder (never overwrites a file).
+
+    The recorder's clock: ``receive_time_us`` counts from the server start,
+    and the header's ``start_unix_ns`` is the wall clock at that moment. The
+    recorder syncs on its own timer, off the loop, so the writer does no
+    check per packet (``flush_interval_s=None``).
+    """
+    return LogWriter(Path(path), header, flush_interval_s=None)

@@ -20,10 +20,10 @@ last record), stop the renderer thread, close the sockets, and print the
 summary. The exit code of ``facestream serve`` is 0 for every stop except an
 error.
 
-The hot path is :meth:`Ingest.on_data`, called synchronously from the
-transports' callbacks: record raw bytes, decode, track the frame counter,
-reconstruct, hand the result to each sink's ``offer`` (which never blocks).
-Nothing in it awaits, so one loop tick can process every packet that arrived.
+The hot path is :class:`facestream.service.ingest.Ingest`, called
+synchronously from the transports' callbacks: record the raw bytes, decode,
+track the frame counter, reconstruct, hand the batch to each sink's
+``offer_batch`` (which never blocks).
 """
 
 from __future__ import annotations
@@ -35,13 +35,19 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from pathlib import Path
+from typing import TextIO
 
-import numpy as np
+from facestream.calibration.model_file import ModelFileError, RegionModelFile, load_model
+from facestream.protocol.replay_log import LogHeader
 from facestream.service.blas import limit_blas_threads
 from facestream.service.config import ServeConfig, ServeError, parse_host_port
-from facestream.service.pipeline import FramePipeline, MarkerSetReport
-from facestream.service.sinks import LslSink, OscFanout, OscTargetSink, RecorderSink, RendererSink
+from facestream.service.ingest import BatchSink, Ingest
+from facestream.service.logfile import LogFileError, open_recording, read_replay
+from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
+from facestream.service.pipeline import FramePipeline
+from facestream.service.results import MarkerSetReport
+from facestream.service.sinks import LslSink, RecorderSink, RendererSink
 from facestream.service.sources import (
     ReplaySource,
     SerialSource,
@@ -57,7 +63,7 @@ from facestream.service.status import (
     format_summary,
 )
 
-__all__ = ["Ingest", "ServeSummary", "StreamServer", "build_server"]
+__all__ = ["ServeSummary", "StreamServer", "build_server", "load_model_for_serving"]
 
 
 class _StopServer(Exception):
@@ -103,292 +109,6 @@ class ServeSummary:
     text: str = ""
 
 
-class _ArrayFrame:
-    """A decoded frame as the pipeline reads it: ids tuple, positions (m, 3) array (reused)."""
-
-    __slots__ = ("frame_number", "device_time_us", "marker_ids", "positions_mm")
-
-    def __init__(self) -> None:
-        self.frame_number = 0
-        self.device_time_us = 0
-        self.marker_ids: tuple[int, ...] = ()
-        self.positions_mm: Any = None
-
-
-class Ingest:
-    """Record, decode and process every received packet; feed the sinks.
-
-    Parameters
-    ----------
-    pipeline : FramePipeline
-        The reconstruction engine.
-    stats : ServerStats
-        Counters.
-    recorder : RecorderSink, optional
-        Records raw packets before anything else happens to them.
-    fanout : OscFanout, optional
-        The OSC targets.
-    sinks : list
-        Other sinks with ``offer(result, receive_ns)``.
-    say : callable
-        Prints an operator message.
-    """
-
-    def __init__(
-        self,
-        pipeline: FramePipeline,
-        stats: ServerStats,
-        *,
-        recorder: RecorderSink | None = None,
-        fanout: OscFanout | None = None,
-        sinks: list[Any] | None = None,
-        say: Callable[[str], None] = print,
-    ) -> None:
-        from facestream.protocol.sequence import FrameSequenceTracker
-        from facestream.protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
-        from facestream.service.fastpath import (
-            RECORD_DTYPE,
-            PacketBatchDecoder,
-            RawPacket,
-            stack_run,
-        )
-        from facestream.service.protocol_adapters import decode_osc_event
-
-        self.pipeline = pipeline
-        self.stats = stats
-        self.recorder = recorder
-        self.fanout = fanout
-        self.sinks = list(sinks or [])
-        self.say = say
-        self._decoders: dict[str, Any] = {}
-        self._trackers: dict[str, Any] = {}
-        self._stream_decoder = StreamDecoder
-        self._tracker_cls = FrameSequenceTracker
-        self._corrupt_cls = CorruptFrame
-        self._decode_datagram = decode_datagram
-        self._decode_osc = decode_osc_event
-        self._batch_decoder_cls = PacketBatchDecoder
-        self._raw_cls = RawPacket
-        self._stack_run = stack_run
-        self._record_dtype = RECORD_DTYPE
-        self._np_frombuffer = np.frombuffer
-        self._ids_cache: dict[bytes, tuple[int, ...]] = {}
-        self._frame: _ArrayFrame | None = None
-        self._now_ns = time.perf_counter_ns
-        self._t0_ns = time.perf_counter_ns()
-        self._last_error = ""
-
-    def receive_time_us(self, receive_ns: int) -> int:
-        """Microseconds since the server started (the recorder's clock)."""
-        return (receive_ns - self._t0_ns) // 1000
-
-    def on_source_state(self, source: str, state: str) -> None:
-        self.stats.source_state = state.split(": ", 1)[-1] if ": " in state else state
-        self.say(state)
-
-    def warm(self) -> None:
-        """Run the last frame's per-frame work again, sending, counting and recording nothing.
-
-        A source that knows when its next packet is due (the replay) calls this
-        a moment before the deadline. On a machine that idles between 120 Hz
-        frames, the first frame after a sleep runs on cold caches and branch
-        predictors: measured here, the same reconstruction took ~110 us after
-        an 8 ms sleep and ~15 us when warmed 1.5 ms before. The result buffers
-        are rewritten with the values they already hold.
-        """
-        frame = self._frame
-        if frame is None:
-            return
-        pipeline = self.pipeline
-        counters = (
-            pipeline.frames,
-            pipeline.filled_frames,
-            pipeline.held_frames,
-            pipeline.head_frames,
-        )
-        # The OSC encoder's clock (device time -> wall time offset) must not see
-        # an old frame again at a later wall time.
-        encode = self.fanout.encode if self.fanout is not None else None
-        clock_state = getattr(encode, "_offset_s", None)
-        try:
-            result = pipeline.process(frame)
-            if encode is not None:
-                encode(result)
-        except Exception:  # warming is best effort; the real frame reports errors
-            pass
-        finally:
-            (
-                pipeline.frames,
-                pipeline.filled_frames,
-                pipeline.held_frames,
-                pipeline.head_frames,
-            ) = counters
-            if clock_state is not None:
-                encode._offset_s = clock_state  # type: ignore[union-attr]
-
-    def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None:
-        """One transport callback's bytes: record, decode, process, fan out."""
-        self.on_batch(kind, [payload], receive_ns, source)
-
-    def on_batch(
-        self, kind: str, payloads: list[bytes], receive_ns: int | list[int], source: str
-    ) -> None:
-        """Several payloads at once (a replay at speed 0); the same as ``on_data`` for each.
-
-        Every payload is recorded first. Runs of consecutive valid packets
-        with one marker set are then reconstructed and encoded as one batch
-        (:meth:`FramePipeline.process_batch`); a lone packet takes the
-        single-frame path, whose latency is lower.
-        """
-        stats = self.stats
-        stats.packets_in += len(payloads)
-        recorder = self.recorder
-        t0 = self._t0_ns
-        nbytes = 0
-        for j, payload in enumerate(payloads):
-            nbytes += len(payload)
-            if recorder is not None:
-                rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
-                recorder.record((rns - t0) // 1000, payload)
-        stats.bytes_in += nbytes
-        try:
-            if kind == "osc":
-                for j, payload in enumerate(payloads):
-                    rns = receive_ns if isinstance(receive_ns, int) else receive_ns[j]
-                    try:
-                        event = self._decode_osc(payload, max(0, (rns - t0) // 1000))
-                        self._event(event, rns, source)
-                    except Exception as exc:
-                        self._processing_error(exc)
-                return
-            dec = self._decoders.get(source)
-            if dec is None:
-                dec = self._decoders[source] = self._batch_decoder_cls(kind)
-            self._dispatch(dec.decode(payloads, receive_ns), source)
-        except Exception as exc:  # a bug in processing must not lose the stream
-            self._processing_error(exc)
-
-    def _processing_error(self, exc: Exception) -> None:
-        self.stats.processing_errors += 1
-        text = f"{type(exc).__name__}: {exc}"
-        if text != self._last_error:
-            self._last_error = text
-            self.say(f"processing error (frame skipped, stream continues): {text}")
-
-    def _dispatch(self, items: list[Any], source: str) -> None:
-        # Each item (or run of raw packets) has its own guard: a processing bug
-        # costs the frames it is in, never the rest of the chunk.
-        raw_cls = self._raw_cls
-        pending: list[Any] = []
-        for item in items:
-            if type(item) is raw_cls:
-                pending.append(item)
-                continue
-            if pending:
-                self._raw_frames_guarded(pending, source)
-                pending = []
-            try:
-                self._event(item, getattr(item, "receive_ns", 0) or self._now_ns(), source)
-            except Exception as exc:
-                self._processing_error(exc)
-        if pending:
-            self._raw_frames_guarded(pending, source)
-
-    def _raw_frames_guarded(self, packets: list[Any], source: str) -> None:
-        try:
-            self._raw_frames(packets, source)
-        except Exception as exc:  # runs of several packets have their own guard inside
-            self._processing_error(exc)
-
-    def _raw_frames(self, packets: list[Any], source: str) -> None:
-        if len(packets) == 1:
-            p = packets[0]
-            k = p.k
-            rec = self._np_frombuffer(p.data, self._record_dtype, k, 16)
-            key = rec["id"].tobytes()
-            ids = self._ids_cache.get(key)
-            if ids is None:
-                as_tuple = tuple(rec["id"].tolist())
-                if len(set(as_tuple)) != k:  # a repeated id: the protocol's report
-                    self._event(self._decode_datagram(p.data), p.receive_ns, source)
-                    return
-                if len(self._ids_cache) > 256:
-                    self._ids_cache.clear()
-                ids = self._ids_cache[key] = as_tuple
-            self._frame = frame = self._frame or _ArrayFrame()
-            frame.frame_number = p.frame_number
-            frame.device_time_us = p.device_time_us
-            frame.marker_ids = ids
-            frame.positions_mm = rec["xyz"]
-            self._event(frame, p.receive_ns, source)
-            return
-        for run in self._stack_run(packets):
-            if type(run) is not tuple:
-                self._event(run, self._now_ns(), source)
-                continue
-            try:
-                self._batch(run[0], run[1], run[2], source)
-            except Exception as exc:
-                self._processing_error(exc)
-
-    def _batch(self, ids: tuple[int, ...], packets: list[Any], xyz: Any, source: str) -> None:
-        stats = self.stats
-        count = len(packets)
-        stats.frames_in += count
-        tracker = self._trackers.get(source)
-        if tracker is None:
-            tracker = self._trackers[source] = self._tracker_cls()
-        frame_numbers = [p.frame_number for p in packets]
-        observe = tracker.observe
-        for fn in frame_numbers:
-            seq = observe(fn)
-            if seq is not None:
-                self._sequence_event(seq)
-        pipeline = self.pipeline
-        batch = pipeline.process_batch(
-            frame_numbers, [p.device_time_us for p in packets], ids, xyz
-        )
-        receive_ns = [p.receive_ns for p in packets]
-        view = pipeline.frame_view
-        fanout = self.fanout
-        if fanout is not None:
-            fanout.offer_batch(batch, receive_ns, view)
-        for sink in self.sinks:
-            offer_batch = getattr(sink, "offer_batch", None)
-            if offer_batch is not None:
-                offer_batch(batch, receive_ns, view)
-            else:
-                for i in range(count):
-                    sink.offer(view(batch, i), receive_ns[i])
-        stats.frames_out += count
-
-    def _sequence_event(self, seq: Any) -> None:
-        kind = seq.kind.value
-        text = f"{kind} at frame {seq.frame_number} (previous {seq.previous}"
-        text += f", {seq.missing} missing)" if seq.missing else ")"
-        self.stats.count_sequence(kind, text)
-
-    def _event(self, event: Any, receive_ns: int, source: str) -> None:
-        stats = self.stats
-        if type(event) is self._corrupt_cls:
-            stats.count_corrupt(event.reason.value)
-            return
-        stats.frames_in += 1
-        tracker = self._trackers.get(source)
-        if tracker is None:
-            tracker = self._trackers[source] = self._tracker_cls()
-        seq = tracker.observe(event.frame_number)
-        if seq is not None:
-            self._sequence_event(seq)
-        result = self.pipeline.process(event)
-        fanout = self.fanout
-        if fanout is not None:
-            fanout.offer(result, receive_ns)
-        for sink in self.sinks:
-            sink.offer(result, receive_ns)
-        stats.frames_out += 1
-
-
 class StreamServer:
     """The running service (see the module docstring).
 
@@ -402,7 +122,9 @@ class StreamServer:
         Where status lines, messages and the summary go (default stderr).
     """
 
-    def __init__(self, config: ServeConfig, model: Any, *, out: TextIO | None = None) -> None:
+    def __init__(
+        self, config: ServeConfig, model: RegionModelFile, *, out: TextIO | None = None
+    ) -> None:
         self.config = config
         self.model = model
         self.out = out if out is not None else sys.stderr
@@ -411,6 +133,7 @@ class StreamServer:
         self.messages: list[str] = []
         self.pipeline = FramePipeline(
             model,
+            stats=self.stats,
             compute_mesh=config.mesh,
             min_observed_fraction=config.min_observed_fraction,
             on_marker_set=self._on_marker_set,
@@ -429,20 +152,18 @@ class StreamServer:
             )
         self.fanout: OscFanout | None = None
         if self.osc_targets:
-            from facestream.service.protocol_adapters import make_frame_encoder
-
-            encode = make_frame_encoder(
+            encoder = ModelOscEncoder(
                 model,
                 layout=config.osc_layout,
                 prefix=config.osc_prefix,
                 bundles=config.osc_bundles,
                 regions=config.osc_regions,
             )
-            self.fanout = OscFanout(encode, self.osc_targets)
+            self.fanout = OscFanout(encoder, self.osc_targets)
         self.recorder: RecorderSink | None = None
         self.renderer: RendererSink | None = None
         self.lsl: LslSink | None = None
-        extra_sinks: list[Any] = []
+        extra_sinks: list[BatchSink] = []
         if config.render:
             self.renderer = RendererSink(
                 model,
@@ -455,10 +176,10 @@ class StreamServer:
         if config.lsl:
             try:
                 self.lsl = LslSink(
-                    self.pipeline.results_labels(),
+                    self.pipeline.channel_labels(),
                     float(model.rate_hz),
                     name=config.lsl_name,
-                    model_id=str(getattr(model, "model_id", "")),
+                    model_id=model.model_id,
                     queue_size=config.queue_size,
                 )
                 extra_sinks.append(self.lsl)
@@ -467,7 +188,7 @@ class StreamServer:
                     f"LSL outlet unavailable ({type(exc).__name__}: {exc}); running without it"
                 )
         self.specs = [parse_source_url(s) for s in config.source]
-        self.sources: list[Any] = []
+        self.sources: list[SerialSource | UdpSource | ReplaySource] = []
         self._extra_sinks = extra_sinks
         self.ingest = Ingest(
             self.pipeline, self.stats, fanout=self.fanout, sinks=extra_sinks, say=self.say
@@ -497,14 +218,14 @@ class StreamServer:
             self.say(text)
 
     def _on_marker_set(self, report: MarkerSetReport) -> None:
-        text = report.message(str(getattr(self.model, "model_id", "")))
+        text = report.message(self.model.model_id)
         self.stats.marker_set_message = text
         if report.missing_selected:
             text = "WRONG MODEL OR MISSING MARKERS? " + text
         self.say(text)
 
     # --------------------------------------------------------------- sources
-    def _make_source(self, spec: SourceSpec) -> Any:
+    def _make_source(self, spec: SourceSpec) -> SerialSource | UdpSource | ReplaySource:
         cfg = self.config
         if spec.kind == "serial":
             return SerialSource(spec, self.ingest, self.stats, reconnect_max_s=cfg.reconnect_max_s)
@@ -516,11 +237,12 @@ class StreamServer:
                 allow_remote=cfg.allow_remote,
                 allow_senders=cfg.allow_sender,
             )
-        from facestream.service.protocol_adapters import read_replay
-
         if cfg.speed is not None:
             spec = SourceSpec(spec.kind, spec.target, speed=cfg.speed, text=spec.text)
-        replay = read_replay(spec.target)
+        try:
+            replay = read_replay(spec.target)
+        except LogFileError as exc:
+            raise ServeError(f"cannot replay {spec.target}: {exc}") from None
         for note in replay.notes:
             self.say(note)
         return ReplaySource(
@@ -528,7 +250,7 @@ class StreamServer:
         )
 
     def _recorded_kind(self) -> str:
-        kinds = {getattr(s, "kind", None) or s.spec.kind for s in self.sources}
+        kinds = {s.kind for s in self.sources}
         kinds.discard("replay")
         return kinds.pop() if len(kinds) == 1 else "udp"
 
@@ -563,8 +285,8 @@ class StreamServer:
             rate_in_hz=rate_hz,
             corrupt=self.stats.corrupt,
             sequence_events=dict(self.stats.sequence_events),
-            filled=self.pipeline.filled_frames,
-            held=self.pipeline.held_frames,
+            filled=self.stats.filled,
+            held=self.stats.held,
             latency_p50_us=p50,
             latency_p99_us=p99,
             sinks=tuple(sinks),
@@ -592,7 +314,7 @@ class StreamServer:
         await self._stop.wait()
         raise _StopServer
 
-    async def _run_source(self, source: Any) -> None:
+    async def _run_source(self, source: SerialSource | UdpSource | ReplaySource) -> None:
         await source.run()
         if isinstance(source, ReplaySource):
             # Let queued datagrams go out before the group is torn down.
@@ -610,16 +332,23 @@ class StreamServer:
                     f"OSC target {t.host}:{t.port}: cannot create the endpoint ({exc})"
                 ) from None
         if self.config.record:
-            from facestream.service.protocol_adapters import open_log_writer
-
-            writer = open_log_writer(
-                self.config.record,
-                model=self.model,
+            layout = self.model.layout
+            header = LogHeader(
+                layout_name=layout.name,
+                rate_hz=float(self.model.rate_hz),
                 source=",".join(s.text for s in self.specs),
-                kind=self._record_kind,
+                framing=self._record_kind,
+                start_unix_ns=time.time_ns(),
+                model_id=self.model.model_id or None,
+                layout_csv=layout.to_csv_text(),
+                extra={"recorder": "facestream serve"},
             )
+            try:
+                writer = open_recording(self.config.record, header)
+            except LogFileError as exc:
+                raise ServeError(f"--record: {exc}") from None
             # Record times count from the header's start_unix_ns, taken just now.
-            self.ingest._t0_ns = time.perf_counter_ns()
+            self.ingest.restart_clock()
             self.recorder = RecorderSink(writer, self.config.record)
             self.ingest.recorder = self.recorder
             self.say(f"recording every received packet to {self.config.record}")
@@ -643,11 +372,11 @@ class StreamServer:
         try:
             await self.start_sinks()
             self.say(
-                f"model {getattr(self.model, 'model_id', '?')}: {self.pipeline.k} selected of "
+                f"model {self.model.model_id}: {self.pipeline.k} selected of "
                 f"{self.pipeline.n} markers"
                 + (
-                    f", mesh {self.pipeline.result.mesh_vertices_mm.shape[0]} vertices"
-                    if self.pipeline.has_mesh and self.pipeline.result.mesh_vertices_mm is not None
+                    f", mesh {self.pipeline.n_vertices} vertices"
+                    if self.pipeline.has_mesh
                     else ", markers only"
                 )
                 + f"; OSC to {', '.join(self.config.osc) or 'nobody'}"
@@ -690,8 +419,7 @@ class StreamServer:
                 if t.paused:
                     await asyncio.sleep(0.002)
                     continue
-                datagrams, receive_ns = t.queue.popleft()
-                t._send(t.transport, datagrams, receive_ns)
+                t.send_queued()
         if self.recorder is not None:
             self.recorder.close()
         if self.renderer is not None:
@@ -724,8 +452,8 @@ class StreamServer:
                 )
             if isinstance(s, SerialSource):
                 extra.append(f"{s.name}: {s.connections} connection(s), {s.outages} outage(s)")
-        if self.pipeline.head_frames:
-            extra.append(f"head pose removed in {self.pipeline.head_frames} frames")
+        if self.stats.head_frames:
+            extra.append(f"head pose removed in {self.stats.head_frames} frames")
         if self.stats.processing_errors:
             extra.append(f"processing errors {self.stats.processing_errors}")
         if self.stats.rejected_senders:
@@ -770,8 +498,19 @@ def build_server(config: ServeConfig, *, out: TextIO | None = None) -> StreamSer
     ServeError
         The model cannot be loaded, or an option is invalid.
     """
-    from facestream.service.protocol_adapters import load_model_for_serving
-
     assert config.model is not None
     model = load_model_for_serving(config.model)
     return StreamServer(config, model, out=out)
+
+
+def load_model_for_serving(path: str | Path) -> RegionModelFile:
+    """Load a model file, with a clear :class:`ServeError` on any problem."""
+    p = Path(path)
+    if not p.is_file():
+        raise ServeError(f"model file {p} not found")
+    try:
+        return load_model(p)
+    except ModelFileError as exc:
+        raise ServeError(f"cannot load model: {exc}") from None
+    except (OSError, ValueError, KeyError) as exc:
+        raise ServeError(f"cannot load model {p}: {type(exc).__name__}: {exc}") from None

@@ -1,42 +1,30 @@
-"""Where reconstructed frames go: OSC targets, the recorder, the renderer, LSL.
+"""Where reconstructed frames go besides OSC: the recorder, the renderer, LSL.
 
 Rules every sink follows
 ------------------------
-* **Its own bounded queue.** Each sink owns a :class:`DropOldestQueue`. When a
-  sink cannot keep up, the *oldest* queued frames are dropped and counted, so
-  what it eventually sends is the most recent state of the face. A sink never
-  blocks the source, the pipeline, or another sink: ``offer`` is synchronous,
-  O(1) and never awaits.
+* **One interface.** ``offer_batch(batch, receive_ns)`` with a
+  :class:`facestream.service.results.BatchResult` of N >= 1 frames; it is
+  synchronous, O(N), and never awaits or blocks.
+* **Its own bounded queue** (:class:`facestream.service.queues.DropOldestQueue`):
+  when a sink cannot keep up, the oldest frames are dropped and counted.
 * **Copies, not views.** The pipeline reuses its buffers; a sink that keeps
-  data past ``offer`` keeps its own bytes or copy.
-* **Faults are counted, never raised.** A receiver that is down (ICMP
-  "connection refused"), an unreachable network, a renderer without GL: the
-  sink counts the error, notes the last one for the status line, and keeps
-  going.
+  data past ``offer_batch`` keeps its own copy.
+* **Faults are counted, never raised.** A renderer without GL, a full disk:
+  the sink counts the error, notes the last one for the status line, and
+  keeps going.
 
-OSC. Each target gets a *connected* UDP datagram endpoint
-(``create_datagram_endpoint(remote_addr=...)``): on Linux only a connected
-socket reports ICMP port-unreachable, which asyncio delivers to
-``error_received`` and we count. The frame is encoded once
-(:class:`OscFanout`, using :mod:`facestream.protocol.osc`'s encoder) and the same
-datagrams go to every target. On the fast path (the target's queue is empty
-and the transport is not paused) the datagrams are handed to
-``transport.sendto`` right away, which is one ``sendto`` system call; only when
-the kernel buffer is full (asyncio calls ``pause_writing``) do frames wait in
-the bounded queue. No python-osc dispatcher is involved anywhere (its
-``strict_timing`` sleeps inside the event loop).
+Recorder. It is the one sink that must not drop: every received raw payload
+is written (:class:`facestream.service.logfile.LogWriter`) *before* it is
+decoded, so a decoding or processing bug cannot lose data. The writer is
+unbuffered (each record reaches the OS at once, so a killed process loses no
+appended record); a periodic task fsyncs every 0.5 s, in an executor since
+fsync can block.
 
-Recorder. It is the one sink that must not drop: every received raw packet is
-written (``facestream.service.logfile.LogWriter``) *before* the packet is decoded, so a
-decoding or processing bug cannot lose data. Writes go to a buffered file (a
-memory copy) and a periodic task flushes at least every second; close flushes
-and closes, so SIGINT leaves a log readable to its last record.
-
-Renderer. :class:`facestream.renderer.face.FaceRenderer` needs its own GL context, which
-is bound to the thread that made it, so the sink runs one dedicated thread and
-hands frames over through a one-slot mailbox: the latest frame wins and every
-overwritten frame is counted as dropped. If no GL context can be made
-(``RendererUnavailable``) the sink reports it and the server runs without it.
+Renderer. :class:`facestream.renderer.face.FaceRenderer` needs its own GL
+context, which is bound to the thread that made it, so the sink runs one
+dedicated thread and hands frames over through a one-slot mailbox: the
+latest frame wins and every overwritten frame is counted as dropped. If no GL
+context can be made the sink reports it and the server runs without it.
 
 LSL. An optional pylsl outlet with one 3·n-channel float32 stream at the
 model's rate, channels labelled ``NAME_x, NAME_y, NAME_z``.
@@ -45,250 +33,31 @@ model's rate, channels labelled ``NAME_x, NAME_y, NAME_z``.
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import threading
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import Protocol
 
 import numpy as np
-from facestream.service.status import LatencyRecorder, SinkStatus
+from numpy.typing import NDArray
 
-__all__ = [
-    "DropOldestQueue",
-    "LslSink",
-    "OscFanout",
-    "OscTargetSink",
-    "RecorderSink",
-    "RendererSink",
-]
+from facestream.calibration.model_file import RegionModelFile
+from facestream.service.queues import DropOldestQueue
+from facestream.service.results import BatchResult
+from facestream.service.status import SinkStatus
+
+__all__ = ["LslSink", "RecordWriter", "RecorderSink", "RendererSink"]
 
 
-class DropOldestQueue:
-    """A bounded FIFO that drops its oldest item when full, and counts the drops.
+class RecordWriter(Protocol):
+    """What the recorder writes to (:class:`facestream.service.logfile.LogWriter`)."""
 
-    Parameters
-    ----------
-    maxlen : int
-        Capacity, items.
-    """
-
-    __slots__ = ("_items", "maxlen", "dropped", "_wake")
-
-    def __init__(self, maxlen: int) -> None:
-        self._items: collections.deque[Any] = collections.deque(maxlen=maxlen)
-        self.maxlen = maxlen
-        self.dropped = 0
-        self._wake = asyncio.Event()
-
-    def put(self, item: Any) -> None:
-        """Append an item; drop (and count) the oldest when full. Never blocks."""
-        items = self._items
-        if len(items) == self.maxlen:
-            self.dropped += 1  # deque(maxlen) evicts the left (oldest) item
-        items.append(item)
-        self._wake.set()
-
-    def popleft(self) -> Any:
-        return self._items.popleft()
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    async def wait(self) -> None:
-        """Wait until the queue is non-empty."""
-        while not self._items:
-            self._wake.clear()
-            await self._wake.wait()
-
-    def clear(self) -> None:
-        self._items.clear()
-
-
-# --------------------------------------------------------------------------- OSC
-
-
-class _TargetProtocol(asyncio.DatagramProtocol):
-    def __init__(self, sink: OscTargetSink) -> None:
-        self.sink = sink
-
-    def error_received(self, exc: Exception) -> None:
-        self.sink.errors += 1
-        self.sink.last_error = (
-            f"{type(exc).__name__}: {exc.strerror or exc}" if isinstance(exc, OSError) else str(exc)
-        )
-
-    def pause_writing(self) -> None:
-        self.sink.paused = True
-
-    def resume_writing(self) -> None:
-        self.sink.paused = False
-        self.sink.queue._wake.set()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.sink.transport = None
-
-
-class OscTargetSink:
-    """One OSC receiver (``HOST:PORT``), fed with already-encoded datagrams.
-
-    Parameters
-    ----------
-    host, port : str, int
-        The receiver.
-    queue_size : int
-        Frames that may wait when the socket buffer is full.
-    latency : LatencyRecorder, optional
-        Where to record packet-received -> datagram-sent latencies (one
-        target records them, so each frame counts once).
-    """
-
-    def __init__(
-        self, host: str, port: int, *, queue_size: int = 256, latency: LatencyRecorder | None = None
-    ) -> None:
-        self.host = host
-        self.port = port
-        self.name = f"osc {host}:{port}"
-        self.queue = DropOldestQueue(queue_size)
-        self.latency = latency
-        self.transport: asyncio.DatagramTransport | None = None
-        self.paused = False
-        self.sent = 0
-        self.datagrams = 0
-        self.errors = 0
-        self.last_error = ""
-
-    async def start(self) -> None:
-        """Create the connected datagram endpoint (resolves the host)."""
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(
-            lambda: _TargetProtocol(self), remote_addr=(self.host, self.port)
-        )
-        self.transport = transport
-
-    def offer(self, datagrams: Sequence[bytes], receive_ns: int) -> None:
-        """Send now if possible, else queue (dropping the oldest when full)."""
-        transport = self.transport
-        if transport is None or self.paused or self.queue:
-            self.queue.put((datagrams, receive_ns))
-            return
-        self._send(transport, datagrams, receive_ns)
-
-    def _send(
-        self, transport: asyncio.DatagramTransport, datagrams: Sequence[bytes], receive_ns: int
-    ) -> None:
-        try:
-            for d in datagrams:
-                transport.sendto(d)
-        except (OSError, RuntimeError) as exc:  # closed transport: count it, keep going
-            self.errors += 1
-            self.last_error = str(exc)
-            return
-        self.sent += 1
-        self.datagrams += len(datagrams)
-        if self.latency is not None:
-            self.latency.add_ns(time.perf_counter_ns() - receive_ns)
-
-    def offer_batch(
-        self, datagram_lists: Sequence[Sequence[bytes]], receive_ns: Sequence[int]
-    ) -> None:
-        """:meth:`offer` for consecutive frames, with one latency stamp for the batch."""
-        transport = self.transport
-        queue = self.queue
-        n_dgrams = 0
-        sent_ns: list[int] = []  # receive times of exactly the frames that went out
-        for i, datagrams in enumerate(datagram_lists):
-            if transport is None or self.paused or queue:
-                queue.put((datagrams, receive_ns[i]))
-                continue
-            try:
-                for d in datagrams:
-                    transport.sendto(d)
-            except (OSError, RuntimeError) as exc:
-                self.errors += 1
-                self.last_error = str(exc)
-                continue
-            sent_ns.append(receive_ns[i])
-            n_dgrams += len(datagrams)
-        if not sent_ns:
-            return
-        self.sent += len(sent_ns)
-        self.datagrams += n_dgrams
-        if self.latency is not None:
-            self.latency.add_many_ns(time.perf_counter_ns(), sent_ns)
-
-    async def run(self) -> None:
-        """Drain the queue whenever the transport accepts data again."""
-        queue = self.queue
-        while True:
-            await queue.wait()
-            while queue and not self.paused and self.transport is not None:
-                datagrams, receive_ns = queue.popleft()
-                self._send(self.transport, datagrams, receive_ns)
-            if queue:
-                await asyncio.sleep(0.005)  # paused or no transport: retry shortly
-
-    def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-            self.transport = None
-
-    def status(self) -> SinkStatus:
-        note = f"last error: {self.last_error}" if self.errors else ""
-        return SinkStatus(self.name, self.sent, self.queue.dropped, self.errors, note)
-
-
-class OscFanout:
-    """Encode each frame once and offer the datagrams to every OSC target.
-
-    Parameters
-    ----------
-    encode : callable
-        ``encode(result) -> list[bytes]``, built by
-        built by make_frame_encoder from facestream.protocol.osc.
-    targets : sequence of OscTargetSink
-        The receivers.
-    """
-
-    def __init__(
-        self, encode: Callable[[Any], list[bytes]], targets: Sequence[OscTargetSink]
-    ) -> None:
-        self.encode = encode
-        self.targets = list(targets)
-        self.encode_errors = 0
-        self.last_error = ""
-
-    def offer(self, result: Any, receive_ns: int) -> None:
-        try:
-            datagrams = self.encode(result)
-        except Exception as exc:  # an encoder bug must not stop the stream
-            self.encode_errors += 1
-            self.last_error = f"{type(exc).__name__}: {exc}"
-            return
-        for t in self.targets:
-            t.offer(datagrams, receive_ns)
-
-    def offer_batch(
-        self, batch: Any, receive_ns: Sequence[int], frame_view: Callable[..., Any]
-    ) -> None:
-        """Encode every frame of a batch once and offer the datagrams to every target."""
-        encode = self.encode
-        try:
-            if getattr(encode, "batch_capable", False):
-                lists = encode.encode_batch(batch)  # type: ignore[attr-defined]
-            else:
-                lists = [encode(frame_view(batch, i)) for i in range(batch.count)]
-        except Exception as exc:  # an encoder bug must not stop the stream
-            self.encode_errors += batch.count
-            self.last_error = f"{type(exc).__name__}: {exc}"
-            return
-        for t in self.targets:
-            t.offer_batch(lists, receive_ns)
-
-
-# ---------------------------------------------------------------------- recorder
+    def append(self, receive_time_us: int, payload: bytes) -> None: ...
+    def flush(self) -> None: ...
+    def sync(self) -> None: ...
+    def close(self) -> None: ...
 
 
 class RecorderSink:
@@ -296,17 +65,15 @@ class RecorderSink:
 
     Parameters
     ----------
-    writer : object
-        An open log writer with ``write(receive_time_us, payload)``,
-        ``flush()``, ``close()`` and optionally ``sync()`` (fsync)
-        (:func:`facestream.service.protocol_adapters.open_log_writer`).
+    writer : RecordWriter
+        An open log writer (:func:`facestream.service.logfile.open_recording`).
     path : str
         The log path (for messages).
     flush_interval_s : float
         Longest time between flushes and fsyncs, s.
     """
 
-    def __init__(self, writer: Any, path: str, *, flush_interval_s: float = 0.5) -> None:
+    def __init__(self, writer: RecordWriter, path: str, *, flush_interval_s: float = 0.5) -> None:
         self.writer = writer
         self.path = path
         self.name = f"record {Path(path).name}"
@@ -320,7 +87,7 @@ class RecorderSink:
         if self._closed:
             return
         try:
-            self.writer.write(receive_time_us, payload)
+            self.writer.append(receive_time_us, payload)
         except Exception as exc:  # a full disk must not stop the stream
             self.errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -331,13 +98,12 @@ class RecorderSink:
         # Records reach the OS on every write; this timer makes them durable
         # (fsync) at least once a second, in an executor since fsync can block.
         loop = asyncio.get_running_loop()
-        sync = getattr(self.writer, "sync", None)
         while True:
             await asyncio.sleep(self.flush_interval_s)
             self.flush()
-            if sync is not None and not self._closed:
+            if not self._closed:
                 try:
-                    await loop.run_in_executor(None, sync)
+                    await loop.run_in_executor(None, self.writer.sync)
                 except Exception as exc:
                     self.errors += 1
                     self.last_error = f"{type(exc).__name__}: {exc}"
@@ -389,7 +155,7 @@ class RendererSink:
 
     def __init__(
         self,
-        model: Any,
+        model: RegionModelFile,
         path: str,
         *,
         fps: float,
@@ -416,7 +182,7 @@ class RendererSink:
         self._spare = np.zeros((k, 3))
 
     def start(self) -> None:
-        if getattr(self.model, "mesh", None) is None:
+        if self.model.mesh is None:
             self.available = False
             self.state = "off: the model has no mesh (calibrate with --mesh)"
             self._on_message(f"renderer off: model has no dense mesh; {self.path} not written")
@@ -424,12 +190,14 @@ class RendererSink:
         self._thread = threading.Thread(target=self._run, name="facestream-render", daemon=True)
         self._thread.start()
 
-    def offer(self, result: Any, receive_ns: int) -> None:
-        if not self.available:
+    def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
+        """Only the batch's last frame can win the mailbox; the others count as dropped."""
+        if not self.available or batch.count == 0:
             return
         with self._cond:
+            self.dropped += batch.count - 1
             buf = self._spare
-            buf[...] = result.disp_selected_mm
+            buf[...] = batch.disp_selected_mm[batch.count - 1]
             if self._slot is not None:
                 self.dropped += 1
                 self._spare = self._slot
@@ -438,16 +206,10 @@ class RendererSink:
             self._slot = buf
             self._cond.notify()
 
-    def offer_batch(
-        self, batch: Any, receive_ns: Sequence[int], frame_view: Callable[..., Any]
-    ) -> None:
-        """Only the batch's last frame can win the mailbox; the others count as dropped."""
-        if not self.available or batch.count == 0:
-            return
-        self.dropped += batch.count - 1
-        self.offer(frame_view(batch, batch.count - 1), receive_ns[-1])
 
     def _run(self) -> None:
+        # The renderer is optional (moderngl and an EGL driver): imported only
+        # when a render sink runs, so a server without GL still starts.
         try:
             from facestream.renderer.context import RendererUnavailable, create_context
             from facestream.renderer.face import FaceRenderer
@@ -479,7 +241,7 @@ class RendererSink:
                     self._slot = None
                 assert disp is not None
                 image = face.render(disp)
-                _write_frame(writer, image)
+                writer.write(image)
                 self.rendered += 1
                 with self._cond:
                     self._spare = disp  # recycle the buffer
@@ -516,15 +278,6 @@ class RendererSink:
         return SinkStatus(self.name, self.rendered, self.dropped, self.errors, self.state)
 
 
-def _write_frame(writer: Any, image: np.ndarray) -> None:
-    for method in ("write", "append_data", "append"):
-        fn = getattr(writer, method, None)
-        if fn is not None:
-            fn(image)
-            return
-    raise TypeError(f"video writer {type(writer).__name__} has no write/append_data method")
-
-
 # --------------------------------------------------------------------------- LSL
 
 
@@ -554,9 +307,9 @@ class LslSink:
         model_id: str = "",
         queue_size: int = 256,
     ) -> None:
-        import pylsl
+        import pylsl  # optional: only a server with --lsl needs liblsl
 
-        self._pylsl = pylsl
+        self._pylsl: ModuleType = pylsl
         self.name = f"lsl {name}"
         n_channels = len(labels)
         info = pylsl.StreamInfo(
@@ -571,16 +324,11 @@ class LslSink:
         info.desc().append_child_value("model_id", model_id)
         self.outlet = pylsl.StreamOutlet(info)
         self.n_channels = n_channels
-        self.queue = DropOldestQueue(queue_size)
+        self.queue: DropOldestQueue[NDArray[np.float32]] = DropOldestQueue(queue_size)
         self.sent = 0
         self.errors = 0
 
-    def offer(self, result: Any, receive_ns: int) -> None:
-        self.queue.put(result.positions_mm.astype(np.float32).ravel())
-
-    def offer_batch(
-        self, batch: Any, receive_ns: Sequence[int], frame_view: Callable[..., Any]
-    ) -> None:
+    def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
         samples = batch.positions_mm[: batch.count].astype(np.float32).reshape(batch.count, -1)
         put = self.queue.put
         for row in samples:

@@ -46,9 +46,12 @@ import contextlib
 import ipaddress
 import time
 import urllib.parse
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
+
+import serial
+import serial_asyncio_fast
 
 from facestream.service.config import ConfigError, SourceError, parse_host_port
 from facestream.service.status import LatencyRecorder, ServerStats
@@ -66,7 +69,15 @@ _SERIAL_RAW_SCHEMES = ("loop", "socket", "rfc2217", "spy", "alt", "hwgrep")
 
 
 class PacketHandler(Protocol):
+    """What sources feed (:class:`facestream.service.ingest.Ingest`)."""
+
     def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None: ...
+
+    def on_batch(
+        self, kind: str, payloads: Sequence[bytes], receive_ns: int | Sequence[int], source: str
+    ) -> None: ...
+
+    def warm(self) -> None: ...
 
     def on_source_state(self, source: str, state: str) -> None: ...
 
@@ -176,53 +187,40 @@ class _SerialProtocol(asyncio.Protocol):
             self.lost.set_result(exc)
 
 
-def _serial_transport_class() -> Any:
-    import serial_asyncio_fast
+class _PolledPortReader:
+    """Reads a pyserial port that has no file descriptor (``loop://``) every 1 ms.
 
-    base = serial_asyncio_fast.SerialTransport
+    serial_asyncio_fast's transport waits on the port's descriptor in the
+    selector; pyserial's URL handlers for tests have none. Rather than
+    override that transport's private methods, this small task polls the
+    port's public API (``in_waiting``, ``read``) and reports to the same
+    protocol, so the source cannot tell the two apart.
+    """
 
-    class PollingSerialTransport(base):  # type: ignore[misc, valid-type]
-        """SerialTransport for ports without a file descriptor (``loop://``): poll every 1 ms."""
+    poll_s = 0.001
 
-        _poll_s = 0.001
-        _has_reader: Any
-        _has_writer: Any
+    def __init__(self, port: serial.SerialBase, protocol: _SerialProtocol) -> None:
+        self._port = port
+        self._protocol = protocol
+        self._task = asyncio.get_running_loop().create_task(self._run())
 
-        def _poll_read(self) -> None:
-            if self._has_reader and not self._closing:
-                try:
-                    if self._serial.in_waiting:
-                        self._read_ready()
-                except Exception as exc:
-                    self._fatal_error(exc, "serial poll failed")
-                    return
-                if self._has_reader and not self._closing:
-                    self._has_reader = self._loop.call_later(self._poll_s, self._poll_read)
+    async def _run(self) -> None:
+        lost: Exception | None = None
+        try:
+            while True:
+                waiting = self._port.in_waiting
+                if waiting:
+                    self._protocol.data_received(self._port.read(waiting))
+                await asyncio.sleep(self.poll_s)
+        except (serial.SerialException, OSError) as exc:
+            lost = exc
+        self._protocol.connection_lost(lost)
 
-        def _ensure_reader(self) -> None:
-            if not self._has_reader and not self._closing:
-                self._has_reader = self._loop.call_later(self._poll_s, self._poll_read)
-
-        def _remove_reader(self) -> None:
-            if self._has_reader:
-                self._has_reader.cancel()
-            self._has_reader = False
-
-        def _poll_write(self) -> None:
-            if self._has_writer and not self._closing:
-                self._has_writer = self._loop.call_later(self._poll_s, self._poll_write)
-                self._write_ready()
-
-        def _ensure_writer(self) -> None:
-            if not self._has_writer and not self._closing:
-                self._has_writer = self._loop.call_later(self._poll_s, self._poll_write)
-
-        def _remove_writer(self) -> None:
-            if self._has_writer:
-                self._has_writer.cancel()
-            self._has_writer = False
-
-    return base, PollingSerialTransport
+    def close(self) -> None:
+        self._task.cancel()
+        with contextlib.suppress(Exception):
+            self._port.close()
+        self._protocol.connection_lost(None)
 
 
 class SerialSource:
@@ -252,27 +250,23 @@ class SerialSource:
         self.spec = spec
         self.handler = handler
         self.stats = stats
+        self.kind = "serial"
         self.name = f"serial {spec.target}"
         self.reconnect_max_s = reconnect_max_s
         self.reconnect_min_s = reconnect_min_s
-        self.port: Any = None  # the open pyserial object (tests write into loop://)
+        self.port: serial.SerialBase | None = None  # the open port (tests write into loop://)
         self.connected = asyncio.Event()
         self.connections = 0
         self.outages = 0
         self.last_error = ""
-        self._transport: Any = None
+        self._transport: serial_asyncio_fast.SerialTransport | _PolledPortReader | None = None
 
-    def _open(self) -> Any:
-        import serial
-
+    def _open(self) -> serial.SerialBase:
         return serial.serial_for_url(self.spec.target, baudrate=self.spec.baud, timeout=0)
 
     async def run(self) -> None:
         """Open, read until lost, back off, reopen; forever (until cancelled)."""
-        import serial
-
         loop = asyncio.get_running_loop()
-        base, polling = _serial_transport_class()
         delay = self.reconnect_min_s
         first = True
         try:
@@ -290,13 +284,13 @@ class SerialSource:
                     continue
                 first = False
                 proto = _SerialProtocol(self)
+                self.port = port
                 try:
                     port.fileno()
-                    cls = base
                 except Exception:  # loop:// and friends have no descriptor
-                    cls = polling
-                self.port = port
-                self._transport = cls(loop, proto, port)
+                    self._transport = _PolledPortReader(port, proto)
+                else:
+                    self._transport = serial_asyncio_fast.SerialTransport(loop, proto, port)
                 self.connections += 1
                 self.connected.set()
                 delay = self.reconnect_min_s
@@ -372,6 +366,7 @@ class UdpSource:
         allow_senders: Iterable[str] = (),
     ) -> None:
         self.spec = spec
+        self.kind = spec.kind
         self.handler = handler
         self.stats = stats
         self.name = f"{spec.kind} {spec.target}:{spec.port}"
@@ -445,8 +440,8 @@ class ReplaySource:
     batch : int
         At speed 0, records dispatched between two yields to the loop.
     chunk : int
-        At speed 0, records handed to the handler's ``on_batch`` at once
-        (when it has one): the batched pipeline's batch size.
+        At speed 0, records handed to the handler's ``on_batch`` at once:
+        the pipeline's batch size.
     """
 
     def __init__(
@@ -488,26 +483,19 @@ class ReplaySource:
         speed = self.spec.speed
         if speed == 0:
             batch = self.batch
-            on_batch = getattr(self.handler, "on_batch", None)
+            on_batch = self.handler.on_batch
             payloads = [payload for _t, payload in records]
             count = 0
+            chunk = self.chunk
             for _ in range(self.repeat):
-                if on_batch is not None:
-                    # Chunks of `chunk` packets go through the batched pipeline;
-                    # the loop gets a turn every `batch` records as before.
-                    chunk = self.chunk
-                    for start in range(0, len(payloads), chunk):
-                        part = payloads[start : start + chunk]
-                        on_batch(kind, part, perf(), name)
-                        before = count
-                        count += len(part)
-                        if count // batch != before // batch:
-                            await asyncio.sleep(0)
-                    continue
-                for payload in payloads:
-                    on_data(kind, payload, perf(), name)
-                    count += 1
-                    if count % batch == 0:
+                # Chunks of `chunk` packets go through the pipeline as one
+                # batch; the loop gets a turn every `batch` records.
+                for start in range(0, len(payloads), chunk):
+                    part = payloads[start : start + chunk]
+                    on_batch(kind, part, perf(), name)
+                    before = count
+                    count += len(part)
+                    if count // batch != before // batch:
                         await asyncio.sleep(0)
             self.dispatched = count
         else:
@@ -520,7 +508,7 @@ class ReplaySource:
             sleep = asyncio.sleep
             errors = self.timing_error
             # Warm the caches just before each deadline (see Ingest.warm).
-            warm = getattr(self.handler, "warm", None)
+            warm = self.handler.warm
             count = 0
             for lap in range(self.repeat):
                 lap_us = lap * (span_us + period_us)
@@ -529,8 +517,7 @@ class ReplaySource:
                     wait = target - clock()
                     if wait > spin_s:
                         await sleep(wait - spin_s)
-                        if warm is not None:
-                            warm()
+                        warm()
                     while clock() < target:
                         await sleep(0)
                     now = clock()

@@ -136,7 +136,7 @@ class LatencyRecorder:
 
 @dataclass
 class ServerStats:
-    """Mutable counters shared by the sources, the pipeline and the status printer."""
+    """The server's one counters record, shared by sources, ingest, pipeline and status."""
 
     packets_in: int = 0
     bytes_in: int = 0
@@ -146,6 +146,9 @@ class ServerStats:
     corrupt_by_reason: dict[str, int] = field(default_factory=dict)
     rejected_senders: int = 0
     processing_errors: int = 0
+    filled: int = 0
+    held: int = 0
+    head_frames: int = 0
     sequence_events: dict[str, int] = field(default_factory=dict)
     last_sequence_event: str = ""
     source_state: str = "starting"

@@ -1,10 +1,10 @@
-"""The batched fast path gives the same frames as the single-frame path.
+"""A live run (batches of one) and a speed-0 replay (long batches) give the same frames.
 
-``FramePipeline.process_batch`` (stacked Kabsch, one GEMM for all markers and
-the mesh), the batch packet decoder and the batch OSC encoder are checked
-frame by frame against ``FramePipeline.process``, ``protocol`` decoding and
-``facestream.protocol.osc.OscFrameEncoder``: head motion, occluded and absent markers,
-held frames, corrupt packets in the middle of a batch.
+There is one path: ``FramePipeline.process_batch`` for N >= 1 frames, the
+protocol's one decoder, and ``OscFrameEncoder.encode_batch``. These tests feed
+the same frames as runs of one and as long runs and compare them frame by
+frame: head motion, occluded and absent markers, held frames, corrupt packets
+in the middle of a batch.
 """
 
 from __future__ import annotations
@@ -12,7 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from facestream.protocol.frames import MarkerFrame
-from facestream.service.pipeline import FLAG_HEAD_POSE, FLAG_HELD, FramePipeline
+from facestream.service.pipeline import ArrayRun, FramePipeline
+from facestream.service.results import FLAG_HEAD_POSE, FLAG_HELD
+from pipeline_helpers import one
 from service_helpers import build_model, disp_at, make_frame, osc_messages
 
 
@@ -50,49 +52,34 @@ def _moving_head_frames(model, count: int, *, occlude_every: int = 0, hold_at=()
     return frames
 
 
+def _run(frames) -> ArrayRun:
+    return ArrayRun(
+        frames[0].marker_ids,
+        np.array([f.frame_number for f in frames], dtype=np.int64),
+        np.array([f.device_time_us for f in frames], dtype=np.int64),
+        np.array([f.positions_mm for f in frames], dtype=np.float64),
+    )
+
+
 def _compare(model, frames, *, mesh_every_frame: bool) -> None:
     single = FramePipeline(model, mesh_every_frame=mesh_every_frame)
     batch = FramePipeline(model, mesh_every_frame=mesh_every_frame)
-    want = []
-    for f in frames:
-        r = single.process(f)
-        mesh = r.mesh_vertices_mm
-        want.append(
-            (
-                r.flags,
-                r.n_missing,
-                r.positions_mm.copy(),
-                r.disp_selected_mm.copy(),
-                r.head_pose.copy(),
-                None if mesh is None else mesh.copy(),
-            )
-        )
-    pos_in = np.array([f.positions_mm for f in frames], dtype=np.float64)
+    want = [one(single, f) for f in frames]
     for start in range(0, len(frames), 16):
-        chunk = frames[start : start + 16]
-        b = batch.process_batch(
-            [f.frame_number for f in chunk],
-            [f.device_time_us for f in chunk],
-            chunk[0].marker_ids,
-            pos_in[start : start + 16],
-        )
+        b = batch.process_batch(_run(frames[start : start + 16]))
         for i in range(b.count):
-            flags, n_missing, pos, disp, pose, mesh = want[start + i]
-            assert b.flags[i] == flags, start + i
-            assert b.n_missing[i] == n_missing
-            np.testing.assert_allclose(b.positions_mm[i], pos, atol=1e-9)
-            np.testing.assert_allclose(b.disp_selected_mm[i], disp, atol=1e-9)
-            if flags & FLAG_HEAD_POSE:
-                np.testing.assert_allclose(b.head_pose[i], pose, atol=1e-9)
-            view = batch.frame_view(b, i)
-            np.testing.assert_allclose(view.positions_mm, pos, atol=1e-9)
-            if mesh is not None:
-                np.testing.assert_allclose(view.mesh_vertices_mm, mesh, atol=1e-9)
-    assert batch.frames == single.frames
-    assert batch.filled_frames == single.filled_frames
-    assert batch.held_frames == single.held_frames
-    assert batch.head_frames == single.head_frames
-    np.testing.assert_allclose(batch.result.positions_mm, single.result.positions_mm, atol=1e-9)
+            w = want[start + i]
+            assert b.flags[i] == w.flags, start + i
+            assert b.n_missing[i] == w.n_missing
+            np.testing.assert_allclose(b.positions_mm[i], w.positions_mm, atol=1e-9)
+            np.testing.assert_allclose(b.disp_selected_mm[i], w.disp_selected_mm, atol=1e-9)
+            if w.flags & FLAG_HEAD_POSE:
+                np.testing.assert_allclose(b.head_pose[i], w.head_pose, atol=1e-9)
+            if w.mesh_vertices_mm is not None:
+                np.testing.assert_allclose(b.mesh_vertices_mm(i), w.mesh_vertices_mm, atol=1e-9)
+    assert batch.stats.filled == single.stats.filled
+    assert batch.stats.held == single.stats.held
+    assert batch.stats.head_frames == single.stats.head_frames
 
 
 @pytest.mark.parametrize("mesh_every_frame", [False, True])
@@ -102,10 +89,10 @@ def test_batch_matches_single_with_head_motion_occlusion_and_holds(mesh_every_fr
     _compare(model, frames, mesh_every_frame=mesh_every_frame)
     single = FramePipeline(model)
     for f in frames:
-        single.process(f)
+        one(single, f)
     # Held frames and frames with an occluded head marker (2 of 3 left) carry no pose.
-    assert single.held_frames == 3 and single.filled_frames > 0
-    assert single.head_frames == 80 - 3 - 16
+    assert single.stats.held == 3 and single.stats.filled > 0
+    assert single.stats.head_frames == 80 - 3 - 16
 
 
 def test_batch_matches_single_without_head_markers_and_with_absent_marker():
@@ -121,7 +108,8 @@ def test_batch_held_first_frame_repeats_rest():
     ids = tuple(model.selected_ids)
     nan = tuple((np.nan, np.nan, np.nan) for _ in ids)
     pipe = FramePipeline(model)
-    b = pipe.process_batch([0, 1], [0, 8333], ids, np.array([nan, nan], dtype=np.float64))
+    frames = [MarkerFrame(i, 8333 * i, ids, nan) for i in range(2)]
+    b = pipe.process_batch(_run(frames))
     assert (b.flags[:2] & FLAG_HELD).all()
     np.testing.assert_allclose(b.positions_mm[0], model.rest_positions_mm)
 
@@ -135,7 +123,8 @@ def _packets(model, frames, *, serial: bool):
 @pytest.mark.parametrize("serial", [True, False])
 def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
     from facestream.protocol.stream import CorruptFrame, StreamDecoder, decode_datagram
-    from facestream.service.fastpath import PacketBatchDecoder, RawPacket, stack_run
+    from facestream.service.ingest import Ingest
+    from facestream.service.status import ServerStats
 
     model = build_model()
     frames = _moving_head_frames(model, 30, occlude_every=4)
@@ -167,64 +156,61 @@ def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
             want.extend(ref.decode_all())
     else:
         want = [decode_datagram(p) for p in payloads]
-
-    items = PacketBatchDecoder("serial" if serial else "udp").decode(payloads, 123)
-    got = []
-    pending = []
-    for item in [*items, None]:
-        if type(item) is RawPacket:
-            pending.append(item)
-            continue
-        for run in stack_run(pending):
-            if type(run) is tuple:
-                ids, pkts, xyz = run
-                for p, pos in zip(pkts, xyz, strict=True):
-                    got.append(("frame", p.frame_number, p.device_time_us, ids, pos))
-            else:
-                got.append(("corrupt", run.reason, run.skipped_bytes))
-        pending = []
-        if item is not None:
-            assert type(item) is CorruptFrame
-            got.append(("corrupt", item.reason, item.skipped_bytes))
-    expect = []
-    for ev in want:
-        if type(ev) is CorruptFrame:
-            expect.append(("corrupt", ev.reason, ev.skipped_bytes))
+    expect = [
+        ("corrupt", ev.reason.value) if type(ev) is CorruptFrame
+        else ("frame", ev.frame_number, ev.device_time_us)
+        for ev in want
+    ]
+    kind = "serial" if serial else "udp"
+    # As a live source (one payload per callback) and as a replay at speed 0.
+    for feed in ("one by one", "all at once"):
+        stats = ServerStats()
+        probe = _Probe(stats)
+        ingest = Ingest(FramePipeline(model, stats=stats), stats, sinks=[probe], say=print)
+        if feed == "one by one":
+            for p in payloads:
+                ingest.on_data(kind, p, 123, "test")
         else:
-            expect.append(("frame", ev.frame_number, ev.device_time_us, ev.marker_ids,
-                           np.array(ev.positions_mm, dtype=np.float64)))
-    assert len(got) == len(expect)
-    assert sum(g[0] == "corrupt" for g in got) >= 2
-    for g, e in zip(got, expect, strict=True):
-        assert g[:-1] == e[:-1] if g[0] == "frame" else g == e
-        if g[0] == "frame":
-            np.testing.assert_array_equal(g[4], e[4])
+            ingest.on_batch(kind, payloads, 123, "test")
+        got = probe.events
+        assert [g for g in got if g[0] == "frame"] == [e for e in expect if e[0] == "frame"]
+        assert stats.corrupt == sum(e[0] == "corrupt" for e in expect) >= 2
+        reasons = sorted(e[1] for e in expect if e[0] == "corrupt")
+        assert sorted(k for k, v in stats.corrupt_by_reason.items() for _ in range(v)) == reasons
+        assert stats.processing_errors == 0
+
+
+class _Probe:
+    """A sink that notes every frame it is offered."""
+
+    def __init__(self, stats: ServerStats) -> None:
+        self.events: list[tuple[object, ...]] = []
+
+    def offer_batch(self, batch, receive_ns) -> None:
+        for i in range(batch.count):
+            self.events.append(
+                ("frame", int(batch.frame_numbers[i]), int(batch.device_times_us[i]))
+            )
 
 
 @pytest.mark.parametrize("layout", ["compact", "per-marker", "features"])
-def test_batch_osc_encoding_matches_frame_encoder(layout):
-    from facestream.service.protocol_adapters import make_frame_encoder
+@pytest.mark.parametrize("regions", [False, True])
+def test_batch_osc_encoding_matches_batches_of_one(layout, regions):
+    from facestream.service.osc_output import ModelOscEncoder
 
     model = build_model()
     frames = _moving_head_frames(model, 24, occlude_every=5)
-    pipe = FramePipeline(model)
-    pos = np.array([f.positions_mm for f in frames], dtype=np.float64)
-    batch = pipe.process_batch([f.frame_number for f in frames],
-                               [f.device_time_us for f in frames], frames[0].marker_ids, pos)
-    batch_enc = make_frame_encoder(model, layout=layout)
-    single_enc = make_frame_encoder(model, layout=layout)
-    assert batch_enc.batch_capable == (layout == "compact")
-    # Both encoders see the same clock, so the timetags match too.
-    batch_enc._time = single_enc._time = lambda: 1_800_000_000.0
-    if batch_enc.batch_capable:
-        got = batch_enc.encode_batch(batch)
-    else:
-        got = [batch_enc(pipe.frame_view(batch, i)) for i in range(batch.count)]
-    assert len(got) == batch.count
+    fixed = lambda: 1_800_000_000.0  # noqa: E731 - both encoders see the same wall clock
+    batch_enc = ModelOscEncoder(model, layout=layout, regions=regions, wall_clock_s=fixed)
+    single_enc = ModelOscEncoder(model, layout=layout, regions=regions, wall_clock_s=fixed)
+    single_pipe = FramePipeline(model)
+    want = [single_enc.encode_batch(single_pipe.process_frame(f))[0] for f in frames]
+    batch = FramePipeline(model).process_batch(_run(frames))
+    got = batch_enc.encode_batch(batch)
+    assert len(got) == batch.count == len(want)
     for i in range(batch.count):
-        want = single_enc(pipe.frame_view(batch, i))
-        assert len(got[i]) == len(want)
-        for g, w in zip(got[i], want, strict=True):
+        assert len(got[i]) == len(want[i])
+        for g, w in zip(got[i], want[i], strict=True):
             mg, mw = osc_messages(g), osc_messages(w)
             assert mg.keys() == mw.keys()
             for address in mw:
@@ -234,6 +220,7 @@ def test_batch_osc_encoding_matches_frame_encoder(layout):
             else:  # features: stacked and scalar maths may differ in the last f32 bit
                 assert len(g) == len(w) and g[:20] == w[:20]
     assert any(b"/face/head" in d for frame in got for d in frame)
+    assert any(b"/face/regions" in d for frame in got for d in frame) == regions
 
 
 def test_latency_recorder_batch_add_equals_one_by_one():

@@ -1,0 +1,248 @@
+"""The per-frame path, bytes in to datagrams out, in one place.
+
+Every source hands its payloads to :meth:`Ingest.on_batch` from its transport
+callback (a live packet is a batch of one; a replay at speed 0 hands over
+thousands). The path, top to bottom:
+
+1. **record** every payload as it arrived, before anything can fail on it;
+2. **decode** with the protocol's one decoder: runs of consecutive valid
+   packets that share a marker set (:class:`facestream.protocol.FrameRun`),
+   and a corrupt-packet report for everything else;
+3. for each run: **track** the frame counter, **reconstruct** with
+   :meth:`facestream.service.pipeline.FramePipeline.process_batch`, and
+   **offer** the batch to every sink (``offer_batch`` never blocks).
+
+Nothing here awaits, so one loop tick processes every packet that arrived.
+Each run has its own guard: a processing bug costs the frames it is in, never
+the rest of the stream.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facestream.protocol.errors import RemoteProtocolError
+from facestream.protocol.osc import decode_osc_input
+from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent
+from facestream.protocol.stream import CorruptFrame, StreamDecoder
+from facestream.protocol.batch import decode_datagrams
+from facestream.service.osc_output import OscFanout
+from facestream.service.pipeline import FramePipeline, MarkerRun, run_of_frame
+from facestream.service.results import BatchResult
+from facestream.service.sinks import RecorderSink
+from facestream.service.status import ServerStats
+
+__all__ = ["BatchSink", "Ingest"]
+
+TimesNs = NDArray[np.int64]
+
+
+class BatchSink(Protocol):
+    """Anything that takes reconstructed batches (the renderer, LSL, a test's probe)."""
+
+    def offer_batch(self, batch: BatchResult, receive_ns: TimesNs) -> None: ...
+
+
+class Ingest:
+    """Record, decode and reconstruct every received payload; feed the sinks.
+
+    Parameters
+    ----------
+    pipeline : FramePipeline
+        The reconstruction engine.
+    stats : ServerStats
+        The server's one counters record.
+    recorder : RecorderSink, optional
+        Records raw payloads before anything else happens to them.
+    fanout : OscFanout, optional
+        The OSC receivers.
+    sinks : sequence of BatchSink
+        The other sinks.
+    say : callable
+        Writes an operator message (never blocks).
+    """
+
+    def __init__(
+        self,
+        pipeline: FramePipeline,
+        stats: ServerStats,
+        *,
+        recorder: RecorderSink | None = None,
+        fanout: OscFanout | None = None,
+        sinks: Sequence[BatchSink] = (),
+        say: Callable[[str], None] = print,
+    ) -> None:
+        self.pipeline = pipeline
+        self.stats = stats
+        self.recorder = recorder
+        self.fanout = fanout
+        self.sinks = list(sinks)
+        self.say = say
+        self._serial: dict[str, StreamDecoder] = {}
+        self._trackers: dict[str, FrameSequenceTracker] = {}
+        self._last_run: MarkerRun | None = None
+        self._t0_ns = time.perf_counter_ns()
+        self._last_error = ""
+
+    def restart_clock(self) -> None:
+        """Count receive times from now (the recorder's header is stamped now)."""
+        self._t0_ns = time.perf_counter_ns()
+
+    def receive_time_us(self, receive_ns: int) -> int:
+        """Microseconds since the server started (the recorder's clock)."""
+        return (receive_ns - self._t0_ns) // 1000
+
+    def on_source_state(self, source: str, state: str) -> None:
+        self.stats.source_state = state.split(": ", 1)[-1] if ": " in state else state
+        self.say(state)
+
+    def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None:
+        """One transport callback's bytes (a batch of one)."""
+        self.on_batch(kind, (payload,), receive_ns, source)
+
+    def on_batch(
+        self,
+        kind: str,
+        payloads: Sequence[bytes],
+        receive_ns: int | Sequence[int],
+        source: str,
+    ) -> None:
+        """Record, decode, reconstruct and fan out payloads of one source.
+
+        Parameters
+        ----------
+        kind : {"serial", "udp", "osc"}
+            The framing: a COBS byte stream in chunks, one packet per
+            datagram, or one OSC ``/face/in/markers`` message per datagram.
+        payloads : sequence of bytes
+        receive_ns : int or sequence of int
+            ``perf_counter_ns`` of the callback that delivered them (one for
+            all, or one per payload).
+        source : str
+            The source's name (one decoder and frame counter per source).
+        """
+        stats = self.stats
+        count = len(payloads)
+        times_ns: TimesNs = (
+            np.full(count, receive_ns, dtype=np.int64)
+            if isinstance(receive_ns, int)
+            else np.asarray(receive_ns, dtype=np.int64)
+        )
+        stats.packets_in += count
+        if self.recorder is not None:
+            record = self.recorder.record
+            for t_us, payload in zip(((times_ns - self._t0_ns) // 1000).tolist(), payloads):
+                record(t_us, payload)
+        stats.bytes_in += sum(map(len, payloads))
+        try:
+            if kind == "osc":
+                items = self._decode_osc(payloads, times_ns)
+            elif kind == "serial":
+                decoder = self._serial.get(source)
+                if decoder is None:
+                    decoder = self._serial[source] = StreamDecoder()
+                items = decoder.decode_chunks(payloads)
+            else:
+                items = decode_datagrams(payloads)
+        except Exception as exc:  # a decoder bug must not lose the stream
+            self._processing_error(exc)
+            return
+        for item in items:
+            if isinstance(item, CorruptFrame):
+                stats.count_corrupt(item.reason.value)
+                continue
+            try:
+                self._process_run(item, times_ns[item.payload_index], source)
+            except Exception as exc:
+                self._processing_error(exc)
+
+    def _process_run(self, run: MarkerRun, receive_ns: TimesNs, source: str) -> None:
+        stats = self.stats
+        n = int(run.frame_numbers.shape[0])
+        stats.frames_in += n
+        tracker = self._trackers.get(source)
+        if tracker is None:
+            tracker = self._trackers[source] = FrameSequenceTracker()
+        observe = tracker.observe
+        for frame_number in run.frame_numbers.tolist():
+            seq = observe(frame_number)
+            if seq is not None:
+                self._sequence_event(seq)
+        batch = self.pipeline.process_batch(run)
+        if self.fanout is not None:
+            self.fanout.offer_batch(batch, receive_ns)
+        for sink in self.sinks:
+            sink.offer_batch(batch, receive_ns)
+        stats.frames_out += n
+        self._last_run = run
+
+    def _decode_osc(self, payloads: Sequence[bytes], times_ns: TimesNs) -> list[_OscRun | CorruptFrame]:
+        items: list[_OscRun | CorruptFrame] = []
+        for j, payload in enumerate(payloads):
+            receive_us = max(0, int(times_ns[j] - self._t0_ns) // 1000)
+            try:
+                frame = decode_osc_input(payload, receive_time_us=receive_us)
+            except RemoteProtocolError as exc:
+                items.append(CorruptFrame(exc.reason, len(payload), str(exc)))
+                continue
+            items.append(_OscRun(run_of_frame(frame), j))
+        return items
+
+    def warm(self) -> None:
+        """Run the last run's work again, sending, counting and recording nothing.
+
+        A source that knows when its next packet is due (the replay) calls this
+        a moment before the deadline. On a machine that idles between 120 Hz
+        frames, the first frame after a sleep runs on cold caches: measured
+        here, the same reconstruction took ~110 µs after an 8 ms sleep and
+        ~15 µs when warmed 1.5 ms before. The pipeline's buffers are rewritten
+        with the values they already hold; its counters go to a scratch
+        record, and the OSC clock is restored so that it never sees an old
+        frame at a later wall time.
+        """
+        run = self._last_run
+        if run is None:
+            return
+        fanout = self.fanout
+        clock_state = fanout.encoder.clock.snapshot() if fanout is not None else None
+        try:
+            batch = self.pipeline.process_batch(run, ServerStats())
+            if fanout is not None:
+                fanout.encoder.encode_batch(batch)
+        except Exception:  # warming is best effort; the real frame reports errors
+            pass
+        finally:
+            if fanout is not None and clock_state is not None:
+                fanout.encoder.clock.restore(clock_state)
+
+    def _processing_error(self, exc: Exception) -> None:
+        self.stats.processing_errors += 1
+        text = f"{type(exc).__name__}: {exc}"
+        if text != self._last_error:
+            self._last_error = text
+            self.say(f"processing error (frame skipped, stream continues): {text}")
+
+    def _sequence_event(self, seq: SequenceEvent) -> None:
+        kind = seq.kind.value
+        text = f"{kind} at frame {seq.frame_number} (previous {seq.previous}"
+        text += f", {seq.missing} missing)" if seq.missing else ")"
+        self.stats.count_sequence(kind, text)
+
+
+class _OscRun:
+    """A decoded OSC input frame as a run of one, with the payload it came in."""
+
+    __slots__ = ("marker_ids", "frame_numbers", "device_times_us", "positions_mm", "payload_index")
+
+    def __init__(self, run: MarkerRun, index: int) -> None:
+        self.marker_ids = run.marker_ids
+        self.frame_numbers = run.frame_numbers
+        self.device_times_us = run.device_times_us
+        self.positions_mm = run.positions_mm
+        self.payload_index = np.array([index], dtype=np.intp)
+

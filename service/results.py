@@ -1,0 +1,166 @@
+"""What the pipeline hands to the sinks: a batch of reconstructed frames.
+
+A batch is the general case; a live packet is a batch of one. Every sink
+takes a :class:`BatchResult` through ``offer_batch(batch, receive_ns)``, where
+``receive_ns`` (N,) holds the ``perf_counter_ns`` of the transport callback
+that delivered each frame.
+
+The flags are per frame, the same bits the OSC ``/face/frame`` message
+carries (docs/protocol.md):
+
+* ``FLAG_FILLED`` (bit 0): an occluded or absent selected marker was filled in
+  from the observed ones;
+* ``FLAG_HELD`` (bit 1): too few selected markers were observed, so the last
+  good frame's displacements are repeated;
+* ``FLAG_HEAD_POSE`` (bit 2): head motion was removed with the reference
+  markers and the row of ``head_pose`` is valid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "FLAG_FILLED",
+    "FLAG_HEAD_POSE",
+    "FLAG_HELD",
+    "BatchResult",
+    "MarkerSetReport",
+]
+
+FLAG_FILLED = 1
+FLAG_HELD = 2
+FLAG_HEAD_POSE = 4
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MarkerSetReport:
+    """What the pipeline found when the stream's marker set changed.
+
+    Parameters
+    ----------
+    frame_number : int
+        The first frame with this marker set.
+    marker_ids : tuple of int
+        The ids in the frame, in stream order.
+    missing_selected : tuple of str
+        Names (with ids) of the model's selected markers the stream lacks.
+    head_markers_present : int
+        How many of the model's head reference markers the stream carries.
+    ignored_ids : tuple of int
+        Ids the model does not use (neither selected nor head reference).
+    """
+
+    frame_number: int
+    marker_ids: tuple[int, ...]
+    missing_selected: tuple[str, ...]
+    head_markers_present: int
+    ignored_ids: tuple[int, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.missing_selected
+
+    def message(self, model_id: str = "") -> str:
+        """One human-readable line for the operator."""
+        model = f" of model {model_id}" if model_id else ""
+        if self.missing_selected:
+            text = (
+                f"frame {self.frame_number}: the stream lacks {len(self.missing_selected)} "
+                f"selected marker(s){model}: {', '.join(self.missing_selected)}; they are filled "
+                "from the others (or the last good frame is held)"
+            )
+        else:
+            text = f"frame {self.frame_number}: all selected markers{model} present"
+        if self.head_markers_present:
+            text += f"; {self.head_markers_present} head reference marker(s)"
+        if self.ignored_ids:
+            text += f"; ignoring {len(self.ignored_ids)} extra marker(s)"
+        return text
+
+
+class BatchResult:
+    """The reconstruction of N consecutive frames (reused buffers, valid until the next batch).
+
+    Sinks that keep data beyond ``offer_batch`` copy it.
+
+    Attributes
+    ----------
+    count : int
+        N, frames in the batch (N >= 1).
+    frame_numbers : ndarray, shape (N,), int64
+        Device frame counters.
+    device_times_us : ndarray, shape (N,), int64
+        Device capture times, microseconds.
+    flags : ndarray, shape (N,), int64
+        ``FLAG_FILLED | FLAG_HELD | FLAG_HEAD_POSE`` bits per frame.
+    positions_mm : ndarray, shape (N, n, 3), float64
+        All layout markers in head coordinates, mm, layout order.
+    disp_selected_mm : ndarray, shape (N, k, 3), float64
+        Displacement of the selected markers from rest, mm, selection order.
+    head_pose : ndarray, shape (N, 7), float64
+        Head position (mm) and orientation quaternion (w, x, y, z) in the
+        stream's coordinates; valid where ``flags & FLAG_HEAD_POSE``.
+    n_missing : ndarray, shape (N,), int64
+        Selected markers that were occluded or absent in each frame.
+    """
+
+    __slots__ = (
+        "count",
+        "frame_numbers",
+        "device_times_us",
+        "flags",
+        "positions_mm",
+        "disp_selected_mm",
+        "head_pose",
+        "n_missing",
+        "_mesh_t_mm",
+        "_mesh_fn",
+    )
+
+    def __init__(
+        self,
+        capacity: int,
+        n: int,
+        k: int,
+        mesh_fn: Callable[[FloatArray], FloatArray] | None = None,
+    ) -> None:
+        self.count = 0
+        self.frame_numbers = np.zeros(capacity, dtype=np.int64)
+        self.device_times_us = np.zeros(capacity, dtype=np.int64)
+        self.flags = np.zeros(capacity, dtype=np.int64)
+        self.positions_mm = np.zeros((capacity, n, 3))
+        self.disp_selected_mm = np.zeros((capacity, k, 3))
+        self.head_pose = np.zeros((capacity, 7))
+        self.head_pose[:, 3] = 1.0
+        self.n_missing = np.zeros(capacity, dtype=np.int64)
+        self._mesh_t_mm: FloatArray | None = None
+        self._mesh_fn = mesh_fn
+
+    @property
+    def capacity(self) -> int:
+        return int(self.flags.shape[0])
+
+    @property
+    def has_mesh(self) -> bool:
+        return self._mesh_fn is not None
+
+    def mesh_vertices_mm(self, i: int) -> FloatArray | None:
+        """Dense mesh vertices of frame ``i``, shape (V, 3), mm; None without a mesh.
+
+        Computed on demand from ``disp_selected_mm[i]`` unless the pipeline
+        computed the whole batch's mesh (``mesh_every_frame``): no built-in
+        sink reads it (the renderer blends on the GPU), so 240 kB of memory
+        traffic per frame is paid only by a consumer that asks.
+        """
+        if self._mesh_t_mm is not None:
+            return self._mesh_t_mm[i].T
+        if self._mesh_fn is None:
+            return None
+        return self._mesh_fn(self.disp_selected_mm[i]).T
