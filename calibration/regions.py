@@ -15,30 +15,11 @@ Row j of C, drawn over the face, is the j-th independent region (the
 paper's Figs. 2-3).
 
 Everything after the one pass over A runs on the n x n factor R
-(RᵀR = AᵀA): the coefficients solve R_S C ≈ R, and the residual of each
-column of A has the norm of the corresponding column of R − R_S C. The
-error metrics per marker and the whole error-against-k curve therefore cost
-n x n algebra only, for training and held-out sentences alike.
-
-Error metrics (mm). For marker j over T frames, the RMS reconstruction error
-is √(Σ_t ‖p̂_j(t) − p_j(t)‖² / T), the 3-D distance between reconstructed and
-measured positions; the overall figure pools all markers, selected ones
-(error zero) included: √(‖A − A_S C‖²_F / (T n)).
-
-Choosing k (``k_rule``):
-
-``"fixed"``           use ``k``;
-``"tolerance:TOL"``   the smallest k whose held-out RMS error is below TOL mm;
-``"gap"``, ``"gap:KMIN"``
-                      the k after which the CPQR |R| diagonal drops most,
-                      i.e. argmax |r_kk| / |r_{k+1,k+1}| over
-                      KMIN <= k <= max_k (KMIN default 2; fewer than KMIN
-                      columns of rank leave k = rank). The lower bound
-                      matters: the first ratio |r_11|/|r_22| is large for
-                      any data dominated by one motion (the jaw), so
-                      without it the rule would always answer k = 1. A
-                      diagonal entry below the rank tolerance counts as
-                      zero, so an exactly rank-r matrix gives k = r.
+(RᵀR = AᵀA), and the coefficients and error metrics (mm) are computed there:
+see :mod:`facestream.calibration.regions_coefficients`. The rules that choose
+k (``k_rule``: ``"fixed"``, ``"tolerance:TOL"``, ``"gap"``, ``"gap:KMIN"``) are
+in :mod:`facestream.calibration.regions_k_rule`; their names stay importable
+from here.
 
 The estimator follows scikit-learn: ``__init__`` stores hyperparameters,
 ``fit`` validates and sets attributes ending in ``_``, and accessors raise
@@ -61,6 +42,9 @@ from facestream.calibration.matrix import (
     RecordingLike,
     build_displacement_matrix,
 )
+from facestream.calibration.recordings import estimate_rest_pose
+from facestream.calibration.regions_coefficients import FloatArray, fit_coefficients, rms_errors
+from facestream.calibration.regions_k_rule import KRule, gap_k, parse_k_rule
 from facestream.calibration.selection import (
     METHODS,
     SelectionError,
@@ -69,7 +53,6 @@ from facestream.calibration.selection import (
     select,
     triangular_factor,
 )
-from numpy.typing import NDArray
 
 __all__ = [
     "KinematicRegions",
@@ -81,115 +64,11 @@ __all__ = [
     "rms_errors",
 ]
 
-FloatArray = NDArray[np.float64]
 TrainingInput = Sequence[RecordingLike] | DisplacementMatrix | FloatArray
 
 
 class NotFittedError(CalibrationError, AttributeError):
     """An estimator attribute or method was used before ``fit``."""
-
-
-@dataclass(frozen=True)
-class KRule:
-    """How k is chosen: ``kind`` is ``"fixed"``, ``"tolerance"`` or ``"gap"``.
-
-    Parameters
-    ----------
-    kind : str
-    tolerance_mm : float or None
-        Held-out RMS bound of the tolerance rule, mm.
-    k_min : int
-        Smallest k the gap rule may return (default 2).
-    """
-
-    kind: str
-    tolerance_mm: float | None = None
-    k_min: int = 2
-
-    def __str__(self) -> str:
-        if self.kind == "tolerance":
-            return f"tolerance:{self.tolerance_mm:g}"
-        if self.kind == "gap":
-            return f"gap:{self.k_min}"
-        return self.kind
-
-
-def parse_k_rule(text: str | KRule) -> KRule:
-    """Parse ``"fixed"``, ``"gap"``, ``"gap:KMIN"`` or ``"tolerance:0.5"`` (mm).
-
-    Examples
-    --------
-    >>> parse_k_rule("tolerance:0.5")
-    KRule(kind='tolerance', tolerance_mm=0.5, k_min=2)
-    >>> parse_k_rule("gap:3")
-    KRule(kind='gap', tolerance_mm=None, k_min=3)
-    """
-    if isinstance(text, KRule):
-        return text
-    t = text.strip().lower()
-    if t in ("fixed", "gap"):
-        return KRule(t)
-    if t.startswith("gap:"):
-        try:
-            k_min = int(t.split(":", 1)[1])
-        except ValueError:
-            raise CalibrationError(f"k rule {text!r}: KMIN must be an integer") from None
-        if k_min < 1:
-            raise CalibrationError(f"k rule {text!r}: KMIN must be >= 1")
-        return KRule("gap", k_min=k_min)
-    if t.startswith("tolerance:"):
-        try:
-            tol = float(t.split(":", 1)[1])
-        except ValueError:
-            raise CalibrationError(f"k rule {text!r}: tolerance must be a number of mm") from None
-        if not tol > 0:
-            raise CalibrationError(f"k rule {text!r}: tolerance must be > 0 mm")
-        return KRule("tolerance", tol)
-    raise CalibrationError(f"unknown k rule {text!r}; use fixed, gap, gap:KMIN or tolerance:MM")
-
-
-def fit_coefficients(r: FloatArray, indices: Sequence[int]) -> FloatArray:
-    """Least-squares coefficients C (k x n) with C[:, S] = I, from R.
-
-    Parameters
-    ----------
-    r : ndarray, shape (p, n)
-        Factor of A (RᵀR = AᵀA).
-    indices : sequence of int, length k
-        Selected columns S in order; row i of C belongs to ``indices[i]``.
-    """
-    s = list(indices)
-    sol = np.linalg.lstsq(r[:, s], r, rcond=None)[0]
-    c: FloatArray = np.asarray(sol, dtype=np.float64)
-    # A selected marker reproduces itself exactly, not to rounding.
-    c[:, s] = np.eye(len(s))
-    return c
-
-
-def rms_errors(
-    r: FloatArray, n_frames: int, indices: Sequence[int], coefficients: FloatArray
-) -> tuple[float, FloatArray]:
-    """Overall and per-marker RMS reconstruction error (mm) from R.
-
-    Parameters
-    ----------
-    r : ndarray, shape (p, n)
-        Factor of the (training or held-out) matrix A.
-    n_frames : int
-        T, the frames behind A (A has 3T rows).
-    indices, coefficients
-        The model.
-
-    Returns
-    -------
-    overall_mm : float
-    per_marker_mm : ndarray, shape (n,)
-    """
-    e = r - r[:, list(indices)] @ coefficients
-    col2 = np.sum(e * e, axis=0)
-    per = np.sqrt(col2 / max(n_frames, 1))
-    overall = math.sqrt(float(col2.sum()) / max(n_frames * r.shape[1], 1))
-    return overall, per
 
 
 @dataclass(frozen=True)
@@ -352,8 +231,6 @@ class KinematicRegions:
         rule = parse_k_rule(self.k_rule)
         is_recs = not isinstance(x, (np.ndarray, DisplacementMatrix))
         if is_recs and rest_positions_mm is None:
-            from facestream.calibration.recordings import estimate_rest_pose  # colleague's module
-
             rest_positions_mm = np.asarray(estimate_rest_pose(list(x)), dtype=np.float64)  # type: ignore[arg-type]
         rest = None if rest_positions_mm is None else np.asarray(rest_positions_mm, np.float64)
         t0 = time.perf_counter()
@@ -570,38 +447,6 @@ class KinematicRegions:
             },
             "selection_details": _jsonable(self.selection_.details),
         }
-
-
-def gap_k(r_diag: Sequence[float], max_k: int, *, k_min: int = 2) -> int:
-    """The gap rule: the k in ``[k_min, max_k]`` after which |R| drops most.
-
-    Parameters
-    ----------
-    r_diag : sequence of float
-        |diag R| of a full CPQR, non-increasing, mm.
-    max_k : int
-        Largest k allowed (at most the numerical rank).
-    k_min : int
-        Smallest k allowed.
-
-    Returns
-    -------
-    int
-        ``argmax_k |r_kk| / |r_{k+1,k+1}|`` over ``k_min <= k <= max_k``
-        (an entry of 0 makes the ratio infinite); ``max_k`` when
-        ``max_k <= k_min``.
-    """
-    d = np.abs(np.asarray(r_diag, dtype=np.float64))
-    max_k = min(int(max_k), d.size)
-    if max_k <= k_min:
-        return max(1, max_k)
-    if d.size == max_k:  # no r_{max_k+1}: the last k has no ratio
-        d = np.append(d, 0.0)
-    ks = np.arange(k_min, max_k + 1)
-    num, den = d[ks - 1], d[ks]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.inf)
-    return int(ks[int(np.argmax(ratio))])
 
 
 _gap_k = gap_k  # old private name

@@ -12,7 +12,6 @@ from facestream.calibration.selection import (
     METHODS,
     RankDeficientError,
     SelectionError,
-    _swap_table,
     backward_elimination,
     factor_from_gram,
     forward_selection,
@@ -23,6 +22,7 @@ from facestream.calibration.selection import (
     strong_rrqr,
     triangular_factor,
 )
+from facestream.calibration.selection_residual import _swap_table
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

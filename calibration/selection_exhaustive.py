@@ -1,0 +1,126 @@
+"""The exhaustive selector: branch-and-bound that certifies the optimum.
+
+:func:`exhaustive` visits column subsets best-first on a bound and cuts every
+branch that cannot beat the incumbent, for either objective: the largest
+σ_k(A_S) (``objective="sigma"``, incumbent from strong RRQR) or the smallest
+residual ‖A − A_S X‖_F (``objective="residual"``, incumbent from FSSR). It
+answers small k only (its node budget says when it cannot close) and serves
+to measure how far the fast selectors are from the optimum.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable
+from typing import Any
+
+from facestream.calibration.selection_factor import (
+    FloatArray,
+    SelectionError,
+    residual_fro,
+    sigma_min,
+)
+from facestream.calibration.selection_qr import strong_rrqr
+from facestream.calibration.selection_residual import fssr
+
+__all__ = ["exhaustive"]
+
+
+def exhaustive(
+    r: FloatArray,
+    k: int,
+    *,
+    objective: str = "sigma",
+    max_nodes: int = 2_000_000,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[list[int], dict[str, Any]]:
+    """Branch-and-bound over column subsets, certifying the optimum.
+
+    ``objective="sigma"`` maximises σ_k(A_S). Adding a column can only lower
+    the smallest singular value (interlacing), so a partial subset whose
+    σ_min is already no better than the incumbent is cut.
+
+    ``objective="residual"`` minimises ‖A − A_S X‖_F. Adding columns can only
+    lower the residual, so the residual of a partial subset joined with
+    *all* its remaining candidates bounds every completion from below.
+
+    The incumbent starts from strong RRQR (sigma) or FSSR (residual).
+    Subsets are visited in increasing index order, each once.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+    objective : {"sigma", "residual"}
+    max_nodes : int
+        Node budget; exceeding it raises rather than returning an uncertified subset.
+    progress : callable, optional
+        Called with the node count now and then.
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``objective``, ``nodes`` visited, the certified
+        ``optimum`` in mm, ``certified``).
+
+    Raises
+    ------
+    SelectionError
+        Unknown objective, or more than ``max_nodes`` subsets visited
+        before the search closed (the message says how far it got).
+    """
+    if objective not in ("sigma", "residual"):
+        raise SelectionError(
+            f"exhaustive objective must be 'sigma' or 'residual', got {objective!r}"
+        )
+    n = r.shape[1]
+    if objective == "sigma":
+        start, _ = strong_rrqr(r, k)
+        best_val = sigma_min(r, start)
+    else:
+        start, _ = fssr(r, k)
+        best_val = -residual_fro(r, start)
+    best = sorted(start)
+    nodes = 0
+    # Best-first on the bound: (−bound, subset). Values are "higher is better".
+    heap: list[tuple[float, tuple[int, ...]]] = [(-math.inf, ())]
+    while heap:
+        neg_bound, part = heapq.heappop(heap)
+        if -neg_bound <= best_val and part:
+            continue
+        last = part[-1] if part else -1
+        need = k - len(part)
+        for j in range(last + 1, n - need + 1):
+            nodes += 1
+            if nodes > max_nodes:
+                raise SelectionError(
+                    f"exhaustive search (objective {objective}) for k={k} of n={n} visited "
+                    f"{max_nodes} subsets without closing; use k <= 4 or raise max_nodes"
+                )
+            if progress is not None and nodes % 10_000 == 0:
+                progress(nodes)
+            cand = (*part, j)
+            if objective == "sigma":
+                val = sigma_min(r, cand)
+                bound = val
+            else:
+                rest = list(range(j + 1, n))
+                if len(cand) == k:
+                    val = -residual_fro(r, cand)
+                    bound = val
+                else:
+                    val = -math.inf
+                    bound = -residual_fro(r, list(cand) + rest)
+            if len(cand) == k:
+                if val > best_val:
+                    best_val, best = val, list(cand)
+            elif bound > best_val:
+                heapq.heappush(heap, (-bound, cand))
+    value = best_val if objective == "sigma" else -best_val
+    return best, {"objective": objective, "nodes": nodes, "optimum": value, "certified": True}

@@ -1,0 +1,211 @@
+"""The residual family of selectors: output error of the reconstruction.
+
+These selectors pursue a small residual ‖A − A_S X‖_F over least-squares X:
+:func:`forward_selection` (greedy, one column at a time),
+:func:`fssr` (Miller's forward selection with sequential replacement, which
+ends at a subset no single swap improves) and :func:`backward_elimination`
+(from all columns down to k, with rank-one downdates of the inverse Gram).
+All of them run on the n x n factor R of
+:mod:`facestream.calibration.selection_factor`, through the Gram of the
+residual of R against the chosen columns.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+from facestream.calibration.selection_factor import FloatArray, numerical_rank, residual_matrix
+from facestream.calibration.selection_qr import cpqr_order
+
+__all__ = ["backward_elimination", "forward_selection", "fssr"]
+
+
+def _drop_tol(r: FloatArray) -> float:
+    """Squared column norm below which a residual column counts as zero."""
+    scale = float(np.max(np.sum(r * r, axis=0))) if r.size else 0.0
+    return float(scale * (max(r.shape) * np.finfo(np.float64).eps) ** 2 * 1e4)
+
+
+def _gain(g: FloatArray, tol: float) -> FloatArray:
+    """Objective decrease from adding each column, given residual Gram G_res.
+
+    Adding column j removes ‖G_res[:, j]‖² / G_res[j, j] from trace(G_res).
+    Columns with a (numerically) zero residual give no gain.
+    """
+    d = np.diag(g).copy()
+    ok = d > tol
+    out = np.full(g.shape[0], -np.inf)
+    out[ok] = np.sum(g[:, ok] * g[:, ok], axis=0) / d[ok]
+    return out
+
+
+def forward_selection(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]:
+    """Greedy forward selection minimising ‖A − A_S X‖_F².
+
+    Each step adds the column with the largest gain ‖G_res e_j‖²/G_res,jj,
+    where G_res = E_SᵀE_S is the Gram of the current residual; the residual
+    itself is refreshed from an n x n QR, so errors do not accumulate.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (empty for this method).
+    """
+    tol = _drop_tol(r)
+    s: list[int] = []
+    for _ in range(k):
+        e = residual_matrix(r, s)
+        gain = _gain(e.T @ e, tol)
+        gain[s] = -np.inf
+        s.append(int(np.argmax(gain)))
+    return s, {}
+
+
+def _swap_table(r: FloatArray, s: list[int], tol: float) -> tuple[FloatArray, float]:
+    """Objective of every single swap of ``s``.
+
+    Returns ``obj`` of shape (k, n) where ``obj[a, j]`` is the residual
+    (squared) of ``s`` with slot a replaced by column j, and the current
+    objective. Uses one k-column QR and rank-one updates of the residual
+    Gram: removing slot a adds u uᵀ/c to G_res, where q is the part of
+    column s[a] orthogonal to the rest, u = Rᵀq and c = ‖q‖².
+    """
+    n = r.shape[1]
+    k = len(s)
+    q, t = np.linalg.qr(r[:, s])
+    e = r - q @ (q.T @ r)
+    g = e.T @ e
+    f0 = float(np.trace(g))
+    # Column a of Q T⁻ᵀ is (up to scale) the part of r_{s[a]} orthogonal to the others.
+    qa = q @ sla.solve_triangular(t, np.eye(k), trans="T")  # (n, k)
+    c = np.sum(qa * qa, axis=0)  # (k,)
+    u = r.T @ qa  # (n, k)   u[:, a] = Rᵀ q_a
+    gu = g @ u  # (n, k)
+    colnorm2 = np.sum(g * g, axis=0)  # (n,)
+    gdiag = np.diag(g)
+    ut = u.T  # (k, n)
+    unorm2 = np.sum(u * u, axis=0)  # (k,)
+    cc = c[:, None]
+    num = colnorm2[None, :] + 2.0 * ut * gu.T / cc + ut * ut * unorm2[:, None] / (cc * cc)
+    den = gdiag[None, :] + ut * ut / cc
+    trace_wo = f0 + unorm2 / c  # objective of s without slot a
+    gain = np.where(den > tol, num / np.where(den > tol, den, 1.0), -np.inf)
+    obj = trace_wo[:, None] - gain
+    sel = np.zeros(n, dtype=bool)
+    sel[s] = True
+    obj[:, sel] = np.inf  # a swap brings in an unselected column
+    return obj, f0
+
+
+def fssr(r: FloatArray, k: int, *, max_swaps: int = 10_000) -> tuple[list[int], dict[str, Any]]:
+    """Forward selection with sequential replacement (Miller's ``seqrep``).
+
+    Adds one column at a time by the largest residual decrease; after each
+    addition, repeatedly applies the best single replacement (selected slot
+    a -> unselected column j) while it lowers ‖A − A_S X‖_F², so that each
+    intermediate and the final subset are 1-swap optimal. All candidate
+    swaps of a pass are scored at once from one k-column QR of the n x n R
+    and rank-one updates (see :func:`_swap_table`).
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+    max_swaps : int
+        Safety bound on replacements over the whole run.
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``swaps`` and ``passes`` of the replacement loop).
+    """
+    tol = _drop_tol(r)
+    s: list[int] = []
+    swaps = 0
+    passes = 0
+    for _ in range(k):
+        e = residual_matrix(r, s)
+        gain = _gain(e.T @ e, tol)
+        gain[s] = -np.inf
+        s.append(int(np.argmax(gain)))
+        while swaps < max_swaps:
+            passes += 1
+            obj, f0 = _swap_table(r, s, tol)
+            a, j = np.unravel_index(int(np.argmin(obj)), obj.shape)
+            # Relative margin: a tie or a rounding-level gain is not an improvement.
+            if not obj[a, j] < f0 - 1e-10 * max(f0, 1e-300):
+                break
+            s[int(a)] = int(j)
+            swaps += 1
+    return s, {"swaps": swaps, "passes": passes}
+
+
+def backward_elimination(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]:
+    """Backward elimination on ‖A − A_S X‖_F², from all columns down to k.
+
+    Removing column i of S raises the objective by ‖G_{:,S} H e_i‖² / H_ii
+    with H = G_SS⁻¹. The inverse is downdated after each removal by the
+    rank-one Schur formula H' = H_{-i,-i} − H_{-i,i} H_{i,-i} / H_ii instead of
+    being refactored. Columns that are numerically dependent on the rest
+    (when A has rank < n) cost nothing to remove and go first, in reverse
+    CPQR order. The result is returned in the order of the remaining
+    columns' original indices; ``details["removed"]`` lists the removals.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A (``RᵀR = AᵀA``, usually
+        p = n), mm; its singular values are those of A.
+    k : int
+        Number of columns (markers) to select, 1 <= k <= rank(A).
+
+    Returns
+    -------
+    indices : list of int
+        k column indices of A (0-based), in selection order.
+    details : dict
+        Method diagnostics (``removed``, the columns in removal order).
+    """
+    n = r.shape[1]
+    rank = numerical_rank(r)
+    removed: list[int] = []
+    s = list(range(n))
+    if rank < n:
+        order = cpqr_order(r)
+        dependent = [int(i) for i in order[rank:]][::-1]
+        for i in dependent:
+            if len(s) == k:
+                break
+            s.remove(i)
+            removed.append(i)
+    g = r.T @ r
+    # H from a QR of the kept columns rather than inverting G: better conditioned.
+    t = np.linalg.qr(r[:, s], mode="r")
+    t_inv = sla.solve_triangular(t, np.eye(len(s)))
+    h = t_inv @ t_inv.T
+    while len(s) > k:
+        w = g[:, s] @ h  # (n, |S|)
+        cost = np.sum(w * w, axis=0) / np.diag(h)
+        a = int(np.argmin(cost))
+        removed.append(s[a])
+        keep = [x for x in range(len(s)) if x != a]
+        h = h[np.ix_(keep, keep)] - np.outer(h[keep, a], h[a, keep]) / h[a, a]
+        s = [s[x] for x in keep]
+    return s, {"removed": removed}
