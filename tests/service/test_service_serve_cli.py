@@ -104,6 +104,21 @@ def test_config_file_drives_a_replay(tmp_path):
     assert "stopped: end of replay" in proc.stderr and "frames in 50, out 50" in proc.stderr
 
 
+PING = b"/ping\x00\x00\x00,\x00\x00\x00"  # an OSC message without arguments
+
+
+def wait_for_receiver(port: int, dump: Path, timeout_s: float = 10.0) -> None:
+    """Ping the OSC receiver on ``port`` until its dump shows a ping: then it is listening."""
+    deadline = time.monotonic() + timeout_s
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        while time.monotonic() < deadline:
+            tx.sendto(PING, ("127.0.0.1", port))
+            if "/ping" in dump.read_text(errors="replace"):
+                return
+            time.sleep(0.02)
+    raise AssertionError(f"no OSC receiver on port {port}: {dump.read_text(errors='replace')!r}")
+
+
 @pytest.mark.skipif(shutil.which("oscdump") is None,
                     reason="oscdump (Debian package liblo-tools) is not installed")
 def test_real_receiver_oscdump(tmp_path):
@@ -119,7 +134,7 @@ def test_real_receiver_oscdump(tmp_path):
     with open(dump_out, "w") as fh:
         dump = subprocess.Popen(["oscdump", "-L", str(port)], stdout=fh, stderr=subprocess.STDOUT)
     try:
-        time.sleep(0.3)  # oscdump binds
+        wait_for_receiver(port, dump_out)  # oscdump binds
         proc = subprocess.run(
             [*FACESTREAM, "serve", "--model", str(tmp_path / "model.npz"), "--source",
              f"replay://{tmp_path / 's.log'}?speed=2", "--osc", f"127.0.0.1:{port}"],
