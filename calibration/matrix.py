@@ -19,8 +19,9 @@ reported so that a badly tracked session is visible rather than silent.
 
 Sentence numbers are 1-based positions in the sorted list of a session's
 sentence files (see ``docs/architecture.md``). The paper trains on 1-30 and
-animates 31-50; :func:`parse_sentence_range` and :func:`split_sentences`
-implement that split and reject empty, overlapping or out-of-range ranges.
+animates 31-50; :func:`parse_sentence_range` (the one parser of sentence
+range text, for every command) and :func:`split_sentences` implement that
+split and reject empty, overlapping or out-of-range ranges.
 
 This module imports numpy only.
 """
@@ -175,20 +176,55 @@ def build_displacement_matrix(
 _RANGE_ITEM = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
 
 
-def parse_sentence_range(text: str) -> tuple[int, ...]:
-    """Parse ``"1-30"`` or ``"1-10,15,20-25"`` into sorted 1-based numbers.
+def parse_sentence_range(
+    text: str, *, n_sentences: int | None = None, keep_order: bool = False
+) -> tuple[int, ...]:
+    """Parse ``"1-30"``, ``"1-10,15,20-25"`` or ``"all"`` into 1-based sentence numbers.
+
+    The one parser of sentence ranges: ``calibrate``, ``compare``, ``render``
+    and ``stream-log`` all read their sentence options through it.
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated numbers and inclusive ranges ``lo-hi``, or ``"all"``
+        (every sentence of the session; needs ``n_sentences``).
+    n_sentences : int, optional
+        The session's sentence count: numbers beyond it are refused. None:
+        no upper bound.
+    keep_order : bool
+        False (default): the numbers sorted ascending. True: in the order
+        they are written (a replay plays ``"5,1-2"`` as 5, 1, 2). Either
+        way a number appears once.
+
+    Returns
+    -------
+    tuple of int
+        Never empty.
 
     Raises
     ------
     SentenceRangeError
-        Malformed text, a descending range, a zero, or an empty result.
+        Malformed text, a descending range, a zero, a number beyond
+        ``n_sentences``, ``"all"`` without ``n_sentences``, or an empty result.
 
     Examples
     --------
     >>> parse_sentence_range("1-3,7")
     (1, 2, 3, 7)
+    >>> parse_sentence_range("5,1-2", keep_order=True)
+    (5, 1, 2)
+    >>> parse_sentence_range("all", n_sentences=3)
+    (1, 2, 3)
     """
-    numbers: set[int] = set()
+    if text.strip().lower() == "all":
+        if n_sentences is None:
+            raise SentenceRangeError("sentence range 'all' needs the session's sentence count")
+        if n_sentences < 1:
+            raise SentenceRangeError("sentence range 'all' is empty: the session has no sentences")
+        return tuple(range(1, n_sentences + 1))
+    # A dict keeps the first-seen order and drops repeats.
+    numbers: dict[int, None] = {}
     for part in text.split(","):
         if not part.strip():
             continue
@@ -203,10 +239,15 @@ def parse_sentence_range(text: str) -> tuple[int, ...]:
             raise SentenceRangeError(f"sentence range {text!r}: sentence numbers start at 1")
         if hi < lo:
             raise SentenceRangeError(f"sentence range {text!r}: {lo}-{hi} is descending")
-        numbers.update(range(lo, hi + 1))
+        if n_sentences is not None and hi > n_sentences:
+            raise SentenceRangeError(
+                f"sentence range {text!r}: {part.strip()} is outside 1..{n_sentences} "
+                f"(the session has {n_sentences} sentences)"
+            )
+        numbers.update(dict.fromkeys(range(lo, hi + 1)))
     if not numbers:
         raise SentenceRangeError(f"sentence range {text!r} is empty")
-    return tuple(sorted(numbers))
+    return tuple(numbers) if keep_order else tuple(sorted(numbers))
 
 
 T = TypeVar("T")

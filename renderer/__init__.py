@@ -15,8 +15,12 @@ package imports nothing heavy; import the submodules.
 
 Public names
 ------------
-renderer.context: ``create_context``, ``RendererUnavailable``, ``RendererError``
-renderer.face: ``FaceRenderer``, ``CAMERAS``, ``camera_matrices``
+renderer.context: ``create_context``, ``gl_flush``; ``RendererUnavailable`` and
+``RendererError`` (defined in renderer.errors, which needs no OpenGL)
+renderer.face: ``FaceRenderer``
+renderer.cameras: ``CAMERAS``, ``camera_matrices`` (numpy only; also importable from face)
+renderer.shaders: the GLSL sources; renderer.topology: ``vertex_one_rings``,
+``locality_order``
 renderer.video: ``open_writer``, ``Mp4Writer``, ``PngFolderWriter``, ``ArrayWriter``
 renderer.region_view: ``render_region_views``, ``model_mesh``
 """

@@ -25,6 +25,7 @@ import ctypes
 from collections.abc import Callable
 
 import moderngl
+from facestream.renderer.errors import RendererError, RendererUnavailable
 
 __all__ = [
     "RendererUnavailable",
@@ -37,14 +38,6 @@ __all__ = [
 
 REQUIRED_GL_VERSION = 430  # compute shaders and storage buffers (GPU-side blending)
 GL_PACKAGES = "libegl1 libgl1 libgl1-mesa-dri"
-
-
-class RendererError(RuntimeError):
-    """The renderer was used wrongly or a GL call failed (shapes, sizes, released objects)."""
-
-
-class RendererUnavailable(RendererError):
-    """No headless OpenGL 4.3+ context can be created on this machine."""
 
 
 def create_context() -> moderngl.Context:

@@ -17,6 +17,11 @@ costs the CPU only a k x 3 upload, a few dispatches and the read-back:
    coloured by one region's weights (red positive, blue negative) or by the
    error (a heat map, 0 to ``heatmap_range_mm``), with marker dots on top.
 
+The GLSL sources are in :mod:`facestream.renderer.shaders`, the camera
+presets in :mod:`facestream.renderer.cameras` and the one-ring lists and
+locality order in :mod:`facestream.renderer.topology`; this module holds the
+GL objects and the per-frame sequence.
+
 On llvmpipe the draw, not the blend, is the cost: vertex processing and
 binning run on the calling thread, rasterisation on the worker threads, one
 after the other. So the mesh is renumbered once for locality
@@ -25,12 +30,6 @@ drawn in a few slices with a ``glFlush`` between them, which lets the
 workers rasterise one slice while the calling thread bins the next. Both
 leave the image unchanged (up to 1/255 where float sums reorder).
 
-Camera presets look at the rest mesh from the front, at three-quarter
-(40 degrees toward the subject's right) and in profile (the subject's
-right side), with a 24 degree perspective fitted to the mesh's bounding
-sphere. Head coordinates: x toward the subject's left, y up, z out of the
-face, so in the front view the subject's left is on the image's right.
-
 All GL objects belong to the renderer and are released by
 :meth:`FaceRenderer.release` or on leaving a ``with`` block; the context
 is the caller's.
@@ -38,18 +37,33 @@ is the caller's.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any
 
 import moderngl
 import numpy as np
+from facestream.calibration.mesh import all_marker_weights
 from facestream.calibration.model_file import MeshData
-from facestream.renderer.context import RendererError, gl_flush
+from facestream.renderer.cameras import CAMERAS, Camera, camera_matrices
+from facestream.renderer.context import gl_flush
+from facestream.renderer.errors import RendererError
+from facestream.renderer.shaders import (
+    BLEND_SHADER,
+    MARKER_FRAGMENT,
+    MARKER_VERTEX,
+    NORMAL_SHADER,
+    SURFACE_FRAGMENT,
+    SURFACE_VERTEX,
+    WORKGROUP,
+)
+from facestream.renderer.topology import locality_order, vertex_one_rings
 from numpy.typing import NDArray
 
 __all__ = [
     "FaceRenderer",
+    "BACKGROUND",
+    "DRAW_SLICES",
+    # Re-exported: importers of renderer.face predate the split into modules.
     "CAMERAS",
     "Camera",
     "camera_matrices",
@@ -57,11 +71,7 @@ __all__ = [
     "locality_order",
 ]
 
-Camera = Literal["front", "three-quarter", "profile"]
-CAMERAS: dict[str, float] = {"front": 0.0, "three-quarter": 40.0, "profile": 90.0}
-FOV_DEG = 24.0
 BACKGROUND = (0.09, 0.09, 0.11)
-WORKGROUP = 64
 # The surface is drawn in this many slices with a glFlush after each but the
 # last, so that llvmpipe rasterises slice i on its worker threads while the
 # main thread transforms and bins slice i + 1 (default face at 512 px: up to
@@ -70,267 +80,6 @@ WORKGROUP = 64
 # reloads). Slices below MIN_SLICE_TRIANGLES are not worth the reload.
 DRAW_SLICES = 4
 MIN_SLICE_TRIANGLES = 2000
-
-BLEND_SHADER = """
-#version 430
-layout(local_size_x = 64) in;
-layout(std430, binding = 0) readonly buffer Rest { vec4 rest[]; };
-layout(std430, binding = 1) readonly buffer Basis { float basis[]; };
-layout(std430, binding = 2) readonly buffer Disp { vec4 disp[]; };
-layout(std430, binding = 3) writeonly buffer Pos { vec4 pos[]; };
-layout(std430, binding = 4) readonly buffer RefBasis { float ref_basis[]; };
-layout(std430, binding = 5) readonly buffer RefDisp { vec4 ref_disp[]; };
-uniform int n_vertices;
-uniform int k;
-uniform int k_ref;
-void main() {
-    int v = int(gl_GlobalInvocationID.x);
-    if (v >= n_vertices) return;
-    vec3 d = vec3(0.0);
-    int row = v * k;
-    for (int j = 0; j < k; ++j) d += basis[row + j] * disp[j].xyz;
-    float err = 0.0;
-    if (k_ref > 0) {
-        vec3 r = vec3(0.0);
-        int ref_row = v * k_ref;
-        for (int j = 0; j < k_ref; ++j) r += ref_basis[ref_row + j] * ref_disp[j].xyz;
-        err = length(d - r);
-    }
-    pos[v] = vec4(rest[v].xyz + d, err);
-}
-"""
-
-NORMAL_SHADER = """
-#version 430
-layout(local_size_x = 64) in;
-layout(std430, binding = 3) readonly buffer Pos { vec4 pos[]; };
-layout(std430, binding = 6) readonly buffer Offsets { int offsets[]; };
-layout(std430, binding = 7) readonly buffer Ring { ivec2 ring[]; };
-layout(std430, binding = 8) writeonly buffer Nrm { vec4 nrm[]; };
-uniform int n_vertices;
-void main() {
-    int v = int(gl_GlobalInvocationID.x);
-    if (v >= n_vertices) return;
-    vec3 p = pos[v].xyz;
-    vec3 n = vec3(0.0);
-    for (int i = offsets[v]; i < offsets[v + 1]; ++i) {
-        ivec2 bc = ring[i];
-        n += cross(pos[bc.x].xyz - p, pos[bc.y].xyz - p);
-    }
-    float len = length(n);
-    nrm[v] = vec4(len > 0.0 ? n / len : vec3(0.0, 0.0, 1.0), 0.0);
-}
-"""
-
-SURFACE_VERTEX = """
-#version 430
-// Lighting is evaluated per vertex (Blinn-Phong, Gouraud-interpolated): with
-// ~10k vertices a triangle covers a few pixels at 512 px, so it looks the
-// same as per-pixel shading and keeps llvmpipe's fragment work minimal.
-uniform mat4 view;
-uniform mat4 proj;
-uniform int colour_mode;       // 0 skin, 1 signed region weight, 2 error heat map
-uniform float heat_range;
-in vec4 in_pos;                // xyz blended position (mm), w error (mm)
-in vec4 in_nrm;
-in float in_scalar;
-out vec3 v_front;
-out vec3 v_back;
-vec3 heat(float t) {           // blue, cyan, yellow, red
-    t = clamp(t, 0.0, 1.0);
-    return clamp(vec3(1.5 * t - 0.25, 1.6 - abs(2.4 * t - 1.3), 1.2 - 2.0 * t), 0.0, 1.0);
-}
-vec3 shade(vec3 n, vec3 base, vec3 to_eye) {
-    vec3 light = normalize(vec3(-0.35, 0.45, 0.82));
-    float diffuse = max(dot(n, light), 0.0);
-    float fill = max(dot(n, normalize(vec3(0.6, -0.1, 0.8))), 0.0);
-    float spec = pow(max(dot(n, normalize(light + to_eye)), 0.0), 40.0) * 0.18;
-    vec3 c = base * (0.18 + 0.72 * diffuse + 0.22 * fill) + vec3(spec);
-    return pow(clamp(c, 0.0, 1.0), vec3(1.0 / 1.15));
-}
-void main() {
-    vec4 eye = view * vec4(in_pos.xyz, 1.0);
-    vec3 n = normalize(mat3(view) * in_nrm.xyz);
-    vec3 to_eye = normalize(-eye.xyz);
-    vec3 base = vec3(0.86, 0.68, 0.58);
-    if (colour_mode == 1) {
-        float s = clamp(in_scalar, -1.0, 1.0);
-        base = s >= 0.0 ? mix(vec3(0.92), vec3(0.9, 0.1, 0.08), s)
-                        : mix(vec3(0.92), vec3(0.1, 0.2, 0.9), -s);
-    } else if (colour_mode == 2) {
-        base = heat(in_pos.w / heat_range);
-    }
-    v_front = shade(n, base, to_eye);
-    v_back = shade(-n, base * 0.35, to_eye);  // inside of the lips and lids
-    gl_Position = proj * eye;
-}
-"""
-
-SURFACE_FRAGMENT = """
-#version 430
-in vec3 v_front;
-in vec3 v_back;
-out vec4 f_colour;
-void main() {
-    f_colour = vec4(gl_FrontFacing ? v_front : v_back, 1.0);
-}
-"""
-
-MARKER_VERTEX = """
-#version 430
-uniform mat4 view;
-uniform mat4 proj;
-uniform float point_size;
-in vec4 in_pos;
-void main() {
-    vec4 clip = proj * view * vec4(in_pos.xyz, 1.0);
-    clip.z -= 0.004 * clip.w;  // sit just in front of the skin they are on
-    gl_Position = clip;
-    gl_PointSize = point_size;
-}
-"""
-
-MARKER_FRAGMENT = """
-#version 430
-out vec4 f_colour;
-void main() {
-    vec2 p = gl_PointCoord * 2.0 - 1.0;
-    float r2 = dot(p, p);
-    if (r2 > 1.0) discard;
-    f_colour = vec4(mix(vec3(0.2, 0.95, 0.3), vec3(0.05, 0.35, 0.1), r2), 1.0);
-}
-"""
-
-
-def camera_matrices(
-    vertices_mm: NDArray[np.floating[Any]],
-    camera: str,
-    aspect: float,
-) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """View and projection matrices (row-major, float32) for a camera preset.
-
-    Parameters
-    ----------
-    vertices_mm : ndarray, shape (V, 3)
-        The rest mesh; its bounding sphere frames the view.
-    camera : {"front", "three-quarter", "profile"}
-    aspect : float
-        Width over height.
-
-    Returns
-    -------
-    view, proj : ndarray, shape (4, 4)
-    """
-    if camera not in CAMERAS:
-        raise RendererError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
-    lo, hi = vertices_mm.min(axis=0), vertices_mm.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    radius = 0.5 * float(np.linalg.norm(hi - lo))
-    yaw = math.radians(CAMERAS[camera])
-    # Turning toward the subject's right means the camera moves to -x.
-    direction = np.array([-math.sin(yaw), 0.0, math.cos(yaw)])
-    half_fov = math.radians(FOV_DEG) / 2.0
-    distance = 0.92 * radius / math.sin(half_fov) / min(1.0, aspect)
-    eye = centre + direction * distance
-    forward = (centre - eye) / np.linalg.norm(centre - eye)
-    right = np.cross(forward, [0.0, 1.0, 0.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    view = np.eye(4)
-    view[0, :3], view[1, :3], view[2, :3] = right, up, -forward
-    view[:3, 3] = -view[:3, :3] @ eye
-    near, far = max(distance - 2.0 * radius, 1.0), distance + 2.0 * radius
-    f = 1.0 / math.tan(half_fov)
-    proj = np.zeros((4, 4))
-    proj[0, 0], proj[1, 1] = f / aspect, f
-    proj[2, 2] = (far + near) / (near - far)
-    proj[2, 3] = 2.0 * far * near / (near - far)
-    proj[3, 2] = -1.0
-    return view.astype(np.float32), proj.astype(np.float32)
-
-
-def vertex_one_rings(
-    faces: NDArray[np.integer], n_vertices: int
-) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
-    """CSR list of the triangles around each vertex, as the other two corners.
-
-    For triangle (a, b, c), vertex a gets (b, c), b gets (c, a) and c gets
-    (a, b), so ``cross(p_b - p_v, p_c - p_v)`` is the triangle's normal times
-    twice its area for every corner: summing them gives an area-weighted
-    vertex normal.
-
-    Parameters
-    ----------
-    faces : ndarray, shape (F, 3)
-    n_vertices : int
-
-    Returns
-    -------
-    offsets : ndarray, shape (V + 1,), int32
-    ring : ndarray, shape (3F, 2), int32
-    """
-    f = np.asarray(faces, dtype=np.int64)
-    corner = f.ravel()
-    others = np.stack(
-        [f[:, [1, 2]], f[:, [2, 0]], f[:, [0, 1]]], axis=1
-    ).reshape(-1, 2)
-    order = np.argsort(corner, kind="stable")
-    counts = np.bincount(corner, minlength=n_vertices)
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-    return offsets, others[order].astype(np.int32)
-
-
-def _morton_2d(xy: NDArray[np.float64], bits: int = 10) -> NDArray[np.uint64]:
-    span = float(np.ptp(xy, axis=0).max()) or 1.0
-    q = ((xy - xy.min(axis=0)) / span * (2**bits - 1)).astype(np.uint64)
-
-    def spread(v: NDArray[np.uint64]) -> NDArray[np.uint64]:
-        v = v & np.uint64(0x3FF)
-        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
-            v = (v | (v << np.uint64(shift))) & np.uint64(mask)
-        return v
-
-    return spread(q[:, 0]) | (spread(q[:, 1]) << np.uint64(1))
-
-
-def locality_order(
-    vertices_mm: NDArray[np.floating[Any]], faces: NDArray[np.integer]
-) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """A triangle order and vertex numbering with good locality for drawing.
-
-    A Delaunay or imported mesh lists its triangles in no spatial order, so
-    consecutive triangles share few vertices and a software rasteriser's
-    small post-transform vertex cache (llvmpipe's is direct-mapped on the
-    index) re-runs the vertex shader for most corners. Sorting the
-    triangles along a Z-order (Morton) curve of their centroids, on the two
-    widest axes of the rest mesh, and numbering the vertices in order of
-    first use makes neighbours close in index as well as in space; it also
-    makes each draw slice a compact patch of the image. Measured on the
-    default face: the vertex stage drops from ~2.6 to ~2.1 ms per frame.
-
-    Parameters
-    ----------
-    vertices_mm : ndarray, shape (V, 3)
-    faces : ndarray, shape (F, 3)
-
-    Returns
-    -------
-    triangle_order : ndarray, shape (F,), int64
-        ``faces[triangle_order]`` is the drawing order.
-    vertex_order : ndarray, shape (V,), int64
-        New vertex ``i`` is old vertex ``vertex_order[i]``; vertices that no
-        triangle uses come last, in their old order.
-    """
-    v = np.asarray(vertices_mm, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    axes = np.argsort(np.ptp(v, axis=0))[::-1][:2]
-    centroids = v[f].mean(axis=1)[:, axes]
-    triangle_order = np.argsort(_morton_2d(centroids), kind="stable")
-    corners = f[triangle_order].ravel()
-    used, first = np.unique(corners, return_index=True)
-    by_first_use = used[np.argsort(first, kind="stable")]
-    unused = np.setdiff1d(np.arange(v.shape[0]), used, assume_unique=True)
-    return triangle_order, np.concatenate([by_first_use, unused])
 
 
 class _Basis:
@@ -608,8 +357,6 @@ class FaceRenderer:
 
     def _ground_truth_basis(self) -> _Basis:
         if self._all_basis is None:
-            from facestream.calibration.mesh import all_marker_weights  # scipy: only when needed
-
             w_all = np.asarray(all_marker_weights(self.mesh))[self._vertex_order]
             self._all_basis = _Basis(self.ctx, w_all)
             self._objects.append(self._all_basis)

@@ -14,8 +14,10 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import imageio.v2 as imageio
 import moderngl
 import numpy as np
+from facestream.calibration.mesh import mesh_for_model
 from facestream.calibration.model_file import MeshData, RegionModelFile
 from facestream.renderer.context import create_context
 from facestream.renderer.face import FaceRenderer
@@ -27,8 +29,6 @@ def model_mesh(model: RegionModelFile) -> MeshData:
     """The model's stored mesh, or the default surface built for it."""
     if model.mesh is not None:
         return model.mesh
-    from facestream.calibration.mesh import mesh_for_model
-
     selected = model.layout.indices_of_ids(list(model.selected_ids))
     return mesh_for_model(
         "default", model.layout, model.rest_positions_mm, selected, model.coefficients
@@ -65,8 +65,6 @@ def render_region_views(
     renderer.context.RendererUnavailable
         When no headless GL context can be created.
     """
-    import imageio.v2 as imageio
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     mesh = model_mesh(model)

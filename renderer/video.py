@@ -15,8 +15,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Protocol
 
+import imageio.v2 as imageio
 import numpy as np
-from facestream.renderer.context import RendererError
+from facestream.renderer.errors import RendererError
 from numpy.typing import NDArray
 
 __all__ = ["FrameWriter", "Mp4Writer", "PngFolderWriter", "ArrayWriter", "open_writer"]
@@ -78,8 +79,6 @@ class Mp4Writer(_Base):
 
     def __init__(self, path: Path, fps: float, *, quality: float = 8.0) -> None:
         super().__init__()
-        import imageio.v2 as imageio  # deferred: ffmpeg start-up is slow
-
         self.path = path
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -119,8 +118,6 @@ class PngFolderWriter(_Base):
             ) from None
 
     def write(self, frame: NDArray[np.uint8]) -> None:
-        import imageio.v2 as imageio
-
         f = self._accept(frame)
         imageio.imwrite(self.folder / f"frame_{self.frames_written:06d}.png", f)
         self.frames_written += 1

@@ -228,6 +228,7 @@ def loader_options(
     LoaderOptionError, RecordingError, LayoutError
         Malformed options, an unreadable label map or layout.
     """
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import load_label_map
 
     given = getattr(args, "layout", None)

@@ -24,44 +24,33 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.atomic_file import atomic_write_bytes
-from facestream.calibration.layout import Layout, LayoutError
+from facestream.calibration.layout import Layout
 from facestream.calibration.matrix import (
     DEFAULT_HELDOUT_RANGE,
     DEFAULT_TRAIN_RANGE,
-    CalibrationError,
     split_sentences,
 )
-from facestream.calibration.model_file import ModelFileError, RegionModelFile, save_model
+from facestream.calibration.model_file import RegionModelFile, save_model
 from facestream.calibration.selection import METHODS
-from facestream.service.commands._loader_options import (
-    DEFAULT_HEAD_MARKERS,
-    LoaderOptionError,
-    add_loader_arguments,
-    loader_options,
-)
+from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
+from facestream.service.commands._loader_options import add_loader_arguments, loader_options
+
+import facestream
 
 __all__ = [
-    "DEFAULT_HEAD_MARKERS",  # re-exported from _loader_options for old importers
-    "CommandError",
     "file_provenance",
     "load_sentences",
-    "progress_bar",
     "register",
     "run",
     "split_recordings",
-    "user_errors",
 ]
-
-
-class CommandError(Exception):
-    """A user-facing failure of a command: printed as one line, exit code 1."""
 
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "calibrate",
         help="fit the independent-region model from training sentences",
-        description=__doc__,
+        description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("train", nargs="+", metavar="TRAIN", help="sentence files or session folders")
@@ -93,12 +82,9 @@ def register(subparsers: Any) -> None:
 
 def load_sentences(paths: Sequence[str], layout: Layout, **kw: Any) -> list[Any]:
     """Load sentence recordings from files and/or folders, in a stable order."""
-    try:
-        from facestream.calibration.recordings import load_session
-    except ImportError as exc:
-        raise CommandError(
-            f"the C3D/TRC loader is not available in this build ({exc}); cannot load sentences"
-        ) from None
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.recordings import load_session
+
     missing = [p for p in paths if not Path(p).exists()]
     if missing:
         raise CommandError(f"no such file or folder: {', '.join(missing)}")
@@ -168,56 +154,12 @@ def file_provenance(recs: Sequence[Any]) -> list[dict[str, Any]]:
     return out
 
 
-def facestream_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("facestream")
-    except Exception:  # noqa: BLE001 - an uninstalled checkout has no metadata
-        return "unknown"
-
-
-def user_errors() -> tuple[type[BaseException], ...]:
-    """Exception types that are the user's input problem, not a bug."""
-    errs: list[type[BaseException]] = [
-        CalibrationError, ModelFileError, LayoutError, CommandError, LoaderOptionError, OSError,
-    ]
-    from facestream.calibration.kabsch import KabschError
-
-    errs.append(KabschError)
-    try:
-        from facestream.calibration.recordings import RecordingError
-
-        errs.append(RecordingError)
-    except ImportError:
-        pass
-    try:
-        from facestream.calibration.c3d_io import RecordingError as C3DError
-
-        errs.append(C3DError)
-    except ImportError:
-        pass
-    return tuple(errs)
-
-
-def progress_bar(total: int, desc: str, quiet: bool) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, file=sys.stderr, disable=quiet, leave=False)
-
-
 # --------------------------------------------------------------------------- run
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except user_errors() as exc:
-        print(f"facestream calibrate: error: {exc}", file=sys.stderr)
-        return 1
-
-
-def _run(args: argparse.Namespace) -> int:
+    # Lazy: these import scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.recordings import estimate_rest_pose
     from facestream.calibration.regions import KinematicRegions, parse_k_rule
 
     opts = loader_options(args)
@@ -232,8 +174,6 @@ def _run(args: argparse.Namespace) -> int:
             raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
     recs = load_sentences(args.train, layout, **opts.load_kwargs())
     train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range, args.heldout_range)
-    from facestream.calibration.recordings import estimate_rest_pose
-
     rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
     aligned = sum(1 for r in recs if r.report.head_markers)
     params: dict[str, Any] = {}
@@ -241,7 +181,7 @@ def _run(args: argparse.Namespace) -> int:
         params["f"] = args.srrqr_f
     if args.method == "exhaustive":
         params["objective"] = args.exhaustive_objective
-    bar = progress_bar(0, "error vs k", args.quiet)
+    bar = progress_bar(0, "error vs k", quiet=args.quiet)
 
     def tick(done: int, total: int) -> None:
         bar.total = total
@@ -259,7 +199,7 @@ def _run(args: argparse.Namespace) -> int:
     metrics = est.metrics()
     provenance = {
         "created_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "facestream_version": facestream_version(),
+        "facestream_version": str(facestream.__version__),
         "train_sentences": list(tr_nums),
         "heldout_sentences": list(ho_nums),
         "train_files": file_provenance(train),
@@ -326,12 +266,9 @@ def build_mesh(spec: str, layout: Layout, rest: Any, indices: Any, coefficients:
     """The dense mesh for the model, or None (``--mesh none`` or mesh unavailable)."""
     if spec.strip().lower() == "none":
         return None
-    try:
-        from facestream.calibration.mesh import mesh_for_model
-    except ImportError as exc:
-        print(f"note: calibration.mesh is not available ({exc}); the model is saved without a "
-              "dense mesh", file=sys.stderr)
-        return None
+    # Lazy: scipy's spatial and sparse modules cost ~0.2 s of imports, which --help must not pay.
+    from facestream.calibration.mesh import mesh_for_model
+
     try:
         return mesh_for_model(spec, layout, rest, list(indices), coefficients)
     except (ValueError, OSError) as exc:

@@ -36,19 +36,16 @@ from facestream.calibration.matrix import (
     DEFAULT_TRAIN_RANGE,
     build_displacement_matrix,
 )
+from facestream.calibration.plots import plot_region_map, plot_selection_map
+from facestream.calibration.regions_coefficients import fit_coefficients, rms_errors
 from facestream.calibration.selection import METHODS, SelectionError, select, triangular_factor
+from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
 from facestream.service.commands._loader_options import (
     LoaderOptions,
     add_loader_arguments,
     loader_options,
 )
-from facestream.service.commands.calibrate import (
-    CommandError,
-    load_sentences,
-    progress_bar,
-    split_recordings,
-    user_errors,
-)
+from facestream.service.commands.calibrate import load_sentences, split_recordings
 
 # Lucero & Munhall, Table 1 and section 4 (S2a / S2b, first 30 sentences, k = 10).
 PAPER = {
@@ -73,7 +70,7 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "compare",
         help="run every selector on two sessions and compare (the paper's Table 1)",
-        description=__doc__,
+        description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("session_a", metavar="SESSION_A", help="folder (or file) of session a")
@@ -103,18 +100,11 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except user_errors() as exc:
-        print(f"facestream compare: error: {exc}", file=sys.stderr)
-        return 1
-
-
 def _session_factor(
     path: str, opts: LoaderOptions, train_range: str | None, heldout_range: str | None
 ) -> dict[str, Any]:
     """Training factor R, rest pose and held-out factor of one session."""
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import estimate_rest_pose
 
     recs = load_sentences([path], opts.layout, **opts.load_kwargs())
@@ -137,15 +127,14 @@ def _session_factor(
 
 def _heldout_rms(fac: dict[str, Any], indices: list[int]) -> float | None:
     """Held-out RMS error (mm) of the model fitted on the training factor."""
-    from facestream.calibration.regions import fit_coefficients, rms_errors
-
     if fac["r_heldout"] is None:
         return None
     c = fit_coefficients(fac["r"], indices)
     return float(rms_errors(fac["r_heldout"], fac["heldout_frames"], indices, c)[0])
 
 
-def _run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
+    # Lazy: scipy.stats and scipy.optimize cost ~0.4 s of imports, which --help must not pay.
     from facestream.calibration.stability import compare_selections
 
     opts = loader_options(args)
@@ -161,7 +150,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     k = int(args.k)
     sessions = {"a": args.session_a, "b": args.session_b}
-    bar = progress_bar(2 + 2 * len(methods), "compare", args.quiet)
+    bar = progress_bar(2 + 2 * len(methods), "compare", quiet=args.quiet)
     fac: dict[str, dict[str, Any]] = {}
     for name, path in sessions.items():
         bar.set_postfix_str(f"loading {name}")
@@ -286,9 +275,6 @@ def format_table(report: dict[str, Any]) -> str:
 def write_plots(
     folder: Path, report: dict[str, Any], fac: dict[str, dict[str, Any]], layout: Any
 ) -> None:
-    from facestream.calibration.plots import plot_region_map, plot_selection_map
-    from facestream.calibration.regions import fit_coefficients
-
     folder.mkdir(parents=True, exist_ok=True)
     labels = [str(i) for i in layout.ids]
     for m, e in report["methods"].items():

@@ -14,20 +14,24 @@ skipped.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
 from facestream.calibration.layout import load_layout
-from facestream.calibration.model_file import load_model
-from facestream.service.commands.calibrate import user_errors
+from facestream.calibration.model_file import RegionModelFile, load_model
+from facestream.calibration.plots import plot_error_curve, plot_region_map
+from facestream.renderer.errors import RendererUnavailable
+from facestream.service.commands._conventions import plain_text
 
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "regions",
         help="write PNG maps of a model's independent regions and its error-vs-k curve",
-        description=__doc__,
+        description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("model", metavar="MODEL", help="model file (.npz) from 'facestream calibrate'")
@@ -38,16 +42,6 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except user_errors() as exc:
-        print(f"facestream regions: error: {exc}", file=sys.stderr)
-        return 1
-
-
-def _run(args: argparse.Namespace) -> int:
-    from facestream.calibration.plots import plot_error_curve, plot_region_map
-
     layout = load_layout(args.layout) if args.layout else None
     model = load_model(args.model, layout=layout)
     lay = model.layout
@@ -80,23 +74,17 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _views_3d(model: Any, out: Path) -> list[Path]:
+def _views_3d(model: RegionModelFile, out: Path) -> list[Path]:
     if model.mesh is None:
         print("note: the model has no dense mesh; 3-D views skipped", file=sys.stderr)
         return []
     try:
+        # Optional: moderngl and its GL libraries are needed for the 3-D views only.
         from facestream.renderer.region_view import render_region_views
     except ImportError as exc:
         print(f"note: 3-D region views unavailable ({exc}); wrote the 2-D maps only",
               file=sys.stderr)
         return []
-    try:
-        from facestream.renderer.context import RendererUnavailable
-    except ImportError:  # pragma: no cover - renderer without context module
-        RendererUnavailable = RuntimeError  # type: ignore[assignment,misc]  # noqa: N806
-    import os
-    import tempfile
-
     lay = model.layout
     with tempfile.TemporaryDirectory(prefix=".region_3d.", dir=out) as tmp:
         try:

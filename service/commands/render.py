@@ -37,31 +37,52 @@ without a stored mesh gets the default surface built on the fly.
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from facestream.calibration.kabsch import KabschError, fit_rigid
+from facestream.calibration.matrix import parse_sentence_range
+from facestream.calibration.model_file import RegionModelFile, load_model
+from facestream.protocol.errors import ProtocolError
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import decode_packet
+from facestream.protocol.osc import decode_osc_input
+from facestream.protocol.replay_log import LogHeader
+from facestream.protocol.stream import StreamDecoder
+from facestream.renderer.cameras import CAMERAS
+from facestream.service.commands._conventions import (
+    CommandError,
+    float_above,
+    int_in_range,
+    plain_text,
+    progress_bar,
+)
 from facestream.service.commands._loader_options import add_loader_arguments, loader_options
+from facestream.service.logfile import iter_log
+from facestream.service.pipeline import FramePipeline
 from numpy.typing import NDArray
 
-__all__ = ["register", "run", "parse_sentence_range"]
+if TYPE_CHECKING:
+    from facestream.calibration.recordings import Recording
+
+__all__ = ["RenderCommandError", "check_out_path", "label_panel", "register", "run"]
 
 DEFAULT_SENTENCES = "31-50"
 LOG_SUFFIXES = (".log",)
 VIDEO_SUFFIXES = (".mp4",)
 
 
-class RenderCommandError(ValueError):
-    """Bad arguments or input for ``facestream render``."""
+class RenderCommandError(CommandError, ValueError):
+    """Bad arguments or input for ``facestream render`` (exit code 1)."""
 
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "render",
         help="render the dense face driven by the selected markers (MP4 or PNG frames)",
-        description=__doc__,
+        description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--model", required=True, help="model file from 'facestream calibrate'")
@@ -73,14 +94,17 @@ def register(subparsers: Any) -> None:
                    help="put the ground truth (all recorded markers) to the right")
     p.add_argument("--heatmap", action="store_true",
                    help="colour the model's face by its error against the ground truth (mm)")
-    p.add_argument("--heatmap-range", type=float, default=3.0, metavar="MM",
+    p.add_argument("--heatmap-range", type=float_above(0.0), default=3.0, metavar="MM",
                    help="error shown at the top of the heat-map colours (default 3 mm)")
     p.add_argument("--markers", action="store_true", help="draw the selected markers as dots")
-    p.add_argument("--camera", default="front", choices=["front", "three-quarter", "profile"])
-    p.add_argument("--size", type=int, default=512, help="height and width of each view, px")
+    p.add_argument("--camera", default="front", choices=list(CAMERAS),
+                   help=f"view of the face: {', '.join(CAMERAS)} (default front)")
+    p.add_argument("--size", type=int_in_range(16, 4096), default=512,
+                   help="height and width of each view, 16..4096 px (default 512)")
     p.add_argument("--sentences", default=None,
                    help=f"sentences of a folder, e.g. 31-50 or 1,3,5 (default {DEFAULT_SENTENCES})")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the output (default 30)")
+    p.add_argument("--fps", type=float_above(0.0), default=30.0,
+                   help="frame rate of the output (default 30)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_loader_arguments(
         p, rest_frames=False,
@@ -124,6 +148,7 @@ def label_panel(image: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
     ndarray of uint8, same shape
         A labelled copy: white text on a dark box, sized to the frame height.
     """
+    # Lazy: Pillow costs ~30 ms of imports that only side-by-side rendering needs.
     from PIL import Image, ImageDraw, ImageFont
 
     arr = np.ascontiguousarray(image)
@@ -144,46 +169,13 @@ def label_panel(image: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
     return np.asarray(pil, dtype=np.uint8)
 
 
-def parse_sentence_range(text: str) -> list[int]:
-    """``"31-50"`` or ``"1,3,5-7"`` to sorted 1-based sentence numbers
-    (:func:`facestream.calibration.matrix.parse_sentence_range`, with this command's error)."""
-    from facestream.calibration.matrix import SentenceRangeError
-    from facestream.calibration.matrix import parse_sentence_range as parse
-
-    try:
-        return list(parse(text))
-    except SentenceRangeError as exc:
-        raise RenderCommandError(f"--sentences: {exc}") from None
-
-
 def run(args: argparse.Namespace) -> int:
-    from facestream.renderer.context import RendererError
-
-    errors: tuple[type[BaseException], ...] = (RenderCommandError, RendererError, OSError)
-    try:
-        from facestream.service.commands.calibrate import user_errors
-
-        errors = errors + user_errors()
-    except ImportError:
-        pass
-    try:
-        return _run(args)
-    except errors as exc:
-        print(f"facestream render: {exc}", file=sys.stderr)
-        return 1
-
-
-def _run(args: argparse.Namespace) -> int:
-    from facestream.calibration.model_file import load_model
+    # Optional: moderngl and the EGL libraries are needed only once there is something to draw.
     from facestream.renderer.context import create_context
     from facestream.renderer.face import FaceRenderer
     from facestream.renderer.region_view import model_mesh
     from facestream.renderer.video import open_writer
 
-    if args.size < 16 or args.size > 4096:
-        raise RenderCommandError(f"--size must be 16..4096 pixels, got {args.size}")
-    if not args.fps > 0:
-        raise RenderCommandError(f"--fps must be positive, got {args.fps}")
     check_out_path(args.out)
     model = load_model(args.model)
     selected = np.asarray(model.layout.indices_of_ids(list(model.selected_ids)), dtype=np.intp)
@@ -209,7 +201,8 @@ def _run(args: argparse.Namespace) -> int:
                 truth = FaceRenderer(ctx, mesh, size=size, camera=args.camera,
                                      show_markers=args.markers, marker_indices=marker_cols)
             try:
-                bar = _progress(n_frames, args.quiet)
+                bar = progress_bar(n_frames, "render", quiet=args.quiet, unit="frame",
+                                   min_total=50)
                 for disp_sel, disp_all in clips:
                     for t in range(0, len(disp_sel), step):
                         ref = disp_all[t] if (args.heatmap and disp_all is not None) else None
@@ -232,13 +225,6 @@ def _run(args: argparse.Namespace) -> int:
         ctx.release()
     print(f"wrote {written} frames ({rate_hz / step:.4g} fps) to {args.out}")
     return 0
-
-
-def _progress(total: int, quiet: bool) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="render", unit="frame", file=sys.stderr,
-                disable=quiet or total < 50, leave=False)
 
 
 Clip = tuple[NDArray[np.float64], "NDArray[np.float64] | None"]
@@ -277,14 +263,10 @@ def _load_kwargs(args: argparse.Namespace, model: Any) -> dict[str, Any]:
 
 def _load_recordings(
     path: Path, model: Any, sentences: str | None, load_kw: dict[str, Any] | None = None
-) -> list[Any]:
-    try:
-        from facestream.calibration.recordings import load_recording, load_session
-    except ImportError as exc:
-        raise RenderCommandError(
-            f"facestream.calibration.recordings is not available in this build ({exc}); "
-            "cannot read C3D input"
-        ) from None
+) -> list[Recording]:
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.recordings import load_recording, load_session
+
     if path.is_file():
         if sentences:
             raise RenderCommandError(
@@ -294,14 +276,11 @@ def _load_recordings(
     recs = list(load_session(path, model.layout, **(load_kw or {})))
     if not recs:
         raise RenderCommandError(f"{path}: no sentence files in the folder")
-    wanted = parse_sentence_range(sentences or DEFAULT_SENTENCES)
-    if sentences is None:
-        wanted = [i for i in wanted if i <= len(recs)] or [len(recs)]
-    missing = [i for i in wanted if i > len(recs)]
-    if missing:
-        raise RenderCommandError(
-            f"{path}: holds {len(recs)} sentences; --sentences asks for {missing[0]}"
-        )
+    if sentences is None:  # the default range, clipped to what the folder holds
+        wanted = [i for i in parse_sentence_range(DEFAULT_SENTENCES) if i <= len(recs)]
+        wanted = wanted or [len(recs)]
+    else:
+        wanted = list(parse_sentence_range(sentences, n_sentences=len(recs)))
     return [recs[i - 1] for i in wanted]
 
 
@@ -321,21 +300,14 @@ def _hold_gaps(disp: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
+def _log_frames(path: Path) -> tuple[LogHeader, Iterator[MarkerFrame]]:
     """The header and the MarkerFrames of a replay log, through protocol's decoders."""
-    from facestream.protocol.errors import ProtocolError
-    from facestream.protocol.frames import MarkerFrame
-    from facestream.protocol.marker_packet import decode_packet
-    from facestream.protocol.replay_log import LogHeader
-    from facestream.protocol.stream import StreamDecoder
-    from facestream.service.logfile import iter_log
-
     events = iter_log(path)
     header = next(events)
     if not isinstance(header, LogHeader):
         raise RenderCommandError(f"{path}: not a replay log")
 
-    def frames() -> Iterator[Any]:
+    def frames() -> Iterator[MarkerFrame]:
         decoder = StreamDecoder() if header.framing == "serial" else None
         for rec in events:
             if isinstance(rec, LogHeader):
@@ -352,8 +324,6 @@ def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
                 except ProtocolError:
                     continue  # a damaged datagram: the service skips it too
             else:
-                from facestream.protocol.osc import decode_osc_input
-
                 try:
                     # A bare message carries no time of its own: use the receive time.
                     yield decode_osc_input(payload, receive_time_us=rec.receive_time_us)
@@ -363,9 +333,9 @@ def _log_frames(path: Path) -> tuple[Any, Iterator[Any]]:
     return header, frames()
 
 
-def _clips_from_log(path: Path, model: Any, needs_truth: bool) -> tuple[list[Clip], float]:
-    from facestream.service.pipeline import FramePipeline
-
+def _clips_from_log(
+    path: Path, model: RegionModelFile, needs_truth: bool
+) -> tuple[list[Clip], float]:
     header, frames = _log_frames(path)
     pipe = FramePipeline(model, compute_mesh=False)
     layout = model.layout
@@ -374,8 +344,8 @@ def _clips_from_log(path: Path, model: Any, needs_truth: bool) -> tuple[list[Cli
     all_rows: list[NDArray[np.float64]] = []
     rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
     for frame in frames:
-        result = pipe.process(frame)
-        sel_rows.append(result.disp_selected_mm.copy())
+        batch = pipe.process_frame(frame)  # a batch of one, valid until the next call
+        sel_rows.append(batch.disp_selected_mm[0].copy())
         if needs_truth:
             cols = [col_of.get(int(i)) for i in frame.marker_ids]
             present = {c for c in cols if c is not None}
@@ -403,8 +373,6 @@ def _head_correct(
     head_ids = list(model.head_marker_ids or ())
     if len(head_ids) < 3:
         return pos
-    from facestream.calibration.kabsch import KabschError, fit_rigid
-
     cols = model.layout.indices_of_ids(head_ids)
     ok = [c for c in cols if np.all(np.isfinite(pos[c]))]
     if len(ok) < 3:

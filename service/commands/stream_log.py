@@ -39,26 +39,33 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from facestream.protocol.errors import ProtocolError
+from facestream.calibration.matrix import parse_sentence_range
+from facestream.calibration.model_file import load_model
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet, encode_serial
 from facestream.protocol.replay_log import LogHeader
-from facestream.service.commands._loader_options import add_loader_arguments, loader_options
+from facestream.service.commands._conventions import CommandError, plain_text
+from facestream.service.commands._loader_options import (
+    DEFAULT_HEAD_MARKERS,
+    add_loader_arguments,
+    loader_options,
+)
+from facestream.service.logfile import LogWriter
 
 RATE_HZ = 120.0
 
-__all__ = ["build_stream_log", "parse_sentence_range", "register", "run"]
+__all__ = ["StreamLogError", "build_stream_log", "register", "run", "streamed_ids"]
 
 
-class StreamLogError(ValueError):
-    """A user-facing problem with the stream-log inputs."""
+class StreamLogError(CommandError, ValueError):
+    """A user-facing problem with the stream-log inputs (exit code 1)."""
 
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "stream-log",
         help="write a replay log of the selected markers from a C3D session",
-        description=__doc__,
+        description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--model", required=True, help="region model file (facestream calibrate)")
@@ -72,8 +79,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--sentences",
-        default=None,
-        help="sentence numbers to include, 1-based (e.g. '31-50', '1,3,5-7'); default all",
+        default="all",
+        help="sentence numbers to include, 1-based, in the order given (e.g. '31-50', "
+             "'1,3,5-7'); default all",
     )
     p.add_argument("--first-frame", type=int, default=0, help="frame number of the first frame")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
@@ -83,38 +91,6 @@ def register(subparsers: Any) -> None:
         layout_help="layout CSV; must match the model's layout (default: the model's)",
     )
     p.set_defaults(func=run)
-
-
-def parse_sentence_range(text: str | None, n_sentences: int) -> list[int]:
-    """1-based sentence numbers from ``'31-50'``, ``'1,3,5-7'`` or ``None`` (all).
-
-    Raises
-    ------
-    StreamLogError
-        On malformed text or numbers outside 1..n_sentences.
-    """
-    if text is None or text.strip().lower() in ("", "all"):
-        return list(range(1, n_sentences + 1))
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        try:
-            if "-" in part:
-                lo_s, hi_s = part.split("-", 1)
-                lo, hi = int(lo_s), int(hi_s)
-            else:
-                lo = hi = int(part)
-        except ValueError:
-            raise StreamLogError(f"--sentences: cannot read {part!r} (use e.g. 31-50)") from None
-        if lo > hi:
-            raise StreamLogError(f"--sentences: range {part!r} runs backwards")
-        if lo < 1 or hi > n_sentences:
-            raise StreamLogError(
-                f"--sentences: {part!r} is outside 1..{n_sentences} "
-                f"(the session has {n_sentences} sentences)"
-            )
-        out.extend(n for n in range(lo, hi + 1) if n not in out)
-    return out
 
 
 def streamed_ids(model: Any) -> tuple[int, ...]:
@@ -158,8 +134,6 @@ def build_stream_log(
     start_unix_ns : int, optional
         Header start time (default: now).
     """
-    from facestream.service.logfile import LogWriter
-
     layout = model.layout
     ids = streamed_ids(model)
     cols = np.array(layout.indices_of_ids(list(ids)), dtype=np.intp)
@@ -226,8 +200,8 @@ def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
     """Warn when the data moves rigidly but the model streams no head markers."""
     if len(model.head_marker_ids) >= 3:
         return
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import head_alignment_needed
-    from facestream.service.commands._loader_options import DEFAULT_HEAD_MARKERS
 
     layout = model.layout
     cols = [layout.index_of_name(n) for n in DEFAULT_HEAD_MARKERS if n in layout.names]
@@ -244,19 +218,6 @@ def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except (StreamLogError, ProtocolError, OSError) as exc:
-        print(f"facestream stream-log: error: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:  # RecordingError, ModelFileError, LayoutError, LogFileError
-        print(f"facestream stream-log: error: {exc}", file=sys.stderr)
-        return 1
-
-
-def _run(args: argparse.Namespace) -> int:
-    from facestream.calibration.model_file import load_model
-
     model_path = Path(args.model)
     if not model_path.is_file():
         raise StreamLogError(f"model file {model_path} not found")
@@ -267,15 +228,16 @@ def _run(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise StreamLogError(f"{out} already exists (use --force to overwrite)")
     model = load_model(model_path)
-    try:
-        from facestream.calibration.recordings import load_session
-    except ImportError as exc:
-        raise StreamLogError(f"the C3D/TRC loader is not available ({exc})") from None
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.recordings import load_session
+
     opts = loader_options(args, model.layout)
     recordings = list(load_session(inp, model.layout, **opts.load_kwargs()))
     if not recordings:
         raise StreamLogError(f"no sentence recordings found in {inp}")
-    numbers = parse_sentence_range(args.sentences, len(recordings))
+    numbers = list(
+        parse_sentence_range(args.sentences, n_sentences=len(recordings), keep_order=True)
+    )
     _warn_head_motion(model, [recordings[n - 1] for n in numbers])
     summary = build_stream_log(
         model,

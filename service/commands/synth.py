@@ -12,31 +12,42 @@ differ in their time courses (independent realisations).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from facestream.calibration.layout import LayoutError, load_layout
+from facestream.calibration.layout import load_layout
+from facestream.service.commands._conventions import CommandError, int_in_range, plain_text
+
+
+def session_name(text: str) -> str:
+    """An argparse ``type=``: a session folder name (no '/', not hidden)."""
+    if not text or "/" in text or text.startswith("."):
+        raise argparse.ArgumentTypeError(f"bad session name {text!r}: a plain folder name")
+    return text
 
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "synth",
         help="generate the synthetic talker's sessions (C3D + manifest)",
-        description=__doc__,
+        description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="data/synth", help="output folder (default data/synth)")
-    p.add_argument("--seed", type=int, default=0, help="master seed, an integer >= 0 (default 0)")
+    # numpy seeds must be non-negative (SeedSequence entropy).
+    p.add_argument("--seed", type=int_in_range(0), default=0,
+                   help="master seed, an integer >= 0 (default 0)")
     p.add_argument(
         "--sessions",
         nargs="+",
+        type=session_name,
         default=["a", "b"],
         metavar="NAME",
         help="session names (default: a b)",
     )
-    p.add_argument("--sentences", type=int, default=50, help="sentences per session (default 50)")
+    p.add_argument("--sentences", type=int_in_range(1), default=50,
+                   help="sentences per session (default 50)")
     p.add_argument("--occlusions", action="store_true", help="add occlusion gaps (NaN runs)")
     p.add_argument(
         "--head-motion", action="store_true", help="add rigid head motion: data in lab coordinates"
@@ -46,27 +57,10 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Lazy: the generator costs ~0.7 s of imports, which --help must not pay.
     from facestream.calibration.synth import write_sessions
 
-    if args.sentences < 1:
-        print("facestream synth: --sentences must be at least 1", file=sys.stderr)
-        return 2
-    # numpy seeds must be non-negative (SeedSequence entropy); say so plainly.
-    if args.seed < 0:
-        print(f"facestream synth: --seed must be a non-negative integer, got {args.seed}",
-              file=sys.stderr)
-        return 2
-    bad = [s for s in args.sessions if not s or "/" in s or s.startswith(".")]
-    if bad:
-        print(
-            f"facestream synth: bad session name(s): {', '.join(map(repr, bad))}", file=sys.stderr
-        )
-        return 2
-    try:
-        layout = load_layout(args.layout)
-    except LayoutError as exc:
-        print(f"facestream synth: {exc}", file=sys.stderr)
-        return 1
+    layout = load_layout(args.layout)
     t0 = time.perf_counter()
     try:
         written = write_sessions(
@@ -79,8 +73,7 @@ def run(args: argparse.Namespace) -> int:
             layout=layout,
         )
     except OSError as exc:
-        print(f"facestream synth: cannot write to {args.out}: {exc}", file=sys.stderr)
-        return 1
+        raise CommandError(f"cannot write to {args.out}: {exc}") from exc
     elapsed = time.perf_counter() - t0
     for name, files in written.items():
         folder = Path(args.out) / name

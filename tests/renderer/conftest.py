@@ -1,8 +1,10 @@
-"""Shared GL fixtures: one headless context per session, checked after every test.
+"""Renderer fixtures: a small lip-driven mesh and its model.
 
-GL tests skip, with the reason, when no EGL context can be created (CI
-installs ``libegl1 libgl1 libgl1-mesa-dri``). Meshes are small (a few
-thousand vertices) and images 64-128 px so the suite stays quick.
+The GL context fixtures (``gl_session``, ``gl_ctx``) are the project-wide
+ones in ``tests/conftest.py``: GL tests skip, with the reason, when no EGL
+context can be created (CI installs ``libegl1 libgl1 libgl1-mesa-dri``).
+Meshes are small (a few thousand vertices) and images 64-128 px so the suite
+stays quick.
 """
 
 from __future__ import annotations
@@ -15,26 +17,6 @@ LAYOUT = default_layout()
 REST = LAYOUT.rest_positions_mm
 LOWER_LIP = LAYOUT.index_of_name("LIP_LCN")
 UPPER_LIP = LAYOUT.index_of_name("LIP_UC")
-
-
-@pytest.fixture(scope="session")
-def gl_session():
-    from facestream.renderer.context import RendererUnavailable, create_context
-
-    try:
-        ctx = create_context()
-    except RendererUnavailable as exc:
-        pytest.skip(f"no headless OpenGL: {exc}")
-    yield ctx
-    ctx.release()
-
-
-@pytest.fixture
-def ctx(gl_session):
-    """The session context; fails the test if it left a GL error behind."""
-    assert gl_session.error == "GL_NO_ERROR"
-    yield gl_session
-    assert gl_session.error == "GL_NO_ERROR"
 
 
 @pytest.fixture(scope="session")

@@ -26,12 +26,12 @@ def _project_row(mesh, point_mm: np.ndarray, size=SIZE) -> float:
     return (1.0 - ndc_y) / 2.0 * size[1]
 
 
-def test_zero_displacement_renders_the_rest_face_like_a_static_render(ctx, lip_mesh) -> None:
+def test_zero_displacement_renders_the_rest_face_like_a_static_render(gl_ctx, lip_mesh) -> None:
     no_weights = np.zeros((lip_mesh.vertices_mm.shape[0], 1))
     static_mesh = dataclasses.replace(lip_mesh, weights=no_weights)
     with (
-        FaceRenderer(ctx, lip_mesh, size=SIZE) as r,
-        FaceRenderer(ctx, static_mesh, size=SIZE) as s,
+        FaceRenderer(gl_ctx, lip_mesh, size=SIZE) as r,
+        FaceRenderer(gl_ctx, static_mesh, size=SIZE) as s,
     ):
         moving = r.render(np.zeros((1, 3)))
         static = s.render(np.array([[0.0, -9.0, 0.0]]))  # no weights: the driver is ignored
@@ -42,8 +42,8 @@ def test_zero_displacement_renders_the_rest_face_like_a_static_render(ctx, lip_m
     assert 0.2 < skin.mean() < 0.9
 
 
-def test_lower_lip_displacement_moves_pixels_below_the_lip_line_only(ctx, lip_mesh) -> None:
-    with FaceRenderer(ctx, lip_mesh, size=SIZE) as r:
+def test_lower_lip_displacement_moves_pixels_below_the_lip_line_only(gl_ctx, lip_mesh) -> None:
+    with FaceRenderer(gl_ctx, lip_mesh, size=SIZE) as r:
         rest = r.render(np.zeros((1, 3)))
         opened = r.render(np.array([[0.0, -8.0, 0.0]]))
     changed = np.abs(rest.astype(int) - opened.astype(int)).max(axis=2) > 12
@@ -53,21 +53,21 @@ def test_lower_lip_displacement_moves_pixels_below_the_lip_line_only(ctx, lip_me
     assert changed[: int(row) - 1].sum() == 0, "nothing above the lip line may move"
 
 
-def test_gpu_blend_matches_numpy(ctx, lip_mesh) -> None:
+def test_gpu_blend_matches_numpy(gl_ctx, lip_mesh) -> None:
     d = np.array([[1.5, -4.0, 2.0]])
-    with FaceRenderer(ctx, lip_mesh, size=(32, 32)) as r:
+    with FaceRenderer(gl_ctx, lip_mesh, size=(32, 32)) as r:
         r.render(d)
         gpu = r.blended_vertices()
     cpu = lip_mesh.vertices_mm + lip_mesh.weights @ d
     np.testing.assert_allclose(gpu, cpu, atol=1e-3)
 
 
-def test_ground_truth_matches_the_model_when_markers_agree(ctx, lip_mesh) -> None:
+def test_ground_truth_matches_the_model_when_markers_agree(gl_ctx, lip_mesh) -> None:
     # disp_all = C^T d: every marker where the model puts it, so W_all disp_all = W d.
     d = np.array([[0.0, -6.0, 1.0]])
     disp_all = np.zeros((LAYOUT.n_markers, 3))
     disp_all[LOWER_LIP] = d[0]
-    with FaceRenderer(ctx, lip_mesh, size=SIZE) as r:
+    with FaceRenderer(gl_ctx, lip_mesh, size=SIZE) as r:
         model_img = r.render(d)
         truth_img = r.render_all_markers(disp_all)
         heat = r.render(d, reference_disp_all_mm=disp_all)
@@ -81,8 +81,8 @@ def test_ground_truth_matches_the_model_when_markers_agree(ctx, lip_mesh) -> Non
     assert red.sum() > 10
 
 
-def test_region_overlay_is_red_on_the_lower_lip(ctx, lip_mesh) -> None:
-    with FaceRenderer(ctx, lip_mesh, size=SIZE, region=0) as r:
+def test_region_overlay_is_red_on_the_lower_lip(gl_ctx, lip_mesh) -> None:
+    with FaceRenderer(gl_ctx, lip_mesh, size=SIZE, region=0) as r:
         img = r.render(np.zeros((1, 3)))
     row = int(_project_row(lip_mesh, REST[LOWER_LIP]))
     col = SIZE[0] // 2
@@ -92,10 +92,10 @@ def test_region_overlay_is_red_on_the_lower_lip(ctx, lip_mesh) -> None:
     assert abs(forehead[0] - forehead[2]) < 40  # white-grey: weight ~0 there
 
 
-def test_marker_dots_are_drawn_only_when_asked(ctx, lip_mesh) -> None:
-    with FaceRenderer(ctx, lip_mesh, size=(128, 128), show_markers=True) as r:
+def test_marker_dots_are_drawn_only_when_asked(gl_ctx, lip_mesh) -> None:
+    with FaceRenderer(gl_ctx, lip_mesh, size=(128, 128), show_markers=True) as r:
         dotted = r.render(np.zeros((1, 3)))
-    with FaceRenderer(ctx, lip_mesh, size=(128, 128)) as r:
+    with FaceRenderer(gl_ctx, lip_mesh, size=(128, 128)) as r:
         plain = r.render(np.zeros((1, 3)))
 
     def green(img: np.ndarray) -> int:
@@ -106,8 +106,8 @@ def test_marker_dots_are_drawn_only_when_asked(ctx, lip_mesh) -> None:
 
 
 @pytest.mark.parametrize("camera", ["front", "three-quarter", "profile"])
-def test_camera_presets_frame_the_face(ctx, lip_mesh, camera) -> None:
-    with FaceRenderer(ctx, lip_mesh, size=(64, 48), camera=camera) as r:
+def test_camera_presets_frame_the_face(gl_ctx, lip_mesh, camera) -> None:
+    with FaceRenderer(gl_ctx, lip_mesh, size=(64, 48), camera=camera) as r:
         img = r.render(np.zeros((1, 3)))
     assert img.shape == (48, 64, 3)
     lit = img.sum(axis=2) > 100
@@ -116,23 +116,23 @@ def test_camera_presets_frame_the_face(ctx, lip_mesh, camera) -> None:
     assert not lit[0].any() and not lit[-1].any()
 
 
-def test_occluded_driver_counts_as_rest(ctx, lip_mesh) -> None:
-    with FaceRenderer(ctx, lip_mesh, size=(32, 32)) as r:
+def test_occluded_driver_counts_as_rest(gl_ctx, lip_mesh) -> None:
+    with FaceRenderer(gl_ctx, lip_mesh, size=(32, 32)) as r:
         np.testing.assert_array_equal(r.render(np.full((1, 3), np.nan)), r.render(np.zeros((1, 3))))
 
 
-def test_bad_input_raises_renderer_error(ctx, lip_mesh) -> None:
+def test_bad_input_raises_renderer_error(gl_ctx, lip_mesh) -> None:
     with (
-        FaceRenderer(ctx, lip_mesh, size=(16, 16)) as r,
+        FaceRenderer(gl_ctx, lip_mesh, size=(16, 16)) as r,
         pytest.raises(RendererError, match=r"expected \(1, 3\)"),
     ):
         r.render(np.zeros((2, 3)))
     with pytest.raises(RendererError, match="has been released"):
         r.render(np.zeros((1, 3)))
     with pytest.raises(RendererError, match="unknown camera 'top'"):
-        FaceRenderer(ctx, lip_mesh, size=(16, 16), camera="top")
+        FaceRenderer(gl_ctx, lip_mesh, size=(16, 16), camera="top")
     with pytest.raises(RendererError, match="region 3"):
-        FaceRenderer(ctx, lip_mesh, size=(16, 16), region=3)
+        FaceRenderer(gl_ctx, lip_mesh, size=(16, 16), region=3)
 
 
 def test_missing_gl_names_the_debian_packages(monkeypatch) -> None:
@@ -144,15 +144,15 @@ def test_missing_gl_names_the_debian_packages(monkeypatch) -> None:
         create_context()
 
 
-def test_sliced_draw_renders_exactly_like_one_draw(ctx, lip_mesh, monkeypatch) -> None:
+def test_sliced_draw_renders_exactly_like_one_draw(gl_ctx, lip_mesh, monkeypatch) -> None:
     import facestream.renderer.face as face
 
     d = np.array([[0.5, -5.0, 1.0]])
-    with FaceRenderer(ctx, lip_mesh, size=SIZE, show_markers=True) as sliced:
+    with FaceRenderer(gl_ctx, lip_mesh, size=SIZE, show_markers=True) as sliced:
         assert len(sliced._slices) > 1, "the test mesh should be drawn in several slices"
         many = sliced.render(d)
     monkeypatch.setattr(face, "DRAW_SLICES", 1)
-    with FaceRenderer(ctx, lip_mesh, size=SIZE, show_markers=True) as whole:
+    with FaceRenderer(gl_ctx, lip_mesh, size=SIZE, show_markers=True) as whole:
         assert len(whole._slices) == 1
         one = whole.render(d)
     np.testing.assert_array_equal(many, one)

@@ -34,9 +34,9 @@ def test_mp4_is_written_and_decodes_to_the_frame_count(tmp_path) -> None:
     assert decoded[3][:, :14].mean() > 80 and decoded[3][:, 20:].mean() < 30
 
 
-def test_rendered_frames_make_an_mp4(tmp_path, ctx, lip_mesh) -> None:
+def test_rendered_frames_make_an_mp4(tmp_path, gl_ctx, lip_mesh) -> None:
     path = tmp_path / "face.mp4"
-    with FaceRenderer(ctx, lip_mesh, size=(64, 64)) as r, open_writer(path, fps=30) as w:
+    with FaceRenderer(gl_ctx, lip_mesh, size=(64, 64)) as r, open_writer(path, fps=30) as w:
         for t in range(5):
             w.write(r.render(np.array([[0.0, -2.0 * t, 0.0]])))
     reader = imageio.get_reader(path)
@@ -78,10 +78,10 @@ def test_writers_reject_bad_frames_and_rates(tmp_path) -> None:
         open_writer(blocker, fps=10)
 
 
-def test_region_views_are_rendered_per_selected_marker(tmp_path, ctx, lip_model) -> None:
+def test_region_views_are_rendered_per_selected_marker(tmp_path, gl_ctx, lip_model) -> None:
     from facestream.renderer.region_view import render_region_views
 
-    paths = render_region_views(lip_model, tmp_path / "regions", ctx=ctx, size=(128, 128))
+    paths = render_region_views(lip_model, tmp_path / "regions", ctx=gl_ctx, size=(128, 128))
     assert [p.name for p in paths] == ["region_01_LIP_LCN.png"]
     img = imageio.imread(paths[0])
     assert img.shape == (128, 256, 3)

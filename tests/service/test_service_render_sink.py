@@ -1,6 +1,7 @@
 """``facestream serve --render``: the GL renderer sink writes real frames.
 
-Needs a headless OpenGL context (EGL); skipped cleanly without one. The
+Needs a headless OpenGL context (EGL): the project-wide ``gl_session``
+fixture skips these tests cleanly without one (the sink makes its own context). The
 model's mesh comes from :func:`facestream.calibration.mesh.mesh_for_model` (the same
 default face surface ``facestream calibrate --mesh default`` stores).
 """
@@ -25,16 +26,6 @@ pytestmark = pytest.mark.gl
 
 
 @pytest.fixture(scope="module")
-def egl():
-    context = pytest.importorskip("facestream.renderer.context")
-    try:
-        ctx = context.create_context()
-    except context.RendererUnavailable as exc:
-        pytest.skip(f"no headless GL: {exc}")
-    ctx.release()
-
-
-@pytest.fixture(scope="module")
 def mesh_model():
     from facestream.calibration.mesh import mesh_for_model
 
@@ -56,7 +47,7 @@ def _write_log(path, model, count: int) -> None:
 
 @pytest.mark.asyncio
 @pytest.mark.parametrize("target", ["frames", "out.mp4"])
-async def test_serve_renders_a_replay(egl, mesh_model, tmp_path, target):
+async def test_serve_renders_a_replay(gl_session, mesh_model, tmp_path, target):
     log = tmp_path / "s.log"
     _write_log(log, mesh_model, 24)
     out_path = tmp_path / target
@@ -94,7 +85,7 @@ async def test_serve_renders_a_replay(egl, mesh_model, tmp_path, target):
             reader.close()
 
 
-def test_serve_cli_render_to_frames(egl, mesh_model, tmp_path):
+def test_serve_cli_render_to_frames(gl_session, mesh_model, tmp_path):
     from facestream.service.cli import main
 
     model_path = tmp_path / "model.npz"

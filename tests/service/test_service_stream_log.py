@@ -14,7 +14,6 @@ from facestream.protocol.stream import StreamDecoder, decode_datagram
 from facestream.service.commands.stream_log import (
     StreamLogError,
     build_stream_log,
-    parse_sentence_range,
     streamed_ids,
 )
 from facestream.service.logfile import read_log
@@ -49,18 +48,6 @@ def recordings(n_sentences: int = 3, n_frames: int = 12) -> list[FakeRecording]:
 
 
 MODEL = FakeModel(LAYOUT, (40, 34, 13), (12, 40, 2))
-
-
-def test_parse_sentence_range() -> None:
-    assert parse_sentence_range(None, 4) == [1, 2, 3, 4]
-    assert parse_sentence_range("2-3", 4) == [2, 3]
-    assert parse_sentence_range("1,3-4,3", 4) == [1, 3, 4]
-    with pytest.raises(StreamLogError, match="outside 1..4"):
-        parse_sentence_range("31-50", 4)
-    with pytest.raises(StreamLogError, match="cannot read 'x'"):
-        parse_sentence_range("x", 4)
-    with pytest.raises(StreamLogError, match="runs backwards"):
-        parse_sentence_range("3-1", 4)
 
 
 def test_streamed_ids_are_selected_then_new_head_markers() -> None:
