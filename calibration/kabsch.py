@@ -1,37 +1,327 @@
-"""Rigid alignment of marker sets (the Kabsch / Umeyama solution, no scaling).
+"""Rigid alignment of marker sets: one solver, one degeneracy rule, one quaternion convention.
 
 Facial markers recorded in lab coordinates move with the head. To express
 them in head coordinates, a few head-fixed markers (forehead, temples, nose
 bridge) are aligned, frame by frame, to their reference positions by the
-rotation ``R`` and translation ``t`` minimising the weighted sum of squared
-distances ``sum_i w_i |R s_i + t - d_i|^2``. The closed-form solution centres
-both sets on their weighted centroids, takes the SVD of the weighted
-cross-covariance ``H = sum_i w_i (s_i - s̄)(d_i - d̄)^T = U S V^T`` and sets
-``R = V diag(1, 1, det(V U^T)) U^T`` so that ``R`` is a proper rotation
-(never a reflection), then ``t = d̄ - R s̄`` (Kabsch 1976; Umeyama 1991).
+proper rotation ``R`` and translation ``t`` minimising the weighted sum of
+squared distances ``sum_i w_i |R s_i + t - d_i|^2`` (Kabsch 1976; no scaling).
+
+How it is solved
+    Both sets are centred on their weighted centroids and the weighted
+    cross-covariance ``H = sum_i w_i (s_i - s̄)(d_i - d̄)^T`` (3 x 3) is formed.
+    Horn (1987) turns the maximisation of ``trace(R H)`` over rotations into
+    the top eigenvector of a symmetric, traceless 4 x 4 "key" matrix ``K``
+    built linearly from ``H``: that eigenvector is the unit quaternion of
+    ``R``. Unlike the SVD form of Kabsch, a quaternion always gives a proper
+    rotation, so no reflection fix is needed; and one stacked ``eigh`` over
+    ``(N, 4, 4)`` serves a single frame and a thousand alike. Then
+    ``t = d̄ - R s̄``.
+
+The degeneracy rule (the only one in the project)
+    Let ``λ1 >= λ2`` be the two largest eigenvalues of ``K``. In terms of the
+    singular values ``σ1 >= σ2 >= σ3`` of ``H`` and ``δ = sign det H`` they are
+    ``σ1 + σ2 + δσ3`` and ``σ1 - σ2 - δσ3``, so the relative eigen-gap
+    ``(λ1 - λ2) / (λ1 + λ2) = (σ2 + δσ3) / σ1``. The rotation is unique iff
+    this gap is positive, and the eigenvector is computed to about
+    ``eps / gap``. A frame is fitted (``ok``) iff the gap exceeds
+    :data:`DEGENERATE_GAP_RTOL` ``= sqrt(eps) ≈ 1.5e-8``: the rotation then
+    keeps at least half of the double-precision digits. For a noise-free
+    rigid copy, ``σ_i`` are the squared singular values of the centred source
+    cloud, so the rule reads: the cloud's second singular value must exceed
+    ``eps**0.25 ≈ 1.2e-4`` of its first (markers 1 µm off a 70 mm line are
+    collinear; 10 µm off it are not). Fewer than 3 usable points always fail
+    it (``H`` has rank <= 1); the check on the count is explicit all the same.
+
+The quaternion convention
+    :func:`quaternions_from_rotations` returns ``(w, x, y, z)`` with
+    ``R = R(q)`` as in :func:`solve_rigid`, normalised, and ``w >= 0``; for a
+    half-turn (``w == 0``) the first non-zero of ``x, y, z`` is positive. The
+    inverse rotation is then ``(w, -x, -y, -z)``.
+
+Where the checks are
+    :func:`solve_rigid` is the lean entry point of hot loops: arrays in,
+    no validation, vectorised over frames, NaN handled through ``mask``.
+    :func:`fit_rigid` (one frame, returns a :class:`RigidTransform`) and
+    :func:`fit_rigid_frames` (many frames, NaN = absent) validate their input
+    and then call it.
 
 This module imports numpy only: the online service uses it too.
-``fit_rigid`` fits one set; ``fit_rigid_frames`` fits many frames at once
-with one batched SVD, treating NaN markers as absent in that frame.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["RigidTransform", "KabschError", "fit_rigid", "fit_rigid_frames"]
+__all__ = [
+    "DEGENERATE_GAP_RTOL",
+    "KabschError",
+    "RigidFits",
+    "RigidTransform",
+    "fit_rigid",
+    "fit_rigid_frames",
+    "quaternions_from_rotations",
+    "solve_rigid",
+]
 
-# Relative size of the second singular value of the centred point cloud below
-# which the points are considered collinear: the rotation about that line is
-# then undetermined.
-_COLLINEAR_RTOL = 1e-9
+FloatArray = NDArray[np.float64]
+
+DEGENERATE_GAP_RTOL = float(np.sqrt(np.finfo(np.float64).eps))
+"""Smallest relative eigen-gap ``(λ1 - λ2) / (λ1 + λ2)`` of Horn's key matrix for a fit."""
 
 
 class KabschError(ValueError):
     """The point sets cannot determine a rigid transform (too few, collinear, NaN)."""
+
+
+# --------------------------------------------------------------------------
+# the constant linear maps of Horn's method, built from their formulas
+
+
+def _key_matrix(s: FloatArray) -> FloatArray:
+    """Horn's 4 x 4 key matrix of a cross-covariance ``s[i, j] = sum a_i b_j``."""
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = s
+    return np.array(
+        [
+            [xx + yy + zz, yz - zy, zx - xz, xy - yx],
+            [yz - zy, xx - yy - zz, xy + yx, zx + xz],
+            [zx - xz, xy + yx, -xx + yy - zz, yz + zy],
+            [xy - yx, zx + xz, yz + zy, -xx - yy + zz],
+        ]
+    )
+
+
+def _rotation_of(q: FloatArray) -> FloatArray:
+    """The rotation of a unit quaternion ``(w, x, y, z)``: a quadratic form in q."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+
+
+def _outer_of_rotation(r: FloatArray) -> FloatArray:
+    """``4 q q^T`` of a rotation ``r = R(q)``: affine in r (Shepperd 1978)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+    return np.array(
+        [
+            [1 + r00 + r11 + r22, r21 - r12, r02 - r20, r10 - r01],
+            [r21 - r12, 1 + r00 - r11 - r22, r01 + r10, r02 + r20],
+            [r02 - r20, r01 + r10, 1 - r00 + r11 - r22, r12 + r21],
+            [r10 - r01, r02 + r20, r12 + r21, 1 - r00 - r11 + r22],
+        ]
+    )
+
+
+def _affine_map(f: Callable[[FloatArray], FloatArray]) -> tuple[FloatArray, FloatArray]:
+    """``(A, c)`` with ``f(x).ravel() == x.ravel() @ A + c`` for an affine f of a 3 x 3 x."""
+    c = f(np.zeros((3, 3))).ravel()
+    rows = [f(np.eye(9)[i].reshape(3, 3)).ravel() - c for i in range(9)]
+    return np.array(rows), c
+
+
+def _quadratic_map(f: Callable[[FloatArray], FloatArray]) -> FloatArray:
+    """``B`` with ``f(q).ravel() == np.outer(q, q).ravel() @ B`` for a quadratic form f."""
+    e = np.eye(4)
+    rows = [0.5 * (f(e[a] + e[b]) - f(e[a]) - f(e[b])) if a != b else f(e[a])
+            for a in range(4) for b in range(4)]
+    return np.array([r.ravel() for r in rows])
+
+
+# H (flattened, 9) -> K (16); q ⊗ q (16) -> R^T (9); R (9) -> 4 q q^T (16).
+_KEY_MAP, _ = _affine_map(_key_matrix)
+_ROTATION_T_MAP = _quadratic_map(lambda q: _rotation_of(q).T)
+_OUTER_MAP, _OUTER_OFFSET = _affine_map(_outer_of_rotation)
+# lam @ _GAP > 0  <=>  (λ1 - λ2) > rtol (λ1 + λ2), with eigh's ascending order.
+_GAP = np.array([0.0, 0.0, -(1.0 + DEGENERATE_GAP_RTOL), 1.0 - DEGENERATE_GAP_RTOL])
+_EYE3 = np.eye(3)
+_TINY = np.finfo(np.float64).tiny
+# The projector of m equally weighted points (see solve_rigid), cached per m
+# because building it costs as much as a step of a one-frame solve.
+_UNIFORM: dict[int, FloatArray] = {}
+
+
+def _uniform_projector(m: int) -> FloatArray:
+    wn = np.full((1, m), 1.0 / m)
+    proj = np.concatenate([(np.eye(m) - wn) * np.sqrt(1.0 / m), wn])[None]
+    proj.setflags(write=False)
+    _UNIFORM[m] = proj
+    return proj
+
+
+# --------------------------------------------------------------------------
+# the solver
+
+
+class RigidFits(NamedTuple):
+    """Per-frame rigid motions ``target ≈ rotation @ source + translation_mm``.
+
+    Attributes
+    ----------
+    rotation : ndarray, shape (N, 3, 3)
+        Proper rotations; the identity where ``ok`` is False.
+    translation_mm : ndarray, shape (N, 3)
+        Translations, mm; zero where ``ok`` is False.
+    rms_mm : ndarray, shape (N,)
+        Weighted RMS distance after alignment over the used points, mm;
+        NaN where ``ok`` is False.
+    ok : ndarray of bool, shape (N,)
+        The frame had at least 3 usable points and passed the degeneracy rule
+        (:data:`DEGENERATE_GAP_RTOL`).
+    """
+
+    rotation: FloatArray
+    translation_mm: FloatArray
+    rms_mm: FloatArray
+    ok: NDArray[np.bool_]
+
+
+def solve_rigid(
+    source_mm: FloatArray,
+    target_mm: FloatArray,
+    mask: NDArray[np.bool_] | None = None,
+    weights: FloatArray | None = None,
+) -> RigidFits:
+    """Best rigid motion of each frame's source points onto the target (Horn 1987).
+
+    The lean entry point: nothing is validated (:func:`fit_rigid` and
+    :func:`fit_rigid_frames` do that at the boundary). One frame is a stack
+    of one.
+
+    Parameters
+    ----------
+    source_mm : ndarray of float64, shape (N, m, 3)
+        Points to move, per frame, mm. Must be finite where ``mask`` is True.
+    target_mm : ndarray of float64, shape (m, 3) or (N, m, 3)
+        Where they should go (same point order), mm. Must be finite where
+        ``mask`` is True.
+    mask : ndarray of bool, shape (N, m), optional
+        True = use this point in this frame. A False point is ignored (its
+        coordinates may be NaN): this is how occluded markers are handled,
+        with ``mask = np.isfinite(source_mm).all(axis=2)``. Default: all used.
+    weights : ndarray of float64, shape (m,) or (N, m), optional
+        Non-negative weight of each point (zero = unused); default equal.
+
+    Returns
+    -------
+    RigidFits
+        ``rotation`` (N, 3, 3), ``translation_mm`` (N, 3), ``rms_mm`` (N,) and
+        ``ok`` (N,). Where ``ok`` is False (fewer than 3 usable points, or a
+        degenerate, e.g. collinear, set) the rotation is the identity, the
+        translation zero and the RMS NaN.
+
+    Notes
+    -----
+    A NaN in a used point makes numpy's ``eigh`` raise
+    ``numpy.linalg.LinAlgError``: build ``mask`` from ``np.isfinite``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> src = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]])
+    >>> fits = solve_rigid(src, src[0] + [5.0, 0, 0])
+    >>> fits.ok.tolist(), np.round(fits.translation_mm, 6).tolist()
+    ([True], [[5.0, 0.0, 0.0]])
+    """
+    src, dst = source_mm, target_mm
+    m = src.shape[1]
+    enough: NDArray[np.bool_] | None = None if m >= 3 else np.zeros(src.shape[0], dtype=bool)
+    # One (N or 1, m + 1, m) "projector" weights and centres: its first m
+    # rows map points x to sqrt(w_i) (x_i - x̄), its last row to the weighted
+    # mean x̄ = sum_j w_j x_j (weights normalised to sum to one).
+    if weights is None and (mask is None or mask.all()):
+        proj = _UNIFORM.get(m)
+        if proj is None:
+            proj = _uniform_projector(m)
+    else:
+        w = np.ones(src.shape[:2]) if mask is None else mask.astype(np.float64)
+        if weights is not None:
+            w = w * weights
+        enough = (w > 0.0).sum(axis=1) >= 3
+        w = w / np.maximum(w.sum(axis=1, keepdims=True), _TINY)
+        if mask is not None:
+            keep = mask[..., None]
+            src = np.where(keep, src, 0.0)
+            dst = np.where(keep, dst, 0.0)
+        proj = np.concatenate(
+            [(np.eye(m) - w[:, None, :]) * np.sqrt(w)[:, :, None], w[:, None, :]], axis=1
+        )
+    p_src = proj @ src  # (N, m + 1, 3): sqrt(w_i) (s_i - s̄), then s̄
+    p_dst = proj @ dst
+    # H = sum_i w_i (s_i - s̄)(d_i - d̄)^T, then Horn's K from it, linearly.
+    cov = p_src[:, :m].transpose(0, 2, 1) @ p_dst[:, :m]
+    key = (cov.reshape(-1, 9) @ _KEY_MAP).reshape(-1, 4, 4)
+    lam, vec = np.linalg.eigh(key)
+    q = vec[:, :, 3:]  # (N, 4, 1): the eigenvector of the largest eigenvalue
+    rot_t = ((q @ q.transpose(0, 2, 1)).reshape(-1, 16) @ _ROTATION_T_MAP).reshape(-1, 3, 3)
+    # Rows 0..m-1: the weighted residuals sqrt(w_i) (d_i - d̄ - R (s_i - s̄));
+    # row m: the translation d̄ - R s̄.
+    split = p_dst - p_src @ rot_t
+    resid = split[:, :m].reshape(-1, 1, 3 * m)
+    rms = np.sqrt((resid @ resid.transpose(0, 2, 1))[:, 0, 0])
+    trans = split[:, m]
+    ok = lam @ _GAP > 0.0
+    if enough is not None:
+        ok &= enough
+    if ok.all():
+        return RigidFits(rot_t.transpose(0, 2, 1), trans, rms, ok)
+    return RigidFits(
+        np.where(ok[:, None, None], rot_t.transpose(0, 2, 1), _EYE3),
+        np.where(ok[:, None], trans, 0.0),
+        np.where(ok, rms, np.nan),
+        ok,
+    )
+
+
+def quaternions_from_rotations(rotation: ArrayLike) -> FloatArray:
+    """Unit quaternions ``(w, x, y, z)`` of rotation matrices, with ``w >= 0``.
+
+    Shepperd's method, stacked: ``4 q q^T`` is affine in ``R``; its row with
+    the largest diagonal entry (``4 q_k^2 >= 1``) is proportional to ``q``, so
+    no small number is divided by.
+
+    Parameters
+    ----------
+    rotation : array_like, shape (..., 3, 3)
+        Proper rotations (orthonormal, determinant +1; not checked).
+
+    Returns
+    -------
+    ndarray, shape (..., 4)
+        ``(w, x, y, z)``, unit norm, ``w >= 0``; for a half-turn (``w == 0``
+        to rounding) the first non-zero of ``x, y, z`` is positive. The
+        inverse rotation's quaternion is ``(w, -x, -y, -z)``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> quarter_turn_z = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    >>> np.round(quaternions_from_rotations(quarter_turn_z) ** 2, 6).tolist()
+    [0.5, 0.0, 0.0, 0.5]
+    """
+    r = np.asarray(rotation, dtype=np.float64)
+    lead = r.shape[:-2]
+    outer = r.reshape(-1, 9) @ _OUTER_MAP + _OUTER_OFFSET  # (n, 16): 4 q q^T
+    pivot = outer[:, ::5].argmax(axis=1)  # the diagonal's largest entry
+    row = outer.reshape(-1, 4, 4)[np.arange(outer.shape[0]), pivot]  # 4 q_k q
+    sign = np.sign(row[:, 0])
+    if not sign.all():  # half-turns: w is zero, so the first non-zero of x, y, z decides
+        for c in (1, 2, 3):
+            sign = np.where(sign == 0.0, np.sign(row[:, c]), sign)
+    q = row * (sign / np.sqrt((row * row).sum(axis=1)))[:, None]
+    out: FloatArray = q.reshape(*lead, 4)
+    return out
+
+
+# --------------------------------------------------------------------------
+# the boundary: validated single-frame and many-frame fits
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,8 +346,8 @@ class RigidTransform:
     [1.0, 0.0, 0.0]
     """
 
-    rotation: NDArray[np.float64]
-    translation_mm: NDArray[np.float64]
+    rotation: FloatArray
+    translation_mm: FloatArray
     rms_mm: float = 0.0
 
     def __post_init__(self) -> None:
@@ -72,7 +362,7 @@ class RigidTransform:
         object.__setattr__(self, "rotation", r)
         object.__setattr__(self, "translation_mm", t)
 
-    def apply(self, points_mm: ArrayLike) -> NDArray[np.float64]:
+    def apply(self, points_mm: ArrayLike) -> FloatArray:
         """Transform points.
 
         Parameters
@@ -84,7 +374,7 @@ class RigidTransform:
         ndarray, shape (..., 3)
         """
         p = np.asarray(points_mm, dtype=np.float64)
-        out: NDArray[np.float64] = p @ self.rotation.T + self.translation_mm
+        out: FloatArray = p @ self.rotation.T + self.translation_mm
         return out
 
     def inverse(self) -> RigidTransform:
@@ -99,39 +389,16 @@ class RigidTransform:
             self.rotation @ first.translation_mm + self.translation_mm,
         )
 
-    def as_quaternion(self) -> NDArray[np.float64]:
+    def as_quaternion(self) -> FloatArray:
         """The rotation as a unit quaternion ``(w, x, y, z)`` with ``w >= 0``.
+
+        The convention of :func:`quaternions_from_rotations`.
 
         Returns
         -------
         ndarray, shape (4,)
         """
-        return _matrix_to_quaternion(self.rotation)
-
-
-def _matrix_to_quaternion(r: NDArray[np.float64]) -> NDArray[np.float64]:
-    # Shepperd's method: pick the largest of the four squared components as
-    # the pivot, so that no division by a near-zero number happens.
-    tr = float(np.trace(r))
-    diag = (tr, r[0, 0], r[1, 1], r[2, 2])
-    k = int(np.argmax(diag))
-    if k == 0:
-        s = np.sqrt(1.0 + tr) * 2.0
-        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    elif k == 1:
-        s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2.0
-        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-    elif k == 2:
-        s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2.0
-        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-    else:
-        s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2.0
-        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-    qa = np.asarray(q, dtype=np.float64)
-    qa /= np.linalg.norm(qa)
-    if qa[0] < 0:
-        qa = -qa
-    return qa
+        return quaternions_from_rotations(self.rotation)
 
 
 def fit_rigid(
@@ -158,7 +425,7 @@ def fit_rigid(
     ------
     KabschError
         Fewer than 3 points with positive weight, NaN coordinates, mismatched
-        shapes, or collinear points.
+        shapes, or collinear points (the rule of :data:`DEGENERATE_GAP_RTOL`).
 
     Examples
     --------
@@ -172,23 +439,27 @@ def fit_rigid(
     dst = np.asarray(target_mm, dtype=np.float64)
     if src.ndim != 2 or src.shape[1] != 3 or src.shape != dst.shape:
         raise KabschError(f"source and target must both be (m, 3); got {src.shape} and {dst.shape}")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
-    if w.shape != (len(src),) or np.any(w < 0) or not np.all(np.isfinite(w)):
+    w = None if weights is None else np.asarray(weights, dtype=np.float64)
+    if w is not None and (w.shape != (len(src),) or np.any(w < 0) or not np.all(np.isfinite(w))):
         raise KabschError("weights must be finite, non-negative and one per point")
     if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
         raise KabschError("source or target contains NaN/inf; drop those points first")
-    if np.count_nonzero(w) < 3:
-        raise KabschError(f"need at least 3 points with positive weight, got {np.count_nonzero(w)}")
-    r, t, rms, ok = _solve(src[None], dst[None], w[None])
-    if not ok[0]:
-        raise KabschError("points are collinear: the rotation about their line is undetermined")
-    return RigidTransform(r[0], t[0], float(rms[0]))
+    used = len(src) if w is None else np.count_nonzero(w)
+    if used < 3:
+        raise KabschError(f"need at least 3 points with positive weight, got {used}")
+    fits = solve_rigid(src[None], dst, weights=w)
+    if not fits.ok[0]:
+        raise KabschError(
+            "points are collinear (to within the degeneracy rule): the rotation about "
+            "their line is undetermined"
+        )
+    return RigidTransform(fits.rotation[0], fits.translation_mm[0], float(fits.rms_mm[0]))
 
 
 def fit_rigid_frames(
     source_mm: ArrayLike, target_mm: ArrayLike, weights: ArrayLike | None = None
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Fit one rigid transform per frame with a single batched SVD.
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Fit one rigid transform per frame, all frames in one stacked solve.
 
     Parameters
     ----------
@@ -196,7 +467,7 @@ def fit_rigid_frames(
         Per-frame points (for example head markers in lab coordinates); NaN
         marks a point absent in that frame.
     target_mm : array_like, shape (m, 3) or (n_frames, m, 3)
-        Reference positions, mm.
+        Reference positions, mm; NaN marks a point absent too.
     weights : array_like, shape (m,), optional
         Per-point weights, default ones.
 
@@ -205,50 +476,31 @@ def fit_rigid_frames(
     rotations : ndarray, shape (n_frames, 3, 3)
     translations_mm : ndarray, shape (n_frames, 3)
     rms_mm : ndarray, shape (n_frames,)
-        Weighted RMS residual per frame. Frames with fewer than 3 valid,
-        non-collinear points get NaN in all three outputs.
+        Weighted RMS residual per frame. Frames with fewer than 3 valid
+        points, or degenerate ones (:data:`DEGENERATE_GAP_RTOL`), get NaN in
+        all three outputs.
+
+    Raises
+    ------
+    KabschError
+        Bad shapes or weights.
     """
     src = np.asarray(source_mm, dtype=np.float64)
     if src.ndim != 3 or src.shape[2] != 3:
         raise KabschError(f"source must be (n_frames, m, 3); got {src.shape}")
-    dst = np.broadcast_to(np.asarray(target_mm, dtype=np.float64), src.shape)
-    w0 = np.ones(src.shape[1]) if weights is None else np.asarray(weights, dtype=np.float64)
-    if w0.shape != (src.shape[1],) or np.any(w0 < 0):
+    dst = np.asarray(target_mm, dtype=np.float64)
+    if dst.shape not in ((src.shape[1], 3), src.shape):
+        raise KabschError(
+            f"target must be ({src.shape[1]}, 3) or {src.shape}; got {dst.shape}"
+        )
+    w = None if weights is None else np.asarray(weights, dtype=np.float64)
+    if w is not None and (w.shape != (src.shape[1],) or np.any(w < 0)):
         raise KabschError("weights must be non-negative and one per point")
-    valid = np.all(np.isfinite(src), axis=2) & np.all(np.isfinite(dst), axis=2)
-    w = np.where(valid, w0[None, :], 0.0)
-    r, t, rms, ok = _solve(
-        np.where(valid[..., None], src, 0.0), np.where(valid[..., None], dst, 0.0), w
+    valid = np.asarray(np.isfinite(src).all(axis=2) & np.isfinite(dst).all(axis=-1), dtype=bool)
+    fits = solve_rigid(src, dst, valid, w)
+    ok = fits.ok[:, None]
+    return (
+        np.where(ok[..., None], fits.rotation, np.nan),
+        np.where(ok, fits.translation_mm, np.nan),
+        fits.rms_mm,
     )
-    ok &= np.count_nonzero(w, axis=1) >= 3
-    r[~ok] = np.nan
-    t[~ok] = np.nan
-    rms[~ok] = np.nan
-    return r, t, rms
-
-
-def _solve(
-    src: NDArray[np.float64], dst: NDArray[np.float64], w: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """Batched weighted Kabsch on (F, m, 3) arrays; w is (F, m), zero = absent."""
-    wsum = np.maximum(w.sum(axis=1), np.finfo(float).tiny)
-    cs = np.einsum("fm,fmk->fk", w, src) / wsum[:, None]
-    cd = np.einsum("fm,fmk->fk", w, dst) / wsum[:, None]
-    s0 = src - cs[:, None, :]
-    d0 = dst - cd[:, None, :]
-    h = np.einsum("fm,fmi,fmj->fij", w, s0, d0)
-    u, _, vt = np.linalg.svd(h)
-    v = np.swapaxes(vt, 1, 2)
-    det = np.linalg.det(v @ np.swapaxes(u, 1, 2))
-    d = np.ones((len(src), 3))
-    d[:, 2] = np.sign(det)
-    d[d[:, 2] == 0, 2] = 1.0
-    r = np.einsum("fij,fj,fkj->fik", v, d, u)
-    t = cd - np.einsum("fij,fj->fi", r, cs)
-    resid = np.einsum("fij,fmj->fmi", r, src) + t[:, None, :] - dst
-    rms = np.sqrt(np.einsum("fm,fm->f", w, np.sum(resid**2, axis=2)) / wsum)
-    # Collinearity: the centred source cloud must span at least a plane.
-    sv = np.linalg.svd(np.sqrt(w)[..., None] * s0, compute_uv=False)
-    ok = sv[:, 1] > _COLLINEAR_RTOL * np.maximum(sv[:, 0], np.finfo(float).tiny)
-    ok &= sv[:, 0] > 0
-    return r, t, rms, ok

@@ -1,10 +1,17 @@
-"""Rigid alignment (Kabsch) against known motions."""
+"""Rigid alignment (Kabsch / Horn) against known motions; one degeneracy rule on every path."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from facestream.calibration.kabsch import KabschError, RigidTransform, fit_rigid, fit_rigid_frames
+from facestream.calibration.kabsch import (
+    KabschError,
+    RigidTransform,
+    fit_rigid,
+    fit_rigid_frames,
+    quaternions_from_rotations,
+    solve_rigid,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -41,9 +48,19 @@ def test_recovers_a_known_rigid_motion(q: list[float], t: list[float]) -> None:
     assert fit.rms_mm < 1e-6
     np.testing.assert_allclose(fit.apply(HEAD_MM), target, atol=1e-6)
     np.testing.assert_allclose(fit.inverse().apply(target), HEAD_MM, atol=1e-6)
-    qq = fit.as_quaternion()
-    assert qq[0] >= 0
-    np.testing.assert_allclose(_rotation_from_quaternion(qq), r, atol=1e-9)
+    # Signed components: a rotation and its inverse (w, -x, -y, -z) must be told apart.
+    want = np.array(q) / np.linalg.norm(q)
+    _assert_same_quaternion(fit.as_quaternion(), want)
+    _assert_same_quaternion(fit.inverse().as_quaternion(), want * [1, -1, -1, -1])
+
+
+def _assert_same_quaternion(got: np.ndarray, want: np.ndarray) -> None:
+    """Component-wise, after sign-fixing ``want`` with the w >= 0 convention."""
+    assert got[0] >= 0
+    want = want if want[0] >= 0 else -want
+    if abs(want[0]) < 1e-9:  # a half-turn to rounding: w's sign is rounding, so either q
+        got = got * np.sign(got @ want)
+    np.testing.assert_allclose(got, want, atol=1e-9)
 
 
 def test_noisy_fit_has_rms_near_noise() -> None:
@@ -118,3 +135,157 @@ def test_batched_frames_match_single_fits_and_flag_bad_frames() -> None:
         np.testing.assert_allclose(rot[f], truth[f].rotation, atol=1e-9)
         np.testing.assert_allclose(trans[f], truth[f].translation_mm, atol=1e-6)
     assert np.nanmax(rms) < 1e-6
+
+
+def test_quaternions_are_stacked_signed_and_tell_a_rotation_from_its_inverse() -> None:
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(2, 50, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q[q[..., 0] < 0] *= -1
+    r = np.array([_rotation_from_quaternion(x) for x in q.reshape(-1, 4)]).reshape(2, 50, 3, 3)
+    got = quaternions_from_rotations(r)
+    assert got.shape == (2, 50, 4)
+    np.testing.assert_allclose(got, q, atol=1e-12)
+    inverse = quaternions_from_rotations(np.swapaxes(r, -1, -2))
+    np.testing.assert_allclose(inverse, q * [1, -1, -1, -1], atol=1e-12)
+    assert quaternions_from_rotations(np.eye(3)).tolist() == [1.0, 0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize(
+    ("rotation", "expected"),
+    [
+        (np.diag([1.0, -1.0, -1.0]), [0.0, 1.0, 0.0, 0.0]),
+        (np.diag([-1.0, -1.0, 1.0]), [0.0, 0.0, 0.0, 1.0]),
+        # a half-turn about (0, -1, 1)/sqrt(2): x is 0, so y decides the sign
+        (_rotation_from_quaternion(np.array([0.0, 0.0, -1.0, 1.0])), [0, 0, 0.5**0.5, -(0.5**0.5)]),
+    ],
+)
+def test_half_turn_quaternions_make_the_first_nonzero_component_positive(
+    rotation: np.ndarray, expected: list[float]
+) -> None:
+    np.testing.assert_allclose(quaternions_from_rotations(rotation), expected, atol=1e-15)
+
+
+def _random_motions(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    rot = np.array([_rotation_from_quaternion(rng.normal(size=4)) for _ in range(n)])
+    return rot, rng.normal(0, 300, (n, 3))
+
+
+def test_solve_rigid_stacks_frames_and_matches_fit_rigid() -> None:
+    rng = np.random.default_rng(3)
+    rot, trans = _random_motions(rng, 40)
+    observed = np.einsum("nij,mj->nmi", rot, HEAD_MM) + trans[:, None] + rng.normal(
+        0, 0.2, (40,) + HEAD_MM.shape
+    )
+    fits = solve_rigid(observed, HEAD_MM)
+    assert fits.rotation.shape == (40, 3, 3) and fits.translation_mm.shape == (40, 3)
+    assert fits.ok.all()
+    for i in (0, 17, 39):
+        one = fit_rigid(observed[i], HEAD_MM)
+        np.testing.assert_allclose(fits.rotation[i], one.rotation, atol=1e-12)
+        np.testing.assert_allclose(fits.translation_mm[i], one.translation_mm, atol=1e-9)
+        assert fits.rms_mm[i] == pytest.approx(one.rms_mm, rel=1e-9)
+    # target ≈ rotation @ source + translation_mm, the rotation undoing the motion
+    np.testing.assert_allclose(fits.rotation, np.swapaxes(rot, 1, 2), atol=0.01)
+    # A per-frame target gives the same answer as the shared one.
+    same = solve_rigid(observed, np.broadcast_to(HEAD_MM, observed.shape))
+    np.testing.assert_allclose(same.rotation, fits.rotation, atol=1e-12)
+
+
+def test_solve_rigid_mask_ignores_hidden_points_even_when_nan() -> None:
+    rng = np.random.default_rng(4)
+    rot, trans = _random_motions(rng, 3)
+    observed = np.einsum("nij,mj->nmi", rot, HEAD_MM) + trans[:, None]
+    observed += rng.normal(0, 0.2, observed.shape)
+    mask = np.ones(observed.shape[:2], dtype=bool)
+    mask[1, [0, 4]] = False
+    mask[2, 2:] = False  # two points left: no fit
+    observed[~mask] = np.nan
+    fits = solve_rigid(observed, HEAD_MM, mask)
+    assert fits.ok.tolist() == [True, True, False]
+    sub = fit_rigid(observed[1][mask[1]], HEAD_MM[mask[1]])
+    np.testing.assert_allclose(fits.rotation[1], sub.rotation, atol=1e-12)
+    np.testing.assert_allclose(fits.translation_mm[1], sub.translation_mm, atol=1e-9)
+    assert fits.rms_mm[1] == pytest.approx(sub.rms_mm, rel=1e-9)
+    # Where ok is False: the identity, no translation, no RMS.
+    np.testing.assert_array_equal(fits.rotation[2], np.eye(3))
+    np.testing.assert_array_equal(fits.translation_mm[2], np.zeros(3))
+    assert np.isnan(fits.rms_mm[2])
+
+
+def test_solve_rigid_weights_match_fit_rigid_weights() -> None:
+    rng = np.random.default_rng(6)
+    target = HEAD_MM + rng.normal(0, 1.0, HEAD_MM.shape)
+    weights = np.array([0.0, 2.0, 1.0, 0.5, 1.0, 3.0])
+    fits = solve_rigid(HEAD_MM[None], target, weights=weights)
+    ref = fit_rigid(HEAD_MM, target, weights=weights)
+    np.testing.assert_allclose(fits.rotation[0], ref.rotation, atol=1e-12)
+    assert fits.rms_mm[0] == pytest.approx(ref.rms_mm, rel=1e-9)
+    # weight 0 is the same as masking the point out
+    masked = solve_rigid(HEAD_MM[None], target, HEAD_MM[None, :, 0] != HEAD_MM[0, 0], weights)
+    np.testing.assert_allclose(masked.rotation, fits.rotation, atol=1e-12)
+
+
+def _near_collinear_trials(
+    rng: np.random.Generator, off_line_mm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four head markers along a line, each ``off_line_mm`` off it, seen after a motion.
+
+    Returns (observed (n, 4, 3), rest (n, 4, 3), true rotation observed -> rest).
+    """
+    n = len(off_line_mm)
+    rest = np.empty((n, 4, 3))
+    for i, off in enumerate(off_line_mm):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        perp = rng.normal(size=(4, 3))
+        perp -= np.outer(perp @ d, d)
+        perp /= np.linalg.norm(perp, axis=1, keepdims=True)
+        along_mm = np.sort(rng.uniform(-40, 40, 4))
+        rest[i] = rng.normal(0, 50, 3) + along_mm[:, None] * d + off * perp
+    rot, trans = _random_motions(rng, n)
+    observed = np.einsum("nij,nmj->nmi", rot, rest) + trans[:, None]
+    return observed, rest, np.swapaxes(rot, 1, 2)
+
+
+def _agree_on_every_path(observed: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """Solve each trial alone, all stacked, and through fit_rigid; assert they agree."""
+    stacked = solve_rigid(observed, rest)
+    for i in range(len(observed)):
+        one = solve_rigid(observed[i : i + 1], rest[i])
+        assert one.ok[0] == stacked.ok[i], i
+        try:
+            boundary: RigidTransform | None = fit_rigid(observed[i], rest[i])
+        except KabschError as exc:
+            assert "collinear" in str(exc)
+            boundary = None
+        assert (boundary is not None) == bool(stacked.ok[i]), i
+        if boundary is None:
+            np.testing.assert_array_equal(one.rotation[0], np.eye(3))
+            continue
+        for r, t in ((one.rotation[0], one.translation_mm[0]),
+                     (boundary.rotation, boundary.translation_mm)):
+            np.testing.assert_allclose(r, stacked.rotation[i], atol=1e-12)
+            np.testing.assert_allclose(t, stacked.translation_mm[i], atol=1e-9)
+    return stacked.ok
+
+
+def test_near_collinear_markers_get_the_same_answer_on_every_path() -> None:
+    # 1 µm off a line, 300 random trials: the three former solvers gave a pose
+    # in 164, 22 and 300 of them; now one rule decides for all paths alike.
+    rng = np.random.default_rng(11)
+    observed, rest, _ = _near_collinear_trials(rng, np.full(300, 1e-3))
+    ok = _agree_on_every_path(observed, rest)
+    assert ok.sum() < 30  # mostly collinear by the rule; the few fits have short lines
+
+
+def test_degeneracy_rule_agrees_across_its_threshold_and_fits_are_accurate() -> None:
+    # Offsets from 0.1 µm to 1 mm span the rule's threshold (about 1e-4 of
+    # the line's spread), so both outcomes occur; where a fit is made the
+    # rotation about the line keeps about half the digits.
+    rng = np.random.default_rng(12)
+    observed, rest, truth = _near_collinear_trials(rng, 10 ** rng.uniform(-4, 0, 300))
+    ok = _agree_on_every_path(observed, rest)
+    assert 50 < ok.sum() < 250
+    fits = solve_rigid(observed, rest)
+    np.testing.assert_allclose(fits.rotation[ok], truth[ok], atol=1e-6)
