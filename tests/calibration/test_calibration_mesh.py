@@ -180,3 +180,30 @@ def test_user_mesh_errors_name_the_file(tmp_path) -> None:
     bad.write_text("this is not an OBJ\n")
     with pytest.raises(MeshError, match="bad.obj"):
         register_mesh(bad, LAYOUT, REST)
+
+
+def test_sidecar_markers_on_one_line_are_rejected(tmp_path) -> None:
+    trimesh = pytest.importorskip("trimesh")
+    path = tmp_path / "strip.obj"
+    vertices = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [0, 10, 0]])
+    trimesh.Trimesh(vertices, np.array([[0, 1, 3], [1, 2, 3]]), process=False).export(path)
+    pick = {LAYOUT.names[i]: v for i, v in zip((0, 20, 39), (0, 1, 2), strict=True)}
+    (tmp_path / "strip.obj.markers.json").write_text(json.dumps(pick))
+    with pytest.raises(MeshError, match=r"strip\.obj\.markers\.json: .* lie on one line"):
+        register_mesh(path, LAYOUT, REST)
+
+
+def test_every_name_of_the_mesh_modules_is_importable_from_the_facade() -> None:
+    from facestream.calibration import (
+        mesh,
+        mesh_registration,
+        mesh_surface,
+        mesh_types,
+        mesh_weights,
+    )
+
+    for part in (mesh_types, mesh_surface, mesh_weights, mesh_registration):
+        for name in part.__all__:
+            assert getattr(mesh, name) is getattr(part, name), (part.__name__, name)
+    for name in mesh.__all__:
+        assert hasattr(mesh, name), name
