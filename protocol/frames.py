@@ -15,9 +15,15 @@ NaN in a coordinate means "occluded". NaN never equals itself, so
 frames came from the same bytes; use :func:`frames_equal` to compare frames
 with NaN treated as equal to NaN.
 
-Decoders build frames through :meth:`MarkerFrame._trusted`, which skips the
-checks they have already made on the wire, because validation costs about as
-much as decoding.
+A :class:`FrameRun` is the batch form of the same event: consecutive frames
+that carry one marker set, as numpy arrays. The batch decoders
+(:mod:`facestream.protocol.batch`) produce runs; a live packet is a run of one.
+A :class:`CorruptFrame` is what every decoder reports instead of a frame
+when the bytes are not a valid packet.
+
+Decoders build frames and runs through ``_trusted`` constructors, which skip
+the checks they have already made on the wire, because validation costs about
+as much as decoding.
 """
 
 from __future__ import annotations
@@ -31,9 +37,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .errors import LocalProtocolError
+from .errors import CorruptReason, LocalProtocolError
 
-__all__ = ["MAX_MARKERS", "MarkerFrame", "Position", "frames_equal"]
+__all__ = ["MAX_MARKERS", "CorruptFrame", "FrameRun", "MarkerFrame", "Position", "frames_equal"]
 
 MAX_MARKERS = 255
 """Largest marker count a version-1 packet may carry."""
@@ -202,6 +208,139 @@ _SET_FRAME_NUMBER = MarkerFrame.__dict__["frame_number"].__set__
 _SET_DEVICE_TIME = MarkerFrame.__dict__["device_time_us"].__set__
 _SET_IDS = MarkerFrame.__dict__["marker_ids"].__set__
 _SET_POSITIONS = MarkerFrame.__dict__["positions_mm"].__set__
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FrameRun:
+    """Consecutive valid packets that carry one marker set, as arrays.
+
+    Parameters
+    ----------
+    marker_ids : tuple of int, length k
+        Layout ids of the markers, in stream order, unique.
+    frame_numbers : ndarray of int64, shape (n_frames,)
+        u32 device frame counters.
+    device_times_us : ndarray of uint64, shape (n_frames,)
+        Capture times on the device clock, microseconds.
+    positions_mm : ndarray of float64, shape (n_frames, k, 3)
+        x, y, z of each marker in mm; NaN (any bit pattern on the wire) = occluded.
+    payload_index : ndarray of intp, shape (n_frames,)
+        Index, in the decoder's input sequence, of the payload that completed
+        each packet (the datagram, or the chunk holding the closing 0x00).
+    packets : tuple of bytes, length n_frames
+        The decoded packets (COBS removed), for recorders and tests.
+
+    Notes
+    -----
+    Decoders hand out arrays that are not written to again; some are
+    read-only views (``device_times_us`` of the packet bytes, a short
+    ``payload_index`` of a shared range). Copy an array before writing to it.
+
+    Raises
+    ------
+    LocalProtocolError
+        If the shapes or dtypes do not match.
+    """
+
+    marker_ids: tuple[int, ...]
+    frame_numbers: NDArray[np.int64]
+    device_times_us: NDArray[np.uint64]
+    positions_mm: NDArray[np.float64]
+    payload_index: NDArray[np.intp]
+    packets: tuple[bytes, ...]
+
+    def __post_init__(self) -> None:
+        n = self.frame_numbers.shape[0] if self.frame_numbers.ndim == 1 else -1
+        k = len(self.marker_ids)
+        checks = (
+            (self.frame_numbers, (n,), np.int64, "frame_numbers"),
+            (self.device_times_us, (n,), np.uint64, "device_times_us"),
+            (self.positions_mm, (n, k, 3), np.float64, "positions_mm"),
+            (self.payload_index, (n,), np.intp, "payload_index"),
+        )
+        for array, shape, dtype, name in checks:
+            if array.shape != shape or array.dtype != dtype:
+                raise LocalProtocolError(
+                    f"FrameRun.{name} is {array.dtype}{array.shape}, expected "
+                    f"{np.dtype(dtype)}{shape} (n_frames from frame_numbers, k from marker_ids)"
+                )
+        if len(self.packets) != n:
+            raise LocalProtocolError(f"FrameRun has {len(self.packets)} packets for {n} frames")
+        if len(set(self.marker_ids)) != k or k > MAX_MARKERS:
+            raise LocalProtocolError(f"FrameRun marker_ids {self.marker_ids} repeat or exceed 255")
+
+    @classmethod
+    def _trusted(
+        cls,
+        marker_ids: tuple[int, ...],
+        frame_numbers: NDArray[np.int64],
+        device_times_us: NDArray[np.uint64],
+        positions_mm: NDArray[np.float64],
+        payload_index: NDArray[np.intp],
+        packets: tuple[bytes, ...],
+    ) -> FrameRun:
+        """Build a run without validation (decoders that built the arrays themselves)."""
+        self = object.__new__(cls)
+        set_ids, set_numbers, set_times, set_positions, set_index, set_packets = _RUN_SETTERS
+        set_ids(self, marker_ids)
+        set_numbers(self, frame_numbers)
+        set_times(self, device_times_us)
+        set_positions(self, positions_mm)
+        set_index(self, payload_index)
+        set_packets(self, packets)
+        return self
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames (packets) in the run."""
+        return len(self.packets)
+
+    def to_frames(self) -> list[MarkerFrame]:
+        """The run as one :class:`MarkerFrame` per packet (for tests and slow consumers)."""
+        ids = self.marker_ids
+        positions: list[Any] = self.positions_mm.tolist()
+        return [
+            MarkerFrame._trusted(fn, t, ids, tuple(map(tuple, pos)))
+            for fn, t, pos in zip(
+                self.frame_numbers.tolist(), self.device_times_us.tolist(), positions, strict=True
+            )
+        ]
+
+
+_RUN_SETTERS = tuple(
+    FrameRun.__dict__[name].__set__
+    for name in (
+        "marker_ids",
+        "frame_numbers",
+        "device_times_us",
+        "positions_mm",
+        "payload_index",
+        "packets",
+    )
+)
+
+
+@dataclass(frozen=True, slots=True)
+class CorruptFrame:
+    """Bytes that were not a valid packet and were discarded.
+
+    Parameters
+    ----------
+    reason : CorruptReason
+        CRC, LENGTH, VERSION, TYPE, COBS or OVERFLOW.
+    skipped_bytes : int
+        Bytes discarded, delimiter excluded.
+    detail : str
+        Human-readable explanation naming the offending field.
+    """
+
+    reason: CorruptReason
+    skipped_bytes: int
+    detail: str
+
+    def __post_init__(self) -> None:
+        if self.skipped_bytes < 0:
+            raise LocalProtocolError("skipped_bytes must be >= 0")
 
 
 def _same_float(a: float, b: float) -> bool:

@@ -14,19 +14,31 @@ Byte layout (little-endian; ``docs/protocol.md`` section 1 is normative)::
 UDP carries this packet as the whole datagram. Serial carries
 ``cobs_encode(packet) + b"\\x00"``.
 
+The checks a received packet must pass exist once, in :func:`check_packet`,
+in this order: length >= 20, version, type, k <= 255, length = 20 + 14k, CRC,
+unique marker ids. :func:`decode_packet` (one :class:`MarkerFrame`) and the
+batch decoders of :mod:`facestream.protocol.stream` (numpy runs) both call it;
+the batch decoders call it for the first packet of a run and take a shortcut
+for the packets that follow, which implies the same checks (same length and
+first four bytes as a checked packet, CRC residue, same marker ids).
+
 Speed matters: the service decodes every frame in Python and must keep up
-with 20,000 frames/s. Decoding is therefore one ``Struct.unpack_from`` for the
-header, one ``zlib.crc32`` over the whole packet (residue check), and one precompiled per-k
-``Struct`` for the records, then slicing of the flat tuple. Encoders emit the
-canonical quiet NaN 0x7FC00000 for every occluded coordinate; decoders accept
-any NaN bit pattern.
+with 20,000 frames/s. Checking is one ``Struct.unpack_from`` for the header,
+one ``zlib.crc32`` over the whole packet (residue check) and one precompiled
+per-k ``Struct`` for the ids; the records are unpacked by another per-k
+``Struct`` (one frame) or by one ``np.frombuffer`` of :func:`packet_dtype`
+over a run of joined packets. Encoders emit the canonical quiet NaN
+0x7FC00000 for every occluded coordinate; decoders accept any NaN bit pattern.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import zlib
+
+import numpy as np
 
 from .cobs import cobs_decode, cobs_encode, max_encoded_length
 from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
@@ -39,12 +51,15 @@ __all__ = [
     "MAX_SERIAL_FRAME_SIZE",
     "PACKET_TYPE_MARKER_FRAME",
     "PACKET_VERSION",
+    "RECORD_DTYPE",
     "RECORD_SIZE",
     "CRC_SIZE",
+    "check_packet",
     "decode_packet",
     "decode_serial",
     "encode_packet",
     "encode_serial",
+    "packet_dtype",
     "packet_size",
 ]
 
@@ -60,8 +75,10 @@ MAX_SERIAL_FRAME_SIZE = max_encoded_length(MAX_PACKET_SIZE)
 CANONICAL_NAN_F32 = b"\x00\x00\xc0\x7f"
 """The little-endian bytes of the quiet NaN 0x7FC00000 that encoders emit."""
 
-_HEADER = struct.Struct("<BBHIQ")
+_HEADER = struct.Struct("<BBHIQ")  # version, type, k, frame_number, device_time_us
 _CRC = struct.Struct("<I")
+RECORD_DTYPE = np.dtype([("id", "<u2"), ("xyz", "<f4", (3,))])
+"""One wire record as a numpy dtype: u16 marker id, then x, y, z as f32 (14 bytes)."""
 _NAN = math.nan
 _crc32 = zlib.crc32
 _CRC_RESIDUE = 0x2144DF1C
@@ -73,14 +90,44 @@ def packet_size(k: int) -> int:
     return HEADER_SIZE + RECORD_SIZE * k + CRC_SIZE
 
 
-_RECORD_STRUCTS: dict[int, struct.Struct] = {}
+@functools.lru_cache(maxsize=MAX_MARKERS + 1)
+def packet_dtype(k: int) -> np.dtype[np.void]:
+    """The numpy dtype of a whole packet with ``k`` markers (``20 + 14k`` bytes).
+
+    Fields: ``head`` (u32: version, type and k, as :data:`_HEADER` reads them),
+    ``frame_number`` (u32), ``device_time_us`` (u64), ``records``
+    (:data:`RECORD_DTYPE`, shape (k,)), ``crc`` (u32).
+    """
+    return np.dtype(
+        [
+            ("head", "<u4"),
+            ("frame_number", "<u4"),
+            ("device_time_us", "<u8"),
+            ("records", RECORD_DTYPE, (k,)),
+            ("crc", "<u4"),
+        ]
+    )
+
+
+assert RECORD_DTYPE.itemsize == RECORD_SIZE and packet_dtype(0).itemsize == packet_size(0)
+
+# Per-k formats, built on first use (k <= 255, so the dicts stay small).
+_IDS_STRUCTS: dict[int, struct.Struct] = {}
+_POSITIONS_STRUCTS: dict[int, struct.Struct] = {}
 _PACKET_STRUCTS: dict[int, struct.Struct] = {}
 
 
-def _records_struct(k: int) -> struct.Struct:
-    s = _RECORD_STRUCTS.get(k)
+def _ids_struct(k: int) -> struct.Struct:
+    s = _IDS_STRUCTS.get(k)
     if s is None:
-        s = _RECORD_STRUCTS[k] = struct.Struct("<" + "Hfff" * k)
+        s = _IDS_STRUCTS[k] = struct.Struct("<" + "H12x" * k)
+    return s
+
+
+def _positions_struct(k: int) -> struct.Struct:
+    s = _POSITIONS_STRUCTS.get(k)
+    if s is None:
+        s = _POSITIONS_STRUCTS[k] = struct.Struct("<" + "2xfff" * k)
     return s
 
 
@@ -88,7 +135,7 @@ def _packet_struct(k: int) -> struct.Struct:
     # Header and records in one format; the CRC is appended separately.
     s = _PACKET_STRUCTS.get(k)
     if s is None:
-        s = _PACKET_STRUCTS[k] = struct.Struct("<BBHIQ" + "Hfff" * k)
+        s = _PACKET_STRUCTS[k] = struct.Struct(_HEADER.format + "Hfff" * k)
     return s
 
 
@@ -137,8 +184,11 @@ def encode_serial(frame: MarkerFrame) -> bytes:
     return cobs_encode(encode_packet(frame)) + b"\x00"
 
 
-def decode_packet(data: bytes | bytearray | memoryview) -> MarkerFrame:
-    """Decode one version-1 packet (a UDP datagram, or a COBS-decoded serial frame).
+def check_packet(data: bytes | bytearray | memoryview) -> tuple[int, int, int, tuple[int, ...]]:
+    """Check one version-1 packet without unpacking its coordinates.
+
+    Every decoder runs these checks, in this order; the first that fails
+    raises, so a packet is reported with the same reason and detail on every path.
 
     Parameters
     ----------
@@ -147,7 +197,14 @@ def decode_packet(data: bytes | bytearray | memoryview) -> MarkerFrame:
 
     Returns
     -------
-    MarkerFrame
+    k : int
+        Marker count.
+    frame_number : int
+        u32 frame counter.
+    device_time_us : int
+        u64 capture time on the device clock, microseconds.
+    marker_ids : tuple of int, length k
+        The ids, unique.
 
     Raises
     ------
@@ -188,14 +245,23 @@ def decode_packet(data: bytes | bytearray | memoryview) -> MarkerFrame:
             f"bytes give 0x{computed:08x}",
             CorruptReason.CRC,
         )
-    rs = _RECORD_STRUCTS.get(k) or _records_struct(k)
-    flat = rs.unpack_from(data, HEADER_SIZE)
-    ids: tuple[int, ...] = flat[0::4]
+    ids: tuple[int, ...] = (_IDS_STRUCTS.get(k) or _ids_struct(k)).unpack_from(data, HEADER_SIZE)
     if len(set(ids)) != k:
         raise RemoteProtocolError(
             f"frame {frame_number} repeats a marker id: {sorted(ids)}", CorruptReason.TYPE
         )
-    positions: tuple[Position, ...] = tuple(zip(flat[1::4], flat[2::4], flat[3::4], strict=False))
+    return k, frame_number, device_time_us, ids
+
+
+def decode_packet(data: bytes | bytearray | memoryview) -> MarkerFrame:
+    """Decode one version-1 packet (a UDP datagram, or a COBS-decoded serial frame).
+
+    ``data`` is exactly one packet, CRC included; it is checked by
+    :func:`check_packet`, whose :class:`RemoteProtocolError` propagates.
+    """
+    k, frame_number, device_time_us, ids = check_packet(data)
+    flat = (_POSITIONS_STRUCTS.get(k) or _positions_struct(k)).unpack_from(data, HEADER_SIZE)
+    positions: tuple[Position, ...] = tuple(zip(flat[0::3], flat[1::3], flat[2::3], strict=False))
     return _trusted(frame_number, device_time_us, ids, positions)
 
 

@@ -1,25 +1,36 @@
-"""Sans-IO streaming decoder for the serial framing.
+"""Sans-IO decoding of received marker packets: one decoder, two framings, two shapes.
 
 The serial line (or a replay log of it) delivers bytes in arbitrary chunks.
 :class:`StreamDecoder` buffers them, cuts the buffer at each 0x00 delimiter,
-COBS-decodes and checks each piece, and yields events:
+COBS-decodes and checks each piece. UDP delivers one bare packet per datagram.
+Either way every packet passes :func:`facestream.protocol.marker_packet.check_packet`,
+and the result comes in one of two shapes:
 
-* :class:`~protocol.frames.MarkerFrame` for every valid packet;
-* :class:`CorruptFrame` for every piece that is not one, with the reason and
-  the number of bytes thrown away.
+* one event per packet: :class:`~facestream.protocol.frames.MarkerFrame`, or
+  :class:`CorruptFrame` with the reason and the bytes thrown away
+  (:meth:`StreamDecoder.events`, :func:`decode_datagram`);
+* batches: :class:`~facestream.protocol.frames.FrameRun`, consecutive valid
+  packets with one marker set as numpy arrays, with a :class:`CorruptFrame`
+  in stream order for each bad piece (:meth:`StreamDecoder.decode_chunks`,
+  :func:`decode_datagrams`). A run is unpacked by one ``np.frombuffer`` over
+  its joined packets; a live packet is a run of one.
 
-It never raises on peer input. Corruption costs at most the bytes up to the
+Both shapes share the framing below and the packet checks, so they report the
+same frames and the same corrupt events (reason and ``skipped_bytes``).
+
+Nothing here raises on peer input. Corruption costs at most the bytes up to the
 next 0x00: that is the whole point of COBS. Empty pieces (two delimiters in a
 row) are idle fill, not corruption, and are skipped silently; senders may send
 a lone 0x00 before the first packet to flush a half-received one.
 
 The buffer is capped: a legal serial frame is at most
-:data:`~protocol.marker_packet.MAX_SERIAL_FRAME_SIZE` (3605) bytes, so when
-more than that arrives without a delimiter the decoder reports an OVERFLOW,
-discards what it holds and drops bytes until the next 0x00. A piece longer
-than the cap is an OVERFLOW too. Between calls the decoder never holds more
-than the cap plus the last chunk fed, so a hostile or broken peer cannot make
-memory grow.
+:data:`~facestream.protocol.marker_packet.MAX_SERIAL_FRAME_SIZE` (3605) bytes, so
+when more than that is buffered without a delimiter the decoder reports an
+OVERFLOW, discards what it holds and drops bytes until the next 0x00 (reported
+too, once the delimiter comes or whenever another cap's worth has gone). A
+piece longer than the cap is an OVERFLOW too. Decoding resumes at the next
+0x00 in every case. Between calls the decoder never holds more than the cap
+plus the last chunk fed, so a hostile or broken peer cannot make memory grow.
 
 The first piece after joining a live stream is usually the tail of a packet
 and is reported as corrupt; callers that join mid-stream may ignore one
@@ -29,50 +40,34 @@ Usage::
 
     dec = StreamDecoder()
     dec.feed(chunk)
-    for event in dec.events():
+    for event in dec.events():      # or: dec.decode_chunks([chunk, ...])
         ...
 
-Frame-number continuity is a separate concern: feed the frames to
+Frame-number continuity is a separate concern: feed the frame numbers to
 :class:`facestream.protocol.sequence.FrameSequenceTracker`.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
 from typing import Literal
 
+from .batch import BatchEvent, _RunBuilder, decode_datagrams
 from .cobs import _decode_no_zeros
 from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
-from .frames import MarkerFrame
+from .frames import CorruptFrame, MarkerFrame
 from .marker_packet import MAX_SERIAL_FRAME_SIZE, decode_packet
 
-__all__ = ["CorruptFrame", "CorruptReason", "StreamDecoder", "StreamEvent", "decode_datagram"]
-
-
-@dataclass(frozen=True, slots=True)
-class CorruptFrame:
-    """Bytes that were not a valid packet and were discarded.
-
-    Parameters
-    ----------
-    reason : CorruptReason
-        CRC, LENGTH, VERSION, TYPE, COBS or OVERFLOW.
-    skipped_bytes : int
-        Bytes discarded, delimiter excluded.
-    detail : str
-        Human-readable explanation naming the offending field.
-    """
-
-    reason: CorruptReason
-    skipped_bytes: int
-    detail: str
-
-    def __post_init__(self) -> None:
-        if self.skipped_bytes < 0:
-            raise LocalProtocolError("skipped_bytes must be >= 0")
-
+__all__ = [
+    "BatchEvent",
+    "CorruptFrame",
+    "CorruptReason",
+    "StreamDecoder",
+    "StreamEvent",
+    "decode_datagram",
+    "decode_datagrams",
+]
 
 StreamEvent = MarkerFrame | CorruptFrame
 
@@ -108,7 +103,7 @@ class StreamDecoder:
     corrupt : int
         Corrupt-frame events emitted so far.
     bytes_received : int
-        Bytes passed to :meth:`feed`.
+        Bytes passed to :meth:`feed` or :meth:`decode_chunks`.
     bytes_skipped : int
         Bytes discarded in corrupt events (delimiters excluded).
     """
@@ -119,6 +114,7 @@ class StreamDecoder:
         "_dropping",
         "_dropped",
         "_max",
+        "_runs",
         "bytes_received",
         "bytes_skipped",
         "corrupt",
@@ -130,9 +126,10 @@ class StreamDecoder:
             raise LocalProtocolError("max_buffer_bytes must be positive")
         self._max = max_buffer_bytes
         self._buf = bytearray()
-        self._pending: deque[bytes] = deque()  # complete pieces awaiting decoding
+        self._pending: deque[bytearray] = deque()  # complete pieces awaiting decoding
         self._dropping = False  # after an overflow: discard until the next 0x00
         self._dropped = 0
+        self._runs = _RunBuilder(self._corrupt)
         self.frames = 0
         self.corrupt = 0
         self.bytes_received = 0
@@ -142,6 +139,11 @@ class StreamDecoder:
     def buffered_bytes(self) -> int:
         """Bytes held: pieces not yet decoded plus the tail awaiting a delimiter."""
         return len(self._buf) + sum(len(p) + 1 for p in self._pending)
+
+    @property
+    def unreported_bytes(self) -> int:
+        """Bytes discarded after an overflow whose OVERFLOW report is still to come."""
+        return self._dropped
 
     def feed(self, data: bytes | bytearray | memoryview) -> None:
         """Append received bytes. Never raises on their content; call :meth:`events` next."""
@@ -172,6 +174,71 @@ class StreamDecoder:
 
     def next_event(self) -> StreamEvent | None:
         """The next event, or ``None`` when more bytes are needed."""
+        item = self._next_packet()
+        if item is None or isinstance(item, CorruptFrame):
+            return item
+        packet, n = item
+        try:
+            frame = decode_packet(packet)
+        except RemoteProtocolError as exc:
+            return self._corrupt(exc.reason, n, str(exc))
+        self.frames += 1
+        return frame
+
+    def decode_chunks(self, chunks: Sequence[bytes]) -> list[BatchEvent]:
+        """Feed the chunks in order; return everything they complete, as runs.
+
+        The same as :meth:`feed` then :meth:`events` for each chunk, with the
+        frames gathered into :class:`~facestream.protocol.frames.FrameRun`
+        objects: consecutive valid packets with the same marker ids, even
+        across chunks. Bytes fed earlier through :meth:`feed` count as the
+        start of ``chunks[0]``.
+
+        Parameters
+        ----------
+        chunks : sequence of bytes
+            Received bytes, in order, in chunks of any size.
+
+        Returns
+        -------
+        list of FrameRun and CorruptFrame
+            In stream order. ``payload_index`` is the index of the chunk that
+            delivered each packet's closing 0x00.
+        """
+        out: list[BatchEvent] = []
+        runs = self._runs
+        runs.out = out
+        next_packet = self._next_packet
+        # Packets since the last corrupt event: the builder's input, and where
+        # each came from (chunk index, encoded length for a corrupt report).
+        packets: list[bytes] = []
+        index: list[int] = []
+        skips: list[int] = []
+        for j, chunk in enumerate(chunks):
+            self.bytes_received += len(chunk)
+            self._buf += chunk
+            while True:
+                item = next_packet()
+                if item is None:
+                    break
+                if isinstance(item, CorruptFrame):
+                    if packets:
+                        runs.add(packets, index, skips)
+                        packets, index, skips = [], [], []
+                    out.append(item)
+                else:
+                    packets.append(item[0])
+                    index.append(j)
+                    skips.append(item[1])
+        if packets:
+            runs.add(packets, index, skips)
+        runs.out = []
+        self.frames += runs.frames
+        runs.frames = 0
+        return out
+
+    def _next_packet(self) -> tuple[bytes, int] | CorruptFrame | None:
+        """The next COBS-decoded piece and its encoded length, a report, or None."""
         pending = self._pending
         while True:
             if pending:
@@ -186,11 +253,9 @@ class StreamDecoder:
                         f"{n} bytes between delimiters exceed the {self._max}-byte cap",
                     )
                 try:
-                    frame = decode_packet(_decode_no_zeros(piece))
+                    return _decode_no_zeros(piece), n
                 except RemoteProtocolError as exc:
                     return self._corrupt(exc.reason, n, str(exc))
-                self.frames += 1
-                return frame
             refill = self._refill()
             if refill is None or isinstance(refill, CorruptFrame):
                 return refill
@@ -198,6 +263,8 @@ class StreamDecoder:
     def _refill(self) -> CorruptFrame | Literal[True] | None:
         """Split the buffer into pending pieces; an event, True (pieces added) or None."""
         buf = self._buf
+        if not buf:
+            return None  # nothing new (a drop count at the cap was reported when reached)
         if buf.find(0) < 0:
             if self._dropping:
                 self._dropped += len(buf)
@@ -216,8 +283,8 @@ class StreamDecoder:
                 )
             return None
         # One split per batch is much cheaper than find/slice/delete per frame.
-        parts = bytes(buf).split(b"\x00")
-        self._buf = bytearray(parts.pop())
+        parts = buf.split(b"\x00")
+        self._buf = parts.pop()
         if self._dropping:
             self._dropping = False
             self._dropped += len(parts[0])

@@ -11,7 +11,7 @@ import struct
 
 import numpy as np
 import pytest
-from facestream.protocol.frames import MarkerFrame, frames_equal
+from facestream.protocol.frames import FrameRun, MarkerFrame, frames_equal
 from facestream.protocol.marker_packet import (
     decode_packet,
     decode_serial,
@@ -34,13 +34,14 @@ from facestream.protocol.replay_log import (
     encode_record,
 )
 from facestream.protocol.stream import CorruptFrame, StreamDecoder
-from protocol_spec_vectors import floats, load_vectors
+from protocol_spec_vectors import floats, load_vectors, stream_bytes
 from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_message import OscMessage
 
 PACKETS = load_vectors("vector")
 LOGS = load_vectors("log-vector")
 OSCS = load_vectors("osc-vector")
+STREAMS = load_vectors("stream-vector")
 
 
 def _f32(v: float) -> float:
@@ -62,6 +63,7 @@ def test_spec_has_the_required_vectors() -> None:
     assert {"two-markers", "occluded", "zero-bytes"} <= set(PACKETS)
     assert {"header", "record"} <= set(LOGS)
     assert {"compact-two-markers", "input-bare", "input-bundle"} <= set(OSCS)
+    assert {"overflow-after-packet", "overflow-drops"} <= set(STREAMS)
 
 
 @pytest.mark.parametrize("name", sorted(PACKETS))
@@ -135,6 +137,45 @@ def test_zero_bytes_vector_really_has_zeros() -> None:
 def test_long_run_vector_has_a_full_cobs_block() -> None:
     serial = bytes.fromhex(PACKETS["long-run"]["serial"])
     assert b"\xff" in serial[:5]
+
+
+def _report(event: MarkerFrame | CorruptFrame) -> str:
+    if isinstance(event, CorruptFrame):
+        return f"{event.reason.value} {event.skipped_bytes}"
+    return f"frame {event.frame_number}"
+
+
+def _reports_by_events(chunks: list[bytes]) -> list[str]:
+    dec = StreamDecoder()
+    out = []
+    for chunk in chunks:
+        dec.feed(chunk)
+        out.extend(_report(e) for e in dec.events())
+    return out
+
+
+def _reports_by_batches(chunks: list[bytes]) -> list[str]:
+    out = []
+    for e in StreamDecoder().decode_chunks(chunks):
+        out.extend(map(_report, e.to_frames()) if isinstance(e, FrameRun) else [_report(e)])
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(STREAMS))
+def test_stream_vector(name: str) -> None:
+    vec = STREAMS[name]
+    chunks = [stream_bytes(c) for c in vec["chunk"]]
+    assert _reports_by_events(chunks) == vec["event"]
+    assert _reports_by_batches(chunks) == vec["event"]
+    whole = [t.strip() for t in vec["whole"].split(",")]
+    assert _reports_by_events([b"".join(chunks)]) == whole
+    assert _reports_by_batches([b"".join(chunks)]) == whole
+
+
+def test_stream_vectors_use_the_packet_vectors() -> None:
+    serial = {bytes.fromhex(v["serial"]) for v in PACKETS.values()}
+    data = stream_bytes(" ".join(STREAMS["overflow-after-packet"]["chunk"]))
+    assert sum(s in data for s in serial) == 2
 
 
 # ----------------------------------------------------------------- replay log

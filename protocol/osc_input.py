@@ -1,0 +1,160 @@
+"""OSC input: ``/face/in/markers``, a marker frame sent by a bridge over OSC.
+
+``,i(ifff)*``: frame_number, then for each marker its layout id and x, y, z
+in mm (``docs/protocol.md`` section 3.5). In a bundle, the bundle's timetag
+is the capture time; a bare message is stamped with the receive time the
+caller passes. :func:`decode_osc_input` returns the same
+:class:`~facestream.protocol.frames.MarkerFrame` as the serial decoder.
+"""
+
+from __future__ import annotations
+
+import struct
+
+from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+from .frames import MAX_MARKERS, MarkerFrame, Position
+from .osc_wire import (
+    _BUNDLE_OVERHEAD,
+    _BUNDLE_TAG,
+    NTP_EPOCH_OFFSET_S,
+    OSC_IMMEDIATELY,
+    _unpack_u32_from,
+    _unpack_u64_from,
+    osc_string,
+)
+
+__all__ = ["decode_osc_input", "encode_osc_input"]
+
+
+def _read_string(data: bytes, offset: int) -> tuple[str, int]:
+    end = data.find(b"\x00", offset)
+    if end < 0:
+        raise RemoteProtocolError(
+            f"OSC string at offset {offset} is not terminated", CorruptReason.FORMAT
+        )
+    try:
+        text = data[offset:end].decode("ascii")
+    except UnicodeDecodeError:
+        raise RemoteProtocolError(
+            f"OSC string at offset {offset} is not ASCII", CorruptReason.FORMAT
+        ) from None
+    nxt = (end + 4) & ~3
+    if nxt > len(data):
+        raise RemoteProtocolError(
+            f"OSC string at offset {offset} lacks its padding", CorruptReason.LENGTH
+        )
+    return text, nxt
+
+
+def encode_osc_input(frame: MarkerFrame, *, prefix: str = "/face") -> bytes:
+    """Encode a frame as a bare ``/face/in/markers`` message (what a bridge sends).
+
+    ``device_time_us`` is not carried by a bare message; wrap it in a bundle
+    (:func:`encode_osc_bundle`) whose timetag is the capture time to carry it.
+    """
+    k = frame.n_markers
+    address = osc_string(prefix + "/in/markers")
+    tags = osc_string(",i" + "ifff" * k)
+    flat: list[float | int] = [frame.frame_number]
+    for marker_id, (x, y, z) in zip(frame.marker_ids, frame.positions_mm, strict=True):
+        flat += (marker_id, x, y, z)
+    try:
+        args = struct.pack(">I" + "ifff" * k, *flat)
+    except (OverflowError, struct.error) as exc:
+        raise LocalProtocolError(f"frame {frame.frame_number}: {exc}") from None
+    return address + tags + args
+
+
+def decode_osc_input(
+    datagram: bytes | bytearray | memoryview,
+    *,
+    receive_time_us: int | None = None,
+    prefix: str = "/face",
+) -> MarkerFrame:
+    """Decode a ``/face/in/markers`` datagram into a :class:`MarkerFrame`.
+
+    Parameters
+    ----------
+    datagram : bytes-like
+        A bare message, or a bundle holding exactly one such message.
+    receive_time_us : int, optional
+        Used as ``device_time_us`` for a bare message (or a bundle with the
+        "immediately" timetag). Required in that case.
+    prefix : str, optional
+        Address prefix (default ``"/face"``).
+
+    Returns
+    -------
+    MarkerFrame
+        ``frame_number`` is the int32 argument's bits as u32;
+        ``device_time_us`` is the bundle timetag as unix microseconds, or
+        ``receive_time_us``.
+
+    Raises
+    ------
+    RemoteProtocolError
+        Malformed OSC, another address, wrong type tags, ids outside 0..65535
+        or repeated, more than 255 markers, a timetag before 1970.
+    LocalProtocolError
+        A bare message arrived and no ``receive_time_us`` was given.
+    """
+    data = bytes(datagram)
+    timetag: int | None = None
+    if data.startswith(_BUNDLE_TAG):
+        if len(data) < _BUNDLE_OVERHEAD + 4:
+            raise RemoteProtocolError("OSC bundle too short", CorruptReason.LENGTH)
+        (timetag,) = _unpack_u64_from(data, 8)
+        (size,) = _unpack_u32_from(data, 16)
+        if size % 4 or _BUNDLE_OVERHEAD + 4 + size != len(data):
+            raise RemoteProtocolError(
+                "an input bundle must hold exactly one message filling the datagram",
+                CorruptReason.LENGTH,
+            )
+        data = data[_BUNDLE_OVERHEAD + 4 :]
+        if data.startswith(b"#"):
+            raise RemoteProtocolError(
+                "nested bundles are not accepted as input", CorruptReason.FORMAT
+            )
+    address, off = _read_string(data, 0)
+    expected = prefix + "/in/markers"
+    if address != expected:
+        raise RemoteProtocolError(
+            f"OSC address {address!r} is not {expected!r}", CorruptReason.TYPE
+        )
+    tags, off = _read_string(data, off)
+    body = tags[2:]
+    if not tags.startswith(",i") or len(body) % 4 or body != "ifff" * (len(body) // 4):
+        raise RemoteProtocolError(
+            f"type tags {tags!r} are not ',i' followed by 'ifff' per marker", CorruptReason.TYPE
+        )
+    k = len(body) // 4
+    if k > MAX_MARKERS:
+        raise RemoteProtocolError(f"{k} markers exceed {MAX_MARKERS}", CorruptReason.TYPE)
+    if len(data) - off != 4 + 16 * k:
+        raise RemoteProtocolError(
+            f"{len(data) - off} argument bytes, type tags need {4 + 16 * k}", CorruptReason.LENGTH
+        )
+    flat = struct.unpack_from(">I" + "ifff" * k, data, off)
+    frame_number = flat[0]
+    ids: tuple[int, ...] = flat[1::4]
+    if any(not 0 <= i <= 0xFFFF for i in ids):
+        raise RemoteProtocolError(
+            f"frame {frame_number}: marker ids {ids} outside 0..65535", CorruptReason.TYPE
+        )
+    if len(set(ids)) != k:
+        raise RemoteProtocolError(f"frame {frame_number} repeats a marker id", CorruptReason.TYPE)
+    if timetag is not None and timetag != OSC_IMMEDIATELY:
+        seconds = (timetag >> 32) - NTP_EPOCH_OFFSET_S
+        if seconds < 0:
+            raise RemoteProtocolError(
+                f"bundle timetag 0x{timetag:016x} is before 1970", CorruptReason.FORMAT
+            )
+        device_time_us = seconds * 1_000_000 + (((timetag & 0xFFFFFFFF) * 1_000_000) >> 32)
+    else:
+        if receive_time_us is None:
+            raise LocalProtocolError(
+                "a bare /in/markers message carries no time: pass receive_time_us"
+            )
+        device_time_us = receive_time_us
+    positions: tuple[Position, ...] = tuple(zip(flat[2::4], flat[3::4], flat[4::4], strict=False))
+    return MarkerFrame._trusted(frame_number, device_time_us, ids, positions)
