@@ -24,22 +24,28 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
-
+from facestream.protocol.batch import decode_datagrams
 from facestream.protocol.errors import RemoteProtocolError
 from facestream.protocol.osc import decode_osc_input
-from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent
+from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
 from facestream.protocol.stream import CorruptFrame, StreamDecoder
-from facestream.protocol.batch import decode_datagrams
 from facestream.service.osc_output import OscFanout
 from facestream.service.pipeline import FramePipeline, MarkerRun, run_of_frame
 from facestream.service.results import BatchResult
 from facestream.service.sinks import RecorderSink
 from facestream.service.status import ServerStats
+from numpy.typing import NDArray
 
 __all__ = ["BatchSink", "Ingest"]
 
 TimesNs = NDArray[np.int64]
+
+
+class IndexedRun(MarkerRun, Protocol):
+    """A run that knows which input payload completed each of its frames."""
+
+    @property
+    def payload_index(self) -> NDArray[np.intp]: ...
 
 
 class BatchSink(Protocol):
@@ -136,9 +142,12 @@ class Ingest:
         stats.packets_in += count
         if self.recorder is not None:
             record = self.recorder.record
-            for t_us, payload in zip(((times_ns - self._t0_ns) // 1000).tolist(), payloads):
+            for t_us, payload in zip(
+                ((times_ns - self._t0_ns) // 1000).tolist(), payloads, strict=True
+            ):
                 record(t_us, payload)
         stats.bytes_in += sum(map(len, payloads))
+        items: Sequence[IndexedRun | CorruptFrame]
         try:
             if kind == "osc":
                 items = self._decode_osc(payloads, times_ns)
@@ -181,7 +190,9 @@ class Ingest:
         stats.frames_out += n
         self._last_run = run
 
-    def _decode_osc(self, payloads: Sequence[bytes], times_ns: TimesNs) -> list[_OscRun | CorruptFrame]:
+    def _decode_osc(
+        self, payloads: Sequence[bytes], times_ns: TimesNs
+    ) -> list[_OscRun | CorruptFrame]:
         items: list[_OscRun | CorruptFrame] = []
         for j, payload in enumerate(payloads):
             receive_us = max(0, int(times_ns[j] - self._t0_ns) // 1000)
@@ -228,6 +239,13 @@ class Ingest:
             self.say(f"processing error (frame skipped, stream continues): {text}")
 
     def _sequence_event(self, seq: SequenceEvent) -> None:
+        # Missing frames are counted from the frame numbers, not as events: a
+        # gap of 12 is 12 frames; a frame that turns up late was not lost.
+        stats = self.stats
+        if seq.kind is SequenceEventKind.GAP:
+            stats.frames_missing += seq.missing
+        elif seq.kind is SequenceEventKind.OUT_OF_ORDER and stats.frames_missing:
+            stats.frames_missing -= 1
         kind = seq.kind.value
         text = f"{kind} at frame {seq.frame_number} (previous {seq.previous}"
         text += f", {seq.missing} missing)" if seq.missing else ")"

@@ -23,7 +23,9 @@ header never raises; a file that is not a replay log raises
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -95,12 +97,16 @@ class LogWriter:
         self.header = header
         self.records = 0
         self._flush_interval_s = flush_interval_s
+        exists = LogFileError(f"{self.path}: already exists (pass overwrite=True to replace it)")
         if self.path.exists() and not overwrite:
-            raise LogFileError(f"{self.path}: already exists (pass overwrite=True to replace it)")
+            raise exists
         folder = self.path.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            atomic_write_bytes(self.path, encode_header(header))
+            if overwrite:
+                atomic_write_bytes(self.path, encode_header(header))
+            else:
+                self._create_exclusive(encode_header(header), exists)
             # Unbuffered: each record reaches the OS in one write() as soon as it is
             # appended, so a killed process loses at most the record being written.
             self._file = open(self.path, "ab", buffering=0)  # noqa: SIM115 - closed in close()
@@ -109,6 +115,26 @@ class LogWriter:
         self._last_flush = time.monotonic()
         # sync() may run in an executor thread while the loop closes the file.
         self._sync_lock = threading.Lock()
+
+    def _create_exclusive(self, header_bytes: bytes, exists: LogFileError) -> None:
+        # The header goes to a private temporary file first, then link() puts
+        # it at the path: link fails if the path exists, so of many writers
+        # racing for one path exactly one wins (O_EXCL semantics), and the
+        # file at the path always starts with a complete header.
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(header_bytes)
+                f.flush()
+                os.fsync(f.fileno())
+            os.chmod(tmp, 0o644)
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                raise exists from None
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
 
     @property
     def closed(self) -> bool:

@@ -20,9 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
-
 from facestream.calibration.model_file import RegionModelFile
+from numpy.typing import NDArray
 
 __all__ = ["FillGain", "OcclusionFill"]
 

@@ -23,8 +23,6 @@ import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
-from numpy.typing import NDArray
-
 from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import LocalProtocolError
@@ -34,6 +32,7 @@ from facestream.service.config import ServeError
 from facestream.service.queues import DropOldestQueue
 from facestream.service.results import FLAG_HEAD_POSE, BatchResult
 from facestream.service.status import LatencyRecorder, SinkStatus
+from numpy.typing import NDArray
 
 __all__ = ["OSC_LAYOUTS", "ModelOscEncoder", "OscFanout", "OscTargetSink"]
 

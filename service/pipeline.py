@@ -31,8 +31,6 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
-
 from facestream.calibration.kabsch import quaternions_from_rotations, solve_rigid
 from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.frames import MarkerFrame
@@ -45,6 +43,7 @@ from facestream.service.results import (
     MarkerSetReport,
 )
 from facestream.service.status import ServerStats
+from numpy.typing import NDArray
 
 __all__ = ["ArrayRun", "FramePipeline", "MarkerRun", "run_of_frame"]
 
@@ -202,6 +201,11 @@ class FramePipeline:
         self.last_report: MarkerSetReport | None = None
         self._batch = self._allocate(64)
 
+    @property
+    def last_batch(self) -> BatchResult:
+        """The buffers of the last :meth:`process_batch` (valid until the next call)."""
+        return self._batch
+
     # ------------------------------------------------------------------ set-up
     def _mesh_of(self, disp: FloatArray) -> FloatArray:
         """``(3, V) = rest_mesh_t + dispᵀ·Wᵀ`` for one frame."""
@@ -212,8 +216,10 @@ class FramePipeline:
     def _allocate(self, capacity: int) -> BatchResult:
         batch = BatchResult(capacity, self.n, self.k, self._mesh_of if self.has_mesh else None)
         self._sel = np.empty((capacity, self.k, 3))
-        self._disp_t = np.empty((self.k, capacity * 3))
-        self._pos_t = np.empty((self.n, capacity * 3))
+        # Flat buffers: a (rows, N·3) view of their head is C-contiguous for
+        # any N, as np.dot(out=) requires.
+        self._disp_t_flat = np.empty(self.k * capacity * 3)
+        self._pos_t_flat = np.empty(self.n * capacity * 3)
         if self.mesh_every_frame:
             lhs = np.zeros((capacity, 3, self.k + 3))
             lhs[:, 0, self.k] = lhs[:, 1, self.k + 1] = lhs[:, 2, self.k + 2] = 1.0
@@ -301,9 +307,9 @@ class FramePipeline:
             self._fill_occluded(disp, flags, n_missing, stats)
         # positions (N, n, 3) = rest + Cᵀ·disp as one GEMM, (n, k) @ (k, N·3).
         k3 = count * 3
-        disp_t = self._disp_t[:, :k3]
+        disp_t = self._disp_t_flat[: self.k * k3].reshape(self.k, k3)
         np.copyto(disp_t.reshape(self.k, count, 3), disp.transpose(1, 0, 2))
-        pos_t = self._pos_t[:, :k3]
+        pos_t = self._pos_t_flat[: self.n * k3].reshape(self.n, k3)
         np.dot(self._ct, disp_t, out=pos_t)
         pos = b.positions_mm[:count]
         np.copyto(pos, pos_t.reshape(self.n, count, 3).transpose(1, 0, 2))
@@ -334,11 +340,11 @@ class FramePipeline:
         stats: ServerStats,
     ) -> None:
         """Fill (or hold) the frames of a run with non-finite selected markers, in order."""
-        hidden = ~np.isfinite(disp).all(axis=2)  # (N, k)
+        hidden = np.asarray(~np.isfinite(disp).all(axis=2), dtype=bool)  # (N, k)
         n_missing[:] = hidden.sum(axis=1)
         last = self._last_disp
         good = self.has_good_frame
-        bad = hidden.any(axis=1)
+        bad: list[bool] = np.any(hidden, axis=1).tolist()
         for i in range(disp.shape[0]):
             if bad[i]:
                 entry = self.fill.gain_for(hidden[i])
@@ -369,8 +375,8 @@ class FramePipeline:
         (collinear), keep stream coordinates and get no pose.
         """
         head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
-        usable = np.isfinite(head).all(axis=2)  # (N, h)
-        fits = solve_rigid(head, mapping.head_rest, None if usable.all() else usable)
+        usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
+        fits = solve_rigid(head, mapping.head_rest, usable)
         ok = fits.ok
         if ok.all():
             rot, trans = fits.rotation, fits.translation_mm

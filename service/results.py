@@ -160,7 +160,9 @@ class BatchResult:
         traffic per frame is paid only by a consumer that asks.
         """
         if self._mesh_t_mm is not None:
-            return self._mesh_t_mm[i].T
-        if self._mesh_fn is None:
+            mesh_t: FloatArray = self._mesh_t_mm[i]
+        elif self._mesh_fn is not None:
+            mesh_t = self._mesh_fn(self.disp_selected_mm[i])
+        else:
             return None
-        return self._mesh_fn(self.disp_selected_mm[i]).T
+        return mesh_t.T

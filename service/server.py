@@ -33,7 +33,6 @@ import contextlib
 import signal
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -42,7 +41,8 @@ from facestream.calibration.model_file import ModelFileError, RegionModelFile, l
 from facestream.protocol.replay_log import LogHeader
 from facestream.service.blas import limit_blas_threads
 from facestream.service.config import ServeConfig, ServeError, parse_host_port
-from facestream.service.ingest import BatchSink, Ingest
+from facestream.service.console import OperatorConsole
+from facestream.service.ingest import Ingest
 from facestream.service.logfile import LogFileError, open_recording, read_replay
 from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
 from facestream.service.pipeline import FramePipeline
@@ -128,6 +128,9 @@ class StreamServer:
         self.config = config
         self.model = model
         self.out = out if out is not None else sys.stderr
+        # Every line goes through the console: a stalled terminal or pipe
+        # costs dropped operator lines, never a frame.
+        self.console = OperatorConsole(self.out)
         self.stats = ServerStats()
         self.latency = LatencyRecorder()
         self.messages: list[str] = []
@@ -163,7 +166,7 @@ class StreamServer:
         self.recorder: RecorderSink | None = None
         self.renderer: RendererSink | None = None
         self.lsl: LslSink | None = None
-        extra_sinks: list[BatchSink] = []
+        extra_sinks: list[RendererSink | LslSink] = []
         if config.render:
             self.renderer = RendererSink(
                 model,
@@ -204,11 +207,12 @@ class StreamServer:
         self.running = asyncio.Event()
 
     # -------------------------------------------------------------- messages
-    def say(self, text: str) -> None:
+    def say(self, text: str, *, key: str | None = None) -> None:
+        """An operator message (never blocks); with a key, at most one line a second."""
         self.messages.append(text)
         if len(self.messages) > 200:
             del self.messages[:100]
-        print(f"facestream serve: {text}", file=self.out, flush=True)
+        self.console.say(f"facestream serve: {text}", key=key)
 
     def _say_threadsafe(self, text: str) -> None:
         loop = self._loop
@@ -222,7 +226,9 @@ class StreamServer:
         self.stats.marker_set_message = text
         if report.missing_selected:
             text = "WRONG MODEL OR MISSING MARKERS? " + text
-        self.say(text)
+        # A device that leaves out an occluded marker changes its marker set
+        # every frame: one line a second, with a count, is what an operator reads.
+        self.say(text, key="marker-set")
 
     # --------------------------------------------------------------- sources
     def _make_source(self, spec: SourceSpec) -> SerialSource | UdpSource | ReplaySource:
@@ -293,6 +299,7 @@ class StreamServer:
             source_state=state,
             rejected_senders=self.stats.rejected_senders,
             processing_errors=self.stats.processing_errors,
+            frames_missing=self.stats.frames_missing,
         )
 
     async def _status_printer(self) -> None:
@@ -308,7 +315,8 @@ class StreamServer:
             frames = self.stats.frames_in
             rate = (frames - last_frames) / max(now - last_t, 1e-9)
             last_frames, last_t = frames, now
-            print(format_status(self._snapshot(p50, p99, rate)), file=self.out, flush=True)
+            self.console.flush_repeats()
+            self.console.write_line(format_status(self._snapshot(p50, p99, rate)))
 
     async def _stopper(self) -> None:
         await self._stop.wait()
@@ -430,7 +438,9 @@ class StreamServer:
         for t in self.osc_targets:
             t.close()
         self.summary = self._make_summary()
-        print(self.summary.text, file=self.out, flush=True)
+        self.console.write_line(self.summary.text)
+        # Off the loop: a stalled stream may take the whole timeout.
+        await asyncio.get_running_loop().run_in_executor(None, self.console.close)
 
     def _make_summary(self) -> ServeSummary:
         p50, p99 = self.latency.session_percentiles()
@@ -452,6 +462,22 @@ class StreamServer:
                 )
             if isinstance(s, SerialSource):
                 extra.append(f"{s.name}: {s.connections} connection(s), {s.outages} outage(s)")
+            if isinstance(s, UdpSource) and s.granted_buffer_bytes:
+                extra.append(
+                    f"{s.name}: receive buffer {s.granted_buffer_bytes // 1024} KiB granted, "
+                    f"{s.kernel_drops} datagram(s) dropped by the kernel (buffer full)"
+                )
+        stats = self.stats
+        extra.append(
+            f"frames missing (from the frame numbers) {stats.frames_missing}"
+            + (f"; dropped by the kernel {stats.kernel_drops}" if stats.kernel_drops else "")
+        )
+        console = self.console
+        if console.dropped or console.suppressed:
+            extra.append(
+                f"operator lines dropped (slow output) {console.dropped}, "
+                f"repeats folded {console.suppressed}"
+            )
         if self.stats.head_frames:
             extra.append(f"head pose removed in {self.stats.head_frames} frames")
         if self.stats.processing_errors:

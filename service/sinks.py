@@ -41,12 +41,11 @@ from types import ModuleType
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
-
 from facestream.calibration.model_file import RegionModelFile
 from facestream.service.queues import DropOldestQueue
 from facestream.service.results import BatchResult
 from facestream.service.status import SinkStatus
+from numpy.typing import NDArray
 
 __all__ = ["LslSink", "RecordWriter", "RecorderSink", "RendererSink"]
 
@@ -228,7 +227,9 @@ class RendererSink:
         writer = None
         face = None
         try:
-            face = FaceRenderer(ctx, self.model.mesh, size=(self.size, self.size))
+            mesh = self.model.mesh
+            assert mesh is not None  # start() runs no thread for a model without a mesh
+            face = FaceRenderer(ctx, mesh, size=(self.size, self.size))
             writer = open_writer(self.path, self.fps)
             self.state = "rendering"
             while True:

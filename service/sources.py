@@ -44,15 +44,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ipaddress
+import socket
+import sys
 import time
 import urllib.parse
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import serial
 import serial_asyncio_fast
-
 from facestream.service.config import ConfigError, SourceError, parse_host_port
 from facestream.service.status import LatencyRecorder, ServerStats
 
@@ -319,24 +320,20 @@ class SerialSource:
 # --------------------------------------------------------------------------- UDP
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, source: UdpSource) -> None:
-        self.source = source
-        self._on_data = source.handler.on_data
-        self._kind = source.spec.kind
-        self._name = source.name
-        self._allowed = source.allowed_senders
+# Linux's SO_RXQ_OVFL (socket(7)): each received datagram carries, as
+# ancillary data, the socket's running count of datagrams the kernel dropped
+# because the receive buffer was full. Python's socket module does not name it.
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_CMSG_SPACE = socket.CMSG_SPACE(4)
+_MAX_DATAGRAM = 65535
 
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        receive_ns = time.perf_counter_ns()
-        allowed = self._allowed
-        if allowed is not None and addr[0] not in allowed:
-            self.source.stats.rejected_senders += 1
-            return
-        self._on_data(self._kind, data, receive_ns, self._name)
 
-    def error_received(self, exc: Exception) -> None:
-        self.source.errors += 1
+def normalize_address(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    """An IP address for comparison: an IPv4-mapped IPv6 address becomes the IPv4 one."""
+    addr = ipaddress.ip_address(host.split("%", 1)[0])
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        return addr.ipv4_mapped
+    return addr
 
 
 class UdpSource:
@@ -353,7 +350,20 @@ class UdpSource:
     allow_remote : bool
         Permit binding an address other than loopback.
     allow_senders : iterable of str
-        Sender IP addresses to accept (empty = all).
+        Sender IP addresses to accept (empty = all); compared normalized, so
+        ``127.0.0.1`` also admits ``::ffff:127.0.0.1`` on a dual-stack socket.
+    receive_buffer_bytes : int
+        SO_RCVBUF to ask for; the size the kernel granted is reported
+        (``granted_buffer_bytes``; Linux doubles the request, within
+        ``net.core.rmem_max``).
+    max_batch : int
+        Datagrams read from the socket per wake-up and handed on as one batch.
+
+    Each wake-up of the loop drains what the socket holds (up to
+    ``max_batch``) and hands it to the handler as one batch, as the serial
+    source does with a chunk. The kernel's drop counter (SO_RXQ_OVFL, Linux)
+    is read from every datagram and kept in ``kernel_drops`` and in the
+    server's stats.
     """
 
     def __init__(
@@ -364,19 +374,22 @@ class UdpSource:
         *,
         allow_remote: bool = False,
         allow_senders: Iterable[str] = (),
+        receive_buffer_bytes: int = 4 * 1024 * 1024,
+        max_batch: int = 256,
     ) -> None:
         self.spec = spec
         self.kind = spec.kind
         self.handler = handler
         self.stats = stats
         self.name = f"{spec.kind} {spec.target}:{spec.port}"
-        senders = tuple(allow_senders)
-        for s in senders:
+        senders = []
+        for s in allow_senders:
             try:
-                ipaddress.ip_address(s)
+                senders.append(normalize_address(s))
             except ValueError:
                 raise ConfigError(f"allow_sender {s!r} is not an IP address") from None
-        self.allowed_senders: frozenset[str] | None = frozenset(senders) if senders else None
+        self.allowed_senders = frozenset(senders) if senders else None
+        self._allowed_text: dict[str, bool] = {}  # sender text -> allowed, cached
         if not allow_remote and not _is_loopback(spec.target):
             raise ConfigError(
                 f"source {spec.text or self.name}: binding {spec.target!r} would accept packets "
@@ -384,28 +397,92 @@ class UdpSource:
                 "ideally with --allow-sender ADDRESS"
             )
         self.errors = 0
-        self.transport: asyncio.DatagramTransport | None = None
+        self.receive_buffer_bytes = receive_buffer_bytes
+        self.granted_buffer_bytes = 0
+        self.max_batch = max_batch
+        self.kernel_drops = 0
         self.bound = asyncio.Event()
         self.address: tuple[str, int] | None = None
+        self._sock: socket.socket | None = None
+
+    def _open_socket(self) -> socket.socket:
+        infos = socket.getaddrinfo(
+            self.spec.target, self.spec.port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE
+        )
+        family, _type, _proto, _canon, sockaddr = infos[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            if family == socket.AF_INET6:
+                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.receive_buffer_bytes)
+            self.granted_buffer_bytes = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            if _SO_RXQ_OVFL is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+            sock.bind(sockaddr)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def _readable(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        payloads: list[bytes] = []
+        allowed = self.allowed_senders
+        for _ in range(self.max_batch):
+            try:
+                data, ancdata, _flags, addr = sock.recvmsg(_MAX_DATAGRAM, _CMSG_SPACE)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self.errors += 1
+                break
+            for level, kind, value in ancdata:
+                if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                    drops = int.from_bytes(value[:4], sys.byteorder)
+                    self.stats.kernel_drops += drops - self.kernel_drops
+                    self.kernel_drops = drops
+            if allowed is not None and not self._sender_allowed(addr[0], allowed):
+                self.stats.rejected_senders += 1
+                continue
+            payloads.append(data)
+        if payloads:
+            self.handler.on_batch(self.kind, payloads, time.perf_counter_ns(), self.name)
+
+    def _sender_allowed(self, host: str, allowed: frozenset[object]) -> bool:
+        ok = self._allowed_text.get(host)
+        if ok is None:
+            try:
+                ok = normalize_address(host) in allowed
+            except ValueError:
+                ok = False
+            if len(self._allowed_text) > 1024:  # many spoofed senders: keep it bounded
+                self._allowed_text.clear()
+            self._allowed_text[host] = ok
+        return ok
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         try:
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self), local_addr=(self.spec.target, self.spec.port)
-            )
+            sock = self._open_socket()
         except OSError as exc:
             raise SourceError(f"{self.name}: cannot bind ({exc.strerror or exc})") from None
-        self.transport = transport
-        sockname = transport.get_extra_info("sockname")
+        self._sock = sock
+        sockname = sock.getsockname()
         self.address = (sockname[0], sockname[1])
         self.name = f"{self.spec.kind} {sockname[0]}:{sockname[1]}"
+        loop.add_reader(sock.fileno(), self._readable)
         self.handler.on_source_state(self.name, f"{self.name}: listening")
         self.bound.set()
         try:
             await asyncio.Event().wait()  # until cancelled
         finally:
-            transport.close()
+            loop.remove_reader(sock.fileno())
+            self._sock = None
+            sock.close()
 
 
 def _is_loopback(host: str) -> bool:

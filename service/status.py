@@ -145,6 +145,8 @@ class ServerStats:
     corrupt: int = 0
     corrupt_by_reason: dict[str, int] = field(default_factory=dict)
     rejected_senders: int = 0
+    kernel_drops: int = 0
+    frames_missing: int = 0
     processing_errors: int = 0
     filled: int = 0
     held: int = 0
@@ -194,6 +196,7 @@ class StatusSnapshot:
     source_state: str
     rejected_senders: int = 0
     processing_errors: int = 0
+    frames_missing: int = 0
 
 
 def _ms(us: float) -> str:
@@ -213,7 +216,7 @@ def format_status(s: StatusSnapshot) -> str:
     parts = [
         f"[serve {s.elapsed_s:.1f}s] in {s.frames_in} ({s.rate_in_hz:.1f}/s) out {s.frames_out}",
         f"corrupt {s.corrupt}",
-        f"seq {seq}",
+        f"seq {seq}" + (f" missing {s.frames_missing}" if s.frames_missing else ""),
         f"filled {s.filled} held {s.held}",
         f"latency p50 {_ms(s.latency_p50_us)} ms p99 {_ms(s.latency_p99_us)} ms",
     ]

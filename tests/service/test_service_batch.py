@@ -183,7 +183,7 @@ def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
 class _Probe:
     """A sink that notes every frame it is offered."""
 
-    def __init__(self, stats: ServerStats) -> None:
+    def __init__(self, stats) -> None:
         self.events: list[tuple[object, ...]] = []
 
     def offer_batch(self, batch, receive_ns) -> None:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet
-from facestream.service.pipeline import FLAG_FILLED, FramePipeline
-from facestream.service.server import Ingest
+from facestream.service.ingest import Ingest
+from facestream.service.pipeline import FramePipeline
+from facestream.service.results import FLAG_FILLED
 from facestream.service.status import ServerStats
 from service_helpers import build_model, expected_positions, make_frame
 
@@ -20,17 +21,19 @@ def test_non_finite_selected_marker_is_filled_not_forwarded(bad: float) -> None:
     positions[2][1] = bad
     frame = MarkerFrame(frame.frame_number, frame.device_time_us, frame.marker_ids,
                         tuple(tuple(p) for p in positions))
-    result = FramePipeline(model).process(frame)
-    assert result.flags & FLAG_FILLED
-    assert np.all(np.isfinite(result.positions_mm))
+    result = FramePipeline(model).process_frame(frame)
+    assert result.flags[0] & FLAG_FILLED
+    assert np.all(np.isfinite(result.positions_mm[0]))
 
 
 class ExplodingOnce:
     def __init__(self) -> None:
         self.seen: list[int] = []
+        self.last_positions: np.ndarray | None = None
 
-    def offer(self, result, receive_ns: int) -> None:
-        self.seen.append(result.frame_number)
+    def offer_batch(self, batch, receive_ns) -> None:
+        self.seen.extend(int(f) for f in batch.frame_numbers[: batch.count])
+        self.last_positions = batch.positions_mm[batch.count - 1].copy()
         if len(self.seen) == 2:
             raise RuntimeError("sink bug")
 
@@ -47,6 +50,4 @@ def test_a_processing_error_is_reported_and_the_stream_continues() -> None:
     assert sink.seen == [0, 1, 2, 3, 4]
     assert stats.processing_errors == 1
     assert any("sink bug" in m for m in messages)
-    np.testing.assert_allclose(
-        ingest.pipeline.result.positions_mm, expected_positions(model, 4), atol=1e-3
-    )
+    np.testing.assert_allclose(sink.last_positions, expected_positions(model, 4), atol=1e-3)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from facestream.service.commands.serve import register
+from facestream.service.osc_output import ModelOscEncoder
 from facestream.service.pipeline import FramePipeline
-from facestream.service.protocol_adapters import make_frame_encoder
 from service_helpers import build_model, disp_at, make_frame, osc_messages
 
 
@@ -14,9 +14,8 @@ from service_helpers import build_model, disp_at, make_frame, osc_messages
 def test_regions_message_only_when_asked(regions: bool) -> None:
     model = build_model(head=())
     pipeline = FramePipeline(model)
-    encode = make_frame_encoder(model, regions=regions)
-    result = pipeline.process(make_frame(model, 7))
-    (datagram,) = encode(result)
+    encoder = ModelOscEncoder(model, regions=regions)
+    ((datagram,),) = encoder.encode_batch(pipeline.process_frame(make_frame(model, 7)))
     assert len(datagram) <= 1472
     messages = osc_messages(datagram)
     assert ("/face/regions" in messages) is regions

@@ -28,7 +28,8 @@ def test_mesh_vertices_are_rest_mesh_plus_w_disp():
     assert res.mesh_vertices_mm is not None
     want = model.mesh.vertices_mm + model.mesh.weights @ disp_at(3, model.k)
     np.testing.assert_allclose(res.mesh_vertices_mm, want, atol=1e-9)
-    assert one(FramePipeline(model, compute_mesh=False), make_frame(model, 3)).mesh_vertices_mm is None
+    no_mesh = FramePipeline(model, compute_mesh=False)
+    assert one(no_mesh, make_frame(model, 3)).mesh_vertices_mm is None
 
 
 def test_occluded_selected_marker_is_filled_and_flagged(model):
@@ -71,7 +72,7 @@ def test_too_few_markers_holds_last_good_frame(model):
     assert res.flags & FLAG_HELD
     assert res.frame_number == 2
     np.testing.assert_array_equal(res.positions_mm, good)
-    assert pipe.held_frames == 1
+    assert pipe.stats.held == 1
 
 
 def test_marker_set_changes_are_reported_with_missing_names(model):

@@ -424,7 +424,7 @@ async def test_multiple_osc_targets_get_the_same_frames(model):
 
 
 async def test_slow_sink_drops_oldest_and_never_blocks(model):
-    from facestream.service.sinks import DropOldestQueue
+    from facestream.service.queues import DropOldestQueue
 
     q = DropOldestQueue(3)
     for i in range(10):
@@ -440,7 +440,7 @@ async def test_slow_sink_drops_oldest_and_never_blocks(model):
             server.ingest.on_data("udp", encode_packet(make_frame(model, i)), 0, "test")
         assert target.queue.dropped == 6 and server.stats.frames_out == 10
         target.paused = False
-        target.queue._wake.set()
+        target.queue.wake()
         await srv.wait_for_frames(4)
         summary = await srv.stop()
     assert [frame_of(d)[0] for d in srv.datagrams] == [6, 7, 8, 9]  # the newest survive
@@ -454,10 +454,10 @@ async def test_mesh_model_runs(tmp_path):
         tx = await srv.udp_sender()
         tx.sendto(encode_packet(make_frame(model, 3)))
         await srv.wait_for_frames(1)
-    mesh = server.pipeline.result.mesh_vertices_mm
-    np.testing.assert_allclose(
-        mesh, model.mesh.vertices_mm + model.mesh.weights @ server.pipeline.result.disp_selected_mm
-    )
+    last = server.pipeline.last_batch
+    mesh = last.mesh_vertices_mm(last.count - 1)
+    disp = last.disp_selected_mm[last.count - 1]
+    np.testing.assert_allclose(mesh, model.mesh.vertices_mm + model.mesh.weights @ disp)
 
 
 async def test_osc_input_source(model):
@@ -499,8 +499,8 @@ async def test_lsl_outlet_channels(model):
         pytest.skip(f"liblsl not usable here: {exc}")
     from facestream.service.pipeline import FramePipeline
 
-    res = FramePipeline(model).process(make_frame(model, 1))
-    sink.offer(res, 0)
+    batch = FramePipeline(model).process_frame(make_frame(model, 1))
+    sink.offer_batch(batch, np.zeros(1, dtype=np.int64))
     info = sink.outlet.get_info()
     assert info.channel_count() == 3 * model.layout.n_markers
     assert info.channel_format() == pylsl.cf_float32
