@@ -46,10 +46,10 @@ from facestream.service.ingest import Ingest
 from facestream.service.logfile import LogFileError, open_recording, read_replay
 from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
 from facestream.service.pipeline import FramePipeline
+from facestream.service.replay_source import ReplaySource
 from facestream.service.results import MarkerSetReport
 from facestream.service.sinks import LslSink, RecorderSink, RendererSink
 from facestream.service.sources import (
-    ReplaySource,
     SerialSource,
     SourceSpec,
     UdpSource,
