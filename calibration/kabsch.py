@@ -175,12 +175,18 @@ class RigidFits(NamedTuple):
     ok : ndarray of bool, shape (N,)
         The frame had at least 3 usable points and passed the degeneracy rule
         (:data:`DEGENERATE_GAP_RTOL`).
+    quaternion : ndarray, shape (N, 4)
+        The rotations as unit quaternions ``(w, x, y, z)`` in the sign
+        convention of :func:`quaternions_from_rotations`: Horn's eigenvector
+        is the quaternion, so no conversion is paid; ``(1, 0, 0, 0)`` where
+        ``ok`` is False.
     """
 
     rotation: FloatArray
     translation_mm: FloatArray
     rms_mm: FloatArray
     ok: NDArray[np.bool_]
+    quaternion: FloatArray
 
 
 def solve_rigid(
@@ -270,14 +276,29 @@ def solve_rigid(
     ok = lam @ _GAP > 0.0
     if enough is not None:
         ok &= enough
+    quat = _canonical_sign(q[:, :, 0])
     if ok.all():
-        return RigidFits(rot_t.transpose(0, 2, 1), trans, rms, ok)
+        return RigidFits(rot_t.transpose(0, 2, 1), trans, rms, ok, quat)
     return RigidFits(
         np.where(ok[:, None, None], rot_t.transpose(0, 2, 1), _EYE3),
         np.where(ok[:, None], trans, 0.0),
         np.where(ok, rms, np.nan),
         ok,
+        np.where(ok[:, None], quat, _QUAT_IDENTITY),
     )
+
+
+_QUAT_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _canonical_sign(q: FloatArray) -> FloatArray:
+    """q and -q are one rotation: pick w > 0 (for a half-turn, the first non-zero of x, y, z)."""
+    sign = np.sign(q[:, 0])
+    if not sign.all():
+        for c in (1, 2, 3):
+            sign = np.where(sign == 0.0, np.sign(q[:, c]), sign)
+    out: FloatArray = q * sign[:, None]
+    return out
 
 
 def quaternions_from_rotations(rotation: ArrayLike) -> FloatArray:
@@ -311,11 +332,7 @@ def quaternions_from_rotations(rotation: ArrayLike) -> FloatArray:
     outer = r.reshape(-1, 9) @ _OUTER_MAP + _OUTER_OFFSET  # (n, 16): 4 q q^T
     pivot = outer[:, ::5].argmax(axis=1)  # the diagonal's largest entry
     row = outer.reshape(-1, 4, 4)[np.arange(outer.shape[0]), pivot]  # 4 q_k q
-    sign = np.sign(row[:, 0])
-    if not sign.all():  # half-turns: w is zero, so the first non-zero of x, y, z decides
-        for c in (1, 2, 3):
-            sign = np.where(sign == 0.0, np.sign(row[:, c]), sign)
-    q = row * (sign / np.sqrt((row * row).sum(axis=1)))[:, None]
+    q = _canonical_sign(row / np.sqrt((row * row).sum(axis=1))[:, None])
     out: FloatArray = q.reshape(*lead, 4)
     return out
 

@@ -152,6 +152,8 @@ class FeatureExtractor:
                 f"positions_mm has shape {pos.shape}, expected (n_frames, "
                 f"{len(self.marker_names)}, 3)"
             )
+        if pos.shape[0] == 1:  # a live frame: the scalar kernel is 3x faster than ufuncs
+            return self.compute(pos[0])[None]
         sel = pos[:, self.indices]
         dist = np.linalg.norm(sel[:, :3] - sel[:, 3:], axis=2)
         result = np.empty((pos.shape[0], 4))

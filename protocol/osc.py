@@ -18,8 +18,9 @@ is the front door; the code lives in three parts:
 is the frame's capture time (never in the future: the caller passes the
 capture time, e.g. from :class:`facestream.protocol.clock.CaptureClock`):
 
-* ``/face/frame  ii``   frame_number (u32 bits as int32), flags (bit 0: an
-  occluded selected marker was filled in);
+* ``/face/frame  ii``   frame_number (u32 bits as int32), flags (the frame's
+  state: filled, held, head pose valid or lost, the unobserved count; see
+  facestream.protocol.frame_flags);
 * ``/face/markers 3n·f`` x, y, z of every layout marker in layout order, mm;
 * ``/face/features ffff`` lip aperture, lip width, jaw opening, lip protrusion, mm;
 * ``/face/head 7f``      head position (mm) and quaternion (w, x, y, z), only

@@ -30,11 +30,12 @@ from .osc_wire import (
 
 __all__ = ["OscFrameEncoder", "OscOutputLayout"]
 
-_WIRE_FLAGS = 1
-"""The bits of the pipeline's flags that the ``/frame`` message carries.
+_WIRE_FLAGS = 0x7FFFFFFF
+"""The bits of the flags that the ``/frame`` message carries: all of them.
 
-Only bit 0 (an occluded selected marker was filled in) is part of protocol
-version 1; the other bits are the service's own. Every encoder masks with
+The frame state (:mod:`facestream.protocol.frame_flags`: filled, held, head
+pose valid or lost, the unobserved count) is composed by the caller with
+:func:`facestream.protocol.frame_flags.wire_flags`; every encoder masks with
 this, so it is the one place that decides what goes on the wire.
 """
 _RECORDS_MIN_FRAMES = 8
@@ -210,8 +211,8 @@ class OscFrameEncoder:
             Capture time: ``int`` = NTP u64 timetag, ``float`` = unix seconds.
             Must not be in the future (the caller clamps it to now).
         flags : int, optional
-            The frame's flags (non-negative int32). Only bit 0, "an occluded
-            selected marker was filled in", is sent.
+            The frame's flags (non-negative int32,
+            :mod:`facestream.protocol.frame_flags`).
         features_mm : array_like, shape (4,), optional
             Lip aperture, lip width, jaw opening, lip protrusion (mm); sent
             when the layout includes features and this is given.
@@ -295,7 +296,8 @@ class OscFrameEncoder:
         timetags_s : array_like of float, shape (n_frames,)
             Capture times, unix seconds (never in the future).
         flags : array_like of int, shape (n_frames,)
-            The frames' flags (non-negative int32); only bit 0 is sent.
+            The frames' flags (non-negative int32,
+            :mod:`facestream.protocol.frame_flags`).
         features_mm : array_like, shape (n_frames, 4), optional
             Sent when the layout includes features and this is given.
         head_poses : array_like, shape (n_frames, 7), optional
@@ -502,6 +504,13 @@ class _Records:
 def _column(
     values: ArrayLike, name: str, dtype: type[np.generic], n: int | None = None
 ) -> NDArray[Any]:
+    if (
+        type(values) is np.ndarray
+        and values.dtype == dtype
+        and values.ndim == 1
+        and (n is None or values.shape[0] == n)
+    ):
+        return values  # the service's own arrays: nothing to check or convert
     arr = np.asarray(values)
     if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
         want = "(n_frames,)" if n is None else f"({n},)"

@@ -25,6 +25,7 @@ from typing import Protocol
 
 import numpy as np
 from facestream.protocol.batch import decode_datagrams
+from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import RemoteProtocolError
 from facestream.protocol.osc import decode_osc_input
 from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
@@ -33,7 +34,7 @@ from facestream.service.osc_output import OscFanout
 from facestream.service.pipeline import FramePipeline, MarkerRun, run_of_frame
 from facestream.service.results import BatchResult
 from facestream.service.sinks import RecorderSink
-from facestream.service.status import ServerStats
+from facestream.service.status import LatencyRecorder, ServerStats
 from numpy.typing import NDArray
 
 __all__ = ["BatchSink", "Ingest"]
@@ -92,8 +93,15 @@ class Ingest:
         self._serial: dict[str, StreamDecoder] = {}
         self._trackers: dict[str, FrameSequenceTracker] = {}
         self._last_run: MarkerRun | None = None
+        self._last_payload: tuple[str, bytes] | None = None
         self._t0_ns = time.perf_counter_ns()
         self._last_error = ""
+        # Device time mapped to this machine's clock (the least-delayed frame
+        # defines the offset): now - capture shows a queue in front of the
+        # server (a bridge, the kernel's socket buffer), which the
+        # receive -> send latency cannot see.
+        self.device_clock = CaptureClock()
+        self.device_latency = LatencyRecorder()
 
     def restart_clock(self) -> None:
         """Count receive times from now (the recorder's header is stamped now)."""
@@ -140,6 +148,7 @@ class Ingest:
             else np.asarray(receive_ns, dtype=np.int64)
         )
         stats.packets_in += count
+        self._last_payload = (kind, payloads[-1])
         if self.recorder is not None:
             record = self.recorder.record
             for t_us, payload in zip(
@@ -189,6 +198,9 @@ class Ingest:
             sink.offer_batch(batch, receive_ns)
         stats.frames_out += n
         self._last_run = run
+        now_ns = time.perf_counter_ns()
+        capture_s = self.device_clock.capture_times_s(run.device_times_us, now_ns * 1e-9)
+        self.device_latency.add_many_ns(now_ns, (capture_s * 1e9).astype(np.int64))
 
     def _decode_osc(
         self, payloads: Sequence[bytes], times_ns: TimesNs
@@ -211,17 +223,25 @@ class Ingest:
         a moment before the deadline. On a machine that idles between 120 Hz
         frames, the first frame after a sleep runs on cold caches: measured
         here, the same reconstruction took ~110 µs after an 8 ms sleep and
-        ~15 µs when warmed 1.5 ms before. The pipeline's buffers are rewritten
-        with the values they already hold; its counters go to a scratch
-        record, and the OSC clock is restored so that it never sees an old
-        frame at a later wall time.
+        ~15 µs when warmed 1.5 ms before. The last payload is decoded again
+        by a throwaway decoder, the pipeline's buffers are rewritten with the
+        values they already hold (its counters go to a scratch record), and
+        the OSC clock is restored so that it never sees an old frame at a
+        later wall time.
         """
         run = self._last_run
-        if run is None:
+        if run is None or self._last_payload is None:
             return
         fanout = self.fanout
         clock_state = fanout.encoder.clock.snapshot() if fanout is not None else None
+        kind, payload = self._last_payload
         try:
+            # The decoder's code too, on a throwaway decoder: the source's own
+            # decoder state (a half-received packet) is left alone.
+            if kind == "serial":
+                StreamDecoder().decode_chunks((payload,))
+            elif kind == "udp":
+                decode_datagrams((payload,))
             batch = self.pipeline.process_batch(run, ServerStats())
             if fanout is not None:
                 fanout.encoder.encode_batch(batch)

@@ -27,6 +27,7 @@ from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FeatureExtractor
+from facestream.protocol.frame_flags import wire_flags
 from facestream.protocol.osc import OscFrameEncoder, OscOutputLayout
 from facestream.service.config import ServeError
 from facestream.service.queues import DropOldestQueue
@@ -117,7 +118,7 @@ class ModelOscEncoder:
             batch.frame_numbers[:n],
             positions,
             timetags_s=self.clock.capture_times_s(batch.device_times_us[:n], self._wall_clock_s()),
-            flags=flags,
+            flags=wire_flags(flags, batch.n_missing[:n]),
             features_mm=None if self.features is None else self.features.compute_many(positions),
             head_poses=batch.head_pose[:n] if self.send_head else None,
             head_valid=(flags & FLAG_HEAD_POSE) != 0 if self.send_head else None,

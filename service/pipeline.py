@@ -8,7 +8,8 @@ a run of one). For each run it
 1. maps the run's marker ids onto the model's selected slots. The mapping is
    computed once per distinct marker set and cached, and every change of the
    marker set is reported, naming the selected markers the stream lacks;
-2. treats every non-finite coordinate (NaN, ±inf) as an occluded marker;
+2. treats every non-finite (NaN, ±inf) or implausible coordinate (beyond
+   ``max_abs_mm``, 10 m) as an unobserved marker, head markers included;
 3. removes rigid head motion when the frames carry the model's head
    reference markers: one stacked rigid fit
    (:func:`facestream.calibration.kabsch.solve_rigid`) of the observed
@@ -31,12 +32,13 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
-from facestream.calibration.kabsch import quaternions_from_rotations, solve_rigid
+from facestream.calibration.kabsch import solve_rigid
 from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.frames import MarkerFrame
 from facestream.service.occlusion import OcclusionFill
 from facestream.service.results import (
     FLAG_FILLED,
+    FLAG_HEAD_LOST,
     FLAG_HEAD_POSE,
     FLAG_HELD,
     BatchResult,
@@ -49,6 +51,8 @@ __all__ = ["ArrayRun", "FramePipeline", "MarkerRun", "run_of_frame"]
 
 FloatArray = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
+
+_SMALL_RUN = 8  # up to this many frames, per-frame products beat one big GEMM
 
 
 class MarkerRun(Protocol):
@@ -137,6 +141,9 @@ class FramePipeline:
     on_marker_set : callable, optional
         Called with a :class:`MarkerSetReport` at the first run and whenever
         the stream's marker set changes.
+    max_abs_mm : float
+        Coordinates beyond ±this (mm; 10 m by default) are implausible and
+        treated as unobserved, like NaN and ±inf.
 
     Examples
     --------
@@ -156,8 +163,10 @@ class FramePipeline:
         min_observed_fraction: float = 0.5,
         fill_covariance: FloatArray | None = None,
         on_marker_set: Callable[[MarkerSetReport], None] | None = None,
+        max_abs_mm: float = 10_000.0,
     ) -> None:
         layout = model.layout
+        self.max_abs_mm = float(max_abs_mm)
         self.model = model
         self.stats = stats if stats is not None else ServerStats()
         self.names: tuple[str, ...] = tuple(layout.names)
@@ -288,6 +297,9 @@ class FramePipeline:
         b.frame_numbers[:count] = run.frame_numbers
         b.device_times_us[:count] = run.device_times_us
         inp = run.positions_mm
+        bound = self.max_abs_mm
+        if inp.max() > bound or inp.min() < -bound:  # implausible (or ±inf): unobserved
+            inp = np.where(np.abs(inp) <= bound, inp, np.nan)
         if mapping.n_absent:  # absent selected markers read an all-NaN row
             inp = np.concatenate((inp, np.full((count, 1, 3), np.nan)), axis=1)
         sel = self._sel[:count]
@@ -295,7 +307,11 @@ class FramePipeline:
         flags = b.flags[:count]
         flags[:] = 0
         if mapping.head_rows.size >= 3:
-            self._remove_head_motion(inp, mapping, sel, flags, b.head_pose[:count])
+            stats.head_frames += self._remove_head_motion(
+                inp, mapping, sel, flags, b.head_pose[:count]
+            )
+        elif mapping.head_rows.size:  # some reference markers, too few for a pose
+            flags |= FLAG_HEAD_LOST
         disp = b.disp_selected_mm[:count]
         np.subtract(sel, self.rest_sel_mm, out=disp)
         n_missing = b.n_missing[:count]
@@ -305,27 +321,28 @@ class FramePipeline:
             self.has_good_frame = True
         else:
             self._fill_occluded(disp, flags, n_missing, stats)
-        # positions (N, n, 3) = rest + Cᵀ·disp as one GEMM, (n, k) @ (k, N·3).
-        k3 = count * 3
-        disp_t = self._disp_t_flat[: self.k * k3].reshape(self.k, k3)
-        np.copyto(disp_t.reshape(self.k, count, 3), disp.transpose(1, 0, 2))
-        pos_t = self._pos_t_flat[: self.n * k3].reshape(self.n, k3)
-        np.dot(self._ct, disp_t, out=pos_t)
         pos = b.positions_mm[:count]
-        np.copyto(pos, pos_t.reshape(self.n, count, 3).transpose(1, 0, 2))
+        if count <= _SMALL_RUN:
+            # A live frame: one small product per frame beats the transposes.
+            np.matmul(self._ct, disp, out=pos)
+        else:
+            # positions (N, n, 3) = Cᵀ·disp as one GEMM, (n, k) @ (k, N·3).
+            k3 = count * 3
+            disp_t = self._disp_t_flat[: self.k * k3].reshape(self.k, k3)
+            np.copyto(disp_t.reshape(self.k, count, 3), disp.transpose(1, 0, 2))
+            pos_t = self._pos_t_flat[: self.n * k3].reshape(self.n, k3)
+            np.dot(self._ct, disp_t, out=pos_t)
+            np.copyto(pos, pos_t.reshape(self.n, count, 3).transpose(1, 0, 2))
         pos += self.rest_all_mm
         if self.mesh_every_frame:
+            k3 = count * 3
             lhs = self._mesh_lhs[:count]
             lhs[:, :, : self.k] = disp.transpose(0, 2, 1)
             mesh = self._mesh_t[:k3]
             np.dot(lhs.reshape(k3, self.k + 3), self._w_aug, out=mesh)
-            b._mesh_t_mm = mesh.reshape(count, 3, -1)
+            b.mesh_t_mm = mesh.reshape(count, 3, -1)
         else:
-            b._mesh_t_mm = None
-        # A held frame does not count as a head-pose frame.
-        stats.head_frames += int(
-            np.count_nonzero((flags & (FLAG_HEAD_POSE | FLAG_HELD)) == FLAG_HEAD_POSE)
-        )
+            b.mesh_t_mm = None
         return b
 
     def process_frame(self, frame: MarkerFrame, stats: ServerStats | None = None) -> BatchResult:
@@ -350,6 +367,8 @@ class FramePipeline:
                 entry = self.fill.gain_for(hidden[i])
                 if entry is None:  # too few observed: repeat the last good frame
                     disp[i] = last
+                    if flags[i] & FLAG_HEAD_POSE:  # a held frame is no head-pose frame
+                        stats.head_frames -= 1
                     flags[i] |= FLAG_HELD
                     stats.held += 1
                     continue
@@ -368,32 +387,37 @@ class FramePipeline:
         sel: FloatArray,
         flags: NDArray[np.int64],
         poses: FloatArray,
-    ) -> None:
+    ) -> int:
         """Map each frame's selected markers into head coordinates; write the head poses.
 
         Frames with fewer than 3 usable reference markers, or degenerate ones
-        (collinear), keep stream coordinates and get no pose.
+        (collinear), keep stream coordinates and get no pose. Returns the
+        number of frames that got one.
         """
         head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
         usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
         fits = solve_rigid(head, mapping.head_rest, usable)
         ok = fits.ok
         if ok.all():
-            rot, trans = fits.rotation, fits.translation_mm
+            rot, trans, quat = fits.rotation, fits.translation_mm, fits.quaternion
             rows: IndexArray | slice = slice(None)
+            n_ok = int(ok.shape[0])
         else:
+            flags[~ok] |= FLAG_HEAD_LOST
             rows = np.flatnonzero(ok)
-            if rows.size == 0:
-                return
+            n_ok = int(rows.size)
+            if n_ok == 0:
+                return 0
             rot, trans = fits.rotation[rows], fits.translation_mm[rows]
+            quat = fits.quaternion[rows]
         # x_head = R x_stream + t for the selected markers.
         sel[rows] = np.matmul(sel[rows], rot.transpose(0, 2, 1)) + trans[:, None, :]
         flags[rows] |= FLAG_HEAD_POSE
         # The head pose in the stream frame is the inverse transform.
         poses[rows, :3] = -np.einsum("gji,gj->gi", rot, trans)
-        q = quaternions_from_rotations(rot)
-        poses[rows, 3] = q[:, 0]
-        poses[rows, 4:] = -q[:, 1:]
+        poses[rows, 3] = quat[:, 0]
+        poses[rows, 4:] = -quat[:, 1:]
+        return n_ok
 
     def channel_labels(self) -> list[str]:
         """Channel labels ``NAME_x, NAME_y, NAME_z`` for all markers in layout order."""

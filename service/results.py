@@ -5,15 +5,9 @@ takes a :class:`BatchResult` through ``offer_batch(batch, receive_ns)``, where
 ``receive_ns`` (N,) holds the ``perf_counter_ns`` of the transport callback
 that delivered each frame.
 
-The flags are per frame, the same bits the OSC ``/face/frame`` message
-carries (docs/protocol.md):
-
-* ``FLAG_FILLED`` (bit 0): an occluded or absent selected marker was filled in
-  from the observed ones;
-* ``FLAG_HELD`` (bit 1): too few selected markers were observed, so the last
-  good frame's displacements are repeated;
-* ``FLAG_HEAD_POSE`` (bit 2): head motion was removed with the reference
-  markers and the row of ``head_pose`` is valid.
+The flags are per frame, the state bits of
+:mod:`facestream.protocol.frame_flags` that every output carries: FILLED,
+HELD, HEAD_POSE (the row of ``head_pose`` is valid) and HEAD_LOST.
 """
 
 from __future__ import annotations
@@ -22,19 +16,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from facestream.protocol.frame_flags import FLAG_FILLED, FLAG_HEAD_LOST, FLAG_HEAD_POSE, FLAG_HELD
 from numpy.typing import NDArray
 
 __all__ = [
     "FLAG_FILLED",
+    "FLAG_HEAD_LOST",
     "FLAG_HEAD_POSE",
     "FLAG_HELD",
     "BatchResult",
     "MarkerSetReport",
 ]
 
-FLAG_FILLED = 1
-FLAG_HELD = 2
-FLAG_HEAD_POSE = 4
 
 FloatArray = NDArray[np.float64]
 
@@ -99,7 +92,7 @@ class BatchResult:
     device_times_us : ndarray, shape (N,), int64
         Device capture times, microseconds.
     flags : ndarray, shape (N,), int64
-        ``FLAG_FILLED | FLAG_HELD | FLAG_HEAD_POSE`` bits per frame.
+        ``FLAG_FILLED | FLAG_HELD | FLAG_HEAD_POSE | FLAG_HEAD_LOST`` bits per frame.
     positions_mm : ndarray, shape (N, n, 3), float64
         All layout markers in head coordinates, mm, layout order.
     disp_selected_mm : ndarray, shape (N, k, 3), float64
@@ -109,6 +102,10 @@ class BatchResult:
         stream's coordinates; valid where ``flags & FLAG_HEAD_POSE``.
     n_missing : ndarray, shape (N,), int64
         Selected markers that were occluded or absent in each frame.
+    mesh_t_mm : ndarray, shape (N, 3, V), float64, or None
+        The whole batch's mesh vertices (transposed), when the pipeline
+        computes the mesh for every frame; read them with
+        :meth:`mesh_vertices_mm`.
     """
 
     __slots__ = (
@@ -120,7 +117,7 @@ class BatchResult:
         "disp_selected_mm",
         "head_pose",
         "n_missing",
-        "_mesh_t_mm",
+        "mesh_t_mm",
         "_mesh_fn",
     )
 
@@ -140,7 +137,7 @@ class BatchResult:
         self.head_pose = np.zeros((capacity, 7))
         self.head_pose[:, 3] = 1.0
         self.n_missing = np.zeros(capacity, dtype=np.int64)
-        self._mesh_t_mm: FloatArray | None = None
+        self.mesh_t_mm: FloatArray | None = None
         self._mesh_fn = mesh_fn
 
     @property
@@ -159,8 +156,8 @@ class BatchResult:
         sink reads it (the renderer blends on the GPU), so 240 kB of memory
         traffic per frame is paid only by a consumer that asks.
         """
-        if self._mesh_t_mm is not None:
-            mesh_t: FloatArray = self._mesh_t_mm[i]
+        if self.mesh_t_mm is not None:
+            mesh_t: FloatArray = self.mesh_t_mm[i]
         elif self._mesh_fn is not None:
             mesh_t = self._mesh_fn(self.disp_selected_mm[i])
         else:

@@ -468,6 +468,13 @@ class StreamServer:
                     f"{s.kernel_drops} datagram(s) dropped by the kernel (buffer full)"
                 )
         stats = self.stats
+        device = self.ingest.device_latency
+        if device.count:
+            d50, d99 = device.session_percentiles()
+            extra.append(
+                f"latency against device time (capture -> sent, relative to the least-delayed "
+                f"frame): p50 {d50 / 1000.0:.3f} ms, p99 {d99 / 1000.0:.3f} ms"
+            )
         extra.append(
             f"frames missing (from the frame numbers) {stats.frames_missing}"
             + (f"; dropped by the kernel {stats.kernel_drops}" if stats.kernel_drops else "")

@@ -21,8 +21,8 @@ so that tests can check its content without a running server.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,7 +74,7 @@ class LatencyRecorder:
         if us > self.max_us:
             self.max_us = us
 
-    def add_many_ns(self, now_ns: int, receive_ns: Any) -> None:
+    def add_many_ns(self, now_ns: int, receive_ns: NDArray[np.int64] | Sequence[int]) -> None:
         """Record ``now_ns - receive_ns[i]`` for each i (a batch sent at ``now_ns``)."""
         lat_us = (now_ns - np.asarray(receive_ns, dtype=np.int64)) * 1e-3
         count = lat_us.shape[0]

@@ -250,3 +250,28 @@ def test_random_input_raises_only_protocol_errors() -> None:
         with contextlib.suppress(RemoteProtocolError):
             decode_osc_input(bytes(data[:cut]), receive_time_us=0)
     assert struct.calcsize(">f") == 4
+
+
+def test_frame_flags_carry_the_whole_state() -> None:
+    from facestream.protocol.frame_flags import (
+        FLAG_FILLED,
+        FLAG_HEAD_LOST,
+        FLAG_HEAD_POSE,
+        FLAG_HELD,
+        describe_flags,
+        wire_flags,
+    )
+
+    flags = np.array([0, FLAG_FILLED | FLAG_HEAD_POSE, FLAG_HELD | FLAG_HEAD_LOST, 64])
+    got = wire_flags(flags, [0, 2, 300, 1])
+    assert got.tolist() == [0, 0x0205, 0xFF0A, 0x0100]  # reserved bit 6 dropped, count clipped
+    assert describe_flags(int(got[0])) == "measured"
+    assert describe_flags(int(got[1])) == "filled 2, head pose valid"
+    assert describe_flags(int(got[2])) == "held (255 unobserved), head pose lost"
+    # The encoder sends every state bit (a held frame never looks live).
+    from facestream.protocol.osc import OscFrameEncoder, OscOutputLayout
+
+    enc = OscFrameEncoder(OscOutputLayout(features=False, head=False), ["A", "B"])
+    (dgram,) = enc.encode(3, np.zeros((2, 3)), timetag=1.0, flags=int(got[2]))
+    i = dgram.index(b",ii\x00") + 4
+    assert struct.unpack(">ii", dgram[i : i + 8]) == (3, 0xFF0A)

@@ -110,16 +110,18 @@ def test_random_batches_equal_frame_by_frame(n: int, seed: int, name: str) -> No
     assert _in_one_batch(enc, b) == _one_by_one(enc, b)
 
 
-def test_only_flag_bit_0_goes_on_the_wire() -> None:
+def test_every_flag_bit_goes_on_the_wire() -> None:
+    # The frame state (facestream.protocol.frame_flags) is the caller's to
+    # compose; the encoder sends it whole, so a held frame never looks live.
     enc = OscFrameEncoder(OscOutputLayout(), NAMES)
     b = _batch(12)
     flags = np.array([0, 1, 2, 3, 4, 5, 6, 7, 12, 13, 2**30, 2**30 + 1])
     got = enc.encode_batch(b["frame_numbers"], b["positions_mm"], timetags_s=b["timetags_s"],
                            flags=flags)
     sent = [list(OscBundle(d[0]))[0].params[1] for d in got]
-    assert sent == [int(f) & 1 for f in flags]
+    assert sent == [int(f) for f in flags]
     (single,) = enc.encode(5, b["positions_mm"][0], timetag=T0, flags=6)
-    assert list(OscBundle(single))[0].params == [5, 0]
+    assert list(OscBundle(single))[0].params == [5, 6]
 
 
 def test_batch_checks_its_inputs() -> None:

@@ -51,3 +51,32 @@ def test_a_processing_error_is_reported_and_the_stream_continues() -> None:
     assert stats.processing_errors == 1
     assert any("sink bug" in m for m in messages)
     np.testing.assert_allclose(sink.last_positions, expected_positions(model, 4), atol=1e-3)
+
+
+@pytest.mark.parametrize("bad", [1e30, -2e4, np.inf])
+def test_implausible_and_infinite_values_are_unobserved_everywhere(bad: float) -> None:
+    # A selected marker at 1e30 mm is filled, never forwarded; a head marker
+    # at +inf (or 20 m) is left out of the head fit, which the other three
+    # reference markers still determine.
+    from facestream.protocol.frame_flags import FLAG_HEAD_POSE
+
+    model = build_model(head=(1, 2, 3, 12))  # FH_R, FH_C, FH_L, NBR
+    frame = make_frame(model, 6, extra_ids=(1, 2, 3, 12))
+    positions = [list(p) for p in frame.positions_mm]
+    positions[1][0] = bad  # a selected marker
+    frame = MarkerFrame(frame.frame_number, frame.device_time_us, frame.marker_ids,
+                        tuple(tuple(p) for p in positions))
+    batch = FramePipeline(model).process_frame(frame)
+    assert batch.flags[0] & FLAG_FILLED
+    assert batch.n_missing[0] == 1
+    assert np.all(np.abs(batch.positions_mm[0]) < 1e4)
+    # Now a head reference marker.
+    frame = make_frame(model, 6, extra_ids=(1, 2, 3, 12))
+    positions = [list(p) for p in frame.positions_mm]
+    positions[frame.marker_ids.index(1)][2] = bad
+    frame = MarkerFrame(6, 0, frame.marker_ids, tuple(tuple(p) for p in positions))
+    batch = FramePipeline(model).process_frame(frame)
+    assert np.all(np.isfinite(batch.positions_mm[0]))
+    assert np.all(np.isfinite(batch.head_pose[0]))
+    assert batch.flags[0] & FLAG_HEAD_POSE
+    np.testing.assert_allclose(batch.positions_mm[0], expected_positions(model, 6), atol=1e-3)

@@ -10,17 +10,14 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import io
 
 import numpy as np
 import pytest
 from facestream.calibration.model_file import save_model
 from facestream.protocol.marker_packet import encode_packet
 from facestream.protocol.replay_log import LogHeader
-from facestream.service.config import ServeConfig
 from facestream.service.logfile import LogWriter
-from facestream.service.server import StreamServer
-from service_helpers import build_model, make_frame
+from service_helpers import build_model, make_frame, running_server
 
 pytestmark = pytest.mark.gl
 
@@ -51,12 +48,13 @@ async def test_serve_renders_a_replay(gl_session, mesh_model, tmp_path, target):
     log = tmp_path / "s.log"
     _write_log(log, mesh_model, 24)
     out_path = tmp_path / target
-    cfg = ServeConfig(model="m", source=(f"replay://{log}?speed=0.5",), status_interval=0,
-                      render=str(out_path), render_size=64).validate()
-    out = io.StringIO()
-    server = StreamServer(cfg, mesh_model, out=out)
-    async with asyncio.timeout(60):
-        summary = await server.run(install_signals=False)
+    async with (
+        asyncio.timeout(60),
+        running_server(mesh_model, sources=[f"replay://{log}?speed=0.5"], receivers=0,
+                       status_interval=0, render=str(out_path), render_size=64) as srv,
+    ):
+        summary = await srv.wait_stopped()
+    server, out = srv.server, srv.out
     sink = server.renderer
     assert sink is not None and sink.available, out.getvalue()
     assert summary.frames_out == 24

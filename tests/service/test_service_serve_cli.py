@@ -150,7 +150,8 @@ def test_real_receiver_oscdump(tmp_path):
     lines = dump_out.read_text().splitlines()
     frames = [ln for ln in lines if "/face/frame" in ln]
     assert len(frames) == 20, lines[:5]
-    assert frames[5].split()[-2:] == ["5", "1"]  # frame 5, flag bit 0 set (filled)
+    # frame 5: flag bit 0 set (filled), one selected marker unobserved (bits 8-15)
+    assert frames[5].split()[-2:] == ["5", str(1 | (1 << 8))]
     markers = [ln for ln in lines if "/face/markers" in ln]
     assert len(markers) == 20
     parts = markers[7].split()

@@ -286,7 +286,8 @@ async def test_occluded_selected_marker_flagged_and_reconstructed(model):
         datagrams = await srv.wait_for_frames(2)
         summary = await srv.stop()
     assert frame_of(datagrams[0]) == (1, 0)
-    assert frame_of(datagrams[1]) == (2, 1)  # bit 0: a selected marker was filled
+    # bit 0: selected markers were filled; bits 8-15: how many were not observed
+    assert frame_of(datagrams[1]) == (2, 1 | (1 << 8))
     got = markers_of(datagrams[1])
     assert np.all(np.isfinite(got))
     want = expected_positions(model, 2)
