@@ -166,8 +166,8 @@ def _validate(m: RegionModelFile, source: str) -> None:
         raise _fail(source, "no selected markers")
     if m.coefficients.shape != (k, n):
         raise _fail(source, f"coefficients have shape {m.coefficients.shape}, expected ({k}, {n})")
-    if not (np.all(np.isfinite(m.coefficients)) and np.all(np.isfinite(m.rest_positions_mm))):
-        raise _fail(source, "coefficients or rest pose contain NaN/inf")
+    _check_finite(source, "coefficients", m.coefficients)
+    _check_finite(source, "rest_positions_mm", m.rest_positions_mm)
     if len(set(m.selected_ids)) != k:
         raise _fail(source, f"selected ids repeat: {list(m.selected_ids)}")
     try:
@@ -180,17 +180,100 @@ def _validate(m: RegionModelFile, source: str) -> None:
         raise _fail(source, "coefficients do not reproduce the selected markers (C[:, S] != I)")
     if not (isinstance(m.rate_hz, (int, float)) and math.isfinite(m.rate_hz) and m.rate_hz > 0):
         raise _fail(source, f"rate_hz must be a positive number, got {m.rate_hz!r}")
+    if "selected_covariance" in m.metrics:
+        problem = _covariance_problem(m.metrics["selected_covariance"], k)
+        if problem is not None:
+            raise _fail(source, f"metrics['selected_covariance'] {problem}")
     if m.mesh is not None:
         me = m.mesh
-        v = me.vertices_mm.shape[0]
+        v = me.vertices_mm.shape[0] if me.vertices_mm.ndim == 2 else -1
         if me.vertices_mm.shape != (v, 3) or me.faces.ndim != 2 or me.faces.shape[1:] != (3,):
             raise _fail(source, "mesh vertices/faces have the wrong shape")
         if me.weights.shape != (v, k):
             raise _fail(source, f"mesh weights have shape {me.weights.shape}, expected ({v}, {k})")
+        _check_finite(source, "mesh_vertices_mm", me.vertices_mm)
+        _check_finite(source, "mesh_weights", me.weights)
         if me.marker_vertex_indices.shape != (n,):
             raise _fail(source, "mesh marker_vertex_indices must have one entry per marker")
         if me.faces.size and (me.faces.min() < 0 or me.faces.max() >= v):
             raise _fail(source, "mesh faces index vertices out of range")
+        mvi = me.marker_vertex_indices
+        if mvi.size and (mvi.min() < 0 or mvi.max() >= v):
+            raise _fail(source, "mesh marker_vertex_indices index vertices out of range")
+        if not math.isfinite(me.registration_residual_mm):
+            raise _fail(source, "mesh registration_residual_mm is not a finite number")
+
+
+def _check_finite(source: str, name: str, values: FloatArray) -> None:
+    if not np.all(np.isfinite(values)):
+        raise _fail(source, f"{name} contains NaN or infinity")
+
+
+def _covariance_problem(value: Any, k: int) -> str | None:
+    """Why ``value`` is not a usable prior covariance of the k selected markers, or None.
+
+    It must be a k x k matrix of numbers (nested lists as JSON gives them, or an
+    array), finite (a NaN was saved as ``null``), symmetric and positive
+    semi-definite: the occlusion fill solves with its blocks.
+    """
+    rows = value.tolist() if isinstance(value, np.ndarray) else value
+    shape_ok = isinstance(rows, list | tuple) and len(rows) == k and all(
+        isinstance(row, list | tuple) and len(row) == k for row in rows
+    )
+    if not shape_ok:
+        return f"must be a {k} x {k} matrix (a list of {k} lists of {k} numbers), got {value!r:.80}"
+    for row in rows:
+        for x in row:
+            if x is None:
+                return "holds null: a NaN or infinity when it was saved"
+            if isinstance(x, bool | np.bool_) or not isinstance(x, int | float | np.number):
+                return f"must hold numbers only, got {x!r:.40}"
+    cov = np.array(rows, dtype=np.float64)
+    if not np.all(np.isfinite(cov)):
+        return "holds NaN or infinity"
+    scale = float(np.abs(cov).max())
+    if not np.allclose(cov, cov.T, rtol=1e-9, atol=1e-12 * scale):
+        return "is not symmetric"
+    if k and float(np.linalg.eigvalsh(cov).min()) < -1e-9 * max(scale, 1e-300):
+        return "is not positive semi-definite"
+    return None
+
+
+# Each array member's dtype kind (f float, i integer) and number of dimensions.
+_MEMBER_KINDS: dict[str, tuple[str, int]] = {
+    "layout_ids": ("i", 1),
+    "layout_rest_positions_mm": ("f", 2),
+    "rest_positions_mm": ("f", 2),
+    "selected_ids": ("i", 1),
+    "coefficients": ("f", 2),
+    "head_marker_ids": ("i", 1),
+    "mesh_vertices_mm": ("f", 2),
+    "mesh_faces": ("i", 2),
+    "mesh_weights": ("f", 2),
+    "mesh_marker_vertex_indices": ("i", 1),
+}
+
+
+def _check_members(data: dict[str, NDArray[Any]], source: str) -> None:
+    """Refuse a member of the wrong kind of dtype or number of dimensions.
+
+    Integers are read as int64 and mesh faces as int32, so an integer member
+    must also fit that type: a cast would wrap a larger value silently.
+    """
+    for name, (kind, ndim) in _MEMBER_KINDS.items():
+        if name not in data:
+            continue
+        arr = data[name]
+        ok = arr.dtype.kind == "f" if kind == "f" else arr.dtype.kind in "iu"
+        if not ok:
+            expected = "a float array" if kind == "f" else "an integer array"
+            raise _fail(source, f"member {name} must be {expected}, got dtype {arr.dtype}")
+        if arr.ndim != ndim:
+            raise _fail(source, f"member {name} must have {ndim} dimension(s), got {arr.shape}")
+        if kind == "i" and arr.size:
+            info = np.iinfo(np.int32 if name == "mesh_faces" else np.int64)
+            if int(arr.min()) < info.min or int(arr.max()) > info.max:
+                raise _fail(source, f"member {name} holds values outside {info.dtype}")
 
 
 # --------------------------------------------------------------------------- encoding
@@ -352,6 +435,7 @@ def load_model(path: str | Path, *, layout: Layout | None = None) -> RegionModel
     missing = [r for r in required if r not in data]
     if missing:
         raise _fail(src, f"missing member(s) {', '.join(missing)}")
+    _check_members(data, src)
     try:
         lm = meta["layout"]
         file_layout = Layout(
@@ -383,6 +467,8 @@ def load_model(path: str | Path, *, layout: Layout | None = None) -> RegionModel
             )
         except KeyError as exc:
             raise _fail(src, f"metadata declares a mesh but member {exc} is missing") from None
+        except (TypeError, ValueError) as exc:
+            raise _fail(src, f"bad mesh metadata ({exc})") from None
     try:
         model = RegionModelFile(
             layout=file_layout,

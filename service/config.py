@@ -6,6 +6,11 @@ long option names with ``_`` or ``-`` (``osc_layout`` or ``osc-layout``).
 Lists (``osc``, ``source``, ``allow_sender``) are TOML arrays; a single string
 is accepted too. An unknown key or a value of the wrong type is an error that
 names the file and the key, so a typo never silently falls back to a default.
+Every numeric option has a range (:data:`OPTION_RANGES`, checked by
+:func:`check_option`): a value outside it, NaN or infinity included, is an
+error naming the option and the range, whether it comes from the file, the
+command line (``facestream serve`` builds its argparse types from the same
+table) or code that builds a :class:`ServeConfig`.
 
 Example ``serve.toml``::
 
@@ -31,12 +36,19 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from facestream.protocol.errors import ProtocolError
+from facestream.protocol.osc_output import OscOutputLayout
+
 __all__ = [
     "ConfigError",
+    "OPTION_RANGES",
     "OSC_LAYOUTS",
+    "OptionRange",
     "ServeConfig",
     "ServeError",
     "SourceError",
+    "check_option",
+    "check_osc_prefix",
     "load_toml",
     "merge_config",
     "parse_host_port",
@@ -55,6 +67,109 @@ class ConfigError(ServeError, ValueError):
 
 class SourceError(ServeError):
     """A source that cannot be opened (bad URL, port in use, missing file)."""
+
+
+@dataclass(frozen=True)
+class OptionRange:
+    """The values a numeric option accepts.
+
+    Parameters
+    ----------
+    low, high : float
+        Bounds of the range, both included (``low`` excluded when ``low_open``).
+    unit : str
+        Unit shown after the range (``"s"``, ``"frames"``), or empty.
+    integer : bool
+        Only whole numbers.
+    low_open : bool
+        ``low`` itself is outside the range.
+    special : float or None
+        One more accepted value outside the range, e.g. 0 meaning "off".
+    special_meaning : str
+        What ``special`` means, shown in the range's text.
+
+    Examples
+    --------
+    >>> r = OptionRange(0.01, 1000.0, special=0.0, special_meaning="as fast as possible")
+    >>> r.problem(float("nan"))
+    'must be 0 (as fast as possible) or in 0.01..1000, got nan'
+    >>> r.problem(0.0) is None
+    True
+    """
+
+    low: float
+    high: float
+    unit: str = ""
+    integer: bool = False
+    low_open: bool = False
+    special: float | None = None
+    special_meaning: str = ""
+
+    def describe(self) -> str:
+        """The range as text: ``0 (off) or in 0.01..86400 s``, ``in (0, 1]``."""
+        if self.low_open:
+            text = f"in ({self.low:g}, {self.high:g}]"
+        elif self.integer:
+            text = f"in {int(self.low)}..{int(self.high)}"
+        else:
+            text = f"in {self.low:g}..{self.high:g}"
+        if self.unit:
+            text += f" {self.unit}"
+        if self.integer:
+            text = "an integer " + text
+        if self.special is not None:
+            text = f"{self.special:g} ({self.special_meaning}) or {text}"
+        return text
+
+    def problem(self, value: float) -> str | None:
+        """None when ``value`` is accepted, else ``must be ..., got VALUE``."""
+        if self.special is not None and value == self.special:
+            return None
+        # NaN fails every comparison and the bounds are finite, so neither
+        # NaN nor infinity is ever inside.
+        above = value > self.low if self.low_open else value >= self.low
+        inside = above and value <= self.high
+        if inside and (not self.integer or float(value).is_integer()):
+            return None
+        return f"must be {self.describe()}, got {value!r}"
+
+
+#: The range of every numeric option of ``facestream serve`` (a test checks
+#: that each int and float field of :class:`ServeConfig` has one).
+OPTION_RANGES: dict[str, OptionRange] = {
+    "render_size": OptionRange(16, 4096, "pixels", integer=True),
+    # Below 10 ms a status line per loop turn would be all the loop does.
+    "status_interval": OptionRange(0.01, 86400.0, "s", special=0.0, special_meaning="off"),
+    "queue_size": OptionRange(1, 1_000_000, "frames", integer=True),
+    "min_observed_fraction": OptionRange(0.0, 1.0, low_open=True),
+    # A zero backoff retries a missing device in a busy loop (100 % CPU, MB/s of log).
+    "reconnect_min_s": OptionRange(0.05, 60.0, "s"),
+    "reconnect_max_s": OptionRange(0.05, 3600.0, "s"),
+    # Slower than 1/100 turns a minute of log into more than an hour and a half.
+    "speed": OptionRange(0.01, 1000.0, special=0.0, special_meaning="as fast as possible"),
+    "loop_replay": OptionRange(1, 1_000_000, integer=True),
+}
+
+
+def check_option(name: str, value: float) -> float:
+    """Return ``value`` if it is in the range of option ``name``.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`OPTION_RANGES` (a :class:`ServeConfig` field name).
+    value : float
+
+    Raises
+    ------
+    ConfigError
+        ``value`` is outside the range (NaN and infinity always are); the
+        message names the option and the range.
+    """
+    problem = OPTION_RANGES[name].problem(value)
+    if problem is not None:
+        raise ConfigError(f"{name} {problem}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -106,14 +221,19 @@ class ServeConfig:
         Compute the mesh vertices for every frame even though no built-in
         sink reads them (benchmarks; embedding code that reads them). By
         default they are computed on demand.
+    reconnect_min_s : float
+        First delay of the serial reconnect backoff, seconds.
     reconnect_max_s : float
-        Cap of the serial reconnect backoff, seconds.
+        Cap of the serial reconnect backoff, seconds (at least ``reconnect_min_s``).
     speed : float or None
         Replay speed overriding the URL's ``speed`` (0 = as fast as possible).
     loop_replay : int
         Play a replay log this many times (benchmarks).
     quiet : bool
         No status lines (the summary is still printed).
+
+    Every numeric field has a range, :data:`OPTION_RANGES`; :meth:`validate`
+    checks them and the rest.
     """
 
     model: str | None = None
@@ -135,6 +255,7 @@ class ServeConfig:
     min_observed_fraction: float = 0.5
     mesh: bool = True
     mesh_every_frame: bool = False
+    reconnect_min_s: float = 0.1
     reconnect_max_s: float = 5.0
     speed: float | None = None
     loop_replay: int = 1
@@ -152,20 +273,29 @@ class ServeConfig:
                 f"osc_layout {self.osc_layout!r} is not one of {', '.join(OSC_LAYOUTS)}"
             )
         for target in self.osc:
-            parse_host_port(target, what="--osc")
-        if self.queue_size < 1:
-            raise ConfigError(f"queue_size must be at least 1, got {self.queue_size}")
-        if self.status_interval < 0:
-            raise ConfigError(f"status_interval must be >= 0, got {self.status_interval}")
-        if not 0.0 < self.min_observed_fraction <= 1.0:
+            parse_host_port(target, what="--osc", min_port=1)
+        check_osc_prefix(self.osc_prefix)
+        if not self.lsl_name:
+            raise ConfigError("lsl_name must not be empty")
+        for name in OPTION_RANGES:
+            value = getattr(self, name)
+            if value is not None:  # speed None: the URL's
+                check_option(name, value)
+        if self.reconnect_max_s < self.reconnect_min_s:
             raise ConfigError(
-                f"min_observed_fraction must be in (0, 1], got {self.min_observed_fraction}"
+                f"reconnect_max_s ({self.reconnect_max_s:g} s) must be at least "
+                f"reconnect_min_s ({self.reconnect_min_s:g} s)"
             )
-        if self.speed is not None and self.speed < 0:
-            raise ConfigError(f"speed must be >= 0, got {self.speed}")
-        if self.loop_replay < 1:
-            raise ConfigError(f"loop_replay must be >= 1, got {self.loop_replay}")
         return self
+
+
+def check_osc_prefix(prefix: str) -> str:
+    """Return ``prefix`` if it can start an OSC address (``/face``), else raise ConfigError."""
+    try:
+        OscOutputLayout(prefix=prefix)  # the protocol's own rule for addresses
+    except ProtocolError as exc:
+        raise ConfigError(f"osc_prefix: {exc}") from None
+    return prefix
 
 
 _FIELD_TYPES: dict[str, Any] = {f.name: f.type for f in fields(ServeConfig)}
@@ -198,6 +328,19 @@ def _coerce(name: str, value: Any, origin: str) -> Any:
     return value
 
 
+def _check_file_value(name: str, value: Any, origin: str) -> None:
+    try:
+        if name in OPTION_RANGES:
+            check_option(name, value)
+        elif name == "osc":
+            for target in value:
+                parse_host_port(target, what="osc", min_port=1)
+        elif name == "osc_prefix":
+            check_osc_prefix(value)
+    except ConfigError as exc:
+        raise ConfigError(f"{origin}: {exc}") from None
+
+
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a serve TOML file into option values (validated names and types).
 
@@ -214,7 +357,8 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     Raises
     ------
     ConfigError
-        The file is missing, is not TOML, or has an unknown key or a wrong type.
+        The file is missing, is not TOML, or has an unknown key, a wrong
+        type or a value outside its range (the message names the file and the key).
     """
     p = Path(path)
     try:
@@ -235,6 +379,7 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             known = ", ".join(sorted(n for n in _FIELD_TYPES if n != "config"))
             raise ConfigError(f"{p}: unknown option {key!r} (known: {known})")
         value = _coerce(name, value, str(p))
+        _check_file_value(name, value, str(p))
         if name in _PATH_FIELDS and value:
             value = str((p.parent / value) if not Path(value).is_absolute() else Path(value))
         out[name] = value
@@ -273,13 +418,22 @@ def merge_config(cli: dict[str, Any], toml_path: str | Path | None = None) -> Se
     return replace(ServeConfig(), **values).validate()
 
 
-def parse_host_port(text: str, *, what: str = "address") -> tuple[str, int]:
+def parse_host_port(text: str, *, what: str = "address", min_port: int = 0) -> tuple[str, int]:
     """Split ``HOST:PORT`` (``[v6addr]:PORT`` for IPv6) into host and port.
+
+    Parameters
+    ----------
+    text : str
+    what : str
+        How the message names the value (``--osc``, ``source 'udp://...'``).
+    min_port : int
+        0 where the port is bound (0 = any free port), 1 for a destination:
+        nothing can be sent to port 0.
 
     Raises
     ------
     ConfigError
-        Malformed text or a port outside 0..65535.
+        Malformed text or a port outside ``min_port..65535``.
     """
     host, sep, port_text = text.rpartition(":")
     if not sep or not port_text:
@@ -290,6 +444,6 @@ def parse_host_port(text: str, *, what: str = "address") -> tuple[str, int]:
         port = int(port_text)
     except ValueError:
         raise ConfigError(f"{what} {text!r}: port {port_text!r} is not a number") from None
-    if not 0 <= port <= 65535:
-        raise ConfigError(f"{what} {text!r}: port {port} is outside 0..65535")
+    if not min_port <= port <= 65535:
+        raise ConfigError(f"{what} {text!r}: port {port} is outside {min_port}..65535")
     return host or "127.0.0.1", port

@@ -3,8 +3,12 @@
 Parses the options (every one can also come from ``--config serve.toml``; the
 command line wins), builds the server, runs it on an asyncio loop until
 SIGINT/SIGTERM or the end of a replay, and prints the summary. Errors the
-operator can fix (a missing model, a busy port, a bad URL) are printed as one
-line without a traceback, exit code 1. A clean stop is exit code 0.
+operator can fix (a missing model, a busy port, a bad URL, a value out of
+range in the config file) are printed as one line without a traceback, exit
+code 1. A numeric option or an ``--osc`` target out of range on the command
+line is a usage error (argparse, exit code 2); the ranges are
+:data:`~facestream.service.config.OPTION_RANGES`, shown in ``--help``. A clean
+stop is exit code 0.
 """
 
 from __future__ import annotations
@@ -12,9 +16,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from collections.abc import Callable
 from typing import Any
 
-from facestream.service.config import OSC_LAYOUTS, ServeError, merge_config
+from facestream.service.config import (
+    OPTION_RANGES,
+    OSC_LAYOUTS,
+    ConfigError,
+    ServeError,
+    check_option,
+    check_osc_prefix,
+    merge_config,
+    parse_host_port,
+)
 
 HELP = "stream markers from a device or a replay log; reconstruct; send OSC/LSL; record; render"
 
@@ -32,6 +46,51 @@ summary on exit (Ctrl-C or SIGTERM stop cleanly, exit code 0).
 """
 
 
+def ranged(name: str) -> Callable[[str], float]:
+    """An argparse ``type=`` for the numeric option ``name``: its range from OPTION_RANGES."""
+    integer = OPTION_RANGES[name].integer
+
+    def parse(text: str) -> float:
+        try:
+            value: float = int(text) if integer else float(text)
+        except ValueError:
+            kind = "an integer" if integer else "a number"
+            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        try:
+            return check_option(name, value)
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{name} ")) from None
+
+    return parse
+
+
+def osc_target(text: str) -> str:
+    """An argparse ``type=`` for ``--osc``: ``HOST:PORT`` with a port in 1..65535."""
+    try:
+        parse_host_port(text, what="target", min_port=1)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def osc_prefix(text: str) -> str:
+    """An argparse ``type=`` for ``--osc-prefix``: the start of an OSC address."""
+    try:
+        return check_osc_prefix(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("osc_prefix: ")) from None
+
+
+def _add_ranged(
+    parser: argparse.ArgumentParser, name: str, text: str, *, metavar: str | None = None
+) -> None:
+    """Add ``--NAME`` for the numeric option ``name``: its range checked, and shown in its help."""
+    help_text = f"{text}; {OPTION_RANGES[name].describe()}".replace("%", "%%")
+    parser.add_argument(
+        "--" + name.replace("_", "-"), type=ranged(name), metavar=metavar, help=help_text
+    )
+
+
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "serve",
@@ -42,9 +101,15 @@ def register(subparsers: Any) -> None:
     # Every default is None so that merge_config can tell "not given" from a value.
     p.add_argument("--model", help="model file (.npz) from 'facestream calibrate'")
     p.add_argument("--source", action="append", metavar="URL", help="source URL (repeatable)")
-    p.add_argument("--osc", action="append", metavar="HOST:PORT", help="OSC target (repeatable)")
+    p.add_argument(
+        "--osc",
+        action="append",
+        type=osc_target,
+        metavar="HOST:PORT",
+        help="OSC target (repeatable; port 1..65535)",
+    )
     p.add_argument("--osc-layout", choices=OSC_LAYOUTS, help="OSC output layout (default compact)")
-    p.add_argument("--osc-prefix", help="OSC address prefix (default /face)")
+    p.add_argument("--osc-prefix", type=osc_prefix, help="OSC address prefix (default /face)")
     p.add_argument(
         "--no-bundles",
         dest="osc_bundles",
@@ -61,14 +126,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--record", metavar="LOG", help="record every received packet to a replay log")
     p.add_argument("--render", metavar="OUT", help="render the mesh to OUT.mp4 or a PNG folder")
-    p.add_argument("--render-size", type=int, help="rendered image size in pixels (default 512)")
+    _add_ranged(p, "render_size", "rendered image size (default 512)")
     p.add_argument("--lsl", action="store_const", const=True, help="publish an LSL outlet")
     p.add_argument("--lsl-name", help="LSL stream name (default facestream)")
     p.add_argument("--config", metavar="TOML", help="read options from a TOML file")
-    p.add_argument(
-        "--status-interval", type=float, metavar="S", help="seconds between status lines (0 = off)"
-    )
-    p.add_argument("--queue-size", type=int, help="frames each sink may queue (default 256)")
+    _add_ranged(p, "status_interval", "seconds between status lines (default 2)", metavar="S")
+    _add_ranged(p, "queue_size", "frames each sink may queue (default 256)")
     p.add_argument(
         "--allow-remote",
         action="store_const",
@@ -81,11 +144,7 @@ def register(subparsers: Any) -> None:
         metavar="IP",
         help="accept datagrams only from this sender address (repeatable)",
     )
-    p.add_argument(
-        "--min-observed-fraction",
-        type=float,
-        help="fraction of selected markers needed (default 0.5)",
-    )
+    _add_ranged(p, "min_observed_fraction", "fraction of selected markers needed (default 0.5)")
     p.add_argument(
         "--no-mesh",
         dest="mesh",
@@ -100,13 +159,10 @@ def register(subparsers: Any) -> None:
         const=True,
         help="compute the mesh vertices for every frame (default: only when a sink reads them)",
     )
-    p.add_argument(
-        "--reconnect-max-s", type=float, help="cap of the serial reconnect backoff (default 5 s)"
-    )
-    p.add_argument(
-        "--speed", type=float, help="replay speed, overriding the URL (0 = as fast as possible)"
-    )
-    p.add_argument("--loop-replay", type=int, metavar="N", help="play a replay log N times")
+    _add_ranged(p, "reconnect_min_s", "first serial reconnect delay (default 0.1 s)")
+    _add_ranged(p, "reconnect_max_s", "cap of the serial reconnect backoff (default 5 s)")
+    _add_ranged(p, "speed", "replay speed, overriding the URL")
+    _add_ranged(p, "loop_replay", "play a replay log N times", metavar="N")
     p.add_argument("--quiet", action="store_const", const=True, help="no status lines")
     p.set_defaults(func=run)
 
