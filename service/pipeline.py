@@ -395,7 +395,9 @@ class FramePipeline:
         number of frames that got one.
         """
         head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
-        usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
+        usable: NDArray[np.bool_] | None = None  # every reference marker observed
+        if not np.isfinite(head.sum()):
+            usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
         fits = solve_rigid(head, mapping.head_rest, usable)
         ok = fits.ok
         if ok.all():
@@ -411,7 +413,11 @@ class FramePipeline:
             rot, trans = fits.rotation[rows], fits.translation_mm[rows]
             quat = fits.quaternion[rows]
         # x_head = R x_stream + t for the selected markers.
-        sel[rows] = np.matmul(sel[rows], rot.transpose(0, 2, 1)) + trans[:, None, :]
+        if n_ok == sel.shape[0]:
+            np.matmul(sel, rot.transpose(0, 2, 1), out=sel)
+            sel += trans[:, None, :]
+        else:
+            sel[rows] = np.matmul(sel[rows], rot.transpose(0, 2, 1)) + trans[:, None, :]
         flags[rows] |= FLAG_HEAD_POSE
         # The head pose in the stream frame is the inverse transform.
         poses[rows, :3] = -np.einsum("gji,gj->gi", rot, trans)

@@ -18,7 +18,7 @@ Shutdown always runs the same steps: stop the sources, drain what the OSC
 queues still hold, flush and close the recorder (so the log is readable to its
 last record), stop the renderer thread, close the sockets, and print the
 summary. The exit code of ``facestream serve`` is 0 for every stop except an
-error.
+error (1) or a recording that lost data (3).
 
 The hot path is :class:`facestream.service.ingest.Ingest`, called
 synchronously from the transports' callbacks: record the raw bytes, decode,
@@ -106,6 +106,7 @@ class ServeSummary:
     sinks: dict[str, dict[str, int]] = field(default_factory=dict)
     replay_timing_error_ms: dict[str, float] = field(default_factory=dict)
     outages: int = 0
+    recording_failed: bool = False
     text: str = ""
 
 
@@ -184,8 +185,10 @@ class StreamServer:
                     name=config.lsl_name,
                     model_id=model.model_id,
                     queue_size=config.queue_size,
+                    allow_remote=config.allow_remote,
                 )
                 extra_sinks.append(self.lsl)
+                self.say(f"LSL outlet {config.lsl_name}: {self.lsl.config_note}")
             except Exception as exc:  # liblsl missing: run without it
                 self.say(
                     f"LSL outlet unavailable ({type(exc).__name__}: {exc}); running without it"
@@ -234,7 +237,13 @@ class StreamServer:
     def _make_source(self, spec: SourceSpec) -> SerialSource | UdpSource | ReplaySource:
         cfg = self.config
         if spec.kind == "serial":
-            return SerialSource(spec, self.ingest, self.stats, reconnect_max_s=cfg.reconnect_max_s)
+            return SerialSource(
+                spec,
+                self.ingest,
+                self.stats,
+                reconnect_max_s=cfg.reconnect_max_s,
+                reconnect_min_s=cfg.reconnect_min_s,
+            )
         if spec.kind in ("udp", "osc"):
             return UdpSource(
                 spec,
@@ -357,7 +366,7 @@ class StreamServer:
                 raise ServeError(f"--record: {exc}") from None
             # Record times count from the header's start_unix_ns, taken just now.
             self.ingest.restart_clock()
-            self.recorder = RecorderSink(writer, self.config.record)
+            self.recorder = RecorderSink(writer, self.config.record, on_message=self.say)
             self.ingest.recorder = self.recorder
             self.say(f"recording every received packet to {self.config.record}")
         if self.renderer is not None:
@@ -519,6 +528,7 @@ class StreamServer:
             },
             replay_timing_error_ms=timing,
             outages=self.stats.outages,
+            recording_failed=self.recorder is not None and self.recorder.failed,
             text=text,
         )
 

@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -47,7 +49,14 @@ from facestream.service.results import BatchResult
 from facestream.service.status import SinkStatus
 from numpy.typing import NDArray
 
-__all__ = ["LslSink", "RecordWriter", "RecorderSink", "RendererSink"]
+__all__ = [
+    "LOCAL_LSL_CONFIG",
+    "LslSink",
+    "RecordWriter",
+    "RecorderSink",
+    "RendererSink",
+    "use_local_lsl_config",
+]
 
 
 class RecordWriter(Protocol):
@@ -72,7 +81,14 @@ class RecorderSink:
         Longest time between flushes and fsyncs, s.
     """
 
-    def __init__(self, writer: RecordWriter, path: str, *, flush_interval_s: float = 0.5) -> None:
+    def __init__(
+        self,
+        writer: RecordWriter,
+        path: str,
+        *,
+        flush_interval_s: float = 0.5,
+        on_message: Callable[[str], None] | None = None,
+    ) -> None:
         self.writer = writer
         self.path = path
         self.name = f"record {Path(path).name}"
@@ -80,7 +96,10 @@ class RecorderSink:
         self.records = 0
         self.errors = 0
         self.last_error = ""
+        self.lost = 0  # payloads that could not be written
+        self.failing = False  # the last write failed; an alert was said
         self._closed = False
+        self._on_message = on_message or (lambda _m: None)
 
     def record(self, receive_time_us: int, payload: bytes) -> None:
         if self._closed:
@@ -89,8 +108,21 @@ class RecorderSink:
             self.writer.append(receive_time_us, payload)
         except Exception as exc:  # a full disk must not stop the stream
             self.errors += 1
+            self.lost += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
+            if not self.failing:  # one alert when it starts, one when it clears
+                self.failing = True
+                self._on_message(
+                    f"RECORDING FAILED: {self.path}: {self.last_error}; frames keep flowing "
+                    "to the outputs but are NOT being recorded"
+                )
             return
+        if self.failing:
+            self.failing = False
+            self._on_message(
+                f"recording resumed: {self.path}; {self.lost} received payload(s) "
+                "are missing from the log"
+            )
         self.records += 1
 
     async def run(self) -> None:
@@ -127,9 +159,16 @@ class RecorderSink:
             self.errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
 
+    @property
+    def failed(self) -> bool:
+        """Recording lost data during the run (the exit code of serve says so)."""
+        return self.errors > 0
+
     def status(self) -> SinkStatus:
         note = f"last error: {self.last_error}" if self.errors else ""
-        return SinkStatus(self.name, self.records, 0, self.errors, note)
+        if self.lost:
+            note = f"{self.lost} payload(s) NOT recorded; " + note
+        return SinkStatus(self.name, self.records, self.lost, self.errors, note)
 
 
 # ---------------------------------------------------------------------- renderer
@@ -297,6 +336,9 @@ class LslSink:
         Identifies the model in the stream metadata.
     queue_size : int
         Bound of the queue, frames.
+    allow_remote : bool
+        Keep liblsl's own configuration (the lab's ``lsl_api.cfg``); by
+        default the stream is kept to this machine (:func:`use_local_lsl_config`).
     """
 
     def __init__(
@@ -307,7 +349,9 @@ class LslSink:
         name: str = "facestream",
         model_id: str = "",
         queue_size: int = 256,
+        allow_remote: bool = False,
     ) -> None:
+        self.config_note = use_local_lsl_config() if not allow_remote else "lab LSL config"
         import pylsl  # optional: only a server with --lsl needs liblsl
 
         self._pylsl: ModuleType = pylsl
@@ -354,3 +398,41 @@ class LslSink:
 
     def status(self) -> SinkStatus:
         return SinkStatus(self.name, self.sent, self.queue.dropped, self.errors)
+
+
+LOCAL_LSL_CONFIG = """\
+; written by facestream serve (no --allow-remote): keep LSL on this machine
+[ports]
+IPv6 = disable
+[multicast]
+ResolveScope = machine
+ListenAddress = 127.0.0.1
+KnownPeers = {127.0.0.1}
+"""
+
+
+def use_local_lsl_config() -> str:
+    """Point liblsl at a configuration that keeps the stream on this machine.
+
+    liblsl reads its configuration once, from the file named by the
+    ``LSLAPICFG`` environment variable (or ``lsl_api.cfg`` files), at its
+    first use in the process. Without ``--allow-remote`` facestream writes
+    :data:`LOCAL_LSL_CONFIG` to a private file and names it there: stream
+    discovery is answered on 127.0.0.1 only (``ResolveScope = machine``,
+    ``ListenAddress``), IPv6 is off, and the only known peer is this machine.
+    liblsl 1.18 still binds its data ports (TCP and UDP, 16572 and up) on all
+    interfaces (docs/service.md says so and how to firewall them). A
+    ``LSLAPICFG`` the operator set is kept.
+
+    Returns
+    -------
+    str
+        What was done, for the status line.
+    """
+    if os.environ.get("LSLAPICFG"):
+        return f"LSLAPICFG={os.environ['LSLAPICFG']} (kept)"
+    fd, path = tempfile.mkstemp(prefix="facestream-lsl-", suffix=".cfg")
+    with os.fdopen(fd, "w") as f:
+        f.write(LOCAL_LSL_CONFIG)
+    os.environ["LSLAPICFG"] = path
+    return f"local-only LSL config {path}"

@@ -50,7 +50,7 @@ from typing import Protocol
 
 import serial
 import serial_asyncio_fast
-from facestream.service.config import ConfigError, SourceError, parse_host_port
+from facestream.service.config import ConfigError, SourceError, check_option, parse_host_port
 from facestream.service.status import ServerStats
 
 __all__ = [
@@ -147,8 +147,10 @@ def parse_source_url(text: str) -> SourceSpec:
             speed = float(speed_text)
         except ValueError:
             raise ConfigError(f"source {text!r}: speed {speed_text!r} is not a number") from None
-        if speed < 0 or speed != speed:
-            raise ConfigError(f"source {text!r}: speed must be >= 0 (0 = as fast as possible)")
+        try:
+            check_option("speed", speed)
+        except ConfigError as exc:
+            raise ConfigError(f"source {text!r}: {exc}") from None
         return SourceSpec("replay", body, speed=speed, text=text)
     raise ConfigError(
         f"source {text!r}: unknown scheme {scheme!r} (serial, udp, osc, replay, loop, socket)"

@@ -23,6 +23,7 @@ Progress
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 from collections.abc import Callable
@@ -134,8 +135,10 @@ def float_above(bound: float) -> Callable[[str], float]:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not value > bound:
-            raise argparse.ArgumentTypeError(f"must be greater than {bound:g}, got {text}")
+        if not value > bound or not math.isfinite(value):
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number greater than {bound:g}, got {text}"
+            )
         return value
 
     return parse

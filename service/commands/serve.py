@@ -178,8 +178,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"facestream serve: error: {exc}", file=sys.stderr)
         return 1
     try:
-        asyncio.run(server.run())
+        summary = asyncio.run(server.run())
     except ServeError as exc:
         print(f"facestream serve: error: {exc}", file=sys.stderr)
         return 1
-    return 0
+    # The stream ran, but the recording of it is incomplete: a script that
+    # records a trial must be able to tell (the summary printed which part).
+    return EXIT_RECORDING_FAILED if summary.recording_failed else 0
+
+
+EXIT_RECORDING_FAILED = 3
+"""Exit code of ``facestream serve`` when --record lost data (a full disk)."""

@@ -289,3 +289,29 @@ def test_degeneracy_rule_agrees_across_its_threshold_and_fits_are_accurate() -> 
     assert 50 < ok.sum() < 250
     fits = solve_rigid(observed, rest)
     np.testing.assert_allclose(fits.rotation[ok], truth[ok], atol=1e-6)
+
+
+def test_solver_quaternion_is_the_one_convention() -> None:
+    # Horn's eigenvector is the fit's quaternion; it must equal the one
+    # quaternion routine's answer for the fitted rotation, signs included.
+    from facestream.calibration.kabsch import quaternions_from_rotations, solve_rigid
+
+    rng = np.random.default_rng(11)
+    src = rng.normal(0, 40, size=(50, 5, 3))
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    rot = np.stack([RigidTransform(np.eye(3), np.zeros(3)).rotation for _ in range(50)])
+    for i, (w, x, y, z) in enumerate(q):
+        rot[i] = [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    dst = np.einsum("nij,nmj->nmi", rot, src) + rng.normal(0, 5, size=(50, 1, 3))
+    fits = solve_rigid(src, dst)
+    assert fits.ok.all()
+    np.testing.assert_allclose(fits.quaternion, quaternions_from_rotations(fits.rotation),
+                               atol=1e-9)
+    np.testing.assert_allclose(fits.quaternion, q * np.sign(q[:, :1]), atol=1e-9)
+    one = solve_rigid(src[:1], dst[:1])
+    np.testing.assert_allclose(one.quaternion, fits.quaternion[:1], atol=1e-12)

@@ -108,7 +108,7 @@ def test_source_urls(url, kind, target, extra):
     [
         ("/dev/ttyUSB0", "is not a URL"),
         ("ftp://x", "unknown scheme 'ftp'"),
-        ("replay://x.log?speed=-1", "speed must be >= 0"),
+        ("replay://x.log?speed=-1", r"speed must be 0 \(as fast as possible\) or in 0.01..1000"),
         ("replay://x.log?speed=fast", "speed 'fast' is not a number"),
         ("serial:///dev/ttyS0?baud=lots", "baud='lots' is not an integer"),
     ],
