@@ -107,7 +107,7 @@ class CaptureClock:
             Capture times, unix seconds, each at most ``now_s``.
         """
         times = np.asarray(device_times_us)
-        if times.ndim != 1 or (times.size and not np.issubdtype(times.dtype, np.integer)):
+        if times.ndim != 1 or (times.size and times.dtype.kind not in "iu"):
             raise LocalProtocolError(
                 f"device_times_us must be a 1-D integer array, got {times.dtype}{times.shape}"
             )

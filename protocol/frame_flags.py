@@ -56,7 +56,8 @@ def wire_flags(flags: ArrayLike, n_missing: ArrayLike) -> NDArray[np.int64]:
         Selected markers not observed in each frame (clipped to 255).
     """
     state = np.asarray(flags, dtype=np.int64) & _STATE_BITS
-    missing = np.clip(np.asarray(n_missing, dtype=np.int64), 0, 255)
+    # np.clip costs several µs of dtype checks per call; two ufuncs do not.
+    missing = np.minimum(np.maximum(np.asarray(n_missing, dtype=np.int64), 0), 255)
     out: NDArray[np.int64] = state | (missing << MISSING_SHIFT)
     return out
 

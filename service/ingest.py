@@ -27,6 +27,8 @@ import numpy as np
 from facestream.protocol.batch import decode_datagrams
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import RemoteProtocolError
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import encode_packet
 from facestream.protocol.osc import decode_osc_input
 from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
 from facestream.protocol.stream import CorruptFrame, StreamDecoder
@@ -179,6 +181,37 @@ class Ingest:
             except Exception as exc:
                 self._processing_error(exc)
 
+    def on_runs(self, source: str, runs: Sequence[MarkerRun], receive_ns: int) -> None:
+        """Runs a source decoded itself (QTM, NatNet): record, then the same path.
+
+        The recorder gets each frame as the version-1 UDP packet it would have
+        been (``encode_packet``), so a recording of such a source replays with
+        ``replay://`` like any other.
+        """
+        stats = self.stats
+        recorder = self.recorder
+        t_us = (receive_ns - self._t0_ns) // 1000
+        for run in runs:
+            n = int(run.frame_numbers.shape[0])
+            stats.packets_in += n
+            packet = b""
+            if recorder is not None:
+                ids = np.asarray(run.marker_ids)
+                for i in range(n):
+                    packet = encode_packet(
+                        MarkerFrame.from_arrays(
+                            int(run.frame_numbers[i]), int(run.device_times_us[i]),
+                            ids, run.positions_mm[i],
+                        )
+                    )
+                    recorder.record(t_us, packet)
+                    stats.bytes_in += len(packet)
+            self._last_payload = ("decoded", packet)
+            try:
+                self._process_run(run, np.full(n, receive_ns, dtype=np.int64), source)
+            except Exception as exc:
+                self._processing_error(exc)
+
     def _process_run(self, run: MarkerRun, receive_ns: TimesNs, source: str) -> None:
         stats = self.stats
         n = int(run.frame_numbers.shape[0])
@@ -199,8 +232,12 @@ class Ingest:
         stats.frames_out += n
         self._last_run = run
         now_ns = time.perf_counter_ns()
-        capture_s = self.device_clock.capture_times_s(run.device_times_us, now_ns * 1e-9)
-        self.device_latency.add_many_ns(now_ns, (capture_s * 1e9).astype(np.int64))
+        if n == 1:  # a live frame: the scalar forms of the same two steps
+            capture = self.device_clock.capture_time_s(int(run.device_times_us[0]), now_ns * 1e-9)
+            self.device_latency.add_ns(now_ns - int(capture * 1e9))
+        else:
+            capture_s = self.device_clock.capture_times_s(run.device_times_us, now_ns * 1e-9)
+            self.device_latency.add_many_ns(now_ns, (capture_s * 1e9).astype(np.int64))
 
     def _decode_osc(
         self, payloads: Sequence[bytes], times_ns: TimesNs
