@@ -1,0 +1,256 @@
+"""The web console's WebSocket messages: one binary message per displayed frame.
+
+``docs/protocol.md`` section 5 is normative. Every message starts with the
+same 40-byte little-endian header; the arrays follow it back to back, in an
+order that keeps each one aligned for a JavaScript typed-array view (float64
+at a multiple of 8, float32 at a multiple of 4):
+
+======  ======  ===============================================================
+offset  type    field
+======  ======  ===============================================================
+0       4s      magic ``b"FSWC"``
+4       u8      version (1)
+5       u8      message type: 1 FRAME, 2 INFO
+6       u16     h: health values (FRAME), 0 (INFO)
+8       i64     frame number (FRAME), 0 (INFO)
+16      i64     device time, µs (FRAME), 0 (INFO)
+24      u32     flags, :mod:`facestream.protocol.frame_flags` (FRAME); INFO:
+                the byte length of the JSON body
+28      u32     v: mesh vertices (0 without a mesh)
+32      u16     n: markers
+34      u16     k: selected markers
+36      f32     head markers' Kabsch RMS, mm (NaN: not known)
+======  ======  ===============================================================
+
+A FRAME's body is ``health`` float64 (h,), ``markers`` float32 (n, 3) mm,
+``vertices`` float32 (v, 3) mm, ``states`` u8 (k,): :data:`MEASURED`,
+:data:`FILLED` or :data:`HELD` per selected marker. An INFO's body is UTF-8
+JSON, sent when a client connects and whenever the health names change: the
+context (model id, layout, recording) and the names of the health values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+
+__all__ = [
+    "CONSOLE_HEADER_SIZE",
+    "CONSOLE_MAGIC",
+    "CONSOLE_VERSION",
+    "FILLED",
+    "HELD",
+    "MEASURED",
+    "MSG_FRAME",
+    "MSG_INFO",
+    "ConsoleFrame",
+    "ConsoleInfo",
+    "decode_console_message",
+    "encode_console_frame",
+    "encode_console_info",
+]
+
+CONSOLE_MAGIC = b"FSWC"
+CONSOLE_VERSION = 1
+MSG_FRAME = 1
+MSG_INFO = 2
+MEASURED = 0
+"""The selected marker was observed in this frame."""
+FILLED = 1
+"""Occluded or absent: estimated from the observed ones."""
+HELD = 2
+"""The frame repeats the last good frame (too few were observed)."""
+
+_HEADER = struct.Struct("<4sBBHqqIIHHf")
+CONSOLE_HEADER_SIZE = _HEADER.size  # 40
+_MAX_INFO_BYTES = 1 << 20
+_U16 = 0xFFFF
+_U32 = 0xFFFFFFFF
+
+
+@dataclass(frozen=True, eq=False)
+class ConsoleFrame:
+    """One displayed frame (arrays are read-only views or copies).
+
+    Attributes
+    ----------
+    frame_number : int
+    device_time_us : int
+    flags : int
+        The wire flags of :mod:`facestream.protocol.frame_flags`.
+    head_rms_mm : float
+        Head markers' Kabsch RMS, mm; NaN when not known.
+    health : ndarray, shape (h,), float64
+        Values named by the last :class:`ConsoleInfo`'s ``health_names``.
+    markers_mm : ndarray, shape (n, 3), float32
+    vertices_mm : ndarray, shape (v, 3), float32
+    states : ndarray, shape (k,), uint8
+    """
+
+    frame_number: int
+    device_time_us: int
+    flags: int
+    head_rms_mm: float
+    health: NDArray[np.float64]
+    markers_mm: NDArray[np.float32]
+    vertices_mm: NDArray[np.float32]
+    states: NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class ConsoleInfo:
+    """The context a page shows beside the face, and the health values' names."""
+
+    health_names: tuple[str, ...] = ()
+    context: dict[str, Any] = field(default_factory=dict)
+
+
+def encode_console_frame(
+    frame_number: int,
+    device_time_us: int,
+    flags: int,
+    markers_mm: ArrayLike,
+    states: ArrayLike,
+    health: ArrayLike = (),
+    vertices_mm: ArrayLike | None = None,
+    head_rms_mm: float = math.nan,
+) -> bytes:
+    """The bytes of one FRAME message.
+
+    Parameters
+    ----------
+    frame_number, device_time_us : int
+    flags : int
+        Wire flags (0..2**32-1).
+    markers_mm : array_like, shape (n, 3)
+        Marker positions, mm (sent as float32).
+    states : array_like of int, shape (k,)
+        ``MEASURED``, ``FILLED`` or ``HELD`` per selected marker.
+    health : array_like, shape (h,)
+        Health values (float64).
+    vertices_mm : array_like, shape (v, 3), optional
+        Mesh vertices, mm.
+    head_rms_mm : float
+        NaN when not known.
+
+    Raises
+    ------
+    LocalProtocolError
+        A count or field outside its range.
+    """
+    markers = np.ascontiguousarray(markers_mm, dtype="<f4").reshape(-1, 3)
+    verts = (
+        np.zeros((0, 3), dtype="<f4")
+        if vertices_mm is None
+        else np.ascontiguousarray(vertices_mm, dtype="<f4").reshape(-1, 3)
+    )
+    st = np.asarray(states, dtype=np.int64).reshape(-1)
+    if st.size and (st.min() < MEASURED or st.max() > HELD):
+        raise LocalProtocolError("states must be MEASURED, FILLED or HELD")
+    values = np.ascontiguousarray(health, dtype="<f8").reshape(-1)
+    if markers.shape[0] > _U16 or st.size > _U16 or values.size > _U16:
+        raise LocalProtocolError("at most 65535 markers, selected markers and health values")
+    if verts.shape[0] > _U32 // 12:
+        raise LocalProtocolError(f"too many mesh vertices ({verts.shape[0]})")
+    if not 0 <= flags <= _U32:
+        raise LocalProtocolError(f"flags {flags} outside 0..2**32-1")
+    header = _HEADER.pack(
+        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_FRAME, values.size, frame_number, device_time_us,
+        flags, verts.shape[0], markers.shape[0], st.size, head_rms_mm,
+    )
+    body = (values.tobytes(), markers.tobytes(), verts.tobytes(), st.astype(np.uint8).tobytes())
+    return header + b"".join(body)
+
+
+def encode_console_info(info: ConsoleInfo) -> bytes:
+    """The bytes of one INFO message (the context as UTF-8 JSON)."""
+    body = json.dumps(
+        {"health_names": list(info.health_names), "context": info.context},
+        separators=(",", ":"),
+        allow_nan=False,
+    ).encode("utf-8")
+    if len(body) > _MAX_INFO_BYTES:
+        raise LocalProtocolError(f"INFO body of {len(body)} bytes exceeds {_MAX_INFO_BYTES}")
+    header = _HEADER.pack(
+        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_INFO, 0, 0, 0, len(body), 0, 0, 0, 0.0
+    )
+    return header + body
+
+
+def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo:
+    """Decode one WebSocket message.
+
+    Raises
+    ------
+    RemoteProtocolError
+        Bad magic (``SYNC``), version (``VERSION``), type (``TYPE``), a length
+        that does not match the counts (``LENGTH``) or an INFO body that is
+        not a JSON object of the documented shape (``FORMAT``).
+    """
+    if len(data) < CONSOLE_HEADER_SIZE:
+        raise RemoteProtocolError(
+            f"console message of {len(data)} bytes is shorter than the header",
+            CorruptReason.LENGTH,
+        )
+    magic, version, kind, h, frame, t_us, flags, v, n, k, rms = _HEADER.unpack_from(data)
+    if magic != CONSOLE_MAGIC:
+        raise RemoteProtocolError(f"bad console magic {magic!r}", CorruptReason.SYNC)
+    if version != CONSOLE_VERSION:
+        raise RemoteProtocolError(f"console version {version} is not 1", CorruptReason.VERSION)
+    if kind == MSG_INFO:
+        return _decode_info(data, flags)
+    if kind != MSG_FRAME:
+        raise RemoteProtocolError(f"unknown console message type {kind}", CorruptReason.TYPE)
+    want = CONSOLE_HEADER_SIZE + 8 * h + 12 * n + 12 * v + k
+    if len(data) != want:
+        raise RemoteProtocolError(
+            f"console FRAME of {len(data)} bytes; its counts (h={h}, n={n}, v={v}, k={k}) "
+            f"give {want}",
+            CorruptReason.LENGTH,
+        )
+    buf = memoryview(data)
+    pos = CONSOLE_HEADER_SIZE
+    health = np.frombuffer(buf, dtype="<f8", count=h, offset=pos).astype(np.float64)
+    pos += 8 * h
+    markers = np.frombuffer(buf, dtype="<f4", count=3 * n, offset=pos).reshape(n, 3)
+    pos += 12 * n
+    verts = np.frombuffer(buf, dtype="<f4", count=3 * v, offset=pos).reshape(v, 3)
+    pos += 12 * v
+    states = np.frombuffer(buf, dtype=np.uint8, count=k, offset=pos)
+    if k and int(states.max()) > HELD:
+        raise RemoteProtocolError(
+            f"marker state {int(states.max())} is not 0..2", CorruptReason.TYPE
+        )
+    return ConsoleFrame(
+        frame, t_us, flags, float(rms), health,
+        markers.astype(np.float32), verts.astype(np.float32), states.copy(),
+    )
+
+
+def _decode_info(data: bytes, body_len: int) -> ConsoleInfo:
+    if len(data) != CONSOLE_HEADER_SIZE + body_len:
+        raise RemoteProtocolError(
+            f"console INFO of {len(data)} bytes; its header gives a {body_len}-byte body",
+            CorruptReason.LENGTH,
+        )
+    try:
+        obj = json.loads(data[CONSOLE_HEADER_SIZE:].decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise RemoteProtocolError(f"console INFO body is not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise RemoteProtocolError("console INFO body is not a JSON object")
+    names = obj.get("health_names", [])
+    context = obj.get("context", {})
+    if not isinstance(names, list) or not all(isinstance(s, str) for s in names):
+        raise RemoteProtocolError("console INFO health_names is not a list of strings")
+    if not isinstance(context, dict):
+        raise RemoteProtocolError("console INFO context is not an object")
+    return ConsoleInfo(tuple(names), context)

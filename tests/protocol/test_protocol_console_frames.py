@@ -1,0 +1,132 @@
+"""The web console's WebSocket messages (docs/protocol.md section 5)."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import re
+import struct
+
+import numpy as np
+import pytest
+from facestream.protocol.console_frames import (
+    CONSOLE_HEADER_SIZE,
+    FILLED,
+    HELD,
+    MEASURED,
+    ConsoleFrame,
+    ConsoleInfo,
+    decode_console_message,
+    encode_console_frame,
+    encode_console_info,
+)
+from facestream.protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from protocol_spec_vectors import SPEC, floats
+
+_BLOCK = re.compile(r"^```console-vector\n(.*?)^```", re.S | re.M)
+
+
+def _vectors() -> list[dict[str, list[str]]]:
+    out = []
+    for body in _BLOCK.findall(SPEC.read_text(encoding="utf-8")):
+        vec: dict[str, list[str]] = {}
+        for line in body.strip().splitlines():
+            key, _, value = line.partition(":")
+            vec.setdefault(key.strip(), []).append(value.strip())
+        out.append(vec)
+    return out
+
+
+def test_the_spec_has_a_console_vector() -> None:
+    assert [v["name"][0] for v in _vectors()] == ["frame_two_markers"]
+
+
+@pytest.mark.parametrize("vec", _vectors(), ids=lambda v: v["name"][0])
+def test_spec_vector_encodes_and_decodes(vec: dict[str, list[str]]) -> None:
+    markers = [floats(m) for m in vec["marker"]]
+    states = [int(s) for s in vec["states"][0].split()]
+    health = floats(vec["health"][0])
+    data = encode_console_frame(
+        int(vec["frame_number"][0]),
+        int(vec["device_time_us"][0]),
+        int(vec["flags"][0]),
+        markers,
+        states,
+        health,
+        head_rms_mm=float(vec["head_rms_mm"][0]),
+    )
+    assert data.hex() == vec["message"][0]
+    frame = decode_console_message(bytes.fromhex(vec["message"][0]))
+    assert isinstance(frame, ConsoleFrame)
+    assert frame.frame_number == 7 and frame.device_time_us == 1000 and frame.flags == 257
+    assert frame.head_rms_mm == 0.25
+    np.testing.assert_array_equal(frame.markers_mm, markers)
+    np.testing.assert_array_equal(frame.health, health)
+    assert frame.states.tolist() == states
+    assert frame.vertices_mm.shape == (0, 3)
+
+
+def test_round_trip_with_mesh_and_nan_rms() -> None:
+    rng = np.random.default_rng(0)
+    markers = rng.normal(size=(57, 3)) * 50
+    verts = rng.normal(size=(300, 3)) * 50
+    data = encode_console_frame(2**40, -5, 0xFFFFFFFF, markers, [MEASURED, FILLED, HELD],
+                                np.arange(12.0), vertices_mm=verts)
+    assert len(data) == CONSOLE_HEADER_SIZE + 8 * 12 + 12 * 57 + 12 * 300 + 3
+    frame = decode_console_message(data)
+    assert isinstance(frame, ConsoleFrame)
+    assert frame.frame_number == 2**40 and frame.flags == 0xFFFFFFFF
+    assert math.isnan(frame.head_rms_mm)
+    np.testing.assert_allclose(frame.markers_mm, markers, rtol=1e-6)
+    np.testing.assert_allclose(frame.vertices_mm, verts, rtol=1e-6)
+    assert frame.states.tolist() == [0, 1, 2]
+
+
+def test_info_round_trip() -> None:
+    info = ConsoleInfo(("frames_in", "dropped:osc"), {"model_id": "m1", "has_mesh": False})
+    assert decode_console_message(encode_console_info(info)) == info
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"FSWC", CorruptReason.LENGTH),
+        (b"XXXX" + bytes(36), CorruptReason.SYNC),
+        (b"FSWC\x02\x01" + bytes(34), CorruptReason.VERSION),
+        (b"FSWC\x01\x07" + bytes(34), CorruptReason.TYPE),
+        (b"FSWC\x01\x01" + bytes(34) + b"x", CorruptReason.LENGTH),
+        (struct.pack("<4sBBHqqIIHHf", b"FSWC", 1, 2, 0, 0, 0, 2, 0, 0, 0, 0.0) + b"[]",
+         CorruptReason.FORMAT),
+        (struct.pack("<4sBBHqqIIHHf", b"FSWC", 1, 1, 0, 0, 0, 0, 0, 0, 1, 0.0) + b"\x03",
+         CorruptReason.TYPE),
+    ],
+)
+def test_corrupt_messages_are_remote_errors(data: bytes, reason: CorruptReason) -> None:
+    with pytest.raises(RemoteProtocolError) as info:
+        decode_console_message(data)
+    assert info.value.reason is reason
+
+
+def test_encoder_rejects_bad_fields() -> None:
+    with pytest.raises(LocalProtocolError):
+        encode_console_frame(0, 0, 0, [[0, 0, 0]], [3])
+    with pytest.raises(LocalProtocolError):
+        encode_console_frame(0, 0, -1, [[0, 0, 0]], [0])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_decoder_raises_only_remote_errors_on_any_bytes(data: bytes) -> None:
+    with contextlib.suppress(RemoteProtocolError):
+        decode_console_message(data)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(min_size=0, max_size=120))
+def test_decoder_raises_only_remote_errors_after_a_valid_header(tail: bytes) -> None:
+    header = encode_console_frame(1, 2, 3, [[1, 2, 3]], [0], [1.0])[:CONSOLE_HEADER_SIZE]
+    for kind in (b"\x01", b"\x02"):
+        with contextlib.suppress(RemoteProtocolError):
+            decode_console_message(header[:5] + kind + header[6:] + tail)
