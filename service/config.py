@@ -52,6 +52,7 @@ __all__ = [
     "load_toml",
     "merge_config",
     "parse_host_port",
+    "parse_web_address",
 ]
 
 OSC_LAYOUTS = ("compact", "per-marker", "features")
@@ -231,6 +232,10 @@ class ServeConfig:
         Play a replay log this many times (benchmarks).
     quiet : bool
         No status lines (the summary is still printed).
+    web : str or None
+        ``[HOST:]PORT`` of the operator console (``--web``; 127.0.0.1 unless a token is given).
+    web_token : str or None
+        Token the console's WebSocket requires; needed to bind another interface.
 
     Every numeric field has a range, :data:`OPTION_RANGES`; :meth:`validate`
     checks them and the rest.
@@ -260,6 +265,8 @@ class ServeConfig:
     speed: float | None = None
     loop_replay: int = 1
     quiet: bool = False
+    web: str | None = None
+    web_token: str | None = None
     config: str | None = field(default=None, compare=False)
 
     def validate(self) -> ServeConfig:
@@ -281,6 +288,14 @@ class ServeConfig:
             value = getattr(self, name)
             if value is not None:  # speed None: the URL's
                 check_option(name, value)
+        if self.web is not None:
+            host, _ = parse_web_address(self.web)
+            if not self.web_token and host not in _LOOPBACK:
+                raise ConfigError(
+                    f"web {self.web!r}: binding {host} (not this machine only) needs --web-token"
+                )
+        if self.web_token is not None and not self.web_token:
+            raise ConfigError("web_token must not be empty")
         if self.reconnect_max_s < self.reconnect_min_s:
             raise ConfigError(
                 f"reconnect_max_s ({self.reconnect_max_s:g} s) must be at least "
@@ -337,6 +352,8 @@ def _check_file_value(name: str, value: Any, origin: str) -> None:
                 parse_host_port(target, what="osc", min_port=1)
         elif name == "osc_prefix":
             check_osc_prefix(value)
+        elif name == "web":
+            parse_web_address(value)
     except ConfigError as exc:
         raise ConfigError(f"{origin}: {exc}") from None
 
@@ -447,3 +464,18 @@ def parse_host_port(text: str, *, what: str = "address", min_port: int = 0) -> t
     if not min_port <= port <= 65535:
         raise ConfigError(f"{what} {text!r}: port {port} is outside {min_port}..65535")
     return host or "127.0.0.1", port
+
+
+_LOOPBACK = ("127.0.0.1", "::1", "localhost")
+
+
+def parse_web_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` of ``--web`` as (host, port); the host defaults to 127.0.0.1.
+
+    Port 0 binds any free port. Raises :class:`ConfigError` on malformed text
+    or a port outside 0..65535.
+    """
+    text = text.strip()
+    if text.isdigit():
+        text = f"127.0.0.1:{text}"
+    return parse_host_port(text, what="--web")

@@ -164,6 +164,16 @@ def register(subparsers: Any) -> None:
     _add_ranged(p, "speed", "replay speed, overriding the URL")
     _add_ranged(p, "loop_replay", "play a replay log N times", metavar="N")
     p.add_argument("--quiet", action="store_const", const=True, help="no status lines")
+    p.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        help="serve the live operator console (a web page) on HOST:PORT (default host 127.0.0.1)",
+    )
+    p.add_argument(
+        "--web-token",
+        metavar="TOKEN",
+        help="token the console's WebSocket requires (needed to bind another interface)",
+    )
     p.set_defaults(func=run)
 
 

@@ -1,0 +1,265 @@
+// The facestream operator console: reads the binary messages of
+// docs/protocol.md section 5 from /ws and draws them. Read-only: it never
+// sends anything to the server.
+import * as THREE from "three";
+
+const HEADER = 40, MSG_FRAME = 1, MSG_INFO = 2;
+const STATE_NAMES = ["measured", "filled", "held"];
+const STATE_COLORS = [[0.3, 0.8, 0.3], [1.0, 0.6, 0.0], [0.9, 0.2, 0.2]];
+const PLOT_SECONDS = 30;
+const $ = (id) => document.getElementById(id);
+
+// ------------------------------------------------------------------ decoding
+function decode(buf) {
+  const dv = new DataView(buf);
+  const magic = String.fromCharCode(...new Uint8Array(buf, 0, 4));
+  if (buf.byteLength < HEADER || magic !== "FSWC" || dv.getUint8(4) !== 1) return null;
+  const type = dv.getUint8(5), h = dv.getUint16(6, true);
+  if (type === MSG_INFO) {
+    const body = new TextDecoder().decode(new Uint8Array(buf, HEADER, dv.getUint32(24, true)));
+    return { type, ...JSON.parse(body) };
+  }
+  if (type !== MSG_FRAME) return null;
+  const v = dv.getUint32(28, true), n = dv.getUint16(32, true), k = dv.getUint16(34, true);
+  let pos = HEADER;
+  const health = new Float64Array(buf, pos, h); pos += 8 * h;
+  const markers = new Float32Array(buf, pos, 3 * n); pos += 12 * n;
+  const vertices = new Float32Array(buf, pos, 3 * v); pos += 12 * v;
+  const states = new Uint8Array(buf, pos, k);
+  return {
+    type, health, markers, vertices, states,
+    frameNumber: Number(dv.getBigInt64(8, true)),
+    flags: dv.getUint32(24, true),
+    headRms: dv.getFloat32(36, true),
+  };
+}
+
+// ------------------------------------------------------------------ the view
+const canvas = $("view");
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
+renderer.setPixelRatio(window.devicePixelRatio || 1);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x15181c);
+const camera = new THREE.PerspectiveCamera(35, 1, 1, 10000);
+const face = new THREE.Group();
+scene.add(face);
+
+function pointCloud(size) {
+  const geometry = new THREE.BufferGeometry();
+  const material = new THREE.PointsMaterial({ size, vertexColors: true, sizeAttenuation: true });
+  const points = new THREE.Points(geometry, material);
+  face.add(points);
+  return points;
+}
+const markerPoints = pointCloud(7);
+const meshPoints = pointCloud(2);
+
+function setArray(points, name, length) {
+  const attr = points.geometry.getAttribute(name);
+  if (attr && attr.array.length === length) return attr;
+  const fresh = new THREE.BufferAttribute(new Float32Array(length), 3);
+  fresh.setUsage(THREE.DynamicDrawUsage);
+  points.geometry.setAttribute(name, fresh);
+  return fresh;
+}
+
+// Turn the face with the mouse (drag), zoom with the wheel.
+let yaw = 0, pitch = 0, distance = 400, dragging = null;
+canvas.addEventListener("pointerdown", (e) => { dragging = [e.clientX, e.clientY]; });
+window.addEventListener("pointerup", () => { dragging = null; });
+window.addEventListener("pointermove", (e) => {
+  if (!dragging) return;
+  yaw += (e.clientX - dragging[0]) * 0.01;
+  pitch = Math.max(-1.5, Math.min(1.5, pitch + (e.clientY - dragging[1]) * 0.01));
+  dragging = [e.clientX, e.clientY];
+});
+canvas.addEventListener("wheel", (e) => { distance *= Math.exp(e.deltaY * 0.001); e.preventDefault(); });
+
+function resize() {
+  const w = canvas.clientWidth, h = canvas.clientHeight;
+  if (canvas.width !== w || canvas.height !== h) {
+    renderer.setSize(w, h, false);
+    camera.aspect = w / Math.max(h, 1);
+    camera.updateProjectionMatrix();
+  }
+}
+
+// ------------------------------------------------------------------ state
+const state = { info: null, frames: 0, last: null, centre: null, history: [], connected: false };
+window.faceConsole = state; // for the browser test and curious operators
+
+function applyInfo(info) {
+  state.info = info;
+  const c = info.context || {};
+  $("context").innerHTML = "";
+  for (const [label, value] of [["model", c.model_id], ["layout", c.layout],
+    ["recording", c.recording || "(none)"], ["trial", c.annotation || "(none)"]]) {
+    const row = $("context").insertRow();
+    row.insertCell().textContent = label;
+    row.insertCell().textContent = value ?? "";
+  }
+  const list = $("markers");
+  list.innerHTML = "";
+  for (const index of c.selected_indices || []) {
+    const li = document.createElement("li");
+    li.dataset.marker = c.marker_names[index];
+    li.dataset.state = "measured";
+    li.textContent = c.marker_names[index];
+    list.appendChild(li);
+  }
+  $("health").innerHTML = "";
+  for (const name of info.health_names) {
+    const row = $("health").insertRow();
+    row.insertCell().textContent = name;
+    const cell = row.insertCell();
+    cell.className = "v";
+    cell.dataset.name = name;
+  }
+}
+
+function applyFrame(f) {
+  const c = (state.info && state.info.context) || {};
+  state.frames += 1;
+  state.last = f;
+  $("frame-count").textContent = String(state.frames);
+  $("frame-number").textContent = String(f.frameNumber);
+  const missing = (f.flags >> 8) & 0xff;
+  $("frame-state").textContent = f.flags & 2 ? `held (${missing} unobserved)`
+    : f.flags & 1 ? `filled ${missing}` : "measured";
+  const n = f.markers.length / 3;
+  if (!state.centre && n) {
+    const box = new THREE.Box3().setFromArray(f.markers);
+    state.centre = box.getCenter(new THREE.Vector3());
+    distance = Math.max(100, 3 * box.getSize(new THREE.Vector3()).length());
+  }
+  // Markers: selected ones in their state's colour, the others by displacement from rest.
+  const pos = setArray(markerPoints, "position", 3 * n);
+  const col = setArray(markerPoints, "color", 3 * n);
+  pos.array.set(f.markers);
+  const rest = c.rest_mm;
+  let maxDisp = 0;
+  for (let i = 0; i < n; i++) {
+    let d = 0;
+    if (rest && rest[i]) {
+      d = Math.hypot(f.markers[3 * i] - rest[i][0], f.markers[3 * i + 1] - rest[i][1],
+        f.markers[3 * i + 2] - rest[i][2]);
+    }
+    maxDisp = Math.max(maxDisp, d);
+    const t = Math.min(1, d / 10); // 10 mm is full scale
+    col.array.set([0.35 + 0.6 * t, 0.45, 0.9 - 0.6 * t], 3 * i);
+  }
+  const selected = c.selected_indices || [];
+  const items = $("markers").children;
+  for (let j = 0; j < f.states.length && j < selected.length; j++) {
+    col.array.set(STATE_COLORS[f.states[j]] || [1, 1, 1], 3 * selected[j]);
+    if (items[j]) items[j].dataset.state = STATE_NAMES[f.states[j]] || "?";
+  }
+  pos.needsUpdate = col.needsUpdate = true;
+  markerPoints.geometry.computeBoundingSphere();
+  const v = f.vertices.length / 3;
+  if (v) {
+    const mpos = setArray(meshPoints, "position", 3 * v);
+    const mcol = setArray(meshPoints, "color", 3 * v);
+    mpos.array.set(f.vertices);
+    if (mcol.array[0] === 0) mcol.array.fill(0.75);
+    mpos.needsUpdate = mcol.needsUpdate = true;
+    meshPoints.geometry.computeBoundingSphere();
+  }
+  $("head-rms").textContent = Number.isFinite(f.headRms) ? `${f.headRms.toFixed(2)} mm` : "-";
+  $("max-disp").textContent = rest ? `${maxDisp.toFixed(1)} mm` : "-";
+  const names = state.info ? state.info.health_names : [];
+  names.forEach((name, i) => {
+    const cell = document.querySelector(`#health td[data-name="${CSS.escape(name)}"]`);
+    if (cell && i < f.health.length) cell.textContent = Number.isFinite(f.health[i]) ? String(f.health[i]) : "-";
+  });
+  recordHealth(names, f.health);
+}
+
+// ------------------------------------------------------------------ health plot
+function recordHealth(names, health) {
+  const now = performance.now() / 1000;
+  const get = (name) => health[names.indexOf(name)];
+  let drops = 0;
+  names.forEach((name, i) => { if (name.startsWith("dropped:")) drops += health[i]; });
+  const h = state.history;
+  const last = h[h.length - 1];
+  if (last && now - last.t < 0.25) return;
+  h.push({ t: now, fin: get("frames_in"), fout: get("frames_out"), p99: get("latency_p99_us") / 1000, drops });
+  while (h.length && now - h[0].t > PLOT_SECONDS) h.shift();
+}
+
+function drawPlot() {
+  const cv = $("health-plot"), g = cv.getContext("2d"), h = state.history;
+  g.clearRect(0, 0, cv.width, cv.height);
+  if (h.length < 2) return;
+  const t1 = h[h.length - 1].t, x = (t) => cv.width * (1 - (t1 - t) / PLOT_SECONDS);
+  const series = [
+    ["#6c6", (a, b) => (b.fin - a.fin) / (b.t - a.t), 200],
+    ["#69f", (a, b) => (b.fout - a.fout) / (b.t - a.t), 200],
+    ["#fc3", (a, b) => b.p99, 5],
+    ["#e44", (a, b) => b.drops - a.drops, 10],
+  ];
+  for (const [colour, value, scale] of series) {
+    g.strokeStyle = colour;
+    g.beginPath();
+    for (let i = 1; i < h.length; i++) {
+      const y = cv.height * (1 - Math.min(1, (value(h[i - 1], h[i]) || 0) / scale));
+      i === 1 ? g.moveTo(x(h[i].t), y) : g.lineTo(x(h[i].t), y);
+    }
+    g.stroke();
+  }
+}
+
+// ------------------------------------------------------------------ connection
+function connect(token) {
+  const url = new URL("ws", window.location.href);
+  url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
+  if (token) url.searchParams.set("token", token);
+  const ws = new WebSocket(url);
+  ws.binaryType = "arraybuffer";
+  let opened = false;
+  $("conn").dataset.state = "connecting";
+  $("conn").textContent = "connecting";
+  ws.onopen = () => {
+    opened = true;
+    state.connected = true;
+    $("conn").dataset.state = "open";
+    $("conn").textContent = "open";
+    $("token-form").dataset.show = "no";
+  };
+  ws.onmessage = (event) => {
+    const msg = decode(event.data);
+    if (!msg) return;
+    if (msg.type === MSG_INFO) applyInfo(msg);
+    else applyFrame(msg);
+  };
+  ws.onclose = () => {
+    state.connected = false;
+    // Closed before it opened: the server refused (a token is needed or was wrong).
+    const refused = !opened;
+    $("conn").dataset.state = refused ? "refused" : "closed";
+    $("conn").textContent = refused ? "refused (token?)" : "closed";
+    if (refused) $("token-form").dataset.show = "yes";
+    else setTimeout(() => connect(token), 1000);
+  };
+}
+
+$("token-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  connect($("token").value);
+});
+
+function animate() {
+  resize();
+  const centre = state.centre || new THREE.Vector3();
+  face.position.set(-centre.x, -centre.y, -centre.z);
+  camera.position.set(distance * Math.sin(yaw) * Math.cos(pitch), distance * Math.sin(pitch),
+    distance * Math.cos(yaw) * Math.cos(pitch));
+  camera.lookAt(0, 0, 0);
+  renderer.render(scene, camera);
+  drawPlot();
+  requestAnimationFrame(animate);
+}
+
+connect(new URLSearchParams(window.location.search).get("token"));
+requestAnimationFrame(animate);

@@ -1,0 +1,390 @@
+"""The live operator console: one web page and a WebSocket of binary frames (``--web``).
+
+The sink. :class:`WebConsoleSink` is one more ``offer_batch`` sink of
+:class:`facestream.service.ingest.Ingest`. With no browser connected it
+returns at once. Otherwise it encodes the batch's newest frame
+(:mod:`facestream.protocol.console_frames`) at most ``max_rate_hz`` times a
+second and puts the bytes in every client's one-message slot: the newest
+frame wins, and a frame that replaces one not yet sent is counted as
+dropped. Each client has its own writer task, so a stalled browser (its TCP
+window full, ``send_bytes`` waiting) holds up nobody: neither the pipeline,
+which never awaits here, nor the other clients, nor the OSC sink, which is
+fed before this one.
+
+The server. aiohttp serves ``GET /`` (the page, package data under
+``service/web/``), ``/app.js``, ``/vendor/three.module.js`` (three.js from
+npm, installed by ``setup.sh`` under ``service/web/node_modules``) and
+``GET /ws`` (the WebSocket). With a token, ``/ws`` needs ``?token=...`` and
+answers 403 otherwise; the page itself holds no data. The console is
+read-only: what a browser sends is read and ignored.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from aiohttp import WSMsgType, web
+from facestream.calibration.model_file import RegionModelFile
+from facestream.protocol.console_frames import (
+    FILLED,
+    HELD,
+    MEASURED,
+    ConsoleInfo,
+    encode_console_frame,
+    encode_console_info,
+)
+from facestream.protocol.errors import LocalProtocolError
+from facestream.protocol.frame_flags import FLAG_HELD, wire_flags
+from facestream.service.pipeline import FramePipeline
+from facestream.service.results import BatchResult
+from facestream.service.status import LatencyRecorder, ServerStats, SinkStatus
+from numpy.typing import NDArray
+
+__all__ = ["HEALTH_NAMES", "WEB_DIR", "WebConsoleSink"]
+
+#: The health values every FRAME carries first; ``dropped:<sink>`` follow, one per sink.
+HEALTH_NAMES = (
+    "frames_in",
+    "frames_out",
+    "corrupt",
+    "frames_missing",
+    "outages",
+    "filled",
+    "held",
+    "latency_p50_us",
+    "latency_p99_us",
+)
+WEB_DIR = Path(str(files("facestream.service") / "web"))
+_THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
+
+
+@dataclass(frozen=True, eq=False)
+class _Pending:
+    """The newest frame, copied, until the next send."""
+
+    frame_number: int
+    device_time_us: int
+    flags: int
+    markers_mm: NDArray[np.float64]
+    states: NDArray[np.uint8]
+    mesh: NDArray[np.float64] | None  # (V, 3) vertices, or (k, 3) displacements
+    mesh_is_vertices: bool
+
+
+class _Client:
+    """One browser: a one-message slot and the event that wakes its writer."""
+
+    __slots__ = ("ws", "slot", "wake", "sent", "dropped")
+
+    def __init__(self, ws: web.WebSocketResponse) -> None:
+        self.ws = ws
+        self.slot: bytes | None = None
+        self.wake = asyncio.Event()
+        self.sent = 0
+        self.dropped = 0
+
+    def put(self, message: bytes) -> None:
+        if self.slot is not None:
+            self.dropped += 1
+        self.slot = message
+        self.wake.set()
+
+
+class WebConsoleSink:
+    """Serve the console page and stream the newest frames to every browser.
+
+    Parameters
+    ----------
+    host : str
+        Interface to bind (127.0.0.1 unless a token is given; the caller checks).
+    port : int
+        TCP port; 0 picks a free one (read :attr:`port` after :meth:`start`).
+    model : RegionModelFile
+        For the context (model id, layout, marker names).
+    pipeline : FramePipeline
+        Read right after each batch for the selected markers' observed state.
+    stats : ServerStats
+        The server's counters.
+    latency : LatencyRecorder
+        The OSC latency (its histogram; the status line's window is left alone).
+    sink_statuses : callable
+        Returns the other sinks' :class:`SinkStatus` (for the drop counters).
+    token : str, optional
+        Required as ``/ws?token=...`` when given.
+    recording : str, optional
+        The recording file, shown on the page.
+    max_rate_hz : float
+        Most frames a second sent to a browser.
+    health_interval_s : float
+        How often the health values are recomputed, seconds.
+    """
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        model: RegionModelFile,
+        pipeline: FramePipeline,
+        stats: ServerStats,
+        latency: LatencyRecorder,
+        sink_statuses: Callable[[], Sequence[SinkStatus]] = tuple,
+        token: str | None = None,
+        recording: str | None = None,
+        max_rate_hz: float = 60.0,
+        health_interval_s: float = 0.25,
+    ) -> None:
+        self.host = host
+        self.port = port
+        self.name = f"web {host}:{port}"
+        self.token = token
+        self.pipeline = pipeline
+        self.stats = stats
+        self.latency = latency
+        self.sink_statuses = sink_statuses
+        self.clients: set[_Client] = set()
+        self.refused = 0
+        self.errors = 0
+        self._sent_closed = 0
+        self._dropped_closed = 0
+        self._min_gap_ns = int(1e9 / max_rate_hz)
+        self._health_gap_ns = int(health_interval_s * 1e9)
+        self._last_send_ns = -(1 << 62)
+        self._last_health_ns = -(1 << 62)
+        self._health = np.zeros(len(HEALTH_NAMES))
+        self._health_names: tuple[str, ...] = HEALTH_NAMES
+        self._hist_before = np.zeros_like(latency.session_values())
+        layout = model.layout
+        head = [layout.index_of_id(i) for i in model.head_marker_ids if i in set(layout.ids)]
+        self.context: dict[str, Any] = {
+            "model_id": model.model_id,
+            "layout": layout.name,
+            "recording": recording or "",
+            "marker_names": list(layout.names),
+            "selected_indices": list(model.selected_indices),
+            "head_indices": head,
+            "has_mesh": pipeline.has_mesh,
+            # Rest positions, for the page's map of each marker's displacement.
+            "rest_mm": np.round(np.asarray(model.rest_positions_mm), 2).tolist(),
+        }
+        self._info = encode_console_info(ConsoleInfo(self._health_names, self.context))
+        self._runner: web.AppRunner | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pending: _Pending | None = None
+        self._flush_handle: asyncio.TimerHandle | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    # ------------------------------------------------------------ the page
+    def make_app(self) -> web.Application:
+        app = web.Application()
+        app.router.add_get("/", self._page)
+        app.router.add_get("/app.js", self._static("app.js", "text/javascript"))
+        app.router.add_get("/vendor/three.module.js", self._three)
+        app.router.add_get("/ws", self._websocket)
+        return app
+
+    async def start(self) -> None:
+        """Bind and serve (raises OSError when the port is taken)."""
+        runner = web.AppRunner(self.make_app(), access_log=None, handle_signals=False)
+        await runner.setup()
+        site = web.TCPSite(runner, self.host, self.port)
+        try:
+            await site.start()
+        except OSError:
+            await runner.cleanup()
+            raise
+        self._runner = runner
+        self._loop = asyncio.get_running_loop()
+        for address in runner.addresses:  # the bound port, when 0 was asked for
+            self.port = int(address[1])
+            break
+        self.name = f"web {self.host}:{self.port}"
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    async def close(self) -> None:
+        if self._flush_handle is not None:
+            self._flush_handle.cancel()
+            self._flush_handle = None
+        for client in list(self.clients):
+            with contextlib.suppress(Exception):
+                await client.ws.close()
+        if self._runner is not None:
+            await self._runner.cleanup()
+            self._runner = None
+
+    async def _page(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    def _static(
+        self, name: str, content_type: str
+    ) -> Callable[[web.Request], Any]:
+        async def handler(request: web.Request) -> web.StreamResponse:
+            return web.FileResponse(WEB_DIR / name, headers={"Content-Type": content_type})
+
+        return handler
+
+    async def _three(self, request: web.Request) -> web.StreamResponse:
+        if not _THREE.is_file():
+            raise web.HTTPNotFound(text="three.js is not installed: run ./setup.sh (npm ci)")
+        return web.FileResponse(_THREE, headers={"Content-Type": "text/javascript"})
+
+    async def _websocket(self, request: web.Request) -> web.StreamResponse:
+        if self.token is not None:
+            given = request.query.get("token", "")
+            if not hmac.compare_digest(given.encode(), self.token.encode()):
+                self.refused += 1
+                raise web.HTTPForbidden(text="wrong or missing token")
+        ws = web.WebSocketResponse(max_msg_size=4096)
+        await ws.prepare(request)
+        client = _Client(ws)
+        client.put(self._info)
+        self.clients.add(client)
+        writer = asyncio.create_task(self._write(client))
+        try:
+            async for msg in ws:  # read-only: whatever the page sends is ignored
+                if msg.type is WSMsgType.ERROR:
+                    break
+        finally:
+            self.clients.discard(client)
+            writer.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await writer
+            self._sent_closed += client.sent
+            self._dropped_closed += client.dropped
+        return ws
+
+    async def _write(self, client: _Client) -> None:
+        while True:
+            await client.wake.wait()
+            client.wake.clear()
+            message, client.slot = client.slot, None
+            if message is None:
+                continue
+            try:
+                await client.ws.send_bytes(message)
+            except (ConnectionError, RuntimeError):
+                self.errors += 1
+                return
+            client.sent += 1
+
+    # ------------------------------------------------------------ the sink
+    def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
+        """Keep a copy of the batch's newest frame; it is sent at most ``max_rate_hz``.
+
+        Nothing is encoded here: a copy of one frame (about 1.4 kB for 57
+        markers) costs a few µs, and the encoding runs from a loop timer,
+        after the OSC datagrams of this tick have gone.
+        """
+        if not self.clients:
+            return
+        i = batch.count - 1
+        flags = int(batch.flags[i])
+        n_missing = int(batch.n_missing[i])
+        disp: NDArray[np.float64] | None = None
+        if batch.mesh_t_mm is not None:
+            disp = batch.mesh_t_mm[i].T.copy()  # already computed: (V, 3)
+        elif batch.has_mesh:
+            disp = batch.disp_selected_mm[i].copy()  # the mesh is computed when sent
+        self._pending = _Pending(
+            int(batch.frame_numbers[i]),
+            int(batch.device_times_us[i]),
+            int(wire_flags((flags,), (n_missing,))[0]),
+            batch.positions_mm[i].copy(),
+            self._states(i, flags, n_missing),
+            disp,
+            batch.mesh_t_mm is not None,
+        )
+        if self._flush_handle is None and self._loop is not None:
+            wait_ns = self._last_send_ns + self._min_gap_ns - time.perf_counter_ns()
+            self._flush_handle = self._loop.call_later(max(0.0, wait_ns * 1e-9), self._flush)
+
+    def _flush(self) -> None:
+        self._flush_handle = None
+        frame, self._pending = self._pending, None
+        if frame is None or not self.clients:
+            return
+        now = time.perf_counter_ns()
+        self._last_send_ns = now
+        if now - self._last_health_ns >= self._health_gap_ns:
+            self._refresh_health(now)
+        vertices = frame.mesh
+        if vertices is not None and not frame.mesh_is_vertices:
+            vertices = self.pipeline._mesh_of(vertices).T  # (3, V) -> (V, 3)
+        try:
+            message = encode_console_frame(
+                frame.frame_number, frame.device_time_us, frame.flags, frame.markers_mm,
+                frame.states, self._health, vertices_mm=vertices,
+            )
+        except LocalProtocolError:
+            self.errors += 1
+            return
+        for client in self.clients:
+            client.put(message)
+
+    def _states(self, i: int, flags: int, n_missing: int) -> NDArray[np.uint8]:
+        k = self.pipeline.k
+        if flags & FLAG_HELD:
+            return np.full(k, HELD, dtype=np.uint8)
+        states = np.full(k, MEASURED, dtype=np.uint8)
+        if n_missing:
+            # The pipeline's selected-marker input of the batch just processed:
+            # NaN where a marker was occluded or absent (it is filled in place
+            # only in the displacements, not here).
+            sel = self.pipeline._sel[i]
+            states[~np.isfinite(sel).all(axis=1)] = FILLED
+        return states
+
+    def _refresh_health(self, now_ns: int) -> None:
+        self._last_health_ns = now_ns
+        s = self.stats
+        hist = self.latency.session_values()
+        recent = hist - self._hist_before
+        self._hist_before = hist.copy()
+        p50, p99 = _hist_percentiles(recent)
+        sinks = [st for st in self.sink_statuses() if st.name != self.name]
+        names = HEALTH_NAMES + tuple(f"dropped:{st.name}" for st in sinks)
+        values = [
+            s.frames_in, s.frames_out, s.corrupt, s.frames_missing, s.outages, s.filled, s.held,
+            p50, p99, *(st.dropped for st in sinks),
+        ]
+        self._health = np.asarray(values, dtype=np.float64)
+        if names != self._health_names:
+            self._health_names = names
+            self._info = encode_console_info(ConsoleInfo(names, self.context))
+            for client in self.clients:
+                client.put(self._info)
+
+    def status(self) -> SinkStatus:
+        sent = self._sent_closed + sum(c.sent for c in self.clients)
+        dropped = self._dropped_closed + sum(c.dropped for c in self.clients)
+        note = f"{len(self.clients)} browser(s)"
+        if self.refused:
+            note += f", {self.refused} refused (token)"
+        return SinkStatus(self.name, sent, dropped, self.errors, note)
+
+
+def _hist_percentiles(hist: NDArray[np.int64]) -> tuple[float, float]:
+    """p50 and p99 (µs, upper bin edge) of a 1-µs histogram; NaN when empty."""
+    total = int(hist.sum())
+    if total == 0:
+        return math.nan, math.nan
+    cum = np.cumsum(hist)
+    out = []
+    for q in (0.5, 0.99):
+        b = int(np.searchsorted(cum, max(1, math.ceil(q * total))))
+        out.append(float(b + 1))
+    return out[0], out[1]
