@@ -24,7 +24,10 @@ say() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 # libegl1 libgl1 libgl1-mesa-dri: headless OpenGL (EGL, llvmpipe) for renderer/.
 # liblo-tools: oscdump, a real OSC receiver used by the demo and a test.
 # socat: serial pty pairs for the serial-source tests.
-DEBIAN_PACKAGES=(python3 python3-venv python3-pip libegl1 libgl1 libgl1-mesa-dri liblo-tools socat)
+# chromium: the headless browser of the web console's test (driven by pip's playwright);
+# npm: installs the console's pinned three.js (service/web/package-lock.json).
+DEBIAN_PACKAGES=(python3 python3-venv python3-pip libegl1 libgl1 libgl1-mesa-dri liblo-tools socat
+                 chromium npm)
 if command -v dpkg-query >/dev/null 2>&1; then
   missing=()
   for pkg in "${DEBIAN_PACKAGES[@]}"; do
@@ -65,6 +68,21 @@ if [ ! -x .venv/bin/python ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want_stamp"
   echo "$want_stamp" > "$stamp"
 else
   say ".venv up to date"
+fi
+
+# --- 2b. The web console's three.js (npm, pinned by service/web/package-lock.json) ---
+web_stamp=service/web/node_modules/.facestream-installed
+want_web="$(sha256sum service/web/package-lock.json | cut -c1-16)"
+if [ "$(cat "$web_stamp" 2>/dev/null)" != "$want_web" ]; then
+  if command -v npm >/dev/null 2>&1; then
+    say "installing three.js for the web console (npm ci in service/web)"
+    npm ci --prefix service/web --no-audit --no-fund --loglevel=error
+    echo "$want_web" > "$web_stamp"
+  else
+    say "npm missing: serve --web runs without the 3-D view (install npm, rerun ./setup.sh)"
+  fi
+else
+  say "web console's three.js present"
 fi
 
 # --- 3. Default data: the synthetic talker, sessions a and b --------------------
