@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from facestream.service.commands import (
     calibrate,
     compare,
+    emulate,
     regions,
     render,
     serve,
@@ -39,7 +40,9 @@ from facestream.service.commands._conventions import (
 import facestream
 
 # Order is the order shown in --help.
-COMMANDS = (synth, inspect_command, calibrate, compare, regions, stream_log, serve, render)
+COMMANDS = (
+    synth, inspect_command, calibrate, compare, regions, stream_log, serve, render, emulate,
+)
 
 DESCRIPTION = """\
 facestream: real-time facial motion capture from a few markers.

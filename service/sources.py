@@ -33,6 +33,7 @@ URLs (:func:`parse_source_url`)::
     loop://   socket://127.0.0.1:7000   (raw pyserial URLs, for tests)
     udp://127.0.0.1:9100   osc://127.0.0.1:9101   (host defaults to 127.0.0.1)
     replay://replay_logs/b.log?speed=1.0   (speed=0: as fast as possible)
+    qtm://127.0.0.1:22223?frequency=60   (Qualisys QTM, see facestream.service.qtm_source)
 """
 
 from __future__ import annotations
@@ -139,6 +140,11 @@ def parse_source_url(text: str) -> SourceSpec:
     if scheme in ("udp", "osc"):
         host, port = parse_host_port(body or "127.0.0.1:0", what=f"source {text!r}")
         return SourceSpec(scheme, host, port=port, text=text)
+    if scheme == "qtm":
+        from facestream.service.qtm_source import parse_qtm_url
+
+        qtm = parse_qtm_url(text)
+        return SourceSpec("qtm", qtm.host, port=qtm.port, text=text)
     if scheme == "replay":
         if not body:
             raise ConfigError(f"source {text!r}: no log path (replay://path/to/session.log)")
@@ -153,7 +159,7 @@ def parse_source_url(text: str) -> SourceSpec:
             raise ConfigError(f"source {text!r}: {exc}") from None
         return SourceSpec("replay", body, speed=speed, text=text)
     raise ConfigError(
-        f"source {text!r}: unknown scheme {scheme!r} (serial, udp, osc, replay, loop, socket)"
+        f"source {text!r}: unknown scheme {scheme!r} (serial, udp, osc, replay, qtm, loop, socket)"
     )
 
 

@@ -100,6 +100,7 @@ def _missing_input_argv(command: str, tmp: Path) -> list[str]:
                        "--out", str(tmp / "o.log")],
         "serve": ["serve", "--model", gone, "--source", f"replay://{gone}"],
         "render": ["render", "--model", gone, "--input", gone, "--out", str(tmp / "o.mp4")],
+        "emulate": ["emulate", "qtm", "--session", gone],
     }[command]
 
 

@@ -1,0 +1,1 @@
+"""Devices played from a recorded session, for rehearsals and tests (``facestream emulate``)."""

@@ -1,0 +1,355 @@
+"""A loopback QTM RT server that plays a take, for the real ``qtm-rt`` client.
+
+It speaks the little-endian QTM RT protocol (version 1.25) as far as a
+streaming client needs it. Every packet is ``<II`` (size including this
+8-byte header, type) followed by the body:
+
+* on connect a command packet ``QTM RT Interface connected``;
+* commands (type 1, NUL-terminated, case-insensitive): ``Version n`` ->
+  ``Version set to n``; ``QTMVersion``; ``ByteOrder``; ``GetState`` (an event
+  packet with the current state); ``GetParameters 3D`` (an XML packet with
+  ``The_3D/Label/Name``); ``StreamFrames AllFrames|Frequency:n 3D`` (data
+  packets from then on); ``StreamFrames Stop``; ``TakeControl [password]``;
+  ``ReleaseControl``; anything else is an error packet;
+* a data packet (type 3): ``<qII`` timestamp (µs), frame number, component
+  count = 1, then the 3D component ``<II`` (size, type 1), ``<Ihh`` (marker
+  count, drop rate, out-of-sync rate) and ``<3f`` per label, in mm, NaN for
+  a missing marker;
+* an event packet (type 6): one byte, the QTM event number.
+
+The take plays once per server at its rate times ``speed``, from the moment
+the first client asks for frames; frame numbers start at 1. Faults for
+rehearsals: drop every n-th frame, occlude one label, restart (every
+connection closed, the port closed for a moment, the frame counter reset),
+disconnect the clients, rename a label (the parameters change and an
+``EventCameraSettingsChanged`` is sent, as QTM does when its settings change).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from xml.sax.saxutils import escape
+
+import numpy as np
+from facestream.service.emulators.session_frames import EmulatedTake
+
+__all__ = ["QtmEmulator", "QtmFaults", "QTM_EVENTS"]
+
+_HEADER = struct.Struct("<II")
+_DATA_HEAD = struct.Struct("<qII")
+_COMPONENT = struct.Struct("<II")
+_3D_HEAD = struct.Struct("<Ihh")
+_TYPE_ERROR, _TYPE_COMMAND, _TYPE_XML, _TYPE_DATA, _TYPE_NO_MORE_DATA, _TYPE_EVENT = (
+    0, 1, 2, 3, 4, 6,
+)
+_COMPONENT_3D = 1
+QTM_EVENTS = {
+    "connected": 1, "connection_closed": 2, "capture_started": 3, "capture_stopped": 4,
+    "rt_from_file_started": 8, "rt_from_file_stopped": 9, "camera_settings_changed": 11,
+    "qtm_shutting_down": 12,
+}
+"""QTM RT event numbers (the ``QRTEvent`` values of ``qtm-rt``)."""
+_MAX_COMMAND_BYTES = 65536
+
+
+@dataclass(frozen=True)
+class QtmFaults:
+    """Faults to inject.
+
+    Parameters
+    ----------
+    drop_every : int
+        Leave out every n-th frame (0 = none); frame numbers still advance.
+    occlude : str
+        A label sent as NaN in every frame ("" = none).
+    restart_after_s : float
+        Restart the server once this long after streaming began (0 = never).
+    """
+
+    drop_every: int = 0
+    occlude: str = ""
+    restart_after_s: float = 0.0
+
+
+def _packet(kind: int, body: bytes) -> bytes:
+    return _HEADER.pack(_HEADER.size + len(body), kind) + body
+
+
+def _text(kind: int, text: str) -> bytes:
+    return _packet(kind, text.encode() + b"\x00")
+
+
+class _Client(asyncio.Protocol):
+    def __init__(self, server: QtmEmulator) -> None:
+        self.server = server
+        self.transport: asyncio.Transport | None = None
+        self.streaming = False
+        self.divisor = 1
+        self._buffer = b""
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        self.server.clients.add(self)
+        transport.write(_text(_TYPE_COMMAND, "QTM RT Interface connected"))
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.server.clients.discard(self)
+        self.transport = None
+
+    def data_received(self, data: bytes) -> None:
+        self._buffer += data
+        while len(self._buffer) >= _HEADER.size:
+            size, kind = _HEADER.unpack_from(self._buffer)
+            if size < _HEADER.size or size > _MAX_COMMAND_BYTES:
+                self.close()
+                return
+            if len(self._buffer) < size:
+                return
+            body, self._buffer = self._buffer[_HEADER.size:size], self._buffer[size:]
+            if kind == _TYPE_COMMAND:
+                self._command(body.rstrip(b"\x00").decode("ascii", "replace").strip())
+
+    def send(self, packet: bytes) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.write(packet)
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+    def _command(self, text: str) -> None:
+        words = text.split()
+        verb = words[0].lower() if words else ""
+        args = [w.lower() for w in words[1:]]
+        server = self.server
+        if verb == "version" and args:
+            self.send(_text(_TYPE_COMMAND, f"Version set to {words[1]}"))
+        elif verb == "qtmversion":
+            self.send(_text(_TYPE_COMMAND, "QTM Version is 2024.2 (facestream emulate)"))
+        elif verb == "byteorder":
+            self.send(_text(_TYPE_COMMAND, "Byte order is little endian"))
+        elif verb == "getstate":
+            self.send(_packet(_TYPE_EVENT, bytes([server.state_event])))
+        elif verb == "getparameters" and "3d" in args:
+            self.send(_text(_TYPE_XML, server.parameters_xml()))
+        elif verb == "streamframes" and args == ["stop"]:
+            self.streaming = False
+        elif verb == "streamframes" and "3d" in args and self._rate(args):
+            self.streaming = True
+            server.start_playing()
+        elif verb == "takecontrol":
+            given = words[1] if len(words) > 1 else ""
+            if server.password and given != server.password:
+                self.send(_text(_TYPE_ERROR, "Wrong or missing password"))
+            else:
+                self.send(_text(_TYPE_COMMAND, "You are now master"))
+        elif verb == "releasecontrol":
+            self.send(_text(_TYPE_COMMAND, "You are now a regular client"))
+        else:
+            self.send(_text(_TYPE_ERROR, "Parse error"))
+
+    def _rate(self, args: list[str]) -> bool:
+        for a in args:
+            if a.startswith("frequency:"):
+                try:
+                    hz = float(a.split(":", 1)[1])
+                except ValueError:
+                    return False
+                if not hz > 0:
+                    return False
+                self.divisor = max(1, round(self.server.rate_hz / hz))
+            elif a.startswith("frequencydivisor:"):
+                try:
+                    self.divisor = max(1, int(a.split(":", 1)[1]))
+                except ValueError:
+                    return False
+        return True
+
+
+class QtmEmulator:
+    """Play a take as a QTM RT server on 127.0.0.1.
+
+    Parameters
+    ----------
+    take : EmulatedTake
+    speed : float
+        Playback speed factor (> 0).
+    loop : bool
+        Start over at the end (the frame numbers run on).
+    password : str
+        Needed by ``TakeControl`` ("" = none).
+    faults : QtmFaults
+    say : callable
+        Operator messages.
+    """
+
+    def __init__(self, take: EmulatedTake, *, speed: float = 1.0, loop: bool = False,
+                 password: str = "", faults: QtmFaults = QtmFaults(),
+                 say: Callable[[str], None] = lambda _: None) -> None:
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.take = take
+        self.labels = list(take.labels)
+        self.rate_hz = take.rate_hz
+        self.speed = speed
+        self.loop = loop
+        self.password = password
+        self.faults = faults
+        self.say = say
+        self.clients: set[_Client] = set()
+        self.state_event = QTM_EVENTS["connected"]
+        self.frames_sent = 0
+        self.restarts = 0
+        self.finished = asyncio.Event()
+        self._occlude = [j for j, lab in enumerate(self.labels) if lab == faults.occlude]
+        if faults.occlude and not self._occlude:
+            raise ValueError(f"--occlude {faults.occlude!r}: no such label in the take")
+        self._server: asyncio.Server | None = None
+        self._player: asyncio.Task[None] | None = None
+        self._restarting: asyncio.Task[None] | None = None
+        self.host = "127.0.0.1"
+        self.port = 0
+
+    # ------------------------------------------------------------ lifecycle
+    async def start(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Listen; return the port (a free one when ``port`` is 0)."""
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_server(lambda: _Client(self), host, port)
+        self.host = host
+        self.port = int(self._server.sockets[0].getsockname()[1])
+        return self.port
+
+    async def close(self) -> None:
+        if self._player is not None:
+            self._player.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._player
+            self._player = None
+        await self._stop_listening()
+
+    async def _stop_listening(self) -> None:
+        for client in list(self.clients):
+            client.close()
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+            self._server = None
+
+    def disconnect_clients(self) -> None:
+        """Drop every connection (QTM closed, a cable pulled); keep listening."""
+        self.say(f"disconnecting {len(self.clients)} client(s)")
+        for client in list(self.clients):
+            client.close()
+
+    async def restart(self, down_s: float = 0.5) -> None:
+        """QTM restarted: connections closed, port closed a while, frame counter reset."""
+        self.say("restarting (frame counter reset)")
+        self.broadcast_event("qtm_shutting_down")
+        self.restarts += 1
+        player, self._player = self._player, None
+        if player is not None and player is not asyncio.current_task():
+            player.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await player
+        await self._stop_listening()
+        await asyncio.sleep(down_s)
+        await self.start(self.host, self.port)
+
+    def rename(self, old: str, new: str) -> None:
+        """Rename a label mid-session (QTM re-labelling)."""
+        self.labels[self.labels.index(old)] = new
+        self.say(f"label {old!r} renamed to {new!r}")
+        self.broadcast_event("camera_settings_changed")
+
+    # ------------------------------------------------------------- content
+    def parameters_xml(self) -> str:
+        labels = "".join(
+            f"<Label><Name>{escape(lab)}</Name><RGBColor>16711680</RGBColor></Label>"
+            for lab in self.labels
+        )
+        return (
+            '<?xml version="1.0" encoding="UTF-8"?>\n<QTM_Parameters_Ver_1.25><The_3D>'
+            "<AxisUpwards>+Z</AxisUpwards><CalibrationTime>2026-01-01 00:00:00</CalibrationTime>"
+            f"<Labels>{len(self.labels)}</Labels>{labels}</The_3D></QTM_Parameters_Ver_1.25>"
+        )
+
+    def data_packet(self, frame_number: int, timestamp_us: int,
+                    positions_mm: np.ndarray) -> bytes:
+        xyz = np.ascontiguousarray(positions_mm, dtype="<f4")
+        markers = xyz.tobytes()
+        component = _3D_HEAD.pack(xyz.shape[0], 0, 0) + markers
+        body = (
+            _DATA_HEAD.pack(timestamp_us, frame_number, 1)
+            + _COMPONENT.pack(_COMPONENT.size + len(component), _COMPONENT_3D)
+            + component
+        )
+        return _packet(_TYPE_DATA, body)
+
+    def broadcast_event(self, name: str) -> None:
+        packet = _packet(_TYPE_EVENT, bytes([QTM_EVENTS[name]]))
+        for client in list(self.clients):
+            client.send(packet)
+
+    # ------------------------------------------------------------- playing
+    def start_playing(self) -> None:
+        if self._player is None:
+            self._player = asyncio.get_running_loop().create_task(self._play())
+
+    async def _play(self) -> None:
+        self.state_event = QTM_EVENTS["rt_from_file_started"]
+        self.broadcast_event("rt_from_file_started")
+        take = self.take
+        period_s = 1.0 / (self.rate_hz * self.speed)
+        number = 0  # frames since the last restart: the counter QTM sends
+        t_start = time.perf_counter()
+        restarted = self.restarts > 0
+        position = 0
+        while True:
+            if position >= take.n_frames:
+                if not self.loop:
+                    break
+                position = 0
+            due = t_start + number * period_s
+            delay = due - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            number += 1
+            frame = take.positions_mm[position]
+            position += 1
+            drop = self.faults.drop_every
+            if not (drop and number % drop == 0):
+                if self._occlude:
+                    frame = frame.copy()
+                    frame[self._occlude] = np.nan
+                self._send_frame(number, frame)
+            after = self.faults.restart_after_s
+            if after and not restarted and time.perf_counter() - t_start >= after:
+                restarted = True
+                # The next StreamFrames plays again from frame 1, as after a QTM restart.
+                self._restarting = asyncio.get_running_loop().create_task(self.restart())
+                return
+        self.state_event = QTM_EVENTS["rt_from_file_stopped"]
+        for client in list(self.clients):
+            if client.streaming:
+                client.send(_packet(_TYPE_NO_MORE_DATA, b""))
+        self.broadcast_event("rt_from_file_stopped")
+        self.say(f"end of take: {self.frames_sent} frames sent")
+        self.finished.set()
+
+    def _send_frame(self, number: int, frame: np.ndarray) -> None:
+        timestamp_us = int(round((number - 1) * 1e6 / self.rate_hz))
+        packet = b""
+        for client in list(self.clients):
+            if client.streaming and (number - 1) % client.divisor == 0:
+                packet = packet or self.data_packet(number, timestamp_us, frame)
+                client.send(packet)
+        if packet:
+            self.frames_sent += 1
+

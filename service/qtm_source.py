@@ -1,0 +1,344 @@
+"""Qualisys QTM as a source: ``--source qtm://HOST[:PORT]?frequency=&password=&label_map=``.
+
+The official ``qtm-rt`` client (asyncio) does the talking: it connects to the
+little-endian port (22223 by default) with RT protocol 1.25, reads the labels
+with ``GetParameters 3D`` (``The_3D/Label/Name``) and streams the ``3d``
+component. The labels are matched to the model's layout exactly as the C3D
+loader matches a file's labels
+(:func:`facestream.calibration.recording_labels.match_labels`: label map,
+exact, ``Subject:`` prefix, case), and the operator is told which of the
+model's selected and head markers the QTM project lacks.
+
+Each data packet becomes a run of one frame (QTM's frame number, its
+timestamp in µs as device time, the labelled markers in mm with NaN for a
+missing one) handed to :meth:`facestream.service.ingest.Ingest.on_runs`,
+which records it and takes it down the same path as every other source.
+
+Labels that change mid-session are never mixed: a marker count that differs
+from the label count, or an event after which QTM's settings may differ
+(capture or RT-from-file started, camera settings changed), stops the frames
+until the labels are read again; the change (renamed, added, removed
+labels) and the frames held back are reported. On a disconnect or a failed
+connect the source retries with capped exponential backoff, forever.
+
+``udp=`` (UDP streaming) is refused: the asyncio ``qtm-rt`` client receives
+frames on its TCP connection only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+import urllib.parse
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import qtm_rt
+from facestream.calibration.c3d_io import RecordingError
+from facestream.calibration.layout import Layout
+from facestream.calibration.recording_labels import load_label_map, match_labels
+from facestream.service.config import ConfigError, parse_host_port
+from facestream.service.pipeline import ArrayRun, MarkerRun
+from qtm_rt.packet import QRTComponentType, QRTEvent, QRTPacket, RT3DComponent
+from qtm_rt.protocol import QRTCommandException
+
+__all__ = ["QTM_PORT", "QtmOptions", "QtmSource", "RunHandler", "parse_qtm_url"]
+
+QTM_PORT = 22223
+"""QTM's little-endian RT port."""
+RT_VERSION = "1.25"
+_RELABEL_EVENTS = (
+    QRTEvent.EventCaptureStarted,
+    QRTEvent.EventRTfromFileStarted,
+    QRTEvent.EventCameraSettingsChanged,
+)
+_EVENT_TEXT = {
+    QRTEvent.EventConnected: "connected",
+    QRTEvent.EventConnectionClosed: "connection closed",
+    QRTEvent.EventCaptureStarted: "capture started",
+    QRTEvent.EventCaptureStopped: "capture stopped",
+    QRTEvent.EventRTfromFileStarted: "RT from file started",
+    QRTEvent.EventRTfromFileStopped: "RT from file stopped",
+    QRTEvent.EventCameraSettingsChanged: "camera settings changed",
+    QRTEvent.EventQTMShuttingDown: "QTM shutting down",
+}
+
+
+class RunHandler(Protocol):
+    """What the source feeds (:class:`facestream.service.ingest.Ingest`)."""
+
+    def on_runs(self, source: str, runs: Sequence[MarkerRun], receive_ns: int) -> None: ...
+
+    def on_source_state(self, source: str, state: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class QtmOptions:
+    """A parsed ``qtm://`` URL.
+
+    Parameters
+    ----------
+    host : str
+    port : int
+        The little-endian RT port.
+    frequency_hz : float
+        A reduced streaming rate (0 = every frame).
+    password : str
+        Take control with it ("" = stay a regular client).
+    label_map : str
+        A label-map file (CSV or JSON, as for the C3D loader; "" = none).
+    """
+
+    host: str
+    port: int = QTM_PORT
+    frequency_hz: float = 0.0
+    password: str = ""
+    label_map: str = ""
+
+    @property
+    def frames(self) -> str:
+        """The ``StreamFrames`` rate argument."""
+        return f"frequency:{self.frequency_hz:g}" if self.frequency_hz else "allframes"
+
+
+def parse_qtm_url(text: str) -> QtmOptions:
+    """Parse ``qtm://HOST[:PORT]?frequency=HZ&password=PW&label_map=PATH``.
+
+    Raises
+    ------
+    ConfigError
+        A bad port, rate or unknown option, or ``udp=``.
+    """
+    rest = text.partition("://")[2]
+    body, _, query_text = rest.partition("?")
+    query = dict(urllib.parse.parse_qsl(query_text, keep_blank_values=True))
+    if not body:
+        body = "127.0.0.1"
+    if ":" not in body.rsplit("]", 1)[-1]:
+        body = f"{body}:{QTM_PORT}"
+    host, port = parse_host_port(body, what=f"source {text!r}")
+    if "udp" in query:
+        raise ConfigError(
+            f"source {text!r}: udp= is not supported (the asyncio qtm-rt client streams over TCP)"
+        )
+    unknown = sorted(set(query) - {"frequency", "password", "label_map"})
+    if unknown:
+        raise ConfigError(f"source {text!r}: unknown option(s) {', '.join(unknown)}")
+    frequency = 0.0
+    if "frequency" in query:
+        try:
+            frequency = float(query["frequency"])
+        except ValueError:
+            frequency = -1.0
+        if not 0 < frequency <= 10000:
+            raise ConfigError(
+                f"source {text!r}: frequency={query['frequency']!r} must be in (0, 10000] Hz"
+            )
+    return QtmOptions(host, port, frequency, query.get("password", ""),
+                      query.get("label_map", ""))
+
+
+def labels_of_parameters(xml_text: bytes | str) -> list[str]:
+    """The marker labels of a ``GetParameters 3D`` answer, in stream order."""
+    root = ET.fromstring(xml_text)
+    return [(e.text or "").strip() for e in root.findall("./The_3D/Label/Name")]
+
+
+class LabelMapping:
+    """Which stream columns hold which layout ids."""
+
+    def __init__(self, labels: Sequence[str], layout: Layout,
+                 label_map: Mapping[str, str] | None, *, source: str) -> None:
+        self.labels = tuple(labels)
+        match = match_labels(self.labels, layout, label_map, source=source)
+        self.match = match
+        column = {lab: j for j, lab in enumerate(self.labels)}
+        id_of = dict(zip(layout.names, layout.ids, strict=True))
+        self.columns = np.array([column[lab] for _, lab in match.matched], dtype=np.intp)
+        self.ids = tuple(id_of[name] for name, _ in match.matched)
+
+
+class QtmSource:
+    """Stream labelled 3D markers from QTM into the ingest.
+
+    Parameters
+    ----------
+    text : str
+        The ``qtm://`` URL.
+    handler : RunHandler
+    layout : Layout
+        The model's layout.
+    needed : mapping of str to sequence of int
+        Ids the model needs, by role (``{"selected": ..., "head": ...}``).
+    reconnect_min_s, reconnect_max_s : float
+        The reconnect backoff, s.
+    """
+
+    kind = "qtm"
+
+    def __init__(self, text: str, handler: RunHandler, layout: Layout, *,
+                 needed: Mapping[str, Sequence[int]],
+                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0) -> None:
+        self.text = text
+        self.options = parse_qtm_url(text)
+        self.name = f"qtm {self.options.host}:{self.options.port}"
+        self.handler = handler
+        self.layout = layout
+        self.needed = needed
+        self.reconnect_min_s = reconnect_min_s
+        self.reconnect_max_s = reconnect_max_s
+        self.label_map: dict[str, str] = (
+            load_label_map(self.options.label_map) if self.options.label_map else {}
+        )
+        self.mapping: LabelMapping | None = None
+        self.frames_held_back = 0
+        self.connects = 0
+        self.relabels = 0
+        self._stale = True
+        self._relabel = asyncio.Event()
+        self._last_frame = 0
+        self._first_packet = True
+        self._epoch = 0  # counter restarts seen: each starts a new frame sequence
+
+    def _state(self, text: str) -> None:
+        self.handler.on_source_state(self.name, f"{self.name}: {text}")
+
+    async def run(self) -> None:
+        delay = self.reconnect_min_s
+        while True:
+            try:
+                streamed = await self._session()
+            except (OSError, RuntimeError, ValueError) as exc:  # a client or peer surprise
+                self._state(f"connection failed: {type(exc).__name__}: {exc}")
+                streamed = False
+            if streamed:
+                delay = self.reconnect_min_s
+            self._state(f"not connected; retrying in {delay:g} s")
+            await asyncio.sleep(delay)
+            delay = min(delay * 2, self.reconnect_max_s)
+
+    async def _session(self) -> bool:
+        loop = asyncio.get_running_loop()
+        lost: asyncio.Future[Exception | None] = loop.create_future()
+
+        def on_disconnect(exc: Exception | None) -> None:
+            if not lost.done():
+                lost.set_result(exc)
+
+        conn = await qtm_rt.connect(
+            self.options.host, port=self.options.port, version=RT_VERSION,
+            on_event=self._on_event, on_disconnect=on_disconnect, timeout=5,
+        )
+        if conn is None:
+            return False
+        self._stale = True
+        self._first_packet = True
+        try:
+            self.connects += 1
+            if self.options.password:
+                try:
+                    await conn.take_control(self.options.password)
+                    self._state("in control of QTM")
+                except QRTCommandException as exc:
+                    self._state(f"could not take control ({exc}); streaming as a regular client")
+            await self._read_labels(conn, connected=True)
+            with contextlib.suppress(asyncio.TimeoutError):
+                # qtm-rt waits for the first frame; QTM may not be measuring yet.
+                await conn.stream_frames(
+                    frames=self.options.frames, components=["3d"], on_packet=self._on_packet
+                )
+            self._state(f"streaming {len(self.mapping.ids) if self.mapping else 0} markers")
+            while not lost.done():
+                relabel = loop.create_task(self._relabel.wait())
+                await asyncio.wait((lost, relabel), return_when=asyncio.FIRST_COMPLETED)
+                relabel.cancel()
+                if self._relabel.is_set() and not lost.done():
+                    self._relabel.clear()
+                    await self._read_labels(conn)
+        except (TimeoutError, QRTCommandException, RecordingError, ET.ParseError) as exc:
+            self._state(f"session ended: {type(exc).__name__}: {exc}")
+        finally:
+            if conn.has_transport():
+                conn.disconnect()
+        reason = lost.result() if lost.done() else None
+        self._state(f"disconnected ({reason or 'connection closed'})")
+        return True
+
+    async def _read_labels(self, conn: qtm_rt.QRTConnection, *, connected: bool = False) -> None:
+        labels = labels_of_parameters(await conn.get_parameters(["3d"]))
+        old = self.mapping
+        mapping = LabelMapping(labels, self.layout, self.label_map, source=self.name)
+        if old is not None and old.labels != mapping.labels:
+            self.relabels += 1
+            self._state(f"LABELS CHANGED after frame {self._last_frame}: "
+                        f"{describe_label_change(old.labels, mapping.labels)}; "
+                        f"{self.frames_held_back} frame(s) held back so far")
+        if connected or old is None or old.labels != mapping.labels:
+            self._report_match(mapping)
+        self.mapping = mapping
+        self._stale = False
+
+    def _report_match(self, mapping: LabelMapping) -> None:
+        id_to_name = dict(zip(self.layout.ids, self.layout.names, strict=True))
+        have = set(mapping.ids)
+        text = f"{len(mapping.labels)} QTM labels, {len(mapping.ids)} matched to the layout"
+        for role, ids in self.needed.items():
+            lacking = [f"{id_to_name.get(i, '?')} ({i})" for i in ids if i not in have]
+            if lacking:
+                text += f"; THE QTM PROJECT LACKS {role} marker(s) {', '.join(lacking)}"
+        if mapping.match.unmatched:
+            text += f"; {len(mapping.match.unmatched)} label(s) not in the layout"
+        self._state(text)
+
+    def _on_event(self, event: QRTEvent) -> None:
+        self._state(f"QTM event: {_EVENT_TEXT.get(event, event.name)}")
+        if event in _RELABEL_EVENTS:
+            self._stale = True
+            self._relabel.set()
+
+    def _on_packet(self, packet: QRTPacket) -> None:
+        receive_ns = time.perf_counter_ns()
+        position = packet.components.get(QRTComponentType.Component3d)
+        mapping = self.mapping
+        if position is None or mapping is None:
+            return
+        count = RT3DComponent.format.unpack_from(packet.data, position)[0]
+        if count != len(mapping.labels) and not self._stale:
+            self._stale = True
+            self._relabel.set()
+        if self._stale:
+            self.frames_held_back += 1
+            return
+        xyz = np.frombuffer(
+            packet.data, dtype="<f4", count=3 * count, offset=position + RT3DComponent.format.size
+        ).reshape(count, 3)
+        number = int(packet.framenumber)
+        if self._first_packet:
+            self._first_packet = False
+            if number < self._last_frame:
+                # QTM restarted: its counter starts again; a new sequence, not 1000s late frames.
+                self._epoch += 1
+                self._state(f"QTM frame counter restarted at {number} (was {self._last_frame})")
+        self._last_frame = number
+        run = ArrayRun(
+            mapping.ids,
+            np.array([packet.framenumber], dtype=np.int64),
+            np.array([packet.timestamp], dtype=np.int64),
+            xyz[mapping.columns].astype(np.float64)[None],
+        )
+        key = self.name if not self._epoch else f"{self.name} #{self._epoch}"
+        self.handler.on_runs(key, (run,), receive_ns)
+
+
+def describe_label_change(old: Sequence[str], new: Sequence[str]) -> str:
+    """``'A' -> 'B'`` for renamed columns, then added and removed labels."""
+    parts = [f"{a!r} -> {b!r}" for a, b in zip(old, new, strict=False) if a != b]
+    if len(new) > len(old):
+        parts.append(f"added {', '.join(map(repr, new[len(old):]))}")
+    elif len(old) > len(new):
+        parts.append(f"removed {', '.join(map(repr, old[len(new):]))}")
+    return "; ".join(parts) or "same labels"

@@ -1,0 +1,216 @@
+"""QTM end to end: the real ``qtm-rt`` client and ``serve --source qtm://`` against the emulator."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import qtm_rt
+from facestream.calibration.layout import default_layout
+from facestream.protocol.batch import decode_datagrams
+from facestream.protocol.stream import CorruptFrame
+from facestream.service.config import ConfigError
+from facestream.service.emulators.qtm import QtmEmulator, QtmFaults
+from facestream.service.emulators.session_frames import EmulatedTake, frames_of_session
+from facestream.service.logfile import read_replay
+from facestream.service.qtm_source import describe_label_change, labels_of_parameters, parse_qtm_url
+from facestream.service.sources import parse_source_url
+from service_helpers import WAIT_S, expected_positions, make_frame, osc_messages, running_server
+
+TIMEOUT_S = 30
+SESSION = Path(__file__).resolve().parents[2] / "data" / "synth" / "b"
+
+
+def take_of_model(model, n_frames: int) -> EmulatedTake:
+    """The helpers' known frames (index i = QTM frame i + 1), labelled with layout names."""
+    layout = model.layout
+    labels = tuple(layout.names[layout.index_of_id(i)] for i in model.selected_ids)
+    positions = np.array([make_frame(model, i).positions_mm for i in range(n_frames)],
+                         dtype=np.float32)
+    return EmulatedTake(labels, positions, 120.0)
+
+
+def check_osc(model, datagrams):
+    numbers = []
+    for d in datagrams:
+        number, _ = osc_messages(d)["/face/frame"]
+        got = np.array(osc_messages(d)["/face/markers"]).reshape(-1, 3)
+        np.testing.assert_allclose(got, expected_positions(model, number - 1), atol=1e-3)
+        numbers.append(number)
+    return numbers
+
+
+@contextlib.asynccontextmanager
+async def emulator(take, **kw):
+    em = QtmEmulator(take, **kw)
+    port = await em.start()
+    try:
+        yield em, port
+    finally:
+        await em.close()
+
+
+# ----------------------------------------------------------------------- URL
+
+
+def test_qtm_url_defaults_and_options():
+    spec = parse_source_url("qtm://127.0.0.1")
+    assert (spec.kind, spec.target, spec.port) == ("qtm", "127.0.0.1", 22223)
+    opts = parse_qtm_url("qtm://10.0.0.5:22300?frequency=60&password=pw")
+    assert (opts.host, opts.port, opts.frames, opts.password) == (
+        "10.0.0.5", 22300, "frequency:60", "pw")
+    for bad, words in [("qtm://h?udp=5000", "udp="), ("qtm://h?frequency=0", "frequency"),
+                       ("qtm://h?speed=2", "unknown option")]:
+        with pytest.raises(ConfigError, match=words):
+            parse_source_url(bad)
+
+
+def test_label_change_is_described():
+    assert describe_label_change(("A", "B"), ("A", "C", "D")) == "'B' -> 'C'; added 'D'"
+
+
+# ------------------------------------------------------- real client, emulator
+
+
+@pytest.mark.asyncio
+async def test_real_client_gets_labels_frames_timestamps_and_nan():
+    take = frames_of_session(SESSION / "s01.c3d")
+    occluded = take.labels[5]
+    async with asyncio.timeout(TIMEOUT_S), emulator(
+        take, speed=4.0, faults=QtmFaults(occlude=occluded, drop_every=10)
+    ) as (_, port):
+        conn = await qtm_rt.connect("127.0.0.1", port=port, version="1.25")
+        assert conn is not None
+        labels = labels_of_parameters(await conn.get_parameters(["3d"]))
+        assert tuple(labels) == take.labels
+        got: list = []
+        done = asyncio.Event()
+
+        def on_packet(packet):
+            _, markers = packet.get_3d_markers()
+            got.append((packet.framenumber, packet.timestamp, np.array(markers)))
+            if len(got) >= 30:
+                done.set()
+
+        await conn.stream_frames(components=["3d"], on_packet=on_packet)
+        await asyncio.wait_for(done.wait(), WAIT_S)
+        conn.disconnect()
+    numbers = [n for n, _, _ in got]
+    assert numbers[:9] == list(range(1, 10)) and 10 not in numbers  # every 10th dropped
+    for number, timestamp, xyz in got:
+        assert timestamp == round((number - 1) * 1e6 / 120.0)
+        assert xyz.shape == (len(take.labels), 3)
+        assert np.all(np.isnan(xyz[5]))
+        want = take.positions_mm[number - 1]
+        finite = np.isfinite(want)
+        finite[5] = False
+        np.testing.assert_array_equal(xyz[finite], want[finite])
+
+
+@pytest.mark.asyncio
+async def test_emulator_password_guards_control():
+    take = frames_of_session(SESSION / "s01.c3d")
+    async with asyncio.timeout(TIMEOUT_S), emulator(take, password="secret") as (_, port):
+        conn = await qtm_rt.connect("127.0.0.1", port=port)
+        with pytest.raises(qtm_rt.QRTCommandException):
+            await conn.take_control("wrong")
+        assert await conn.take_control("secret") == b"You are now master"
+        conn.disconnect()
+
+
+# ---------------------------------------------------------- serve --source qtm
+
+
+@pytest.mark.asyncio
+async def test_serve_qtm_osc_equals_reconstruction(model, tmp_path):
+    log = tmp_path / "qtm.log"
+    async with asyncio.timeout(TIMEOUT_S), emulator(take_of_model(model, 60), speed=2.0) as (
+        _, port
+    ), running_server(model, sources=(f"qtm://127.0.0.1:{port}",), record=str(log)) as srv:
+        await srv.wait_for_line(lambda line: "4 matched to the layout" in line)
+        # The frames after "RT from file started" wait for the labels to be read again.
+        await srv.wait_for_line(lambda line: "RT from file stopped" in line)
+        datagrams = await srv.wait_for_frames(59)
+        lacks = srv.out.matching(lambda line: "THE QTM PROJECT LACKS head" in line)
+        await srv.stop()
+    numbers = check_osc(model, datagrams)
+    assert numbers[0] <= 2 and numbers == list(range(numbers[0], 61))
+    assert lacks and "FH_R (1)" in lacks[0]
+    replay = read_replay(log)
+    assert replay.kind == "udp"
+    runs = [r for r in decode_datagrams([p for _, p in replay.records])
+            if not isinstance(r, CorruptFrame)]
+    assert sum(len(r.frame_numbers) for r in runs) == len(numbers)
+    assert set(runs[0].marker_ids) == set(model.selected_ids)
+
+
+@pytest.mark.asyncio
+async def test_serve_survives_restart_disconnect_and_rename(model):
+    layout = default_layout()
+    async with asyncio.timeout(TIMEOUT_S), emulator(
+        take_of_model(model, 100000), speed=1.0, loop=True
+    ) as (em, port), running_server(
+        model, sources=(f"qtm://127.0.0.1:{port}",), reconnect_min_s=0.05, reconnect_max_s=0.2
+    ) as srv:
+        await srv.wait_for_frames(10)
+        source = srv.server.sources[0]
+        await em.restart(down_s=0.3)
+        await srv.wait_for_line(lambda line: "disconnected" in line)
+        await srv.wait_for_line(lambda line: "4 matched to the layout" in line, count=2)
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)
+        em.disconnect_clients()
+        await srv.wait_for_line(lambda line: "disconnected" in line, count=2)
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)
+        assert source.connects >= 3
+        old = layout.names[layout.index_of_id(model.selected_ids[1])]
+        em.rename(old, "Subject:RENAMED")
+        changed = await srv.wait_for_line(lambda line: "LABELS CHANGED" in line)
+        await srv.wait_for_line(lambda line: "LACKS selected" in line)
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)
+        summary = await srv.stop()
+    assert f"'{old}' -> 'Subject:RENAMED'" in changed[0]
+    assert summary.frames_out > 30
+    assert source.relabels == 1
+    assert srv.out.matching(lambda line: "QTM frame counter restarted at" in line)
+    assert summary.sequence_events.get("out_of_order", 0) == 0
+
+
+# ------------------------------------------------------------- the command
+
+
+@pytest.mark.asyncio
+async def test_emulate_command_streams_to_the_real_client():
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "facestream.service", "emulate", "qtm",
+        "--session", str(SESSION / "s01.c3d"), "--port", "0", "--speed", "4",
+        "--occlude", "LIP_UC", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        async with asyncio.timeout(TIMEOUT_S):
+            line = (await proc.stdout.readline()).decode()
+            port = int(re.search(r"127\.0\.0\.1:(\d+)", line)[1])
+            conn = await qtm_rt.connect("127.0.0.1", port=port)
+            labels = labels_of_parameters(await conn.get_parameters(["3d"]))
+            column = labels.index("LIP_UC")
+            got: list = []
+            await conn.stream_frames(
+                components=["3d"],
+                on_packet=lambda p: got.append((p.framenumber, np.array(p.get_3d_markers()[1]))),
+            )
+            rc = await proc.wait()  # 327 frames at 4x, then one second
+            stderr = (await proc.stderr.read()).decode()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert rc == 0 and "end of take: 327 frames sent" in stderr
+    assert [n for n, _ in got] == list(range(1, 328))
+    assert all(np.all(np.isnan(xyz[column])) for _, xyz in got)
