@@ -46,12 +46,13 @@ scene.add(face);
 
 function pointCloud(size) {
   const geometry = new THREE.BufferGeometry();
-  const material = new THREE.PointsMaterial({ size, vertexColors: true, sizeAttenuation: true });
+  // Sizes in pixels: a marker stays visible however far the view is zoomed out.
+  const material = new THREE.PointsMaterial({ size, vertexColors: true, sizeAttenuation: false });
   const points = new THREE.Points(geometry, material);
   face.add(points);
   return points;
 }
-const markerPoints = pointCloud(7);
+const markerPoints = pointCloud(9);
 const meshPoints = pointCloud(2);
 
 function setArray(points, name, length) {

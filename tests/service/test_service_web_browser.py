@@ -1,0 +1,128 @@
+"""``serve --web`` in a real headless Chromium: Debian's ``chromium`` driven by pip's playwright.
+
+``playwright install`` needs a network; the set-up installs Debian's
+chromium instead and the test points playwright at it (``executable_path``).
+It skips, saying why, where chromium, playwright or the npm-installed
+three.js is missing.
+
+Set ``FACESTREAM_CONSOLE_SCREENSHOT=docs/console.png`` to save the page as
+the README's screenshot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from facestream.protocol.marker_packet import encode_packet
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.logfile import LogWriter
+from facestream.service.web_console import WEB_DIR
+from service_helpers import build_model, make_frame, running_server
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
+TOKEN = "s3cret"
+TIMEOUT_S = 90.0
+OCCLUDED = 1  # this selected marker is hidden in every other second of the replay
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not Path(CHROMIUM).is_file(),
+                       reason="Debian's chromium is not installed (./setup.sh installs it)"),
+    pytest.mark.skipif(not THREE.is_file(),
+                       reason="three.js is not installed (./setup.sh runs npm ci in service/web)"),
+]
+playwright_api = pytest.importorskip(
+    "playwright.async_api", reason="pip's playwright is not installed (the dev extras have it)"
+)
+
+
+def _replay(model, path: Path, seconds: float) -> None:
+    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
+    with LogWriter(path, header) as log:
+        for i in range(int(seconds * 120)):
+            occlude = OCCLUDED if (i // 120) % 2 == 1 else None
+            log.append(i * 8333, encode_packet(make_frame(model, i, occlude=occlude)))
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    import imageio.v3 as iio
+
+    return np.asarray(iio.imread(io.BytesIO(png)), dtype=np.float64)[..., :3]
+
+
+async def _wait(page, script: str, timeout_s: float = 20.0) -> None:
+    await page.wait_for_function(script, timeout=timeout_s * 1000)
+
+
+@pytest.mark.asyncio
+async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
+    model = build_model()
+    replay = tmp_path / "session.log"
+    _replay(model, replay, seconds=40.0)
+    occluded_name = model.layout.names[model.selected_indices[OCCLUDED]]
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        running_server(model, sources=(f"replay://{replay}",), web="127.0.0.1:0",
+                       web_token=TOKEN) as srv,
+        playwright_api.async_playwright() as pw,
+    ):
+        await srv.wait_for_line(lambda line: "operator console at" in line)
+        url = srv.server.web.url
+        browser = await pw.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+        )
+        try:
+            page = await browser.new_page(viewport={"width": 960, "height": 720})
+            errors: list[str] = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+
+            # Without the token: the WebSocket is refused and the page asks for it.
+            await page.goto(url)
+            await _wait(page, "document.getElementById('conn').dataset.state === 'refused'")
+            assert await page.locator("#token-form").is_visible()
+            # A wrong token typed in is refused too.
+            await page.fill("#token", "wrong")
+            await page.click("#token-form button")
+            await _wait(page, "document.getElementById('conn').dataset.state === 'refused'")
+            assert srv.server.web.refused >= 2
+
+            # With the token: it connects and the frame counter increases.
+            await page.goto(f"{url}?token={TOKEN}")
+            await _wait(page, "document.getElementById('conn').dataset.state === 'open'")
+            await _wait(page, "Number(document.getElementById('frame-count').textContent) > 5")
+            first = int(await page.text_content("#frame-count") or 0)
+            await _wait(page, f"Number(document.getElementById('frame-count').textContent) > "
+                              f"{first + 10}")
+
+            # The canvas is not blank, and the face moves between two shots 0.5 s apart.
+            view = page.locator("#view")
+            shot_a = _pixels(await view.screenshot())
+            await asyncio.sleep(0.5)
+            shot_b = _pixels(await view.screenshot())
+            assert shot_a.std() > 1.0, "the 3-D view is blank"
+            h, w = shot_a.shape[:2]
+            centre = (slice(h // 4, 3 * h // 4), slice(w // 4, 3 * w // 4))
+            assert np.abs(shot_a[centre] - shot_b[centre]).max() > 0, "the face does not move"
+
+            # The occluded marker is shown as occluded (filled from the others).
+            await _wait(page, f"document.querySelector('#markers li[data-marker="
+                              f"\"{occluded_name}\"]')?.dataset.state === 'filled'")
+            measured = await page.locator("#markers li[data-state='measured']").count()
+            assert measured == len(model.selected_ids) - 1
+            assert await page.text_content("#frame-state") == "filled 1"
+
+            target = os.environ.get("FACESTREAM_CONSOLE_SCREENSHOT")
+            if target:
+                Path(target).write_bytes(await page.screenshot(type="png"))
+            assert not errors, errors
+        finally:
+            await browser.close()
