@@ -2,14 +2,15 @@
 
 The sink. :class:`WebConsoleSink` is one more ``offer_batch`` sink of
 :class:`facestream.service.ingest.Ingest`. With no browser connected it
-returns at once. Otherwise it encodes the batch's newest frame
-(:mod:`facestream.protocol.console_frames`) at most ``max_rate_hz`` times a
-second and puts the bytes in every client's one-message slot: the newest
-frame wins, and a frame that replaces one not yet sent is counted as
-dropped. Each client has its own writer task, so a stalled browser (its TCP
-window full, ``send_bytes`` waiting) holds up nobody: neither the pipeline,
-which never awaits here, nor the other clients, nor the OSC sink, which is
-fed before this one.
+returns at once. Otherwise it copies the batch's newest frame, and a loop
+timer encodes the newest copy (:mod:`facestream.protocol.console_frames`) at
+most ``max_rate_hz`` times a second, after the OSC datagrams of the tick have
+gone, into every client's one-message slot: the newest frame wins, and a
+message that replaces one not yet sent is counted as dropped. Each client
+has its own writer task, so a stalled browser (its TCP window full,
+``send_bytes`` waiting) holds up nobody: neither the pipeline, which never
+awaits here, nor the other clients, nor the OSC sink, which is fed before
+this one.
 
 The server. aiohttp serves ``GET /`` (the page, package data under
 ``service/web/``), ``/app.js``, ``/vendor/three.module.js`` (three.js from
