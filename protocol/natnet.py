@@ -1,0 +1,375 @@
+"""OptiTrack NatNet (Motive's streaming protocol), sans-IO: datagrams in, frames out.
+
+Every NatNet datagram is ``<HH`` (message id, payload byte count) followed by
+the payload, little-endian. The messages a marker client needs
+(``docs/protocol.md`` section 6 gives the layouts and byte vectors):
+
+* ``NAT_CONNECT`` (0), client -> server on the command port (1510); the
+  answer ``NAT_SERVERINFO`` (1) carries the application name (256 bytes,
+  NUL padded), its version and the **NatNet version** (4 bytes: major,
+  minor, build, revision) that decides the frame layout;
+* ``NAT_REQUEST_MODELDEF`` (4) -> ``NAT_MODELDEF`` (5): the data
+  descriptions; a marker set (type 0) is its name and its marker labels;
+* ``NAT_FRAMEOFDATA`` (7), on the data port (1511, multicast 239.255.42.99
+  by default, or unicast): frame number, marker sets (name, positions),
+  legacy markers, rigid bodies, skeletons, assets (4.1+), labelled markers
+  (id, position, size, params whose bit 0 is *occluded*, residual), force
+  plates, devices, then the suffix with the timestamp (f64 seconds).
+
+From NatNet 4.1 on, every section's count is followed by its byte size, so
+sections this parser does not read are skipped by size; before 4.1 (3.x,
+4.0) they are walked. Motive streams metres: positions are returned in mm
+(``MM_PER_M``). A model definition before 4.1 has no sizes either: the
+marker sets are read up to the first description of another type
+(:attr:`ModelDef.complete` says whether all were read; Motive lists marker
+sets first).
+
+Anything wrong with peer bytes is a
+:class:`facestream.protocol.errors.RemoteProtocolError`, never anything else.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
+
+__all__ = [
+    "COMMAND_PORT",
+    "DATA_PORT",
+    "MM_PER_M",
+    "MULTICAST_GROUP",
+    "NAT_CONNECT",
+    "NAT_FRAMEOFDATA",
+    "NAT_MODELDEF",
+    "NAT_REQUEST_MODELDEF",
+    "NAT_SERVERINFO",
+    "LABELED_MARKER_DTYPE",
+    "MarkerSetDescription",
+    "ModelDef",
+    "NatNetFrame",
+    "ServerInfo",
+    "decode_frame",
+    "decode_message",
+    "decode_model_def",
+    "decode_server_info",
+    "encode_frame",
+    "encode_message",
+    "encode_model_def",
+    "encode_server_info",
+]
+
+NAT_CONNECT = 0
+NAT_SERVERINFO = 1
+NAT_REQUEST_MODELDEF = 4
+NAT_MODELDEF = 5
+NAT_FRAMEOFDATA = 7
+COMMAND_PORT = 1510
+DATA_PORT = 1511
+MULTICAST_GROUP = "239.255.42.99"
+MM_PER_M = 1000.0
+_MAX_COUNT = 100_000  # more entries than any datagram (64 KiB) can hold
+_HEADER = struct.Struct("<HH")
+_I32 = struct.Struct("<i")
+_RIGID_BODY_SIZE = 4 + 12 + 16 + 4 + 2  # id, position, quaternion, mean error, params (3.0+)
+_SUFFIX_3 = struct.Struct("<iidqqq")  # timecode, sub, timestamp, 3 high-resolution stamps
+_SUFFIX_41_EXTRA = 8  # precision timestamp seconds and fraction (4.1+)
+LABELED_MARKER_DTYPE = np.dtype(
+    [("id", "<i4"), ("xyz", "<f4", (3,)), ("size", "<f4"), ("params", "<i2"),
+     ("residual", "<f4")]
+)
+"""One labelled marker on the wire (3.0+): 26 bytes."""
+OCCLUDED = 0x01
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    """A ``NAT_SERVERINFO`` payload.
+
+    Parameters
+    ----------
+    app_name : str
+    app_version : tuple of 4 int
+    natnet_version : tuple of 4 int
+        Major, minor, build, revision: the frame layout.
+    """
+
+    app_name: str
+    app_version: tuple[int, int, int, int]
+    natnet_version: tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class MarkerSetDescription:
+    """A marker set of the model definition: its name and marker labels, in stream order."""
+
+    name: str
+    labels: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ModelDef:
+    """The marker sets of a ``NAT_MODELDEF``; ``complete`` is False if some were not reached."""
+
+    marker_sets: tuple[MarkerSetDescription, ...]
+    complete: bool = True
+
+
+@dataclass(frozen=True)
+class NatNetFrame:
+    """One ``NAT_FRAMEOFDATA``.
+
+    Parameters
+    ----------
+    frame_number : int
+    timestamp_s : float
+        Motive's timestamp, seconds.
+    marker_sets : tuple of (str, ndarray of shape (n, 3))
+        Each marker set's name and positions, mm (float64).
+    labeled_ids : ndarray, shape (m,), int32
+        ``model_id << 16 | marker_id``.
+    labeled_mm : ndarray, shape (m, 3), float64
+        Labelled marker positions, mm; NaN where the marker is occluded.
+    occluded : ndarray, shape (m,), bool
+        Bit 0 of each labelled marker's params.
+    """
+
+    frame_number: int
+    timestamp_s: float
+    marker_sets: tuple[tuple[str, NDArray[np.float64]], ...]
+    labeled_ids: NDArray[np.int32] = field(repr=False)
+    labeled_mm: NDArray[np.float64] = field(repr=False)
+    occluded: NDArray[np.bool_] = field(repr=False)
+
+
+class _Reader:
+    """Bounds-checked little-endian reads over one payload."""
+
+    __slots__ = ("data", "offset", "what")
+
+    def __init__(self, data: bytes, what: str) -> None:
+        self.data = data
+        self.offset = 0
+        self.what = what
+
+    def take(self, n: int) -> int:
+        start = self.offset
+        if n < 0 or start + n > len(self.data):
+            raise RemoteProtocolError(
+                f"{self.what}: needs {n} bytes at offset {start}, has {len(self.data) - start}",
+                CorruptReason.LENGTH,
+            )
+        self.offset = start + n
+        return start
+
+    def i32(self) -> int:
+        value: int = _I32.unpack_from(self.data, self.take(4))[0]
+        return value
+
+    def count(self, name: str) -> int:
+        n = self.i32()
+        if not 0 <= n <= _MAX_COUNT:
+            raise RemoteProtocolError(f"{self.what}: {name} count {n}", CorruptReason.FORMAT)
+        return n
+
+    def text(self) -> str:
+        end = self.data.find(b"\x00", self.offset)
+        if end < 0:
+            raise RemoteProtocolError(f"{self.what}: unterminated name", CorruptReason.LENGTH)
+        raw = self.data[self.offset:end]
+        self.offset = end + 1
+        return raw.decode("utf-8", "replace")
+
+    def floats(self, n: int) -> NDArray[np.float64]:
+        start = self.take(12 * n)
+        xyz = np.frombuffer(self.data, dtype="<f4", count=3 * n, offset=start).reshape(n, 3)
+        return xyz.astype(np.float64)
+
+
+def decode_message(datagram: bytes) -> tuple[int, bytes]:
+    """Split a datagram into ``(message_id, payload)``.
+
+    Raises
+    ------
+    RemoteProtocolError
+        Shorter than its header, or a payload size that is not the rest of the datagram.
+    """
+    if len(datagram) < _HEADER.size:
+        raise RemoteProtocolError(f"NatNet datagram of {len(datagram)} bytes", CorruptReason.LENGTH)
+    message_id, size = _HEADER.unpack_from(datagram)
+    if size != len(datagram) - _HEADER.size:
+        raise RemoteProtocolError(
+            f"NatNet message {message_id}: payload size {size}, datagram carries "
+            f"{len(datagram) - _HEADER.size}",
+            CorruptReason.LENGTH,
+        )
+    return message_id, bytes(datagram[_HEADER.size:])
+
+
+def encode_message(message_id: int, payload: bytes) -> bytes:
+    """``<HH`` header + payload."""
+    if len(payload) > 0xFFFF:
+        raise LocalProtocolError(f"NatNet payload of {len(payload)} bytes (at most 65535)")
+    return _HEADER.pack(message_id, len(payload)) + payload
+
+
+def decode_server_info(payload: bytes) -> ServerInfo:
+    """A ``NAT_SERVERINFO`` payload (the fields after the versions are ignored)."""
+    if len(payload) < 264:
+        raise RemoteProtocolError(
+            f"NAT_SERVERINFO of {len(payload)} bytes (at least 264)", CorruptReason.LENGTH
+        )
+    name = payload[:256].split(b"\x00", 1)[0].decode("utf-8", "replace")
+    app = tuple(payload[256:260])
+    natnet = tuple(payload[260:264])
+    return ServerInfo(name, (app[0], app[1], app[2], app[3]),
+                      (natnet[0], natnet[1], natnet[2], natnet[3]))
+
+
+def encode_server_info(app_name: str, app_version: tuple[int, int, int, int],
+                       natnet_version: tuple[int, int, int, int]) -> bytes:
+    name = app_name.encode()[:255]
+    return name + b"\x00" * (256 - len(name)) + bytes(app_version) + bytes(natnet_version)
+
+
+def _sized(version: tuple[int, int]) -> bool:
+    return version >= (4, 1)
+
+
+def decode_model_def(payload: bytes, version: tuple[int, int]) -> ModelDef:
+    """The marker sets of a ``NAT_MODELDEF`` payload for the given NatNet (major, minor)."""
+    r = _Reader(payload, "NAT_MODELDEF")
+    n = r.count("description")
+    sets: list[MarkerSetDescription] = []
+    for _ in range(n):
+        kind = r.i32()
+        size = r.count("description byte") if _sized(version) else -1
+        start = r.offset
+        if kind != 0:
+            if size < 0:
+                return ModelDef(tuple(sets), complete=False)
+            r.take(size)
+            continue
+        name = r.text()
+        labels = tuple(r.text() for _ in range(r.count("marker")))
+        if size >= 0 and r.offset - start != size:
+            raise RemoteProtocolError(
+                f"NAT_MODELDEF: marker set {name!r} is {r.offset - start} bytes, size says {size}",
+                CorruptReason.LENGTH,
+            )
+        sets.append(MarkerSetDescription(name, labels))
+    return ModelDef(tuple(sets))
+
+
+def encode_model_def(marker_sets: list[MarkerSetDescription],
+                     version: tuple[int, int]) -> bytes:
+    out = _I32.pack(len(marker_sets))
+    for ms in marker_sets:
+        body = ms.name.encode() + b"\x00" + _I32.pack(len(ms.labels))
+        body += b"".join(lab.encode() + b"\x00" for lab in ms.labels)
+        out += _I32.pack(0) + (_I32.pack(len(body)) if _sized(version) else b"") + body
+    return out
+
+
+def _skip_sized(r: _Reader, name: str) -> None:
+    r.count(name)
+    r.take(r.count(f"{name} byte"))
+
+
+def _skip_channels(r: _Reader, name: str, sized: bool) -> None:
+    """Force plates and devices: id, channels, each channel's frames of f32."""
+    n = r.count(name)
+    if sized:
+        r.take(r.count(f"{name} byte"))
+        return
+    for _ in range(n):
+        r.take(4)
+        for _ in range(r.count("channel")):
+            r.take(4 * r.count("channel frame"))
+
+
+def decode_frame(payload: bytes, version: tuple[int, int]) -> NatNetFrame:
+    """A ``NAT_FRAMEOFDATA`` payload for NatNet (major, minor) >= (3, 0).
+
+    Raises
+    ------
+    RemoteProtocolError
+        A truncated payload, a count out of range, or an unsupported version.
+    """
+    if not (3, 0) <= version < (5, 0):
+        raise RemoteProtocolError(f"NatNet {version[0]}.{version[1]} frames are not supported",
+                                  CorruptReason.VERSION)
+    sized = _sized(version)
+    r = _Reader(payload, "NAT_FRAMEOFDATA")
+    frame_number = r.i32()
+    n_sets = r.count("marker set")
+    if sized:
+        r.count("marker set byte")
+    sets = []
+    for _ in range(n_sets):
+        name = r.text()
+        sets.append((name, r.floats(r.count("marker")) * MM_PER_M))
+    n_legacy = r.count("legacy marker")
+    if sized:
+        r.count("legacy marker byte")
+    r.take(12 * n_legacy)
+    if sized:
+        _skip_sized(r, "rigid body")
+        _skip_sized(r, "skeleton")
+        _skip_sized(r, "asset")
+    else:
+        r.take(_RIGID_BODY_SIZE * r.count("rigid body"))
+        for _ in range(r.count("skeleton")):
+            r.take(4)
+            r.take(_RIGID_BODY_SIZE * r.count("skeleton rigid body"))
+    n_labeled = r.count("labeled marker")
+    if sized:
+        r.count("labeled marker byte")
+    start = r.take(LABELED_MARKER_DTYPE.itemsize * n_labeled)
+    rec = np.frombuffer(payload, dtype=LABELED_MARKER_DTYPE, count=n_labeled, offset=start)
+    occluded = (rec["params"] & OCCLUDED) != 0
+    labeled = rec["xyz"].astype(np.float64) * MM_PER_M
+    labeled[occluded] = np.nan
+    _skip_channels(r, "force plate", sized)
+    _skip_channels(r, "device", sized)
+    at = r.take(_SUFFIX_3.size)
+    timestamp_s = float(_SUFFIX_3.unpack_from(payload, at)[2])
+    if sized:
+        r.take(_SUFFIX_41_EXTRA)
+    r.take(2)  # params: recording, tracked models changed
+    return NatNetFrame(frame_number, timestamp_s, tuple(sets), rec["id"].astype(np.int32),
+                       labeled, occluded)
+
+
+def encode_frame(frame_number: int, timestamp_s: float,
+                 marker_sets: list[tuple[str, NDArray[np.float64]]],
+                 labeled: list[tuple[int, tuple[float, float, float], bool]],
+                 version: tuple[int, int]) -> bytes:
+    """A ``NAT_FRAMEOFDATA`` payload (no rigid bodies, skeletons, plates or devices).
+
+    Positions are given in mm and written in metres, as Motive streams them.
+    ``labeled`` holds ``(id, xyz_mm, occluded)``.
+    """
+    sized = _sized(version)
+
+    def section(count: int, body: bytes) -> bytes:
+        return _I32.pack(count) + (_I32.pack(len(body)) if sized else b"") + body
+
+    sets_body = b""
+    for name, xyz in marker_sets:
+        metres = np.asarray(xyz, dtype="<f4").reshape(-1, 3) / np.float32(MM_PER_M)
+        sets_body += name.encode() + b"\x00" + _I32.pack(metres.shape[0]) + metres.tobytes()
+    rec = np.zeros(len(labeled), dtype=LABELED_MARKER_DTYPE)
+    for j, (mid, xyz_mm, occ) in enumerate(labeled):
+        rec[j] = (mid, np.asarray(xyz_mm, dtype=np.float64) / MM_PER_M, 0.01,
+                  OCCLUDED if occ else 0, 0.0)
+    out = _I32.pack(frame_number) + section(len(marker_sets), sets_body) + section(0, b"")
+    out += section(0, b"") + section(0, b"") + (section(0, b"") if sized else b"")
+    out += section(len(labeled), rec.tobytes()) + section(0, b"") + section(0, b"")
+    out += _SUFFIX_3.pack(0, 0, timestamp_s, 0, 0, 0)
+    out += (b"\x00" * _SUFFIX_41_EXTRA if sized else b"") + b"\x00\x00"
+    return out
