@@ -31,6 +31,7 @@ Anything wrong with peer bytes is a
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -84,6 +85,7 @@ LABELED_MARKER_DTYPE = np.dtype(
 )
 """One labelled marker on the wire (3.0+): 26 bytes."""
 OCCLUDED = 0x01
+MODELS_CHANGED = 0x02
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,8 @@ class NatNetFrame:
         Labelled marker positions, mm; NaN where the marker is occluded.
     occluded : ndarray, shape (m,), bool
         Bit 0 of each labelled marker's params.
+    tracked_models_changed : bool
+        Bit 1 of the suffix params: the model definition changed; ask for it again.
     """
 
     frame_number: int
@@ -144,6 +148,7 @@ class NatNetFrame:
     labeled_ids: NDArray[np.int32] = field(repr=False)
     labeled_mm: NDArray[np.float64] = field(repr=False)
     occluded: NDArray[np.bool_] = field(repr=False)
+    tracked_models_changed: bool = False
 
 
 class _Reader:
@@ -340,15 +345,15 @@ def decode_frame(payload: bytes, version: tuple[int, int]) -> NatNetFrame:
     timestamp_s = float(_SUFFIX_3.unpack_from(payload, at)[2])
     if sized:
         r.take(_SUFFIX_41_EXTRA)
-    r.take(2)  # params: recording, tracked models changed
+    params = struct.unpack_from("<h", payload, r.take(2))[0]  # bit 0 recording
     return NatNetFrame(frame_number, timestamp_s, tuple(sets), rec["id"].astype(np.int32),
-                       labeled, occluded)
+                       labeled, occluded, bool(params & MODELS_CHANGED))
 
 
 def encode_frame(frame_number: int, timestamp_s: float,
                  marker_sets: list[tuple[str, NDArray[np.float64]]],
-                 labeled: list[tuple[int, tuple[float, float, float], bool]],
-                 version: tuple[int, int]) -> bytes:
+                 labeled: Sequence[tuple[int, Sequence[float], bool]],
+                 version: tuple[int, int], *, models_changed: bool = False) -> bytes:
     """A ``NAT_FRAMEOFDATA`` payload (no rigid bodies, skeletons, plates or devices).
 
     Positions are given in mm and written in metres, as Motive streams them.
@@ -371,5 +376,6 @@ def encode_frame(frame_number: int, timestamp_s: float,
     out += section(0, b"") + section(0, b"") + (section(0, b"") if sized else b"")
     out += section(len(labeled), rec.tobytes()) + section(0, b"") + section(0, b"")
     out += _SUFFIX_3.pack(0, 0, timestamp_s, 0, 0, 0)
-    out += (b"\x00" * _SUFFIX_41_EXTRA if sized else b"") + b"\x00\x00"
+    out += b"\x00" * _SUFFIX_41_EXTRA if sized else b""
+    out += struct.pack("<h", MODELS_CHANGED if models_changed else 0)
     return out

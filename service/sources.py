@@ -34,6 +34,7 @@ URLs (:func:`parse_source_url`)::
     udp://127.0.0.1:9100   osc://127.0.0.1:9101   (host defaults to 127.0.0.1)
     replay://replay_logs/b.log?speed=1.0   (speed=0: as fast as possible)
     qtm://127.0.0.1:22223?frequency=60   (Qualisys QTM, see facestream.service.qtm_source)
+    natnet://127.0.0.1?mode=unicast   (OptiTrack Motive, see facestream.service.natnet_source)
 """
 
 from __future__ import annotations
@@ -145,6 +146,11 @@ def parse_source_url(text: str) -> SourceSpec:
 
         qtm = parse_qtm_url(text)
         return SourceSpec("qtm", qtm.host, port=qtm.port, text=text)
+    if scheme == "natnet":
+        from facestream.service.natnet_source import parse_natnet_url
+
+        natnet = parse_natnet_url(text)
+        return SourceSpec("natnet", natnet.server, port=natnet.command_port, text=text)
     if scheme == "replay":
         if not body:
             raise ConfigError(f"source {text!r}: no log path (replay://path/to/session.log)")
@@ -159,7 +165,8 @@ def parse_source_url(text: str) -> SourceSpec:
             raise ConfigError(f"source {text!r}: {exc}") from None
         return SourceSpec("replay", body, speed=speed, text=text)
     raise ConfigError(
-        f"source {text!r}: unknown scheme {scheme!r} (serial, udp, osc, replay, qtm, loop, socket)"
+        f"source {text!r}: unknown scheme {scheme!r} "
+        "(serial, udp, osc, replay, qtm, natnet, loop, socket)"
     )
 
 

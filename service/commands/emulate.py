@@ -1,5 +1,11 @@
 """``facestream emulate``: play a session as a mocap system, to rehearse without cameras.
 
+``facestream emulate natnet`` is OptiTrack Motive on 127.0.0.1 (UDP command
+port 1510 unless ``--port``; NatNet ``--natnet-version`` 4.1 or 3.1): it
+answers ``NAT_CONNECT`` and ``NAT_REQUEST_MODELDEF`` and sends frames of
+data, in metres, unicast to every client that connected
+(``facestream serve --source natnet://127.0.0.1``).
+
 ``facestream emulate qtm`` is a Qualisys QTM RT server on 127.0.0.1 (port
 22223 unless ``--port``) that the real ``qtm-rt`` client, and therefore
 ``facestream serve --source qtm://127.0.0.1``, connects to. It plays
@@ -41,11 +47,11 @@ __all__ = ["register", "run"]
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "emulate",
-        help="play a session as a mocap system (QTM RT server on 127.0.0.1)",
+        help="play a session as a mocap system (QTM RT or NatNet server on 127.0.0.1)",
         description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("device", choices=("qtm",), help="the system to emulate")
+    p.add_argument("device", choices=("qtm", "natnet"), help="the system to emulate")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--session", help="folder (or file) of C3D/TRC sentence recordings")
     what.add_argument("--log", help="a replay log (facestream stream-log or serve --record)")
@@ -54,9 +60,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--speed", type=float_above(0.0), default=1.0,
                    help="playback speed factor (default 1)")
     p.add_argument("--loop", action="store_true", help="start over at the end of the take")
-    p.add_argument("--port", type=int_in_range(0, 65535), default=22223,
-                   help="TCP port on 127.0.0.1 (default 22223, QTM's little-endian port; "
-                        "0 = any free port)")
+    p.add_argument("--port", type=int_in_range(0, 65535), default=None,
+                   help="port on 127.0.0.1 (default: QTM's little-endian TCP port 22223, "
+                        "Motive's UDP command port 1510; 0 = any free port)")
+    p.add_argument("--natnet-version", choices=("3.1", "4.1"), default="4.1",
+                   help="NatNet bitstream version to send (natnet; default 4.1)")
     p.add_argument("--password", default="", help="password TakeControl needs (default none)")
     p.add_argument("--drop-every", type=int_in_range(0), default=0, metavar="N",
                    help="leave out every N-th frame (default 0 = none)")
@@ -68,6 +76,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from facestream.service.emulators.natnet import NatNetEmulator
     from facestream.service.emulators.qtm import QtmEmulator, QtmFaults
     from facestream.service.emulators.session_frames import frames_of_log, frames_of_session
 
@@ -77,21 +86,30 @@ def run(args: argparse.Namespace) -> int:
         else frames_of_log(args.log, rate_hz=args.rate_hz)
     )
     faults = QtmFaults(args.drop_every, args.occlude, args.restart_after or 0.0)
+    device = args.device
 
     def say(text: str) -> None:
-        print(f"facestream emulate qtm: {text}", file=sys.stderr, flush=True)
+        print(f"facestream emulate {device}: {text}", file=sys.stderr, flush=True)
 
+    emulator: QtmEmulator | NatNetEmulator
     try:
-        emulator = QtmEmulator(take, speed=args.speed, loop=args.loop,
-                               password=args.password, faults=faults, say=say)
+        if device == "qtm":
+            emulator = QtmEmulator(take, speed=args.speed, loop=args.loop,
+                                   password=args.password, faults=faults, say=say)
+            default_port = 22223
+        else:
+            major, minor = (int(v) for v in args.natnet_version.split("."))
+            emulator = NatNetEmulator(take, version=(major, minor), speed=args.speed,
+                                      loop=args.loop, faults=faults, say=say)
+            default_port = 1510
     except ValueError as exc:
         raise CommandError(str(exc)) from None
 
     async def serve() -> None:
-        port = await emulator.start("127.0.0.1", args.port)
+        port = await emulator.start("127.0.0.1", default_port if args.port is None else args.port)
         print(
-            f"facestream emulate qtm: listening on 127.0.0.1:{port} ({len(take.labels)} labels, "
-            f"{take.n_frames} frames at {take.rate_hz:g} Hz, speed {args.speed:g})",
+            f"facestream emulate {device}: listening on 127.0.0.1:{port} ({len(take.labels)} "
+            f"labels, {take.n_frames} frames at {take.rate_hz:g} Hz, speed {args.speed:g})",
             flush=True,
         )
         try:

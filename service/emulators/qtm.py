@@ -76,6 +76,9 @@ class QtmFaults:
     restart_after_s: float = 0.0
 
 
+NO_FAULTS = QtmFaults()
+
+
 def _packet(kind: int, body: bytes) -> bytes:
     return _HEADER.pack(_HEADER.size + len(body), kind) + body
 
@@ -190,7 +193,7 @@ class QtmEmulator:
     """
 
     def __init__(self, take: EmulatedTake, *, speed: float = 1.0, loop: bool = False,
-                 password: str = "", faults: QtmFaults = QtmFaults(),
+                 password: str = "", faults: QtmFaults = NO_FAULTS,
                  say: Callable[[str], None] = lambda _: None) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")

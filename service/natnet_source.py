@@ -1,0 +1,283 @@
+"""OptiTrack Motive as a source: ``--source natnet://SERVER[:PORT]?...``.
+
+Options: ``local=ADDR`` (the interface to use, default 127.0.0.1),
+``mode=unicast|multicast`` (default unicast), ``data_port=`` (1511; the
+multicast data port), ``group=`` (239.255.42.99), ``up=z|y`` (Motive's up
+axis; ``y`` turns Y-up into the Z-up frame the layouts use) and
+``label_map=PATH``. ``PORT`` is Motive's command port, 1510 by default.
+
+Two asyncio datagram endpoints, no threads: the command endpoint sends
+``NAT_CONNECT`` and reads ``NAT_SERVERINFO`` (the NatNet version decides the
+frame layout), then asks for the model definition (``NAT_REQUEST_MODELDEF``)
+and matches the marker sets' labels (``Set:Label``) to the model's layout
+like the C3D loader. Frames (``NAT_FRAMEOFDATA``, parsed by
+:mod:`facestream.protocol.natnet`, metres to mm) arrive on the command
+endpoint in unicast and on the data endpoint (joined to the group) in
+multicast. A frame whose marker sets no longer fit the model definition is
+held back and the definition asked for again; the change is reported. When
+Motive stops answering, the source says so and connects again with capped
+backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+import struct
+import time
+import urllib.parse
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from facestream.calibration.c3d_io import RecordingError
+from facestream.calibration.layout import Layout
+from facestream.calibration.recording_labels import load_label_map
+from facestream.protocol.errors import RemoteProtocolError
+from facestream.protocol.natnet import (
+    COMMAND_PORT,
+    DATA_PORT,
+    MULTICAST_GROUP,
+    NAT_CONNECT,
+    NAT_FRAMEOFDATA,
+    NAT_MODELDEF,
+    NAT_REQUEST_MODELDEF,
+    NAT_SERVERINFO,
+    ModelDef,
+    decode_frame,
+    decode_message,
+    decode_model_def,
+    decode_server_info,
+    encode_message,
+)
+from facestream.service.config import ConfigError, parse_host_port
+from facestream.service.pipeline import ArrayRun
+from facestream.service.qtm_source import LabelMapping, RunHandler, describe_label_change
+
+__all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
+
+_SILENCE_S = 2.0  # no frame for this long: Motive is gone (or not streaming)
+
+
+@dataclass(frozen=True)
+class NatNetOptions:
+    """A parsed ``natnet://`` URL (see the module docstring)."""
+
+    server: str
+    command_port: int = COMMAND_PORT
+    local: str = "127.0.0.1"
+    mode: str = "unicast"
+    data_port: int = DATA_PORT
+    group: str = MULTICAST_GROUP
+    up: str = "z"
+    label_map: str = ""
+
+
+def parse_natnet_url(text: str) -> NatNetOptions:
+    """Parse ``natnet://SERVER[:PORT]?local=&mode=&data_port=&group=&up=&label_map=``.
+
+    Raises
+    ------
+    ConfigError
+        A bad port, mode, axis or unknown option.
+    """
+    body, _, query_text = text.partition("://")[2].partition("?")
+    query = dict(urllib.parse.parse_qsl(query_text, keep_blank_values=True))
+    body = body or "127.0.0.1"
+    if ":" not in body.rsplit("]", 1)[-1]:
+        body = f"{body}:{COMMAND_PORT}"
+    server, port = parse_host_port(body, what=f"source {text!r}")
+    unknown = sorted(set(query) - {"local", "mode", "data_port", "group", "up", "label_map"})
+    if unknown:
+        raise ConfigError(f"source {text!r}: unknown option(s) {', '.join(unknown)}")
+    mode = query.get("mode", "unicast")
+    if mode not in ("unicast", "multicast"):
+        raise ConfigError(f"source {text!r}: mode={mode!r} (unicast or multicast)")
+    up = query.get("up", "z").lower()
+    if up not in ("y", "z"):
+        raise ConfigError(f"source {text!r}: up={up!r} (y or z)")
+    try:
+        data_port = int(query.get("data_port", DATA_PORT))
+    except ValueError:
+        data_port = -1
+    if not 0 <= data_port <= 65535:
+        raise ConfigError(f"source {text!r}: data_port={query['data_port']!r}")
+    return NatNetOptions(server, port, query.get("local", "127.0.0.1"), mode, data_port,
+                         query.get("group", MULTICAST_GROUP), up, query.get("label_map", ""))
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, source: NatNetSource) -> None:
+        self.source = source
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.source.on_datagram(data, time.perf_counter_ns())
+
+
+class NatNetSource:
+    """Stream Motive's marker sets into the ingest (parameters as :class:`QtmSource`)."""
+
+    kind = "natnet"
+
+    def __init__(self, text: str, handler: RunHandler, layout: Layout, *,
+                 needed: Mapping[str, Sequence[int]],
+                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0) -> None:
+        self.text = text
+        self.options = parse_natnet_url(text)
+        self.name = f"natnet {self.options.server}:{self.options.command_port}"
+        self.handler = handler
+        self.layout = layout
+        self.needed = needed
+        self.reconnect_min_s = reconnect_min_s
+        self.reconnect_max_s = reconnect_max_s
+        self.label_map = load_label_map(self.options.label_map) if self.options.label_map else {}
+        self.version: tuple[int, int] | None = None
+        self.mapping: LabelMapping | None = None
+        self.set_sizes: tuple[int, ...] = ()
+        self._set_names: tuple[str, ...] = ()
+        self._stale = False
+        self._epoch = 0
+        self.frames_held_back = 0
+        self.corrupt = 0
+        self.connects = 0
+        self.relabels = 0
+        self._last_rx = 0.0
+        self._last_frame = 0
+        self._command: asyncio.DatagramTransport | None = None
+
+    def _state(self, text: str) -> None:
+        self.handler.on_source_state(self.name, f"{self.name}: {text}")
+
+    def _send(self, message_id: int, payload: bytes = b"") -> None:
+        if self._command is not None:
+            self._command.sendto(encode_message(message_id, payload),
+                                 (self.options.server, self.options.command_port))
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        opts = self.options
+        self._command, _ = await loop.create_datagram_endpoint(
+            lambda: _Endpoint(self), local_addr=(opts.local, 0)
+        )
+        data: asyncio.DatagramTransport | None = None
+        if opts.mode == "multicast":
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind(("", opts.data_port))
+            mreq = struct.pack("4s4s", socket.inet_aton(opts.group), socket.inet_aton(opts.local))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            data, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), sock=sock)
+        try:
+            delay = self.reconnect_min_s
+            while True:
+                if time.monotonic() - self._last_rx > _SILENCE_S:
+                    if self.version is not None:
+                        self._state(f"no answer from Motive; connecting again in {delay:g} s")
+                        self.version = None
+                    self.connects += 1
+                    self._send(NAT_CONNECT)
+                    await asyncio.sleep(delay)
+                    delay = min(delay * 2, self.reconnect_max_s)
+                else:
+                    delay = self.reconnect_min_s
+                    await asyncio.sleep(0.25)
+        finally:
+            self._command.close()
+            if data is not None:
+                data.close()
+
+    def on_datagram(self, datagram: bytes, receive_ns: int) -> None:
+        try:
+            message_id, payload = decode_message(datagram)
+            if message_id == NAT_FRAMEOFDATA:
+                self._on_frame(payload, receive_ns)
+            elif message_id == NAT_SERVERINFO:
+                info = decode_server_info(payload)
+                self.version = (info.natnet_version[0], info.natnet_version[1])
+                self._last_rx = time.monotonic()
+                self._state(f"connected to {info.app_name} "
+                            f"{'.'.join(map(str, info.app_version))}, NatNet "
+                            f"{'.'.join(map(str, info.natnet_version))}")
+                self._send(NAT_REQUEST_MODELDEF)
+            elif message_id == NAT_MODELDEF and self.version is not None:
+                self._on_model_def(decode_model_def(payload, self.version))
+        except RemoteProtocolError as exc:
+            self.corrupt += 1
+            if self.corrupt == 1 or self.corrupt % 1000 == 0:
+                self._state(f"corrupt NatNet message ({self.corrupt} so far): {exc}")
+        except RecordingError as exc:  # a label map that does not fit
+            self._state(f"cannot match Motive's labels: {exc}")
+
+    def _on_model_def(self, model: ModelDef) -> None:
+        sets = [ms for ms in model.marker_sets if ms.name.lower() != "all"]
+        labels = [f"{ms.name}:{lab}" for ms in sets for lab in ms.labels]
+        old = self.mapping
+        mapping = LabelMapping(labels, self.layout, self.label_map, source=self.name)
+        if old is not None and old.labels != mapping.labels:
+            self.relabels += 1
+            self._state(f"LABELS CHANGED after frame {self._last_frame}: "
+                        f"{describe_label_change(old.labels, mapping.labels)}")
+        self.mapping = mapping
+        self._stale = False
+        self.set_sizes = tuple(len(ms.labels) for ms in sets)
+        self._set_names = tuple(ms.name for ms in sets)
+        id_to_name = dict(zip(self.layout.ids, self.layout.names, strict=True))
+        text = f"{len(labels)} Motive labels, {len(mapping.ids)} matched to the layout"
+        for role, ids in self.needed.items():
+            lacking = [f"{id_to_name.get(i, '?')} ({i})" for i in ids if i not in mapping.ids]
+            if lacking:
+                text += f"; MOTIVE LACKS {role} marker(s) {', '.join(lacking)}"
+        if not model.complete:
+            text += "; some descriptions after the marker sets were not read (NatNet < 4.1)"
+        self._state(text)
+
+    def _on_frame(self, payload: bytes, receive_ns: int) -> None:
+        if self.version is None:
+            return
+        frame = decode_frame(payload, self.version)
+        self._last_rx = time.monotonic()
+        mapping = self.mapping
+        if frame.tracked_models_changed and not self._stale:
+            self._stale = True
+            self._state(f"Motive's models changed at frame {frame.frame_number}; frames held "
+                        "back until the model definition is read again")
+            self._send(NAT_REQUEST_MODELDEF)
+        if self._stale:
+            self.frames_held_back += 1
+            return
+        sets = [(n, xyz) for n, xyz in frame.marker_sets if n.lower() != "all"]
+        if mapping is None or tuple(len(x) for _, x in sets) != self.set_sizes or tuple(
+            n for n, _ in sets
+        ) != self._set_names:
+            self.frames_held_back += 1
+            if mapping is not None and self.frames_held_back % 60 == 1:
+                self._state(f"marker sets differ from the model definition; frames held back "
+                            f"({self.frames_held_back}); asking Motive again")
+                self._send(NAT_REQUEST_MODELDEF)
+            return
+        xyz = np.concatenate([x for _, x in sets]) if sets else np.zeros((0, 3))
+        if self.options.up == "y":
+            xyz = np.stack([xyz[:, 0], -xyz[:, 2], xyz[:, 1]], axis=1)
+        if frame.frame_number < self._last_frame:
+            # A restarted Motive: a new frame sequence, not thousands of late frames.
+            self._epoch += 1
+            self._state(f"Motive's frame counter restarted at {frame.frame_number} "
+                        f"(was {self._last_frame})")
+        self._last_frame = frame.frame_number
+        run = ArrayRun(
+            mapping.ids,
+            np.array([frame.frame_number], dtype=np.int64),
+            np.array([_device_time_us(frame.timestamp_s)], dtype=np.int64),
+            xyz[mapping.columns][None],
+        )
+        key = self.name if not self._epoch else f"{self.name} #{self._epoch}"
+        self.handler.on_runs(key, (run,), receive_ns)
+
+
+def _device_time_us(timestamp_s: float) -> int:
+    """Motive's timestamp in µs (0 for a value no clock gives: NaN, negative, centuries)."""
+    if not (math.isfinite(timestamp_s) and 0 <= timestamp_s < 1e10):
+        return 0
+    return round(timestamp_s * 1e6)

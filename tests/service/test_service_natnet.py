@@ -1,0 +1,143 @@
+"""NatNet end to end: ``serve --source natnet://`` against the loopback Motive emulator."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from facestream.calibration.layout import default_layout
+from facestream.service.config import ConfigError
+from facestream.service.emulators.natnet import NatNetEmulator
+from facestream.service.emulators.qtm import QtmFaults
+from facestream.service.natnet_source import parse_natnet_url
+from facestream.service.sources import parse_source_url
+from service_helpers import running_server
+from test_service_qtm import check_osc, take_of_model
+
+TIMEOUT_S = 30
+SESSION = Path(__file__).resolve().parents[2] / "data" / "synth" / "b"
+
+
+@contextlib.asynccontextmanager
+async def motive(take, **kw):
+    em = NatNetEmulator(take, **kw)
+    port = await em.start()
+    try:
+        yield em, port
+    finally:
+        await em.close()
+
+
+def test_natnet_url():
+    spec = parse_source_url("natnet://10.0.0.2")
+    assert (spec.kind, spec.target, spec.port) == ("natnet", "10.0.0.2", 1510)
+    opts = parse_natnet_url("natnet://10.0.0.2?local=10.0.0.5&mode=multicast&up=y")
+    assert (opts.local, opts.mode, opts.up, opts.group) == (
+        "10.0.0.5", "multicast", "y", "239.255.42.99")
+    for bad in ("natnet://h?mode=broadcast", "natnet://h?up=x", "natnet://h?speed=1"):
+        with pytest.raises(ConfigError):
+            parse_source_url(bad)
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("version", [(3, 1), (4, 1)])
+async def test_serve_natnet_osc_equals_reconstruction(model, version):
+    async with asyncio.timeout(TIMEOUT_S), motive(
+        take_of_model(model, 60), version=version, speed=2.0
+    ) as (em, port), running_server(model, sources=(f"natnet://127.0.0.1:{port}",)) as srv:
+        await srv.wait_for_line(lambda line: f"NatNet {version[0]}.{version[1]}" in line)
+        await srv.wait_for_line(lambda line: "4 matched to the layout" in line)
+        await asyncio.wait_for(em.finished.wait(), TIMEOUT_S)
+        await asyncio.sleep(0.2)
+        datagrams = list(srv.datagrams)
+        await srv.stop()
+    numbers = check_osc(model, datagrams)
+    # Frames sent before the model definition arrived are held back, never guessed.
+    assert numbers and numbers == list(range(numbers[0], 61)) and numbers[0] <= 10
+
+
+@pytest.mark.asyncio
+async def test_serve_natnet_survives_restart_rename_and_occlusion(model):
+    layout = default_layout()
+    occluded = layout.names[layout.index_of_id(model.selected_ids[0])]
+    async with asyncio.timeout(TIMEOUT_S), motive(
+        take_of_model(model, 100000), loop=True, faults=QtmFaults(occlude=occluded)
+    ) as (em, port), running_server(
+        model, sources=(f"natnet://127.0.0.1:{port}",), reconnect_min_s=0.05,
+        reconnect_max_s=0.2,
+    ) as srv:
+        await srv.wait_for_frames(10)
+        source = srv.server.sources[0]
+        em.restart(down_s=2.5)
+        await srv.wait_for_line(lambda line: "no answer from Motive" in line)
+        await srv.wait_for_line(lambda line: "counter restarted" in line)
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)
+        old = layout.names[layout.index_of_id(model.selected_ids[1])]
+        em.rename(old, "RENAMED")
+        await srv.wait_for_line(lambda line: "models changed" in line)
+        changed = await srv.wait_for_line(lambda line: "LABELS CHANGED" in line)
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)
+        summary = await srv.stop()
+    assert f"'Face:{old}' -> 'Face:RENAMED'" in changed[0]
+    assert source.relabels == 1 and summary.filled > 0
+    assert np.isfinite(summary.frames_out)
+
+
+@pytest.mark.asyncio
+async def test_emulate_natnet_command_answers_a_natnet_client():
+    import re
+    import sys
+
+    from facestream.protocol.natnet import (
+        NAT_CONNECT,
+        NAT_FRAMEOFDATA,
+        NAT_MODELDEF,
+        NAT_REQUEST_MODELDEF,
+        NAT_SERVERINFO,
+        decode_frame,
+        decode_message,
+        decode_model_def,
+        decode_server_info,
+        encode_message,
+    )
+    from service_helpers import OscCollector
+
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "facestream.service", "emulate", "natnet", "--session",
+        str(SESSION / "s01.c3d"), "--port", "0", "--speed", "4", "--natnet-version", "3.1",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        async with asyncio.timeout(TIMEOUT_S):
+            line = (await proc.stdout.readline()).decode()
+            port = int(re.search(r"127\.0\.0\.1:(\d+)", line)[1])
+            loop = asyncio.get_running_loop()
+            transport, rx = await loop.create_datagram_endpoint(
+                OscCollector, remote_addr=("127.0.0.1", port))
+            transport.sendto(encode_message(NAT_CONNECT, b""))
+            await rx.wait_for(1)
+            message_id, payload = decode_message(rx.datagrams[0])
+            assert message_id == NAT_SERVERINFO
+            assert decode_server_info(payload).natnet_version[:2] == (3, 1)
+            transport.sendto(encode_message(NAT_REQUEST_MODELDEF, b""))
+            rc = await proc.wait()
+            transport.close()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert rc == 0
+    messages = [decode_message(d) for d in rx.datagrams[1:]]
+    model = [decode_model_def(p, (3, 1)) for m, p in messages if m == NAT_MODELDEF]
+    assert model and len(model[0].marker_sets[0].labels) == 57
+    frames = [decode_frame(p, (3, 1)) for m, p in messages if m == NAT_FRAMEOFDATA]
+    numbers = [f.frame_number for f in frames]
+    # UDP: on a loaded machine the kernel may drop a datagram; none may be invented or reordered.
+    assert numbers[0] <= 5 and numbers == sorted(set(numbers)) and numbers[-1] <= 327
+    assert len(numbers) > 300
+    assert frames[1].timestamp_s == pytest.approx(1 / 120)
