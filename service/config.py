@@ -38,6 +38,7 @@ from typing import Any
 
 from facestream.protocol.errors import ProtocolError
 from facestream.protocol.osc_output import OscOutputLayout
+from facestream.protocol.vmc import VMC_MARIONETTE_PORT
 
 __all__ = [
     "ConfigError",
@@ -52,6 +53,7 @@ __all__ = [
     "load_toml",
     "merge_config",
     "parse_host_port",
+    "parse_vmc_target",
     "parse_web_address",
 ]
 
@@ -236,6 +238,12 @@ class ServeConfig:
         ``[HOST:]PORT`` of the operator console (``--web``; 127.0.0.1 unless a token is given).
     web_token : str or None
         Token the console's WebSocket requires; needed to bind another interface.
+    vmc : tuple of str
+        VMC receivers ``HOST[:PORT]`` (default port 39539): ARKit blendshape weights.
+    blend : bool
+        Also send ``/face/blend`` (the weights) and ``/face/blend/names`` to every ``--osc`` target.
+    rig : str or None
+        Blendshape rig file (``.npz``); default the rig authored for the model's layout.
 
     Every numeric field has a range, :data:`OPTION_RANGES`; :meth:`validate`
     checks them and the rest.
@@ -267,6 +275,9 @@ class ServeConfig:
     quiet: bool = False
     web: str | None = None
     web_token: str | None = None
+    vmc: tuple[str, ...] = ()
+    blend: bool = False
+    rig: str | None = None
     config: str | None = field(default=None, compare=False)
 
     def validate(self) -> ServeConfig:
@@ -282,6 +293,8 @@ class ServeConfig:
         for target in self.osc:
             parse_host_port(target, what="--osc", min_port=1)
         check_osc_prefix(self.osc_prefix)
+        for target in self.vmc:
+            parse_vmc_target(target)
         if not self.lsl_name:
             raise ConfigError("lsl_name must not be empty")
         for name in OPTION_RANGES:
@@ -314,8 +327,8 @@ def check_osc_prefix(prefix: str) -> str:
 
 
 _FIELD_TYPES: dict[str, Any] = {f.name: f.type for f in fields(ServeConfig)}
-_TUPLE_FIELDS = {"source", "osc", "allow_sender"}
-_PATH_FIELDS = {"model", "record", "render"}
+_TUPLE_FIELDS = {"source", "osc", "allow_sender", "vmc"}
+_PATH_FIELDS = {"model", "record", "render", "rig"}
 
 
 def _coerce(name: str, value: Any, origin: str) -> Any:
@@ -464,6 +477,15 @@ def parse_host_port(text: str, *, what: str = "address", min_port: int = 0) -> t
     if not min_port <= port <= 65535:
         raise ConfigError(f"{what} {text!r}: port {port} is outside {min_port}..65535")
     return host or "127.0.0.1", port
+
+
+def parse_vmc_target(text: str) -> tuple[str, int]:
+    """``--vmc HOST[:PORT]``: the port defaults to 39539, where a VMC avatar app listens."""
+    if text.count(":") > 1 and not text.startswith("["):
+        text = f"[{text}]"  # a bare IPv6 address
+    if text.endswith("]") or ":" not in text:
+        text = f"{text}:{VMC_MARIONETTE_PORT}"
+    return parse_host_port(text, what="--vmc", min_port=1)
 
 
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")

@@ -1,0 +1,234 @@
+"""Avatar outputs: ARKit-52 blendshape weights per frame, over VMC and ``/face/blend``.
+
+:class:`AvatarOutput` is one sink: it solves each batch's weights once
+(:meth:`facestream.calibration.rig.Rig.solve_displacements` on the markers'
+displacement from the session's rest pose), has
+:mod:`facestream.protocol.vmc` encode them, and hands the datagrams to
+:class:`facestream.service.osc_output.OscTargetSink` receivers: the same
+connected UDP endpoint, bounded drop-oldest queue and error counting as the
+OSC output, so a stalled or absent avatar app costs dropped frames, never a
+stalled stream.
+
+* ``--vmc HOST[:PORT]`` (default port 39539): the VMC bundles of each frame.
+* ``--blend``: ``/face/blend`` to every ``--osc`` target, and
+  ``/face/blend/names`` before the first frame and every
+  :data:`NAMES_EVERY_S` seconds after, for receivers that join late.
+
+Held frames (the pipeline repeats the last good frame) are not solved again:
+they repeat the last weights, and VMC's ``/VMC/Ext/OK`` reports tracking
+status 0 for them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+
+import numpy as np
+from facestream.calibration.model_file import RegionModelFile
+from facestream.calibration.rig import Rig, RigFileError
+from facestream.protocol.clock import CaptureClock
+from facestream.protocol.errors import LocalProtocolError
+from facestream.protocol.vmc import BlendOscEncoder, VmcBlendEncoder
+from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_vmc_target
+from facestream.service.osc_output import OscTargetSink
+from facestream.service.results import FLAG_HELD, BatchResult
+from facestream.service.status import LatencyRecorder, SinkStatus
+from numpy.typing import NDArray
+
+__all__ = ["NAMES_EVERY_S", "AvatarOutput", "load_rig_for_model"]
+
+NAMES_EVERY_S = 3.0
+"""Seconds between repeats of ``/face/blend/names``."""
+
+
+def load_rig_for_model(path: str | None, model: RegionModelFile) -> Rig:
+    """The rig file at ``path``, or the default rig on the model's layout.
+
+    Raises
+    ------
+    ServeError
+        Unreadable rig, or a rig on other markers than the model's layout.
+    """
+    try:
+        if path is None:
+            from facestream.calibration.rig_default import default_rig
+
+            rig = default_rig(model.layout)
+        else:
+            rig = Rig.load(path)
+    except RigFileError as exc:
+        raise ServeError(str(exc)) from None
+    if rig.marker_names != model.layout.names:
+        raise ServeError(
+            f"rig {path or 'default'} is on layout {rig.layout_name!r} ({rig.n_markers} "
+            f"markers), not the model's {model.layout.name!r}"
+        )
+    return rig
+
+
+class AvatarOutput:
+    """Blendshape weights of every frame to VMC and ``/face/blend`` receivers.
+
+    Parameters
+    ----------
+    model : RegionModelFile
+        Supplies the session's rest pose.
+    rig : Rig
+        On the model's layout.
+    vmc_targets, blend_targets : list of OscTargetSink
+        Not yet started; :meth:`start` opens them.
+    prefix : str
+        Address prefix of ``/face/blend``.
+    bundles : bool
+        ``/face/blend`` in a bundle timed at the capture time, or bare.
+    wall_clock_s, monotonic_s : callable
+        Clocks for the timetags and the names repeat; tests pass their own.
+    """
+
+    def __init__(
+        self,
+        model: RegionModelFile,
+        rig: Rig,
+        *,
+        vmc_targets: list[OscTargetSink],
+        blend_targets: list[OscTargetSink],
+        prefix: str = "/face",
+        bundles: bool = True,
+        wall_clock_s: Callable[[], float] = time.time,
+        monotonic_s: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.rig = rig
+        self.rest_mm = np.array(model.rest_positions_mm, dtype=np.float64)
+        self.vmc_targets = vmc_targets
+        self.blend_targets = blend_targets
+        try:
+            self.vmc = VmcBlendEncoder(rig.names)
+            self.blend = BlendOscEncoder(rig.names, prefix=prefix, bundle=bundles)
+        except LocalProtocolError as exc:
+            raise ServeError(f"rig names: {exc}") from None
+        self.clock = CaptureClock()
+        self._wall_clock_s = wall_clock_s
+        self._monotonic_s = monotonic_s
+        self._names_due_s = -np.inf
+        self._last_weights = np.zeros(rig.n_shapes)
+        self._first_device_us: int | None = None
+        self.encode_errors = 0
+        self.last_error = ""
+
+    @classmethod
+    def from_config(
+        cls, config: ServeConfig, model: RegionModelFile, *, latency: LatencyRecorder | None
+    ) -> AvatarOutput | None:
+        """The sink ``--vmc``/``--blend`` ask for, or None when neither is given."""
+        blend_to = config.osc if config.blend else ()
+        if not config.vmc and not blend_to:
+            return None
+        rig = load_rig_for_model(config.rig, model)
+        vmc = []
+        for text in config.vmc:
+            host, port = parse_vmc_target(text)
+            sink = OscTargetSink(host, port, queue_size=config.queue_size)
+            sink.name = f"vmc {host}:{port}"
+            vmc.append(sink)
+        blend = []
+        for text in blend_to:
+            host, port = parse_host_port(text, what="--osc", min_port=1)
+            sink = OscTargetSink(host, port, queue_size=config.queue_size)
+            sink.name = f"blend {host}:{port}"
+            blend.append(sink)
+        if vmc and latency is not None and not config.osc:
+            vmc[0].latency = latency  # the first output records latency, once a frame
+        return cls(
+            model, rig, vmc_targets=vmc, blend_targets=blend, prefix=config.osc_prefix,
+            bundles=config.osc_bundles,
+        )
+
+    @property
+    def targets(self) -> list[OscTargetSink]:
+        return self.vmc_targets + self.blend_targets
+
+    def weights_of(self, batch: BatchResult) -> NDArray[np.float64]:
+        """The (N, S) weights of a batch; held frames repeat the last weights."""
+        n = batch.count
+        held = (batch.flags[:n] & FLAG_HELD) != 0
+        out = np.empty((n, self.rig.n_shapes))
+        live = np.flatnonzero(~held)
+        if len(live):
+            out[live] = self.rig.solve_displacements(batch.positions_mm[live] - self.rest_mm)
+        last = self._last_weights
+        for i in range(n):
+            if held[i]:
+                out[i] = last
+            else:
+                last = out[i]
+        self._last_weights = np.array(last)
+        return out
+
+    def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
+        n = batch.count
+        try:
+            weights = self.weights_of(batch)
+            device_us = batch.device_times_us[:n]
+            if self._first_device_us is None:
+                self._first_device_us = int(device_us[0])
+            tags = self.clock.capture_times_s(device_us, self._wall_clock_s())
+            vmc_lists: list[list[bytes]] = []
+            if self.vmc_targets:
+                vmc_lists = self.vmc.encode_batch(
+                    weights,
+                    times_s=(device_us - self._first_device_us) * 1e-6,
+                    timetags_s=tags,
+                    tracking=(batch.flags[:n] & FLAG_HELD) == 0,
+                )
+            blend_lists: list[list[bytes]] = []
+            if self.blend_targets:
+                blend_lists = [[d] for d in self.blend.encode_batch(weights, timetags_s=tags)]
+                now = self._monotonic_s()
+                if now >= self._names_due_s:
+                    self._names_due_s = now + NAMES_EVERY_S
+                    blend_lists[0].insert(0, self.blend.names_message)
+        except Exception as exc:  # a solver or encoder bug must not stop the stream
+            self.encode_errors += n
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return
+        for t in self.vmc_targets:
+            t.offer_batch(vmc_lists, receive_ns)
+        for t in self.blend_targets:
+            t.offer_batch(blend_lists, receive_ns)
+
+    async def start(self) -> None:
+        for t in self.targets:
+            try:
+                await t.start()
+            except OSError as exc:
+                raise ServeError(f"{t.name}: cannot create the endpoint ({exc})") from None
+
+    async def run(self) -> None:
+        """Drain every receiver's queue (one task each) until cancelled."""
+        async with asyncio.TaskGroup() as tg:
+            for t in self.targets:
+                tg.create_task(t.run())
+
+    def drain(self, deadline_s: float) -> None:
+        """Send what is queued until the ``perf_counter`` deadline (end of a replay)."""
+        for t in self.targets:
+            while t.queue and t.transport is not None and not t.paused:
+                if time.perf_counter() >= deadline_s:
+                    return
+                t.send_queued()
+
+    def close(self) -> None:
+        for t in self.targets:
+            t.close()
+
+    def statuses(self) -> list[SinkStatus]:
+        out = [t.status() for t in self.targets]
+        if self.encode_errors and out:
+            first = out[0]
+            out[0] = SinkStatus(
+                first.name, first.sent, first.dropped, first.errors + self.encode_errors,
+                f"solve/encode errors {self.encode_errors} ({self.last_error})",
+            )
+        return out

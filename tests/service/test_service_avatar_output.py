@@ -1,0 +1,85 @@
+"""The avatar sink: held frames, an absent receiver, the --vmc target, the rig's layout."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+import numpy as np
+import pytest
+from facestream.calibration.rig_default import default_rig
+from facestream.service.avatar_output import AvatarOutput, load_rig_for_model
+from facestream.service.config import ConfigError, ServeConfig, ServeError, parse_vmc_target
+from facestream.service.osc_output import OscTargetSink
+from facestream.service.pipeline import FramePipeline
+from facestream.service.results import FLAG_HELD
+from pythonosc.osc_bundle import OscBundle
+from service_helpers import (
+    build_model,
+    make_frame,
+)
+
+
+def _batch_with_held_frame(model):
+    pipeline = FramePipeline(model)
+    batch = pipeline.process_frame(make_frame(model, 5))
+    first = np.array(batch.positions_mm[0])
+    batch = pipeline.process_frame(make_frame(model, 6))
+    return first, batch
+
+
+def test_held_frames_repeat_the_last_weights_and_report_tracking_lost() -> None:
+    model = build_model(head=())
+    rig = default_rig(model.layout)
+    out = AvatarOutput(model, rig, vmc_targets=[], blend_targets=[])
+    first, batch = _batch_with_held_frame(model)
+    batch.positions_mm[0] = first
+    w_first = out.weights_of(batch)
+    batch.flags[0] |= FLAG_HELD
+    batch.positions_mm[0] += 5.0  # a held frame's markers are not solved again
+    w_held = out.weights_of(batch)
+    np.testing.assert_array_equal(w_held, w_first)
+    (bundles,) = out.vmc.encode_batch(w_held, times_s=[0.0], timetags_s=[1e9], tracking=[False])
+    assert list(OscBundle(bundles[0]))[0].params == [1, 3, 0, 0]
+
+
+def test_unreachable_vmc_receiver_counts_errors_and_the_stream_goes_on() -> None:
+    async def go() -> int:
+        model = build_model(head=())
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()  # nobody listens there now: ICMP port unreachable
+        sink = OscTargetSink("127.0.0.1", port)
+        out = AvatarOutput(model, default_rig(model.layout), vmc_targets=[sink], blend_targets=[])
+        await out.start()
+        pipeline = FramePipeline(model)
+        for i in range(20):
+            out.offer_batch(pipeline.process_frame(make_frame(model, i)), np.zeros(1, np.int64))
+            await asyncio.sleep(0.005)
+        out.close()
+        (status,) = out.statuses()
+        return status.errors
+
+    assert asyncio.run(go()) > 0
+
+
+def test_vmc_target_default_port_and_refusals() -> None:
+    assert parse_vmc_target("127.0.0.1") == ("127.0.0.1", 39539)
+    assert parse_vmc_target("localhost:39540") == ("localhost", 39540)
+    assert parse_vmc_target("::1") == ("::1", 39539)
+    assert parse_vmc_target("[::1]:9000") == ("::1", 9000)
+    with pytest.raises(ConfigError, match=r"--vmc '127.0.0.1:0': port 0 is outside 1..65535"):
+        ServeConfig(model="m", source=("udp://127.0.0.1:0",), vmc=("127.0.0.1:0",)).validate()
+
+
+def test_a_rig_on_another_layout_is_refused(tmp_path) -> None:
+    model = build_model(head=())
+    rig = default_rig()
+    from facestream.calibration.rig import Rig
+
+    other = Rig(rig.names, rig.displacements_mm[:, :50], rig.rest_positions_mm[:50],
+                rig.marker_names[:50], "face50")
+    other.save(tmp_path / "r.npz")
+    with pytest.raises(ServeError, match="is on layout 'face50' \\(50 markers\\)"):
+        load_rig_for_model(str(tmp_path / "r.npz"), model)
