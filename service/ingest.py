@@ -103,7 +103,7 @@ class Ingest:
         # server (a bridge, the kernel's socket buffer), which the
         # receive -> send latency cannot see.
         self.device_clock = CaptureClock()
-        self.device_latency = LatencyRecorder()
+        self.device_latency = LatencyRecorder(resolution_us=100)  # spans 10 s
 
     def restart_clock(self) -> None:
         """Count receive times from now (the recorder's header is stamped now)."""

@@ -153,9 +153,18 @@ class LogWriter:
         if self._file.closed:
             raise LogFileError(f"{self.path}: append() after close()")
         data = memoryview(encode_record(receive_time_us, bytes(payload)))
-        while data:  # a raw write may be short; finish the record before returning
-            written = self._file.write(data)
-            data = data[written or 0 :]
+        start = self._file.tell()
+        try:
+            while data:  # a raw write may be short; finish the record before returning
+                written = self._file.write(data)
+                data = data[written or 0 :]
+        except OSError:
+            # A full disk cut the record short: take it back, so that once
+            # space returns the log goes on with whole records only.
+            with contextlib.suppress(OSError):
+                self._file.truncate(start)
+                self._file.seek(start)
+            raise
         self.records += 1
         if self._flush_interval_s is not None:
             now = time.monotonic()

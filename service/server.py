@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import signal
 import sys
 import time
@@ -39,8 +40,9 @@ from typing import TextIO
 
 from facestream.calibration.model_file import ModelFileError, RegionModelFile, load_model
 from facestream.protocol.replay_log import LogHeader
+from facestream.service.avatar_output import AvatarOutput
 from facestream.service.blas import limit_blas_threads
-from facestream.service.config import ServeConfig, ServeError, parse_host_port
+from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_web_address
 from facestream.service.console import OperatorConsole
 from facestream.service.ingest import Ingest
 from facestream.service.logfile import LogFileError, open_recording, read_replay
@@ -62,6 +64,7 @@ from facestream.service.status import (
     format_status,
     format_summary,
 )
+from facestream.service.web_console import WebConsoleSink
 
 __all__ = ["ServeSummary", "StreamServer", "build_server", "load_model_for_serving"]
 
@@ -199,6 +202,18 @@ class StreamServer:
         self.ingest = Ingest(
             self.pipeline, self.stats, fanout=self.fanout, sinks=extra_sinks, say=self.say
         )
+        self.avatar = AvatarOutput.from_config(config, model, latency=self.latency)
+        if self.avatar is not None:
+            self.ingest.sinks.append(self.avatar)
+        self.web: WebConsoleSink | None = None
+        if config.web is not None:
+            web_host, web_port = parse_web_address(config.web)
+            self.web = WebConsoleSink(
+                web_host, web_port, model=model, pipeline=self.pipeline, stats=self.stats,
+                latency=self.latency, token=config.web_token, recording=config.record,
+                sink_statuses=lambda: self._snapshot(math.nan, math.nan).sinks,
+            )
+            self.ingest.sinks.append(self.web)
         for spec in self.specs:
             self.sources.append(self._make_source(spec))
         self._record_kind = self._recorded_kind()
@@ -252,6 +267,16 @@ class StreamServer:
                 allow_remote=cfg.allow_remote,
                 allow_senders=cfg.allow_sender,
             )
+        if spec.kind in ("qtm", "natnet"):
+            from facestream.service.natnet_source import NatNetSource
+            from facestream.service.qtm_source import QtmSource
+
+            model = self.model
+            return (QtmSource if spec.kind == "qtm" else NatNetSource)(  # type: ignore[return-value]
+                spec.text, self.ingest, model.layout,
+                needed={"selected": model.selected_ids, "head": model.head_marker_ids},
+                reconnect_min_s=cfg.reconnect_min_s, reconnect_max_s=cfg.reconnect_max_s,
+            )
         if cfg.speed is not None:
             spec = SourceSpec(spec.kind, spec.target, speed=cfg.speed, text=spec.text)
         try:
@@ -265,7 +290,8 @@ class StreamServer:
         )
 
     def _recorded_kind(self) -> str:
-        kinds = {s.kind for s in self.sources}
+        # Sources that decode their own wire (QTM, NatNet) are recorded as v1 UDP packets.
+        kinds = {"udp" if s.kind in ("qtm", "natnet") else s.kind for s in self.sources}
         kinds.discard("replay")
         return kinds.pop() if len(kinds) == 1 else "udp"
 
@@ -286,6 +312,10 @@ class StreamServer:
             sinks.append(self.recorder.status())
         sinks.extend(t.status() for t in self.osc_targets)
         sinks.extend(s.status() for s in self._extra_sinks)
+        if self.avatar is not None:
+            sinks.extend(self.avatar.statuses())
+        if self.web is not None:
+            sinks.append(self.web.status())
         state = self.stats.source_state
         if self.pipeline.last_report is not None and self.pipeline.last_report.missing_selected:
             state += f"; missing {', '.join(self.pipeline.last_report.missing_selected)}"
@@ -324,6 +354,9 @@ class StreamServer:
             frames = self.stats.frames_in
             rate = (frames - last_frames) / max(now - last_t, 1e-9)
             last_frames, last_t = frames, now
+            for source in self.sources:
+                if isinstance(source, UdpSource):
+                    source.refresh_drops()
             self.console.flush_repeats()
             self.console.write_line(format_status(self._snapshot(p50, p99, rate)))
 
@@ -348,6 +381,8 @@ class StreamServer:
                 raise ServeError(
                     f"OSC target {t.host}:{t.port}: cannot create the endpoint ({exc})"
                 ) from None
+        if self.avatar is not None:
+            await self.avatar.start()
         if self.config.record:
             layout = self.model.layout
             header = LogHeader(
@@ -371,6 +406,13 @@ class StreamServer:
             self.say(f"recording every received packet to {self.config.record}")
         if self.renderer is not None:
             self.renderer.start()
+        if self.web is not None:
+            try:
+                await self.web.start()
+            except OSError as exc:
+                raise ServeError(f"--web {self.config.web}: cannot listen ({exc})") from None
+            token = " (token required)" if self.config.web_token else ""
+            self.say(f"operator console at {self.web.url}{token}")
 
     async def run(self, *, install_signals: bool = True) -> ServeSummary:
         """Run until stopped; return (and print) the summary."""
@@ -405,6 +447,8 @@ class StreamServer:
                         tg.create_task(self._run_source(source))
                     for t in self.osc_targets:
                         tg.create_task(t.run())
+                    if self.avatar is not None:
+                        tg.create_task(self.avatar.run())
                     if self.recorder is not None:
                         tg.create_task(self.recorder.run())
                     if self.lsl is not None:
@@ -416,6 +460,9 @@ class StreamServer:
         except* ServeError as eg:
             error = eg.exceptions[0]
             self._stop_reason = self._stop_reason or f"error: {error}"
+            # Through the console, like every line: a stalled output must not
+            # keep a failed server from exiting.
+            self.say(f"error: {error}")
         finally:
             for sig in installed:
                 with contextlib.suppress(Exception):
@@ -437,6 +484,8 @@ class StreamServer:
                     await asyncio.sleep(0.002)
                     continue
                 t.send_queued()
+        if self.avatar is not None:
+            self.avatar.drain(deadline)
         if self.recorder is not None:
             self.recorder.close()
         if self.renderer is not None:
@@ -446,6 +495,10 @@ class StreamServer:
         await asyncio.sleep(0)
         for t in self.osc_targets:
             t.close()
+        if self.avatar is not None:
+            self.avatar.close()
+        if self.web is not None:
+            await self.web.close()
         self.summary = self._make_summary()
         self.console.write_line(self.summary.text)
         # Off the loop: a stalled stream may take the whole timeout.

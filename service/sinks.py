@@ -351,7 +351,11 @@ class LslSink:
         queue_size: int = 256,
         allow_remote: bool = False,
     ) -> None:
-        self.config_note = use_local_lsl_config() if not allow_remote else "lab LSL config"
+        self._config_path: str | None = None
+        if allow_remote:
+            self.config_note = "lab LSL config"
+        else:
+            self.config_note, self._config_path = use_local_lsl_config()
         import pylsl  # optional: only a server with --lsl needs liblsl
 
         self._pylsl: ModuleType = pylsl
@@ -395,6 +399,13 @@ class LslSink:
     def close(self) -> None:
         with contextlib.suppress(Exception):
             del self.outlet
+        if self._config_path is not None:
+            # liblsl read the file at its first use; it is not needed again.
+            with contextlib.suppress(OSError):
+                os.unlink(self._config_path)
+            if os.environ.get("LSLAPICFG") == self._config_path:
+                del os.environ["LSLAPICFG"]
+            self._config_path = None
 
     def status(self) -> SinkStatus:
         return SinkStatus(self.name, self.sent, self.queue.dropped, self.errors)
@@ -411,7 +422,7 @@ KnownPeers = {127.0.0.1}
 """
 
 
-def use_local_lsl_config() -> str:
+def use_local_lsl_config() -> tuple[str, str | None]:
     """Point liblsl at a configuration that keeps the stream on this machine.
 
     liblsl reads its configuration once, from the file named by the
@@ -426,13 +437,15 @@ def use_local_lsl_config() -> str:
 
     Returns
     -------
-    str
+    note : str
         What was done, for the status line.
+    path : str or None
+        The file written (the sink removes it when it closes), or None.
     """
     if os.environ.get("LSLAPICFG"):
-        return f"LSLAPICFG={os.environ['LSLAPICFG']} (kept)"
+        return f"LSLAPICFG={os.environ['LSLAPICFG']} (kept)", None
     fd, path = tempfile.mkstemp(prefix="facestream-lsl-", suffix=".cfg")
     with os.fdopen(fd, "w") as f:
         f.write(LOCAL_LSL_CONFIG)
     os.environ["LSLAPICFG"] = path
-    return f"local-only LSL config {path}"
+    return f"local-only LSL config {path}", path

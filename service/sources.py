@@ -43,6 +43,7 @@ import asyncio
 import contextlib
 import ipaddress
 import socket
+import struct
 import sys
 import time
 import urllib.parse
@@ -330,11 +331,13 @@ class SerialSource:
 # --------------------------------------------------------------------------- UDP
 
 
-# Linux's SO_RXQ_OVFL (socket(7)): each received datagram carries, as
-# ancillary data, the socket's running count of datagrams the kernel dropped
-# because the receive buffer was full. Python's socket module does not name it.
-_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
-_CMSG_SPACE = socket.CMSG_SPACE(4)
+# Linux's SO_MEMINFO (sock_diag(7)): nine u32 counters of the socket, the
+# last (SK_MEMINFO_DROPS) the datagrams the kernel dropped because the receive
+# buffer was full. Read with getsockopt, it is exact at any moment, also after
+# the last datagram that got through (SO_RXQ_OVFL, stamped on each received
+# datagram, misses drops after it). Python's socket module does not name it.
+_SO_MEMINFO = 55 if sys.platform.startswith("linux") else None
+_MEMINFO = struct.Struct("=9I")
 _MAX_DATAGRAM = 65535
 
 
@@ -371,9 +374,9 @@ class UdpSource:
 
     Each wake-up of the loop drains what the socket holds (up to
     ``max_batch``) and hands it to the handler as one batch, as the serial
-    source does with a chunk. The kernel's drop counter (SO_RXQ_OVFL, Linux)
-    is read from every datagram and kept in ``kernel_drops`` and in the
-    server's stats.
+    source does with a chunk. The kernel's drop counter (SO_MEMINFO, Linux)
+    is read after each wake-up, on every status tick (:meth:`refresh_drops`)
+    and when the source stops, into ``kernel_drops`` and the server's stats.
     """
 
     def __init__(
@@ -427,9 +430,6 @@ class UdpSource:
                 sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.receive_buffer_bytes)
             self.granted_buffer_bytes = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-            if _SO_RXQ_OVFL is not None:
-                with contextlib.suppress(OSError):
-                    sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
             sock.bind(sockaddr)
         except OSError:
             sock.close()
@@ -444,23 +444,33 @@ class UdpSource:
         allowed = self.allowed_senders
         for _ in range(self.max_batch):
             try:
-                data, ancdata, _flags, addr = sock.recvmsg(_MAX_DATAGRAM, _CMSG_SPACE)
+                data, addr = sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 self.errors += 1
                 break
-            for level, kind, value in ancdata:
-                if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
-                    drops = int.from_bytes(value[:4], sys.byteorder)
-                    self.stats.kernel_drops += drops - self.kernel_drops
-                    self.kernel_drops = drops
             if allowed is not None and not self._sender_allowed(addr[0], allowed):
                 self.stats.rejected_senders += 1
                 continue
             payloads.append(data)
         if payloads:
             self.handler.on_batch(self.kind, payloads, time.perf_counter_ns(), self.name)
+        self.refresh_drops()
+
+    def refresh_drops(self) -> None:
+        """Read the kernel's count of datagrams dropped for a full receive buffer."""
+        sock = self._sock
+        if sock is None or _SO_MEMINFO is None:
+            return
+        try:
+            info = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
+        except OSError:  # an older kernel: no counter to read
+            return
+        drops = _MEMINFO.unpack(info)[8]
+        if drops != self.kernel_drops:
+            self.stats.kernel_drops += drops - self.kernel_drops
+            self.kernel_drops = drops
 
     def _sender_allowed(self, host: str, allowed: frozenset[object]) -> bool:
         ok = self._allowed_text.get(host)
@@ -491,6 +501,7 @@ class UdpSource:
             await asyncio.Event().wait()  # until cancelled
         finally:
             loop.remove_reader(sock.fileno())
+            self.refresh_drops()  # drops after the last datagram count too
             self._sock = None
             sock.close()
 

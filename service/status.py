@@ -46,9 +46,15 @@ class LatencyRecorder:
     ----------
     window : int
         Size of the ring of recent samples used for the status line.
+    resolution_us : int
+        Width of a histogram bin; the histogram spans ``100,000 * resolution_us``
+        (100 ms at the default 1 µs; a queue in front of the server needs
+        seconds: 100 µs bins span 10 s).
     """
 
-    def __init__(self, window: int = 8192) -> None:
+    def __init__(self, window: int = 8192, *, resolution_us: int = 1) -> None:
+        self._res = float(resolution_us)
+        self._inv_res = 1.0 / self._res
         self._ring = np.zeros(window)
         self._window = window
         self._pos = 0
@@ -68,7 +74,7 @@ class LatencyRecorder:
         if self._filled < self._window:
             self._filled += 1
         self._since_status += 1
-        b = int(us)
+        b = int(us * self._inv_res)
         self.hist[b if b < _HIST_MAX_US else _HIST_MAX_US] += 1
         self.count += 1
         if us > self.max_us:
@@ -93,7 +99,7 @@ class LatencyRecorder:
             self._pos = (pos + count) % w
         self._filled = min(w, self._filled + count)
         self._since_status += count
-        bins = np.minimum(lat_us.astype(np.int64), _HIST_MAX_US)
+        bins = np.minimum((lat_us * self._inv_res).astype(np.int64), _HIST_MAX_US)
         np.add.at(self.hist, bins, 1)
         self.count += count
         top = float(lat_us.max())
@@ -118,7 +124,7 @@ class LatencyRecorder:
         return float(p50), float(p99), n
 
     def session_percentiles(self, qs: tuple[float, ...] = (50.0, 99.0)) -> list[float]:
-        """Percentiles (µs, 1 µs resolution, upper bin edge) over the whole run."""
+        """Percentiles (µs, at the histogram's resolution, upper bin edge) over the whole run."""
         if self.count == 0:
             return [math.nan for _ in qs]
         cum = np.cumsum(self.hist)
@@ -126,11 +132,12 @@ class LatencyRecorder:
         for q in qs:
             rank = max(1, math.ceil(q / 100.0 * self.count))
             b = int(np.searchsorted(cum, rank))
-            out.append(min(float(b + 1), self.max_us) if b < _HIST_MAX_US else self.max_us)
+            edge = (b + 1) * self._res
+            out.append(min(edge, self.max_us) if b < _HIST_MAX_US else self.max_us)
         return out
 
     def session_values(self) -> NDArray[np.int64]:
-        """The histogram counts (bin i = [i, i+1) µs; the last bin is ≥ 100 ms)."""
+        """The histogram counts (bin i = [i, i+1) resolutions; the last bin is the overflow)."""
         return self.hist
 
 

@@ -174,6 +174,19 @@ def register(subparsers: Any) -> None:
         metavar="TOKEN",
         help="token the console's WebSocket requires (needed to bind another interface)",
     )
+    p.add_argument(
+        "--vmc",
+        action="append",
+        metavar="HOST[:PORT]",
+        help="send ARKit blendshape weights over VMC to an avatar app (repeatable; port 39539)",
+    )
+    p.add_argument(
+        "--blend",
+        action="store_const",
+        const=True,
+        help="also send /face/blend (the blendshape weights) and /face/blend/names to --osc",
+    )
+    p.add_argument("--rig", metavar="RIG", help="blendshape rig file (default: the layout's own)")
     p.set_defaults(func=run)
 
 
@@ -189,8 +202,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         summary = asyncio.run(server.run())
-    except ServeError as exc:
-        print(f"facestream serve: error: {exc}", file=sys.stderr)
+    except ServeError:  # the server said it through its console (never blocking)
         return 1
     # The stream ran, but the recording of it is incomplete: a script that
     # records a trial must be able to tell (the summary printed which part).

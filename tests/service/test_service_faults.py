@@ -113,12 +113,6 @@ def test_once_the_output_moves_again_the_operator_reads_the_folded_repeats(
     assert "repeats folded" in text.split("facestream serve stopped:")[-1]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "service/commands/serve.py run() prints the ServeError with print(file=sys.stderr) "
-    "after the server's console has closed: with the output stalled, that print blocks "
-    "until someone reads the pipe (measured: still running after 10 s, rc 1 as soon as "
-    "the pipe was read). The line should go through server.console before it closes "
-    "(the summary already says 'stopped: error: ...')"))
 @pytest.mark.slow
 def test_a_server_error_with_a_stalled_output_still_exits(model_file: Path) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
@@ -224,13 +218,6 @@ async def test_datagrams_the_kernel_drops_are_counted_by_the_udp_source() -> Non
 
 @pytest.mark.asyncio
 @pytest.mark.skipif(not LINUX, reason="the kernel drop counter (SO_RXQ_OVFL) is Linux only")
-@pytest.mark.xfail(strict=True, reason=(
-    "UdpSource learns the drop count only from SO_RXQ_OVFL on a datagram it reads, and "
-    "the kernel stamps each datagram with the count at the time it was queued: drops "
-    "after the last datagram that got through (a stream that ends, or stops, while "
-    "dropping) are never counted. getsockopt(SOL_SOCKET, SO_MEMINFO=55, 36 bytes)[8] "
-    "(SK_MEMINFO_DROPS) gives the current count at any time: read it on each status "
-    "tick and when the source stops"))
 async def test_drops_at_the_end_of_a_stream_are_counted_when_the_source_stops() -> None:
     source, received = await _burst_into_a_small_buffer(5000, fence=False)
     assert source.stats.kernel_drops == 5000 - received
@@ -284,11 +271,6 @@ async def test_a_queue_in_front_of_the_server_shows_in_the_latency_against_devic
 
 
 @pytest.mark.asyncio
-@pytest.mark.xfail(strict=True, reason=(
-    "LatencyRecorder's histogram ends at 100 ms (status._HIST_MAX_US) and "
-    "session_percentiles() returns max_us for any percentile in the overflow bin, so "
-    "a queueing delay over 100 ms reports p50 = p99 = max (here ~245 ms for a median of "
-    "~150 ms); the device-latency recorder needs a range of seconds"))
 async def test_the_median_queueing_delay_is_not_reported_as_the_worst() -> None:
     p50_ms, p99_ms = await _held_burst_device_latency_ms()
     assert p50_ms < 200.0 and p50_ms < p99_ms
