@@ -395,6 +395,11 @@ class StreamServer:
                 layout_csv=layout.to_csv_text(),
                 extra={"recorder": "facestream serve"},
             )
+            if Path(self.config.record).exists():
+                raise ServeError(
+                    f"--record: {self.config.record} already exists; facestream never "
+                    "overwrites a recording: choose another file name"
+                )
             try:
                 writer = open_recording(self.config.record, header)
             except LogFileError as exc:

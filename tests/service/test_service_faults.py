@@ -3,7 +3,7 @@
 One test (or a few) per fault of the issue "Never the reason a trial is lost":
 a stalled stdout, kernel UDP drops, gaps in the frame numbers, IPv4-mapped
 senders on a dual-stack socket, racing log creators, a full disk while
-recording, and LSL's sockets. ``docs/fault-matrix.md`` lists every fault with
+recording, and LSL's sockets. the fault matrix in ``docs/service.md`` lists every fault with
 what the operator sees, what is lost, and the test here that shows it.
 
 The subprocess harness (``fault_harness.py``) is also run, for longer and
