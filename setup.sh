@@ -27,7 +27,10 @@ say() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 # chromium: the headless browser of the web console's test (driven by pip's playwright);
 # npm: installs the console's pinned three.js (service/web/package-lock.json).
 DEBIAN_PACKAGES=(python3 python3-venv python3-pip libegl1 libgl1 libgl1-mesa-dri liblo-tools socat
-                 chromium npm)
+                 chromium)
+# npm only where no npm is on PATH: a Node.js from another source (nodesource)
+# ships its own npm and conflicts with Debian's package.
+command -v npm >/dev/null 2>&1 || DEBIAN_PACKAGES+=(npm)
 if command -v dpkg-query >/dev/null 2>&1; then
   missing=()
   for pkg in "${DEBIAN_PACKAGES[@]}"; do
