@@ -2,9 +2,9 @@
 
 The sink. :class:`WebConsoleSink` is one more ``offer_batch`` sink of
 :class:`facestream.service.ingest.Ingest`. With no browser connected it
-returns at once. Otherwise it copies the batch's newest frame, and a loop
-timer encodes the newest copy (:mod:`facestream.protocol.console_frames`) at
-most ``max_rate_hz`` times a second, after the OSC datagrams of the tick have
+returns at once. Otherwise it remembers the batch, and a loop timer encodes
+its newest frame (:mod:`facestream.protocol.console_frames`) at most
+``max_rate_hz`` times a second, after the OSC datagrams of the tick have
 gone, into every client's one-message slot: the newest frame wins, and a
 message that replaces one not yet sent is counted as dropped. Each client
 has its own writer task, so a stalled browser (its TCP window full,
@@ -28,7 +28,6 @@ import hmac
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -67,19 +66,6 @@ HEALTH_NAMES = (
 )
 WEB_DIR = Path(str(files("facestream.service") / "web"))
 _THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
-
-
-@dataclass(frozen=True, eq=False)
-class _Pending:
-    """The newest frame, copied, until the next send."""
-
-    frame_number: int
-    device_time_us: int
-    flags: int
-    markers_mm: NDArray[np.float64]
-    states: NDArray[np.uint8]
-    mesh: NDArray[np.float64] | None  # (V, 3) vertices, or (k, 3) displacements
-    mesh_is_vertices: bool
 
 
 class _Client:
@@ -181,7 +167,7 @@ class WebConsoleSink:
         self._info = encode_console_info(ConsoleInfo(self._health_names, self.context))
         self._runner: web.AppRunner | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._pending: _Pending | None = None
+        self._batch: BatchResult | None = None
         self._flush_handle: asyncio.TimerHandle | None = None
         self._tasks: set[asyncio.Task[None]] = set()
 
@@ -284,51 +270,43 @@ class WebConsoleSink:
 
     # ------------------------------------------------------------ the sink
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
-        """Keep a copy of the batch's newest frame; it is sent at most ``max_rate_hz``.
+        """Remember the batch; its newest frame is sent at most ``max_rate_hz`` times a second.
 
-        Nothing is encoded here: a copy of one frame (about 1.4 kB for 57
-        markers) costs a few µs, and the encoding runs from a loop timer,
-        after the OSC datagrams of this tick have gone.
+        Nothing is copied or encoded here (a replay at speed 0 offers tens of
+        thousands of batches a second): a loop timer reads the batch when it
+        is due. The pipeline's buffers hold the newest frame until its next
+        ``process_batch``, which runs inside a transport callback, never
+        between the callbacks where the timer runs; ``Ingest.warm`` rewrites
+        them with the values they hold.
         """
         if not self.clients:
             return
-        i = batch.count - 1
-        flags = int(batch.flags[i])
-        n_missing = int(batch.n_missing[i])
-        disp: NDArray[np.float64] | None = None
-        if batch.mesh_t_mm is not None:
-            disp = batch.mesh_t_mm[i].T.copy()  # already computed: (V, 3)
-        elif batch.has_mesh:
-            disp = batch.disp_selected_mm[i].copy()  # the mesh is computed when sent
-        self._pending = _Pending(
-            int(batch.frame_numbers[i]),
-            int(batch.device_times_us[i]),
-            int(wire_flags((flags,), (n_missing,))[0]),
-            batch.positions_mm[i].copy(),
-            self._states(i, flags, n_missing),
-            disp,
-            batch.mesh_t_mm is not None,
-        )
+        self._batch = batch
         if self._flush_handle is None and self._loop is not None:
             wait_ns = self._last_send_ns + self._min_gap_ns - time.perf_counter_ns()
             self._flush_handle = self._loop.call_later(max(0.0, wait_ns * 1e-9), self._flush)
 
     def _flush(self) -> None:
         self._flush_handle = None
-        frame, self._pending = self._pending, None
-        if frame is None or not self.clients:
+        batch, self._batch = self._batch, None
+        if batch is None or not self.clients:
             return
         now = time.perf_counter_ns()
         self._last_send_ns = now
         if now - self._last_health_ns >= self._health_gap_ns:
             self._refresh_health(now)
-        vertices = frame.mesh
-        if vertices is not None and not frame.mesh_is_vertices:
-            vertices = self.pipeline._mesh_of(vertices).T  # (3, V) -> (V, 3)
+        i = batch.count - 1
+        flags = int(batch.flags[i])
+        n_missing = int(batch.n_missing[i])
         try:
             message = encode_console_frame(
-                frame.frame_number, frame.device_time_us, frame.flags, frame.markers_mm,
-                frame.states, self._health, vertices_mm=vertices,
+                int(batch.frame_numbers[i]),
+                int(batch.device_times_us[i]),
+                int(wire_flags((flags,), (n_missing,))[0]),
+                batch.positions_mm[i],
+                self._states(i, flags, n_missing),
+                self._health,
+                vertices_mm=batch.mesh_vertices_mm(i),
             )
         except LocalProtocolError:
             self.errors += 1

@@ -113,12 +113,18 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
             centre = (slice(h // 4, 3 * h // 4), slice(w // 4, 3 * w // 4))
             assert np.abs(shot_a[centre] - shot_b[centre]).max() > 0, "the face does not move"
 
-            # The occluded marker is shown as occluded (filled from the others).
-            await _wait(page, f"document.querySelector('#markers li[data-marker="
-                              f"\"{occluded_name}\"]')?.dataset.state === 'filled'")
-            measured = await page.locator("#markers li[data-state='measured']").count()
-            assert measured == len(model.selected_ids) - 1
-            assert await page.text_content("#frame-state") == "filled 1"
+            # The occluded marker is shown as occluded (filled from the others), the
+            # others as measured: one condition, read at one instant (the replay
+            # hides the marker in every other second).
+            k = len(model.selected_ids)
+            await _wait(page, f"""(() => {{
+                const items = [...document.querySelectorAll('#markers li')];
+                const filled = items.filter(li => li.dataset.state === 'filled');
+                const measured = items.filter(li => li.dataset.state === 'measured');
+                return filled.length === 1 && filled[0].dataset.marker === {occluded_name!r}
+                    && measured.length === {k - 1}
+                    && document.getElementById('frame-state').textContent === 'filled 1';
+            }})()""")
 
             target = os.environ.get("FACESTREAM_CONSOLE_SCREENSHOT")
             if target:
