@@ -323,6 +323,9 @@ class QtmSource:
                 # QTM restarted: its counter starts again; a new sequence, not 1000s late frames.
                 self._epoch += 1
                 self._state(f"QTM frame counter restarted at {number} (was {self._last_frame})")
+            warning = unit_warning(xyz[mapping.columns])
+            if warning:
+                self._state(f"UNITS? {warning}")
         self._last_frame = number
         run = ArrayRun(
             mapping.ids,
@@ -332,6 +335,22 @@ class QtmSource:
         )
         key = self.name if not self._epoch else f"{self.name} #{self._epoch}"
         self.handler.on_runs(key, (run,), receive_ns)
+
+
+def unit_warning(xyz_mm: np.ndarray) -> str:
+    """A warning when a frame's markers span less than a face could: metres sent as mm.
+
+    A face's markers span 100 mm or more; the same positions in metres span
+    0.1. Less than 2 "mm" across every finite marker means the wrong unit.
+    """
+    finite = xyz_mm[np.isfinite(xyz_mm).all(axis=1)]
+    if finite.shape[0] < 3:
+        return ""
+    span = float(np.max(finite.max(axis=0) - finite.min(axis=0)))
+    if span >= 2.0:
+        return ""
+    return (f"the markers span only {span:.3g} mm: the system seems to stream metres, "
+            "not mm (set its unit to mm); the reconstruction will be wrong")
 
 
 def describe_label_change(old: Sequence[str], new: Sequence[str]) -> str:

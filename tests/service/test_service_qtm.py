@@ -214,3 +214,14 @@ async def test_emulate_command_streams_to_the_real_client():
     assert rc == 0 and "end of take: 327 frames sent" in stderr
     assert [n for n, _ in got] == list(range(1, 328))
     assert all(np.all(np.isnan(xyz[column])) for _, xyz in got)
+
+
+@pytest.mark.asyncio
+async def test_serve_says_when_qtm_streams_metres(model):
+    take = take_of_model(model, 100000)
+    metres = EmulatedTake(take.labels, take.positions_mm / 1000, take.rate_hz)
+    async with asyncio.timeout(TIMEOUT_S), emulator(metres, loop=True) as (_, port), \
+            running_server(model, sources=(f"qtm://127.0.0.1:{port}",)) as srv:
+        warning = await srv.wait_for_line(lambda line: "UNITS?" in line)
+        await srv.wait_for_frames(5)  # and it keeps running
+    assert "seems to stream metres" in warning[0]
