@@ -10,6 +10,9 @@ OSC output, so a stalled or absent avatar app costs dropped frames, never a
 stalled stream.
 
 * ``--vmc HOST[:PORT]`` (default port 39539): the VMC bundles of each frame.
+* ``--livelink HOST[:PORT]`` (default port 11111): one Unreal Live Link Face
+  datagram a frame (:mod:`facestream.protocol.livelink`), needing the 52
+  ARKit names in Apple's order.
 * ``--blend``: ``/face/blend`` to every ``--osc`` target, and
   ``/face/blend/names`` before the first frame and every
   :data:`NAMES_EVERY_S` seconds after, for receivers that join late.
@@ -27,11 +30,18 @@ from collections.abc import Callable
 
 import numpy as np
 from facestream.calibration.model_file import RegionModelFile
-from facestream.calibration.rig import Rig, RigFileError
+from facestream.calibration.rig import ARKIT_NAMES, Rig, RigFileError
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import LocalProtocolError
+from facestream.protocol.livelink import LiveLinkFaceEncoder
 from facestream.protocol.vmc import BlendOscEncoder, VmcBlendEncoder
-from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_vmc_target
+from facestream.service.config import (
+    ServeConfig,
+    ServeError,
+    parse_host_port,
+    parse_livelink_target,
+    parse_vmc_target,
+)
 from facestream.service.osc_output import OscTargetSink
 from facestream.service.results import FLAG_HELD, BatchResult
 from facestream.service.status import LatencyRecorder, SinkStatus
@@ -77,8 +87,9 @@ class AvatarOutput:
         Supplies the session's rest pose.
     rig : Rig
         On the model's layout.
-    vmc_targets, blend_targets : list of OscTargetSink
-        Not yet started; :meth:`start` opens them.
+    vmc_targets, blend_targets, livelink_targets : list of OscTargetSink
+        Not yet started; :meth:`start` opens them. (OscTargetSink sends any
+        datagrams: the Live Link Face ones too.)
     prefix : str
         Address prefix of ``/face/blend``.
     bundles : bool
@@ -94,6 +105,7 @@ class AvatarOutput:
         *,
         vmc_targets: list[OscTargetSink],
         blend_targets: list[OscTargetSink],
+        livelink_targets: list[OscTargetSink] | None = None,
         prefix: str = "/face",
         bundles: bool = True,
         wall_clock_s: Callable[[], float] = time.time,
@@ -103,6 +115,14 @@ class AvatarOutput:
         self.rest_mm = np.array(model.rest_positions_mm, dtype=np.float64)
         self.vmc_targets = vmc_targets
         self.blend_targets = blend_targets
+        self.livelink_targets = livelink_targets or []
+        self.livelink: LiveLinkFaceEncoder | None = None
+        if self.livelink_targets:
+            if rig.names != ARKIT_NAMES:
+                raise ServeError("--livelink needs a rig with the 52 ARKit names in Apple's order")
+            rate = float(model.rate_hz)
+            num, den = (round(rate), 1) if rate == round(rate) else (round(rate * 1000), 1000)
+            self.livelink = LiveLinkFaceEncoder("facestream", "facestream", num, den)
         try:
             self.vmc = VmcBlendEncoder(rig.names)
             self.blend = BlendOscEncoder(rig.names, prefix=prefix, bundle=bundles)
@@ -123,7 +143,7 @@ class AvatarOutput:
     ) -> AvatarOutput | None:
         """The sink ``--vmc``/``--blend`` ask for, or None when neither is given."""
         blend_to = config.osc if config.blend else ()
-        if not config.vmc and not blend_to:
+        if not config.vmc and not blend_to and not config.livelink:
             return None
         rig = load_rig_for_model(config.rig, model)
         vmc = []
@@ -138,16 +158,24 @@ class AvatarOutput:
             sink = OscTargetSink(host, port, queue_size=config.queue_size)
             sink.name = f"blend {host}:{port}"
             blend.append(sink)
-        if vmc and latency is not None and not config.osc:
-            vmc[0].latency = latency  # the first output records latency, once a frame
+        livelink = []
+        for text in config.livelink:
+            host, port = parse_livelink_target(text)
+            sink = OscTargetSink(host, port, queue_size=config.queue_size)
+            sink.name = f"livelink {host}:{port}"
+            livelink.append(sink)
+        first = (vmc + livelink)[:1]
+        if first and latency is not None and not config.osc:
+            first[0].latency = latency  # the first output records latency, once a frame
         return cls(
-            model, rig, vmc_targets=vmc, blend_targets=blend, prefix=config.osc_prefix,
+            model, rig, vmc_targets=vmc, blend_targets=blend, livelink_targets=livelink,
+            prefix=config.osc_prefix,
             bundles=config.osc_bundles,
         )
 
     @property
     def targets(self) -> list[OscTargetSink]:
-        return self.vmc_targets + self.blend_targets
+        return self.vmc_targets + self.blend_targets + self.livelink_targets
 
     def weights_of(self, batch: BatchResult) -> NDArray[np.float64]:
         """The (N, S) weights of a batch; held frames repeat the last weights."""
@@ -189,6 +217,9 @@ class AvatarOutput:
                 if now >= self._names_due_s:
                     self._names_due_s = now + NAMES_EVERY_S
                     blend_lists[0].insert(0, self.blend.names_message)
+            livelink_lists: list[list[bytes]] = []
+            if self.livelink is not None:
+                livelink_lists = [[d] for d in self.livelink.encode_batch(weights, times_s=tags)]
         except Exception as exc:  # a solver or encoder bug must not stop the stream
             self.encode_errors += n
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -197,6 +228,8 @@ class AvatarOutput:
             t.offer_batch(vmc_lists, receive_ns)
         for t in self.blend_targets:
             t.offer_batch(blend_lists, receive_ns)
+        for t in self.livelink_targets:
+            t.offer_batch(livelink_lists, receive_ns)
 
     async def start(self) -> None:
         for t in self.targets:

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from facestream.protocol.errors import ProtocolError
+from facestream.protocol.livelink import LIVELINK_FACE_PORT
 from facestream.protocol.osc_output import OscOutputLayout
 from facestream.protocol.vmc import VMC_MARIONETTE_PORT
 
@@ -53,6 +54,7 @@ __all__ = [
     "load_toml",
     "merge_config",
     "parse_host_port",
+    "parse_livelink_target",
     "parse_vmc_target",
     "parse_web_address",
 ]
@@ -240,6 +242,8 @@ class ServeConfig:
         Token the console's WebSocket requires; needed to bind another interface.
     vmc : tuple of str
         VMC receivers ``HOST[:PORT]`` (default port 39539): ARKit blendshape weights.
+    livelink : tuple of str
+        Unreal Live Link Face receivers ``HOST[:PORT]`` (default port 11111).
     blend : bool
         Also send ``/face/blend`` (the weights) and ``/face/blend/names`` to every ``--osc`` target.
     rig : str or None
@@ -276,6 +280,7 @@ class ServeConfig:
     web: str | None = None
     web_token: str | None = None
     vmc: tuple[str, ...] = ()
+    livelink: tuple[str, ...] = ()
     blend: bool = False
     rig: str | None = None
     config: str | None = field(default=None, compare=False)
@@ -295,6 +300,8 @@ class ServeConfig:
         check_osc_prefix(self.osc_prefix)
         for target in self.vmc:
             parse_vmc_target(target)
+        for target in self.livelink:
+            parse_livelink_target(target)
         if not self.lsl_name:
             raise ConfigError("lsl_name must not be empty")
         for name in OPTION_RANGES:
@@ -327,7 +334,7 @@ def check_osc_prefix(prefix: str) -> str:
 
 
 _FIELD_TYPES: dict[str, Any] = {f.name: f.type for f in fields(ServeConfig)}
-_TUPLE_FIELDS = {"source", "osc", "allow_sender", "vmc"}
+_TUPLE_FIELDS = {"source", "osc", "allow_sender", "vmc", "livelink"}
 _PATH_FIELDS = {"model", "record", "render", "rig"}
 
 
@@ -481,11 +488,20 @@ def parse_host_port(text: str, *, what: str = "address", min_port: int = 0) -> t
 
 def parse_vmc_target(text: str) -> tuple[str, int]:
     """``--vmc HOST[:PORT]``: the port defaults to 39539, where a VMC avatar app listens."""
+    return _host_default_port(text, VMC_MARIONETTE_PORT, "--vmc")
+
+
+def parse_livelink_target(text: str) -> tuple[str, int]:
+    """``--livelink HOST[:PORT]``: the port defaults to 11111, Unreal's Live Link Face port."""
+    return _host_default_port(text, LIVELINK_FACE_PORT, "--livelink")
+
+
+def _host_default_port(text: str, port: int, what: str) -> tuple[str, int]:
     if text.count(":") > 1 and not text.startswith("["):
         text = f"[{text}]"  # a bare IPv6 address
     if text.endswith("]") or ":" not in text:
-        text = f"{text}:{VMC_MARIONETTE_PORT}"
-    return parse_host_port(text, what="--vmc", min_port=1)
+        text = f"{text}:{port}"
+    return parse_host_port(text, what=what, min_port=1)
 
 
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")

@@ -181,6 +181,12 @@ def register(subparsers: Any) -> None:
         help="send ARKit blendshape weights over VMC to an avatar app (repeatable; port 39539)",
     )
     p.add_argument(
+        "--livelink",
+        action="append",
+        metavar="HOST[:PORT]",
+        help="send Unreal Live Link Face packets of the ARKit weights (repeatable; port 11111)",
+    )
+    p.add_argument(
         "--blend",
         action="store_const",
         const=True,

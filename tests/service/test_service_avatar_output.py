@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import struct
 
 import numpy as np
 import pytest
 from facestream.calibration.rig_default import default_rig
 from facestream.service.avatar_output import AvatarOutput, load_rig_for_model
-from facestream.service.config import ConfigError, ServeConfig, ServeError, parse_vmc_target
+from facestream.service.config import (
+    ConfigError,
+    ServeConfig,
+    ServeError,
+    parse_livelink_target,
+    parse_vmc_target,
+)
 from facestream.service.osc_output import OscTargetSink
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import FLAG_HELD
@@ -83,3 +90,34 @@ def test_a_rig_on_another_layout_is_refused(tmp_path) -> None:
     other.save(tmp_path / "r.npz")
     with pytest.raises(ServeError, match="is on layout 'face50' \\(50 markers\\)"):
         load_rig_for_model(str(tmp_path / "r.npz"), model)
+
+
+def test_livelink_packets_carry_the_solved_weights() -> None:
+    async def go() -> tuple[bytes, np.ndarray]:
+        model = build_model(head=())
+        rig = default_rig(model.layout)
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(5.0)
+        sink = OscTargetSink("127.0.0.1", rx.getsockname()[1])
+        out = AvatarOutput(model, rig, vmc_targets=[], blend_targets=[], livelink_targets=[sink])
+        await out.start()
+        batch = FramePipeline(model).process_frame(make_frame(model, 9))
+        expected = rig.solve(batch.positions_mm[:1], rest_mm=model.rest_positions_mm)[0]
+        out.offer_batch(batch, np.zeros(1, np.int64))
+        packet = await asyncio.get_running_loop().run_in_executor(None, rx.recv, 2048)
+        out.close()
+        rx.close()
+        return packet, expected
+
+    packet, expected = asyncio.run(go())
+    # docs/protocol.md section 8: u8 version, two i32-prefixed strings, time, u8 count, floats.
+    assert packet[0] == 6
+    (n_dev,) = struct.unpack_from(">i", packet, 1)
+    (n_subj,) = struct.unpack_from(">i", packet, 5 + n_dev)
+    pos = 9 + n_dev + n_subj
+    _, _, num, den, count = struct.unpack_from(">ifiiB", packet, pos)
+    assert (num, den, count) == (120, 1, 61)
+    values = struct.unpack_from(">61f", packet, pos + 17)
+    np.testing.assert_allclose(values[:52], expected, atol=1e-6)
+    assert parse_livelink_target("10.0.0.2") == ("10.0.0.2", 11111)
