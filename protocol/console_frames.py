@@ -10,13 +10,13 @@ offset  type    field
 ======  ======  ===============================================================
 0       4s      magic ``b"FSWC"``
 4       u8      version (1)
-5       u8      message type: 1 FRAME, 2 INFO
+5       u8      message type: 1 FRAME, 2 INFO, 3 MESH
 6       u16     h: health values (FRAME), 0 (INFO)
 8       i64     frame number (FRAME), 0 (INFO)
 16      i64     device time, µs (FRAME), 0 (INFO)
 24      u32     flags, :mod:`facestream.protocol.frame_flags` (FRAME); INFO:
                 the byte length of the JSON body
-28      u32     v: mesh vertices (0 without a mesh)
+28      u32     v: mesh vertices (0 without a mesh); MESH: f, triangles
 32      u16     n: markers
 34      u16     k: selected markers
 36      f32     head markers' Kabsch RMS, mm (NaN: not known)
@@ -26,7 +26,9 @@ A FRAME's body is ``health`` float64 (h,), ``markers`` float32 (n, 3) mm,
 ``vertices`` float32 (v, 3) mm, ``states`` u8 (k,): :data:`MEASURED`,
 :data:`FILLED` or :data:`HELD` per selected marker. An INFO's body is UTF-8
 JSON, sent when a client connects and whenever the health names change: the
-context (model id, layout, recording) and the names of the health values.
+context (model id, layout, recording) and the names of the health values. A
+MESH (sent once, after the INFO, when the mesh is on) is the triangles:
+``faces`` u32 (f, 3), vertex indices into every FRAME's ``vertices``.
 """
 
 from __future__ import annotations
@@ -51,17 +53,21 @@ __all__ = [
     "MEASURED",
     "MSG_FRAME",
     "MSG_INFO",
+    "MSG_MESH",
     "ConsoleFrame",
     "ConsoleInfo",
+    "ConsoleMesh",
     "decode_console_message",
     "encode_console_frame",
     "encode_console_info",
+    "encode_console_mesh",
 ]
 
 CONSOLE_MAGIC = b"FSWC"
 CONSOLE_VERSION = 1
 MSG_FRAME = 1
 MSG_INFO = 2
+MSG_MESH = 3
 MEASURED = 0
 """The selected marker was observed in this frame."""
 FILLED = 1
@@ -111,6 +117,13 @@ class ConsoleInfo:
 
     health_names: tuple[str, ...] = ()
     context: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class ConsoleMesh:
+    """The mesh's triangles: ``faces`` (f, 3) uint32 vertex indices."""
+
+    faces: NDArray[np.uint32]
 
 
 def encode_console_frame(
@@ -185,7 +198,20 @@ def encode_console_info(info: ConsoleInfo) -> bytes:
     return header + body
 
 
-def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo:
+def encode_console_mesh(faces: ArrayLike) -> bytes:
+    """The bytes of one MESH message: triangles (f, 3) of vertex indices (0..2**32-1)."""
+    tri = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if tri.size and (tri.min() < 0 or tri.max() > _U32):
+        raise LocalProtocolError("mesh vertex indices must be in 0..2**32-1")
+    if tri.shape[0] > _U32 // 12:
+        raise LocalProtocolError(f"too many triangles ({tri.shape[0]})")
+    header = _HEADER.pack(
+        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_MESH, 0, 0, 0, 0, tri.shape[0], 0, 0, 0.0
+    )
+    return header + tri.astype("<u4").tobytes()
+
+
+def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo | ConsoleMesh:
     """Decode one WebSocket message.
 
     Raises
@@ -207,6 +233,14 @@ def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo:
         raise RemoteProtocolError(f"console version {version} is not 1", CorruptReason.VERSION)
     if kind == MSG_INFO:
         return _decode_info(data, flags)
+    if kind == MSG_MESH:
+        if len(data) != CONSOLE_HEADER_SIZE + 12 * v:
+            raise RemoteProtocolError(
+                f"console MESH of {len(data)} bytes; its header gives {v} triangles",
+                CorruptReason.LENGTH,
+            )
+        tri = np.frombuffer(memoryview(data), dtype="<u4", count=3 * v, offset=CONSOLE_HEADER_SIZE)
+        return ConsoleMesh(tri.reshape(v, 3).astype(np.uint32))
     if kind != MSG_FRAME:
         raise RemoteProtocolError(f"unknown console message type {kind}", CorruptReason.TYPE)
     want = CONSOLE_HEADER_SIZE + 8 * h + 12 * n + 12 * v + k

@@ -42,6 +42,7 @@ from facestream.protocol.console_frames import (
     ConsoleInfo,
     encode_console_frame,
     encode_console_info,
+    encode_console_mesh,
 )
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.frame_flags import FLAG_HELD, wire_flags
@@ -69,13 +70,14 @@ _THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
 
 
 class _Client:
-    """One browser: a one-message slot and the event that wakes its writer."""
+    """One browser: a one-frame slot, the INFO and MESH messages, and its writer's event."""
 
-    __slots__ = ("ws", "slot", "wake", "sent", "dropped")
+    __slots__ = ("ws", "slot", "control", "wake", "sent", "dropped")
 
     def __init__(self, ws: web.WebSocketResponse) -> None:
         self.ws = ws
         self.slot: bytes | None = None
+        self.control: list[bytes] = []  # never dropped: the page needs every one
         self.wake = asyncio.Event()
         self.sent = 0
         self.dropped = 0
@@ -84,6 +86,10 @@ class _Client:
         if self.slot is not None:
             self.dropped += 1
         self.slot = message
+        self.wake.set()
+
+    def put_control(self, message: bytes) -> None:
+        self.control.append(message)
         self.wake.set()
 
 
@@ -165,6 +171,10 @@ class WebConsoleSink:
             "rest_mm": np.round(np.asarray(model.rest_positions_mm), 2).tolist(),
         }
         self._info = encode_console_info(ConsoleInfo(self._health_names, self.context))
+        mesh = model.mesh
+        self._mesh = (
+            encode_console_mesh(mesh.faces) if mesh is not None and pipeline.has_mesh else None
+        )
         self._runner: web.AppRunner | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._batch: BatchResult | None = None
@@ -178,6 +188,7 @@ class WebConsoleSink:
         app.router.add_get("/app.js", self._static("app.js", "text/javascript"))
         app.router.add_get("/vendor/three.module.js", self._three)
         app.router.add_get("/ws", self._websocket)
+        app.router.add_get("/favicon.ico", self._no_icon)
         return app
 
     async def start(self) -> None:
@@ -224,6 +235,9 @@ class WebConsoleSink:
 
         return handler
 
+    async def _no_icon(self, request: web.Request) -> web.StreamResponse:
+        return web.Response(status=204)
+
     async def _three(self, request: web.Request) -> web.StreamResponse:
         if not _THREE.is_file():
             raise web.HTTPNotFound(text="three.js is not installed: run ./setup.sh (npm ci)")
@@ -235,16 +249,22 @@ class WebConsoleSink:
             if not hmac.compare_digest(given.encode(), self.token.encode()):
                 self.refused += 1
                 raise web.HTTPForbidden(text="wrong or missing token")
-        ws = web.WebSocketResponse(max_msg_size=4096)
+        # No permessage-deflate: float32 coordinates barely compress, and
+        # deflating 120 kB of mesh 60 times a second would cost the server's core.
+        ws = web.WebSocketResponse(max_msg_size=4096, compress=False)
         await ws.prepare(request)
         client = _Client(ws)
-        client.put(self._info)
+        client.put_control(self._info)
+        if self._mesh is not None:
+            client.put_control(self._mesh)
         self.clients.add(client)
         writer = asyncio.create_task(self._write(client))
         try:
             async for msg in ws:  # read-only: whatever the page sends is ignored
                 if msg.type is WSMsgType.ERROR:
                     break
+        except ConnectionError:  # the browser went away mid-close
+            pass
         finally:
             self.clients.discard(client)
             writer.cancel()
@@ -258,10 +278,12 @@ class WebConsoleSink:
         while True:
             await client.wake.wait()
             client.wake.clear()
-            message, client.slot = client.slot, None
-            if message is None:
-                continue
             try:
+                while client.control:
+                    await client.ws.send_bytes(client.control.pop(0))
+                message, client.slot = client.slot, None
+                if message is None:
+                    continue
                 await client.ws.send_bytes(message)
             except (ConnectionError, RuntimeError):
                 self.errors += 1
@@ -345,7 +367,7 @@ class WebConsoleSink:
             self._health_names = names
             self._info = encode_console_info(ConsoleInfo(names, self.context))
             for client in self.clients:
-                client.put(self._info)
+                client.put_control(self._info)
 
     def status(self) -> SinkStatus:
         sent = self._sent_closed + sum(c.sent for c in self.clients)

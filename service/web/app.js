@@ -3,7 +3,7 @@
 // sends anything to the server.
 import * as THREE from "three";
 
-const HEADER = 40, MSG_FRAME = 1, MSG_INFO = 2;
+const HEADER = 40, MSG_FRAME = 1, MSG_INFO = 2, MSG_MESH = 3;
 const STATE_NAMES = ["measured", "filled", "held"];
 const STATE_COLORS = [[0.3, 0.8, 0.3], [1.0, 0.6, 0.0], [0.9, 0.2, 0.2]];
 const PLOT_SECONDS = 30;
@@ -18,6 +18,9 @@ function decode(buf) {
   if (type === MSG_INFO) {
     const body = new TextDecoder().decode(new Uint8Array(buf, HEADER, dv.getUint32(24, true)));
     return { type, ...JSON.parse(body) };
+  }
+  if (type === MSG_MESH) {
+    return { type, faces: new Uint32Array(buf, HEADER, 3 * dv.getUint32(28, true)) };
   }
   if (type !== MSG_FRAME) return null;
   const v = dv.getUint32(28, true), n = dv.getUint16(32, true), k = dv.getUint16(34, true);
@@ -53,7 +56,26 @@ function pointCloud(size) {
   return points;
 }
 const markerPoints = pointCloud(9);
+markerPoints.material.depthTest = false; // the markers stay visible on the shaded mesh
+markerPoints.renderOrder = 1;
 const meshPoints = pointCloud(2);
+
+// The shaded mesh, once its triangles (MESH) have arrived; the points stand in until then.
+scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 1.6));
+const headLight = new THREE.DirectionalLight(0xffffff, 1.2);
+scene.add(headLight);
+const surface = new THREE.Mesh(
+  new THREE.BufferGeometry(),
+  new THREE.MeshStandardMaterial({ color: 0xc8b4a0, roughness: 0.8, side: THREE.DoubleSide }),
+);
+surface.visible = false;
+face.add(surface);
+
+function applyMesh(faces) {
+  surface.geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(faces), 1));
+  surface.visible = true;
+  meshPoints.visible = false;
+}
 
 function setArray(points, name, length) {
   const attr = points.geometry.getAttribute(name);
@@ -165,6 +187,13 @@ function applyFrame(f) {
     if (mcol.array[0] === 0) mcol.array.fill(0.75);
     mpos.needsUpdate = mcol.needsUpdate = true;
     meshPoints.geometry.computeBoundingSphere();
+    if (surface.visible) {
+      const spos = setArray(surface, "position", 3 * v);
+      spos.array.set(f.vertices);
+      spos.needsUpdate = true;
+      surface.geometry.computeVertexNormals();
+      surface.geometry.computeBoundingSphere();
+    }
   }
   $("head-rms").textContent = Number.isFinite(f.headRms) ? `${f.headRms.toFixed(2)} mm` : "-";
   $("max-disp").textContent = rest ? `${maxDisp.toFixed(1)} mm` : "-";
@@ -232,6 +261,7 @@ function connect(token) {
     const msg = decode(event.data);
     if (!msg) return;
     if (msg.type === MSG_INFO) applyInfo(msg);
+    else if (msg.type === MSG_MESH) applyMesh(msg.faces);
     else applyFrame(msg);
   };
   ws.onclose = () => {
@@ -257,6 +287,7 @@ function animate() {
   camera.position.set(distance * Math.sin(yaw) * Math.cos(pitch), distance * Math.sin(pitch),
     distance * Math.cos(yaw) * Math.cos(pitch));
   camera.lookAt(0, 0, 0);
+  headLight.position.copy(camera.position);
   renderer.render(scene, camera);
   drawPlot();
   requestAnimationFrame(animate);

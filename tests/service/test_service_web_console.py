@@ -12,6 +12,7 @@ from facestream.protocol.console_frames import (
     MEASURED,
     ConsoleFrame,
     ConsoleInfo,
+    ConsoleMesh,
     decode_console_message,
 )
 from facestream.protocol.marker_packet import encode_packet
@@ -84,6 +85,28 @@ async def test_page_info_and_frames_arrive_and_decode(model) -> None:
             assert frame.states.tolist() == [MEASURED] * len(model.selected_ids)
             assert frame.vertices_mm.shape == (0, 3)
             assert frame.health[0] >= 1  # frames_in
+
+
+@pytest.mark.asyncio
+async def test_with_a_mesh_the_triangles_follow_the_info_and_frames_carry_vertices() -> None:
+    model = build_model(mesh_vertices=300)
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        running_server(model, web="127.0.0.1:0") as srv,
+        aiohttp.ClientSession() as http,
+    ):
+        port = await _console_port(srv)
+        async with http.ws_connect(f"http://127.0.0.1:{port}/ws") as ws:
+            info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
+            assert isinstance(info, ConsoleInfo) and info.context["has_mesh"] is True
+            mesh = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
+            assert isinstance(mesh, ConsoleMesh)
+            assert model.mesh is not None
+            assert mesh.faces.tolist() == model.mesh.faces.tolist()
+            tx = await srv.udp_sender()
+            tx.sendto(encode_packet(make_frame(model, 0)))
+            frame = await _frame_numbered(ws, 0)
+            assert frame.vertices_mm.shape == (300, 3)
 
 
 @pytest.mark.asyncio
