@@ -223,12 +223,7 @@ class NatNetSource:
         self._stale = False
         self.set_sizes = tuple(len(ms.labels) for ms in sets)
         self._set_names = tuple(ms.name for ms in sets)
-        id_to_name = dict(zip(self.layout.ids, self.layout.names, strict=True))
-        text = f"{len(labels)} Motive labels, {len(mapping.ids)} matched to the layout"
-        for role, ids in self.needed.items():
-            lacking = [f"{id_to_name.get(i, '?')} ({i})" for i in ids if i not in mapping.ids]
-            if lacking:
-                text += f"; MOTIVE LACKS {role} marker(s) {', '.join(lacking)}"
+        text = mapping.report("Motive", self.needed)
         if not model.complete:
             text += "; some descriptions after the marker sets were not read (NatNet < 4.1)"
         self._state(text)

@@ -160,6 +160,20 @@ class LabelMapping:
         id_of = dict(zip(layout.names, layout.ids, strict=True))
         self.columns = np.array([column[lab] for _, lab in match.matched], dtype=np.intp)
         self.ids = tuple(id_of[name] for name, _ in match.matched)
+        self._layout = layout
+
+    def report(self, system: str, needed: Mapping[str, Sequence[int]]) -> str:
+        """How many labels matched, and which needed markers the system lacks (capitals)."""
+        id_to_name = dict(zip(self._layout.ids, self._layout.names, strict=True))
+        have = set(self.ids)
+        text = f"{len(self.labels)} {system} labels, {len(self.ids)} matched to the layout"
+        for role, ids in needed.items():
+            lacking = [f"{id_to_name.get(i, '?')} ({i})" for i in ids if i not in have]
+            if lacking:
+                text += f"; {system.upper()} LACKS {role} marker(s) {', '.join(lacking)}"
+        if self.match.unmatched:
+            text += f"; {len(self.match.unmatched)} label(s) not in the layout"
+        return text
 
 
 class QtmSource:
@@ -278,21 +292,9 @@ class QtmSource:
                         f"{describe_label_change(old.labels, mapping.labels)}; "
                         f"{self.frames_held_back} frame(s) held back so far")
         if connected or old is None or old.labels != mapping.labels:
-            self._report_match(mapping)
+            self._state(mapping.report("QTM project", self.needed))
         self.mapping = mapping
         self._stale = False
-
-    def _report_match(self, mapping: LabelMapping) -> None:
-        id_to_name = dict(zip(self.layout.ids, self.layout.names, strict=True))
-        have = set(mapping.ids)
-        text = f"{len(mapping.labels)} QTM labels, {len(mapping.ids)} matched to the layout"
-        for role, ids in self.needed.items():
-            lacking = [f"{id_to_name.get(i, '?')} ({i})" for i in ids if i not in have]
-            if lacking:
-                text += f"; THE QTM PROJECT LACKS {role} marker(s) {', '.join(lacking)}"
-        if mapping.match.unmatched:
-            text += f"; {len(mapping.match.unmatched)} label(s) not in the layout"
-        self._state(text)
 
     def _on_event(self, event: QRTEvent) -> None:
         self._state(f"QTM event: {_EVENT_TEXT.get(event, event.name)}")

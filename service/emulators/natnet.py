@@ -33,7 +33,7 @@ from facestream.protocol.natnet import (
     encode_server_info,
 )
 from facestream.service.emulators.qtm import NO_FAULTS, QtmFaults
-from facestream.service.emulators.session_frames import EmulatedTake
+from facestream.service.emulators.session_frames import EmulatedTake, label_columns
 
 __all__ = ["NatNetEmulator"]
 
@@ -66,9 +66,7 @@ class NatNetEmulator:
         self.clients: set[tuple[str, int]] = set()
         self.frames_sent = 0
         self.finished = asyncio.Event()
-        self._occlude = [j for j, lab in enumerate(self.labels) if lab == faults.occlude]
-        if faults.occlude and not self._occlude:
-            raise ValueError(f"--occlude {faults.occlude!r}: no such label in the take")
+        self._occlude = label_columns(self.labels, faults.occlude)
         self._transport: asyncio.DatagramTransport | None = None
         self._player: asyncio.Task[None] | None = None
         self._silent_until = 0.0

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from xml.sax.saxutils import escape
 
 import numpy as np
-from facestream.service.emulators.session_frames import EmulatedTake
+from facestream.service.emulators.session_frames import EmulatedTake, label_columns
 
 __all__ = ["QtmEmulator", "QtmFaults", "QTM_EVENTS"]
 
@@ -210,9 +210,7 @@ class QtmEmulator:
         self.frames_sent = 0
         self.restarts = 0
         self.finished = asyncio.Event()
-        self._occlude = [j for j, lab in enumerate(self.labels) if lab == faults.occlude]
-        if faults.occlude and not self._occlude:
-            raise ValueError(f"--occlude {faults.occlude!r}: no such label in the take")
+        self._occlude = label_columns(self.labels, faults.occlude)
         self._server: asyncio.Server | None = None
         self._player: asyncio.Task[None] | None = None
         self._restarting: asyncio.Task[None] | None = None

@@ -21,7 +21,7 @@ from facestream.protocol.stream import CorruptFrame, StreamDecoder
 from facestream.service.logfile import read_replay
 from numpy.typing import NDArray
 
-__all__ = ["EmulatedTake", "frames_of_log", "frames_of_session"]
+__all__ = ["EmulatedTake", "frames_of_log", "frames_of_session", "label_columns"]
 
 
 @dataclass(frozen=True)
@@ -112,3 +112,17 @@ def frames_of_log(path: str | Path, *, layout: Layout | None = None,
         chunks.append(block)
     labels = tuple(layout.names[layout.ids.index(i)] for i in ids)
     return EmulatedTake(labels, np.concatenate(chunks), rate_hz)
+
+
+def label_columns(labels: list[str], label: str) -> list[int]:
+    """The columns of ``label`` ("" = none), for a fault that names a marker.
+
+    Raises
+    ------
+    ValueError
+        A label the take does not have.
+    """
+    columns = [j for j, lab in enumerate(labels) if lab == label]
+    if label and not columns:
+        raise ValueError(f"--occlude {label!r}: no such label in the take")
+    return columns

@@ -136,7 +136,7 @@ async def test_serve_qtm_osc_equals_reconstruction(model, tmp_path):
         # The frames after "RT from file started" wait for the labels to be read again.
         await srv.wait_for_line(lambda line: "RT from file stopped" in line)
         datagrams = await srv.wait_for_frames(59)
-        lacks = srv.out.matching(lambda line: "THE QTM PROJECT LACKS head" in line)
+        lacks = srv.out.matching(lambda line: "QTM PROJECT LACKS head" in line)
         await srv.stop()
     numbers = check_osc(model, datagrams)
     assert numbers[0] <= 2 and numbers == list(range(numbers[0], 61))
