@@ -13,8 +13,9 @@ and matches the marker sets' labels (``Set:Label``) to the model's layout
 like the C3D loader. Frames (``NAT_FRAMEOFDATA``, parsed by
 :mod:`facestream.protocol.natnet`, metres to mm) arrive on the command
 endpoint in unicast and on the data endpoint (joined to the group) in
-multicast. A frame whose marker sets no longer fit the model definition is
-held back and the definition asked for again; the change is reported. When
+multicast; in unicast a ``NAT_KEEPALIVE`` goes to the command port every
+0.5 s to keep the stream coming. A frame whose marker sets no longer fit the
+model definition is held back and the definition asked for again; the change is reported. When
 Motive stops answering, the source says so and connects again with capped
 backoff.
 """
@@ -59,6 +60,7 @@ from facestream.service.qtm_source import LabelMapping, RunHandler, describe_lab
 __all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
 
 _SILENCE_S = 2.0  # no frame for this long: Motive is gone (or not streaming)
+NAT_KEEPALIVE = 10
 
 
 @dataclass(frozen=True)
@@ -182,7 +184,9 @@ class NatNetSource:
                     delay = min(delay * 2, self.reconnect_max_s)
                 else:
                     delay = self.reconnect_min_s
-                    await asyncio.sleep(0.25)
+                    if opts.mode == "unicast":  # Motive streams unicast to clients that keep alive
+                        self._send(NAT_KEEPALIVE)
+                    await asyncio.sleep(0.5)
         finally:
             self._command.close()
             if data is not None:
