@@ -317,6 +317,7 @@ class FramePipeline:
         n_missing = b.n_missing[:count]
         if np.isfinite(disp.sum()):
             n_missing[:] = 0
+            b.unobserved[:count] = False
             self._last_disp[...] = disp[count - 1]
             self.has_good_frame = True
         else:
@@ -358,6 +359,7 @@ class FramePipeline:
     ) -> None:
         """Fill (or hold) the frames of a run with non-finite selected markers, in order."""
         hidden = np.asarray(~np.isfinite(disp).all(axis=2), dtype=bool)  # (N, k)
+        self._batch.unobserved[: disp.shape[0]] = hidden
         n_missing[:] = hidden.sum(axis=1)
         last = self._last_disp
         good = self.has_good_frame

@@ -102,6 +102,9 @@ class BatchResult:
         stream's coordinates; valid where ``flags & FLAG_HEAD_POSE``.
     n_missing : ndarray, shape (N,), int64
         Selected markers that were occluded or absent in each frame.
+    unobserved : ndarray, shape (N, k), bool
+        Which selected markers were occluded, absent or implausible (filled
+        in, or part of a held frame).
     mesh_t_mm : ndarray, shape (N, 3, V), float64, or None
         The whole batch's mesh vertices (transposed), when the pipeline
         computes the mesh for every frame; read them with
@@ -117,6 +120,7 @@ class BatchResult:
         "disp_selected_mm",
         "head_pose",
         "n_missing",
+        "unobserved",
         "mesh_t_mm",
         "_mesh_fn",
     )
@@ -137,6 +141,7 @@ class BatchResult:
         self.head_pose = np.zeros((capacity, 7))
         self.head_pose[:, 3] = 1.0
         self.n_missing = np.zeros(capacity, dtype=np.int64)
+        self.unobserved = np.zeros((capacity, k), dtype=bool)
         self.mesh_t_mm: FloatArray | None = None
         self._mesh_fn = mesh_fn
 

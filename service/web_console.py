@@ -326,7 +326,7 @@ class WebConsoleSink:
                 int(batch.device_times_us[i]),
                 int(wire_flags((flags,), (n_missing,))[0]),
                 batch.positions_mm[i],
-                self._states(i, flags, n_missing),
+                self._states(batch, i, flags, n_missing),
                 self._health,
                 vertices_mm=batch.mesh_vertices_mm(i),
             )
@@ -336,17 +336,15 @@ class WebConsoleSink:
         for client in self.clients:
             client.put(message)
 
-    def _states(self, i: int, flags: int, n_missing: int) -> NDArray[np.uint8]:
+    def _states(
+        self, batch: BatchResult, i: int, flags: int, n_missing: int
+    ) -> NDArray[np.uint8]:
         k = self.pipeline.k
         if flags & FLAG_HELD:
             return np.full(k, HELD, dtype=np.uint8)
         states = np.full(k, MEASURED, dtype=np.uint8)
         if n_missing:
-            # The pipeline's selected-marker input of the batch just processed:
-            # NaN where a marker was occluded or absent (it is filled in place
-            # only in the displacements, not here).
-            sel = self.pipeline._sel[i]
-            states[~np.isfinite(sel).all(axis=1)] = FILLED
+            states[batch.unobserved[i]] = FILLED
         return states
 
     def _refresh_health(self, now_ns: int) -> None:
