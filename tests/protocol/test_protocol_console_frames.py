@@ -16,9 +16,11 @@ from facestream.protocol.console_frames import (
     MEASURED,
     ConsoleFrame,
     ConsoleInfo,
+    ConsoleMesh,
     decode_console_message,
     encode_console_frame,
     encode_console_info,
+    encode_console_mesh,
 )
 from facestream.protocol.errors import CorruptReason, LocalProtocolError, RemoteProtocolError
 from hypothesis import given, settings
@@ -40,10 +42,22 @@ def _vectors() -> list[dict[str, list[str]]]:
 
 
 def test_the_spec_has_a_console_vector() -> None:
-    assert [v["name"][0] for v in _vectors()] == ["frame_two_markers"]
+    assert [v["name"][0] for v in _vectors()] == ["frame_two_markers", "mesh_two_triangles"]
 
 
-@pytest.mark.parametrize("vec", _vectors(), ids=lambda v: v["name"][0])
+def test_spec_mesh_vector() -> None:
+    vec = _vectors()[1]
+    faces = np.array([int(t) for t in vec["faces"][0].split()]).reshape(-1, 3)
+    assert encode_console_mesh(faces).hex() == vec["message"][0]
+    mesh = decode_console_message(bytes.fromhex(vec["message"][0]))
+    assert isinstance(mesh, ConsoleMesh)
+    np.testing.assert_array_equal(mesh.faces, faces)
+    with pytest.raises(RemoteProtocolError) as info:
+        decode_console_message(bytes.fromhex(vec["message"][0])[:-1])
+    assert info.value.reason is CorruptReason.LENGTH
+
+
+@pytest.mark.parametrize("vec", _vectors()[:1], ids=lambda v: v["name"][0])
 def test_spec_vector_encodes_and_decodes(vec: dict[str, list[str]]) -> None:
     markers = [floats(m) for m in vec["marker"]]
     states = [int(s) for s in vec["states"][0].split()]
@@ -127,6 +141,6 @@ def test_decoder_raises_only_remote_errors_on_any_bytes(data: bytes) -> None:
 @given(st.binary(min_size=0, max_size=120))
 def test_decoder_raises_only_remote_errors_after_a_valid_header(tail: bytes) -> None:
     header = encode_console_frame(1, 2, 3, [[1, 2, 3]], [0], [1.0])[:CONSOLE_HEADER_SIZE]
-    for kind in (b"\x01", b"\x02"):
+    for kind in (b"\x01", b"\x02", b"\x03"):
         with contextlib.suppress(RemoteProtocolError):
             decode_console_message(header[:5] + kind + header[6:] + tail)
