@@ -1,0 +1,162 @@
+"""Fit a performer's own blendshape rig from a range-of-motion take.
+
+Face-capture studios calibrate a performer by asking for posed expressions
+(jaw open, smile left, brows up...), each held over a labelled time span,
+between returns to neutral. With the take's marker displacements from rest
+``D`` (T x 3n) and the known weights of each frame ``W`` (T x S: a pose's
+shapes at their pose weights inside its span, 0 elsewhere, neutral
+included), the rig's fields ``F`` (S x 3n) are the least-squares solution of
+``W F = D``: each posed shape's field is, in effect, the mean displacement over
+its span, with the neutral frames fixing the zero. Shapes no pose names get
+zero fields (they come out 0, like gaze and tongue in the default rig).
+
+:class:`RigFit` is the estimator; the ``facestream rig fit`` command (reading
+C3D takes and a poses file) is not written yet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from facestream.calibration.regions import NotFittedError
+from facestream.calibration.rig import Rig
+from numpy.typing import NDArray
+
+__all__ = ["Pose", "RigFit"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One posed expression of a range-of-motion take.
+
+    Parameters
+    ----------
+    name : str
+        The operator's label (``"smile left"``).
+    start, stop : int
+        Frames ``start <= t < stop`` of the take hold the pose.
+    weights : mapping of str to float
+        The shapes the pose activates and their weights, e.g.
+        ``{"mouthSmileLeft": 1.0}``.
+    """
+
+    name: str
+    start: int
+    stop: int
+    weights: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.start < self.stop:
+            raise ValueError(f"pose {self.name!r}: span {self.start}..{self.stop} is empty")
+        if not self.weights or any(not 0 < w <= 1 for w in self.weights.values()):
+            raise ValueError(f"pose {self.name!r}: weights must be in (0, 1] and not empty")
+
+
+class RigFit:
+    """Least-squares rig from posed spans of a take.
+
+    Parameters
+    ----------
+    regularization_mm2 : float
+        Ridge of the fitted rig's solve (see :class:`~facestream.calibration.rig.Rig`).
+
+    Attributes
+    ----------
+    rig_ : Rig
+        The fitted rig.
+    pose_residual_rms_mm_ : dict of str to float
+        Per pose, the RMS over its span's frames and markers of the take
+        minus the fitted rig's displacement at the pose weights, mm.
+
+    Examples
+    --------
+    >>> from facestream.calibration.rig_default import default_rig
+    >>> truth = default_rig()
+    >>> jaw = truth.names.index("jawOpen")
+    >>> w = np.zeros((20, 52)); w[10:, jaw] = 1.0
+    >>> fit = RigFit().fit(truth.displacements(w), [Pose("jaw", 10, 20, {"jawOpen": 1.0})],
+    ...                    names=truth.names, rest_positions_mm=truth.rest_positions_mm,
+    ...                    marker_names=truth.marker_names, layout_name="face57")
+    >>> bool(np.allclose(fit.rig_.displacements_mm[jaw], truth.displacements_mm[jaw]))
+    True
+    """
+
+    def __init__(self, *, regularization_mm2: float = 0.01) -> None:
+        self.regularization_mm2 = regularization_mm2
+
+    def fit(
+        self,
+        disp_mm: FloatArray,
+        poses: Sequence[Pose],
+        *,
+        names: Sequence[str],
+        rest_positions_mm: FloatArray,
+        marker_names: Sequence[str],
+        layout_name: str,
+    ) -> RigFit:
+        """Fit the fields of the posed shapes.
+
+        Parameters
+        ----------
+        disp_mm : ndarray, shape (T, n, 3)
+            The take's marker displacements from ``rest_positions_mm``, mm,
+            head coordinates, layout order; finite.
+        poses : sequence of Pose
+            Non-overlapping spans within ``0..T``.
+        names : sequence of str, length S
+            The rig's shapes (e.g. ``ARKIT_NAMES``); every pose weight names one.
+        rest_positions_mm : ndarray, shape (n, 3)
+        marker_names : sequence of str, length n
+        layout_name : str
+
+        Returns
+        -------
+        self
+        """
+        d = np.asarray(disp_mm, dtype=np.float64)
+        n_frames, n = d.shape[0], len(marker_names)
+        if d.ndim != 3 or d.shape[1:] != (n, 3):
+            raise ValueError(f"disp_mm must have shape (T, {n}, 3), got {d.shape}")
+        if not np.all(np.isfinite(d)):
+            raise ValueError("disp_mm contains NaN or infinity")
+        names = tuple(names)
+        weights = np.zeros((n_frames, len(names)))
+        covered = np.zeros(n_frames, dtype=bool)
+        for pose in poses:
+            if pose.stop > n_frames:
+                raise ValueError(f"pose {pose.name!r} ends at {pose.stop}, the take at {n_frames}")
+            if covered[pose.start : pose.stop].any():
+                raise ValueError(f"pose {pose.name!r} overlaps another pose")
+            covered[pose.start : pose.stop] = True
+            for shape, w in pose.weights.items():
+                if shape not in names:
+                    raise ValueError(f"pose {pose.name!r}: unknown shape {shape!r}")
+                weights[pose.start : pose.stop, names.index(shape)] = w
+        posed = np.flatnonzero(weights.any(axis=0))
+        flat = d.reshape(n_frames, -1)
+        fields = np.zeros((len(names), 3 * n))
+        sol, *_ = np.linalg.lstsq(weights[:, posed], flat, rcond=None)
+        fields[posed] = sol
+        self.rig_ = Rig(
+            names=names,
+            displacements_mm=fields.reshape(len(names), n, 3),
+            rest_positions_mm=np.array(rest_positions_mm, dtype=np.float64),
+            marker_names=tuple(marker_names),
+            layout_name=layout_name,
+            regularization_mm2=self.regularization_mm2,
+            description={"source": "RigFit", "poses": [p.name for p in poses]},
+        )
+        residual = flat - weights @ fields
+        self.pose_residual_rms_mm_ = {
+            p.name: float(np.sqrt(np.mean(residual[p.start : p.stop] ** 2))) for p in poses
+        }
+        return self
+
+    def __getattr__(self, name: str) -> object:
+        if name.endswith("_") and not name.startswith("_"):
+            raise NotFittedError(f"RigFit.{name} is not available before fit()")
+        raise AttributeError(name)
