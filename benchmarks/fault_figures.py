@@ -1,4 +1,4 @@
-"""Figures for the faults of the fault matrix in ``docs/service.md``: what a stall and a flood really cost.
+"""Figures for the fault matrix in ``docs/service.md``: what a stall and a flood really cost.
 
 Runs ``facestream serve`` as a subprocess with the harness of the fault tests
 (``tests/service/fault_harness.py``: the same server, sender and receiver
