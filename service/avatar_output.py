@@ -141,29 +141,22 @@ class AvatarOutput:
     def from_config(
         cls, config: ServeConfig, model: RegionModelFile, *, latency: LatencyRecorder | None
     ) -> AvatarOutput | None:
-        """The sink ``--vmc``/``--blend`` ask for, or None when neither is given."""
+        """The sink ``--vmc``/``--livelink``/``--blend`` ask for, or None when none is given."""
         blend_to = config.osc if config.blend else ()
         if not config.vmc and not blend_to and not config.livelink:
             return None
         rig = load_rig_for_model(config.rig, model)
-        vmc = []
-        for text in config.vmc:
-            host, port = parse_vmc_target(text)
-            sink = OscTargetSink(host, port, queue_size=config.queue_size)
-            sink.name = f"vmc {host}:{port}"
-            vmc.append(sink)
-        blend = []
-        for text in blend_to:
-            host, port = parse_host_port(text, what="--osc", min_port=1)
-            sink = OscTargetSink(host, port, queue_size=config.queue_size)
-            sink.name = f"blend {host}:{port}"
-            blend.append(sink)
-        livelink = []
-        for text in config.livelink:
-            host, port = parse_livelink_target(text)
-            sink = OscTargetSink(host, port, queue_size=config.queue_size)
-            sink.name = f"livelink {host}:{port}"
-            livelink.append(sink)
+        def targets(kind: str, addresses: list[tuple[str, int]]) -> list[OscTargetSink]:
+            out = []
+            for host, port in addresses:
+                sink = OscTargetSink(host, port, queue_size=config.queue_size)
+                sink.name = f"{kind} {host}:{port}"
+                out.append(sink)
+            return out
+
+        vmc = targets("vmc", [parse_vmc_target(t) for t in config.vmc])
+        blend = targets("blend", [parse_host_port(t, what="--osc", min_port=1) for t in blend_to])
+        livelink = targets("livelink", [parse_livelink_target(t) for t in config.livelink])
         first = (vmc + livelink)[:1]
         if first and latency is not None and not config.osc:
             first[0].latency = latency  # the first output records latency, once a frame

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.livelink import LiveLinkFaceEncoder
+from protocol_spec_vectors import stream_bytes
 
 SPEC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 
@@ -22,14 +23,6 @@ def _vector(name: str) -> dict[str, str]:
         if vec.get("name") == name:
             return vec
     raise KeyError(name)
-
-
-def _bytes(text: str) -> bytes:
-    out = bytearray()
-    for token in text.split():
-        byte, star, count = token.partition("*")
-        out += bytes.fromhex(byte) * int(count) if star else bytes.fromhex(token)
-    return bytes(out)
 
 
 def _decode(packet: bytes) -> dict[str, object]:
@@ -58,7 +51,7 @@ def test_vector_of_the_spec_and_its_decoding() -> None:
     for index, value in zip(pairs[::2], pairs[1::2], strict=True):
         weights[0, int(index)] = float(value)
     (packet,) = enc.encode_batch(weights, times_s=[float(vec["time_s"])])
-    assert packet == _bytes(vec["packet"])
+    assert packet == stream_bytes(vec["packet"])
     got = _decode(packet)
     assert got["version"] == 6 and got["device"] == "dev" and got["subject"] == "face"
     assert got["frame"] == 3600 * 120 + 60 and got["sub"] == pytest.approx(0.25, abs=1e-3)
