@@ -4,13 +4,22 @@ This module reads and writes *raw* marker tables, in the file's own labels,
 units and rate; matching to a layout, unit conversion, resampling and gap
 filling live in ``facestream.calibration.recordings``.
 
-C3D safety. ezc3d is a C++ library; a badly truncated or corrupt file can
-crash the interpreter instead of raising. So before a file reaches ezc3d,
-``check_c3d_structure`` reads the 512-byte header and walks the parameter
-section itself: the magic byte, the processor type, every parameter record's
-offset chain and data size must lie inside the file, and the file must be
-long enough for the frames the header announces. Anything else is a
-``MarkerFileError`` naming the file.
+C3D safety. ezc3d is a C++ library, and one corrupt byte can make it crash,
+allocate gigabytes or hang. Two defences stand between it and the caller
+(``docs/loading.md``, "Corrupt files"):
+
+1. :func:`~facestream.calibration.c3d_check.check_c3d_structure` walks the
+   header and the parameter section in pure Python, the way ezc3d reads
+   them, and requires every offset, length, count and rate to agree with the
+   others and with the file size. A file that fails is a ``MarkerFileError``
+   naming the file and the field, and ezc3d never sees it.
+2. ezc3d itself runs in a worker process
+   (:mod:`facestream.calibration.c3d_worker`) with a memory cap and a time
+   limit, so a crash, a blow-up or a hang in what got past the check is a
+   ``MarkerFileError`` too, and the next file still loads.
+
+:func:`read_c3d_many` is the one C3D read path (:func:`read_c3d` is a batch
+of one). Writing stays in-process: we write what we trust.
 
 Missing samples. C3D marks an occluded marker by a negative residual; ezc3d
 gives NaN coordinates for those, and so do we. TRC leaves the fields empty;
@@ -24,13 +33,14 @@ a half-written file under the final name.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from facestream.calibration.atomic_file import atomic_path, atomic_write_bytes
+from facestream.calibration.c3d_check import C3DStructure, check_c3d_structure
+from facestream.calibration.marker_types import MarkerFileError, RawMarkers, RecordingError
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -39,6 +49,7 @@ __all__ = [
     "RawMarkers",
     "read_marker_file",
     "read_c3d",
+    "read_c3d_many",
     "read_trc",
     "write_c3d",
     "write_trc",
@@ -46,244 +57,54 @@ __all__ = [
     "atomic_write_bytes",
 ]
 
-_BLOCK = 512
-_PROCESSORS = {84: "intel", 85: "dec", 86: "mips"}
 
+def read_c3d_many(paths: Sequence[str | Path]) -> list[RawMarkers | MarkerFileError]:
+    """Read the 3D points of C3D files, each checked and then parsed in a worker process.
 
-class RecordingError(ValueError):
-    """A recording cannot be used: bad file, unknown label, no data. Names the file.
-
-    Re-exported as ``facestream.calibration.recordings.RecordingError``.
-    """
-
-
-class MarkerFileError(RecordingError):
-    """A marker file is unreadable, truncated or malformed; the message names the file."""
-
-
-@dataclass(frozen=True, eq=False)
-class RawMarkers:
-    """Marker trajectories exactly as a file holds them.
+    The batch path of the C3D reader: :func:`read_c3d` is a batch of one.
+    Files are read in the shared worker pool
+    (:func:`facestream.calibration.c3d_worker.shared_pool`), several at once.
 
     Parameters
     ----------
-    path : Path or None
-    format : str
-        ``"c3d"`` or ``"trc"``.
-    labels : tuple of str, length n_markers
-        Labels as stored (vendor prefixes included).
-    rate_hz : float
-        Point sampling rate.
-    positions : ndarray, shape (n_frames, n_markers, 3)
-        float64 coordinates in ``units``; NaN = missing.
-    units : str
-        Length unit as declared by the file (``"mm"``, ``"m"``, ``"cm"``...).
-    first_frame : int
-        Index of the first frame in the capture (1-based, as vendors count).
-    analog_channels : int
-        Number of analog channels carried by the file (0 for TRC).
-    warnings : tuple of str
-        Oddities that did not stop the read (a header announcing more frames
-        than the file holds...).
-    """
-
-    path: Path | None
-    format: str
-    labels: tuple[str, ...]
-    rate_hz: float
-    positions: NDArray[np.float64]
-    units: str
-    first_frame: int = 1
-    analog_channels: int = 0
-    warnings: tuple[str, ...] = ()
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.positions.shape[0])
-
-    @property
-    def n_markers(self) -> int:
-        return len(self.labels)
-
-
-# --------------------------------------------------------------------------- C3D
-
-
-def _read_float(b: bytes, processor: str) -> float:
-    if processor == "mips":
-        return float(struct.unpack(">f", b)[0])
-    if processor == "dec":
-        # DEC F-float: the two 16-bit words are swapped relative to IEEE
-        # little-endian and the exponent bias is larger by 2 (factor 4).
-        if b[1] == 0 and b[0] == 0:
-            return 0.0
-        return float(struct.unpack("<f", bytes((b[2], b[3], b[0], b[1])))[0]) / 4.0
-    return float(struct.unpack("<f", b)[0])
-
-
-def check_c3d_structure(path: Path, data: bytes | None = None) -> dict[str, float]:
-    """Validate a C3D file's framing before it is handed to ezc3d.
-
-    Parameters
-    ----------
-    path : Path
-        The file (named in error messages).
-    data : bytes, optional
-        Its content, if already read.
+    paths : sequence of str or Path
 
     Returns
     -------
-    dict
-        Header facts: ``n_points``, ``first_frame``, ``last_frame``,
-        ``rate_hz``, ``analog_per_frame``, ``processor`` code.
-
-    Raises
-    ------
-    MarkerFileError
-        When the header, the parameter section or the data section is
-        inconsistent with the file size, or a magic number is wrong.
+    list
+        Per file, in order: its ``RawMarkers``, or the ``MarkerFileError``
+        (one line naming the file) that says why it cannot be read. A bad
+        file never stops the others.
     """
-    if data is None:
+    from facestream.calibration.c3d_worker import shared_pool  # starts processes: on demand
+
+    files = [Path(p) for p in paths]
+    out: dict[int, RawMarkers | MarkerFileError] = {}
+    checked: dict[int, C3DStructure] = {}
+    for i, p in enumerate(files):
         try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise MarkerFileError(f"{path}: cannot read: {exc.strerror}") from None
-    size = len(data)
-    if size < _BLOCK:
-        raise MarkerFileError(
-            f"{path}: not a C3D file or truncated: {size} bytes, the header alone is 512"
-        )
-    if data[1] != 0x50:
-        raise MarkerFileError(f"{path}: not a C3D file (byte 2 is {data[1]}, expected 80)")
-    param_block = data[0]
-    param_start = (param_block - 1) * _BLOCK
-    if param_block < 2 or param_start + 4 > size:
-        raise MarkerFileError(
-            f"{path}: truncated or corrupt: parameter section at block {param_block} "
-            f"is outside the {size}-byte file"
-        )
-    proc_code = data[param_start + 3]
-    if proc_code not in _PROCESSORS:
-        raise MarkerFileError(f"{path}: corrupt parameter header (processor type {proc_code})")
-    proc = _PROCESSORS[proc_code]
-    u16 = ">H" if proc == "mips" else "<H"
-    i16 = ">h" if proc == "mips" else "<h"
+            checked[i] = check_c3d_structure(p)
+        except MarkerFileError as exc:
+            out[i] = exc
+    order = sorted(checked)
+    raws = shared_pool().read([files[i] for i in order]) if order else []
+    for i, raw in zip(order, raws, strict=True):
+        out[i] = raw if isinstance(raw, MarkerFileError) else _with_warnings(raw, checked[i])
+    return [out[i] for i in range(len(files))]
 
-    def word(i: int) -> int:  # 1-based header word, as the C3D manual counts
-        return int(struct.unpack_from(u16, data, 2 * (i - 1))[0])
 
-    n_points = word(2)
-    analog_per_frame = word(3)
-    first_frame = word(4)
-    last_frame = word(5)
-    scale = _read_float(data[12:16], proc)
-    data_block = word(9)
-    rate_hz = _read_float(data[20:24], proc)
-    n_param_blocks = data[param_start + 2]
-    param_end = min(size, param_start + max(n_param_blocks, 1) * _BLOCK)
-    if param_start + n_param_blocks * _BLOCK > size:
-        raise MarkerFileError(
-            f"{path}: truncated: the parameter section needs {n_param_blocks} blocks "
-            f"({param_start + n_param_blocks * _BLOCK} bytes), the file has {size}"
-        )
-    # Walk the parameter records: each offset must point forward and stay
-    # inside the section, each parameter's data must fit before the next.
-    pos = param_start + 4
-    n_records = 0
-    groups: dict[int, str] = {}
-    frame_params: dict[tuple[int, str], int] = {}
-    while pos + 2 <= param_end:
-        nchar = struct.unpack_from("b", data, pos)[0]
-        if nchar == 0:
-            break
-        gid = struct.unpack_from("b", data, pos + 1)[0]
-        name_end = pos + 2 + abs(nchar)
-        if name_end + 2 > param_end:
-            raise MarkerFileError(
-                f"{path}: corrupt parameter section (record at byte {pos} overruns it)"
-            )
-        name = data[pos + 2 : name_end]
-        if not all(32 <= c < 127 for c in name):
-            raise MarkerFileError(
-                f"{path}: corrupt parameter section (bad name bytes at byte {pos + 2})"
-            )
-        offset = struct.unpack_from(i16, data, name_end)[0]
-        nxt = name_end + offset
-        if gid < 0:
-            groups[-gid] = name.decode().upper()
-        if gid > 0:
-            p = name_end + 2
-            if p + 2 > param_end:
-                raise MarkerFileError(f"{path}: corrupt parameter {name.decode()!r}")
-            ptype = struct.unpack_from("b", data, p)[0]
-            ndims = data[p + 1]
-            if ptype not in (-1, 1, 2, 4) or ndims > 7 or p + 2 + ndims > param_end:
-                raise MarkerFileError(
-                    f"{path}: corrupt parameter {name.decode()!r} (type {ptype}, {ndims} dims)"
-                )
-            dims = data[p + 2 : p + 2 + ndims]
-            nbytes = abs(ptype) * math.prod(dims)
-            if p + 2 + ndims + nbytes > param_end or (offset != 0 and p + 2 + ndims + nbytes > nxt):
-                raise MarkerFileError(
-                    f"{path}: corrupt parameter {name.decode()!r} (data overruns record)"
-                )
-            if name.decode().upper() in ("FRAMES", "LONG_FRAMES") and ndims == 0:
-                fmt = {2: u16, 4: None, 1: "B", -1: None}[ptype]
-                start = p + 2
-                raw = data[start : start + abs(ptype)]
-                value = _read_float(raw, proc) if fmt is None else struct.unpack(fmt, raw)[0]
-                frame_params[(gid, name.decode().upper())] = int(value)
-        n_records += 1
-        if offset == 0:
-            break
-        if offset < 0 or nxt <= pos or nxt > param_end:
-            raise MarkerFileError(
-                f"{path}: corrupt parameter section (bad offset at byte {name_end})"
-            )
-        pos = nxt
-    if n_records == 0:
-        raise MarkerFileError(f"{path}: corrupt C3D: empty parameter section")
-    if data_block < 2 or (data_block - 1) * _BLOCK > size:
-        raise MarkerFileError(
-            f"{path}: truncated: data section at block {data_block} is outside the file"
-        )
-    n_frames = max(0, last_frame - first_frame + 1)
-    # ezc3d (like most readers) trusts POINT:FRAMES (or LONG_FRAMES) over the
-    # 16-bit header words, which some exporters leave stale.
-    point_frames = {nm: v for (g, nm), v in frame_params.items() if groups.get(g) == "POINT"}
-    if "LONG_FRAMES" in point_frames:
-        n_frames = point_frames["LONG_FRAMES"]
-    elif "FRAMES" in point_frames:
-        n_frames = point_frames["FRAMES"]
-    word_bytes = 4 if scale < 0 else 2
-    frame_bytes = word_bytes * (4 * n_points + analog_per_frame)
-    data_bytes = size - (data_block - 1) * _BLOCK
-    available = data_bytes // frame_bytes if frame_bytes else n_frames
-    if available < n_frames:
-        # Some exporters (NDI Optotrak among them) announce more frames than
-        # they write and end cleanly after the last whole frame: ezc3d reads
-        # those, and so do we (the report carries a warning). A file that
-        # ends inside a frame was cut short.
-        remainder = data_bytes - available * frame_bytes
-        if remainder != 0:
-            raise MarkerFileError(
-                f"{path}: truncated: the header announces {n_frames} frames of {n_points} markers "
-                f"({n_frames * frame_bytes} data bytes), the file ends after {data_bytes} data "
-                f"bytes, inside frame {available + 1}"
-            )
-    return {
-        "n_points": n_points,
-        "first_frame": first_frame,
-        "n_frames": n_frames,
-        "available_frames": min(n_frames, available),
-        "rate_hz": rate_hz,
-        "analog_per_frame": analog_per_frame,
-        "processor": proc_code,
-    }
+def _with_warnings(raw: RawMarkers, facts: C3DStructure) -> RawMarkers:
+    if facts.available_frames >= facts.n_frames:
+        return raw
+    note = (
+        f"the header announces {facts.n_frames} frames, the file holds "
+        f"{facts.available_frames} whole frames (read those)"
+    )
+    return replace(raw, warnings=(*raw.warnings, note))
 
 
 def read_c3d(path: str | Path) -> RawMarkers:
-    """Read the 3D points of a C3D file.
+    """Read the 3D points of a C3D file (checked, then parsed in a worker process).
 
     Parameters
     ----------
@@ -296,52 +117,13 @@ def read_c3d(path: str | Path) -> RawMarkers:
     Raises
     ------
     MarkerFileError
-        Unreadable, truncated or corrupt file, or no POINT:RATE.
+        Unreadable, truncated or corrupt file, no POINT:RATE, or ezc3d
+        crashed, ran out of memory or time on it.
     """
-    import ezc3d  # local: the service imports this package without ezc3d
-
-    p = Path(path)
-    facts = check_c3d_structure(p)
-    warnings: list[str] = []
-    try:
-        c = ezc3d.c3d(str(p), extract_forceplat_data=False)
-    except Exception as exc:  # ezc3d raises bare RuntimeError/IOError on bad files
-        raise MarkerFileError(f"{p}: ezc3d cannot read it: {exc}") from None
-    params = c["parameters"]
-    point = params.get("POINT", {})
-    try:
-        rate_hz = float(np.ravel(point["RATE"]["value"])[0])
-    except (KeyError, IndexError):
-        raise MarkerFileError(f"{p}: no POINT:RATE parameter") from None
-    labels = [str(s).strip() for s in point.get("LABELS", {}).get("value", [])]
-    # Vendors split long label lists over LABELS2, LABELS3...
-    for extra in sorted(k for k in point if k.startswith("LABELS") and k != "LABELS"):
-        labels += [str(s).strip() for s in point[extra]["value"]]
-    pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, n_markers, n_frames)
-    n_markers = pts.shape[1]
-    if len(labels) < n_markers:
-        labels += [f"marker_{i + 1}" for i in range(len(labels), n_markers)]
-    labels = labels[:n_markers]
-    units_v = point.get("UNITS", {}).get("value", ["mm"])
-    units = str(units_v[0]).strip() if len(units_v) else "mm"
-    positions = np.ascontiguousarray(np.transpose(pts[:3], (2, 1, 0)))
-    if facts["available_frames"] < facts["n_frames"]:
-        warnings.append(
-            f"the header announces {int(facts['n_frames'])} frames, the file holds "
-            f"{int(facts['available_frames'])} whole frames (read those)"
-        )
-    analog = params.get("ANALOG", {}).get("USED", {}).get("value", [0])
-    return RawMarkers(
-        path=p,
-        format="c3d",
-        labels=tuple(labels),
-        rate_hz=rate_hz,
-        positions=positions,
-        units=units or "mm",
-        first_frame=int(c["header"]["points"]["first_frame"]) + 1,
-        analog_channels=int(np.ravel(analog)[0]) if len(np.ravel(analog)) else 0,
-        warnings=tuple(warnings),
-    )
+    (raw,) = read_c3d_many([path])
+    if isinstance(raw, MarkerFileError):
+        raise raw
+    return raw
 
 
 def _check_positions(labels: Sequence[str], positions: ArrayLike) -> NDArray[np.float64]:
