@@ -146,6 +146,8 @@ OPTION_RANGES: dict[str, OptionRange] = {
     # Below 10 ms a status line per loop turn would be all the loop does.
     "status_interval": OptionRange(0.01, 86400.0, "s", special=0.0, special_meaning="off"),
     "queue_size": OptionRange(1, 1_000_000, "frames", integer=True),
+    # SO_RCVBUF asked of a UDP/OSC source; the kernel grants up to net.core.rmem_max.
+    "udp_receive_buffer_kib": OptionRange(64, 1_048_576, "KiB", integer=True),
     "min_observed_fraction": OptionRange(0.0, 1.0, low_open=True),
     # A zero backoff retries a missing device in a busy loop (100 % CPU, MB/s of log).
     "reconnect_min_s": OptionRange(0.05, 60.0, "s"),
@@ -207,13 +209,16 @@ class ServeConfig:
     render_size : int
         Rendered image size, pixels (square).
     lsl : bool
-        Publish an LSL outlet of 3·n float32 channels.
+        Publish an LSL outlet of 3·n float32 channels and the frame state.
     lsl_name : str
         LSL stream name.
     status_interval : float
         Seconds between status lines; 0 turns them off.
     queue_size : int
         Bound of each sink's queue, frames; the oldest are dropped beyond it.
+    udp_receive_buffer_kib : int
+        Receive buffer (SO_RCVBUF) a UDP or OSC source asks for, KiB; the
+        granted size and the kernel's drops are in the summary.
     allow_remote : bool
         Allow UDP/OSC sources to bind interfaces other than 127.0.0.1.
     allow_sender : tuple of str
@@ -267,6 +272,7 @@ class ServeConfig:
     lsl_name: str = "facestream"
     status_interval: float = 2.0
     queue_size: int = 256
+    udp_receive_buffer_kib: int = 4096
     allow_remote: bool = False
     allow_sender: tuple[str, ...] = ()
     min_observed_fraction: float = 0.5

@@ -266,6 +266,7 @@ class StreamServer:
                 self.stats,
                 allow_remote=cfg.allow_remote,
                 allow_senders=cfg.allow_sender,
+                receive_buffer_bytes=cfg.udp_receive_buffer_kib * 1024,
             )
         if spec.kind in ("qtm", "natnet"):
             from facestream.service.natnet_source import NatNetSource

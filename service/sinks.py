@@ -44,6 +44,7 @@ from typing import Protocol
 
 import numpy as np
 from facestream.calibration.model_file import RegionModelFile
+from facestream.protocol.frame_flags import wire_flags
 from facestream.service.queues import DropOldestQueue
 from facestream.service.results import BatchResult
 from facestream.service.status import SinkStatus
@@ -322,7 +323,7 @@ class RendererSink:
 
 
 class LslSink:
-    """Publish all markers as one LSL stream of 3·n float32 channels.
+    """Publish all markers as one LSL stream of 3·n float32 channels plus the frame state.
 
     Parameters
     ----------
@@ -360,7 +361,9 @@ class LslSink:
 
         self._pylsl: ModuleType = pylsl
         self.name = f"lsl {name}"
-        n_channels = len(labels)
+        # 3·n positions, then the frame state (protocol/frame_flags.py: filled,
+        # held, head pose valid or lost, the unobserved count): exact in float32.
+        n_channels = len(labels) + 1
         info = pylsl.StreamInfo(
             name, "Mocap", n_channels, float(rate_hz), pylsl.cf_float32, f"facestream-{model_id}"
         )
@@ -370,6 +373,10 @@ class LslSink:
             ch.append_child_value("label", label)
             ch.append_child_value("unit", "millimeters")
             ch.append_child_value("type", "Position")
+        ch = channels.append_child("channel")
+        ch.append_child_value("label", "frame_flags")
+        ch.append_child_value("unit", "bits (docs/protocol.md 3.1)")
+        ch.append_child_value("type", "Flags")
         info.desc().append_child_value("model_id", model_id)
         self.outlet = pylsl.StreamOutlet(info)
         self.n_channels = n_channels
@@ -378,7 +385,10 @@ class LslSink:
         self.errors = 0
 
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
-        samples = batch.positions_mm[: batch.count].astype(np.float32).reshape(batch.count, -1)
+        n = batch.count
+        samples = np.empty((n, self.n_channels), dtype=np.float32)
+        samples[:, :-1] = batch.positions_mm[:n].reshape(n, -1)
+        samples[:, -1] = wire_flags(batch.flags[:n], batch.n_missing[:n])
         put = self.queue.put
         for row in samples:
             put(row)

@@ -132,6 +132,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--config", metavar="TOML", help="read options from a TOML file")
     _add_ranged(p, "status_interval", "seconds between status lines (default 2)", metavar="S")
     _add_ranged(p, "queue_size", "frames each sink may queue (default 256)")
+    _add_ranged(
+        p, "udp_receive_buffer_kib",
+        "receive buffer a udp:// or osc:// source asks the kernel for, KiB (default 4096)",
+    )
     p.add_argument(
         "--allow-remote",
         action="store_const",

@@ -18,7 +18,24 @@ from service_helpers import running_server
 from test_service_qtm import check_osc, take_of_model
 
 TIMEOUT_S = 30
-SESSION = Path(__file__).resolve().parents[2] / "data" / "synth" / "b"
+_SESSION_DIR: list[Path] = []
+
+
+def _session() -> Path:
+    """One sentence of the synthetic talker's session b, written once per test run.
+
+    Built here, not read from data/synth: the test command's set-up
+    (``setup.sh --no-data``) does not generate the default data.
+    """
+    if not _SESSION_DIR:
+        import tempfile
+
+        from facestream.calibration.synth import write_sessions
+
+        out = Path(tempfile.mkdtemp(prefix="facestream-synth-"))
+        write_sessions(out, n_sentences=1, sessions=("b",))
+        _SESSION_DIR.append(out / "b")
+    return _SESSION_DIR[0]
 
 
 @contextlib.asynccontextmanager
@@ -109,7 +126,7 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
 
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", "emulate", "natnet", "--session",
-        str(SESSION / "s01.c3d"), "--port", "0", "--speed", "4", "--natnet-version", "3.1",
+        str(_session() / "s01.c3d"), "--port", "0", "--speed", "4", "--natnet-version", "3.1",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )
     try:

@@ -23,7 +23,24 @@ from facestream.service.sources import parse_source_url
 from service_helpers import WAIT_S, expected_positions, make_frame, osc_messages, running_server
 
 TIMEOUT_S = 30
-SESSION = Path(__file__).resolve().parents[2] / "data" / "synth" / "b"
+_SESSION_DIR: list[Path] = []
+
+
+def _session() -> Path:
+    """One sentence of the synthetic talker's session b, written once per test run.
+
+    Built here, not read from data/synth: the test command's set-up
+    (``setup.sh --no-data``) does not generate the default data.
+    """
+    if not _SESSION_DIR:
+        import tempfile
+
+        from facestream.calibration.synth import write_sessions
+
+        out = Path(tempfile.mkdtemp(prefix="facestream-synth-"))
+        write_sessions(out, n_sentences=1, sessions=("b",))
+        _SESSION_DIR.append(out / "b")
+    return _SESSION_DIR[0]
 
 
 def take_of_model(model, n_frames: int) -> EmulatedTake:
@@ -79,7 +96,7 @@ def test_label_change_is_described():
 
 @pytest.mark.asyncio
 async def test_real_client_gets_labels_frames_timestamps_and_nan():
-    take = frames_of_session(SESSION / "s01.c3d")
+    take = frames_of_session(_session() / "s01.c3d")
     occluded = take.labels[5]
     async with asyncio.timeout(TIMEOUT_S), emulator(
         take, speed=4.0, faults=QtmFaults(occlude=occluded, drop_every=10)
@@ -114,7 +131,7 @@ async def test_real_client_gets_labels_frames_timestamps_and_nan():
 
 @pytest.mark.asyncio
 async def test_emulator_password_guards_control():
-    take = frames_of_session(SESSION / "s01.c3d")
+    take = frames_of_session(_session() / "s01.c3d")
     async with asyncio.timeout(TIMEOUT_S), emulator(take, password="secret") as (_, port):
         conn = await qtm_rt.connect("127.0.0.1", port=port)
         with pytest.raises(qtm_rt.QRTCommandException):
@@ -190,7 +207,7 @@ async def test_serve_survives_restart_disconnect_and_rename(model):
 async def test_emulate_command_streams_to_the_real_client():
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", "emulate", "qtm",
-        "--session", str(SESSION / "s01.c3d"), "--port", "0", "--speed", "4",
+        "--session", str(_session() / "s01.c3d"), "--port", "0", "--speed", "4",
         "--occlude", "LIP_UC", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )
     try:

@@ -503,11 +503,14 @@ async def test_lsl_outlet_channels(model):
     batch = FramePipeline(model).process_frame(make_frame(model, 1))
     sink.offer_batch(batch, np.zeros(1, dtype=np.int64))
     info = sink.outlet.get_info()
-    assert info.channel_count() == 3 * model.layout.n_markers
+    assert info.channel_count() == 3 * model.layout.n_markers + 1  # + the frame state
     assert info.channel_format() == pylsl.cf_float32
     assert info.nominal_srate() == 120.0
     ch = info.desc().child("channels").child("channel")
     assert ch.child_value("label") == "FH_R_x"
+    for _ in range(3 * model.layout.n_markers):
+        ch = ch.next_sibling()
+    assert ch.child_value("label") == "frame_flags" and ch.child_value("type") == "Flags"
     task = asyncio.create_task(sink.run())
     await wait_until(lambda: sink.sent == 1)
     task.cancel()
