@@ -34,7 +34,6 @@ import math
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
@@ -64,6 +63,7 @@ from facestream.service.status import (
     format_status,
     format_summary,
 )
+from facestream.service.summary import ServeSummary, summary_lines
 from facestream.service.web_console import WebConsoleSink
 
 __all__ = ["ServeSummary", "StreamServer", "build_server", "load_model_for_serving"]
@@ -71,46 +71,6 @@ __all__ = ["ServeSummary", "StreamServer", "build_server", "load_model_for_servi
 
 class _StopServer(Exception):
     """Raised inside the task group to end it."""
-
-
-@dataclass
-class ServeSummary:
-    """What a run did (also printed as text).
-
-    Attributes
-    ----------
-    reason : str
-        Why it stopped (``"SIGINT"``, ``"end of replay"``, ...).
-    frames_in, frames_out : int
-        Frames decoded, frames handed to the sinks.
-    corrupt : int
-        Corrupt packets.
-    latency_p50_ms, latency_p99_ms : float
-        Packet received -> datagram sent, whole run.
-    sinks : dict
-        Sink name -> ``{"sent", "dropped", "errors"}``.
-    replay_timing_error_ms : dict
-        ``{"p50", "p99", "max"}`` of replay dispatch minus deadline (replay only).
-    text : str
-        The printed summary.
-    """
-
-    reason: str = ""
-    elapsed_s: float = 0.0
-    frames_in: int = 0
-    frames_out: int = 0
-    corrupt: int = 0
-    sequence_events: dict[str, int] = field(default_factory=dict)
-    filled: int = 0
-    held: int = 0
-    latency_p50_ms: float = float("nan")
-    latency_p99_ms: float = float("nan")
-    latency_max_ms: float = float("nan")
-    sinks: dict[str, dict[str, int]] = field(default_factory=dict)
-    replay_timing_error_ms: dict[str, float] = field(default_factory=dict)
-    outages: int = 0
-    recording_failed: bool = False
-    text: str = ""
 
 
 class StreamServer:
@@ -513,52 +473,9 @@ class StreamServer:
     def _make_summary(self) -> ServeSummary:
         p50, p99 = self.latency.session_percentiles()
         snap = self._snapshot(p50, p99)
-        extra: list[str] = []
-        timing: dict[str, float] = {}
-        for s in self.sources:
-            if isinstance(s, ReplaySource) and s.timing_error.count:
-                e50, e99 = s.timing_error.session_percentiles()
-                timing = {
-                    "p50": e50 / 1000.0,
-                    "p99": e99 / 1000.0,
-                    "max": s.timing_error.max_us / 1000.0,
-                }
-                extra.append(
-                    f"replay timing error (dispatch - deadline): p50 {timing['p50']:.3f} ms, "
-                    f"p99 {timing['p99']:.3f} ms, max {timing['max']:.3f} ms over "
-                    f"{s.timing_error.count} records"
-                )
-            if isinstance(s, SerialSource):
-                extra.append(f"{s.name}: {s.connections} connection(s), {s.outages} outage(s)")
-            if isinstance(s, UdpSource) and s.granted_buffer_bytes:
-                extra.append(
-                    f"{s.name}: receive buffer {s.granted_buffer_bytes // 1024} KiB granted, "
-                    f"{s.kernel_drops} datagram(s) dropped by the kernel (buffer full)"
-                )
-        stats = self.stats
-        device = self.ingest.device_latency
-        if device.count:
-            d50, d99 = device.session_percentiles()
-            extra.append(
-                f"latency against device time (capture -> sent, relative to the least-delayed "
-                f"frame): p50 {d50 / 1000.0:.3f} ms, p99 {d99 / 1000.0:.3f} ms"
-            )
-        extra.append(
-            f"frames missing (from the frame numbers) {stats.frames_missing}"
-            + (f"; dropped by the kernel {stats.kernel_drops}" if stats.kernel_drops else "")
+        extra, timing = summary_lines(
+            self.sources, self.stats, self.ingest.device_latency, self.console
         )
-        console = self.console
-        if console.dropped or console.suppressed:
-            extra.append(
-                f"operator lines dropped (slow output) {console.dropped}, "
-                f"repeats folded {console.suppressed}"
-            )
-        if self.stats.head_frames:
-            extra.append(f"head pose removed in {self.stats.head_frames} frames")
-        if self.stats.processing_errors:
-            extra.append(f"processing errors {self.stats.processing_errors}")
-        if self.stats.rejected_senders:
-            extra.append(f"datagrams from senders not allowed: {self.stats.rejected_senders}")
         text = format_summary(
             snap,
             reason=self._stop_reason or "stopped",
