@@ -26,6 +26,7 @@ import io
 import re
 import socket
 from collections.abc import AsyncIterator, Callable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -442,3 +443,22 @@ def osc_messages(datagram: bytes) -> dict[str, list]:
 
     walk(datagram)
     return out
+
+
+_SYNTH_SENTENCE: list[Path] = []
+
+
+def synthetic_sentence_b() -> Path:
+    """One sentence (s01.c3d) of the synthetic talker's session b, written once per run.
+
+    Built here, not read from data/synth: the test command's set-up
+    (``setup.sh --no-data``) does not generate the default data.
+    """
+    if not _SYNTH_SENTENCE:
+        import tempfile
+
+        from facestream.calibration.synth import write_sessions
+
+        out = Path(tempfile.mkdtemp(prefix="facestream-synth-"))
+        _SYNTH_SENTENCE.append(write_sessions(out, n_sentences=1, sessions=("b",))["b"][0])
+    return _SYNTH_SENTENCE[0]

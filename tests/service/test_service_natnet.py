@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,28 +13,10 @@ from facestream.service.emulators.natnet import NatNetEmulator
 from facestream.service.emulators.qtm import QtmFaults
 from facestream.service.natnet_source import parse_natnet_url
 from facestream.service.sources import parse_source_url
-from service_helpers import running_server
+from service_helpers import running_server, synthetic_sentence_b
 from test_service_qtm import check_osc, take_of_model
 
 TIMEOUT_S = 30
-_SESSION_DIR: list[Path] = []
-
-
-def _session() -> Path:
-    """One sentence of the synthetic talker's session b, written once per test run.
-
-    Built here, not read from data/synth: the test command's set-up
-    (``setup.sh --no-data``) does not generate the default data.
-    """
-    if not _SESSION_DIR:
-        import tempfile
-
-        from facestream.calibration.synth import write_sessions
-
-        out = Path(tempfile.mkdtemp(prefix="facestream-synth-"))
-        write_sessions(out, n_sentences=1, sessions=("b",))
-        _SESSION_DIR.append(out / "b")
-    return _SESSION_DIR[0]
 
 
 @contextlib.asynccontextmanager
@@ -126,7 +107,7 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
 
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", "emulate", "natnet", "--session",
-        str(_session() / "s01.c3d"), "--port", "0", "--speed", "4", "--natnet-version", "3.1",
+        str(synthetic_sentence_b()), "--port", "0", "--speed", "4", "--natnet-version", "3.1",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )
     try:

@@ -6,7 +6,6 @@ import asyncio
 import contextlib
 import re
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,27 +19,16 @@ from facestream.service.emulators.session_frames import EmulatedTake, frames_of_
 from facestream.service.logfile import read_replay
 from facestream.service.qtm_source import describe_label_change, labels_of_parameters, parse_qtm_url
 from facestream.service.sources import parse_source_url
-from service_helpers import WAIT_S, expected_positions, make_frame, osc_messages, running_server
+from service_helpers import (
+    WAIT_S,
+    expected_positions,
+    make_frame,
+    osc_messages,
+    running_server,
+    synthetic_sentence_b,
+)
 
 TIMEOUT_S = 30
-_SESSION_DIR: list[Path] = []
-
-
-def _session() -> Path:
-    """One sentence of the synthetic talker's session b, written once per test run.
-
-    Built here, not read from data/synth: the test command's set-up
-    (``setup.sh --no-data``) does not generate the default data.
-    """
-    if not _SESSION_DIR:
-        import tempfile
-
-        from facestream.calibration.synth import write_sessions
-
-        out = Path(tempfile.mkdtemp(prefix="facestream-synth-"))
-        write_sessions(out, n_sentences=1, sessions=("b",))
-        _SESSION_DIR.append(out / "b")
-    return _SESSION_DIR[0]
 
 
 def take_of_model(model, n_frames: int) -> EmulatedTake:
@@ -96,7 +84,7 @@ def test_label_change_is_described():
 
 @pytest.mark.asyncio
 async def test_real_client_gets_labels_frames_timestamps_and_nan():
-    take = frames_of_session(_session() / "s01.c3d")
+    take = frames_of_session(synthetic_sentence_b())
     occluded = take.labels[5]
     async with asyncio.timeout(TIMEOUT_S), emulator(
         take, speed=4.0, faults=QtmFaults(occlude=occluded, drop_every=10)
@@ -131,7 +119,7 @@ async def test_real_client_gets_labels_frames_timestamps_and_nan():
 
 @pytest.mark.asyncio
 async def test_emulator_password_guards_control():
-    take = frames_of_session(_session() / "s01.c3d")
+    take = frames_of_session(synthetic_sentence_b())
     async with asyncio.timeout(TIMEOUT_S), emulator(take, password="secret") as (_, port):
         conn = await qtm_rt.connect("127.0.0.1", port=port)
         with pytest.raises(qtm_rt.QRTCommandException):
@@ -207,7 +195,7 @@ async def test_serve_survives_restart_disconnect_and_rename(model):
 async def test_emulate_command_streams_to_the_real_client():
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", "emulate", "qtm",
-        "--session", str(_session() / "s01.c3d"), "--port", "0", "--speed", "4",
+        "--session", str(synthetic_sentence_b()), "--port", "0", "--speed", "4",
         "--occlude", "LIP_UC", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )
     try:
