@@ -30,11 +30,11 @@ async def motive(take, **kw):
 
 
 def test_natnet_url():
-    spec = parse_source_url("natnet://10.0.0.2")
-    assert (spec.kind, spec.target, spec.port) == ("natnet", "10.0.0.2", 1510)
-    opts = parse_natnet_url("natnet://10.0.0.2?local=10.0.0.5&mode=multicast&up=y")
+    spec = parse_source_url("natnet://127.0.0.2")
+    assert (spec.kind, spec.target, spec.port) == ("natnet", "127.0.0.2", 1510)
+    opts = parse_natnet_url("natnet://127.0.0.2?local=127.0.0.5&mode=multicast&up=y")
     assert (opts.local, opts.mode, opts.up, opts.group) == (
-        "10.0.0.5", "multicast", "y", "239.255.42.99")
+        "127.0.0.5", "multicast", "y", "239.255.42.99")
     for bad in ("natnet://h?mode=broadcast", "natnet://h?up=x", "natnet://h?speed=1"):
         with pytest.raises(ConfigError):
             parse_source_url(bad)
