@@ -120,4 +120,4 @@ def test_livelink_packets_carry_the_solved_weights() -> None:
     assert (num, den, count) == (120, 1, 61)
     values = struct.unpack_from(">61f", packet, pos + 17)
     np.testing.assert_allclose(values[:52], expected, atol=1e-6)
-    assert parse_livelink_target("10.0.0.2") == ("10.0.0.2", 11111)
+    assert parse_livelink_target("127.0.0.2") == ("127.0.0.2", 11111)

@@ -66,9 +66,9 @@ async def emulator(take, **kw):
 def test_qtm_url_defaults_and_options():
     spec = parse_source_url("qtm://127.0.0.1")
     assert (spec.kind, spec.target, spec.port) == ("qtm", "127.0.0.1", 22223)
-    opts = parse_qtm_url("qtm://10.0.0.5:22300?frequency=60&password=pw")
+    opts = parse_qtm_url("qtm://127.0.0.5:22300?frequency=60&password=pw")
     assert (opts.host, opts.port, opts.frames, opts.password) == (
-        "10.0.0.5", 22300, "frequency:60", "pw")
+        "127.0.0.5", 22300, "frequency:60", "pw")
     for bad, words in [("qtm://h?udp=5000", "udp="), ("qtm://h?frequency=0", "frequency"),
                        ("qtm://h?speed=2", "unknown option")]:
         with pytest.raises(ConfigError, match=words):
