@@ -121,9 +121,9 @@ class OperatorConsole:
         """Write what is queued within ``timeout_s``; True when everything went out.
 
         A stream that stays stalled keeps its lines: the thread is a daemon,
-        so the process still exits.
+        so the process still exits. Call :meth:`flush_repeats` first, on the
+        thread that calls :meth:`say` (this may run in another).
         """
-        self.flush_repeats()
         deadline = time.monotonic() + timeout_s
         with self._cond:
             self._closing = True

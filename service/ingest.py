@@ -28,7 +28,7 @@ from facestream.protocol.batch import decode_datagrams
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import RemoteProtocolError
 from facestream.protocol.frames import MarkerFrame
-from facestream.protocol.marker_packet import encode_packet
+from facestream.protocol.marker_packet import encode_packet, packet_size
 from facestream.protocol.osc import decode_osc_input
 from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
 from facestream.protocol.stream import CorruptFrame, StreamDecoder
@@ -194,20 +194,21 @@ class Ingest:
         for run in runs:
             n = int(run.frame_numbers.shape[0])
             stats.packets_in += n
+            # What a v1 packet of these frames would be (header, records, CRC).
+            stats.bytes_in += n * packet_size(len(run.marker_ids))
             packet = b""
-            if recorder is not None:
-                ids = np.asarray(run.marker_ids)
-                for i in range(n):
-                    packet = encode_packet(
-                        MarkerFrame.from_arrays(
-                            int(run.frame_numbers[i]), int(run.device_times_us[i]),
-                            ids, run.positions_mm[i],
-                        )
-                    )
-                    recorder.record(t_us, packet)
-                    stats.bytes_in += len(packet)
-            self._last_payload = ("decoded", packet)
             try:
+                if recorder is not None:
+                    ids = np.asarray(run.marker_ids)
+                    for i in range(n):
+                        packet = encode_packet(
+                            MarkerFrame.from_arrays(
+                                int(run.frame_numbers[i]), int(run.device_times_us[i]),
+                                ids, run.positions_mm[i],
+                            )
+                        )
+                        recorder.record(t_us, packet)
+                self._last_payload = ("decoded", packet)
                 self._process_run(run, np.full(n, receive_ns, dtype=np.int64), source)
             except Exception as exc:
                 self._processing_error(exc)

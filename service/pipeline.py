@@ -298,7 +298,9 @@ class FramePipeline:
         b.device_times_us[:count] = run.device_times_us
         inp = run.positions_mm
         bound = self.max_abs_mm
-        if inp.max() > bound or inp.min() < -bound:  # implausible (or ±inf): unobserved
+        # fmax skips NaN (an occluded marker), so a finite 5 km value next to
+        # one is still caught; ±inf and the implausible become unobserved.
+        if np.fmax.reduce(np.abs(inp), axis=None) > bound:
             inp = np.where(np.abs(inp) <= bound, inp, np.nan)
         if mapping.n_absent:  # absent selected markers read an all-NaN row
             inp = np.concatenate((inp, np.full((count, 1, 3), np.nan)), axis=1)
@@ -369,7 +371,7 @@ class FramePipeline:
                 entry = self.fill.gain_for(hidden[i])
                 if entry is None:  # too few observed: repeat the last good frame
                     disp[i] = last
-                    if flags[i] & FLAG_HEAD_POSE:  # a held frame is no head-pose frame
+                    if flags[i] & FLAG_HEAD_POSE:  # its pose is sent, but not counted
                         stats.head_frames -= 1
                     flags[i] |= FLAG_HELD
                     stats.held += 1

@@ -466,6 +466,7 @@ class StreamServer:
         if self.web is not None:
             await self.web.close()
         self.summary = self._make_summary()
+        self.console.flush_repeats()  # on the loop, where say() runs
         self.console.write_line(self.summary.text)
         # Off the loop: a stalled stream may take the whole timeout.
         await asyncio.get_running_loop().run_in_executor(None, self.console.close)

@@ -80,3 +80,17 @@ def test_implausible_and_infinite_values_are_unobserved_everywhere(bad: float) -
     assert np.all(np.isfinite(batch.head_pose[0]))
     assert batch.flags[0] & FLAG_HEAD_POSE
     np.testing.assert_allclose(batch.positions_mm[0], expected_positions(model, 6), atol=1e-3)
+
+
+def test_an_implausible_value_is_caught_beside_an_occluded_marker() -> None:
+    # max() of an array with a NaN is NaN: the bound check must not be fooled
+    # by an occluded marker in the same frame.
+    model = build_model(head=())
+    frame = make_frame(model, 5)
+    positions = [list(p) for p in frame.positions_mm]
+    positions[0][0] = np.nan
+    positions[2][1] = 5e6  # 5 km
+    frame = MarkerFrame(5, 0, frame.marker_ids, tuple(tuple(p) for p in positions))
+    batch = FramePipeline(model).process_frame(frame)
+    assert batch.n_missing[0] == 2
+    assert np.all(np.abs(batch.positions_mm[0]) < 1e4)
