@@ -33,7 +33,7 @@ from facestream.protocol.osc import decode_osc_input
 from facestream.protocol.sequence import FrameSequenceTracker, SequenceEvent, SequenceEventKind
 from facestream.protocol.stream import CorruptFrame, StreamDecoder
 from facestream.service.osc_output import OscFanout
-from facestream.service.pipeline import FramePipeline, MarkerRun, run_of_frame
+from facestream.service.pipeline import ArrayRun, FramePipeline, MarkerRun, run_of_frame
 from facestream.service.results import BatchResult
 from facestream.service.sinks import RecorderSink
 from facestream.service.status import LatencyRecorder, ServerStats
@@ -190,7 +190,7 @@ class Ingest:
         """
         stats = self.stats
         recorder = self.recorder
-        t_us = (receive_ns - self._t0_ns) // 1000
+        t_us = self.receive_time_us(receive_ns)
         for run in runs:
             n = int(run.frame_numbers.shape[0])
             stats.packets_in += n
@@ -242,16 +242,16 @@ class Ingest:
 
     def _decode_osc(
         self, payloads: Sequence[bytes], times_ns: TimesNs
-    ) -> list[_OscRun | CorruptFrame]:
-        items: list[_OscRun | CorruptFrame] = []
+    ) -> list[ArrayRun | CorruptFrame]:
+        items: list[ArrayRun | CorruptFrame] = []
         for j, payload in enumerate(payloads):
-            receive_us = max(0, int(times_ns[j] - self._t0_ns) // 1000)
+            receive_us = max(0, self.receive_time_us(int(times_ns[j])))
             try:
                 frame = decode_osc_input(payload, receive_time_us=receive_us)
             except RemoteProtocolError as exc:
                 items.append(CorruptFrame(exc.reason, len(payload), str(exc)))
                 continue
-            items.append(_OscRun(run_of_frame(frame), j))
+            items.append(run_of_frame(frame, j))
         return items
 
     def warm(self) -> None:
@@ -308,17 +308,3 @@ class Ingest:
         text = f"{kind} at frame {seq.frame_number} (previous {seq.previous}"
         text += f", {seq.missing} missing)" if seq.missing else ")"
         self.stats.count_sequence(kind, text)
-
-
-class _OscRun:
-    """A decoded OSC input frame as a run of one, with the payload it came in."""
-
-    __slots__ = ("marker_ids", "frame_numbers", "device_times_us", "positions_mm", "payload_index")
-
-    def __init__(self, run: MarkerRun, index: int) -> None:
-        self.marker_ids = run.marker_ids
-        self.frame_numbers = run.frame_numbers
-        self.device_times_us = run.device_times_us
-        self.positions_mm = run.positions_mm
-        self.payload_index = np.array([index], dtype=np.intp)
-

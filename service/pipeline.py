@@ -69,9 +69,13 @@ class MarkerRun(Protocol):
 
 
 class ArrayRun:
-    """A run held in plain arrays (OSC input, the render command, tests)."""
+    """A run held in plain arrays (OSC input, the render command, tests).
 
-    __slots__ = ("marker_ids", "frame_numbers", "device_times_us", "positions_mm")
+    ``payload_index`` (N,) names, as in ``protocol.FrameRun``, the input
+    payload that delivered each frame (default: all the first).
+    """
+
+    __slots__ = ("marker_ids", "frame_numbers", "device_times_us", "positions_mm", "payload_index")
 
     def __init__(
         self,
@@ -79,20 +83,26 @@ class ArrayRun:
         frame_numbers: NDArray[np.int64],
         device_times_us: NDArray[np.int64],
         positions_mm: FloatArray,
+        payload_index: NDArray[np.intp] | None = None,
     ) -> None:
         self.marker_ids = marker_ids
         self.frame_numbers = frame_numbers
         self.device_times_us = device_times_us
         self.positions_mm = positions_mm
+        self.payload_index = (
+            np.zeros(frame_numbers.shape[0], dtype=np.intp) if payload_index is None
+            else payload_index
+        )
 
 
-def run_of_frame(frame: MarkerFrame) -> MarkerRun:
-    """One decoded frame as a run of length 1."""
+def run_of_frame(frame: MarkerFrame, payload_index: int = 0) -> ArrayRun:
+    """One decoded frame as a run of length 1 (delivered by payload ``payload_index``)."""
     return ArrayRun(
         frame.marker_ids,
         np.array([frame.frame_number], dtype=np.int64),
         np.array([frame.device_time_us], dtype=np.int64),
         frame.positions_array()[None],
+        np.array([payload_index], dtype=np.intp),
     )
 
 

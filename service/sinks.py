@@ -128,7 +128,7 @@ class RecorderSink:
 
     async def run(self) -> None:
         # Records reach the OS on every write; this timer makes them durable
-        # (fsync) at least once a second, in an executor since fsync can block.
+        # (fsync) every flush_interval_s (0.5 s), in an executor since fsync can block.
         loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(self.flush_interval_s)
@@ -217,7 +217,7 @@ class RendererSink:
         self.available = True
         self._thread: threading.Thread | None = None
         k = len(model.selected_ids)
-        # Two buffers swapped under the lock: offer never allocates.
+        # Buffers swapped under the lock; a new one only when the renderer holds both.
         self._spare = np.zeros((k, 3))
 
     def start(self) -> None:

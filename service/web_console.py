@@ -298,8 +298,8 @@ class WebConsoleSink:
         thousands of batches a second): a loop timer reads the batch when it
         is due. The pipeline's buffers hold the newest frame until its next
         ``process_batch``, which runs inside a transport callback, never
-        between the callbacks where the timer runs; ``Ingest.warm`` rewrites
-        them with the values they hold.
+        between the callbacks where the timer runs; ``Ingest.warm`` re-runs
+        the last run, so its newest frame reads the same afterwards.
         """
         if not self.clients:
             return
