@@ -320,10 +320,12 @@ class FramePipeline:
         flags[:] = 0
         if mapping.head_rows.size >= 3:
             stats.head_frames += self._remove_head_motion(
-                inp, mapping, sel, flags, b.head_pose[:count]
+                inp, mapping, sel, flags, b.head_pose[:count], b.head_rms_mm[:count]
             )
-        elif mapping.head_rows.size:  # some reference markers, too few for a pose
-            flags |= FLAG_HEAD_LOST
+        else:
+            b.head_rms_mm[:count] = np.nan
+            if mapping.head_rows.size:  # some reference markers, too few for a pose
+                flags |= FLAG_HEAD_LOST
         disp = b.disp_selected_mm[:count]
         np.subtract(sel, self.rest_sel_mm, out=disp)
         n_missing = b.n_missing[:count]
@@ -401,6 +403,7 @@ class FramePipeline:
         sel: FloatArray,
         flags: NDArray[np.int64],
         poses: FloatArray,
+        head_rms_mm: FloatArray,
     ) -> int:
         """Map each frame's selected markers into head coordinates; write the head poses.
 
@@ -414,6 +417,7 @@ class FramePipeline:
             usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
         fits = solve_rigid(head, mapping.head_rest, usable)
         ok = fits.ok
+        np.copyto(head_rms_mm, fits.rms_mm)
         if ok.all():
             rot, trans, quat = fits.rotation, fits.translation_mm, fits.quaternion
             rows: IndexArray | slice = slice(None)

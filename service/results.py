@@ -100,6 +100,9 @@ class BatchResult:
     head_pose : ndarray, shape (N, 7), float64
         Head position (mm) and orientation quaternion (w, x, y, z) in the
         stream's coordinates; valid where ``flags & FLAG_HEAD_POSE``.
+    head_rms_mm : ndarray, shape (N,), float64
+        RMS distance (mm) of the observed head reference markers from their
+        rest positions after the rigid fit; NaN where the frame got no pose.
     n_missing : ndarray, shape (N,), int64
         Selected markers that were occluded or absent in each frame.
     unobserved : ndarray, shape (N, k), bool
@@ -119,6 +122,7 @@ class BatchResult:
         "positions_mm",
         "disp_selected_mm",
         "head_pose",
+        "head_rms_mm",
         "n_missing",
         "unobserved",
         "mesh_t_mm",
@@ -140,6 +144,7 @@ class BatchResult:
         self.disp_selected_mm = np.zeros((capacity, k, 3))
         self.head_pose = np.zeros((capacity, 7))
         self.head_pose[:, 3] = 1.0
+        self.head_rms_mm = np.full(capacity, np.nan)
         self.n_missing = np.zeros(capacity, dtype=np.int64)
         self.unobserved = np.zeros((capacity, k), dtype=bool)
         self.mesh_t_mm: FloatArray | None = None

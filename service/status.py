@@ -164,10 +164,19 @@ class ServerStats:
     outages: int = 0
     marker_set_message: str = ""
     notes: list[str] = field(default_factory=list)
+    annotations: int = 0
+    last_annotation: str = ""
+    last_annotation_time_us: int = 0
 
     def count_corrupt(self, reason: str) -> None:
         self.corrupt += 1
         self.corrupt_by_reason[reason] = self.corrupt_by_reason.get(reason, 0) + 1
+
+    def count_annotation(self, text: str, time_us: int) -> None:
+        """An experiment annotation (a trial label, an event) arrived: it is the current one."""
+        self.annotations += 1
+        self.last_annotation = text
+        self.last_annotation_time_us = int(time_us)
 
     def count_sequence(self, kind: str, text: str) -> None:
         self.sequence_events[kind] = self.sequence_events.get(kind, 0) + 1

@@ -163,3 +163,19 @@ def test_single_and_stacked_head_fits_agree_on_near_collinear_markers(model):
         np.testing.assert_allclose(s.positions_mm, b.positions_mm[i], atol=1e-9)
         if s.flags & FLAG_HEAD_POSE:
             np.testing.assert_allclose(s.head_pose, b.head_pose[i], atol=1e-9)
+
+
+def test_head_fit_rms_is_reported_per_frame(model):
+    clean = make_frame(model, 7, extra_ids=(1, 2, 3))
+    pipe = FramePipeline(model)
+    b = pipe.process_frame(clean)
+    assert b.flags[0] & FLAG_HEAD_POSE
+    assert b.head_rms_mm[0] < 1e-6
+    # One head marker slid 3 mm along x: the rigid fit cannot follow it.
+    pos = np.array(clean.positions_mm)
+    pos[clean.marker_ids.index(1), 0] += 3.0
+    b = pipe.process_frame(MarkerFrame(8, 0, clean.marker_ids, tuple(map(tuple, pos))))
+    assert 0.5 < b.head_rms_mm[0] < 3.0
+    # Without head markers there is no fit, and no RMS.
+    b = pipe.process_frame(make_frame(model, 9))
+    assert np.isnan(b.head_rms_mm[0])
