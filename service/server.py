@@ -45,11 +45,12 @@ from facestream.service.config import ServeConfig, ServeError, parse_host_port, 
 from facestream.service.console import OperatorConsole
 from facestream.service.ingest import Ingest
 from facestream.service.logfile import LogFileError, open_recording, read_replay
+from facestream.service.lsl_output import LslSink
 from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
 from facestream.service.pipeline import FramePipeline
 from facestream.service.replay_source import ReplaySource
 from facestream.service.results import MarkerSetReport
-from facestream.service.sinks import LslSink, RecorderSink, RendererSink
+from facestream.service.sinks import RecorderSink, RendererSink
 from facestream.service.sources import (
     SerialSource,
     SourceSpec,

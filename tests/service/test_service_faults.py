@@ -491,7 +491,7 @@ def test_a_recording_failure_is_said_once_when_it_starts_and_once_when_it_clears
 _LSL_PROBE = textwrap.dedent("""
     import json, os, sys
     try:
-        from facestream.service.sinks import LslSink
+        from facestream.service.lsl_output import LslSink
         sink = LslSink([f"M{i}_{c}" for i in range(3) for c in "xyz"], 120.0)
     except Exception as exc:
         print(json.dumps({"unusable": f"{type(exc).__name__}: {exc}"}))

@@ -491,7 +491,7 @@ async def test_render_without_mesh_says_so_and_keeps_running(model, tmp_path):
 
 async def test_lsl_outlet_channels(model):
     pylsl = pytest.importorskip("pylsl")
-    from facestream.service.sinks import LslSink
+    from facestream.service.lsl_output import LslSink
 
     try:
         sink = LslSink([f"{n}_{a}" for n in model.layout.names for a in "xyz"], 120.0,
