@@ -8,41 +8,63 @@ code). This module assembles them and applies the conventions of
 errors (argparse's own), 1 with one line on stderr for bad input, 0 on
 success.
 
-Every command module is imported to build the parser (``--help`` lists
-them all), so a command keeps its heavy imports (the server, the GL
-renderer, scipy-backed modules) inside the functions that need them.
+Imports are deferred per subcommand. A command module imports numpy,
+scipy and the calibration package at its top, which costs about 0.4 s, and
+``facestream --help`` needs none of it. :data:`COMMANDS` therefore names
+each command, its module and its one-line summary; :func:`main` imports
+only the module of the command on the command line (the first argument
+that is not an option: the top-level parser has no option that takes a
+value), and ``--help`` without a command imports none of them. To add a
+command, add one line to :data:`COMMANDS`; its summary must be the
+``help=`` its ``register`` passes to ``add_parser`` (a test compares the
+two listings).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
+from typing import Any
 
-from facestream.service.commands import (
-    calibrate,
-    compare,
-    emulate,
-    regions,
-    render,
-    serve,
-    stream_log,
-    synth,
-)
-from facestream.service.commands import inspect as inspect_command
-from facestream.service.commands._conventions import (
-    EXIT_BAD_INPUT,
-    EXIT_USAGE,
-    USER_ERRORS,
-    error_line,
+# (command name, module under facestream.service.commands, one-line summary),
+# in the order shown in --help.
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("synth", "synth", "generate the synthetic talker's sessions (C3D + manifest)"),
+    (
+        "inspect",
+        "inspect",
+        "print markers, rate, frames, gaps, units and layout match of marker files",
+    ),
+    ("calibrate", "calibrate", "fit the independent-region model from training sentences"),
+    ("compare", "compare", "run every selector on two sessions and compare (the paper's Table 1)"),
+    (
+        "regions",
+        "regions",
+        "write PNG maps of a model's independent regions and its error-vs-k curve",
+    ),
+    ("stream-log", "stream_log", "write a replay log of the selected markers from a C3D session"),
+    (
+        "serve",
+        "serve",
+        "stream markers from a device or a replay log; reconstruct; send OSC/LSL; record; render",
+    ),
+    (
+        "render",
+        "render",
+        "render the dense face driven by the selected markers (MP4 or PNG frames)",
+    ),
+    (
+        "emulate",
+        "emulate",
+        "play a session as a mocap system (QTM RT or NatNet server on 127.0.0.1)",
+    ),
 )
 
-import facestream
-
-# Order is the order shown in --help.
-COMMANDS = (
-    synth, inspect_command, calibrate, compare, regions, stream_log, serve, render, emulate,
-)
+#: argparse's exit status for a usage error (``_conventions.EXIT_USAGE``; not
+#: imported from there because that module loads the calibration package).
+EXIT_USAGE = 2
 
 DESCRIPTION = """\
 facestream: real-time facial motion capture from a few markers.
@@ -65,7 +87,34 @@ Exit codes: 0 success, 1 bad input (one line on stderr), 2 usage error.
 """
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _VersionAction(argparse.Action):
+    """``--version``, resolved only when asked (importlib.metadata costs ~40 ms)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: Any, **kwargs: Any) -> None:
+        import facestream
+
+        print(f"facestream {facestream.__version__}")
+        parser.exit()
+
+
+def _command_module(module: str) -> Any:
+    return importlib.import_module(f"facestream.service.commands.{module}")
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``facestream`` parser.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The command line about to be parsed: only the command it names is
+        imported and registered in full; every other command gets a stub
+        with its summary (enough for ``--help`` and for argparse to accept
+        or refuse the name). None (default): every command in full.
+    """
     parser = argparse.ArgumentParser(
         prog="facestream",
         description=DESCRIPTION,
@@ -73,24 +122,34 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "--version", action="version", version=f"facestream {facestream.__version__}",
-        help="print the installed version and exit",
+        "--version", action=_VersionAction, help="print the installed version and exit"
     )
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", required=True, help="one of the commands below"
     )
-    for module in COMMANDS:
-        module.register(sub)
+    chosen = None if argv is None else next((a for a in argv if not a.startswith("-")), "")
+    for name, module, summary in COMMANDS:
+        if chosen is None or name == chosen:
+            _command_module(module).register(sub)
+        else:
+            sub.add_parser(name, help=summary, add_help=False)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; return its exit code (0, 1 bad input, 2 usage, 130 Ctrl-C)."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) or a usage error (2), already printed
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    from facestream.service.commands._conventions import (
+        EXIT_BAD_INPUT,
+        USER_ERRORS,
+        error_line,
+    )
+
     try:
         return int(args.func(args) or 0)
     except USER_ERRORS as exc:
