@@ -46,6 +46,38 @@ def _read_string(data: bytes, offset: int) -> tuple[str, int]:
     return text, nxt
 
 
+def _tag_problem(tags: str) -> str | None:
+    """Why ``tags`` are not ``,i(ifff)*`` or ``,h(ifff)*``, in the sender's terms; None if they are.
+
+    The common mistakes of bridges get their own words: doubles (``d``, which
+    some OSC libraries send for Python floats), floats where an int32 belongs
+    (Pd and Max send every number as a 32-bit float), an int64 (``h``) where
+    none is accepted.
+    """
+    body = tags[2:]
+    if tags[:2] in (",i", ",h") and len(body) % 4 == 0 and body == "ifff" * (len(body) // 4):
+        return None
+    if "d" in tags:
+        return "doubles ('d') are not accepted: send the coordinates as float32 ('f')"
+    if tags[1:2] == "f":
+        return (
+            "the frame number is a float ('f'): send it as int32 ('i'); a Pd or Max float is "
+            "exact only up to 2**24"
+        )
+    if (
+        len(tags) >= 3
+        and len(body) % 4 == 0
+        and all(body[j] == "f" and body[j + 1 : j + 4] == "fff" for j in range(0, len(body), 4))
+    ):
+        return (
+            "the marker ids are floats ('f', as Pd and Max send numbers): send each id as "
+            "int32 ('i'), e.g. Pd's [oscformat] with the type string 'i' for ids"
+        )
+    if "h" in body:
+        return "marker ids must be int32 ('i'), not int64 ('h')"
+    return "not ',i' (or ',h') followed by 'ifff' per marker"
+
+
 def encode_osc_input(frame: MarkerFrame, *, prefix: str = "/face") -> bytes:
     """Encode a frame as a bare ``/face/in/markers`` message (what a bridge sends).
 
@@ -119,22 +151,30 @@ def decode_osc_input(
     expected = prefix + "/in/markers"
     if address != expected:
         raise RemoteProtocolError(
-            f"OSC address {address!r} is not {expected!r}", CorruptReason.TYPE
+            f"OSC address {address!r} is not {expected!r}: check the bridge's address "
+            "(and serve --osc-prefix)",
+            CorruptReason.TYPE,
         )
     tags, off = _read_string(data, off)
-    body = tags[2:]
-    if not tags.startswith(",i") or len(body) % 4 or body != "ifff" * (len(body) // 4):
-        raise RemoteProtocolError(
-            f"type tags {tags!r} are not ',i' followed by 'ifff' per marker", CorruptReason.TYPE
-        )
-    k = len(body) // 4
+    problem = _tag_problem(tags)
+    if problem is not None:
+        raise RemoteProtocolError(f"type tags {tags!r}: {problem}", CorruptReason.TYPE)
+    wide = tags[1] == "h"  # python-osc sends ints >= 2**31 as int64
+    k = (len(tags) - 2) // 4
     if k > MAX_MARKERS:
         raise RemoteProtocolError(f"{k} markers exceed {MAX_MARKERS}", CorruptReason.TYPE)
-    if len(data) - off != 4 + 16 * k:
+    number_bytes = 8 if wide else 4
+    if len(data) - off != number_bytes + 16 * k:
         raise RemoteProtocolError(
-            f"{len(data) - off} argument bytes, type tags need {4 + 16 * k}", CorruptReason.LENGTH
+            f"{len(data) - off} argument bytes, type tags need {number_bytes + 16 * k}",
+            CorruptReason.LENGTH,
         )
-    flat = struct.unpack_from(">I" + "ifff" * k, data, off)
+    flat = struct.unpack_from((">q" if wide else ">I") + "ifff" * k, data, off)
+    if wide and not 0 <= flat[0] <= 0xFFFFFFFF:
+        raise RemoteProtocolError(
+            f"frame number {flat[0]} (int64 'h') does not fit the u32 counter (0..4294967295)",
+            CorruptReason.TYPE,
+        )
     frame_number = flat[0]
     ids: tuple[int, ...] = flat[1::4]
     if any(not 0 <= i <= 0xFFFF for i in ids):

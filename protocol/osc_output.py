@@ -11,24 +11,28 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import LocalProtocolError
+from .osc_records import _column, _pack_bundles, _payload_bytes, _Records, _vector
 from .osc_wire import (
     _BUNDLE_OVERHEAD,
-    _BUNDLE_TAG,
     DEFAULT_MAX_DATAGRAM_BYTES,
     _check_address,
-    _pack_u32,
-    _pack_u64,
     _timetag,
     osc_string,
 )
 
-__all__ = ["OscFrameEncoder", "OscOutputLayout"]
+__all__ = ["FRAME_NUMBER_MODES", "OscFrameEncoder", "OscOutputLayout"]
+
+FRAME_NUMBER_MODES = ("int", "split", "string")
+"""How ``/face/frame`` may carry the frame number (:attr:`OscOutputLayout.frame_number`)."""
+_FRAME_DIGITS = 10
+"""Decimal digits of the ``string`` mode: the largest u32, 4294967295, has ten."""
+_DIGIT_SCALES = 10 ** np.arange(_FRAME_DIGITS - 1, -1, -1, dtype=np.int64)
 
 _WIRE_FLAGS = 0x7FFFFFFF
 """The bits of the flags that the ``/frame`` message carries: all of them.
@@ -69,6 +73,13 @@ class OscOutputLayout:
         Address prefix, default ``"/face"``.
     max_datagram_bytes : int
         Largest datagram the encoder emits (default 1472).
+    frame_number : {"int", "split", "string"}
+        How ``/face/frame`` carries the frame number: ``int`` (``ii``: the
+        u32's bits as int32, then the flags), ``split`` (``iii``: the high
+        and the low 16 bits, then the flags) or ``string`` (``si``: ten
+        decimal digits, zero-padded, then the flags). Pd and Max hold numbers
+        as 32-bit floats, exact only up to 2**24; both halves, and the digits,
+        stay exact.
     """
 
     markers: Literal["compact", "per_marker", "none"] = "compact"
@@ -79,11 +90,17 @@ class OscOutputLayout:
     bundle: bool = True
     prefix: str = "/face"
     max_datagram_bytes: int = DEFAULT_MAX_DATAGRAM_BYTES
+    frame_number: Literal["int", "split", "string"] = "int"
 
     def __post_init__(self) -> None:
         if self.markers not in ("compact", "per_marker", "none"):
             raise LocalProtocolError(
                 f"markers must be 'compact', 'per_marker' or 'none', got {self.markers!r}"
+            )
+        if self.frame_number not in FRAME_NUMBER_MODES:
+            raise LocalProtocolError(
+                f"frame_number must be one of {', '.join(FRAME_NUMBER_MODES)}, "
+                f"got {self.frame_number!r}"
             )
         _check_address(self.prefix)
         if self.max_datagram_bytes < 128:
@@ -158,7 +175,9 @@ class OscFrameEncoder:
         if layout.regions and self.n_regions == 0:
             raise LocalProtocolError("layout sends /regions but n_regions is 0")
         p = layout.prefix
-        self._frame_head = osc_string(p + "/frame") + osc_string(",ii")
+        mode = layout.frame_number
+        frame_tags = {"int": ",ii", "split": ",iii", "string": ",si"}[mode]
+        self._frame_head = osc_string(p + "/frame") + osc_string(frame_tags)
         self._frame_struct = struct.Struct(">Ii")
         self._markers = _FloatsMessage(p + "/markers", 3 * self.n_markers)
         self._features = _FloatsMessage(p + "/features", 4)
@@ -235,7 +254,10 @@ class OscFrameEncoder:
             raise LocalProtocolError(f"flags {flags} must be a non-negative int32")
         msgs: list[bytes] = []
         if lay.frame:
-            frame_args = self._frame_struct.pack(frame_number, flags & _WIRE_FLAGS)
+            if lay.frame_number == "int":
+                frame_args = self._frame_struct.pack(frame_number, flags & _WIRE_FLAGS)
+            else:
+                frame_args = _frame_number_args(lay.frame_number, frame_number, flags)
             msgs.append(self._frame_head + frame_args)
         split: list[tuple[_FloatsMessage, NDArray[np.float64]]] = []
         if lay.markers != "none":
@@ -362,7 +384,14 @@ class OscFrameEncoder:
         if lay.bundle:
             columns["ntp"] = np.array([_timetag(t) for t in times.tolist()], dtype=np.uint64)
         if lay.frame:
-            columns["frame_number"] = numbers
+            if lay.frame_number == "int":
+                columns["frame_number"] = numbers
+            elif lay.frame_number == "split":
+                columns["frame_high"] = numbers >> 16
+                columns["frame_low"] = numbers & 0xFFFF
+            else:  # ten ASCII digits per frame, all frames at once
+                digits = (numbers[:, None] // _DIGIT_SCALES) % 10 + ord("0")
+                columns["frame_digits"] = digits.astype(np.uint8)
             columns["flags"] = flag_values & _WIRE_FLAGS
         if lay.markers == "compact":
             columns["markers"] = pos.reshape(n, 3 * self.n_markers)
@@ -399,9 +428,16 @@ class OscFrameEncoder:
         f4 = np.dtype(">f4")
         msgs: list[tuple[bytes, list[tuple[str, np.dtype[np.generic]]]]] = []
         if lay.frame:
-            msgs.append(
-                (self._frame_head, [("frame_number", np.dtype(">u4")), ("flags", np.dtype(">i4"))])
-            )
+            number_fields: list[tuple[str, np.dtype[np.generic]]] = {
+                "int": [("frame_number", np.dtype(">u4"))],
+                "split": [("frame_high", np.dtype(">u4")), ("frame_low", np.dtype(">u4"))],
+                # The string's NUL padding is never assigned: the template's zeros.
+                "string": [
+                    ("frame_digits", np.dtype((np.uint8, (_FRAME_DIGITS,)))),
+                    ("frame_pad", np.dtype("V2")),
+                ],
+            }[lay.frame_number]
+            msgs.append((self._frame_head, [*number_fields, ("flags", np.dtype(">i4"))]))
         if lay.markers == "compact":
             msgs.append((self._markers.head, [("markers", np.dtype((f4, (3 * self.n_markers,))))]))
         elif lay.markers == "per_marker":
@@ -445,107 +481,8 @@ class OscFrameEncoder:
         return out
 
 
-def _payload_bytes(fields: list[tuple[str, np.dtype[np.generic]]]) -> int:
-    return sum(dtype.itemsize for _, dtype in fields)
-
-
-class _Records:
-    """Frames of one fixed layout as numpy records: heads prebuilt, numbers per field.
-
-    A record is a frame's bytes exactly as :meth:`OscFrameEncoder.encode`
-    joins them: with bundles ``#bundle``, the timetag, then per message its
-    u32 size and the message; without, the messages one after the other,
-    each a datagram of its own.
-    """
-
-    __slots__ = ("dtype", "template", "spans")
-
-    def __init__(
-        self, messages: list[tuple[bytes, list[tuple[str, np.dtype[np.generic]]]]], *, bundle: bool
-    ) -> None:
-        fields: list[tuple[str, np.dtype[np.generic]]] = []
-        template = bytearray()
-        self.spans: list[tuple[int, int]] = []
-
-        def constant(data: bytes) -> None:
-            fields.append((f"_c{len(fields)}", np.dtype(f"V{len(data)}")))
-            template.extend(data)
-
-        if bundle:
-            constant(_BUNDLE_TAG)
-            fields.append(("ntp", np.dtype(">u8")))
-            template.extend(bytes(8))
-        for head, numbers in messages:
-            start = len(template)
-            constant((_pack_u32(len(head) + _payload_bytes(numbers)) if bundle else b"") + head)
-            for name, dtype in numbers:
-                fields.append((name, dtype))
-                template.extend(bytes(dtype.itemsize))
-            self.spans.append((start, len(template)))
-        if bundle:
-            self.spans = [(0, len(template))]
-        self.dtype = np.dtype(fields)
-        self.template = np.frombuffer(bytes(template), dtype=self.dtype)
-
-    def encode(self, columns: dict[str, NDArray[np.generic]], n: int) -> list[list[bytes]]:
-        """The datagrams of ``n`` frames whose numbers are ``columns`` (name -> (n, ...))."""
-        records = np.empty(n, dtype=self.dtype)
-        records[...] = self.template
-        for name, values in columns.items():
-            records[name] = values  # one conversion to big-endian for the whole batch
-        data = records.tobytes()
-        size = self.dtype.itemsize
-        spans = self.spans
-        if len(spans) == 1:
-            return [[data[i : i + size]] for i in range(0, n * size, size)]
-        return [[data[i + a : i + b] for a, b in spans] for i in range(0, n * size, size)]
-
-
-def _column(
-    values: ArrayLike, name: str, dtype: type[np.generic], n: int | None = None
-) -> NDArray[Any]:
-    if (
-        type(values) is np.ndarray
-        and values.dtype == dtype
-        and values.ndim == 1
-        and (n is None or values.shape[0] == n)
-    ):
-        return values  # the service's own arrays: nothing to check or convert
-    arr = np.asarray(values)
-    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-        want = "(n_frames,)" if n is None else f"({n},)"
-        raise LocalProtocolError(f"{name} has shape {arr.shape}, expected {want}")
-    if arr.size and not np.can_cast(arr.dtype, dtype, casting="same_kind"):
-        raise LocalProtocolError(f"{name} must be {np.dtype(dtype).name}, got {arr.dtype}")
-    return arr.astype(dtype, copy=False)
-
-
-def _vector(values: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.float64]:
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.shape != shape:
-        raise LocalProtocolError(f"{name} has shape {arr.shape}, expected {shape}")
-    return arr
-
-
-def _pack_bundles(timetag: int, msgs: list[bytes], max_bytes: int) -> list[bytes]:
-    head = _BUNDLE_TAG + _pack_u64(timetag)
-    size = _BUNDLE_OVERHEAD + sum(len(m) for m in msgs) + 4 * len(msgs)
-    if size <= max_bytes:
-        parts = [head]
-        for m in msgs:
-            parts.append(_pack_u32(len(m)))
-            parts.append(m)
-        return [b"".join(parts)]
-    out: list[bytes] = []
-    current = [head]
-    used = _BUNDLE_OVERHEAD
-    for m in msgs:
-        if used + 4 + len(m) > max_bytes and len(current) > 1:
-            out.append(b"".join(current))
-            current = [head]
-            used = _BUNDLE_OVERHEAD
-        current.append(_pack_u32(len(m)))
-        current.append(m)
-        used += 4 + len(m)
-    out.append(b"".join(current))
-    return out
+def _frame_number_args(mode: str, frame_number: int, flags: int) -> bytes:
+    """The ``/face/frame`` arguments of the ``split`` and ``string`` modes."""
+    if mode == "split":
+        return struct.pack(">IIi", frame_number >> 16, frame_number & 0xFFFF, flags & _WIRE_FLAGS)
+    return osc_string(f"{frame_number:0{_FRAME_DIGITS}d}") + struct.pack(">i", flags & _WIRE_FLAGS)
