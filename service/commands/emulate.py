@@ -77,7 +77,8 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from facestream.service.emulators.natnet import NatNetEmulator
-    from facestream.service.emulators.qtm import QtmEmulator, QtmFaults
+    from facestream.service.emulators.player import Faults
+    from facestream.service.emulators.qtm import QtmEmulator
     from facestream.service.emulators.session_frames import frames_of_log, frames_of_session
 
     take = (
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         if args.session
         else frames_of_log(args.log, rate_hz=args.rate_hz)
     )
-    faults = QtmFaults(args.drop_every, args.occlude, args.restart_after or 0.0)
+    faults = Faults(args.drop_every, args.occlude, args.restart_after or 0.0)
     device = args.device
 
     def say(text: str) -> None:

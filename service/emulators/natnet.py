@@ -5,14 +5,16 @@ asked), ``NAT_REQUEST_MODELDEF`` with one marker set (``Face``, the take's
 labels) plus Motive's ``all`` set, and sends ``NAT_FRAMEOFDATA`` (metres, the
 marker set and the labelled markers with the occluded bit) at the take's rate
 times ``speed`` to every client that connected, from the first connect on.
-Faults: drop every n-th frame, occlude one label, restart once (silence for
-a while, frame counter reset), rename a label (the marker set changes).
+Faults (:class:`facestream.service.emulators.player.Faults`): drop every
+n-th frame, occlude one label (NaN in the marker set, the occluded bit in
+the labelled markers), mm instead of metres, restart (silence for a while,
+clients forgotten, frame counter reset), disconnect (clients forgotten: they
+must connect again), rename a label (the marker set changes).
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from collections.abc import Callable
 from typing import Any
@@ -32,8 +34,9 @@ from facestream.protocol.natnet import (
     encode_model_def,
     encode_server_info,
 )
-from facestream.service.emulators.qtm import NO_FAULTS, QtmFaults
-from facestream.service.emulators.session_frames import EmulatedTake, label_columns
+from facestream.service.emulators.player import NO_FAULTS, Faults, TakePlayer
+from facestream.service.emulators.session_frames import EmulatedTake
+from numpy.typing import NDArray
 
 __all__ = ["NatNetEmulator"]
 
@@ -49,30 +52,28 @@ class _Server(asyncio.DatagramProtocol):
 
 
 class NatNetEmulator:
-    """Play a take as Motive on 127.0.0.1 (faults as for :class:`QtmEmulator`)."""
+    """Play a take as Motive on 127.0.0.1 (options as for :class:`QtmEmulator`)."""
+
+    wrong_unit_scale = 1e3  # mm where Motive sends metres
 
     def __init__(self, take: EmulatedTake, *, version: tuple[int, int] = (4, 1),
-                 speed: float = 1.0, loop: bool = False, faults: QtmFaults = NO_FAULTS,
+                 speed: float = 1.0, loop: bool = False, faults: Faults = NO_FAULTS,
                  say: Callable[[str], None] = lambda _: None) -> None:
-        if not speed > 0:
-            raise ValueError(f"speed must be > 0, got {speed}")
+        self.player = TakePlayer(take, speed=speed, loop=loop, faults=faults, say=say)
         self.take = take
         self.labels = list(take.labels)
         self.version = version
-        self.speed = speed
-        self.loop = loop
-        self.faults = faults
         self.say = say
         self.clients: set[tuple[str, int]] = set()
-        self.frames_sent = 0
-        self.finished = asyncio.Event()
-        self._occlude = label_columns(self.labels, faults.occlude)
+        self.finished = self.player.finished
         self._transport: asyncio.DatagramTransport | None = None
-        self._player: asyncio.Task[None] | None = None
         self._silent_until = 0.0
-        self._reset = False
         self._models_changed = False
         self.port = 0
+
+    @property
+    def frames_sent(self) -> int:
+        return self.player.frames_sent
 
     async def start(self, host: str = "127.0.0.1", port: int = 0) -> int:
         loop = asyncio.get_running_loop()
@@ -83,19 +84,21 @@ class NatNetEmulator:
         return self.port
 
     async def close(self) -> None:
-        if self._player is not None:
-            self._player.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._player
+        await self.player.close()
         if self._transport is not None:
             self._transport.close()
 
-    def restart(self, down_s: float = 0.5) -> None:
+    async def restart(self, down_s: float = 0.5) -> None:
         """Motive restarted: silent for ``down_s``, clients forgotten, frame counter reset."""
         self.say("restarting (frame counter reset)")
         self._silent_until = time.perf_counter() + down_s
         self.clients.clear()
-        self._reset = True
+        self.player.reset_counter()
+
+    async def disconnect(self) -> None:
+        """The network went away: every client is forgotten and must connect again."""
+        self.say(f"disconnecting {len(self.clients)} client(s)")
+        self.clients.clear()
 
     def rename(self, old: str, new: str) -> None:
         self.labels[self.labels.index(old)] = new
@@ -114,8 +117,7 @@ class NatNetEmulator:
             info = encode_server_info("Motive (facestream emulate)", (3, 1, 0, 0),
                                       (self.version[0], self.version[1], 0, 0))
             self._transport.sendto(encode_message(NAT_SERVERINFO, info), addr)
-            if self._player is None:
-                self._player = asyncio.get_running_loop().create_task(self._play())
+            self.player.start(self)
         elif message_id == NAT_REQUEST_MODELDEF:
             self._models_changed = False
             sets = [MarkerSetDescription(SET_NAME, tuple(self.labels)),
@@ -124,45 +126,18 @@ class NatNetEmulator:
                 encode_message(NAT_MODELDEF, encode_model_def(sets, self.version)), addr
             )
 
-    async def _play(self) -> None:
-        take = self.take
-        period_s = 1.0 / (take.rate_hz * self.speed)
-        t_start = time.perf_counter()
-        number = 0
-        position = 0
-        restarted = False
-        while True:
-            if position >= take.n_frames:
-                if not self.loop:
-                    break
-                position = 0
-            if self._reset:
-                self._reset, number = False, 0
-            if not self.clients:  # Motive sends unicast frames to its clients only
-                await asyncio.sleep(0.01)
-                t_start = time.perf_counter() - number * period_s
-                continue
-            delay = t_start + number * period_s - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            number += 1
-            frame = take.positions_mm[position].astype(np.float64)
-            position += 1
-            if self._occlude:
-                frame[self._occlude] = np.nan
-            drop = self.faults.drop_every
-            if not (drop and number % drop == 0):
-                self._send_frame(number, frame)
-            after = self.faults.restart_after_s
-            if after and not restarted and time.perf_counter() - t_start >= after:
-                restarted = True
-                self.restart()
-        self.say(f"end of take: {self.frames_sent} frames sent")
-        self.finished.set()
+    def listening(self) -> bool:
+        # Motive sends unicast frames to the clients that connected only.
+        return bool(self.clients) and self._transport is not None
 
-    def _send_frame(self, number: int, frame: np.ndarray) -> None:
+    def end_of_take(self) -> None:
+        pass
+
+    def send_frame(self, number: int, timestamp_us: int,
+                   positions_mm: NDArray[np.float32]) -> bool:
         if self._transport is None or not self.clients:
-            return
+            return False
+        frame = positions_mm.astype(np.float64)
         occluded = np.isnan(frame).any(axis=1).tolist()
         labeled = [(0x10000 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
                    for j, (xyz, occ) in enumerate(zip(frame.tolist(), occluded, strict=True))]
@@ -172,4 +147,4 @@ class NatNetEmulator:
         datagram = encode_message(NAT_FRAMEOFDATA, payload)
         for addr in list(self.clients):
             self._transport.sendto(datagram, addr)
-        self.frames_sent += 1
+        return True

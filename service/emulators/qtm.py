@@ -30,15 +30,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import struct
-import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from xml.sax.saxutils import escape
 
 import numpy as np
-from facestream.service.emulators.session_frames import EmulatedTake, label_columns
+from facestream.service.emulators.player import NO_FAULTS, Faults, TakePlayer
+from facestream.service.emulators.session_frames import EmulatedTake
+from numpy.typing import NDArray
 
-__all__ = ["QtmEmulator", "QtmFaults", "QTM_EVENTS"]
+__all__ = ["QTM_EVENTS", "QtmEmulator"]
 
 _HEADER = struct.Struct("<II")
 _DATA_HEAD = struct.Struct("<qII")
@@ -57,26 +57,6 @@ QTM_EVENTS = {
 _MAX_COMMAND_BYTES = 65536
 
 
-@dataclass(frozen=True)
-class QtmFaults:
-    """Faults to inject.
-
-    Parameters
-    ----------
-    drop_every : int
-        Leave out every n-th frame (0 = none); frame numbers still advance.
-    occlude : str
-        A label sent as NaN in every frame ("" = none).
-    restart_after_s : float
-        Restart the server once this long after streaming began (0 = never).
-    """
-
-    drop_every: int = 0
-    occlude: str = ""
-    restart_after_s: float = 0.0
-
-
-NO_FAULTS = QtmFaults()
 
 
 def _packet(kind: int, body: bytes) -> bytes:
@@ -187,35 +167,40 @@ class QtmEmulator:
         Start over at the end (the frame numbers run on).
     password : str
         Needed by ``TakeControl`` ("" = none).
-    faults : QtmFaults
+    faults : Faults
+    capture_s : tuple of (float, float), optional
+        Send ``capture started`` and ``capture stopped`` this many seconds
+        after the first client asked for frames (QTM starting and stopping a
+        measurement).
     say : callable
         Operator messages.
     """
 
+    wrong_unit_scale = 1e-3  # metres where QTM sends mm
+
     def __init__(self, take: EmulatedTake, *, speed: float = 1.0, loop: bool = False,
-                 password: str = "", faults: QtmFaults = NO_FAULTS,
+                 password: str = "", faults: Faults = NO_FAULTS,
+                 capture_s: tuple[float, float] | None = None,
                  say: Callable[[str], None] = lambda _: None) -> None:
-        if not speed > 0:
-            raise ValueError(f"speed must be > 0, got {speed}")
+        self.player = TakePlayer(take, speed=speed, loop=loop, faults=faults, say=say)
         self.take = take
         self.labels = list(take.labels)
         self.rate_hz = take.rate_hz
-        self.speed = speed
-        self.loop = loop
         self.password = password
-        self.faults = faults
+        self.capture_s = capture_s
         self.say = say
         self.clients: set[_Client] = set()
         self.state_event = QTM_EVENTS["connected"]
-        self.frames_sent = 0
         self.restarts = 0
-        self.finished = asyncio.Event()
-        self._occlude = label_columns(self.labels, faults.occlude)
+        self.finished = self.player.finished
         self._server: asyncio.Server | None = None
-        self._player: asyncio.Task[None] | None = None
-        self._restarting: asyncio.Task[None] | None = None
+        self._capture: asyncio.Task[None] | None = None
         self.host = "127.0.0.1"
         self.port = 0
+
+    @property
+    def frames_sent(self) -> int:
+        return self.player.frames_sent
 
     # ------------------------------------------------------------ lifecycle
     async def start(self, host: str = "127.0.0.1", port: int = 0) -> int:
@@ -227,11 +212,9 @@ class QtmEmulator:
         return self.port
 
     async def close(self) -> None:
-        if self._player is not None:
-            self._player.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._player
-            self._player = None
+        if self._capture is not None:
+            self._capture.cancel()
+        await self.player.close()
         await self._stop_listening()
 
     async def _stop_listening(self) -> None:
@@ -249,16 +232,15 @@ class QtmEmulator:
         for client in list(self.clients):
             client.close()
 
+    async def disconnect(self) -> None:
+        self.disconnect_clients()
+
     async def restart(self, down_s: float = 0.5) -> None:
         """QTM restarted: connections closed, port closed a while, frame counter reset."""
         self.say("restarting (frame counter reset)")
         self.broadcast_event("qtm_shutting_down")
         self.restarts += 1
-        player, self._player = self._player, None
-        if player is not None and player is not asyncio.current_task():
-            player.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await player
+        self.player.reset_counter()
         await self._stop_listening()
         await asyncio.sleep(down_s)
         await self.start(self.host, self.port)
@@ -300,57 +282,39 @@ class QtmEmulator:
 
     # ------------------------------------------------------------- playing
     def start_playing(self) -> None:
-        if self._player is None:
-            self._player = asyncio.get_running_loop().create_task(self._play())
+        """A client asked for frames: the take starts (once per server)."""
+        if not self.player.started:
+            self.state_event = QTM_EVENTS["rt_from_file_started"]
+            self.broadcast_event("rt_from_file_started")
+            if self.capture_s is not None:
+                self._capture = asyncio.get_running_loop().create_task(self._captures())
+        self.player.start(self)
 
-    async def _play(self) -> None:
-        self.state_event = QTM_EVENTS["rt_from_file_started"]
-        self.broadcast_event("rt_from_file_started")
-        take = self.take
-        period_s = 1.0 / (self.rate_hz * self.speed)
-        number = 0  # frames since the last restart: the counter QTM sends
-        t_start = time.perf_counter()
-        restarted = self.restarts > 0
-        position = 0
-        while True:
-            if position >= take.n_frames:
-                if not self.loop:
-                    break
-                position = 0
-            due = t_start + number * period_s
-            delay = due - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            number += 1
-            frame = take.positions_mm[position]
-            position += 1
-            drop = self.faults.drop_every
-            if not (drop and number % drop == 0):
-                if self._occlude:
-                    frame = frame.copy()
-                    frame[self._occlude] = np.nan
-                self._send_frame(number, frame)
-            after = self.faults.restart_after_s
-            if after and not restarted and time.perf_counter() - t_start >= after:
-                restarted = True
-                # The next StreamFrames plays again from frame 1, as after a QTM restart.
-                self._restarting = asyncio.get_running_loop().create_task(self.restart())
-                return
+    async def _captures(self) -> None:
+        assert self.capture_s is not None
+        start_s, stop_s = self.capture_s
+        await asyncio.sleep(start_s)
+        self.say("capture started")
+        self.broadcast_event("capture_started")
+        await asyncio.sleep(max(0.0, stop_s - start_s))
+        self.say("capture stopped")
+        self.broadcast_event("capture_stopped")
+
+    def listening(self) -> bool:
+        return any(client.streaming for client in self.clients)
+
+    def end_of_take(self) -> None:
         self.state_event = QTM_EVENTS["rt_from_file_stopped"]
         for client in list(self.clients):
             if client.streaming:
                 client.send(_packet(_TYPE_NO_MORE_DATA, b""))
         self.broadcast_event("rt_from_file_stopped")
-        self.say(f"end of take: {self.frames_sent} frames sent")
-        self.finished.set()
 
-    def _send_frame(self, number: int, frame: np.ndarray) -> None:
-        timestamp_us = int(round((number - 1) * 1e6 / self.rate_hz))
+    def send_frame(self, number: int, timestamp_us: int,
+                   positions_mm: NDArray[np.float32]) -> bool:
         packet = b""
         for client in list(self.clients):
             if client.streaming and (number - 1) % client.divisor == 0:
-                packet = packet or self.data_packet(number, timestamp_us, frame)
+                packet = packet or self.data_packet(number, timestamp_us, positions_mm)
                 client.send(packet)
-        if packet:
-            self.frames_sent += 1
-
+        return bool(packet)

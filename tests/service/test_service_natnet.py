@@ -10,7 +10,7 @@ import pytest
 from facestream.calibration.layout import default_layout
 from facestream.service.config import ConfigError
 from facestream.service.emulators.natnet import NatNetEmulator
-from facestream.service.emulators.qtm import QtmFaults
+from facestream.service.emulators.player import Faults
 from facestream.service.natnet_source import parse_natnet_url
 from facestream.service.sources import parse_source_url
 from service_helpers import running_server, synthetic_sentence_b
@@ -62,14 +62,14 @@ async def test_serve_natnet_survives_restart_rename_and_occlusion(model):
     layout = default_layout()
     occluded = layout.names[layout.index_of_id(model.selected_ids[0])]
     async with asyncio.timeout(TIMEOUT_S), motive(
-        take_of_model(model, 100000), loop=True, faults=QtmFaults(occlude=occluded)
+        take_of_model(model, 100000), loop=True, faults=Faults(occlude=occluded)
     ) as (em, port), running_server(
         model, sources=(f"natnet://127.0.0.1:{port}",), reconnect_min_s=0.05,
         reconnect_max_s=0.2,
     ) as srv:
         await srv.wait_for_frames(10)
         source = srv.server.sources[0]
-        em.restart(down_s=2.5)
+        await em.restart(down_s=2.5)
         await srv.wait_for_line(lambda line: "no answer from Motive" in line)
         await srv.wait_for_line(lambda line: "counter restarted" in line)
         n = len(srv.datagrams)

@@ -14,7 +14,8 @@ from facestream.calibration.layout import default_layout
 from facestream.protocol.batch import decode_datagrams
 from facestream.protocol.stream import CorruptFrame
 from facestream.service.config import ConfigError
-from facestream.service.emulators.qtm import QtmEmulator, QtmFaults
+from facestream.service.emulators.player import Faults
+from facestream.service.emulators.qtm import QtmEmulator
 from facestream.service.emulators.session_frames import EmulatedTake, frames_of_session
 from facestream.service.logfile import read_replay
 from facestream.service.qtm_source import describe_label_change, labels_of_parameters, parse_qtm_url
@@ -87,7 +88,7 @@ async def test_real_client_gets_labels_frames_timestamps_and_nan():
     take = frames_of_session(synthetic_sentence_b())
     occluded = take.labels[5]
     async with asyncio.timeout(TIMEOUT_S), emulator(
-        take, speed=4.0, faults=QtmFaults(occlude=occluded, drop_every=10)
+        take, speed=4.0, faults=Faults(occlude=occluded, drop_every=10)
     ) as (_, port):
         conn = await qtm_rt.connect("127.0.0.1", port=port, version="1.25")
         assert conn is not None
