@@ -55,23 +55,50 @@ def register(subparsers: Any) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--session", help="folder (or file) of C3D/TRC sentence recordings")
     what.add_argument("--log", help="a replay log (facestream stream-log or serve --record)")
-    p.add_argument("--rate-hz", type=float_above(0.0), default=120.0,
-                   help="frame rate of a --log (default 120)")
-    p.add_argument("--speed", type=float_above(0.0), default=1.0,
-                   help="playback speed factor (default 1)")
+    p.add_argument(
+        "--rate-hz",
+        type=float_above(0.0),
+        default=120.0,
+        help="frame rate of a --log (default 120)",
+    )
+    p.add_argument(
+        "--speed", type=float_above(0.0), default=1.0, help="playback speed factor (default 1)"
+    )
     p.add_argument("--loop", action="store_true", help="start over at the end of the take")
-    p.add_argument("--port", type=int_in_range(0, 65535), default=None,
-                   help="port on 127.0.0.1 (default: QTM's little-endian TCP port 22223, "
-                        "Motive's UDP command port 1510; 0 = any free port)")
-    p.add_argument("--natnet-version", choices=("3.1", "4.1"), default="4.1",
-                   help="NatNet bitstream version to send (natnet; default 4.1)")
+    p.add_argument(
+        "--port",
+        type=int_in_range(0, 65535),
+        default=None,
+        help="port on 127.0.0.1 (default: QTM's little-endian TCP port 22223, "
+        "Motive's UDP command port 1510; 0 = any free port)",
+    )
+    p.add_argument(
+        "--natnet-version",
+        choices=("3.1", "4.1"),
+        default="4.1",
+        help="NatNet bitstream version to send (natnet; default 4.1)",
+    )
     p.add_argument("--password", default="", help="password TakeControl needs (default none)")
-    p.add_argument("--drop-every", type=int_in_range(0), default=0, metavar="N",
-                   help="leave out every N-th frame (default 0 = none)")
-    p.add_argument("--occlude", default="", metavar="LABEL",
-                   help="send this marker label as missing in every frame")
-    p.add_argument("--restart-after", type=float_above(0.0), default=None, metavar="S",
-                   help="restart the server once, S seconds after streaming began")
+    p.add_argument(
+        "--drop-every",
+        type=int_in_range(0),
+        default=0,
+        metavar="N",
+        help="leave out every N-th frame (default 0 = none)",
+    )
+    p.add_argument(
+        "--occlude",
+        default="",
+        metavar="LABEL",
+        help="send this marker label as missing in every frame",
+    )
+    p.add_argument(
+        "--restart-after",
+        type=float_above(0.0),
+        default=None,
+        metavar="S",
+        help="restart the server once, S seconds after streaming began",
+    )
     p.set_defaults(func=run)
 
 
@@ -95,13 +122,25 @@ def run(args: argparse.Namespace) -> int:
     emulator: QtmEmulator | NatNetEmulator
     try:
         if device == "qtm":
-            emulator = QtmEmulator(take, speed=args.speed, loop=args.loop,
-                                   password=args.password, faults=faults, say=say)
+            emulator = QtmEmulator(
+                take,
+                speed=args.speed,
+                loop=args.loop,
+                password=args.password,
+                faults=faults,
+                say=say,
+            )
             default_port = 22223
         else:
             major, minor = (int(v) for v in args.natnet_version.split("."))
-            emulator = NatNetEmulator(take, version=(major, minor), speed=args.speed,
-                                      loop=args.loop, faults=faults, say=say)
+            emulator = NatNetEmulator(
+                take,
+                version=(major, minor),
+                speed=args.speed,
+                loop=args.loop,
+                faults=faults,
+                say=say,
+            )
             default_port = 1510
     except ValueError as exc:
         raise CommandError(str(exc)) from None

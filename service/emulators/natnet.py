@@ -56,9 +56,16 @@ class NatNetEmulator:
 
     wrong_unit_scale = 1e3  # mm where Motive sends metres
 
-    def __init__(self, take: EmulatedTake, *, version: tuple[int, int] = (4, 1),
-                 speed: float = 1.0, loop: bool = False, faults: Faults = NO_FAULTS,
-                 say: Callable[[str], None] = lambda _: None) -> None:
+    def __init__(
+        self,
+        take: EmulatedTake,
+        *,
+        version: tuple[int, int] = (4, 1),
+        speed: float = 1.0,
+        loop: bool = False,
+        faults: Faults = NO_FAULTS,
+        say: Callable[[str], None] = lambda _: None,
+    ) -> None:
         self.player = TakePlayer(take, speed=speed, loop=loop, faults=faults, say=say)
         self.take = take
         self.labels = list(take.labels)
@@ -114,14 +121,19 @@ class NatNetEmulator:
             return
         if message_id == NAT_CONNECT:
             self.clients.add(addr)
-            info = encode_server_info("Motive (facestream emulate)", (3, 1, 0, 0),
-                                      (self.version[0], self.version[1], 0, 0))
+            info = encode_server_info(
+                "Motive (facestream emulate)",
+                (3, 1, 0, 0),
+                (self.version[0], self.version[1], 0, 0),
+            )
             self._transport.sendto(encode_message(NAT_SERVERINFO, info), addr)
             self.player.start(self)
         elif message_id == NAT_REQUEST_MODELDEF:
             self._models_changed = False
-            sets = [MarkerSetDescription(SET_NAME, tuple(self.labels)),
-                    MarkerSetDescription("all", tuple(self.labels))]
+            sets = [
+                MarkerSetDescription(SET_NAME, tuple(self.labels)),
+                MarkerSetDescription("all", tuple(self.labels)),
+            ]
             self._transport.sendto(
                 encode_message(NAT_MODELDEF, encode_model_def(sets, self.version)), addr
             )
@@ -133,17 +145,23 @@ class NatNetEmulator:
     def end_of_take(self) -> None:
         pass
 
-    def send_frame(self, number: int, timestamp_us: int,
-                   positions_mm: NDArray[np.float32]) -> bool:
+    def send_frame(self, number: int, timestamp_us: int, positions_mm: NDArray[np.float32]) -> bool:
         if self._transport is None or not self.clients:
             return False
         frame = positions_mm.astype(np.float64)
         occluded = np.isnan(frame).any(axis=1).tolist()
-        labeled = [(0x10000 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
-                   for j, (xyz, occ) in enumerate(zip(frame.tolist(), occluded, strict=True))]
-        payload = encode_frame(number, (number - 1) / self.take.rate_hz,
-                               [(SET_NAME, frame), ("all", frame)], labeled, self.version,
-                               models_changed=self._models_changed)
+        labeled = [
+            (0x10000 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
+            for j, (xyz, occ) in enumerate(zip(frame.tolist(), occluded, strict=True))
+        ]
+        payload = encode_frame(
+            number,
+            (number - 1) / self.take.rate_hz,
+            [(SET_NAME, frame), ("all", frame)],
+            labeled,
+            self.version,
+            models_changed=self._models_changed,
+        )
         datagram = encode_message(NAT_FRAMEOFDATA, payload)
         for addr in list(self.clients):
             self._transport.sendto(datagram, addr)

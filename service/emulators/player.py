@@ -75,8 +75,7 @@ class Device(Protocol):
         """Whether anybody would get a frame now (the schedule waits while not)."""
         ...
 
-    def send_frame(self, number: int, timestamp_us: int,
-                   positions_mm: NDArray[np.float32]) -> bool:
+    def send_frame(self, number: int, timestamp_us: int, positions_mm: NDArray[np.float32]) -> bool:
         """Send one frame (positions in mm, NaN = missing); True if it went out."""
         ...
 
@@ -113,8 +112,15 @@ class TakePlayer:
         A speed that is not > 0, or an occluded label the take lacks.
     """
 
-    def __init__(self, take: EmulatedTake, *, speed: float = 1.0, loop: bool = False,
-                 faults: Faults = NO_FAULTS, say: Callable[[str], None] = lambda _: None) -> None:
+    def __init__(
+        self,
+        take: EmulatedTake,
+        *,
+        speed: float = 1.0,
+        loop: bool = False,
+        faults: Faults = NO_FAULTS,
+        say: Callable[[str], None] = lambda _: None,
+    ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         self.take = take
@@ -188,8 +194,11 @@ class TakePlayer:
             if faults.restart_after_s and not restarted and streamed_s >= faults.restart_after_s:
                 restarted = True
                 await device.restart()
-            if (faults.disconnect_after_s and not disconnected
-                    and streamed_s >= faults.disconnect_after_s):
+            if (
+                faults.disconnect_after_s
+                and not disconnected
+                and streamed_s >= faults.disconnect_after_s
+            ):
                 disconnected = True
                 await device.disconnect()
         device.end_of_take()

@@ -45,18 +45,26 @@ _DATA_HEAD = struct.Struct("<qII")
 _COMPONENT = struct.Struct("<II")
 _3D_HEAD = struct.Struct("<Ihh")
 _TYPE_ERROR, _TYPE_COMMAND, _TYPE_XML, _TYPE_DATA, _TYPE_NO_MORE_DATA, _TYPE_EVENT = (
-    0, 1, 2, 3, 4, 6,
+    0,
+    1,
+    2,
+    3,
+    4,
+    6,
 )
 _COMPONENT_3D = 1
 QTM_EVENTS = {
-    "connected": 1, "connection_closed": 2, "capture_started": 3, "capture_stopped": 4,
-    "rt_from_file_started": 8, "rt_from_file_stopped": 9, "camera_settings_changed": 11,
+    "connected": 1,
+    "connection_closed": 2,
+    "capture_started": 3,
+    "capture_stopped": 4,
+    "rt_from_file_started": 8,
+    "rt_from_file_stopped": 9,
+    "camera_settings_changed": 11,
     "qtm_shutting_down": 12,
 }
 """QTM RT event numbers (the ``QRTEvent`` values of ``qtm-rt``)."""
 _MAX_COMMAND_BYTES = 65536
-
-
 
 
 def _packet(kind: int, body: bytes) -> bytes:
@@ -94,7 +102,7 @@ class _Client(asyncio.Protocol):
                 return
             if len(self._buffer) < size:
                 return
-            body, self._buffer = self._buffer[_HEADER.size:size], self._buffer[size:]
+            body, self._buffer = self._buffer[_HEADER.size : size], self._buffer[size:]
             if kind == _TYPE_COMMAND:
                 self._command(body.rstrip(b"\x00").decode("ascii", "replace").strip())
 
@@ -178,10 +186,17 @@ class QtmEmulator:
 
     wrong_unit_scale = 1e-3  # metres where QTM sends mm
 
-    def __init__(self, take: EmulatedTake, *, speed: float = 1.0, loop: bool = False,
-                 password: str = "", faults: Faults = NO_FAULTS,
-                 capture_s: tuple[float, float] | None = None,
-                 say: Callable[[str], None] = lambda _: None) -> None:
+    def __init__(
+        self,
+        take: EmulatedTake,
+        *,
+        speed: float = 1.0,
+        loop: bool = False,
+        password: str = "",
+        faults: Faults = NO_FAULTS,
+        capture_s: tuple[float, float] | None = None,
+        say: Callable[[str], None] = lambda _: None,
+    ) -> None:
         self.player = TakePlayer(take, speed=speed, loop=loop, faults=faults, say=say)
         self.take = take
         self.labels = list(take.labels)
@@ -263,8 +278,7 @@ class QtmEmulator:
             f"<Labels>{len(self.labels)}</Labels>{labels}</The_3D></QTM_Parameters_Ver_1.25>"
         )
 
-    def data_packet(self, frame_number: int, timestamp_us: int,
-                    positions_mm: np.ndarray) -> bytes:
+    def data_packet(self, frame_number: int, timestamp_us: int, positions_mm: np.ndarray) -> bytes:
         xyz = np.ascontiguousarray(positions_mm, dtype="<f4")
         markers = xyz.tobytes()
         component = _3D_HEAD.pack(xyz.shape[0], 0, 0) + markers
@@ -310,8 +324,7 @@ class QtmEmulator:
                 client.send(_packet(_TYPE_NO_MORE_DATA, b""))
         self.broadcast_event("rt_from_file_stopped")
 
-    def send_frame(self, number: int, timestamp_us: int,
-                   positions_mm: NDArray[np.float32]) -> bool:
+    def send_frame(self, number: int, timestamp_us: int, positions_mm: NDArray[np.float32]) -> bool:
         packet = b""
         for client in list(self.clients):
             if client.streaming and (number - 1) % client.divisor == 0:

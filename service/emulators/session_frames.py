@@ -77,8 +77,9 @@ def frames_of_session(folder: str | Path) -> EmulatedTake:
     return EmulatedTake(labels, np.concatenate(parts), rate_hz)
 
 
-def frames_of_log(path: str | Path, *, layout: Layout | None = None,
-                  rate_hz: float = 120.0) -> EmulatedTake:
+def frames_of_log(
+    path: str | Path, *, layout: Layout | None = None, rate_hz: float = 120.0
+) -> EmulatedTake:
     """The frames of a replay log, labelled with the layout's names (NaN where absent).
 
     Raises
