@@ -383,12 +383,14 @@ def read_replay(path: str | os.PathLike[str]) -> Replay:
     return Replay(result.header.framing, records, result.header, notes)
 
 
-def open_recording(path: str | os.PathLike[str], header: LogHeader) -> LogWriter:
-    """Create a replay log for the server's recorder (never overwrites a file).
+def open_recording(
+    path: str | os.PathLike[str], header: LogHeader, *, overwrite: bool = False
+) -> LogWriter:
+    """Create a replay log for the server's recorder (overwrites a file only when asked).
 
     The recorder's clock: ``receive_time_us`` counts from the server start,
     and the header's ``start_unix_ns`` is the wall clock at that moment. The
     recorder syncs on its own timer, off the loop, so the writer does no
-    check per packet (``flush_interval_s=None``).
+    check per packet (``flush_interval_s=None``). ``overwrite``: ``serve --force``.
     """
-    return LogWriter(Path(path), header, flush_interval_s=None)
+    return LogWriter(Path(path), header, flush_interval_s=None, overwrite=overwrite)
