@@ -56,6 +56,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "render the dense face driven by the selected markers (MP4 or PNG frames)",
     ),
     (
+        "export-gltf",
+        "export_gltf",
+        "export a recording as an animated glTF face (morph targets, .glb)",
+    ),
+    (
         "emulate",
         "emulate",
         "play a session as a mocap system (QTM RT or NatNet server on 127.0.0.1)",
