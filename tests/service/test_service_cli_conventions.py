@@ -100,6 +100,8 @@ def _missing_input_argv(command: str, tmp: Path) -> list[str]:
                        "--out", str(tmp / "o.log")],
         "serve": ["serve", "--model", gone, "--source", f"replay://{gone}"],
         "render": ["render", "--model", gone, "--input", gone, "--out", str(tmp / "o.mp4")],
+        "export-gltf": ["export-gltf", "--model", gone, "--input", gone,
+                        "--out", str(tmp / "o.glb")],
         "emulate": ["emulate", "qtm", "--session", gone],
     }[command]
 
