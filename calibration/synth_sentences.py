@@ -21,6 +21,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from facestream.calibration.synth_anatomy import Talker, critically_damped
+from facestream.calibration.synth_recording import (
+    RecordingConditions,
+    SentenceTruth,
+    record_sentence,
+)
 from facestream.calibration.synth_sources import SOURCE_NAMES
 from numpy.typing import NDArray
 
@@ -78,6 +83,9 @@ class Sentence:
         Durations of the opening rest and of the speech, s.
     info : dict
         Ground truth for the manifest (syllables, blinks, gaps, head motion).
+    truth : SentenceTruth or None
+        Recorded sentences (generator 2.0 conditions): the true pose and the
+        blanked samples, head coordinates.
     """
 
     name: str
@@ -86,14 +94,15 @@ class Sentence:
     rest_s: float
     speech_s: float
     info: dict[str, object] = field(default_factory=dict)
+    truth: SentenceTruth | None = None
 
 
 def _speech_targets(
-    rng: np.random.Generator, n_frames: int, rest_n: int, rate_hz: float
+    rng: np.random.Generator, n_frames: int, rest_n: int, rate_hz: float, rate_factor: float
 ) -> tuple[NDArray[np.float64], dict[str, object]]:
     """Step targets (n_frames, 7) for jaw, protrusion, spread L/R, ULR, LLD, mentalis."""
     targets = np.zeros((n_frames, 8))
-    syl_rate = rng.uniform(4.0, 6.0)
+    syl_rate = rng.uniform(4.0, 6.0) * rate_factor
     t = rest_n
     speech_n = n_frames - rest_n
     syllables: list[dict[str, object]] = []
@@ -153,6 +162,7 @@ def generate_sentence(
     blink_rate_per_min: tuple[float, float],
     occlusions: bool,
     head_motion: bool,
+    conditions: RecordingConditions | None = None,
 ) -> Sentence:
     """Generate one sentence: rest, speech, noise and the optional extras.
 
@@ -169,6 +179,12 @@ def generate_sentence(
         Range of each eye's blink rate, blinks per minute.
     occlusions, head_motion : bool
         Blank a few marker runs (NaN); move the head rigidly in the lab.
+        Ignored with ``conditions``.
+    conditions : RecordingConditions, optional
+        Record the sentence as a lab would (generator 2.0,
+        :func:`facestream.calibration.synth_recording.record_sentence`):
+        speaking rate, face scale, the session's noise, head motion in a lab
+        frame and occlusions; the sentence then carries its ``truth``.
 
     Returns
     -------
@@ -182,7 +198,8 @@ def generate_sentence(
     col = {nm: i for i, nm in enumerate(names)}
     act = np.zeros((n_frames, len(names)))
 
-    targets, syl_info = _speech_targets(rng, n_frames, rest_n, rate_hz)
+    rate_factor = 1.0 if conditions is None else conditions.rate_factor
+    targets, syl_info = _speech_targets(rng, n_frames, rest_n, rate_hz, rate_factor)
     # Articulator bandwidths (Hz): the jaw is the heaviest, the lips faster.
     freqs = np.array([5.5, 7.0, 7.0, 7.0, 7.5, 7.5, 6.0, 6.0]) * rng.uniform(0.9, 1.1, size=8)
     smooth = critically_damped(targets, freqs, rate_hz)
@@ -241,7 +258,6 @@ def generate_sentence(
 
     disp = talker.displacements_mm(act)
     pos = talker.rest_positions_mm[None] + disp
-    pos += rng.normal(0.0, NOISE_MM, size=pos.shape)
     info: dict[str, object] = {
         "rest_s": round(rest_s, 4),
         "speech_s": round(speech_s, 4),
@@ -250,6 +266,11 @@ def generate_sentence(
         "brow_accents_s": brow_events,
         **syl_info,
     }
+    if conditions is not None:
+        lab, truth, rec_info = record_sentence(rng, pos, t_s, rest_n, talker, conditions)
+        info.update(rec_info)
+        return Sentence(f"s{index:02d}", lab, act, rest_s, speech_s, info, truth)
+    pos += rng.normal(0.0, NOISE_MM, size=pos.shape)
     if head_motion:
         pos, info["head_motion"] = _apply_head_motion(rng, pos, t_s)
     if occlusions:

@@ -7,6 +7,15 @@ names, plus ``<out>/<session>/manifest.json`` with the seed, the generator
 version, the sentence durations, the sources and the ground truth. The same
 seed always gives the same files. Sessions share the talker's anatomy and
 differ in their time courses (independent realisations).
+
+By default the sessions are recorded as a lab records them (generator 2.0):
+the first with the talker's own marker placement, every later one a second
+recording (markers re-attached 1-3 mm away, face scale +-5 %, speaking rate
++-30 %); all with 0.1-0.3 mm noise, 2-4 degrees and 2-5 mm of head motion in
+a lab frame (six head-fixed markers) and occlusion gaps of 5-40 frames. The
+true head coordinates are in <out>/<session>/truth.npz. --ideal writes
+generator 1's sessions instead (one placement, 0.18 mm noise, head
+coordinates; --occlusions and --head-motion add its gaps and head motion).
 """
 
 from __future__ import annotations
@@ -36,8 +45,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--out", default="data/synth", help="output folder (default data/synth)")
     # numpy seeds must be non-negative (SeedSequence entropy).
-    p.add_argument("--seed", type=int_in_range(0), default=0,
-                   help="master seed, an integer >= 0 (default 0)")
+    p.add_argument(
+        "--seed", type=int_in_range(0), default=0, help="master seed, an integer >= 0 (default 0)"
+    )
     p.add_argument(
         "--sessions",
         nargs="+",
@@ -46,11 +56,22 @@ def register(subparsers: Any) -> None:
         metavar="NAME",
         help="session names (default: a b)",
     )
-    p.add_argument("--sentences", type=int_in_range(1), default=50,
-                   help="sentences per session (default 50)")
-    p.add_argument("--occlusions", action="store_true", help="add occlusion gaps (NaN runs)")
     p.add_argument(
-        "--head-motion", action="store_true", help="add rigid head motion: data in lab coordinates"
+        "--sentences", type=int_in_range(1), default=50, help="sentences per session (default 50)"
+    )
+    p.add_argument(
+        "--ideal",
+        action="store_true",
+        help="generator 1's ideal sessions: one marker placement, fixed noise, "
+        "head coordinates, no gaps",
+    )
+    p.add_argument(
+        "--occlusions", action="store_true", help="with --ideal: add occlusion gaps (NaN runs)"
+    )
+    p.add_argument(
+        "--head-motion",
+        action="store_true",
+        help="with --ideal: add rigid head motion (data in lab coordinates)",
     )
     p.add_argument("--layout", default=None, help="layout CSV (default: the 57-marker face)")
     p.set_defaults(func=run)
@@ -71,16 +92,24 @@ def run(args: argparse.Namespace) -> int:
             occlusions=args.occlusions,
             head_motion=args.head_motion,
             layout=layout,
+            recorded=not args.ideal,
         )
     except OSError as exc:
         raise CommandError(f"cannot write to {args.out}: {exc}") from exc
     elapsed = time.perf_counter() - t0
     for name, files in written.items():
         folder = Path(args.out) / name
-        print(f"session {name}: {len(files) - 1} sentence files + manifest.json in {folder}")
-    extras = [
-        x for x, on in (("occlusions", args.occlusions), ("head motion", args.head_motion)) if on
-    ]
+        n_files = sum(1 for f in files if f.suffix == ".c3d")
+        extra = " and truth.npz" if not args.ideal else ""
+        print(f"session {name}: {n_files} sentence files + manifest.json{extra} in {folder}")
+    if args.ideal:
+        extras = [
+            x
+            for x, on in (("occlusions", args.occlusions), ("head motion", args.head_motion))
+            if on
+        ]
+    else:
+        extras = ["lab recording conditions (re-attached markers, noise, head motion, gaps)"]
     print(
         f"seed {args.seed}, layout {layout.name}, 120 Hz, mm"
         + (f", with {' and '.join(extras)}" if extras else "")
