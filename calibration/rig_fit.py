@@ -11,7 +11,7 @@ its span, with the neutral frames fixing the zero. Shapes no pose names get
 zero fields (they come out 0, like gaze and tongue in the default rig).
 
 :class:`RigFit` is the estimator; the ``facestream rig fit`` command (reading
-C3D takes and a poses file) is not written yet.
+C3D takes and a poses file) is :mod:`facestream.service.commands.rig`.
 """
 
 from __future__ import annotations
@@ -97,6 +97,7 @@ class RigFit:
         rest_positions_mm: FloatArray,
         marker_names: Sequence[str],
         layout_name: str,
+        valid: NDArray[np.bool_] | None = None,
     ) -> RigFit:
         """Fit the fields of the posed shapes.
 
@@ -104,7 +105,7 @@ class RigFit:
         ----------
         disp_mm : ndarray, shape (T, n, 3)
             The take's marker displacements from ``rest_positions_mm``, mm,
-            head coordinates, layout order; finite.
+            head coordinates, layout order; finite where ``valid``.
         poses : sequence of Pose
             Non-overlapping spans within ``0..T``.
         names : sequence of str, length S
@@ -112,6 +113,9 @@ class RigFit:
         rest_positions_mm : ndarray, shape (n, 3)
         marker_names : sequence of str, length n
         layout_name : str
+        valid : ndarray of bool, shape (T,), optional
+            Frames to fit (default all): False leaves a frame out of the fit
+            and of the residuals (a frame with a marker gap too long to fill).
 
         Returns
         -------
@@ -121,11 +125,16 @@ class RigFit:
         n_frames, n = d.shape[0], len(marker_names)
         if d.ndim != 3 or d.shape[1:] != (n, 3):
             raise ValueError(f"disp_mm must have shape (T, {n}, 3), got {d.shape}")
-        if not np.all(np.isfinite(d)):
-            raise ValueError("disp_mm contains NaN or infinity")
+        keep = np.ones(n_frames, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        if keep.shape != (n_frames,):
+            raise ValueError(f"valid must have shape ({n_frames},), got {keep.shape}")
+        if not np.all(np.isfinite(d[keep])):
+            raise ValueError("disp_mm contains NaN or infinity in a frame to fit")
         names = tuple(names)
         weights = np.zeros((n_frames, len(names)))
         covered = np.zeros(n_frames, dtype=bool)
+        if len({p.name for p in poses}) != len(poses):
+            raise ValueError("pose names repeat: each pose needs its own name")
         for pose in poses:
             if pose.stop > n_frames:
                 raise ValueError(f"pose {pose.name!r} ends at {pose.stop}, the take at {n_frames}")
@@ -136,10 +145,13 @@ class RigFit:
                 if shape not in names:
                     raise ValueError(f"pose {pose.name!r}: unknown shape {shape!r}")
                 weights[pose.start : pose.stop, names.index(shape)] = w
-        posed = np.flatnonzero(weights.any(axis=0))
-        flat = d.reshape(n_frames, -1)
+        for pose in poses:
+            if not keep[pose.start : pose.stop].any():
+                raise ValueError(f"pose {pose.name!r}: no frame of its span can be fitted")
+        posed = np.flatnonzero(weights[keep].any(axis=0))
+        flat = np.where(keep[:, None], d.reshape(n_frames, -1), 0.0)
         fields = np.zeros((len(names), 3 * n))
-        sol, *_ = np.linalg.lstsq(weights[:, posed], flat, rcond=None)
+        sol, *_ = np.linalg.lstsq(weights[keep][:, posed], flat[keep], rcond=None)
         fields[posed] = sol
         self.rig_ = Rig(
             names=names,
@@ -152,7 +164,8 @@ class RigFit:
         )
         residual = flat - weights @ fields
         self.pose_residual_rms_mm_ = {
-            p.name: float(np.sqrt(np.mean(residual[p.start : p.stop] ** 2))) for p in poses
+            p.name: float(np.sqrt(np.mean(residual[p.start : p.stop][keep[p.start : p.stop]] ** 2)))
+            for p in poses
         }
         return self
 

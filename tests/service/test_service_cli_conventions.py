@@ -102,6 +102,7 @@ def _missing_input_argv(command: str, tmp: Path) -> list[str]:
         "render": ["render", "--model", gone, "--input", gone, "--out", str(tmp / "o.mp4")],
         "export-gltf": ["export-gltf", "--model", gone, "--input", gone,
                         "--out", str(tmp / "o.glb")],
+        "rig": ["rig", "fit", gone, "--poses", gone, "--out", str(tmp / "rig.npz")],
         "emulate": ["emulate", "qtm", "--session", gone],
     }[command]
 
