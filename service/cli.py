@@ -61,6 +61,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "export a recording as an animated glTF face (morph targets, .glb)",
     ),
     (
+        "rig",
+        "rig",
+        "fit a performer's ARKit blendshape rig from a range-of-motion take",
+    ),
+    (
         "emulate",
         "emulate",
         "play a session as a mocap system (QTM RT or NatNet server on 127.0.0.1)",
