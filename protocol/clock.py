@@ -17,11 +17,22 @@ from the frames as they arrive:
 
 The class is sans-IO like the rest of this package: the caller passes the
 receive time (``now_s``) in; nothing here reads a clock.
+
+:class:`DriftClock` is the same idea for outputs that must carry the
+device's timing *and* follow the host clock over hours (LSL time stamps on
+``local_clock()``): the running minimum of ``seen`` becomes a lower envelope
+(the least-delayed frame of each ``block_s`` of device time), and a straight
+line fitted through the envelope of the last ``window_s`` gives the offset
+and its drift (the device's crystal against the host's, in ppm). A frame's
+time is ``device_time + line(device_time)``: consecutive frames are spaced
+by the device's own intervals scaled by ``1 + drift``, so the host's
+scheduling jitter does not reach them. The same jump rule re-bases the fit.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -30,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import LocalProtocolError
 
-__all__ = ["CaptureClock"]
+__all__ = ["CaptureClock", "DriftClock"]
 
 SLEW_S_PER_FRAME = 1e-5
 """How far the offset may rise per frame, seconds (10 µs)."""
@@ -125,3 +136,154 @@ class CaptureClock:
                 f"restore() needs a CaptureClock.snapshot(), got {type(state).__name__}"
             )
         self._offset_s = state.offset_s
+
+
+class DriftClock:
+    """Map device times (µs) onto a host clock (s) with an online offset and drift fit.
+
+    Parameters
+    ----------
+    block_s : float
+        Device time per envelope point, s: the least-delayed frame of each
+        block is kept (0.25 s holds 30 frames at 120 Hz).
+    window_s : float
+        Device time the line is fitted over, s.
+    min_span_s : float
+        Span of envelope points needed before a drift is fitted, s; until
+        then the offset is the running minimum of ``seen`` and the drift 0.
+
+    Attributes
+    ----------
+    offset_s : float
+        The offset at the last mapped frame, s (``host - device``).
+    drift_ppm : float
+        The fitted drift of the host clock against the device's, ppm.
+
+    Examples
+    --------
+    >>> clock = DriftClock()
+    >>> clock.host_time_s(0, now_s=100.002)  # the first frame: 2 ms in transit
+    100.002
+    >>> round(clock.host_time_s(8333, now_s=100.0131), 6)  # 2.8 ms later than that
+    100.010333
+    """
+
+    __slots__ = (
+        "_block",
+        "_block_dev_s",
+        "_block_seen_s",
+        "_fit",
+        "_min_seen_s",
+        "_points",
+        "block_s",
+        "drift_ppm",
+        "min_span_s",
+        "offset_s",
+    )
+
+    def __init__(
+        self, *, block_s: float = 0.25, window_s: float = 30.0, min_span_s: float = 1.0
+    ) -> None:
+        if not (block_s > 0 and window_s >= 2 * block_s and min_span_s >= 0):
+            raise LocalProtocolError(
+                f"DriftClock needs block_s > 0, window_s >= 2 block_s and min_span_s >= 0, "
+                f"got {block_s}, {window_s}, {min_span_s}"
+            )
+        self.block_s = float(block_s)
+        self.min_span_s = float(min_span_s)
+        self._points: deque[tuple[float, float]] = deque(maxlen=max(2, round(window_s / block_s)))
+        self.offset_s = math.nan
+        self.drift_ppm = 0.0
+        self._reset()
+
+    def _reset(self) -> None:
+        self._points.clear()
+        self._block = -(1 << 62)
+        self._block_dev_s = 0.0
+        self._block_seen_s = math.inf
+        self._min_seen_s = math.inf
+        self._fit: tuple[float, float, float] | None = None  # (ref_dev_s, offset_s, slope)
+        self.drift_ppm = 0.0
+
+    def _offset_at(self, dev_s: float) -> float:
+        fit = self._fit
+        if fit is None:
+            return self._min_seen_s
+        ref, offset, slope = fit
+        return offset + slope * (dev_s - ref)
+
+    def _refit(self) -> None:
+        pts = self._points
+        if len(pts) < 2 or pts[-1][0] - pts[0][0] < self.min_span_s:
+            self._fit = None
+            return
+        dev = np.fromiter((p[0] for p in pts), dtype=np.float64, count=len(pts))
+        seen = np.fromiter((p[1] for p in pts), dtype=np.float64, count=len(pts))
+        ref = float(dev.mean())
+        x = dev - ref
+        slope = float(np.dot(x, seen - seen.mean()) / np.dot(x, x))
+        line = seen.mean() + slope * x
+        # Down to the envelope: the line passes under every least-delayed
+        # frame, so a frame is never placed after it was received.
+        offset = float(seen.mean() - np.max(line - seen))
+        self._fit = (ref, offset, slope)
+        self.drift_ppm = slope * 1e6
+
+    def host_time_s(self, device_time_us: int, now_s: float) -> float:
+        """The host time of one frame, and update the fit.
+
+        Parameters
+        ----------
+        device_time_us : int
+            The frame's device time, microseconds (device epoch).
+        now_s : float
+            When it was received, host seconds.
+
+        Returns
+        -------
+        float
+            The frame's capture time on the host clock, at most ``now_s``.
+        """
+        dev_s = device_time_us * 1e-6
+        seen = now_s - dev_s
+        predicted = self._offset_at(dev_s)
+        if math.isfinite(predicted) and abs(seen - predicted) > REBASE_JUMP_S:
+            self._reset()  # the device clock jumped (a reset, another device)
+        block = math.floor(dev_s / self.block_s)
+        if block != self._block:
+            if math.isfinite(self._block_seen_s):
+                self._points.append((self._block_dev_s, self._block_seen_s))
+                self._refit()
+            self._block = block
+            self._block_seen_s = math.inf
+        if seen < self._block_seen_s:
+            self._block_seen_s = seen
+            self._block_dev_s = dev_s
+        if seen < self._min_seen_s:
+            self._min_seen_s = seen
+        offset = self._offset_at(dev_s)
+        self.offset_s = offset
+        host = dev_s + offset
+        return now_s if host > now_s else host
+
+    def host_times_s(
+        self, device_times_us: ArrayLike | Sequence[int], now_s: float
+    ) -> NDArray[np.float64]:
+        """Host times of consecutive frames received together (shape (n_frames,)).
+
+        Calls :meth:`host_time_s` for each frame in order.
+
+        Parameters
+        ----------
+        device_times_us : array_like of int, shape (n_frames,)
+            Device times, microseconds.
+        now_s : float
+            When they were received, host seconds.
+        """
+        times = np.asarray(device_times_us)
+        if times.ndim != 1 or (times.size and times.dtype.kind not in "iu"):
+            raise LocalProtocolError(
+                f"device_times_us must be a 1-D integer array, got {times.dtype}{times.shape}"
+            )
+        update = self.host_time_s
+        return np.array([update(t, now_s) for t in times.tolist()], dtype=np.float64)

@@ -143,7 +143,8 @@ class StreamServer:
             extra_sinks.append(self.renderer)
         if config.lsl:
             try:
-                self.lsl = LslSink(
+                self.lsl = LslSink.for_model(
+                    model,
                     self.pipeline.channel_labels(),
                     float(model.rate_hz),
                     name=config.lsl_name,
@@ -458,6 +459,7 @@ class StreamServer:
         if self.renderer is not None:
             await asyncio.get_running_loop().run_in_executor(None, self.renderer.close)
         if self.lsl is not None:
+            await self.lsl.drain()  # the last samples reach connected consumers
             self.lsl.close()
         await asyncio.sleep(0)
         for t in self.osc_targets:

@@ -1,0 +1,154 @@
+"""LabRecorder's view of ``serve --lsl``: a replay recorded through pylsl inlets into XDF.
+
+An inlet per stream (no post-processing, as LabRecorder records) pulls what
+the server publishes while it replays a 120 Hz log at speed 1; the samples
+and the streams' full XML go into an XDF file (tests/service/xdf_writer.py,
+after the XDF specification), and ``pyxdf.load_xdf`` reads it back. The
+checks are those of an analysis script: the stream type, the channel types
+and markers, one sample per frame sent, and time stamps that carry the
+device's timing (p99 jitter < 1 ms) however busy this machine's loop is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from facestream.protocol.frame_flags import FLAG_HEAD_POSE
+from facestream.protocol.marker_packet import encode_packet
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.config import ServeConfig
+from facestream.service.logfile import LogWriter
+from facestream.service.server import StreamServer
+from service_helpers import LineRecorder, make_frame
+from xdf_writer import XdfStream, write_xdf
+
+pylsl = pytest.importorskip("pylsl")
+pyxdf = pytest.importorskip("pyxdf")
+
+pytestmark = pytest.mark.asyncio
+N_FRAMES = 300  # 2.5 s at 120 Hz
+WAIT_S = 20.0
+
+
+class Recorder(threading.Thread):
+    """What LabRecorder does for a list of stream names: resolve, open, pull until stopped."""
+
+    def __init__(self, names: list[str]) -> None:
+        super().__init__(name="xdf-recorder", daemon=True)
+        self.names = names
+        self.ready = threading.Event()
+        self.stop = threading.Event()
+        self.streams: list[XdfStream] = []
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            inlets = []
+            for name in self.names:
+                found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
+                assert found, f"LSL stream {name} not found"
+                inlet = pylsl.StreamInlet(found[0], max_buflen=60, processing_flags=0)
+                inlet.open_stream(WAIT_S)
+                info = inlet.info(WAIT_S)
+                fmt = {pylsl.cf_float32: "float32", pylsl.cf_double64: "double64",
+                       pylsl.cf_string: "string"}[info.channel_format()]
+                inlets.append(inlet)
+                self.streams.append(XdfStream(info.as_xml(), fmt))
+            self.ready.set()
+            quiet = 0
+            while quiet < 5 or not self.stop.is_set():
+                got = 0
+                for inlet, stream in zip(inlets, self.streams, strict=True):
+                    samples, stamps = inlet.pull_chunk(timeout=0.1)
+                    stream.samples.extend(samples)
+                    stream.time_stamps.extend(stamps)
+                    got += len(stamps)
+                quiet = 0 if got else quiet + 1
+            for inlet in inlets:
+                inlet.close_stream()
+        except BaseException as exc:  # reported by the test
+            self.error = exc
+            self.ready.set()
+
+
+def _write_log(path: Path, model: Any) -> None:
+    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
+    with LogWriter(path, header) as log:
+        for i in range(N_FRAMES):
+            log.append(i * 8333, encode_packet(make_frame(model, i)))
+
+
+async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: Path) -> None:
+    log = tmp_path / "replay.log"
+    _write_log(log, model)
+    name = f"facestream-xdf-{os.getpid()}"
+    config = ServeConfig(model="in-memory", source=(f"replay://{log}?speed=1",), lsl=True,
+                         lsl_name=name, status_interval=0).validate()
+    out = LineRecorder()
+    server = StreamServer(config, model, out=out)
+    assert server.lsl is not None, out.getvalue()  # pylsl imported: liblsl works
+    recorder = Recorder([name, f"{name}-frames"])
+    recorder.start()
+    await asyncio.to_thread(recorder.ready.wait, WAIT_S)
+    assert recorder.error is None, recorder.error
+    summary = await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
+    recorder.stop.set()
+    await asyncio.to_thread(recorder.join, WAIT_S)
+    assert recorder.error is None, recorder.error
+    assert summary.reason == "end of replay" and summary.frames_out == N_FRAMES
+
+    path = tmp_path / "session.xdf"
+    write_xdf(path, recorder.streams)
+    streams, _file_header = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
+    by_name = {s["info"]["name"][0]: s for s in streams}
+    mocap, frames = by_name[name], by_name[f"{name}-frames"]
+
+    info = mocap["info"]
+    assert info["type"] == ["MoCap"]
+    assert float(info["nominal_srate"][0]) == 120.0
+    desc = info["desc"][0]
+    channels = desc["channels"][0]["channel"]
+    n = model.layout.n_markers
+    assert len(channels) == 3 * n + 1
+    assert [c["type"][0] for c in channels[:3]] == ["PositionX", "PositionY", "PositionZ"]
+    assert {c["unit"][0] for c in channels[:-1]} == {"millimeters"}
+    assert [c["marker"][0] for c in channels[:-1]] == [m for m in model.layout.names
+                                                       for _ in range(3)]
+    assert channels[-1]["label"] == ["frame_flags"] and channels[-1]["type"] == ["Flags"]
+    markers = desc["setup"][0]["markers"][0]["marker"]
+    assert [m["label"][0] for m in markers] == list(model.layout.names)
+    assert [int(m["id"][0]) for m in markers] == list(model.layout.ids)
+    selected = {m["label"][0] for m in markers if m["selected"] == ["true"]}
+    names = dict(zip(model.layout.ids, model.layout.names, strict=True))
+    assert selected == {names[i] for i in model.selected_ids}
+    assert desc["model_id"] == [model.model_id] and desc["layout"] == [model.layout.name]
+
+    # One sample per frame sent, none lost at the end; the values are the frames'.
+    data = np.asarray(mocap["time_series"])
+    assert data.shape == (N_FRAMES, 3 * n + 1)
+    stamps = np.asarray(mocap["time_stamps"])
+    jitter_ms = np.abs(np.diff(stamps) - 8333e-6) * 1e3
+    assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
+    # Stricter: the intervals are the device's (here exactly 8333 µs), not the
+    # loop's; push-time stamps of the same replay were 0.1-0.3 ms off at p95.
+    assert np.percentile(jitter_ms, 95) < 0.02, np.percentile(jitter_ms, 95)
+
+    fi = np.asarray(frames["time_series"])
+    labels = [c["label"][0] for c in frames["info"]["desc"][0]["channels"][0]["channel"]]
+    assert frames["info"]["type"] == ["FrameInfo"]
+    assert float(frames["info"]["nominal_srate"][0]) == 0.0  # irregular
+    assert fi.shape == (N_FRAMES, len(labels))
+    assert fi[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
+    assert fi[:, labels.index("device_time_us")].tolist() == [i * 8333 for i in range(N_FRAMES)]
+    np.testing.assert_array_equal(fi[:, labels.index("frame_flags")], data[:, -1])
+    # No head markers in these frames: no pose, its flag clear, the identity kept.
+    assert not np.any(fi[:, labels.index("frame_flags")].astype(int) & FLAG_HEAD_POSE)
+    assert "lip_aperture" in labels and "unobserved_LIP_LCN" in labels
+    np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
