@@ -38,12 +38,13 @@ from typing import Any
 
 from facestream.protocol.errors import ProtocolError
 from facestream.protocol.livelink import LIVELINK_FACE_PORT
-from facestream.protocol.osc_output import OscOutputLayout
+from facestream.protocol.osc_output import FRAME_NUMBER_MODES, OscOutputLayout
 from facestream.protocol.vmc import VMC_MARIONETTE_PORT
 
 __all__ = [
     "ConfigError",
     "OPTION_RANGES",
+    "OSC_FRAME_NUMBERS",
     "OSC_LAYOUTS",
     "OptionRange",
     "ServeConfig",
@@ -60,6 +61,8 @@ __all__ = [
 ]
 
 OSC_LAYOUTS = ("compact", "per-marker", "features")
+OSC_FRAME_NUMBERS = FRAME_NUMBER_MODES
+"""``--osc-frame-number``: ``int``, ``split`` (16-bit halves), ``string`` (protocol.md 3.2)."""
 
 
 class ServeError(Exception):
@@ -202,8 +205,17 @@ class ServeConfig:
     osc_regions : bool
         Also send ``/face/regions`` (3k f): the region drivers, i.e. the
         selected markers' displacements from rest, mm.
+    osc_frame_number : str
+        How ``/face/frame`` carries the frame number: ``int``, ``split``
+        (two 16-bit halves) or ``string`` (ten digits), for Pd/Max.
     record : str or None
         Replay-log path: every received packet is recorded before processing.
+        May hold ``{date}``, ``{time}`` and ``{counter}``
+        (:func:`facestream.service.recording_files.expand_record_pattern`).
+    force : bool
+        Overwrite an existing ``record`` file instead of refusing to start.
+    note : str or None
+        A note for the recording's header (participant, condition).
     render : str or None
         ``out.mp4`` or a folder for PNG frames.
     render_size : int
@@ -265,7 +277,10 @@ class ServeConfig:
     osc_prefix: str = "/face"
     osc_bundles: bool = True
     osc_regions: bool = False
+    osc_frame_number: str = "int"
     record: str | None = None
+    force: bool = False
+    note: str | None = None
     render: str | None = None
     render_size: int = 512
     lsl: bool = False
@@ -300,6 +315,11 @@ class ServeConfig:
         if self.osc_layout not in OSC_LAYOUTS:
             raise ConfigError(
                 f"osc_layout {self.osc_layout!r} is not one of {', '.join(OSC_LAYOUTS)}"
+            )
+        if self.osc_frame_number not in OSC_FRAME_NUMBERS:
+            raise ConfigError(
+                f"osc_frame_number {self.osc_frame_number!r} is not one of "
+                f"{', '.join(OSC_FRAME_NUMBERS)}"
             )
         for target in self.osc:
             parse_host_port(target, what="--osc", min_port=1)
@@ -342,6 +362,9 @@ def check_osc_prefix(prefix: str) -> str:
 _FIELD_TYPES: dict[str, Any] = {f.name: f.type for f in fields(ServeConfig)}
 _TUPLE_FIELDS = {"source", "osc", "allow_sender", "vmc", "livelink"}
 _PATH_FIELDS = {"model", "record", "render", "rig"}
+#: Keys named after a negative option (``--no-bundles``): key -> (field, value when true).
+#: The field names (``osc_bundles = false``) are the former spelling, still accepted.
+_NEGATED_KEYS = {"no_bundles": "osc_bundles", "no_mesh": "mesh"}
 
 
 def _coerce(name: str, value: Any, origin: str) -> Any:
@@ -416,11 +439,19 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     if isinstance(data.get("serve"), dict):
         data = {**{k: v for k, v in data.items() if k != "serve"}, **data["serve"]}
     out: dict[str, Any] = {}
+    given: dict[str, str] = {}  # field -> the key that set it
     for key, value in data.items():
         name = key.replace("-", "_")
+        if name in _NEGATED_KEYS:
+            if not isinstance(value, bool):
+                raise ConfigError(f"{p}: {key} must be true or false, got {value!r}")
+            name, value = _NEGATED_KEYS[name], not value
         if name not in _FIELD_TYPES or name == "config":
-            known = ", ".join(sorted(n for n in _FIELD_TYPES if n != "config"))
+            known = ", ".join(sorted([*(n for n in _FIELD_TYPES if n != "config"), *_NEGATED_KEYS]))
             raise ConfigError(f"{p}: unknown option {key!r} (known: {known})")
+        if name in given:
+            raise ConfigError(f"{p}: {key} and {given[name]} set the same option; keep one")
+        given[name] = key
         value = _coerce(name, value, str(p))
         _check_file_value(name, value, str(p))
         if name in _PATH_FIELDS and value:

@@ -60,6 +60,9 @@ class ModelOscEncoder:
         One bundle per frame, or bare messages.
     regions : bool
         Also send ``/face/regions`` with the k driver displacements (mm).
+    frame_number : {"int", "split", "string"}
+        How ``/face/frame`` carries the frame number (``--osc-frame-number``;
+        ``split`` and ``string`` stay exact in Pd/Max's 32-bit floats).
     wall_clock_s : callable
         The wall clock (unix s) that bounds the timetags; tests pass a fixed one.
 
@@ -78,14 +81,13 @@ class ModelOscEncoder:
         prefix: str = "/face",
         bundles: bool = True,
         regions: bool = False,
+        frame_number: str = "int",
         wall_clock_s: Callable[[], float] = time.time,
     ) -> None:
         try:
             factory = OSC_LAYOUTS[layout]
         except KeyError:
-            raise ServeError(
-                f"unknown OSC layout {layout!r} ({', '.join(OSC_LAYOUTS)})"
-            ) from None
+            raise ServeError(f"unknown OSC layout {layout!r} ({', '.join(OSC_LAYOUTS)})") from None
         features: FeatureExtractor | None
         try:
             features = FeatureExtractor(model.layout.names, model.rest_positions_mm)
@@ -98,7 +100,11 @@ class ModelOscEncoder:
             features = None  # a layout without the lip/jaw markers: no /face/features
         try:
             out_layout = factory(
-                prefix=prefix, bundle=bundles, features=features is not None, regions=regions
+                prefix=prefix,
+                bundle=bundles,
+                features=features is not None,
+                regions=regions,
+                frame_number=frame_number,
             )
             self.encoder = OscFrameEncoder(out_layout, model.layout.names, n_regions=model.k)
         except LocalProtocolError as exc:

@@ -44,10 +44,11 @@ from facestream.service.blas import limit_blas_threads
 from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_web_address
 from facestream.service.console import OperatorConsole
 from facestream.service.ingest import Ingest
-from facestream.service.logfile import LogFileError, open_recording, read_replay
+from facestream.service.logfile import LogFileError, read_replay
 from facestream.service.lsl_output import LslSink
 from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
 from facestream.service.pipeline import FramePipeline
+from facestream.service.recording_files import create_recording, replay_model_note
 from facestream.service.replay_source import ReplaySource
 from facestream.service.results import MarkerSetReport
 from facestream.service.sinks import RecorderSink, RendererSink
@@ -126,6 +127,7 @@ class StreamServer:
                 prefix=config.osc_prefix,
                 bundles=config.osc_bundles,
                 regions=config.osc_regions,
+                frame_number=config.osc_frame_number,
             )
             self.fanout = OscFanout(encoder, self.osc_targets)
         self.recorder: RecorderSink | None = None
@@ -248,6 +250,9 @@ class StreamServer:
             raise ServeError(f"cannot replay {spec.target}: {exc}") from None
         for note in replay.notes:
             self.say(note)
+        model_note = replay_model_note(spec.target, replay.header, self.model.model_id)
+        if model_note is not None:
+            self.say(model_note)
         return ReplaySource(
             spec, self.ingest, replay.records, kind=replay.kind, repeat=cfg.loop_replay
         )
@@ -356,22 +361,20 @@ class StreamServer:
                 start_unix_ns=time.time_ns(),
                 model_id=self.model.model_id or None,
                 layout_csv=layout.to_csv_text(),
-                extra={"recorder": "facestream serve"},
+                extra={
+                    "recorder": "facestream serve",
+                    **({"note": self.config.note} if self.config.note else {}),
+                },
             )
-            if Path(self.config.record).exists():
-                raise ServeError(
-                    f"--record: {self.config.record} already exists; facestream never "
-                    "overwrites a recording: choose another file name"
-                )
-            try:
-                writer = open_recording(self.config.record, header)
-            except LogFileError as exc:
-                raise ServeError(f"--record: {exc}") from None
+            # A pattern ({date}, {time}, {counter}) names a new file every session.
+            writer, record_path = create_recording(
+                self.config.record, header, force=self.config.force
+            )
             # Record times count from the header's start_unix_ns, taken just now.
             self.ingest.restart_clock()
-            self.recorder = RecorderSink(writer, self.config.record, on_message=self.say)
+            self.recorder = RecorderSink(writer, str(record_path), on_message=self.say)
             self.ingest.recorder = self.recorder
-            self.say(f"recording every received packet to {self.config.record}")
+            self.say(f"recording every received packet to {record_path}")
         if self.renderer is not None:
             self.renderer.start()
         if self.web is not None:

@@ -7,6 +7,12 @@ such as ``Subject:``, case-insensitively, or through ``--label-map``). A file
 that matches no layout marker is reported as such, with a hint. A file that
 cannot be read at all gets its error in the report and one line on stderr,
 and the exit code is 1; the other files are still reported.
+
+A replay log (``.log``, from ``serve --record`` or ``stream-log``) gets its
+header (framing, rate, layout, model id, start time, the note), its duration,
+frames, the gaps in the frame counter and its markers. A model file
+(``.npz``, from ``calibrate``) gets its summary: id, layout, rate, the
+selected and head markers, the errors and where it was trained.
 """
 
 from __future__ import annotations
@@ -16,7 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from facestream.calibration.layout import load_layout
+from facestream.calibration.layout import LayoutError, load_layout, parse_layout_csv
+from facestream.calibration.model_file import FORMAT_VERSION, ModelFileError, load_model
 from facestream.service.commands._conventions import (
     EXIT_BAD_INPUT,
     EXIT_OK,
@@ -24,6 +31,8 @@ from facestream.service.commands._conventions import (
     error_line,
     plain_text,
 )
+from facestream.service.logfile import LogFileError
+from facestream.service.recording_files import describe_log, read_log_contents
 
 
 def register(subparsers: Any) -> None:
@@ -33,7 +42,12 @@ def register(subparsers: Any) -> None:
         description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("files", nargs="+", metavar="FILE", help="C3D/TRC files or folders of them")
+    p.add_argument(
+        "files",
+        nargs="+",
+        metavar="FILE",
+        help="C3D/TRC files or folders of them, replay logs (.log), model files (.npz)",
+    )
     p.add_argument("--layout", default=None, help="layout CSV (default: the 57-marker face)")
     p.add_argument(
         "--label-map",
@@ -43,6 +57,71 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--brief", action="store_true", help="one line per file")
     p.set_defaults(func=run)
+
+
+def describe_log_file(path: Path) -> str:
+    """A replay log's header, duration, frames, counter gaps and markers."""
+    contents = read_log_contents(path)
+    names: dict[int, str] = {}
+    csv = contents.header.layout_csv
+    if csv:
+        try:
+            log_layout = parse_layout_csv(csv, name=contents.header.layout_name, source=str(path))
+            names = dict(zip(log_layout.ids, log_layout.names, strict=True))
+        except (LayoutError, ValueError):
+            pass  # the ids are shown without names
+    return describe_log(contents, marker_names=names)
+
+
+def describe_model_file(path: Path) -> str:
+    """A model file's summary (``facestream inspect model.npz``)."""
+    m = load_model(path)
+    lay = m.layout
+    named = [f"{lay.names[lay.index_of_id(i)]} ({i})" for i in m.selected_ids]
+    heads = [f"{lay.names[lay.index_of_id(i)]} ({i})" for i in m.head_marker_ids]
+    metrics, prov = m.metrics, m.provenance
+    lines = [
+        f"{path}",
+        f"  region model {m.model_id}, format version {FORMAT_VERSION}",
+        f"  layout {lay.name} ({lay.n_markers} markers); rate {m.rate_hz:g} Hz; method {m.method}",
+        f"  selected (k={m.k}, in order): {', '.join(named)}",
+        f"  head markers: {', '.join(heads) or 'none (head motion is not removed)'}",
+    ]
+    rms = [
+        f"{label} {metrics[key]:.3f} mm"
+        for label, key in (("train", "train_rms_mm"), ("held-out", "heldout_rms_mm"))
+        if isinstance(metrics.get(key), int | float)
+    ]
+    if rms:
+        lines.append(f"  RMS error: {', '.join(rms)}")
+    if m.mesh is not None:
+        lines.append(
+            f"  mesh {m.mesh.vertices_mm.shape[0]} vertices ({m.mesh.source}), registration "
+            f"residual {m.mesh.registration_residual_mm:.2f} mm"
+        )
+    else:
+        lines.append("  mesh: none")
+    if prov:
+        files = len(prov.get("train_files") or [])
+        lines.append(
+            f"  created {prov.get('created_utc', '-')} by facestream "
+            f"{prov.get('facestream_version', '-')}; {files} training file(s), sentences "
+            f"{_ranges(prov.get('train_sentences') or [])}"
+        )
+        if prov.get("command"):
+            lines.append(f"  command: {prov['command']}")
+    return "\n".join(lines)
+
+
+def _ranges(numbers: list[int]) -> str:
+    """``[1, 2, 3, 5]`` -> ``1-3,5``."""
+    spans: list[list[int]] = []
+    for n in sorted({int(x) for x in numbers}):
+        if spans and spans[-1][1] == n - 1:
+            spans[-1][1] = n
+        else:
+            spans.append([n, n])
+    return ",".join(f"{a}-{b}" if b > a else str(a) for a, b in spans) or "-"
 
 
 def _expand(paths: list[str]) -> list[Path]:
@@ -67,6 +146,18 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"no marker files found in {', '.join(args.files)}")
     failures = 0
     for path in files:
+        if path.suffix.lower() in (".log", ".npz"):
+            try:
+                print(
+                    describe_log_file(path)
+                    if path.suffix.lower() == ".log"
+                    else describe_model_file(path)
+                )
+            except (LogFileError, ModelFileError) as exc:
+                print(f"{path}\n  error: {exc}")
+                print(error_line("inspect", exc), file=sys.stderr)
+                failures += 1
+            continue
         try:
             _, report = inspect_file(path, layout, label_map=label_map)
         except RecordingError as exc:

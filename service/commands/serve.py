@@ -21,6 +21,7 @@ from typing import Any
 
 from facestream.service.config import (
     OPTION_RANGES,
+    OSC_FRAME_NUMBERS,
     OSC_LAYOUTS,
     ConfigError,
     ServeError,
@@ -111,6 +112,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--osc-layout", choices=OSC_LAYOUTS, help="OSC output layout (default compact)")
     p.add_argument("--osc-prefix", type=osc_prefix, help="OSC address prefix (default /face)")
     p.add_argument(
+        "--osc-frame-number",
+        choices=OSC_FRAME_NUMBERS,
+        help="how /face/frame carries the frame number: int (default), split (two 16-bit "
+        "halves) or string (ten digits); split and string stay exact in Pd/Max floats",
+    )
+    p.add_argument(
         "--no-bundles",
         dest="osc_bundles",
         action="store_const",
@@ -124,7 +131,23 @@ def register(subparsers: Any) -> None:
         const=True,
         help="also send /face/regions: the k region drivers' displacements (mm)",
     )
-    p.add_argument("--record", metavar="LOG", help="record every received packet to a replay log")
+    p.add_argument(
+        "--record",
+        metavar="LOG",
+        help="record every received packet to a replay log; the name may hold {date}, {time} "
+        "and {counter} (run-{counter}.log: run-001.log, then run-002.log)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_const",
+        const=True,
+        help="overwrite an existing --record file (default: refuse to start)",
+    )
+    p.add_argument(
+        "--note",
+        metavar="TEXT",
+        help="a note written into the recording's header (participant, condition)",
+    )
     p.add_argument("--render", metavar="OUT", help="render the mesh to OUT.mp4 or a PNG folder")
     _add_ranged(p, "render_size", "rendered image size (default 512)")
     p.add_argument("--lsl", action="store_const", const=True, help="publish an LSL outlet")
