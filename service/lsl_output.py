@@ -298,7 +298,8 @@ class LslSink:
             if self.features is not None:
                 info[:, col : col + 4] = self.features.compute_many(batch.positions_mm[:n])
                 col += 4
-            info[:, col:] = batch.unobserved[:n]
+            if self.selected_markers:
+                info[:, col:] = batch.unobserved[:n]
         put = self.queue.put
         for i in range(n):
             put((times[i], samples[i], None if info is None else info[i]))
