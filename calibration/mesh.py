@@ -47,6 +47,7 @@ from facestream.calibration.mesh_weights import (
     cotangent_laplacian,
     marker_basis_weights,
     region_weights,
+    surface_interpolation,
 )
 from facestream.calibration.model_file import MeshData
 from numpy.typing import NDArray
@@ -61,6 +62,7 @@ __all__ = [
     "marker_basis_weights",
     "all_marker_weights",
     "region_weights",
+    "surface_interpolation",
     "boundary_loops",
     "DEFAULT_TARGET_VERTICES",
     "DEFAULT_TENSION_LENGTH_MM",
@@ -121,13 +123,14 @@ def mesh_for_model(
         surface = build_default_surface(layout, rest, target_vertices=target_vertices)
     else:
         surface = register_mesh(spec, layout, rest)
-    w_all = marker_basis_weights(
-        surface.vertices_mm, surface.faces, surface.marker_vertex_indices
+    # W = W_all @ C.T, solved for the k columns of C.T directly (k solves, not n).
+    weights = surface_interpolation(
+        surface.vertices_mm, surface.faces, surface.marker_vertex_indices, coef.T
     )
     return MeshData(
         vertices_mm=surface.vertices_mm,
         faces=surface.faces,
-        weights=region_weights(w_all, coef),
+        weights=np.ascontiguousarray(weights),
         marker_vertex_indices=surface.marker_vertex_indices,
         source=surface.source,
         registration_residual_mm=surface.registration_residual_mm,

@@ -89,9 +89,9 @@ def build_default_surface(
     faces = faces[keep]
     # Orient counter-clockwise in (x, y) so the normals point out of the face (+z).
     p = points[faces]
-    signed = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (
-        p[:, 2, 0] - p[:, 0, 0]
-    ) * (p[:, 1, 1] - p[:, 0, 1])
+    signed = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (
+        p[:, 1, 1] - p[:, 0, 1]
+    )
     faces[signed < 0] = faces[signed < 0][:, [0, 2, 1]]
     used = np.unique(faces)
     remap = -np.ones(points.shape[0], dtype=np.int64)
@@ -227,9 +227,7 @@ def _resample_closed(poly: FloatArray, spacing: float | None) -> FloatArray:
     total = float(cum[-1])
     count = 600 if spacing is None else max(int(round(total / spacing)), 8)
     s = np.linspace(0.0, total, count, endpoint=False)
-    return np.column_stack(
-        [np.interp(s, cum, closed[:, 0]), np.interp(s, cum, closed[:, 1])]
-    )
+    return np.column_stack([np.interp(s, cum, closed[:, 0]), np.interp(s, cum, closed[:, 1])])
 
 
 def _resample_curvature(poly: FloatArray, spacing: float) -> FloatArray:
@@ -328,16 +326,34 @@ def _sample_domain(
 
 
 def _points_in_polygon(points: FloatArray, polygon: FloatArray) -> NDArray[np.bool_]:
-    """Even-odd rule, vectorised over points (loops over polygon edges)."""
-    x, y = points[:, 0], points[:, 1]
-    inside = np.zeros(len(points), dtype=bool)
-    px, py = polygon[:, 0], polygon[:, 1]
-    qx, qy = np.roll(px, -1), np.roll(py, -1)
-    for ax, ay, bx, by in zip(px, py, qx, qy, strict=True):
-        crosses = (ay > y) != (by > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_at = ax + (y - ay) * (bx - ax) / (by - ay)
-        inside ^= crosses & (x < x_at)
+    """Even-odd rule: True for the points inside the closed polygon.
+
+    An edge from a to b flips a point when the point's y lies in the
+    half-open band between ay and by and the point is left of the edge's x
+    there. The points are sorted by y once, so each edge touches only the
+    points in its band (found by bisection): the work is about the number of
+    points times the edges a horizontal line crosses, not times all edges.
+    The crossing test and its arithmetic are those of the plain loop over
+    every point, so the answer is the same to the bit.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    poly = np.asarray(polygon, dtype=np.float64)
+    order = np.argsort(pts[:, 1], kind="stable")
+    ys = pts[order, 1]
+    xs = pts[order, 0]
+    inside_sorted = np.zeros(len(pts), dtype=bool)
+    ax, ay = poly[:, 0], poly[:, 1]
+    bx, by = np.roll(ax, -1), np.roll(ay, -1)
+    # (ay > y) != (by > y)  <=>  min(ay, by) <= y < max(ay, by).
+    starts = np.searchsorted(ys, np.minimum(ay, by), side="left")
+    stops = np.searchsorted(ys, np.maximum(ay, by), side="left")
+    for e in np.flatnonzero(stops > starts):
+        band = slice(int(starts[e]), int(stops[e]))
+        y = ys[band]
+        x_at = ax[e] + (y - ay[e]) * (bx[e] - ax[e]) / (by[e] - ay[e])
+        inside_sorted[band] ^= xs[band] < x_at
+    inside = np.empty(len(pts), dtype=bool)
+    inside[order] = inside_sorted
     return inside
 
 

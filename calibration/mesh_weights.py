@@ -37,6 +37,7 @@ __all__ = [
     "cotangent_laplacian",
     "marker_basis_weights",
     "region_weights",
+    "surface_interpolation",
 ]
 
 DEFAULT_TENSION_LENGTH_MM = 4.0
@@ -58,9 +59,7 @@ def region_weights(w_all: FloatArray, coefficients: FloatArray) -> FloatArray:
     return np.ascontiguousarray(w_all @ np.asarray(coefficients, dtype=np.float64).T)
 
 
-_ALL_WEIGHTS_CACHE: weakref.WeakKeyDictionary[object, FloatArray] = (
-    weakref.WeakKeyDictionary()
-)
+_ALL_WEIGHTS_CACHE: weakref.WeakKeyDictionary[object, FloatArray] = weakref.WeakKeyDictionary()
 
 
 def all_marker_weights(mesh: MeshData) -> FloatArray:
@@ -176,9 +175,67 @@ def marker_basis_weights(
     MeshError
         When two markers share a vertex.
     """
+    n_mark = np.asarray(marker_vertex_indices).shape[0]
+    return surface_interpolation(
+        vertices_mm,
+        faces,
+        marker_vertex_indices,
+        np.eye(n_mark),
+        tension_length_mm=tension_length_mm,
+    )
+
+
+def surface_interpolation(
+    vertices_mm: FloatArray,
+    faces: NDArray[np.integer],
+    marker_vertex_indices: NDArray[np.integer],
+    values_at_markers: FloatArray,
+    *,
+    tension_length_mm: float | None = DEFAULT_TENSION_LENGTH_MM,
+) -> FloatArray:
+    """Interpolate values given at the marker vertices over the surface.
+
+    The interpolant of :func:`marker_basis_weights` applied to any values:
+    ``surface_interpolation(v, f, mv, X) == marker_basis_weights(v, f, mv) @ X``
+    up to rounding, because the interpolation is linear in the constrained
+    values. Solving for X's c columns directly costs c right-hand sides
+    instead of n: the region weights (``X = Cᵀ``, c = k) take k = 10 solves,
+    not 57.
+
+    Cost. The free-vertex block of the energy is symmetric positive
+    definite, so SuperLU runs in its symmetric mode (minimum-degree ordering
+    of Aᵀ + A, diagonal pivots): less fill than its default column ordering
+    for a general matrix, hence a faster factorisation and faster solves.
+
+    Parameters
+    ----------
+    vertices_mm : ndarray, shape (V, 3)
+    faces : ndarray, shape (F, 3)
+    marker_vertex_indices : ndarray, shape (n,)
+        Distinct vertex indices.
+    values_at_markers : ndarray, shape (n, c)
+        Value of each of c functions at each marker's vertex.
+    tension_length_mm : float or None, optional
+        ``l`` in mm; None for pure biharmonic interpolation.
+
+    Returns
+    -------
+    ndarray, shape (V, c)
+        Equal to ``values_at_markers`` at the marker vertices, 0 on
+        components without a marker.
+
+    Raises
+    ------
+    MeshError
+        When two markers share a vertex, an index is out of range, or the
+        values' shape does not match the markers.
+    """
     mv = np.asarray(marker_vertex_indices, dtype=np.int64)
     n_vert = np.asarray(vertices_mm).shape[0]
     n_mark = mv.shape[0]
+    values = np.asarray(values_at_markers, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] != n_mark:
+        raise MeshError(f"values at the markers have shape {values.shape}, expected ({n_mark}, c)")
     if len(np.unique(mv)) != n_mark:
         raise MeshError("two markers map to the same mesh vertex; the mesh is too coarse")
     if n_mark and (mv.min() < 0 or mv.max() >= n_vert):
@@ -191,18 +248,24 @@ def marker_basis_weights(
         bilap = bilap + lap / float(tension_length_mm) ** 2
     bilap = bilap.tocsr()
 
-    out = np.zeros((n_vert, n_mark))
-    out[mv, np.arange(n_mark)] = 1.0
+    out = np.zeros((n_vert, values.shape[1]))
+    out[mv] = values
     # Only components that contain a marker can be solved for; the rest stay 0.
     adjacency = (lap != 0).astype(np.int8)
     _, labels = connected_components(adjacency, directed=False)
     driven = np.isin(labels, np.unique(labels[mv]))
-    free = np.flatnonzero(driven & ~np.isin(np.arange(n_vert), mv))
-    if free.size:
-        a_ff = bilap[free][:, free].tocsc()
-        a_fc = bilap[free][:, mv]
+    is_marker = np.zeros(n_vert, dtype=bool)
+    is_marker[mv] = True
+    free = np.flatnonzero(driven & ~is_marker)
+    if free.size and values.shape[1]:
+        rows = bilap[free]
+        a_ff = rows[:, free].tocsc()
+        a_fc = rows[:, mv]
         # A tiny ridge keeps SuperLU happy on meshes with nearly free flaps.
         a_ff = a_ff + sp.identity(free.size, format="csc") * (1e-12 * abs(a_ff).max())
-        rhs = -(a_fc @ np.eye(n_mark))
-        out[free] = splu(a_ff).solve(np.asarray(rhs))
+        rhs = -np.asarray(a_fc @ values)
+        lu = splu(
+            a_ff, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
+        out[free] = lu.solve(rhs)
     return out

@@ -21,9 +21,14 @@ from facestream.calibration.model_file import MeshData
 LAYOUT = default_layout()
 REST = LAYOUT.rest_positions_mm
 LOWER_LIP = LAYOUT.index_of_name("LIP_LCN")  # id 40, the paper's first marker
-UPPER_LIP = LAYOUT.index_of_name("LIP_UC")   # id 36
-SELECTED = [LOWER_LIP, LAYOUT.index_of_name("LIP_LC"), LAYOUT.index_of_name("LID_L"),
-            LAYOUT.index_of_name("LIP_RC"), UPPER_LIP]
+UPPER_LIP = LAYOUT.index_of_name("LIP_UC")  # id 36
+SELECTED = [
+    LOWER_LIP,
+    LAYOUT.index_of_name("LIP_LC"),
+    LAYOUT.index_of_name("LID_L"),
+    LAYOUT.index_of_name("LIP_RC"),
+    UPPER_LIP,
+]
 
 
 def _coefficients() -> np.ndarray:
@@ -68,8 +73,9 @@ def test_default_surface_is_dense_and_passes_through_markers(surface) -> None:
 def test_default_surface_has_outer_rim_mouth_and_two_eye_holes(surface) -> None:
     loops = boundary_loops(surface.faces)
     assert len(loops) == 4
-    centres = sorted((surface.vertices_mm[loop, :2].mean(axis=0) for loop in loops),
-                     key=lambda c: c[1])
+    centres = sorted(
+        (surface.vertices_mm[loop, :2].mean(axis=0) for loop in loops), key=lambda c: c[1]
+    )
     # The mouth loop sits between the lip markers, the eyes below the eyelids.
     mouth = centres[0] if abs(centres[0][1] - REST[UPPER_LIP, 1]) < 15 else centres[1]
     assert REST[LOWER_LIP, 1] < mouth[1] < REST[UPPER_LIP, 1]
@@ -88,8 +94,9 @@ def test_default_surface_is_manifold(surface) -> None:
 
 
 def test_weights_at_marker_vertices_equal_the_coefficients(mesh: MeshData) -> None:
-    np.testing.assert_allclose(mesh.weights[mesh.marker_vertex_indices], _coefficients().T,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        mesh.weights[mesh.marker_vertex_indices], _coefficients().T, atol=1e-9
+    )
 
 
 def test_weights_are_smooth_without_spikes(mesh: MeshData) -> None:
@@ -121,8 +128,9 @@ def test_all_marker_weights_are_a_partition_of_unity_and_cached(mesh: MeshData) 
     w_all = all_marker_weights(mesh)
     assert w_all.shape == (mesh.vertices_mm.shape[0], LAYOUT.n_markers)
     np.testing.assert_allclose(w_all.sum(axis=1), 1.0, atol=1e-6)
-    np.testing.assert_allclose(w_all[mesh.marker_vertex_indices], np.eye(LAYOUT.n_markers),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        w_all[mesh.marker_vertex_indices], np.eye(LAYOUT.n_markers), atol=1e-9
+    )
     assert all_marker_weights(mesh) is w_all
     # W = W_all C^T: the region weights are the all-marker basis mixed by C.
     np.testing.assert_allclose(w_all @ _coefficients().T, mesh.weights, atol=1e-8)
@@ -207,3 +215,42 @@ def test_every_name_of_the_mesh_modules_is_importable_from_the_facade() -> None:
             assert getattr(mesh, name) is getattr(part, name), (part.__name__, name)
     for name in mesh.__all__:
         assert hasattr(mesh, name), name
+
+
+def test_region_weights_solved_directly_equal_w_all_times_c(mesh: MeshData) -> None:
+    # mesh_for_model solves k right-hand sides (Cᵀ) instead of the n of W_all;
+    # linearity makes the two equal up to rounding.
+    from facestream.calibration.mesh import surface_interpolation
+
+    rng = np.random.default_rng(3)
+    n = mesh.marker_vertex_indices.shape[0]
+    coef = rng.normal(size=(4, n))
+    direct = surface_interpolation(mesh.vertices_mm, mesh.faces, mesh.marker_vertex_indices, coef.T)
+    via_basis = all_marker_weights(mesh) @ coef.T
+    scale = float(np.abs(via_basis).max())
+    assert np.abs(direct - via_basis).max() <= 1e-9 * scale
+    np.testing.assert_array_equal(direct[mesh.marker_vertex_indices], coef.T)
+
+
+def test_points_in_polygon_matches_the_plain_even_odd_loop() -> None:
+    from facestream.calibration.mesh_surface import _points_in_polygon
+
+    def plain(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+        x, y = points[:, 0], points[:, 1]
+        inside = np.zeros(len(points), dtype=bool)
+        for (ax, ay), (bx, by) in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x_at = ax + (y - ay) * (bx - ax) / (by - ay)
+            inside ^= ((ay > y) != (by > y)) & (x < x_at)
+        return inside
+
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        m = int(rng.integers(3, 80))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, m))
+        poly = np.column_stack([np.cos(ang), np.sin(ang)]) * rng.uniform(0.5, 1.5, (m, 1))
+        pts = rng.uniform(-2, 2, (2000, 2))
+        if trial % 2:  # coarse grids: points on vertices, edges and horizontal edges
+            poly, pts = np.round(poly * 4) / 4, np.round(pts * 4) / 4
+        pts = np.vstack([pts, poly])
+        np.testing.assert_array_equal(_points_in_polygon(pts, poly), plain(pts, poly))
