@@ -78,3 +78,29 @@ def test_bad_poses_and_fitted_attributes_before_fit() -> None:
         _fit(truth, disp, [Pose("a", 0, 10, {"smile": 1.0})])
     with pytest.raises(ValueError, match="ends at 60, the take at 50"):
         _fit(truth, disp, [Pose("a", 40, 60, {"jawOpen": 1.0})])
+
+
+def test_frames_left_out_by_valid_do_not_enter_the_fit() -> None:
+    truth = default_rig()
+    disp, poses = _rom_take(truth, np.random.default_rng(11))
+    jaw = next(p for p in poses if p.name == "jawOpen")
+    valid = np.ones(len(disp), dtype=bool)
+    valid[jaw.start : jaw.start + 15] = False
+    kept = _fit(truth, disp, poses).rig_.displacements_mm
+    disp[~valid] = np.nan  # what a gap too long to fill leaves
+    disp[jaw.start] = 1e6  # and anything else: the frame is not read
+    fit = RigFit().fit(disp, poses, names=truth.names, rest_positions_mm=truth.rest_positions_mm,
+                       marker_names=truth.marker_names, layout_name="face57", valid=valid)
+    j = ARKIT_NAMES.index("jawOpen")
+    err = fit.rig_.displacements_mm[j] - truth.displacements_mm[j]
+    assert float(np.sqrt(np.mean(err**2))) < 0.15  # 5 frames of 0.2 mm noise left
+    others = [i for i in range(52) if i != j]
+    np.testing.assert_allclose(fit.rig_.displacements_mm[others], kept[others], atol=1e-9)
+    assert np.isfinite(fit.pose_residual_rms_mm_["jawOpen"])
+    valid[jaw.start : jaw.stop] = False
+    with pytest.raises(ValueError, match="pose 'jawOpen': no frame of its span can be fitted"):
+        RigFit().fit(disp, poses, names=truth.names, rest_positions_mm=truth.rest_positions_mm,
+                     marker_names=truth.marker_names, layout_name="face57", valid=valid)
+    with pytest.raises(ValueError, match="pose names repeat"):
+        _fit(truth, np.zeros((50, truth.n_markers, 3)),
+             [Pose("a", 0, 10, {"jawOpen": 1.0}), Pose("a", 20, 30, {"cheekPuff": 1.0})])
