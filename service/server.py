@@ -48,6 +48,7 @@ from facestream.service.logfile import LogFileError, read_replay
 from facestream.service.lsl_output import LslSink
 from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
 from facestream.service.pipeline import FramePipeline
+from facestream.service.rate_check import StreamRateMonitor
 from facestream.service.recording_files import create_recording, replay_model_note
 from facestream.service.replay_source import ReplaySource
 from facestream.service.results import MarkerSetReport
@@ -166,6 +167,9 @@ class StreamServer:
         self.ingest = Ingest(
             self.pipeline, self.stats, fanout=self.fanout, sinks=extra_sinks, say=self.say
         )
+        # The stream's rate from its device times, against the model's (said once).
+        self.rate_monitor = StreamRateMonitor(float(model.rate_hz), say=self.say)
+        self.ingest.sinks.append(self.rate_monitor)
         self.avatar = AvatarOutput.from_config(config, model, latency=self.latency)
         if self.avatar is not None:
             self.ingest.sinks.append(self.avatar)
@@ -307,6 +311,8 @@ class StreamServer:
             rejected_senders=self.stats.rejected_senders,
             processing_errors=self.stats.processing_errors,
             frames_missing=self.stats.frames_missing,
+            corrupt_note=self.stats.corrupt_note(),
+            rate_note=self.rate_monitor.note(),
         )
 
     async def _status_printer(self) -> None:
@@ -481,7 +487,8 @@ class StreamServer:
         p50, p99 = self.latency.session_percentiles()
         snap = self._snapshot(p50, p99)
         extra, timing = summary_lines(
-            self.sources, self.stats, self.ingest.device_latency, self.console
+            self.sources, self.stats, self.ingest.device_latency, self.console,
+            rate_monitor=self.rate_monitor,
         )
         text = format_summary(
             snap,

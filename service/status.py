@@ -151,6 +151,9 @@ class ServerStats:
     frames_out: int = 0
     corrupt: int = 0
     corrupt_by_reason: dict[str, int] = field(default_factory=dict)
+    # Bounded: one entry per source, each with at most one per CorruptReason.
+    corrupt_by_source: dict[str, dict[str, int]] = field(default_factory=dict)
+    last_corrupt_by_source: dict[str, str] = field(default_factory=dict)
     rejected_senders: int = 0
     kernel_drops: int = 0
     frames_missing: int = 0
@@ -168,9 +171,41 @@ class ServerStats:
     last_annotation: str = ""
     last_annotation_time_us: int = 0
 
-    def count_corrupt(self, reason: str) -> None:
+    def count_corrupt(self, reason: str, detail: str = "", source: str = "") -> None:
+        """A corrupt packet: counted by reason, per source, with the decoder's words kept.
+
+        Parameters
+        ----------
+        reason : str
+            The :class:`facestream.protocol.errors.CorruptReason` value.
+        detail : str
+            The decoder's message (``CorruptFrame.detail``): what is wrong and
+            what the sender should change. The last one of each source is kept.
+        source : str
+            The source's name (empty: not known).
+        """
         self.corrupt += 1
         self.corrupt_by_reason[reason] = self.corrupt_by_reason.get(reason, 0) + 1
+        counts = self.corrupt_by_source.setdefault(source, {})
+        counts[reason] = counts.get(reason, 0) + 1
+        self.last_corrupt_by_source[source] = f"{reason}: {detail}" if detail else reason
+
+    def corrupt_note(self) -> str:
+        """Per source: the count of each reason and the last reason in the decoder's words.
+
+        Examples
+        --------
+        >>> st = ServerStats()
+        >>> st.count_corrupt("type", "OSC address '/x' is not '/face/in/markers'", "osc :9101")
+        >>> st.corrupt_note()
+        "osc :9101: type 1; last: type: OSC address '/x' is not '/face/in/markers'"
+        """
+        parts = []
+        for source, counts in self.corrupt_by_source.items():
+            text = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+            text += f"; last: {self.last_corrupt_by_source.get(source, '')}"
+            parts.append(f"{source}: {text}" if source else text)
+        return " / ".join(parts)  # never " | ", which separates the status line's fields
 
     def count_annotation(self, text: str, time_us: int) -> None:
         """An experiment annotation (a trial label, an event) arrived: it is the current one."""
@@ -213,6 +248,8 @@ class StatusSnapshot:
     rejected_senders: int = 0
     processing_errors: int = 0
     frames_missing: int = 0
+    corrupt_note: str = ""
+    rate_note: str = ""
 
 
 def _ms(us: float) -> str:
@@ -245,6 +282,10 @@ def format_status(s: StatusSnapshot) -> str:
         parts.append(f"rejected senders {s.rejected_senders}")
     if s.processing_errors:
         parts.append(f"processing errors {s.processing_errors}")
+    if s.corrupt and s.corrupt_note:
+        parts.append(f"corrupt by reason: {s.corrupt_note}")
+    if s.rate_note:
+        parts.append(s.rate_note)
     parts.append(f"source {s.source_state}")
     return " | ".join(parts)
 

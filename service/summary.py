@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from facestream.service.console import OperatorConsole
+from facestream.service.rate_check import StreamRateMonitor
 from facestream.service.replay_source import ReplaySource
 from facestream.service.sources import SerialSource, UdpSource
 from facestream.service.status import LatencyRecorder, ServerStats
@@ -58,10 +59,26 @@ def summary_lines(
     stats: ServerStats,
     device_latency: LatencyRecorder,
     console: OperatorConsole,
+    *,
+    rate_monitor: StreamRateMonitor | None = None,
 ) -> tuple[list[str], dict[str, float]]:
-    """The summary's lines about sources, loss and delay, and the replay timing figures (ms)."""
+    """The summary's lines about sources, loss and delay, and the replay timing figures (ms).
+
+    Corrupt packets get a line per source: the count of each reason and the
+    last one in the decoder's words (what the sender should change).
+    """
     extra: list[str] = []
     timing: dict[str, float] = {}
+    for source, counts in stats.corrupt_by_source.items():
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+        extra.append(
+            f"corrupt packets{' from ' + source if source else ''}: {reasons}; last: "
+            f"{stats.last_corrupt_by_source.get(source, '')}"
+        )
+    if rate_monitor is not None:
+        line = rate_monitor.summary_line()
+        if line is not None:
+            extra.append(line)
     for s in sources:
         if isinstance(s, ReplaySource) and s.timing_error.count:
             e50, e99 = s.timing_error.session_percentiles()
