@@ -9,9 +9,9 @@ at a multiple of 8, float32 at a multiple of 4):
 offset  type    field
 ======  ======  ===============================================================
 0       4s      magic ``b"FSWC"``
-4       u8      version (1)
-5       u8      message type: 1 FRAME, 2 INFO, 3 MESH
-6       u16     h: health values (FRAME), 0 (INFO)
+4       u8      version (2)
+5       u8      message type: 1 FRAME, 2 INFO, 3 MESH, 4 HEALTH
+6       u16     h: health values (FRAME, HEALTH), 0 (INFO, MESH)
 8       i64     frame number (FRAME), 0 (INFO)
 16      i64     device time, µs (FRAME), 0 (INFO)
 24      u32     flags, :mod:`facestream.protocol.frame_flags` (FRAME); INFO:
@@ -23,12 +23,20 @@ offset  type    field
 ======  ======  ===============================================================
 
 A FRAME's body is ``health`` float64 (h,), ``markers`` float32 (n, 3) mm,
-``vertices`` float32 (v, 3) mm, ``states`` u8 (k,): :data:`MEASURED`,
+``vertices`` float32 (v, 3) mm, ``regions`` float32 (k, 3) mm (each
+independent kinematic region's driver: the selected marker's displacement
+from rest, as OSC's ``/face/regions``), ``states`` u8 (k,): :data:`MEASURED`,
 :data:`FILLED` or :data:`HELD` per selected marker. An INFO's body is UTF-8
-JSON, sent when a client connects and whenever the health names change: the
-context (model id, layout, recording) and the names of the health values. A
-MESH (sent once, after the INFO, when the mesh is on) is the triangles:
-``faces`` u32 (f, 3), vertex indices into every FRAME's ``vertices``.
+JSON, sent when a client connects and whenever the health names or the
+context change: the context (model id, layout, recording, the current
+annotation, the source state) and the names of the health values. A MESH
+(sent once, after the INFO, when the mesh is on) is the triangles: ``faces``
+u32 (f, 3), vertex indices into every FRAME's ``vertices``. A HEALTH is the
+health values alone (float64 (h,)), for the times no frame arrives (an
+outage, a stalled source), so that the counters and the plot go on.
+
+Version 2 added the FRAME's ``regions`` and the HEALTH message; a version-1
+message is refused (``VERSION``).
 """
 
 from __future__ import annotations
@@ -52,22 +60,26 @@ __all__ = [
     "HELD",
     "MEASURED",
     "MSG_FRAME",
+    "MSG_HEALTH",
     "MSG_INFO",
     "MSG_MESH",
     "ConsoleFrame",
+    "ConsoleHealth",
     "ConsoleInfo",
     "ConsoleMesh",
     "decode_console_message",
     "encode_console_frame",
+    "encode_console_health",
     "encode_console_info",
     "encode_console_mesh",
 ]
 
 CONSOLE_MAGIC = b"FSWC"
-CONSOLE_VERSION = 1
+CONSOLE_VERSION = 2
 MSG_FRAME = 1
 MSG_INFO = 2
 MSG_MESH = 3
+MSG_HEALTH = 4
 MEASURED = 0
 """The selected marker was observed in this frame."""
 FILLED = 1
@@ -98,6 +110,8 @@ class ConsoleFrame:
         Values named by the last :class:`ConsoleInfo`'s ``health_names``.
     markers_mm : ndarray, shape (n, 3), float32
     vertices_mm : ndarray, shape (v, 3), float32
+    regions_mm : ndarray, shape (k, 3), float32
+        The region drivers' displacements from rest, mm, selection order.
     states : ndarray, shape (k,), uint8
     """
 
@@ -108,7 +122,15 @@ class ConsoleFrame:
     health: NDArray[np.float64]
     markers_mm: NDArray[np.float32]
     vertices_mm: NDArray[np.float32]
+    regions_mm: NDArray[np.float32]
     states: NDArray[np.uint8]
+
+
+@dataclass(frozen=True, eq=False)
+class ConsoleHealth:
+    """The health values alone (a HEALTH message): ``health`` (h,) float64."""
+
+    health: NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -135,6 +157,7 @@ def encode_console_frame(
     health: ArrayLike = (),
     vertices_mm: ArrayLike | None = None,
     head_rms_mm: float = math.nan,
+    regions_mm: ArrayLike | None = None,
 ) -> bytes:
     """The bytes of one FRAME message.
 
@@ -153,6 +176,8 @@ def encode_console_frame(
         Mesh vertices, mm.
     head_rms_mm : float
         NaN when not known.
+    regions_mm : array_like, shape (k, 3), optional
+        The region drivers' displacements from rest, mm (NaN when not given).
 
     Raises
     ------
@@ -169,6 +194,14 @@ def encode_console_frame(
     if st.size and (st.min() < MEASURED or st.max() > HELD):
         raise LocalProtocolError("states must be MEASURED, FILLED or HELD")
     values = np.ascontiguousarray(health, dtype="<f8").reshape(-1)
+    if regions_mm is None:
+        regions = np.full((st.size, 3), np.nan, dtype="<f4")
+    else:
+        regions = np.ascontiguousarray(regions_mm, dtype="<f4")
+        if regions.shape != (st.size, 3):
+            raise LocalProtocolError(
+                f"regions_mm has shape {regions.shape}; the {st.size} states need ({st.size}, 3)"
+            )
     if markers.shape[0] > _U16 or st.size > _U16 or values.size > _U16:
         raise LocalProtocolError("at most 65535 markers, selected markers and health values")
     if verts.shape[0] > _U32 // 12:
@@ -176,11 +209,37 @@ def encode_console_frame(
     if not 0 <= flags <= _U32:
         raise LocalProtocolError(f"flags {flags} outside 0..2**32-1")
     header = _HEADER.pack(
-        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_FRAME, values.size, frame_number, device_time_us,
-        flags, verts.shape[0], markers.shape[0], st.size, head_rms_mm,
+        CONSOLE_MAGIC,
+        CONSOLE_VERSION,
+        MSG_FRAME,
+        values.size,
+        frame_number,
+        device_time_us,
+        flags,
+        verts.shape[0],
+        markers.shape[0],
+        st.size,
+        head_rms_mm,
     )
-    body = (values.tobytes(), markers.tobytes(), verts.tobytes(), st.astype(np.uint8).tobytes())
+    body = (
+        values.tobytes(),
+        markers.tobytes(),
+        verts.tobytes(),
+        regions.tobytes(),
+        st.astype(np.uint8).tobytes(),
+    )
     return header + b"".join(body)
+
+
+def encode_console_health(health: ArrayLike) -> bytes:
+    """The bytes of one HEALTH message: the health values (h,) alone, float64."""
+    values = np.ascontiguousarray(health, dtype="<f8").reshape(-1)
+    if values.size > _U16:
+        raise LocalProtocolError("at most 65535 health values")
+    header = _HEADER.pack(
+        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_HEALTH, values.size, 0, 0, 0, 0, 0, 0, 0.0
+    )
+    return header + values.tobytes()
 
 
 def encode_console_info(info: ConsoleInfo) -> bytes:
@@ -211,7 +270,9 @@ def encode_console_mesh(faces: ArrayLike) -> bytes:
     return header + tri.astype("<u4").tobytes()
 
 
-def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo | ConsoleMesh:
+def decode_console_message(
+    data: bytes,
+) -> ConsoleFrame | ConsoleInfo | ConsoleMesh | ConsoleHealth:
     """Decode one WebSocket message.
 
     Raises
@@ -230,7 +291,9 @@ def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo | ConsoleM
     if magic != CONSOLE_MAGIC:
         raise RemoteProtocolError(f"bad console magic {magic!r}", CorruptReason.SYNC)
     if version != CONSOLE_VERSION:
-        raise RemoteProtocolError(f"console version {version} is not 1", CorruptReason.VERSION)
+        raise RemoteProtocolError(
+            f"console version {version} is not {CONSOLE_VERSION}", CorruptReason.VERSION
+        )
     if kind == MSG_INFO:
         return _decode_info(data, flags)
     if kind == MSG_MESH:
@@ -241,9 +304,17 @@ def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo | ConsoleM
             )
         tri = np.frombuffer(memoryview(data), dtype="<u4", count=3 * v, offset=CONSOLE_HEADER_SIZE)
         return ConsoleMesh(tri.reshape(v, 3).astype(np.uint32))
+    if kind == MSG_HEALTH:
+        if len(data) != CONSOLE_HEADER_SIZE + 8 * h:
+            raise RemoteProtocolError(
+                f"console HEALTH of {len(data)} bytes; its header gives {h} values",
+                CorruptReason.LENGTH,
+            )
+        values = np.frombuffer(memoryview(data), dtype="<f8", count=h, offset=CONSOLE_HEADER_SIZE)
+        return ConsoleHealth(values.astype(np.float64))
     if kind != MSG_FRAME:
         raise RemoteProtocolError(f"unknown console message type {kind}", CorruptReason.TYPE)
-    want = CONSOLE_HEADER_SIZE + 8 * h + 12 * n + 12 * v + k
+    want = CONSOLE_HEADER_SIZE + 8 * h + 12 * n + 12 * v + 13 * k
     if len(data) != want:
         raise RemoteProtocolError(
             f"console FRAME of {len(data)} bytes; its counts (h={h}, n={n}, v={v}, k={k}) "
@@ -258,14 +329,23 @@ def decode_console_message(data: bytes) -> ConsoleFrame | ConsoleInfo | ConsoleM
     pos += 12 * n
     verts = np.frombuffer(buf, dtype="<f4", count=3 * v, offset=pos).reshape(v, 3)
     pos += 12 * v
+    regions = np.frombuffer(buf, dtype="<f4", count=3 * k, offset=pos).reshape(k, 3)
+    pos += 12 * k
     states = np.frombuffer(buf, dtype=np.uint8, count=k, offset=pos)
     if k and int(states.max()) > HELD:
         raise RemoteProtocolError(
             f"marker state {int(states.max())} is not 0..2", CorruptReason.TYPE
         )
     return ConsoleFrame(
-        frame, t_us, flags, float(rms), health,
-        markers.astype(np.float32), verts.astype(np.float32), states.copy(),
+        frame,
+        t_us,
+        flags,
+        float(rms),
+        health,
+        markers.astype(np.float32),
+        verts.astype(np.float32),
+        regions.astype(np.float32),
+        states.copy(),
     )
 
 

@@ -180,6 +180,7 @@ class StreamServer:
                 web_host, web_port, model=model, pipeline=self.pipeline, stats=self.stats,
                 latency=self.latency, token=config.web_token, recording=config.record,
                 sink_statuses=lambda: self._snapshot(math.nan, math.nan).sinks,
+                sources=config.source,
             )
             self.ingest.sinks.append(self.web)
         for spec in self.specs:

@@ -3,17 +3,25 @@
 The sink. :class:`WebConsoleSink` is one more ``offer_batch`` sink of
 :class:`facestream.service.ingest.Ingest`. With no browser connected it
 returns at once. Otherwise it remembers the batch, and a loop timer encodes
-its newest frame (:mod:`facestream.protocol.console_frames`) at most
-``max_rate_hz`` times a second, after the OSC datagrams of the tick have
+its newest frame (:mod:`facestream.protocol.console_frames`: the markers,
+the mesh vertices, the per-region map ``disp_selected_mm`` that OSC's
+``/face/regions`` carries, the head RMS and the selected markers' states) at
+most ``max_rate_hz`` times a second, after the OSC datagrams of the tick have
 gone, into every client's one-message slot: the newest frame wins, and a
-message that replaces one not yet sent is counted as dropped. Each client
+message that replaces one not yet sent is counted as dropped.
+
+A second timer, every ``health_interval_s``, recomputes the health values
+(read by the next frames), re-sends the INFO when the context changed (a new
+annotation in :class:`ServerStats`, the source's state) and, when no frame
+went out since its last run (an outage), sends a HEALTH message instead, so
+the page's counters and plot go on. Each client
 has its own writer task, so a stalled browser (its TCP window full,
 ``send_bytes`` waiting) holds up nobody: neither the pipeline, which never
 awaits here, nor the other clients, nor the OSC sink, which is fed before
 this one.
 
 The server. aiohttp serves ``GET /`` (the page, package data under
-``service/web/``), ``/app.js``, ``/vendor/three.module.js`` (three.js from
+``service/web/``), ``/app.js`` and ``/panel.js``, ``/vendor/three.module.js`` (three.js from
 npm, installed by ``setup.sh`` under ``service/web/node_modules``) and
 ``GET /ws`` (the WebSocket). With a token, ``/ws`` needs ``?token=...`` and
 answers 403 otherwise; the page itself holds no data. The console is
@@ -39,8 +47,10 @@ from facestream.protocol.console_frames import (
     FILLED,
     HELD,
     MEASURED,
+    MSG_INFO,
     ConsoleInfo,
     encode_console_frame,
+    encode_console_health,
     encode_console_info,
     encode_console_mesh,
 )
@@ -54,23 +64,32 @@ from numpy.typing import NDArray
 __all__ = ["HEALTH_NAMES", "WEB_DIR", "WebConsoleSink"]
 
 #: The health values every FRAME carries first; ``dropped:<sink>`` follow, one per sink.
+#: ``server_time_s`` is when they were read (seconds on the server's monotonic
+#: clock), so that a page computes rates from the counters without the network's jitter.
 HEALTH_NAMES = (
     "frames_in",
     "frames_out",
     "corrupt",
     "frames_missing",
+    "kernel_drops",
     "outages",
     "filled",
     "held",
     "latency_p50_us",
     "latency_p99_us",
+    "server_time_s",
 )
 WEB_DIR = Path(str(files("facestream.service") / "web"))
 _THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
 
 
 class _Client:
-    """One browser: a one-frame slot, the INFO and MESH messages, and its writer's event."""
+    """One browser: a one-frame slot, the INFO and MESH messages, and its writer's event.
+
+    The control messages are never dropped, but an INFO not yet sent is
+    replaced by a newer one (it holds the whole context), so the list stays
+    at most two long however often the context changes.
+    """
 
     __slots__ = ("ws", "slot", "control", "wake", "sent", "dropped")
 
@@ -89,7 +108,13 @@ class _Client:
         self.wake.set()
 
     def put_control(self, message: bytes) -> None:
-        self.control.append(message)
+        kind = message[5]
+        for i, pending in enumerate(self.control):
+            if kind == MSG_INFO and pending[5] == MSG_INFO:
+                self.control[i] = message
+                break
+        else:
+            self.control.append(message)
         self.wake.set()
 
 
@@ -116,6 +141,8 @@ class WebConsoleSink:
         Required as ``/ws?token=...`` when given.
     recording : str, optional
         The recording file, shown on the page.
+    sources : sequence of str
+        The source URLs, shown on the page.
     max_rate_hz : float
         Most frames a second sent to a browser.
     health_interval_s : float
@@ -134,6 +161,7 @@ class WebConsoleSink:
         sink_statuses: Callable[[], Sequence[SinkStatus]] = tuple,
         token: str | None = None,
         recording: str | None = None,
+        sources: Sequence[str] = (),
         max_rate_hz: float = 60.0,
         health_interval_s: float = 0.25,
     ) -> None:
@@ -151,9 +179,11 @@ class WebConsoleSink:
         self._sent_closed = 0
         self._dropped_closed = 0
         self._min_gap_ns = int(1e9 / max_rate_hz)
-        self._health_gap_ns = int(health_interval_s * 1e9)
         self._last_send_ns = -(1 << 62)
+        self._health_interval_s = health_interval_s
+        self._health_gap_ns = int(health_interval_s * 1e9)
         self._last_health_ns = -(1 << 62)
+        self._frame_since_tick = False
         self._health = np.zeros(len(HEALTH_NAMES))
         self._health_names: tuple[str, ...] = HEALTH_NAMES
         self._hist_before = np.zeros_like(latency.session_values())
@@ -163,6 +193,12 @@ class WebConsoleSink:
             "model_id": model.model_id,
             "layout": layout.name,
             "recording": recording or "",
+            "sources": list(sources),
+            "source_state": stats.source_state,
+            # The current annotation or trial label (ServerStats.count_annotation).
+            "annotation": stats.last_annotation,
+            "annotation_time_us": stats.last_annotation_time_us,
+            "annotations": stats.annotations,
             "marker_names": list(layout.names),
             "selected_indices": list(model.selected_indices),
             "head_indices": head,
@@ -179,6 +215,7 @@ class WebConsoleSink:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._batch: BatchResult | None = None
         self._flush_handle: asyncio.TimerHandle | None = None
+        self._tick_handle: asyncio.TimerHandle | None = None
         self._tasks: set[asyncio.Task[None]] = set()
 
     # ------------------------------------------------------------ the page
@@ -186,6 +223,7 @@ class WebConsoleSink:
         app = web.Application()
         app.router.add_get("/", self._page)
         app.router.add_get("/app.js", self._static("app.js", "text/javascript"))
+        app.router.add_get("/panel.js", self._static("panel.js", "text/javascript"))
         app.router.add_get("/vendor/three.module.js", self._three)
         app.router.add_get("/ws", self._websocket)
         app.router.add_get("/favicon.ico", self._no_icon)
@@ -207,6 +245,7 @@ class WebConsoleSink:
             self.port = int(address[1])
             break
         self.name = f"web {self.host}:{self.port}"
+        self._tick_handle = self._loop.call_later(self._health_interval_s, self._tick)
 
     @property
     def url(self) -> str:
@@ -214,9 +253,10 @@ class WebConsoleSink:
         return f"http://{host}:{self.port}/"
 
     async def close(self) -> None:
-        if self._flush_handle is not None:
-            self._flush_handle.cancel()
-            self._flush_handle = None
+        for handle in (self._flush_handle, self._tick_handle):
+            if handle is not None:
+                handle.cancel()
+        self._flush_handle = self._tick_handle = None
         for client in list(self.clients):
             with contextlib.suppress(Exception):
                 await client.ws.close()
@@ -227,9 +267,7 @@ class WebConsoleSink:
     async def _page(self, request: web.Request) -> web.StreamResponse:
         return web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
 
-    def _static(
-        self, name: str, content_type: str
-    ) -> Callable[[web.Request], Any]:
+    def _static(self, name: str, content_type: str) -> Callable[[web.Request], Any]:
         async def handler(request: web.Request) -> web.StreamResponse:
             return web.FileResponse(WEB_DIR / name, headers={"Content-Type": content_type})
 
@@ -254,6 +292,8 @@ class WebConsoleSink:
         ws = web.WebSocketResponse(max_msg_size=4096, compress=False)
         await ws.prepare(request)
         client = _Client(ws)
+        if not self.clients:  # the first browser: the counters of now, not of when the last left
+            self._refresh_health()
         client.put_control(self._info)
         if self._mesh is not None:
             client.put_control(self._mesh)
@@ -314,9 +354,15 @@ class WebConsoleSink:
         if batch is None or not self.clients:
             return
         now = time.perf_counter_ns()
+        # The first frame after a silence carries the counters of now; the others
+        # those of at most health_interval_s ago.
+        if (
+            now - self._last_send_ns >= self._health_gap_ns
+            or now - self._last_health_ns >= self._health_gap_ns
+        ):
+            self._refresh_health()
         self._last_send_ns = now
-        if now - self._last_health_ns >= self._health_gap_ns:
-            self._refresh_health(now)
+        self._frame_since_tick = True
         i = batch.count - 1
         flags = int(batch.flags[i])
         n_missing = int(batch.n_missing[i])
@@ -329,6 +375,8 @@ class WebConsoleSink:
                 self._states(batch, i, flags, n_missing),
                 self._health,
                 vertices_mm=batch.mesh_vertices_mm(i),
+                head_rms_mm=float(batch.head_rms_mm[i]),
+                regions_mm=batch.disp_selected_mm[i],
             )
         except LocalProtocolError:
             self.errors += 1
@@ -336,9 +384,7 @@ class WebConsoleSink:
         for client in self.clients:
             client.put(message)
 
-    def _states(
-        self, batch: BatchResult, i: int, flags: int, n_missing: int
-    ) -> NDArray[np.uint8]:
+    def _states(self, batch: BatchResult, i: int, flags: int, n_missing: int) -> NDArray[np.uint8]:
         k = self.pipeline.k
         if flags & FLAG_HELD:
             return np.full(k, HELD, dtype=np.uint8)
@@ -347,8 +393,45 @@ class WebConsoleSink:
             states[batch.unobserved[i]] = FILLED
         return states
 
-    def _refresh_health(self, now_ns: int) -> None:
-        self._last_health_ns = now_ns
+    def _tick(self) -> None:
+        """Every ``health_interval_s``: health values, context, and HEALTH during an outage."""
+        if self._loop is None:
+            return
+        self._tick_handle = self._loop.call_later(self._health_interval_s, self._tick)
+        if not self.clients:
+            return
+        if time.perf_counter_ns() - self._last_health_ns >= self._health_gap_ns // 2:
+            self._refresh_health()
+        s = self.stats
+        if (
+            s.annotations != self.context["annotations"]
+            or s.source_state != self.context["source_state"]
+        ):
+            self.context.update(
+                source_state=s.source_state,
+                annotation=s.last_annotation,
+                annotation_time_us=s.last_annotation_time_us,
+                annotations=s.annotations,
+            )
+            self._send_info()
+        if not self._frame_since_tick:
+            message = encode_console_health(self._health)
+            for client in self.clients:
+                if client.slot is None:  # a frame waiting to go carries the health too
+                    client.put(message)
+        self._frame_since_tick = False
+
+    def _send_info(self) -> None:
+        try:
+            self._info = encode_console_info(ConsoleInfo(self._health_names, self.context))
+        except LocalProtocolError:  # an INFO over 1 MiB: keep showing the last one
+            self.errors += 1
+            return
+        for client in self.clients:
+            client.put_control(self._info)
+
+    def _refresh_health(self) -> None:
+        self._last_health_ns = time.perf_counter_ns()
         s = self.stats
         hist = self.latency.session_values()
         recent = hist - self._hist_before
@@ -357,15 +440,23 @@ class WebConsoleSink:
         sinks = [st for st in self.sink_statuses() if st.name != self.name]
         names = HEALTH_NAMES + tuple(f"dropped:{st.name}" for st in sinks)
         values = [
-            s.frames_in, s.frames_out, s.corrupt, s.frames_missing, s.outages, s.filled, s.held,
-            p50, p99, *(st.dropped for st in sinks),
+            s.frames_in,
+            s.frames_out,
+            s.corrupt,
+            s.frames_missing,
+            s.kernel_drops,
+            s.outages,
+            s.filled,
+            s.held,
+            p50,
+            p99,
+            self._last_health_ns * 1e-9,
+            *(st.dropped for st in sinks),
         ]
         self._health = np.asarray(values, dtype=np.float64)
         if names != self._health_names:
             self._health_names = names
-            self._info = encode_console_info(ConsoleInfo(names, self.context))
-            for client in self.clients:
-                client.put_control(self._info)
+            self._send_info()
 
     def status(self) -> SinkStatus:
         sent = self._sent_closed + sum(c.sent for c in self.clients)

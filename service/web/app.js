@@ -2,18 +2,18 @@
 // docs/protocol.md section 5 from /ws and draws them. Read-only: it never
 // sends anything to the server.
 import * as THREE from "three";
+import { drawPlot, showFrame, showHealth, showInfo } from "./panel.js";
 
-const HEADER = 40, MSG_FRAME = 1, MSG_INFO = 2, MSG_MESH = 3;
+const HEADER = 40, VERSION = 2, MSG_FRAME = 1, MSG_INFO = 2, MSG_MESH = 3, MSG_HEALTH = 4;
 const STATE_NAMES = ["measured", "filled", "held"];
 const STATE_COLORS = [[0.3, 0.8, 0.3], [1.0, 0.6, 0.0], [0.9, 0.2, 0.2]];
-const PLOT_SECONDS = 30;
 const $ = (id) => document.getElementById(id);
 
 // ------------------------------------------------------------------ decoding
 function decode(buf) {
   const dv = new DataView(buf);
   const magic = String.fromCharCode(...new Uint8Array(buf, 0, 4));
-  if (buf.byteLength < HEADER || magic !== "FSWC" || dv.getUint8(4) !== 1) return null;
+  if (buf.byteLength < HEADER || magic !== "FSWC" || dv.getUint8(4) !== VERSION) return null;
   const type = dv.getUint8(5), h = dv.getUint16(6, true);
   if (type === MSG_INFO) {
     const body = new TextDecoder().decode(new Uint8Array(buf, HEADER, dv.getUint32(24, true)));
@@ -22,15 +22,17 @@ function decode(buf) {
   if (type === MSG_MESH) {
     return { type, faces: new Uint32Array(buf, HEADER, 3 * dv.getUint32(28, true)) };
   }
+  if (type === MSG_HEALTH) return { type, health: new Float64Array(buf, HEADER, h) };
   if (type !== MSG_FRAME) return null;
   const v = dv.getUint32(28, true), n = dv.getUint16(32, true), k = dv.getUint16(34, true);
   let pos = HEADER;
   const health = new Float64Array(buf, pos, h); pos += 8 * h;
   const markers = new Float32Array(buf, pos, 3 * n); pos += 12 * n;
   const vertices = new Float32Array(buf, pos, 3 * v); pos += 12 * v;
+  const regions = new Float32Array(buf, pos, 3 * k); pos += 12 * k;
   const states = new Uint8Array(buf, pos, k);
   return {
-    type, health, markers, vertices, states,
+    type, health, markers, vertices, regions, states,
     frameNumber: Number(dv.getBigInt64(8, true)),
     flags: dv.getUint32(24, true),
     headRms: dv.getFloat32(36, true),
@@ -108,36 +110,12 @@ function resize() {
 }
 
 // ------------------------------------------------------------------ state
-const state = { info: null, frames: 0, last: null, centre: null, history: [], connected: false };
+const state = { info: null, frames: 0, last: null, centre: null, connected: false };
 window.faceConsole = state; // for the browser test and curious operators
 
 function applyInfo(info) {
   state.info = info;
-  const c = info.context || {};
-  $("context").innerHTML = "";
-  for (const [label, value] of [["model", c.model_id], ["layout", c.layout],
-    ["recording", c.recording || "(none)"], ["trial", c.annotation || "(none)"]]) {
-    const row = $("context").insertRow();
-    row.insertCell().textContent = label;
-    row.insertCell().textContent = value ?? "";
-  }
-  const list = $("markers");
-  list.innerHTML = "";
-  for (const index of c.selected_indices || []) {
-    const li = document.createElement("li");
-    li.dataset.marker = c.marker_names[index];
-    li.dataset.state = "measured";
-    li.textContent = c.marker_names[index];
-    list.appendChild(li);
-  }
-  $("health").innerHTML = "";
-  for (const name of info.health_names) {
-    const row = $("health").insertRow();
-    row.insertCell().textContent = name;
-    const cell = row.insertCell();
-    cell.className = "v";
-    cell.dataset.name = name;
-  }
+  showInfo(info);
 }
 
 function applyFrame(f) {
@@ -172,10 +150,8 @@ function applyFrame(f) {
     col.array.set([0.35 + 0.6 * t, 0.45, 0.9 - 0.6 * t], 3 * i);
   }
   const selected = c.selected_indices || [];
-  const items = $("markers").children;
   for (let j = 0; j < f.states.length && j < selected.length; j++) {
     col.array.set(STATE_COLORS[f.states[j]] || [1, 1, 1], 3 * selected[j]);
-    if (items[j]) items[j].dataset.state = STATE_NAMES[f.states[j]] || "?";
   }
   pos.needsUpdate = col.needsUpdate = true;
   markerPoints.geometry.computeBoundingSphere();
@@ -195,49 +171,13 @@ function applyFrame(f) {
       surface.geometry.computeBoundingSphere();
     }
   }
-  $("head-rms").textContent = Number.isFinite(f.headRms) ? `${f.headRms.toFixed(2)} mm` : "-";
   $("max-disp").textContent = rest ? `${maxDisp.toFixed(1)} mm` : "-";
-  const names = state.info ? state.info.health_names : [];
-  names.forEach((name, i) => {
-    const cell = document.querySelector(`#health td[data-name="${CSS.escape(name)}"]`);
-    if (cell && i < f.health.length) cell.textContent = Number.isFinite(f.health[i]) ? String(f.health[i]) : "-";
-  });
-  recordHealth(names, f.health);
+  showFrame(f, STATE_NAMES);
+  applyHealth(f.health);
 }
 
-// ------------------------------------------------------------------ health plot
-function recordHealth(names, health) {
-  const now = performance.now() / 1000;
-  const get = (name) => health[names.indexOf(name)];
-  let drops = 0;
-  names.forEach((name, i) => { if (name.startsWith("dropped:")) drops += health[i]; });
-  const h = state.history;
-  const last = h[h.length - 1];
-  if (last && now - last.t < 0.25) return;
-  h.push({ t: now, fin: get("frames_in"), fout: get("frames_out"), p99: get("latency_p99_us") / 1000, drops });
-  while (h.length && now - h[0].t > PLOT_SECONDS) h.shift();
-}
-
-function drawPlot() {
-  const cv = $("health-plot"), g = cv.getContext("2d"), h = state.history;
-  g.clearRect(0, 0, cv.width, cv.height);
-  if (h.length < 2) return;
-  const t1 = h[h.length - 1].t, x = (t) => cv.width * (1 - (t1 - t) / PLOT_SECONDS);
-  const series = [
-    ["#6c6", (a, b) => (b.fin - a.fin) / (b.t - a.t), 200],
-    ["#69f", (a, b) => (b.fout - a.fout) / (b.t - a.t), 200],
-    ["#fc3", (a, b) => b.p99, 5],
-    ["#e44", (a, b) => b.drops - a.drops, 10],
-  ];
-  for (const [colour, value, scale] of series) {
-    g.strokeStyle = colour;
-    g.beginPath();
-    for (let i = 1; i < h.length; i++) {
-      const y = cv.height * (1 - Math.min(1, (value(h[i - 1], h[i]) || 0) / scale));
-      i === 1 ? g.moveTo(x(h[i].t), y) : g.lineTo(x(h[i].t), y);
-    }
-    g.stroke();
-  }
+function applyHealth(health) {
+  showHealth(state.info ? state.info.health_names : [], health);
 }
 
 // ------------------------------------------------------------------ connection
@@ -262,6 +202,7 @@ function connect(token) {
     if (!msg) return;
     if (msg.type === MSG_INFO) applyInfo(msg);
     else if (msg.type === MSG_MESH) applyMesh(msg.faces);
+    else if (msg.type === MSG_HEALTH) applyHealth(msg.health);
     else applyFrame(msg);
   };
   ws.onclose = () => {
@@ -289,7 +230,7 @@ function animate() {
   camera.lookAt(0, 0, 0);
   headLight.position.copy(camera.position);
   renderer.render(scene, camera);
-  drawPlot();
+  drawPlot(state.info ? state.info.health_names : []);
   requestAnimationFrame(animate);
 }
 

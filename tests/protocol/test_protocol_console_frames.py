@@ -11,14 +11,17 @@ import numpy as np
 import pytest
 from facestream.protocol.console_frames import (
     CONSOLE_HEADER_SIZE,
+    CONSOLE_VERSION,
     FILLED,
     HELD,
     MEASURED,
     ConsoleFrame,
+    ConsoleHealth,
     ConsoleInfo,
     ConsoleMesh,
     decode_console_message,
     encode_console_frame,
+    encode_console_health,
     encode_console_info,
     encode_console_mesh,
 )
@@ -28,6 +31,9 @@ from hypothesis import strategies as st
 from protocol_spec_vectors import SPEC, floats
 
 _BLOCK = re.compile(r"^```console-vector\n(.*?)^```", re.S | re.M)
+
+
+_HEADER = "<4sBBHqqIIHHf"  # docs/protocol.md section 5, written out here independently
 
 
 def _vectors() -> list[dict[str, list[str]]]:
@@ -41,12 +47,60 @@ def _vectors() -> list[dict[str, list[str]]]:
     return out
 
 
-def test_the_spec_has_a_console_vector() -> None:
-    assert [v["name"][0] for v in _vectors()] == ["frame_two_markers", "mesh_two_triangles"]
+def _vector(name: str) -> dict[str, list[str]]:
+    (vec,) = [v for v in _vectors() if v["name"][0] == name]
+    return vec
+
+
+def test_the_spec_has_the_console_vectors() -> None:
+    assert [v["name"][0] for v in _vectors()] == [
+        "frame_two_markers",
+        "mesh_two_triangles",
+        "health_two_values",
+    ]
+
+
+def test_spec_frame_vector_is_the_documented_layout() -> None:
+    # Assembled field by field from the table, not by the encoder under test.
+    vec = _vector("frame_two_markers")
+    header = struct.pack(_HEADER, b"FSWC", 2, 1, 2, 7, 1000, 257, 0, 2, 2, 0.25)
+    body = (
+        struct.pack("<2d", 10, 0.5)
+        + struct.pack("<6f", 1, 2, 3, 4, 5, 6)
+        + struct.pack("<6f", 0.5, -1, 2, 0, 0, 0.25)
+        + bytes([0, 1])
+    )
+    assert (header + body).hex() == vec["message"][0]
+    assert CONSOLE_VERSION == 2
+
+
+def test_spec_health_vector() -> None:
+    vec = _vector("health_two_values")
+    health = floats(vec["health"][0])
+    data = bytes.fromhex(vec["message"][0])
+    assert (
+        struct.pack(_HEADER, b"FSWC", 2, 4, 2, 0, 0, 0, 0, 0, 0, 0.0) + struct.pack("<2d", *health)
+        == data
+    )
+    assert encode_console_health(health) == data
+    decoded = decode_console_message(data)
+    assert isinstance(decoded, ConsoleHealth)
+    assert decoded.health.tolist() == health
+    with pytest.raises(RemoteProtocolError, match="HEALTH of 55 bytes") as info:
+        decode_console_message(data[:-1])
+    assert info.value.reason is CorruptReason.LENGTH
+
+
+def test_a_version_1_message_is_refused() -> None:
+    data = bytearray(bytes.fromhex(_vector("frame_two_markers")["message"][0]))
+    data[4] = 1
+    with pytest.raises(RemoteProtocolError, match="version 1 is not 2") as info:
+        decode_console_message(bytes(data))
+    assert info.value.reason is CorruptReason.VERSION
 
 
 def test_spec_mesh_vector() -> None:
-    vec = _vectors()[1]
+    vec = _vector("mesh_two_triangles")
     faces = np.array([int(t) for t in vec["faces"][0].split()]).reshape(-1, 3)
     assert encode_console_mesh(faces).hex() == vec["message"][0]
     mesh = decode_console_message(bytes.fromhex(vec["message"][0]))
@@ -57,9 +111,10 @@ def test_spec_mesh_vector() -> None:
     assert info.value.reason is CorruptReason.LENGTH
 
 
-@pytest.mark.parametrize("vec", _vectors()[:1], ids=lambda v: v["name"][0])
-def test_spec_vector_encodes_and_decodes(vec: dict[str, list[str]]) -> None:
+def test_spec_frame_vector_encodes_and_decodes() -> None:
+    vec = _vector("frame_two_markers")
     markers = [floats(m) for m in vec["marker"]]
+    regions = [floats(r) for r in vec["region"]]
     states = [int(s) for s in vec["states"][0].split()]
     health = floats(vec["health"][0])
     data = encode_console_frame(
@@ -70,6 +125,7 @@ def test_spec_vector_encodes_and_decodes(vec: dict[str, list[str]]) -> None:
         states,
         health,
         head_rms_mm=float(vec["head_rms_mm"][0]),
+        regions_mm=regions,
     )
     assert data.hex() == vec["message"][0]
     frame = decode_console_message(bytes.fromhex(vec["message"][0]))
@@ -78,6 +134,7 @@ def test_spec_vector_encodes_and_decodes(vec: dict[str, list[str]]) -> None:
     assert frame.head_rms_mm == 0.25
     np.testing.assert_array_equal(frame.markers_mm, markers)
     np.testing.assert_array_equal(frame.health, health)
+    np.testing.assert_array_equal(frame.regions_mm, regions)
     assert frame.states.tolist() == states
     assert frame.vertices_mm.shape == (0, 3)
 
@@ -86,13 +143,15 @@ def test_round_trip_with_mesh_and_nan_rms() -> None:
     rng = np.random.default_rng(0)
     markers = rng.normal(size=(57, 3)) * 50
     verts = rng.normal(size=(300, 3)) * 50
-    data = encode_console_frame(2**40, -5, 0xFFFFFFFF, markers, [MEASURED, FILLED, HELD],
-                                np.arange(12.0), vertices_mm=verts)
-    assert len(data) == CONSOLE_HEADER_SIZE + 8 * 12 + 12 * 57 + 12 * 300 + 3
+    data = encode_console_frame(
+        2**40, -5, 0xFFFFFFFF, markers, [MEASURED, FILLED, HELD], np.arange(12.0), vertices_mm=verts
+    )
+    assert len(data) == CONSOLE_HEADER_SIZE + 8 * 12 + 12 * 57 + 12 * 300 + 13 * 3
     frame = decode_console_message(data)
     assert isinstance(frame, ConsoleFrame)
     assert frame.frame_number == 2**40 and frame.flags == 0xFFFFFFFF
     assert math.isnan(frame.head_rms_mm)
+    assert frame.regions_mm.shape == (3, 3) and np.isnan(frame.regions_mm).all()
     np.testing.assert_allclose(frame.markers_mm, markers, rtol=1e-6)
     np.testing.assert_allclose(frame.vertices_mm, verts, rtol=1e-6)
     assert frame.states.tolist() == [0, 1, 2]
@@ -108,13 +167,18 @@ def test_info_round_trip() -> None:
     [
         (b"FSWC", CorruptReason.LENGTH),
         (b"XXXX" + bytes(36), CorruptReason.SYNC),
-        (b"FSWC\x02\x01" + bytes(34), CorruptReason.VERSION),
-        (b"FSWC\x01\x07" + bytes(34), CorruptReason.TYPE),
-        (b"FSWC\x01\x01" + bytes(34) + b"x", CorruptReason.LENGTH),
-        (struct.pack("<4sBBHqqIIHHf", b"FSWC", 1, 2, 0, 0, 0, 2, 0, 0, 0, 0.0) + b"[]",
-         CorruptReason.FORMAT),
-        (struct.pack("<4sBBHqqIIHHf", b"FSWC", 1, 1, 0, 0, 0, 0, 0, 0, 1, 0.0) + b"\x03",
-         CorruptReason.TYPE),
+        (b"FSWC\x03\x01" + bytes(34), CorruptReason.VERSION),
+        (b"FSWC\x02\x07" + bytes(34), CorruptReason.TYPE),
+        (b"FSWC\x02\x01" + bytes(34) + b"x", CorruptReason.LENGTH),
+        (b"FSWC\x02\x04\x01\x00" + bytes(32) + bytes(7), CorruptReason.LENGTH),
+        (
+            struct.pack(_HEADER, b"FSWC", 2, 2, 0, 0, 0, 2, 0, 0, 0, 0.0) + b"[]",
+            CorruptReason.FORMAT,
+        ),
+        (
+            struct.pack(_HEADER, b"FSWC", 2, 1, 0, 0, 0, 0, 0, 0, 1, 0.0) + bytes(12) + b"\x03",
+            CorruptReason.TYPE,
+        ),
     ],
 )
 def test_corrupt_messages_are_remote_errors(data: bytes, reason: CorruptReason) -> None:
@@ -128,6 +192,8 @@ def test_encoder_rejects_bad_fields() -> None:
         encode_console_frame(0, 0, 0, [[0, 0, 0]], [3])
     with pytest.raises(LocalProtocolError):
         encode_console_frame(0, 0, -1, [[0, 0, 0]], [0])
+    with pytest.raises(LocalProtocolError, match=r"regions_mm has shape \(1, 3\); the 2 states"):
+        encode_console_frame(0, 0, 0, [[0, 0, 0]], [0, 0], regions_mm=[[1, 2, 3]])
 
 
 @settings(max_examples=300, deadline=None)
@@ -141,6 +207,6 @@ def test_decoder_raises_only_remote_errors_on_any_bytes(data: bytes) -> None:
 @given(st.binary(min_size=0, max_size=120))
 def test_decoder_raises_only_remote_errors_after_a_valid_header(tail: bytes) -> None:
     header = encode_console_frame(1, 2, 3, [[1, 2, 3]], [0], [1.0])[:CONSOLE_HEADER_SIZE]
-    for kind in (b"\x01", b"\x02", b"\x03"):
+    for kind in (b"\x01", b"\x02", b"\x03", b"\x04"):
         with contextlib.suppress(RemoteProtocolError):
             decode_console_message(header[:5] + kind + header[6:] + tail)

@@ -23,20 +23,25 @@ from facestream.protocol.marker_packet import encode_packet
 from facestream.protocol.replay_log import LogHeader
 from facestream.service.logfile import LogWriter
 from facestream.service.web_console import WEB_DIR
-from service_helpers import build_model, make_frame, running_server
+from service_helpers import HEAD_IDS, build_model, make_frame, running_server
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
 TOKEN = "s3cret"
 TIMEOUT_S = 90.0
 OCCLUDED = 1  # this selected marker is hidden in every other second of the replay
+ANNOTATION = "trial 12: /aba/"
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(not Path(CHROMIUM).is_file(),
-                       reason="Debian's chromium is not installed (./setup.sh installs it)"),
-    pytest.mark.skipif(not THREE.is_file(),
-                       reason="three.js is not installed (./setup.sh runs npm ci in service/web)"),
+    pytest.mark.skipif(
+        not Path(CHROMIUM).is_file(),
+        reason="Debian's chromium is not installed (./setup.sh installs it)",
+    ),
+    pytest.mark.skipif(
+        not THREE.is_file(),
+        reason="three.js is not installed (./setup.sh runs npm ci in service/web)",
+    ),
 ]
 playwright_api = pytest.importorskip(
     "playwright.async_api", reason="pip's playwright is not installed (the dev extras have it)"
@@ -44,12 +49,18 @@ playwright_api = pytest.importorskip(
 
 
 def _replay(model, path: Path, seconds: float) -> None:
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
-                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
+    header = LogHeader(
+        layout_name=model.layout.name,
+        rate_hz=120.0,
+        source="test",
+        framing="udp",
+        start_unix_ns=1_700_000_000_000_000_000,
+    )
     with LogWriter(path, header) as log:
         for i in range(int(seconds * 120)):
             occlude = OCCLUDED if (i // 120) % 2 == 1 else None
-            log.append(i * 8333, encode_packet(make_frame(model, i, occlude=occlude)))
+            frame = make_frame(model, i, occlude=occlude, extra_ids=HEAD_IDS)
+            log.append(i * 8333, encode_packet(frame))
 
 
 def _pixels(png: bytes) -> np.ndarray:
@@ -70,8 +81,13 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
     occluded_name = model.layout.names[model.selected_indices[OCCLUDED]]
     async with (
         asyncio.timeout(TIMEOUT_S),
-        running_server(model, sources=(f"replay://{replay}",), web="127.0.0.1:0",
-                       web_token=TOKEN) as srv,
+        running_server(
+            model,
+            sources=(f"replay://{replay}",),
+            web="127.0.0.1:0",
+            web_token=TOKEN,
+            record=str(tmp_path / "recorded.log"),
+        ) as srv,
         playwright_api.async_playwright() as pw,
     ):
         await srv.wait_for_line(lambda line: "operator console at" in line)
@@ -100,8 +116,9 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
             await _wait(page, "document.getElementById('conn').dataset.state === 'open'")
             await _wait(page, "Number(document.getElementById('frame-count').textContent) > 5")
             first = int(await page.text_content("#frame-count") or 0)
-            await _wait(page, f"Number(document.getElementById('frame-count').textContent) > "
-                              f"{first + 10}")
+            await _wait(
+                page, f"Number(document.getElementById('frame-count').textContent) > {first + 10}"
+            )
 
             # The canvas is not blank, and the face moves between two shots 0.5 s apart.
             view = page.locator("#view")
@@ -117,17 +134,72 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
             # others as measured: one condition, read at one instant (the replay
             # hides the marker in every other second).
             k = len(model.selected_ids)
-            await _wait(page, f"""(() => {{
+            one_occluded = f"""(() => {{
                 const items = [...document.querySelectorAll('#markers li')];
                 const filled = items.filter(li => li.dataset.state === 'filled');
                 const measured = items.filter(li => li.dataset.state === 'measured');
                 return filled.length === 1 && filled[0].dataset.marker === {occluded_name!r}
                     && measured.length === {k - 1}
                     && document.getElementById('frame-state').textContent === 'filled 1';
-            }})()""")
+            }})()"""
+            await _wait(page, one_occluded)
+
+            # Reconstruction quality: the head markers' fit RMS, one bar per region.
+            await _wait(page, "document.getElementById('head-rms').textContent.endsWith(' mm')")
+            await _wait(
+                page,
+                f"""(() => {{
+                const rows = [...document.querySelectorAll('#regions tr')];
+                return rows.length === {k} && rows.every(r => r.dataset.mm !== ''
+                    && Number(r.dataset.mm) > 0);
+            }})()""",
+            )
+            bars = await page.eval_on_selector_all(
+                "#regions tr", "rows => rows.map(r => r.cells[1].firstChild.style.width)"
+            )
+            assert all(b.endswith("%") and b != "0%" for b in bars), bars
+
+            # Context: the current annotation arrives with the model, layout and recording.
+            srv.server.stats.count_annotation(ANNOTATION, 5_000_000)
+            await _wait(
+                page,
+                f"""document.querySelector('#context td[data-key="annotation"]')
+                .textContent === {ANNOTATION + " (#1)"!r}""",
+            )
+            context = dict(
+                await page.eval_on_selector_all(
+                    "#context tr", "rows => rows.map(r => [r.dataset.key, r.cells[1].textContent])"
+                )
+            )
+            assert context["model"] == model.model_id and context["layout"] == model.layout.name
+            assert context["recording"] == "recorded.log"  # the whole path in its tooltip
+            assert context["sources"] == "replay://session.log"
+            assert await page.get_attribute('#context td[data-key="sources"]', "title") == (
+                f"replay://{replay}"
+            )
+
+            # Health: every counter has a value and the plot has a series per drop counter.
+            health = dict(
+                await page.eval_on_selector_all(
+                    "#health tr", "rows => rows.map(r => [r.dataset.key, r.cells[1].textContent])"
+                )
+            )
+            assert float(health["frames_in"]) > 0 and health["latency_p99_us"].endswith(" ms")
+            assert set(health) >= {"corrupt", "outages", "kernel_drops", "frames_out"}
+            legend = await page.eval_on_selector_all(
+                "#plot-legend span", "items => items.map(i => i.dataset.series)"
+            )
+            assert {"frames_in", "latency_p99_us", "corrupt", "outages"} <= set(legend)
+            assert any(name.startswith("dropped:osc") for name in legend), legend
+            plot = _pixels(await page.locator("#health-plot").screenshot())
+            assert plot.std() > 1.0, "the health plot is blank"
 
             target = os.environ.get("FACESTREAM_CONSOLE_SCREENSHOT")
-            if target:
+            if target:  # the README's picture: the whole panel, from its top
+                await page.set_viewport_size({"width": 1024, "height": 960})
+                await page.eval_on_selector("aside", "panel => { panel.scrollTop = 0; }")
+                await asyncio.sleep(0.5)  # a few frames drawn at the new size
+                await _wait(page, one_occluded)  # the picture shows a marker occluded
                 Path(target).write_bytes(await page.screenshot(type="png"))
             assert not errors, errors
         finally:

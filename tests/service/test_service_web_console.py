@@ -3,14 +3,22 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import dataclasses
+import math
 import socket
+from collections.abc import AsyncIterator
+from typing import Any, TypeVar
 
 import aiohttp
+import numpy as np
 import pytest
 from facestream.protocol.console_frames import (
     FILLED,
+    HELD,
     MEASURED,
     ConsoleFrame,
+    ConsoleHealth,
     ConsoleInfo,
     ConsoleMesh,
     decode_console_message,
@@ -18,23 +26,63 @@ from facestream.protocol.console_frames import (
 from facestream.protocol.marker_packet import encode_packet
 from facestream.service.config import ConfigError, ServeConfig, parse_web_address
 from facestream.service.web_console import HEALTH_NAMES
-from service_helpers import WAIT_S, build_model, make_frame, running_server
+from service_helpers import (
+    HEAD_IDS,
+    WAIT_S,
+    RunningServer,
+    build_model,
+    disp_at,
+    make_frame,
+    running_server,
+)
+
+T = TypeVar("T")
 
 TIMEOUT_S = 30.0
 
 
-async def _console_port(srv) -> int:
-    await srv.wait_for_line(lambda line: "operator console at" in line)
-    return int(srv.server.web.port)
+class Console:
+    """A running server with ``--web`` and an HTTP client session (made by :func:`console`)."""
+
+    def __init__(self, srv: RunningServer, http: aiohttp.ClientSession) -> None:
+        self.srv = srv
+        self.http = http
+        self.sink = srv.server.web
+        assert self.sink is not None
+        self.base = f"http://127.0.0.1:{self.sink.port}"
+
+    def ws(self, query: str = "", **kwargs: Any) -> Any:
+        """``async with console.ws() as ws``: a WebSocket client of ``/ws``."""
+        return self.http.ws_connect(f"{self.base}/ws{query}", **kwargs)
+
+
+@contextlib.asynccontextmanager
+async def console(model: Any, **config: Any) -> AsyncIterator[Console]:
+    """The one set-up of these tests: the server on a UDP source with ``--web 127.0.0.1:0``."""
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        running_server(model, web="127.0.0.1:0", **config) as srv,
+        aiohttp.ClientSession() as http,
+    ):
+        await srv.wait_for_line(lambda line: "operator console at" in line)
+        yield Console(srv, http)
+
+
+async def _next_message(ws: aiohttp.ClientWebSocketResponse) -> Any:
+    msg = await asyncio.wait_for(ws.receive(), WAIT_S)
+    assert msg.type is aiohttp.WSMsgType.BINARY, msg
+    return decode_console_message(msg.data)
+
+
+async def _next_of(ws: aiohttp.ClientWebSocketResponse, kind: type[T]) -> T:
+    while True:
+        decoded = await _next_message(ws)
+        if isinstance(decoded, kind):
+            return decoded
 
 
 async def _next_frame(ws: aiohttp.ClientWebSocketResponse) -> ConsoleFrame:
-    while True:
-        msg = await asyncio.wait_for(ws.receive(), WAIT_S)
-        assert msg.type is aiohttp.WSMsgType.BINARY, msg
-        decoded = decode_console_message(msg.data)
-        if isinstance(decoded, ConsoleFrame):
-            return decoded
+    return await _next_of(ws, ConsoleFrame)
 
 
 async def _frame_numbered(ws: aiohttp.ClientWebSocketResponse, number: int) -> ConsoleFrame:
@@ -59,24 +107,25 @@ def test_web_address_and_token_rules() -> None:
 
 @pytest.mark.asyncio
 async def test_page_info_and_frames_arrive_and_decode(model) -> None:
-    async with (
-        asyncio.timeout(TIMEOUT_S),
-        running_server(model, web="127.0.0.1:0") as srv,
-        aiohttp.ClientSession() as http,
-    ):
-        port = await _console_port(srv)
-        async with http.get(f"http://127.0.0.1:{port}/") as page:
+    async with console(model) as c:
+        async with c.http.get(f"{c.base}/") as page:
             assert page.status == 200
             assert "frame-count" in await page.text()
-        async with http.get(f"http://127.0.0.1:{port}/app.js") as js:
-            assert js.status == 200 and "WebSocket" in await js.text()
-        async with http.ws_connect(f"http://127.0.0.1:{port}/ws") as ws:
+        for script in ("app.js", "panel.js"):
+            async with c.http.get(f"{c.base}/{script}") as js:
+                assert js.status == 200 and js.content_type == "text/javascript"
+        async with c.http.get(f"{c.base}/app.js") as js:
+            assert "WebSocket" in await js.text()
+        async with c.ws() as ws:
             info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
             assert isinstance(info, ConsoleInfo)
             assert info.health_names[: len(HEALTH_NAMES)] == HEALTH_NAMES
             assert info.context["model_id"] == model.model_id
+            assert info.context["layout"] == model.layout.name
             assert info.context["selected_indices"] == list(model.selected_indices)
-            tx = await srv.udp_sender()
+            assert info.context["sources"] == ["udp://127.0.0.1:0"]
+            assert info.context["annotation"] == "" and info.context["annotations"] == 0
+            tx = await c.srv.udp_sender()
             for i in range(20):
                 tx.sendto(encode_packet(make_frame(model, i)))
             # The newest frame wins: the last one sent always arrives.
@@ -85,71 +134,110 @@ async def test_page_info_and_frames_arrive_and_decode(model) -> None:
             assert frame.states.tolist() == [MEASURED] * len(model.selected_ids)
             assert frame.vertices_mm.shape == (0, 3)
             assert frame.health[0] >= 1  # frames_in
+            # The per-region map is the drivers' displacement from rest (OSC's /face/regions).
+            np.testing.assert_allclose(frame.regions_mm, disp_at(19, model.k), atol=1e-4)
+            assert math.isnan(frame.head_rms_mm)  # no head reference markers in the stream
+
+
+@pytest.mark.asyncio
+async def test_frames_carry_the_head_markers_fit_rms(model) -> None:
+    async with console(model) as c, c.ws() as ws:
+        tx = await c.srv.udp_sender()
+        # The head reference markers at rest, one of them 3 mm off along x:
+        # the rigid fit leaves a residual, the same in every frame.
+        for i in range(3):
+            frame = make_frame(model, i, extra_ids=HEAD_IDS)
+            positions = list(frame.positions_mm)
+            x, y, z = positions[-1]
+            positions[-1] = (x + 3.0, y, z)
+            tx.sendto(encode_packet(dataclasses.replace(frame, positions_mm=tuple(positions))))
+        got = await _frame_numbered(ws, 2)
+        assert 0.3 < got.head_rms_mm < 3.0, got.head_rms_mm
+        assert got.flags & 4  # HEAD_POSE
 
 
 @pytest.mark.asyncio
 async def test_with_a_mesh_the_triangles_follow_the_info_and_frames_carry_vertices() -> None:
     model = build_model(mesh_vertices=300)
-    async with (
-        asyncio.timeout(TIMEOUT_S),
-        running_server(model, web="127.0.0.1:0") as srv,
-        aiohttp.ClientSession() as http,
-    ):
-        port = await _console_port(srv)
-        async with http.ws_connect(f"http://127.0.0.1:{port}/ws") as ws:
-            info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
-            assert isinstance(info, ConsoleInfo) and info.context["has_mesh"] is True
-            mesh = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
-            assert isinstance(mesh, ConsoleMesh)
-            assert model.mesh is not None
-            assert mesh.faces.tolist() == model.mesh.faces.tolist()
-            tx = await srv.udp_sender()
-            tx.sendto(encode_packet(make_frame(model, 0)))
-            frame = await _frame_numbered(ws, 0)
-            assert frame.vertices_mm.shape == (300, 3)
+    async with console(model) as c, c.ws() as ws:
+        info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
+        assert isinstance(info, ConsoleInfo) and info.context["has_mesh"] is True
+        mesh = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
+        assert isinstance(mesh, ConsoleMesh)
+        assert model.mesh is not None
+        assert mesh.faces.tolist() == model.mesh.faces.tolist()
+        tx = await c.srv.udp_sender()
+        tx.sendto(encode_packet(make_frame(model, 0)))
+        frame = await _frame_numbered(ws, 0)
+        assert frame.vertices_mm.shape == (300, 3)
 
 
 @pytest.mark.asyncio
-async def test_an_occluded_marker_is_sent_as_filled(model) -> None:
-    async with (
-        asyncio.timeout(TIMEOUT_S),
-        running_server(model, web="127.0.0.1:0") as srv,
-        aiohttp.ClientSession() as http,
-    ):
-        port = await _console_port(srv)
-        async with http.ws_connect(f"http://127.0.0.1:{port}/ws") as ws:
-            tx = await srv.udp_sender()
-            tx.sendto(encode_packet(make_frame(model, 0, occlude=1)))
-            frame = await _frame_numbered(ws, 0)
-            want = [MEASURED] * len(model.selected_ids)
-            want[1] = FILLED
-            assert frame.states.tolist() == want
-            assert (frame.flags >> 8) & 0xFF == 1
+async def test_an_occluded_marker_is_sent_as_filled_and_too_few_as_held(model) -> None:
+    async with console(model) as c, c.ws() as ws:
+        tx = await c.srv.udp_sender()
+        tx.sendto(encode_packet(make_frame(model, 0, occlude=1)))
+        frame = await _frame_numbered(ws, 0)
+        want = [MEASURED] * len(model.selected_ids)
+        want[1] = FILLED
+        assert frame.states.tolist() == want
+        assert (frame.flags >> 8) & 0xFF == 1
+        # Three of the four selected markers gone: the last good frame is held.
+        tx.sendto(encode_packet(make_frame(model, 1, drop_ids=model.selected_ids[1:])))
+        held = await _frame_numbered(ws, 1)
+        assert held.states.tolist() == [HELD] * len(model.selected_ids)
+        assert held.flags & 2  # HELD
+        np.testing.assert_allclose(held.regions_mm, frame.regions_mm)
+
+
+@pytest.mark.asyncio
+async def test_without_frames_health_messages_go_on(model) -> None:
+    async with console(model) as c, c.ws() as ws:
+        info = await _next_of(ws, ConsoleInfo)
+        # No frame arrives at all: the health values come alone, every 0.25 s.
+        first = await _next_of(ws, ConsoleHealth)
+        second = await _next_of(ws, ConsoleHealth)
+        assert first.health.shape == second.health.shape == (len(info.health_names),)
+        names = list(info.health_names)
+        assert second.health[names.index("frames_in")] == 0
+        c.srv.server.stats.outages += 1  # as a source does when its device goes away
+        later = await _next_of(ws, ConsoleHealth)
+        while later.health[names.index("outages")] != 1:
+            later = await _next_of(ws, ConsoleHealth)
+
+
+@pytest.mark.asyncio
+async def test_a_new_annotation_resends_the_info_with_it(model) -> None:
+    async with console(model) as c, c.ws() as ws:
+        first = await _next_of(ws, ConsoleInfo)
+        assert first.context["annotation"] == ""
+        c.srv.server.stats.count_annotation("trial 7: /ba/", 1_234_000)
+        info = await _next_of(ws, ConsoleInfo)
+        assert info.context["annotation"] == "trial 7: /ba/"
+        assert info.context["annotation_time_us"] == 1_234_000
+        assert info.context["annotations"] == 1
+        assert info.health_names == first.health_names
+        # A later browser gets the current annotation in its first INFO.
+        async with c.ws() as late:
+            assert (await _next_of(late, ConsoleInfo)).context["annotation"] == "trial 7: /ba/"
 
 
 @pytest.mark.asyncio
 async def test_two_clients_and_a_stalled_one_hold_up_nobody() -> None:
     # A big mesh (720 kB a message) fills a non-reading client's socket buffers in a few frames.
     model = build_model(mesh_vertices=60_000)
-    async with (
-        asyncio.timeout(TIMEOUT_S),
-        running_server(model, web="127.0.0.1:0") as srv,
-        aiohttp.ClientSession() as http,
-    ):
-        port = await _console_port(srv)
+    async with console(model) as c:
+        srv = c.srv
         stalled = socket.socket()
         stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        stalled.connect(("127.0.0.1", port))
+        stalled.connect(("127.0.0.1", c.sink.port))
         stalled.sendall(
             b"GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
             b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
         )
         try:
-            async with (
-                http.ws_connect(f"http://127.0.0.1:{port}/ws", max_msg_size=0) as a,
-                http.ws_connect(f"http://127.0.0.1:{port}/ws", max_msg_size=0) as b,
-            ):
-                while len(srv.server.web.clients) < 3:
+            async with c.ws(max_msg_size=0) as a, c.ws(max_msg_size=0) as b:
+                while len(c.sink.clients) < 3:
                     await asyncio.sleep(0.01)
                 tx = await srv.udp_sender()
                 n = 240
@@ -164,9 +252,9 @@ async def test_two_clients_and_a_stalled_one_hold_up_nobody() -> None:
                 frame_b = await _frame_numbered(b, n - 1)
                 assert frame_a.vertices_mm.shape == (60_000, 3)
                 assert frame_b.frame_number == n - 1
-                slow = max(srv.server.web.clients, key=lambda c: c.dropped)
+                slow = max(c.sink.clients, key=lambda client: client.dropped)
                 assert slow.dropped > 0
-                assert srv.server.web.status().dropped >= slow.dropped
+                assert c.sink.status().dropped >= slow.dropped
         finally:
             stalled.close()
         summary = await srv.stop()
@@ -175,16 +263,11 @@ async def test_two_clients_and_a_stalled_one_hold_up_nobody() -> None:
 
 @pytest.mark.asyncio
 async def test_a_wrong_or_missing_token_is_refused_with_403(model) -> None:
-    async with (
-        asyncio.timeout(TIMEOUT_S),
-        running_server(model, web="127.0.0.1:0", web_token="s3cret") as srv,
-        aiohttp.ClientSession() as http,
-    ):
-        port = await _console_port(srv)
+    async with console(model, web_token="s3cret") as c:
         for query in ("", "?token=wrong"):
             with pytest.raises(aiohttp.WSServerHandshakeError) as info:
-                await http.ws_connect(f"http://127.0.0.1:{port}/ws{query}")
+                await c.ws(query)
             assert info.value.status == 403
-        async with http.ws_connect(f"http://127.0.0.1:{port}/ws?token=s3cret") as ws:
+        async with c.ws("?token=s3cret") as ws:
             assert isinstance(decode_console_message(await ws.receive_bytes()), ConsoleInfo)
-        assert srv.server.web.refused == 2
+        assert c.sink.refused == 2
