@@ -23,7 +23,7 @@ from .osc_wire import (
     osc_string,
 )
 
-__all__ = ["decode_osc_input", "encode_osc_input"]
+__all__ = ["decode_osc_event", "decode_osc_input", "encode_osc_input", "is_osc_event"]
 
 
 def _read_string(data: bytes, offset: int) -> tuple[str, int]:
@@ -198,3 +198,66 @@ def decode_osc_input(
         device_time_us = receive_time_us
     positions: tuple[Position, ...] = tuple(zip(flat[2::4], flat[3::4], flat[4::4], strict=False))
     return MarkerFrame._trusted(frame_number, device_time_us, ids, positions)
+
+
+# ------------------------------------------------- /face/in/event (annotations)
+
+EVENT_ADDRESS = "/in/event"
+"""``/face/in/event s``: an experiment annotation (a trial label), UTF-8 text."""
+_event_heads: dict[str, bytes] = {}
+
+
+def _event_head(prefix: str) -> bytes:
+    head = _event_heads.get(prefix)
+    if head is None:
+        head = _event_heads[prefix] = osc_string(prefix + EVENT_ADDRESS)
+    return head
+
+
+def is_osc_event(datagram: bytes | bytearray | memoryview, *, prefix: str = "/face") -> bool:
+    """Whether a datagram is a bare ``/face/in/event`` message (its address only: cheap)."""
+    return bytes(datagram[:64]).startswith(_event_head(prefix))
+
+
+def decode_osc_event(datagram: bytes | bytearray | memoryview, *, prefix: str = "/face") -> str:
+    """The text of a bare ``/face/in/event`` message, type tags ``,s``.
+
+    The string is read as UTF-8 (OSC 1.0 strings are ASCII; PsychoPy and
+    python-osc send UTF-8), NUL-terminated and padded to 4 bytes.
+
+    Raises
+    ------
+    RemoteProtocolError
+        Another address, type tags other than ``,s``, an unterminated or
+        unpadded string, text that is not UTF-8, or trailing bytes.
+    """
+    data = bytes(datagram)
+    head = _event_head(prefix)
+    if not data.startswith(head):
+        raise RemoteProtocolError(
+            f"not an OSC {prefix + EVENT_ADDRESS!r} message", CorruptReason.TYPE
+        )
+    tags, off = _read_string(data, len(head))
+    if tags != ",s":
+        raise RemoteProtocolError(
+            f"{prefix + EVENT_ADDRESS} type tags {tags!r} are not ',s' (send the annotation "
+            "as one string)",
+            CorruptReason.TYPE,
+        )
+    end = data.find(b"\x00", off)
+    if end < 0:
+        raise RemoteProtocolError(
+            f"{prefix + EVENT_ADDRESS}: the string is not terminated", CorruptReason.FORMAT
+        )
+    if (end + 4) & ~3 != len(data):
+        raise RemoteProtocolError(
+            f"{prefix + EVENT_ADDRESS}: {len(data) - ((end + 4) & ~3)} byte(s) after the "
+            "padded string",
+            CorruptReason.LENGTH,
+        )
+    try:
+        return data[off:end].decode("utf-8")
+    except UnicodeDecodeError:
+        raise RemoteProtocolError(
+            f"{prefix + EVENT_ADDRESS}: the string is not UTF-8", CorruptReason.FORMAT
+        ) from None

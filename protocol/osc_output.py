@@ -26,7 +26,7 @@ from .osc_wire import (
     osc_string,
 )
 
-__all__ = ["FRAME_NUMBER_MODES", "OscFrameEncoder", "OscOutputLayout"]
+__all__ = ["FRAME_NUMBER_MODES", "OscFrameEncoder", "OscOutputLayout", "encode_osc_event"]
 
 FRAME_NUMBER_MODES = ("int", "split", "string")
 """How ``/face/frame`` may carry the frame number (:attr:`OscOutputLayout.frame_number`)."""
@@ -486,3 +486,22 @@ def _frame_number_args(mode: str, frame_number: int, flags: int) -> bytes:
     if mode == "split":
         return struct.pack(">IIi", frame_number >> 16, frame_number & 0xFFFF, flags & _WIRE_FLAGS)
     return osc_string(f"{frame_number:0{_FRAME_DIGITS}d}") + struct.pack(">i", flags & _WIRE_FLAGS)
+
+
+def encode_osc_event(text: str, *, prefix: str = "/face") -> bytes:
+    """``/face/event s``: an experiment annotation forwarded to the OSC receivers.
+
+    The string is UTF-8 (ASCII for an ASCII annotation, as OSC 1.0 has it),
+    NUL-terminated and padded to a multiple of 4 bytes.
+
+    Raises
+    ------
+    LocalProtocolError
+        The text holds a NUL, or the prefix is not a valid address.
+    """
+    address = prefix + "/event"
+    _check_address(address)
+    raw = text.encode("utf-8")
+    if b"\x00" in raw:
+        raise LocalProtocolError(f"an OSC event cannot contain NUL: {text!r}")
+    return osc_string(address) + osc_string(",s") + raw + b"\x00" * (4 - len(raw) % 4)
