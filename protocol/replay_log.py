@@ -4,14 +4,20 @@ A replay log is what the service received, byte for byte, so that replaying
 it runs exactly the decoder that live input runs (``docs/protocol.md``,
 section 2, is normative). The file is a header followed by records::
 
-    header:  magic b"\\x89FSRL\\r\\n\\x1a" | u16 version=1 | u16 flags=0 |
+    header:  magic b"\\x89FSRL\\r\\n\\x1a" | u16 version=1|2 | u16 flags=0 |
              u32 L | L bytes UTF-8 JSON metadata | u32 CRC-32(all before)
     record:  sync b"\\xa5\\x5aRC" | u32 n | u64 receive_time_us |
              n bytes payload | u32 CRC-32(sync .. payload)
+    annotation (version 2 only): sync b"\\xa5\\x5aAN" | u32 n | u64 time_us |
+             n bytes UTF-8 text | u32 CRC-32(sync .. text)
 
-All integers are little-endian. ``receive_time_us`` counts microseconds since
-the header's ``start_unix_ns``, so a log can be replayed at its original pace
-and also be placed on the wall clock.
+All integers are little-endian. Version 2 differs from version 1 only in
+that annotation records (experiment events: ``serve --lsl-markers``, OSC
+``/face/in/event``) may occur between records; a reader accepts both
+versions, and a writer writes version 2 only when asked to.
+``receive_time_us`` counts microseconds since the header's ``start_unix_ns``,
+so a log can be replayed at its original pace and also be placed on the wall
+clock.
 
 Why this shape:
 
@@ -44,19 +50,24 @@ in :mod:`facestream.protocol.replay_log_format`, the reader in
 from __future__ import annotations
 
 from .replay_log_format import (
+    ANNOTATION_SYNC,
     FRAMINGS,
     LOG_FORMAT_VERSION,
+    LOG_FORMAT_VERSIONS,
     LOG_MAGIC,
+    MAX_ANNOTATION_BYTES,
     MAX_HEADER_JSON_BYTES,
     MAX_RECORD_PAYLOAD,
     RECORD_OVERHEAD,
     RECORD_SYNC,
     CorruptRecord,
+    LogAnnotation,
     LogEnd,
     LogEvent,
     LogHeader,
     LogRecord,
     decode_header,
+    encode_annotation,
     encode_header,
     encode_record,
     iso_utc_from_unix_ns,
@@ -64,20 +75,25 @@ from .replay_log_format import (
 from .replay_log_reader import LogDecoder
 
 __all__ = [
+    "ANNOTATION_SYNC",
     "FRAMINGS",
     "LOG_FORMAT_VERSION",
+    "LOG_FORMAT_VERSIONS",
     "LOG_MAGIC",
+    "MAX_ANNOTATION_BYTES",
     "MAX_HEADER_JSON_BYTES",
     "MAX_RECORD_PAYLOAD",
     "RECORD_OVERHEAD",
     "RECORD_SYNC",
     "CorruptRecord",
+    "LogAnnotation",
     "LogDecoder",
     "LogEnd",
     "LogEvent",
     "LogHeader",
     "LogRecord",
     "decode_header",
+    "encode_annotation",
     "encode_header",
     "encode_record",
     "iso_utc_from_unix_ns",

@@ -21,19 +21,24 @@ from typing import Any
 from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
 
 __all__ = [
+    "ANNOTATION_SYNC",
     "FRAMINGS",
     "LOG_FORMAT_VERSION",
+    "LOG_FORMAT_VERSIONS",
+    "MAX_ANNOTATION_BYTES",
     "LOG_MAGIC",
     "MAX_HEADER_JSON_BYTES",
     "MAX_RECORD_PAYLOAD",
     "RECORD_OVERHEAD",
     "RECORD_SYNC",
     "CorruptRecord",
+    "LogAnnotation",
     "LogEnd",
     "LogEvent",
     "LogHeader",
     "LogRecord",
     "decode_header",
+    "encode_annotation",
     "encode_header",
     "encode_record",
     "iso_utc_from_unix_ns",
@@ -42,7 +47,15 @@ __all__ = [
 LOG_MAGIC = b"\x89FSRL\r\n\x1a"
 """8 bytes; the high byte and CR LF catch text-mode transfers, as in PNG."""
 LOG_FORMAT_VERSION = 1
+"""The version written unless a header asks for 2 (a log without annotations
+stays readable by every version-1 reader)."""
+LOG_FORMAT_VERSIONS = (1, 2)
+"""Versions a reader accepts; version 2 adds annotation records."""
 RECORD_SYNC = b"\xa5\x5aRC"
+ANNOTATION_SYNC = b"\xa5\x5aAN"
+"""Sync marker of an annotation record (version 2): the data record's framing, UTF-8 text."""
+MAX_ANNOTATION_BYTES = 4096
+"""Longest annotation text, UTF-8 bytes (a trial label, an event name)."""
 MAX_HEADER_JSON_BYTES = 1 << 20
 MAX_RECORD_PAYLOAD = 1 << 16
 """65536 bytes: enough for any UDP datagram or serial read, small enough that
@@ -99,7 +112,8 @@ class LogHeader:
     extra : mapping
         Further JSON-serialisable metadata (kept verbatim).
     format_version : int
-        Replay-log format version (1).
+        Replay-log format version: 1, or 2 for a log that may hold
+        annotation records (:class:`LogAnnotation`).
     """
 
     layout_name: str
@@ -131,8 +145,8 @@ class LogHeader:
             raise LocalProtocolError("layout_name and source must be strings")
         if self.model_id is not None and not isinstance(self.model_id, str):
             raise LocalProtocolError("model_id must be a string or None")
-        if self.format_version != LOG_FORMAT_VERSION:
-            raise LocalProtocolError(f"format_version must be {LOG_FORMAT_VERSION}")
+        if self.format_version not in LOG_FORMAT_VERSIONS:
+            raise LocalProtocolError(f"format_version must be one of {LOG_FORMAT_VERSIONS}")
         if self.layout_csv is not None:
             digest = hashlib.sha256(self.layout_csv.encode("utf-8")).hexdigest()
             if self.layout_sha256 is None:
@@ -200,6 +214,34 @@ class LogRecord:
 
 
 @dataclass(frozen=True, slots=True)
+class LogAnnotation:
+    """An experiment annotation (a trial label, an event), version 2 logs only.
+
+    Parameters
+    ----------
+    time_us : int
+        When it arrived, microseconds since the header's ``start_unix_ns``,
+        on the same clock as the records' ``receive_time_us`` (u64).
+    text : str
+        The annotation, at most 4096 UTF-8 bytes, no NUL.
+    """
+
+    time_us: int
+    text: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.time_us, int) or not 0 <= self.time_us <= _U64_MAX:
+            raise LocalProtocolError(f"annotation time_us {self.time_us!r} is outside u64")
+        if not isinstance(self.text, str) or "\x00" in self.text:
+            raise LocalProtocolError(f"annotation text must be a str without NUL: {self.text!r}")
+        if len(self.text.encode("utf-8")) > MAX_ANNOTATION_BYTES:
+            raise LocalProtocolError(
+                f"annotation of {len(self.text.encode('utf-8'))} bytes exceeds "
+                f"{MAX_ANNOTATION_BYTES}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
 class CorruptRecord:
     """Bytes after the header that were not a valid record and were skipped.
 
@@ -243,7 +285,7 @@ class LogEnd:
     detail: str
 
 
-LogEvent = LogHeader | LogRecord | CorruptRecord
+LogEvent = LogHeader | LogRecord | LogAnnotation | CorruptRecord
 
 
 def encode_header(header: LogHeader) -> bytes:
@@ -254,7 +296,7 @@ def encode_header(header: LogHeader) -> bytes:
         raise LocalProtocolError(
             f"header JSON of {len(body)} bytes exceeds {MAX_HEADER_JSON_BYTES}"
         )
-    head = _HEAD.pack(LOG_MAGIC, LOG_FORMAT_VERSION, 0, len(body)) + body
+    head = _HEAD.pack(LOG_MAGIC, header.format_version, 0, len(body)) + body
     return head + _CRC.pack(_crc32(head))
 
 
@@ -280,7 +322,14 @@ def encode_record(record: LogRecord | int, payload: bytes | None = None) -> byte
     return body + _CRC.pack(_crc32(body))
 
 
-def _header_from_json(obj: Any) -> LogHeader:
+def encode_annotation(annotation: LogAnnotation) -> bytes:
+    """The bytes of one annotation record (version 2 logs): the record framing, UTF-8 text."""
+    text = annotation.text.encode("utf-8")
+    body = _REC.pack(ANNOTATION_SYNC, len(text), annotation.time_us) + text
+    return body + _CRC.pack(_crc32(body))
+
+
+def _header_from_json(obj: Any, version: int = LOG_FORMAT_VERSION) -> LogHeader:
     if not isinstance(obj, dict):
         raise RemoteProtocolError("header metadata is not a JSON object", CorruptReason.FORMAT)
     try:
@@ -296,6 +345,7 @@ def _header_from_json(obj: Any) -> LogHeader:
             layout_sha256=obj.get("layout_sha256"),
             start_time_utc=obj.get("start_time_utc") or "",
             extra=extra,
+            format_version=version,
         )
     except KeyError as exc:
         raise RemoteProtocolError(
@@ -330,9 +380,10 @@ def decode_header(data: bytes | bytearray | memoryview) -> tuple[LogHeader, int]
     if len(data) < _HEAD.size:
         raise RemoteProtocolError(_HEADER_INCOMPLETE, CorruptReason.LENGTH)
     _, version, _flags, n = _HEAD.unpack_from(data)
-    if version != LOG_FORMAT_VERSION:
+    if version not in LOG_FORMAT_VERSIONS:
         raise RemoteProtocolError(
-            f"replay log format version {version} is not supported (expected {LOG_FORMAT_VERSION})",
+            f"replay log format version {version} is not supported "
+            f"(expected one of {', '.join(map(str, LOG_FORMAT_VERSIONS))})",
             CorruptReason.VERSION,
         )
     if n > MAX_HEADER_JSON_BYTES:
@@ -351,7 +402,7 @@ def decode_header(data: bytes | bytearray | memoryview) -> tuple[LogHeader, int]
         raise RemoteProtocolError(
             f"header metadata is not JSON: {exc}", CorruptReason.FORMAT
         ) from None
-    return _header_from_json(obj), end + _CRC.size
+    return _header_from_json(obj, version), end + _CRC.size
 
 
 def _make_record(receive_time_us: int, payload: bytes) -> LogRecord:

@@ -1,7 +1,10 @@
 """The sans-IO replay-log reader: file bytes in, header, records and damage reports out.
 
 See :mod:`facestream.protocol.replay_log` for the format and how a reader
-resynchronises after damage.
+resynchronises after damage. In a version-2 log an annotation record (sync
+``\xa5\x5aAN``) is framed like a data record and yields a
+:class:`~facestream.protocol.replay_log_format.LogAnnotation`; resynchronising
+looks for either sync marker. A version-1 log has data records only.
 """
 
 from __future__ import annotations
@@ -16,9 +19,12 @@ from .replay_log_format import (
     _HEADER_INCOMPLETE,
     _REC,
     _REJECT_WAIT_BYTES,
+    ANNOTATION_SYNC,
+    MAX_ANNOTATION_BYTES,
     MAX_RECORD_PAYLOAD,
     RECORD_SYNC,
     CorruptRecord,
+    LogAnnotation,
     LogEnd,
     LogEvent,
     LogHeader,
@@ -61,7 +67,9 @@ class LogDecoder:
         self._reject: tuple[CorruptReason, str] | None = None  # a rejected record awaiting resync
         self._search_from = 0
         self.header: LogHeader | None = None
+        self._annotated = False  # a version-2 log: annotation records may occur
         self.records = 0
+        self.annotations = 0
         self.corrupt_records = 0
         self.bytes_skipped = 0
 
@@ -129,6 +137,7 @@ class LogDecoder:
                     return None
                 raise
             self.header = header
+            self._annotated = header.format_version >= 2
             self._pos = pos + size
             return header
         if avail == 0:
@@ -136,7 +145,12 @@ class LogDecoder:
         if self._reject is not None:
             return self._skip_to_sync(*self._reject)
         if not buf.startswith(RECORD_SYNC, pos):
-            if avail < len(RECORD_SYNC) and RECORD_SYNC.startswith(buf[pos:]):
+            if self._annotated and buf.startswith(ANNOTATION_SYNC, pos):
+                return self._annotation(pos, avail)
+            if avail < len(RECORD_SYNC) and (
+                RECORD_SYNC.startswith(buf[pos:])
+                or (self._annotated and ANNOTATION_SYNC.startswith(buf[pos:]))
+            ):
                 # The sync marker is still arriving, or a crash cut it short.
                 return self._incomplete()
             return self._skip_to_sync(CorruptReason.SYNC, "no record sync marker here")
@@ -157,6 +171,40 @@ class LogDecoder:
         self.records += 1
         return _make_record(time_us, bytes(buf[pos + _RECORD_HEAD_SIZE : end]))
 
+    def _annotation(self, pos: int, avail: int) -> LogEvent | None:
+        buf = self._buf
+        if avail < _RECORD_HEAD_SIZE:
+            return self._incomplete()
+        _, n, time_us = _unpack_record_head(buf, pos)
+        if n > MAX_ANNOTATION_BYTES:
+            return self._skip_to_sync(
+                CorruptReason.LENGTH, f"annotation length {n} exceeds {MAX_ANNOTATION_BYTES}"
+            )
+        end = pos + _RECORD_HEAD_SIZE + n
+        if len(buf) < end + _CRC_SIZE:
+            return self._incomplete()
+        (crc,) = _unpack_crc(buf, end)
+        if crc != _crc32(memoryview(buf)[pos:end]):
+            return self._skip_to_sync(CorruptReason.CRC, f"annotation CRC mismatch (length {n})")
+        try:
+            text = bytes(buf[pos + _RECORD_HEAD_SIZE : end]).decode("utf-8")
+        except UnicodeDecodeError:
+            return self._skip_to_sync(CorruptReason.FORMAT, "annotation text is not UTF-8")
+        if "\x00" in text:
+            return self._skip_to_sync(CorruptReason.FORMAT, "annotation text holds a NUL")
+        self._pos = end + _CRC_SIZE
+        self.annotations += 1
+        return LogAnnotation(time_us, text)
+
+    def _find_sync(self, start: int) -> int:
+        """The next record (or, in a version-2 log, annotation) sync marker from ``start``."""
+        j = self._buf.find(RECORD_SYNC, start)
+        if self._annotated:
+            k = self._buf.find(ANNOTATION_SYNC, start)
+            if k >= 0 and (j < 0 or k < j):
+                return k
+        return j
+
     def _incomplete(self) -> LogEvent | None:
         if not self._eof:
             return None
@@ -164,7 +212,7 @@ class LogDecoder:
         # a damaged length; a later sync marker that leads somewhere tells.
         buf = self._buf
         pos = self._pos
-        if buf.find(RECORD_SYNC, pos + 1) >= 0:
+        if self._find_sync(pos + 1) >= 0:
             return self._skip_to_sync(
                 CorruptReason.LENGTH, "record extends past the end of the file, but more follow"
             )
@@ -184,7 +232,7 @@ class LogDecoder:
         if self._reject is None:
             self._reject = (reason, detail)
             self._search_from = pos + 1
-        j = buf.find(RECORD_SYNC, max(self._search_from, pos + 1))
+        j = self._find_sync(max(self._search_from, pos + 1))
         if j < 0:
             if self._eof:
                 j = len(buf)

@@ -37,9 +37,11 @@ from facestream.calibration.atomic_file import atomic_write_bytes
 from facestream.protocol.errors import ProtocolError
 from facestream.protocol.replay_log import (
     CorruptRecord,
+    LogAnnotation,
     LogDecoder,
     LogHeader,
     LogRecord,
+    encode_annotation,
     encode_header,
     encode_record,
 )
@@ -49,6 +51,7 @@ __all__ = [
     "LogWriter",
     "ReadLogResult",
     "Replay",
+    "annotation_span",
     "iter_log",
     "open_recording",
     "read_log",
@@ -152,7 +155,34 @@ class LogWriter:
         """
         if self._file.closed:
             raise LogFileError(f"{self.path}: append() after close()")
-        data = memoryview(encode_record(receive_time_us, bytes(payload)))
+        self._write(encode_record(receive_time_us, bytes(payload)))
+
+    def append_annotation(self, time_us: int, text: str) -> None:
+        """Append one annotation record (a version-2 log only).
+
+        Parameters
+        ----------
+        time_us : int
+            When it arrived, on the clock of the records' ``receive_time_us``.
+        text : str
+            The annotation (at most 4096 UTF-8 bytes).
+
+        Raises
+        ------
+        LogFileError
+            The log's header is version 1, or the file is closed.
+        """
+        if self.header.format_version < 2:
+            raise LogFileError(
+                f"{self.path}: a version-1 log holds no annotations (write it with "
+                "format_version=2)"
+            )
+        if self._file.closed:
+            raise LogFileError(f"{self.path}: append_annotation() after close()")
+        self._write(encode_annotation(LogAnnotation(int(time_us), text)))
+
+    def _write(self, record: bytes) -> None:
+        data = memoryview(record)
         start = self._file.tell()
         try:
             while data:  # a raw write may be short; finish the record before returning
@@ -220,6 +250,8 @@ class ReadLogResult:
     errors : list of str
         One message per damaged region or truncation, each naming the file.
     path : Path
+    annotations : list of LogAnnotation
+        The annotation records of a version-2 log, in file order.
     """
 
     header: LogHeader
@@ -228,6 +260,7 @@ class ReadLogResult:
     corrupt_records: int
     errors: list[str] = field(default_factory=list)
     path: Path | None = None
+    annotations: list[LogAnnotation] = field(default_factory=list)
 
 
 class _Reader:
@@ -235,6 +268,7 @@ class _Reader:
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self.annotations: list[LogAnnotation] = []  # collected, never yielded
         self.decoder = LogDecoder()
         self.errors: list[str] = []
         self.corrupt_records = 0
@@ -272,6 +306,9 @@ class _Reader:
     def _events(self) -> Iterator[LogHeader | LogRecord]:
         try:
             for ev in self.decoder.events():
+                if isinstance(ev, LogAnnotation):
+                    self.annotations.append(ev)
+                    continue
                 if isinstance(ev, CorruptRecord):
                     self.corrupt_records += 1
                     self.errors.append(
@@ -285,7 +322,10 @@ class _Reader:
 
 
 def iter_log(
-    path: str | os.PathLike[str], *, errors: list[str] | None = None
+    path: str | os.PathLike[str],
+    *,
+    errors: list[str] | None = None,
+    annotations: list[LogAnnotation] | None = None,
 ) -> Iterator[LogHeader | LogRecord]:
     """Stream a log: yield its header first, then its intact records, reading in chunks.
 
@@ -295,6 +335,8 @@ def iter_log(
     errors : list of str, optional
         Receives one message per damaged region and one for a truncated end,
         each naming the file.
+    annotations : list of LogAnnotation, optional
+        Receives the annotation records (version-2 logs) as they are read.
 
     Raises
     ------
@@ -306,9 +348,14 @@ def iter_log(
         if errors is not None and reader.errors:
             errors.extend(reader.errors)
             reader.errors.clear()
+        if annotations is not None and reader.annotations:
+            annotations.extend(reader.annotations)
+            reader.annotations.clear()
         yield ev
     if errors is not None:
         errors.extend(reader.errors)
+    if annotations is not None:
+        annotations.extend(reader.annotations)
 
 
 def read_log(path: str | os.PathLike[str]) -> ReadLogResult:
@@ -338,7 +385,13 @@ def read_log(path: str | os.PathLike[str]) -> ReadLogResult:
             records.append(ev)
     assert header is not None  # _Reader raises when the header is missing
     return ReadLogResult(
-        header, records, reader.truncated, reader.corrupt_records, reader.errors, reader.path
+        header,
+        records,
+        reader.truncated,
+        reader.corrupt_records,
+        reader.errors,
+        reader.path,
+        reader.annotations,
     )
 
 
@@ -356,12 +409,15 @@ class Replay:
         The log's metadata.
     notes : list of str
         Truncation and corruption reports for the operator.
+    annotations : list of LogAnnotation
+        The log's annotation records (version 2), in file order.
     """
 
     kind: str
     records: list[tuple[int, bytes]]
     header: LogHeader
     notes: list[str] = field(default_factory=list)
+    annotations: list[LogAnnotation] = field(default_factory=list)
 
 
 def read_replay(path: str | os.PathLike[str]) -> Replay:
@@ -380,7 +436,7 @@ def read_replay(path: str | os.PathLike[str]) -> Replay:
     notes = list(result.errors)
     if result.truncated and not notes:
         notes.append(f"{p}: last record cut short; replaying the {len(records)} complete records")
-    return Replay(result.header.framing, records, result.header, notes)
+    return Replay(result.header.framing, records, result.header, notes, result.annotations)
 
 
 def open_recording(
@@ -394,3 +450,36 @@ def open_recording(
     check per packet (``flush_interval_s=None``). ``overwrite``: ``serve --force``.
     """
     return LogWriter(Path(path), header, flush_interval_s=None, overwrite=overwrite)
+
+
+def annotation_span(
+    annotations: list[LogAnnotation], text: str, *, what: str = "the log"
+) -> tuple[int, int | None]:
+    """The span an annotation holds: from its time to the next annotation's, µs.
+
+    Parameters
+    ----------
+    annotations : list of LogAnnotation
+        In file (time) order.
+    text : str
+        The annotation, exactly (``"trial 12"``); its first occurrence.
+    what : str
+        Names the file in the error.
+
+    Returns
+    -------
+    start_us, end_us : int, int or None
+        ``end_us`` is None for the last annotation (the span runs to the end).
+
+    Raises
+    ------
+    LogFileError
+        No annotation has that text (the message lists a few that exist).
+    """
+    for i, a in enumerate(annotations):
+        if a.text == text:
+            end = annotations[i + 1].time_us if i + 1 < len(annotations) else None
+            return a.time_us, end
+    known = ", ".join(repr(a.text) for a in annotations[:8]) or "none"
+    more = f" (and {len(annotations) - 8} more)" if len(annotations) > 8 else ""
+    raise LogFileError(f"{what}: no annotation {text!r}; its annotations: {known}{more}")

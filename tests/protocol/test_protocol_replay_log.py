@@ -122,7 +122,7 @@ def test_garbage_between_records() -> None:
     ("data", "reason", "match"),
     [
         (b"PK\x03\x04 not a log at all", CorruptReason.SYNC, "not a facestream replay log"),
-        (HEAD_BYTES[:8] + b"\x02" + HEAD_BYTES[9:], CorruptReason.VERSION, "version 2"),
+        (HEAD_BYTES[:8] + b"\x03" + HEAD_BYTES[9:], CorruptReason.VERSION, "version 3"),
         (HEAD_BYTES[:-1] + b"\x00", CorruptReason.CRC, "header CRC mismatch"),
         (HEAD_BYTES[:20], CorruptReason.LENGTH, "file ends inside the log header"),
         (b"", CorruptReason.LENGTH, "file ends inside the log header"),
