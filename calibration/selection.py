@@ -26,15 +26,27 @@ The selectors (names as used on the command line):
 ``gks``        Golub-Klema-Stewart: CPQR on the top-k right singular vectors.
 ``srrqr``      strong rank-revealing QR (Gu & Eisenstat 1996), parameter f.
 ``exhaustive`` branch-and-bound that certifies the optimum of either
-               objective (``objective="sigma"`` or ``"residual"``).
+               objective (``objective="sigma"`` or ``"residual"``); small k.
+``optimal``    the certified best subset at k = 10 and beyond: Ky Fan bounds
+               on the Gram, a time budget and a certified gap when it runs
+               out, ``nbest`` best subsets (residual or sigma objective).
+
+Constraints. Every selector takes ``constraints=``, one
+:class:`~facestream.calibration.selection_constraints.SelectionConstraints`
+(include / exclude markers, region quotas, a minimum spacing, per-marker
+costs); :func:`select` checks that they can be met at k before running and
+that the subset meets them after.
 
 Modules. This one is the front door: :func:`select` runs any selector by
 name and scores its subset in a :class:`SelectionResult`, and every name of
 ``__all__`` is importable from here. The factor, rank, scores and errors are in
 :mod:`facestream.calibration.selection_factor`, the CPQR family in
 :mod:`facestream.calibration.selection_qr`, the residual family in
-:mod:`facestream.calibration.selection_residual` and the branch-and-bound in
-:mod:`facestream.calibration.selection_exhaustive`.
+:mod:`facestream.calibration.selection_residual`, the branch-and-bounds in
+:mod:`facestream.calibration.selection_exhaustive` and
+:mod:`facestream.calibration.selection_optimal` (σ_k in
+:mod:`facestream.calibration.selection_optimal_sigma`) and the constraints in
+:mod:`facestream.calibration.selection_constraints`.
 """
 
 from __future__ import annotations
@@ -45,7 +57,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from facestream.calibration.selection_exhaustive import exhaustive
+from facestream.calibration.selection_constraints import RegionQuota, SelectionConstraints
+from facestream.calibration.selection_exhaustive import estimate_nodes, exhaustive
 from facestream.calibration.selection_factor import (
     RANK_RTOL,
     FloatArray,
@@ -57,6 +70,7 @@ from facestream.calibration.selection_factor import (
     sigma_min,
     triangular_factor,
 )
+from facestream.calibration.selection_optimal import optimal
 from facestream.calibration.selection_qr import cpqr, gks, strong_rrqr
 from facestream.calibration.selection_residual import (
     backward_elimination,
@@ -84,9 +98,13 @@ __all__ = [
     "gks",
     "strong_rrqr",
     "exhaustive",
+    "estimate_nodes",
+    "optimal",
+    "RegionQuota",
+    "SelectionConstraints",
 ]
 
-METHODS = ("cpqr", "fssr", "forward", "backward", "gks", "srrqr", "exhaustive")
+METHODS = ("cpqr", "fssr", "forward", "backward", "gks", "srrqr", "exhaustive", "optimal")
 
 
 @dataclass(frozen=True)
@@ -123,7 +141,6 @@ class SelectionResult:
         return len(self.indices)
 
 
-
 def _check(r: FloatArray, k: int) -> FloatArray:
     r = np.asarray(r, dtype=np.float64)
     if r.ndim != 2:
@@ -158,6 +175,7 @@ _SELECTORS: dict[str, Callable[..., tuple[list[int], dict[str, Any]]]] = {
     "gks": gks,
     "srrqr": strong_rrqr,
     "exhaustive": exhaustive,
+    "optimal": optimal,
 }
 
 
@@ -175,7 +193,9 @@ def select(method: str, r: FloatArray, k: int, **params: Any) -> SelectionResult
         Number of columns to select, 1 <= k <= rank(A).
     **params
         Method parameters: ``f`` (srrqr), ``objective`` and ``max_nodes``
-        (exhaustive), ``max_swaps`` (fssr, srrqr).
+        (exhaustive), ``objective``, ``budget_s`` and ``nbest`` (optimal),
+        ``max_swaps`` (fssr, srrqr), and for every method ``constraints``
+        (a :class:`SelectionConstraints`).
 
     Returns
     -------
@@ -184,7 +204,8 @@ def select(method: str, r: FloatArray, k: int, **params: Any) -> SelectionResult
     Raises
     ------
     SelectionError
-        Unknown method or parameter, k out of range.
+        Unknown method or parameter, k out of range, constraints that no k
+        markers meet.
     RankDeficientError
         rank(A) < k.
 
@@ -203,12 +224,22 @@ def select(method: str, r: FloatArray, k: int, **params: Any) -> SelectionResult
             f"unknown selection method {method!r}; choose one of {', '.join(METHODS)}"
         ) from None
     r = _check(r, k)
+    cons = params.get("constraints")
+    if cons is not None:
+        if not isinstance(cons, SelectionConstraints):
+            raise SelectionError("constraints must be a SelectionConstraints")
+        cons.check(r.shape[1], int(k))
     t0 = time.perf_counter()
     try:
         idx, details = fn(r, int(k), **params)
     except TypeError as exc:
         raise SelectionError(f"method {method!r}: bad parameter ({exc})") from None
     elapsed = time.perf_counter() - t0
+    if cons is not None and not cons.feasible(list(idx), r.shape[1]):
+        raise SelectionError(
+            f"method {method!r} returned {sorted(idx)}, which breaks the "
+            "constraints (a bug: please report it)"
+        )
     return SelectionResult(
         indices=tuple(int(i) for i in idx),
         method=method,

@@ -15,6 +15,8 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+from facestream.calibration.selection_constraints import SelectionConstraints
 from facestream.calibration.selection_factor import (
     FloatArray,
     SelectionError,
@@ -24,7 +26,7 @@ from facestream.calibration.selection_factor import (
 from facestream.calibration.selection_qr import strong_rrqr
 from facestream.calibration.selection_residual import fssr
 
-__all__ = ["exhaustive"]
+__all__ = ["estimate_nodes", "exhaustive"]
 
 
 def exhaustive(
@@ -34,6 +36,7 @@ def exhaustive(
     objective: str = "sigma",
     max_nodes: int = 2_000_000,
     progress: Callable[[int], None] | None = None,
+    constraints: SelectionConstraints | None = None,
 ) -> tuple[list[int], dict[str, Any]]:
     """Branch-and-bound over column subsets, certifying the optimum.
 
@@ -60,6 +63,9 @@ def exhaustive(
         Node budget; exceeding it raises rather than returning an uncertified subset.
     progress : callable, optional
         Called with the node count now and then.
+    constraints : SelectionConstraints, optional
+        Only feasible subsets count; partial subsets that break a spacing,
+        region maximum or cost limit, or that skipped an included column, are cut.
 
     Returns
     -------
@@ -80,13 +86,9 @@ def exhaustive(
             f"exhaustive objective must be 'sigma' or 'residual', got {objective!r}"
         )
     n = r.shape[1]
-    if objective == "sigma":
-        start, _ = strong_rrqr(r, k)
-        best_val = sigma_min(r, start)
-    else:
-        start, _ = fssr(r, k)
-        best_val = -residual_fro(r, start)
-    best = sorted(start)
+    cons = None if constraints is None or constraints.trivial else constraints
+    best_val, best = _incumbent(r, k, objective, cons)
+    inc = sorted(cons.include) if cons is not None else []
     nodes = 0
     # Best-first on the bound: (−bound, subset). Values are "higher is better".
     heap: list[tuple[float, tuple[int, ...]]] = [(-math.inf, ())]
@@ -106,6 +108,8 @@ def exhaustive(
             if progress is not None and nodes % 10_000 == 0:
                 progress(nodes)
             cand = (*part, j)
+            if cons is not None and not _partial_ok(cons, cand, inc, k, n):
+                continue
             if objective == "sigma":
                 val = sigma_min(r, cand)
                 bound = val
@@ -118,9 +122,89 @@ def exhaustive(
                     val = -math.inf
                     bound = -residual_fro(r, list(cand) + rest)
             if len(cand) == k:
-                if val > best_val:
+                if val > best_val and (cons is None or cons.feasible(cand, n)):
                     best_val, best = val, list(cand)
             elif bound > best_val:
                 heapq.heappush(heap, (-bound, cand))
     value = best_val if objective == "sigma" else -best_val
     return best, {"objective": objective, "nodes": nodes, "optimum": value, "certified": True}
+
+
+def _incumbent(
+    r: FloatArray, k: int, objective: str, cons: SelectionConstraints | None
+) -> tuple[float, list[int]]:
+    """Start value ("higher is better") and subset: strong RRQR (sigma) or FSSR."""
+    if objective == "sigma":
+        start, _ = strong_rrqr(r, k, constraints=cons)
+        return sigma_min(r, start), sorted(start)
+    start, _ = fssr(r, k, constraints=cons)
+    return -residual_fro(r, start), sorted(start)
+
+
+def _partial_ok(
+    cons: SelectionConstraints, cand: tuple[int, ...], inc: list[int], k: int, n: int
+) -> bool:
+    """Cheap cuts: no excluded column, no skipped included one, no broken limit."""
+    last = cand[-1]
+    if any(i < last and i not in cand for i in inc):
+        return False
+    return cons.feasible_partial(cand, n) and len(cand) <= k
+
+
+def estimate_nodes(
+    r: FloatArray, k: int, *, objective: str = "sigma", probes: int = 64, seed: int = 0
+) -> float:
+    """Knuth's estimate of the subsets :func:`exhaustive` would visit (no constraints).
+
+    Each probe dives from the root, at each node counting the children
+    evaluated and stepping into one surviving child at random; the counts
+    weighted by the product of survivor numbers along the dive are an unbiased
+    estimate of the visits. The incumbent is the search's start value, which
+    only improves, so the estimate errs high. A caller compares it with
+    ``max_nodes`` before starting a search that cannot close.
+
+    Parameters
+    ----------
+    r : ndarray, shape (p, n)
+        Triangular factor of the displacement matrix A, mm.
+    k : int
+        Number of columns.
+    objective : {"sigma", "residual"}
+    probes : int
+        Number of dives (each costs about k batched SVDs).
+    seed : int
+        Seed of the dives' random choices (the estimate is reproducible).
+
+    Returns
+    -------
+    float
+        Estimated number of visited subsets.
+    """
+    n = r.shape[1]
+    best_val, _ = _incumbent(r, k, objective, None)
+    rng = np.random.default_rng(seed)
+    total = 0.0
+    for _ in range(probes):
+        part: tuple[int, ...] = ()
+        weight = 1.0
+        while len(part) < k:
+            last = part[-1] if part else -1
+            need = k - len(part)
+            js = list(range(last + 1, n - need + 1))
+            if not js:
+                break
+            total += weight * len(js)
+            if len(part) + 1 == k:
+                break
+            cols = [list(part) + [j] for j in js]
+            if objective == "sigma":
+                stack = np.stack([r[:, c] for c in cols])
+                bounds = np.linalg.svd(stack, compute_uv=False)[:, -1]
+            else:
+                bounds = np.array([-residual_fro(r, c + list(range(c[-1] + 1, n))) for c in cols])
+            alive = [j for j, b in zip(js, bounds, strict=True) if b > best_val]
+            if not alive:
+                break
+            weight *= len(alive)
+            part = (*part, alive[int(rng.integers(len(alive)))])
+    return total / probes

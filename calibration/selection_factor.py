@@ -61,7 +61,6 @@ class RankDeficientError(SelectionError):
     """A has fewer linearly independent marker columns than the k asked for."""
 
 
-
 def triangular_factor(
     a: FloatArray, *, block_rows: int = 8192, algorithm: str = "auto"
 ) -> FloatArray:

@@ -16,7 +16,13 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-from facestream.calibration.selection_factor import FloatArray, numerical_rank, residual_matrix
+from facestream.calibration.selection_constraints import SelectionConstraints, pick_or_raise
+from facestream.calibration.selection_factor import (
+    FloatArray,
+    SelectionError,
+    numerical_rank,
+    residual_matrix,
+)
 from facestream.calibration.selection_qr import cpqr_order
 
 __all__ = ["backward_elimination", "forward_selection", "fssr"]
@@ -41,7 +47,25 @@ def _gain(g: FloatArray, tol: float) -> FloatArray:
     return out
 
 
-def forward_selection(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]:
+def _active(constraints: SelectionConstraints | None) -> SelectionConstraints | None:
+    return None if constraints is None or constraints.trivial else constraints
+
+
+def _add(r: FloatArray, s: list[int], k: int, tol: float, cons: SelectionConstraints | None) -> int:
+    """The next column of a forward step: an included one, else the best allowed gain."""
+    if cons is not None and len(s) < len(cons.include):
+        return cons.include[len(s)]
+    e = residual_matrix(r, s)
+    gain = _gain(e.T @ e, tol)
+    gain[s] = -np.inf
+    if cons is None:
+        return int(np.argmax(gain))
+    return pick_or_raise(cons, s, np.argsort(-gain, kind="stable"), k, r.shape[1])
+
+
+def forward_selection(
+    r: FloatArray, k: int, *, constraints: SelectionConstraints | None = None
+) -> tuple[list[int], dict[str, Any]]:
     """Greedy forward selection minimising ‖A − A_S X‖_F².
 
     Each step adds the column with the largest gain ‖G_res e_j‖²/G_res,jj,
@@ -55,6 +79,9 @@ def forward_selection(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]
         p = n), mm; its singular values are those of A.
     k : int
         Number of columns (markers) to select, 1 <= k <= rank(A).
+    constraints : SelectionConstraints, optional
+        The included columns come first; each step takes the best column
+        after which the subset can still be completed.
 
     Returns
     -------
@@ -64,12 +91,10 @@ def forward_selection(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]
         Method diagnostics (empty for this method).
     """
     tol = _drop_tol(r)
+    cons = _active(constraints)
     s: list[int] = []
     for _ in range(k):
-        e = residual_matrix(r, s)
-        gain = _gain(e.T @ e, tol)
-        gain[s] = -np.inf
-        s.append(int(np.argmax(gain)))
+        s.append(_add(r, s, k, tol, cons))
     return s, {}
 
 
@@ -109,7 +134,13 @@ def _swap_table(r: FloatArray, s: list[int], tol: float) -> tuple[FloatArray, fl
     return obj, f0
 
 
-def fssr(r: FloatArray, k: int, *, max_swaps: int = 10_000) -> tuple[list[int], dict[str, Any]]:
+def fssr(
+    r: FloatArray,
+    k: int,
+    *,
+    max_swaps: int = 10_000,
+    constraints: SelectionConstraints | None = None,
+) -> tuple[list[int], dict[str, Any]]:
     """Forward selection with sequential replacement (Miller's ``seqrep``).
 
     Adds one column at a time by the largest residual decrease; after each
@@ -128,6 +159,9 @@ def fssr(r: FloatArray, k: int, *, max_swaps: int = 10_000) -> tuple[list[int], 
         Number of columns (markers) to select, 1 <= k <= rank(A).
     max_swaps : int
         Safety bound on replacements over the whole run.
+    constraints : SelectionConstraints, optional
+        Additions as in :func:`forward_selection`; a swap is made only if the
+        subset stays completable, and included columns are never swapped out.
 
     Returns
     -------
@@ -137,27 +171,54 @@ def fssr(r: FloatArray, k: int, *, max_swaps: int = 10_000) -> tuple[list[int], 
         Method diagnostics (``swaps`` and ``passes`` of the replacement loop).
     """
     tol = _drop_tol(r)
+    cons = _active(constraints)
     s: list[int] = []
     swaps = 0
     passes = 0
     for _ in range(k):
-        e = residual_matrix(r, s)
-        gain = _gain(e.T @ e, tol)
-        gain[s] = -np.inf
-        s.append(int(np.argmax(gain)))
+        s.append(_add(r, s, k, tol, cons))
         while swaps < max_swaps:
             passes += 1
             obj, f0 = _swap_table(r, s, tol)
-            a, j = np.unravel_index(int(np.argmin(obj)), obj.shape)
             # Relative margin: a tie or a rounding-level gain is not an improvement.
-            if not obj[a, j] < f0 - 1e-10 * max(f0, 1e-300):
-                break
+            limit = f0 - 1e-10 * max(f0, 1e-300)
+            if cons is None:
+                a, j = np.unravel_index(int(np.argmin(obj)), obj.shape)
+                if not obj[a, j] < limit:
+                    break
+            else:
+                found = _feasible_swap(obj, s, limit, k, cons, r.shape[1])
+                if found is None:
+                    break
+                a, j = found
             s[int(a)] = int(j)
             swaps += 1
     return s, {"swaps": swaps, "passes": passes}
 
 
-def backward_elimination(r: FloatArray, k: int) -> tuple[list[int], dict[str, Any]]:
+def _feasible_swap(
+    obj: FloatArray, s: list[int], limit: float, k: int, cons: SelectionConstraints, n: int
+) -> tuple[int, int] | None:
+    """The best improving swap (slot a -> column j) that keeps ``s`` completable."""
+    inc = set(cons.include)
+    allowed = cons.allowed(n)
+    for flat in np.argsort(obj, axis=None, kind="stable"):
+        a, j = (int(v) for v in np.unravel_index(int(flat), obj.shape))
+        if not obj[a, j] < limit:
+            return None
+        if s[a] in inc:
+            continue
+        t = list(s)
+        t[a] = j
+        ts = set(t)
+        if cons.can_complete(t, [c for c in allowed if c not in ts], k, n):
+            return a, j
+    return None
+
+
+def backward_elimination(
+    r: FloatArray, k: int, *, constraints: SelectionConstraints | None = None
+) -> tuple[list[int], dict[str, Any]]:
     """Backward elimination on ‖A − A_S X‖_F², from all columns down to k.
 
     Removing column i of S raises the objective by ‖G_{:,S} H e_i‖² / H_ii
@@ -175,6 +236,9 @@ def backward_elimination(r: FloatArray, k: int) -> tuple[list[int], dict[str, An
         p = n), mm; its singular values are those of A.
     k : int
         Number of columns (markers) to select, 1 <= k <= rank(A).
+    constraints : SelectionConstraints, optional
+        Start from the allowed (not excluded) columns; remove a column only
+        if a feasible k-subset of the rest remains.
 
     Returns
     -------
@@ -185,16 +249,19 @@ def backward_elimination(r: FloatArray, k: int) -> tuple[list[int], dict[str, An
     """
     n = r.shape[1]
     rank = numerical_rank(r)
+    cons = _active(constraints)
     removed: list[int] = []
-    s = list(range(n))
+    s = list(range(n)) if cons is None else cons.allowed(n)
+    keep_ok = _removable(cons, k, n)
     if rank < n:
         order = cpqr_order(r)
         dependent = [int(i) for i in order[rank:]][::-1]
         for i in dependent:
             if len(s) == k:
                 break
-            s.remove(i)
-            removed.append(i)
+            if i in s and keep_ok(s, i):
+                s.remove(i)
+                removed.append(i)
     g = r.T @ r
     # H from a QR of the kept columns rather than inverting G: better conditioned.
     t = np.linalg.qr(r[:, s], mode="r")
@@ -203,9 +270,31 @@ def backward_elimination(r: FloatArray, k: int) -> tuple[list[int], dict[str, An
     while len(s) > k:
         w = g[:, s] @ h  # (n, |S|)
         cost = np.sum(w * w, axis=0) / np.diag(h)
-        a = int(np.argmin(cost))
+        if cons is None:
+            a = int(np.argmin(cost))
+        else:
+            ok = [x for x in np.argsort(cost, kind="stable") if keep_ok(s, s[int(x)])]
+            if not ok:
+                raise SelectionError(
+                    "backward elimination: no marker can be removed within the constraints"
+                )
+            a = int(ok[0])
         removed.append(s[a])
         keep = [x for x in range(len(s)) if x != a]
         h = h[np.ix_(keep, keep)] - np.outer(h[keep, a], h[a, keep]) / h[a, a]
         s = [s[x] for x in keep]
     return s, {"removed": removed}
+
+
+def _removable(cons: SelectionConstraints | None, k: int, n: int) -> Any:
+    """Predicate: may column i leave the current set s (a feasible k-subset remains)?"""
+
+    def ok(s: list[int], i: int) -> bool:
+        if cons is None:
+            return True
+        if i in cons.include:
+            return False
+        rest = [c for c in s if c != i]
+        return cons.can_complete(list(cons.include), rest, k, n)
+
+    return ok
