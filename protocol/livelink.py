@@ -19,9 +19,10 @@ bytes   field                       facestream sends
 ======  ==========================  ==========================================
 
 The frame time is a time-of-day timecode, as the app's system-clock
-timecode is, so that Take Recorder lines it up with other sources. The nine
-rotation values (radians in Unreal's reading) are 0: facestream does not send
-the head pose on this output yet, and markers cannot see the eyes.
+timecode is, so that Take Recorder lines it up with other sources. The head
+yaw, pitch and roll are the caller's (radians; the service sends the head's
+rotation since its first tracked frame, docs/protocol.md section 8); the six
+eye rotations are 0, since markers cannot see the eyes.
 
 :class:`LiveLinkFaceEncoder` builds the header once; a frame packs 4 ints
 and 61 floats.
@@ -54,6 +55,7 @@ _SECONDS_PER_DAY = 86_400
 _TIME = struct.Struct(">ifii")
 _COUNT = bytes([LIVELINK_VALUE_COUNT])
 _ZERO_ROTATIONS = b"\x00" * 4 * (LIVELINK_VALUE_COUNT - N_BLENDSHAPES)
+_ZERO_EYES = b"\x00" * 4 * (LIVELINK_VALUE_COUNT - N_BLENDSHAPES - 3)
 
 
 def _fstring(text: str, what: str) -> bytes:
@@ -97,7 +99,13 @@ class LiveLinkFaceEncoder:
             + _fstring(subject_name, "subject name")
         )
 
-    def encode_batch(self, weights: ArrayLike, *, times_s: ArrayLike) -> list[bytes]:
+    def encode_batch(
+        self,
+        weights: ArrayLike,
+        *,
+        times_s: ArrayLike,
+        head_rotations_rad: ArrayLike | None = None,
+    ) -> list[bytes]:
         """One datagram per frame.
 
         Parameters
@@ -106,6 +114,8 @@ class LiveLinkFaceEncoder:
             Finite ARKit weights in Apple's order.
         times_s : array_like, shape (N,)
             Capture times, unix s; the frame time is their time of day (UTC).
+        head_rotations_rad : array_like, shape (N, 3), optional
+            Head yaw, pitch and roll, radians; default 0.
         """
         t = np.asarray(times_s, dtype=np.float64).reshape(-1)
         w = np.asarray(weights, dtype=np.float64)
@@ -114,11 +124,20 @@ class LiveLinkFaceEncoder:
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(t))):
             raise LocalProtocolError("weights and times contain NaN or infinity")
         values = w.astype(">f4")
+        head: list[bytes] | None = None
+        if head_rotations_rad is not None:
+            r = np.asarray(head_rotations_rad, dtype=np.float64)
+            if r.shape != (len(t), 3) or not np.all(np.isfinite(r)):
+                raise LocalProtocolError(
+                    f"head_rotations_rad must be finite with shape ({len(t)}, 3), got {r.shape}"
+                )
+            head = [row.tobytes() + _ZERO_EYES for row in r.astype(">f4")]
         rate = self.rate_numerator / self.rate_denominator
         out: list[bytes] = []
         for i in range(len(t)):
             frames = (float(t[i]) % _SECONDS_PER_DAY) * rate
             whole = math.floor(frames)
             time = _TIME.pack(whole, frames - whole, self.rate_numerator, self.rate_denominator)
-            out.append(self._header + time + _COUNT + values[i].tobytes() + _ZERO_ROTATIONS)
+            rotations = _ZERO_ROTATIONS if head is None else head[i]
+            out.append(self._header + time + _COUNT + values[i].tobytes() + rotations)
         return out

@@ -7,9 +7,11 @@ every byte they emit (through :mod:`facestream.protocol.osc_wire`):
   ("VMC", the OSC dialect of VSeeFace, VMagicMirror, Warudo and VNyan) as a
   *performer*: per frame ``/VMC/Ext/OK``, ``/VMC/Ext/T``, one
   ``/VMC/Ext/Blend/Val (s name)(f value)`` per shape and last
-  ``/VMC/Ext/Blend/Apply``. 52 values are about 2.5 kB, more than one
-  Ethernet datagram, so a frame is split into bundles of at most
-  ``max_datagram_bytes`` and ``Apply`` travels in the last one: a receiver
+  ``/VMC/Ext/Blend/Apply``; optionally, after ``T``, the head pose as
+  ``/VMC/Ext/Bone/Pos (s "Head")(f p.x p.y p.z)(f q.x q.y q.z q.w)``.
+  52 values are about 2.5 kB, more than one Ethernet datagram, so a frame
+  is split into bundles of at most ``max_datagram_bytes`` and ``Apply``
+  travels in the last one: a receiver
   applies a frame only after all its values arrived (UDP keeps no order
   across datagrams on the wire in general, but does on one loopback or LAN
   path, which is what VMC relies on).
@@ -20,6 +22,14 @@ every byte they emit (through :mod:`facestream.protocol.osc_wire`):
 
 The message heads (address, type tags, the name strings) are built once at
 construction; a frame only packs floats.
+
+Axes. VMC bone poses are Unity's: metres, left-handed, +x right, +y up, +z
+forward (the avatar's front). facestream's head coordinates are
+right-handed with +x toward the subject's *left*, +y up, +z forward, in
+mm. The change is a mirror of x: ``p_unity = 0.001 (-x, y, z)``, and a
+rotation ``q = (w, x, y, z)`` becomes ``(x, -y, -z, w)`` in VMC's (x, y, z,
+w) order (a mirror turns a rotation about axis ``a`` into one about ``(a_x,
+-a_y, -a_z)`` by the same angle).
 
 A held frame (:data:`~facestream.protocol.frame_flags.FLAG_HELD`) repeats
 the last good frame's weights, and VMC's ``/VMC/Ext/OK`` then reports
@@ -67,6 +77,20 @@ _APPLY = encode_osc_message("/VMC/Ext/Blend/Apply")
 _OK = {status: encode_osc_message("/VMC/Ext/OK", 1, 3, 0, status) for status in (0, 1)}
 _T_HEAD = osc_string("/VMC/Ext/T") + osc_string(",f")
 _F32 = struct.Struct(">f")
+_BONE_HEAD = osc_string("/VMC/Ext/Bone/Pos") + osc_string(",sfffffff") + osc_string("Head")
+# Head coordinates (mm, right-handed, +x subject's left) -> Unity (m, left-handed, +x right):
+# position (x, y, z) -> 0.001 (-x, y, z); quaternion (w, x, y, z) -> (x, -y, -z, w).
+_POSE_TO_UNITY = np.array(
+    [
+        [-1e-3, 0, 0, 0, 0, 0, 0],
+        [0, 1e-3, 0, 0, 0, 0, 0],
+        [0, 0, 1e-3, 0, 0, 0, 0],
+        [0, 0, 0, 0, 1.0, 0, 0],
+        [0, 0, 0, 0, 0, -1.0, 0],
+        [0, 0, 0, 0, 0, 0, -1.0],
+        [0, 0, 0, 1.0, 0, 0, 0],
+    ]
+).T  # row vector (N, 7) @ this -> (N, 7) Unity order
 
 
 def _check_names(names: Sequence[str]) -> tuple[str, ...]:
@@ -111,8 +135,8 @@ class VmcBlendEncoder:
         self.names = _check_names(names)
         self._heads = [_VAL_HEAD + osc_string(n) for n in self.names]
         self.max_datagram_bytes = int(max_datagram_bytes)
-        # The largest element: OK, T, the longest value, Apply, each with its size word.
-        largest = max(len(_OK[1]), len(_T_HEAD) + 4, max(len(h) for h in self._heads) + 4)
+        # The largest element: OK, T, the head bone, the longest value, Apply.
+        largest = max(len(_OK[1]), len(_BONE_HEAD) + 28, max(len(h) for h in self._heads) + 4)
         if self.max_datagram_bytes < _BUNDLE_OVERHEAD + 4 + largest + 4 + len(_APPLY):
             raise LocalProtocolError(f"max_datagram_bytes {max_datagram_bytes} is too small")
 
@@ -123,6 +147,8 @@ class VmcBlendEncoder:
         times_s: ArrayLike,
         timetags_s: ArrayLike,
         tracking: ArrayLike | None = None,
+        head_poses: ArrayLike | None = None,
+        head_valid: ArrayLike | None = None,
     ) -> list[list[bytes]]:
         """The bundles of each frame, in order; ``Apply`` ends each frame's last bundle.
 
@@ -137,6 +163,13 @@ class VmcBlendEncoder:
         tracking : array_like of bool, shape (N,), optional
             False for a held frame (``/VMC/Ext/OK`` tracking status 0);
             default all True.
+        head_poses : array_like, shape (N, 7), optional
+            The head bone's pose in head coordinates: position mm, then
+            quaternion (w, x, y, z); sent as ``/VMC/Ext/Bone/Pos Head`` in
+            Unity's axes (module docstring). Default: no bone message.
+        head_valid : array_like of bool, shape (N,), optional
+            Frames whose ``head_poses`` row is sent (default all); a frame
+            without a pose sends no bone message, so the avatar holds its head.
         """
         t = np.asarray(times_s, dtype=np.float64).reshape(-1)
         n = len(t)
@@ -145,14 +178,34 @@ class VmcBlendEncoder:
         ok = np.ones(n, dtype=bool) if tracking is None else np.asarray(tracking, dtype=bool)
         if tags.shape != (n,) or ok.shape != (n,) or not np.all(np.isfinite(t)):
             raise LocalProtocolError("times_s, timetags_s and tracking need one entry a frame")
+        bones = self._head_bones(head_poses, head_valid, n)
         out: list[list[bytes]] = []
         for i in range(n):
             raw = w[i].tobytes()
             msgs = [_OK[int(ok[i])], _T_HEAD + _F32.pack(float(t[i]))]
+            if bones[i]:
+                msgs.append(bones[i])
             msgs += [h + raw[4 * j : 4 * j + 4] for j, h in enumerate(self._heads)]
             msgs.append(_APPLY)
             out.append(self._bundles(unix_to_ntp(float(tags[i])), msgs))
         return out
+
+    @staticmethod
+    def _head_bones(poses: ArrayLike | None, valid: ArrayLike | None, n: int) -> list[bytes]:
+        """Each frame's ``/VMC/Ext/Bone/Pos Head`` message, or b"" for none."""
+        if poses is None:
+            return [b""] * n
+        p = np.asarray(poses, dtype=np.float64)
+        keep = np.ones(n, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        if p.shape != (n, 7) or keep.shape != (n,):
+            raise LocalProtocolError(
+                f"head_poses must have shape ({n}, 7) and head_valid ({n},), got "
+                f"{p.shape} and {keep.shape}"
+            )
+        if not np.all(np.isfinite(p[keep])):
+            raise LocalProtocolError("head_poses contain NaN or infinity")
+        unity = (p @ _POSE_TO_UNITY).astype(">f4")
+        return [_BONE_HEAD + unity[i].tobytes() if keep[i] else b"" for i in range(n)]
 
     def _bundles(self, timetag: int, msgs: list[bytes]) -> list[bytes]:
         head = _BUNDLE_TAG + _pack_u64(timetag)

@@ -84,3 +84,25 @@ def test_bad_input_is_the_callers_fault() -> None:
         enc.encode_batch([[0.0] * 51], times_s=[0.0])
     with pytest.raises(LocalProtocolError, match="NaN or infinity"):
         enc.encode_batch([[np.inf] * 52], times_s=[0.0])
+
+
+def test_head_rotation_vector_of_the_spec() -> None:
+    vec = _vector("head_rotation")
+    num, den = (int(x) for x in vec["rate"].split())
+    enc = LiveLinkFaceEncoder(vec["device_id"], vec["subject_name"], num, den)
+    weights = np.zeros((1, 52))
+    pairs = vec["weights"].split()
+    for index, value in zip(pairs[::2], pairs[1::2], strict=True):
+        weights[0, int(index)] = float(value)
+    head = [[float(x) for x in vec["head"].split()]]
+    (packet,) = enc.encode_batch(weights, times_s=[float(vec["time_s"])],
+                                 head_rotations_rad=head)
+    assert packet == stream_bytes(vec["packet"])
+    values = np.array(_decode(packet)["values"])
+    np.testing.assert_allclose(values[:52], weights[0], atol=1e-7)
+    assert list(values[52:55]) == [0.25, -0.5, 0.125]  # head yaw, pitch, roll
+    assert not values[55:].any()  # the eyes: markers cannot see them
+    with pytest.raises(LocalProtocolError, match=r"head_rotations_rad must be finite with shape"):
+        enc.encode_batch(weights, times_s=[0.0], head_rotations_rad=[[0.0, np.nan, 0.0]])
+    with pytest.raises(LocalProtocolError, match=r"shape \(1, 3\)"):
+        enc.encode_batch(weights, times_s=[0.0], head_rotations_rad=[[0.0, 0.0]])

@@ -90,3 +90,61 @@ def test_encoders_refuse_bad_input() -> None:
         enc.encode_batch([[0.1]], times_s=[0.0], timetags_s=[0.0])
     with pytest.raises(LocalProtocolError, match="NaN or infinity"):
         enc.encode_batch([[0.1, np.nan]], times_s=[0.0], timetags_s=[0.0])
+
+
+def _rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """v rotated by the unit quaternion q (w, x, y, z): the usual formula, any handedness."""
+    w, u = q_wxyz[0], q_wxyz[1:]
+    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+
+
+def test_head_bone_vector_of_the_spec_in_unitys_axes() -> None:
+    vec = _vectors()["head_bone"]
+    enc = VmcBlendEncoder(vec["names"].split())
+    pose = np.array([[float(x) for x in vec["head_pose"].split()]])
+    ((bundle,),) = enc.encode_batch(
+        [[float(vec["weights"])]], times_s=[float(vec["time_s"])],
+        timetags_s=[float(vec["timetag_unix_s"])], head_poses=pose,
+    )
+    assert bundle == _hex(vec["bundle"])
+    msgs = [(m.address, m.params) for m in OscBundle(bundle)]
+    assert [a for a, _ in msgs] == ["/VMC/Ext/OK", "/VMC/Ext/T", "/VMC/Ext/Bone/Pos",
+                                    "/VMC/Ext/Blend/Val", "/VMC/Ext/Blend/Apply"]
+    name, *floats = msgs[2][1]
+    assert name == "Head"
+    np.testing.assert_allclose(floats, [-0.01, 0.02, 0.03, 0.0, -0.6, 0.0, 0.8], atol=1e-7)
+
+
+def test_head_bone_is_the_same_motion_mirrored_into_unity() -> None:
+    # Head coordinates: +x subject's left. Unity: +x the avatar's right. A point of the
+    # head, rotated and moved by the pose, must land where the Unity pose puts its mirror.
+    rng = np.random.default_rng(5)
+    enc = VmcBlendEncoder(["jawOpen"])
+    mirror = np.array([-1.0, 1.0, 1.0])
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        pose = np.concatenate([rng.normal(0, 50, 3), q])
+        ((bundle,),) = enc.encode_batch([[0.0]], times_s=[0.0], timetags_s=[0.0],
+                                        head_poses=[pose])
+        floats = np.array(OscBundle(bundle).content(2).params[1:])
+        p_unity, (qx, qy, qz, qw) = floats[:3], floats[3:]
+        point_mm = rng.normal(0, 80, 3)
+        head_world_mm = _rotate(q, point_mm) + pose[:3]
+        unity_world_m = _rotate(np.array([qw, qx, qy, qz]), mirror * point_mm * 1e-3) + p_unity
+        np.testing.assert_allclose(unity_world_m, mirror * head_world_mm * 1e-3, atol=1e-6)
+
+
+def test_frames_without_a_head_pose_send_no_bone() -> None:
+    enc = VmcBlendEncoder(["jawOpen"])
+    poses = np.array([[0, 0, 0, 1, 0, 0, 0], [np.nan] * 7], dtype=float)
+    frames = enc.encode_batch([[0.1], [0.2]], times_s=[0.0, 0.1], timetags_s=[0.0, 0.1],
+                              head_poses=poses, head_valid=[True, False])
+    addresses = [[m.address for b in f for m in OscBundle(b)] for f in frames]
+    assert "/VMC/Ext/Bone/Pos" in addresses[0] and "/VMC/Ext/Bone/Pos" not in addresses[1]
+    with pytest.raises(LocalProtocolError, match="head_poses contain NaN"):
+        enc.encode_batch([[0.1], [0.2]], times_s=[0.0, 0.1], timetags_s=[0.0, 0.1],
+                         head_poses=poses)
+    with pytest.raises(LocalProtocolError, match=r"head_poses must have shape \(2, 7\)"):
+        enc.encode_batch([[0.1], [0.2]], times_s=[0.0, 0.1], timetags_s=[0.0, 0.1],
+                         head_poses=poses[:, :3])
