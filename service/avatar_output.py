@@ -20,6 +20,16 @@ stalled stream.
 Held frames (the pipeline repeats the last good frame) are not solved again:
 they repeat the last weights, and VMC's ``/VMC/Ext/OK`` reports tracking
 status 0 for them.
+
+The head. ``BatchResult.head_pose`` is the head's pose in the stream's
+(lab's) coordinates, where a tracker cannot know which way the avatar's
+world faces. The outputs send the head's pose *relative to the first frame
+that had one* (:class:`HeadReference`), in that frame's head coordinates:
+``--vmc-head`` as ``/VMC/Ext/Bone/Pos Head`` (the encoder mirrors it into
+Unity's axes), and Live Link Face as head yaw, pitch and roll (intrinsic
+y-x-z angles about the head's axes, radians; docs/protocol.md section 8).
+A frame without a pose sends no bone and repeats the last yaw, pitch and
+roll. The eyes stay 0: markers cannot see gaze.
 """
 
 from __future__ import annotations
@@ -43,11 +53,12 @@ from facestream.service.config import (
     parse_vmc_target,
 )
 from facestream.service.osc_output import OscTargetSink
-from facestream.service.results import FLAG_HELD, BatchResult
+from facestream.service.results import FLAG_HEAD_POSE, FLAG_HELD, BatchResult
 from facestream.service.status import LatencyRecorder, SinkStatus
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
-__all__ = ["NAMES_EVERY_S", "AvatarOutput", "load_rig_for_model"]
+__all__ = ["NAMES_EVERY_S", "AvatarOutput", "HeadReference", "load_rig_for_model"]
 
 NAMES_EVERY_S = 3.0
 """Seconds between repeats of ``/face/blend/names``."""
@@ -78,6 +89,45 @@ def load_rig_for_model(path: str | None, model: RegionModelFile) -> Rig:
     return rig
 
 
+class HeadReference:
+    """Head poses relative to the first frame that had one.
+
+    ``relative(poses, valid)`` maps head poses (N, 7) in stream coordinates
+    (position mm, quaternion w, x, y, z: head to stream) to the pose in the
+    reference frame's head coordinates: rotation ``R_ref^T R_t`` and position
+    ``R_ref^T (p_t - p_ref)``. The first valid row seen becomes the reference.
+    """
+
+    def __init__(self) -> None:
+        self._inverse: Rotation | None = None
+        self._origin_mm = np.zeros(3)
+
+    def relative(
+        self, poses: NDArray[np.float64], valid: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Relative poses (N, 7) and their yaw, pitch, roll (N, 3), radians; 0 where not valid.
+
+        Yaw, pitch and roll are the intrinsic rotations R = R_y(yaw) R_x(pitch)
+        R_z(roll) about the head's axes (x subject's left, y up, z forward).
+        """
+        n = len(poses)
+        pose_out = np.zeros((n, 7))
+        pose_out[:, 3] = 1.0
+        angles = np.zeros((n, 3))
+        rows = np.flatnonzero(valid)
+        if rows.size == 0:
+            return pose_out, angles
+        quat_xyzw = poses[rows][:, [4, 5, 6, 3]]
+        if self._inverse is None:
+            self._inverse = Rotation.from_quat(quat_xyzw[0]).inv()
+            self._origin_mm = np.array(poses[rows[0], :3])
+        rel = self._inverse * Rotation.from_quat(quat_xyzw)
+        pose_out[rows, :3] = self._inverse.apply(poses[rows, :3] - self._origin_mm)
+        pose_out[rows, 3:] = rel.as_quat()[:, [3, 0, 1, 2]]
+        angles[rows] = rel.as_euler("YXZ")
+        return pose_out, angles
+
+
 class AvatarOutput:
     """Blendshape weights of every frame to VMC and ``/face/blend`` receivers.
 
@@ -90,6 +140,8 @@ class AvatarOutput:
     vmc_targets, blend_targets, livelink_targets : list of OscTargetSink
         Not yet started; :meth:`start` opens them. (OscTargetSink sends any
         datagrams: the Live Link Face ones too.)
+    vmc_head : bool
+        Also send the head pose to the VMC receivers.
     prefix : str
         Address prefix of ``/face/blend``.
     bundles : bool
@@ -106,6 +158,7 @@ class AvatarOutput:
         vmc_targets: list[OscTargetSink],
         blend_targets: list[OscTargetSink],
         livelink_targets: list[OscTargetSink] | None = None,
+        vmc_head: bool = False,
         prefix: str = "/face",
         bundles: bool = True,
         wall_clock_s: Callable[[], float] = time.time,
@@ -117,6 +170,9 @@ class AvatarOutput:
         self.blend_targets = blend_targets
         self.livelink_targets = livelink_targets or []
         self.livelink: LiveLinkFaceEncoder | None = None
+        self.vmc_head = bool(vmc_head)
+        self.head = HeadReference()
+        self._last_head_rad = np.zeros(3)
         if self.livelink_targets:
             if rig.names != ARKIT_NAMES:
                 raise ServeError("--livelink needs a rig with the 52 ARKit names in Apple's order")
@@ -146,6 +202,7 @@ class AvatarOutput:
         if not config.vmc and not blend_to and not config.livelink:
             return None
         rig = load_rig_for_model(config.rig, model)
+
         def targets(kind: str, addresses: list[tuple[str, int]]) -> list[OscTargetSink]:
             out = []
             for host, port in addresses:
@@ -161,7 +218,12 @@ class AvatarOutput:
         if first and latency is not None and not config.osc:
             first[0].latency = latency  # the first output records latency, once a frame
         return cls(
-            model, rig, vmc_targets=vmc, blend_targets=blend, livelink_targets=livelink,
+            model,
+            rig,
+            vmc_targets=vmc,
+            blend_targets=blend,
+            livelink_targets=livelink,
+            vmc_head=config.vmc_head,
             prefix=config.osc_prefix,
             bundles=config.osc_bundles,
         )
@@ -195,6 +257,10 @@ class AvatarOutput:
             if self._first_device_us is None:
                 self._first_device_us = int(device_us[0])
             tags = self.clock.capture_times_s(device_us, self._wall_clock_s())
+            head_valid = (batch.flags[:n] & FLAG_HEAD_POSE) != 0
+            head_poses = head_angles = None
+            if (self.vmc_head and self.vmc_targets) or self.livelink is not None:
+                head_poses, head_angles = self.head.relative(batch.head_pose[:n], head_valid)
             vmc_lists: list[list[bytes]] = []
             if self.vmc_targets:
                 vmc_lists = self.vmc.encode_batch(
@@ -202,6 +268,8 @@ class AvatarOutput:
                     times_s=(device_us - self._first_device_us) * 1e-6,
                     timetags_s=tags,
                     tracking=(batch.flags[:n] & FLAG_HELD) == 0,
+                    head_poses=head_poses if self.vmc_head else None,
+                    head_valid=head_valid,
                 )
             blend_lists: list[list[bytes]] = []
             if self.blend_targets:
@@ -211,8 +279,18 @@ class AvatarOutput:
                     self._names_due_s = now + NAMES_EVERY_S
                     blend_lists[0].insert(0, self.blend.names_message)
             livelink_lists: list[list[bytes]] = []
-            if self.livelink is not None:
-                livelink_lists = [[d] for d in self.livelink.encode_batch(weights, times_s=tags)]
+            if self.livelink is not None and head_angles is not None:
+                for i in range(n):  # a frame without a pose repeats the last angles
+                    if head_valid[i]:
+                        self._last_head_rad = head_angles[i]
+                    else:
+                        head_angles[i] = self._last_head_rad
+                livelink_lists = [
+                    [d]
+                    for d in self.livelink.encode_batch(
+                        weights, times_s=tags, head_rotations_rad=head_angles
+                    )
+                ]
         except Exception as exc:  # a solver or encoder bug must not stop the stream
             self.encode_errors += n
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -254,7 +332,10 @@ class AvatarOutput:
         if self.encode_errors and out:
             first = out[0]
             out[0] = SinkStatus(
-                first.name, first.sent, first.dropped, first.errors + self.encode_errors,
+                first.name,
+                first.sent,
+                first.dropped,
+                first.errors + self.encode_errors,
                 f"solve/encode errors {self.encode_errors} ({self.last_error})",
             )
         return out

@@ -224,6 +224,9 @@ class ServeConfig:
         Publish an LSL outlet of 3·n float32 channels and the frame state.
     lsl_name : str
         LSL stream name.
+    lsl_markers : str or None
+        Name of an LSL Markers stream (PsychoPy's trial markers) whose samples
+        become annotations: recorded, shown and sent as ``/face/event``.
     status_interval : float
         Seconds between status lines; 0 turns them off.
     queue_size : int
@@ -265,6 +268,8 @@ class ServeConfig:
         Also send ``/face/blend`` (the weights) and ``/face/blend/names`` to every ``--osc`` target.
     rig : str or None
         Blendshape rig file (``.npz``); default the rig authored for the model's layout.
+    vmc_head : bool
+        Also send the head pose to the ``vmc`` receivers (``/VMC/Ext/Bone/Pos Head``).
 
     Every numeric field has a range, :data:`OPTION_RANGES`; :meth:`validate`
     checks them and the rest.
@@ -285,6 +290,7 @@ class ServeConfig:
     render_size: int = 512
     lsl: bool = False
     lsl_name: str = "facestream"
+    lsl_markers: str | None = None
     status_interval: float = 2.0
     queue_size: int = 256
     udp_receive_buffer_kib: int = 4096
@@ -304,6 +310,7 @@ class ServeConfig:
     livelink: tuple[str, ...] = ()
     blend: bool = False
     rig: str | None = None
+    vmc_head: bool = False
     config: str | None = field(default=None, compare=False)
 
     def validate(self) -> ServeConfig:
@@ -328,8 +335,12 @@ class ServeConfig:
             parse_vmc_target(target)
         for target in self.livelink:
             parse_livelink_target(target)
+        if self.vmc_head and not self.vmc:
+            raise ConfigError("--vmc-head sends the head pose to --vmc receivers: give --vmc")
         if not self.lsl_name:
             raise ConfigError("lsl_name must not be empty")
+        if self.lsl_markers is not None and not self.lsl_markers:
+            raise ConfigError("lsl_markers must name an LSL stream")
         for name in OPTION_RANGES:
             value = getattr(self, name)
             if value is not None:  # speed None: the URL's

@@ -152,6 +152,12 @@ def register(subparsers: Any) -> None:
     _add_ranged(p, "render_size", "rendered image size (default 512)")
     p.add_argument("--lsl", action="store_const", const=True, help="publish an LSL outlet")
     p.add_argument("--lsl-name", help="LSL stream name (default facestream)")
+    p.add_argument(
+        "--lsl-markers",
+        metavar="NAME",
+        help="read annotations (trial markers) from the LSL Markers stream NAME: they go into "
+        "the recording and out as /face/event",
+    )
     p.add_argument("--config", metavar="TOML", help="read options from a TOML file")
     _add_ranged(p, "status_interval", "seconds between status lines (default 2)", metavar="S")
     _add_ranged(p, "queue_size", "frames each sink may queue (default 256)")
@@ -220,6 +226,13 @@ def register(subparsers: Any) -> None:
         help="also send /face/blend (the blendshape weights) and /face/blend/names to --osc",
     )
     p.add_argument("--rig", metavar="RIG", help="blendshape rig file (default: the layout's own)")
+    p.add_argument(
+        "--vmc-head",
+        action="store_const",
+        const=True,
+        help="also send the head pose to --vmc (/VMC/Ext/Bone/Pos Head, relative to the "
+        "first tracked frame)",
+    )
     p.set_defaults(func=run)
 
 
