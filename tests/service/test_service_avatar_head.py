@@ -1,4 +1,4 @@
-"""The head on the avatar outputs: relative to the first tracked frame, as VMC and Live Link send it.
+"""The head on the avatar outputs, relative to the first tracked frame: VMC bone, Live Link angles.
 
 A take is moved rigidly in a lab frame that is not the head's (z up, as many
 mocap labs): R_t = L · H_t. The outputs must send H_t, the head's own
