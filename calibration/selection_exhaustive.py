@@ -152,7 +152,13 @@ def _partial_ok(
 
 
 def estimate_nodes(
-    r: FloatArray, k: int, *, objective: str = "sigma", probes: int = 64, seed: int = 0
+    r: FloatArray,
+    k: int,
+    *,
+    objective: str = "sigma",
+    probes: int = 64,
+    seed: int = 0,
+    limit: float = math.inf,
 ) -> float:
     """Knuth's estimate of the subsets :func:`exhaustive` would visit (no constraints).
 
@@ -174,6 +180,9 @@ def estimate_nodes(
         Number of dives (each costs about k batched SVDs).
     seed : int
         Seed of the dives' random choices (the estimate is reproducible).
+    limit : float
+        Stop early, after at least 8 dives, once the running estimate is
+        above 10 x ``limit`` (the answer "far too many" needs no precision).
 
     Returns
     -------
@@ -184,7 +193,9 @@ def estimate_nodes(
     best_val, _ = _incumbent(r, k, objective, None)
     rng = np.random.default_rng(seed)
     total = 0.0
-    for _ in range(probes):
+    for done in range(probes):
+        if done >= 8 and total / done > 10 * limit:
+            return total / done
         part: tuple[int, ...] = ()
         weight = 1.0
         while len(part) < k:
