@@ -39,6 +39,7 @@ from typing import TextIO
 
 from facestream.calibration.model_file import ModelFileError, RegionModelFile, load_model
 from facestream.protocol.replay_log import LogHeader
+from facestream.service.annotations import AnnotationHub, LslMarkerSource, OscEventTap
 from facestream.service.avatar_output import AvatarOutput
 from facestream.service.blas import limit_blas_threads
 from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_web_address
@@ -167,6 +168,15 @@ class StreamServer:
         self.ingest = Ingest(
             self.pipeline, self.stats, fanout=self.fanout, sinks=extra_sinks, say=self.say
         )
+        # Experiment annotations (--lsl-markers, OSC /face/in/event): one hub for both.
+        self.annotations = AnnotationHub(
+            self.stats, self.ingest.receive_time_us, targets=self.osc_targets,
+            prefix=config.osc_prefix, say=self.say,
+        )
+        self.lsl_markers = (
+            LslMarkerSource(config.lsl_markers, self.annotations, say=self.say)
+            if config.lsl_markers else None
+        )
         # The stream's rate from its device times, against the model's (said once).
         self.rate_monitor = StreamRateMonitor(float(model.rate_hz), say=self.say)
         self.ingest.sinks.append(self.rate_monitor)
@@ -231,7 +241,7 @@ class StreamServer:
         if spec.kind in ("udp", "osc"):
             return UdpSource(
                 spec,
-                self.ingest,
+                self.ingest if spec.kind == "udp" else OscEventTap(self.ingest, self.annotations),
                 self.stats,
                 allow_remote=cfg.allow_remote,
                 allow_senders=cfg.allow_sender,
@@ -261,6 +271,9 @@ class StreamServer:
         return ReplaySource(
             spec, self.ingest, replay.records, kind=replay.kind, repeat=cfg.loop_replay
         )
+
+    def _annotation_sources(self) -> bool:
+        return self.lsl_markers is not None or any(s.kind == "osc" for s in self.specs)
 
     def _recorded_kind(self) -> str:
         # Sources that decode their own wire (QTM, NatNet) are recorded as v1 UDP packets.
@@ -372,6 +385,8 @@ class StreamServer:
                     "recorder": "facestream serve",
                     **({"note": self.config.note} if self.config.note else {}),
                 },
+                # Version 2 (annotation records) only where annotations can arrive.
+                format_version=2 if self._annotation_sources() else 1,
             )
             # A pattern ({date}, {time}, {counter}) names a new file every session.
             writer, record_path = create_recording(
@@ -381,6 +396,7 @@ class StreamServer:
             self.ingest.restart_clock()
             self.recorder = RecorderSink(writer, str(record_path), on_message=self.say)
             self.ingest.recorder = self.recorder
+            self.annotations.recorder = self.recorder
             self.say(f"recording every received packet to {record_path}")
         if self.renderer is not None:
             self.renderer.start()
@@ -431,6 +447,8 @@ class StreamServer:
                         tg.create_task(self.recorder.run())
                     if self.lsl is not None:
                         tg.create_task(self.lsl.run())
+                    if self.lsl_markers is not None:
+                        tg.create_task(self.lsl_markers.run())
                     tg.create_task(self._status_printer())
                     self.running.set()
             except* _StopServer:
