@@ -158,12 +158,6 @@ def register(subparsers: Any) -> None:
         help="read annotations (trial markers) from the LSL Markers stream NAME: they go into "
         "the recording and out as /face/event",
     )
-    p.add_argument(
-        "--lsl-markers",
-        metavar="NAME",
-        help="read annotations (trial markers) from the LSL Markers stream NAME: they go into "
-        "the recording and out as /face/event",
-    )
     p.add_argument("--config", metavar="TOML", help="read options from a TOML file")
     _add_ranged(p, "status_interval", "seconds between status lines (default 2)", metavar="S")
     _add_ranged(p, "queue_size", "frames each sink may queue (default 256)")
