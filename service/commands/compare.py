@@ -11,14 +11,30 @@ between the sessions follows (see :mod:`facestream.calibration.stability`): over
 its hypergeometric p-value, Jaccard, Kuncheva, the mean distance between
 optimally matched markers (mm, nominal layout positions) and the transfer
 regret: the residual on b of the selection made on a over the *best*
-residual on b, the smallest over every method run here (FSSR and exhaustive
-search included); the ratio to the same method's own selection on b is
-``transfer_regret_same_method``. Exhaustive search is run with a node budget and reported as skipped
-when it cannot certify within it (it is meant for small k).
+residual on b, the smallest over every method run here (FSSR and the
+certified optimum included); the ratio to the same method's own selection on b is
+``transfer_regret_same_method``.
+
+The certified best subset (method ``optimal``, see
+:mod:`facestream.calibration.selection_optimal`) runs on each session within
+``--budget-s`` (default 60 s) for ``--objective`` (default the residual),
+and a σ_k search beside it (which says up front when its bound cannot close
+at this k, and then certifies only the gap to σ_k(A)). Every method's
+``residual_ratio`` (its residual over the certified best residual) and
+``sigma_ratio`` (its σ_k over the best σ_k, or over the certified upper
+bound when the σ_k search did not close) show how far each heuristic is from
+the optimum; ``--nbest N`` lists the N best subsets. Exhaustive search is
+run only when Knuth's estimate of its tree (a few random dives, well under a
+second) fits its node budget; otherwise it is reported as skipped up front.
+
+Constraints (``--include``, ``--exclude``, ``--quota``, ``--min-spacing-mm``,
+``--cost``/``--max-cost``) apply to every method, the certified one included.
 
 The JSON has ``methods.<name>.a|b.selected_ids|sigma_k|residual_fro_mm|
-heldout_rms_mm|time_s`` and ``methods.<name>.stability.{overlap,...}``, plus the paper's published
-figures for CPQR and FSSR at k = 10 under ``paper``.
+heldout_rms_mm|time_s|residual_ratio|sigma_ratio`` and
+``methods.<name>.stability.{overlap,...}``; ``methods.optimal.a|b`` adds
+``certified``, ``gap``, ``bound_mm``, ``nbest`` and ``sigma_search``; the paper's published
+figures for CPQR and FSSR at k = 10 are under ``paper``.
 """
 
 from __future__ import annotations
@@ -38,12 +54,24 @@ from facestream.calibration.matrix import (
 )
 from facestream.calibration.plots import plot_region_map, plot_selection_map
 from facestream.calibration.regions_coefficients import fit_coefficients, rms_errors
-from facestream.calibration.selection import METHODS, SelectionError, select, triangular_factor
+from facestream.calibration.selection import (
+    METHODS,
+    SelectionError,
+    estimate_nodes,
+    select,
+    triangular_factor,
+)
 from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
 from facestream.service.commands._loader_options import (
     LoaderOptions,
     add_loader_arguments,
     loader_options,
+)
+from facestream.service.commands._selection_options import (
+    add_constraint_arguments,
+    add_optimal_arguments,
+    constraints_from_args,
+    optimal_params,
 )
 from facestream.service.commands.calibrate import load_sentences, split_recordings
 
@@ -91,11 +119,14 @@ def register(subparsers: Any) -> None:
                    help="what exhaustive search certifies: the largest sigma_k (default) or "
                         "the smallest residual")
     p.add_argument("--exhaustive-max-nodes", type=int, default=200_000,
-                   help="node budget of the exhaustive search (default 200000)")
+                   help="node budget of the exhaustive search (default 200000); the search "
+                        "is skipped up front when its estimated size exceeds it")
+    add_optimal_arguments(p)
     p.add_argument("--json", dest="json_path", default=None, metavar="FILE",
                    help="write the full comparison as JSON (written atomically)")
     p.add_argument("--plots", default=None, help="folder for selection and region PNGs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_constraint_arguments(p)
     add_loader_arguments(p)
     p.set_defaults(func=run)
 
@@ -156,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
         bar.set_postfix_str(f"loading {name}")
         fac[name] = _session_factor(path, opts, args.train_range, args.heldout_range)
         bar.update(1)
+    cons = {name: constraints_from_args(args, layout, fac[name]["rest"]) for name in sessions}
     results: dict[str, dict[str, Any]] = {}
     for m in methods:
         params: dict[str, Any] = {}
@@ -164,31 +196,34 @@ def run(args: argparse.Namespace) -> int:
         if m == "exhaustive":
             params = {"objective": args.exhaustive_objective,
                       "max_nodes": args.exhaustive_max_nodes}
+        if m == "optimal":
+            params = optimal_params(args)
         entry: dict[str, Any] = {}
         for name in sessions:
             bar.set_postfix_str(f"{m} on {name}")
+            if m == "exhaustive":
+                skip = _exhaustive_skip(fac[name]["r"], k, args)
+                if skip:
+                    entry = {"skipped": skip}
+                    bar.update(2 if name == "a" else 1)
+                    break
+            run_params = params if cons[name] is None else params | {"constraints": cons[name]}
             try:
-                res = select(m, fac[name]["r"], k, **params)
+                res = select(m, fac[name]["r"], k, **run_params)
             except SelectionError as exc:
                 if m != "exhaustive":
                     raise
                 entry = {"skipped": str(exc)}
                 bar.update(2 if name == "a" else 1)
                 break
-            entry[name] = {
-                "selected_indices": list(res.indices),
-                "selected_ids": [layout.ids[i] for i in res.indices],
-                "selected_names": [layout.names[i] for i in res.indices],
-                "sigma_k": res.sigma_k,
-                "residual_fro_mm": res.residual_fro,
-                "relative_residual": res.residual_fro / fac[name]["fro_mm"],
-                "heldout_rms_mm": _heldout_rms(fac[name], list(res.indices)),
-                "time_s": res.time_s,
-            }
+            entry[name] = _entry(res, layout, fac[name])
+            if m == "optimal":
+                entry[name] |= _optimal_extra(res, layout, fac[name]["r"], k, run_params)
             bar.update(1)
         results[m] = entry
     bar.close()
     ok = {m: e for m, e in results.items() if "skipped" not in e}
+    _ratios_to_optimal(ok)
     # The issue's "best residual on b": the smallest over every method run here.
     best_b = min(e["b"]["residual_fro_mm"] for e in ok.values()) if ok else None
     best_method = (min(ok, key=lambda m: ok[m]["b"]["residual_fro_mm"]) if ok else None)
@@ -222,13 +257,79 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _entry(res: Any, layout: Any, fac: dict[str, Any]) -> dict[str, Any]:
+    """One method's figures on one session."""
+    return {
+        "selected_indices": list(res.indices),
+        "selected_ids": [layout.ids[i] for i in res.indices],
+        "selected_names": [layout.names[i] for i in res.indices],
+        "sigma_k": res.sigma_k,
+        "residual_fro_mm": res.residual_fro,
+        "relative_residual": res.residual_fro / fac["fro_mm"],
+        "heldout_rms_mm": _heldout_rms(fac, list(res.indices)),
+        "time_s": res.time_s,
+    }
+
+
+def _exhaustive_skip(r: Any, k: int, args: argparse.Namespace) -> str:
+    """Why exhaustive search is not worth starting (empty: run it)."""
+    est = estimate_nodes(r, k, objective=args.exhaustive_objective,
+                         limit=args.exhaustive_max_nodes)
+    if est <= args.exhaustive_max_nodes:
+        return ""
+    return (f"not run: an estimated {est:.3g} subsets to visit at k={k} (Knuth's estimate) "
+            f"exceed the node budget {args.exhaustive_max_nodes}; see the optimal method")
+
+
+def _optimal_extra(
+    res: Any, layout: Any, r: Any, k: int, params: dict[str, Any]
+) -> dict[str, Any]:
+    """The certificate of the optimal run, and a search for the other objective beside it."""
+    d = res.details
+    other = "sigma" if params["objective"] == "residual" else "residual"
+    side = select("optimal", r, k, **(params | {"objective": other, "nbest": 1})).details
+    searches = {params["objective"]: d, other: side}
+    out = {
+        "objective": d["objective"], "certified": d["certified"], "gap": d["gap"],
+        "bound_mm": d["bound"], "nodes": d["nodes"],
+        "nbest": [{"selected_ids": [layout.ids[i] for i in x["indices"]], "value_mm": x["value"]}
+                  for x in d["nbest"]],
+    }
+    for obj, dd in searches.items():
+        out[f"{obj}_search"] = {
+            "certified": dd["certified"], "gap": dd["gap"], "optimum_mm": dd["optimum"],
+            "bound_mm": dd["bound"], "time_s": dd["time_s"],
+            "reason": dd.get("reason", ""),
+        }
+    return out
+
+
+def _ratios_to_optimal(ok: dict[str, dict[str, Any]]) -> None:
+    """Each method's residual and sigma ratios to the certified best, per session."""
+    opt = ok.get("optimal")
+    if opt is None:
+        return
+    for ses in ("a", "b"):
+        o = opt[ses]
+        res_best = o["residual_search"]["optimum_mm"]
+        sig = o["sigma_search"]
+        # Without a certificate the σ ratio is to the certified upper bound (a lower bound
+        # on the true ratio), the residual ratio to the best found (an upper bound on it).
+        sig_best = sig["optimum_mm"] if sig["certified"] else sig["bound_mm"]
+        for e in ok.values():
+            s = e[ses]
+            s["residual_ratio"] = s["residual_fro_mm"] / res_best if res_best > 0 else 1.0
+            s["sigma_ratio"] = s["sigma_k"] / sig_best if sig_best > 0 else 1.0
+
+
 def format_table(report: dict[str, Any]) -> str:
     """The terminal table: per method and session, then stability."""
     k = report["k"]
     lines = [f"first {k} markers (layout ids, in selection order), sigma_k and residual (mm), "
-             "held-out RMS error (mm) and selection time (ms)"]
+             "held-out RMS error (mm), selection time (ms), and the residual and sigma_k "
+             "ratios to the certified best (res/opt, sig/opt)"]
     head = (f"{'method':<11}{'ses':<4}{'selected ids':<{4 * k + 2}}{'sigma_k':>9}{'residual':>10}"
-            f"{'heldout':>9}{'ms':>9}")
+            f"{'heldout':>9}{'ms':>9}{'res/opt':>9}{'sig/opt':>9}")
     lines.append(head)
     lines.append("-" * len(head))
     paper = report.get("paper") or {}
@@ -241,13 +342,36 @@ def format_table(report: dict[str, Any]) -> str:
             ids = " ".join(f"{i:>3}" for i in s["selected_ids"])
             ho = s.get("heldout_rms_mm")
             ho_txt = "n/a" if ho is None else f"{ho:.3f}"
+            ratios = "".join("{:>9}".format("" if s.get(x) is None else f"{s[x]:.4f}")
+                             for x in ("residual_ratio", "sigma_ratio"))
             lines.append(f"{m:<11}{ses:<4}{ids:<{4 * k + 2}}{s['sigma_k']:>9.1f}"
-                         f"{s['residual_fro_mm']:>10.1f}{ho_txt:>9}{1e3 * s['time_s']:>9.2f}")
+                         f"{s['residual_fro_mm']:>10.1f}{ho_txt:>9}{1e3 * s['time_s']:>9.2f}"
+                         f"{ratios}")
             if m in paper:
                 p = paper[m][ses]
                 pids = " ".join(f"{i:>3}" for i in p["selected_ids"])
                 lines.append(f"{'  paper':<11}{ses:<4}{pids:<{4 * k + 2}}{p['sigma_k']:>9.1f}"
                              f"{p['residual_fro_mm']:>10.1f}")
+    opt = report["methods"].get("optimal")
+    if opt is not None and "a" in opt:
+        lines.append("")
+        lines.append("certified best subsets (optimal): ratios above are to the certified best "
+                     "residual and sigma_k; without a certificate, to the best found (residual) "
+                     "or to the certified bound (sigma_k)")
+        for ses in ("a", "b"):
+            for obj in ("residual", "sigma"):
+                c = opt[ses][f"{obj}_search"]
+                state = ("certified" if c["certified"]
+                         else f"not certified, gap {100 * c['gap']:.2f} %")
+                why = f" ({c['reason']})" if c["reason"] else ""
+                lines.append(f"  {ses} {obj:<8} best {c['optimum_mm']:.2f} mm, bound "
+                             f"{c['bound_mm']:.2f} mm, {state}, {c['time_s']:.1f} s{why}")
+            if len(opt[ses]["nbest"]) > 1:
+                lines.append(f"  {ses} the {len(opt[ses]['nbest'])} best subsets "
+                             f"({opt[ses]['objective']}):")
+                for x in opt[ses]["nbest"]:
+                    ids = " ".join(f"{i:>3}" for i in sorted(x["selected_ids"]))
+                    lines.append(f"    {ids}   {x['value_mm']:.2f}")
     lines.append("")
     sh = (f"{'method':<11}{'overlap':>8}{'p(hyper)':>11}{'Jaccard':>9}{'Kuncheva':>10}"
           f"{'match mm':>10}{'regret':>8}{'same-meth':>10}")
