@@ -120,22 +120,32 @@ def main() -> int:
     receiver = Receiver()
     try:
         print(f"1. OSC latency at 120 Hz, {args.seconds:g} s, mesh on demand (p50 / p99 / max, ms)")
+        p99s = []
         for web in (False, True):
             s, _, counts = run(model, short, receiver.port, speed=1.0, web=web)
+            p99s.append(s.latency_p99_ms)
             label = "with --web, 2 clients" if web else "baseline, no --web  "
             extra = f"; messages per client {counts}" if counts else ""
-            print(f"   {label}: {s.latency_p50_ms:.3f} / {s.latency_p99_ms:.3f} / "
-                  f"{s.latency_max_ms:.3f}, frames out {s.frames_out}{extra}")
+            print(
+                f"   {label}: {s.latency_p50_ms:.3f} / {s.latency_p99_ms:.3f} / "
+                f"{s.latency_max_ms:.3f}, frames out {s.frames_out}{extra}"
+            )
+        print(
+            f"   p99 with --web {p99s[1]:.3f} ms (target < 2 ms), "
+            f"{p99s[1] / p99s[0]:.2f}x the baseline's"
+        )
         print(f"2. markers-only throughput at speed 0, {args.repeat} laps (frames/s)")
         rates = []
         for web in (False, True):
-            s, wall, counts = run(model, log, receiver.port, speed=0.0, web=web,
-                                  repeat=args.repeat)
+            s, wall, counts = run(model, log, receiver.port, speed=0.0, web=web, repeat=args.repeat)
             rates.append(s.frames_out / wall)
             label = "with --web, 2 clients" if web else "baseline, no --web  "
             extra = f"; messages per client {counts}" if counts else ""
             print(f"   {label}: {rates[-1]:,.0f} ({s.frames_out} frames in {wall:.2f} s){extra}")
-        print(f"   change with --web: {100 * (rates[1] / rates[0] - 1):+.1f} %")
+        print(
+            f"   change with --web: {100 * (rates[1] / rates[0] - 1):+.1f} % "
+            "(target: no worse than -10 %)"
+        )
     finally:
         receiver.close()
     return 0

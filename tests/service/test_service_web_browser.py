@@ -69,6 +69,14 @@ def _pixels(png: bytes) -> np.ndarray:
     return np.asarray(iio.imread(io.BytesIO(png)), dtype=np.float64)[..., :3]
 
 
+def _save_small_png(png: bytes, path: Path) -> None:
+    """The screenshot with a 256-colour palette: a third of the bytes, no visible change."""
+    from PIL import Image
+
+    image = Image.open(io.BytesIO(png)).convert("RGB")
+    image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+
+
 async def _wait(page, script: str, timeout_s: float = 20.0) -> None:
     await page.wait_for_function(script, timeout=timeout_s * 1000)
 
@@ -200,7 +208,7 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
                 await page.eval_on_selector("aside", "panel => { panel.scrollTop = 0; }")
                 await asyncio.sleep(0.5)  # a few frames drawn at the new size
                 await _wait(page, one_occluded)  # the picture shows a marker occluded
-                Path(target).write_bytes(await page.screenshot(type="png"))
+                _save_small_png(await page.screenshot(type="png"), Path(target))
             assert not errors, errors
         finally:
             await browser.close()
