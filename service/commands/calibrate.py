@@ -34,6 +34,12 @@ from facestream.calibration.model_file import RegionModelFile, save_model
 from facestream.calibration.selection import METHODS
 from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
 from facestream.service.commands._loader_options import add_loader_arguments, loader_options
+from facestream.service.commands._selection_options import (
+    add_constraint_arguments,
+    add_optimal_arguments,
+    constraints_from_args,
+    optimal_params,
+)
 
 import facestream
 
@@ -71,6 +77,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--exhaustive-objective", choices=("sigma", "residual"), default="sigma",
                    help="what --method exhaustive maximises/minimises: sigma_k (default) or "
                         "the residual")
+    add_optimal_arguments(p)
+    add_constraint_arguments(p)
     p.add_argument("--mesh", default="default", help="default | none | PATH to an OBJ/PLY mesh")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_loader_arguments(p)
@@ -181,6 +189,17 @@ def run(args: argparse.Namespace) -> int:
         params["f"] = args.srrqr_f
     if args.method == "exhaustive":
         params["objective"] = args.exhaustive_objective
+    if args.method == "optimal":
+        params.update(optimal_params(args))
+    cons = constraints_from_args(args, layout, rest)
+    if cons is not None:
+        params["constraints"] = cons
+    # The error-vs-k curve reruns the selector per k: a certified search per k would
+    # take a budget each, and k below the included markers cannot meet constraints.
+    curve = args.method != "optimal" and cons is None
+    if not curve and rule.kind == "tolerance":
+        raise CommandError("--k-rule tolerance needs the error-vs-k curve, which --method "
+                           "optimal and selection constraints do not compute; give a fixed --k")
     bar = progress_bar(0, "error vs k", quiet=args.quiet)
 
     def tick(done: int, total: int) -> None:
@@ -190,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
 
     est = KinematicRegions(
         k=args.k, method=args.method, k_rule=str(rule), max_k=args.max_k,
-        method_params=params, progress=tick,
+        method_params=params, progress=tick, curve=curve,
     )
     try:
         est.fit(train, rest_positions_mm=rest, heldout=heldout or None, marker_ids=layout.ids)
@@ -204,7 +223,8 @@ def run(args: argparse.Namespace) -> int:
         "heldout_sentences": list(ho_nums),
         "train_files": file_provenance(train),
         "heldout_files": file_provenance(heldout),
-        "method_params": params,
+        "method_params": {k: v for k, v in params.items() if k != "constraints"}
+                         | ({"constraints": cons.as_dict(layout.ids)} if cons is not None else {}),
         "k_rule": str(rule),
         "rest_pose": "estimate_rest_pose(training sentences"
                      + (f", frames {opts.rest_frame_range[0]}:{opts.rest_frame_range[1]})"
