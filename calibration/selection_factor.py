@@ -110,8 +110,8 @@ def triangular_factor(
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 2:
         raise SelectionError(f"A must be 2-D, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise SelectionError("A contains NaN or infinite values; drop incomplete frames first")
+    # Finiteness is checked per block inside the passes (no m x n boolean array):
+    # a NaN or inf anywhere in A makes the Gram's diagonal non-finite.
     if algorithm not in ("auto", "cholqr", "cholqr2", "tsqr"):
         raise SelectionError(f"unknown factor algorithm {algorithm!r}")
     m, n = a.shape
@@ -129,7 +129,9 @@ def _cholqr(a: FloatArray, block_rows: int, algorithm: str) -> FloatArray | None
     gram = np.zeros((n, n))
     for start in range(0, m, block_rows):
         blk = a[start : start + block_rows]
-        gram += blk.T @ blk
+        gram += blk.T @ blk  # same buffer: numpy calls dsyrk
+    if not np.all(np.isfinite(np.diag(gram))):
+        _raise_not_finite(a, block_rows)
     try:
         r1 = sla.cholesky(gram, lower=False, check_finite=False)
     except np.linalg.LinAlgError:
@@ -163,12 +165,27 @@ def _tsqr(a: FloatArray, block_rows: int) -> FloatArray:
     m, n = a.shape
     r = np.zeros((0, n))
     for start in range(0, m, block_rows):
+        if not np.isfinite(a[start : start + block_rows]).all():
+            _raise_not_finite(a, block_rows)
         stacked = np.vstack([r, a[start : start + block_rows]])
         # mode='r' never forms Q; the LAPACK work is on a copy of one block.
         r = sla.qr(stacked, mode="r", check_finite=False)[0][: min(stacked.shape[0], n)]
     if r.shape[0] < n:
         r = np.vstack([r, np.zeros((n - r.shape[0], n))])
     return np.triu(r)
+
+
+def _raise_not_finite(a: FloatArray, block_rows: int) -> None:
+    """Name the first row of A that is not finite (the error path only: one block at a time)."""
+    for start in range(0, a.shape[0], block_rows):
+        bad = ~np.isfinite(a[start : start + block_rows]).all(axis=1)
+        if bad.any():
+            row = start + int(np.argmax(bad))
+            raise SelectionError(
+                f"A contains NaN or infinite values (first at row {row}); "
+                "drop incomplete frames first"
+            )
+    raise SelectionError("A holds values too large to square (|value| > 1e154 mm)")
 
 
 def factor_from_gram(gram: FloatArray) -> FloatArray:
