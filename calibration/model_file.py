@@ -419,10 +419,17 @@ def load_model(path: str | Path, *, layout: Layout | None = None) -> RegionModel
         raise _fail(src, "metadata does not describe a facestream region model")
     version = meta.get("format_version")
     if version != FORMAT_VERSION:
+        newer = type(version) is int and version > FORMAT_VERSION
         raise _fail(
             src,
             f"unknown model format version {version!r}; this facestream reads version "
-            f"{FORMAT_VERSION} (re-run 'facestream calibrate' or upgrade facestream)",
+            f"{FORMAT_VERSION}"
+            + (
+                ": the file was written by a newer facestream, so upgrade facestream "
+                "(or re-run 'facestream calibrate' with this one)"
+                if newer
+                else " (re-run 'facestream calibrate' or upgrade facestream)"
+            ),
         )
     required = (
         "layout_ids",

@@ -21,7 +21,9 @@ behaviour as a whole is described in ``docs/loading.md``.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from facestream.calibration.layout import Layout, load_layout
@@ -32,8 +34,11 @@ __all__ = [
     "LoaderOptionError",
     "LoaderOptions",
     "add_loader_arguments",
+    "add_rate_argument",
     "loader_options",
+    "native_rate_hz",
     "parse_head_markers",
+    "parse_rate",
     "parse_rest_frames",
 ]
 
@@ -67,6 +72,10 @@ class LoaderOptions:
     rest_frame_range : (int, int) or None
         Frames ``start:stop`` of every training sentence for the rest pose;
         None: the quiet opening segment.
+    rate_hz : float or None
+        The model rate files are loaded at, Hz (``calibrate --rate``; the
+        model's own rate for the commands that read a model). None:
+        ``--rate native``, resolved with :func:`native_rate_hz` before loading.
     """
 
     layout: Layout
@@ -76,14 +85,17 @@ class LoaderOptions:
     head_marker_names: tuple[str, ...]
     head_alignment: str
     rest_frame_range: tuple[int, int] | None
+    rate_hz: float | None = MODEL_RATE_HZ
 
     def load_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``load_session`` / ``load_recording``."""
+        if self.rate_hz is None:
+            raise LoaderOptionError("--rate native must be resolved (native_rate_hz) first")
         kw: dict[str, Any] = {
             "label_map": self.label_map,
             "max_gap_ms": self.max_gap_ms,
             "resample": self.resample,
-            "target_rate_hz": MODEL_RATE_HZ,
+            "target_rate_hz": self.rate_hz,
         }
         if self.head_alignment != "off" and self.head_marker_names:
             kw["head_marker_names"] = list(self.head_marker_names)
@@ -124,8 +136,9 @@ def add_loader_arguments(
                    help=f"fill gaps up to this long by cubic spline (default "
                         f"{DEFAULT_MAX_GAP_MS:g} ms); frames with longer gaps are dropped")
     g.add_argument("--no-resample", action="store_true",
-                   help=f"refuse files not recorded at {MODEL_RATE_HZ:g} Hz instead of "
-                        "resampling them (cubic spline per marker)")
+                   help="refuse files not recorded at the model rate (calibrate: --rate, "
+                        f"default {MODEL_RATE_HZ:g} Hz) instead of resampling them (cubic "
+                        "spline per marker)")
     if rest_frames:
         g.add_argument("--rest-frames", default=None, metavar="START:END",
                        help="rest pose = median over frames START:END (0-based, END exclusive) "
@@ -136,6 +149,60 @@ def add_loader_arguments(
                             "alignment, applied to every file; 'none' disables; default "
                             f"{','.join(DEFAULT_HEAD_MARKERS)} (those in the layout), applied "
                             "only to files whose head markers move or sit in another frame")
+
+
+def add_rate_argument(parser: argparse.ArgumentParser) -> None:
+    """``--rate native|HZ``: the model rate (only ``calibrate`` chooses one)."""
+    parser.add_argument(
+        "--rate", default=None, metavar="native|HZ",
+        help=f"model rate: 'native' (the first training file's rate; files at other rates "
+             f"are resampled to it unless --no-resample) or a rate in Hz (default "
+             f"{MODEL_RATE_HZ:g})",
+    )
+
+
+def parse_rate(text: str | None) -> float | None:
+    """``--rate``: not given -> the default model rate; ``"native"`` -> None; ``"200"`` -> 200.0.
+
+    Raises
+    ------
+    LoaderOptionError
+        Neither ``native`` nor a rate in 1..100000 Hz.
+    """
+    if text is None:
+        return MODEL_RATE_HZ
+    if text.strip().lower() == "native":
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = float("nan")
+    if not 1.0 <= rate <= 100_000.0:
+        raise LoaderOptionError(f"--rate {text!r}: expected 'native' or a rate in 1..100000 Hz")
+    return rate
+
+
+def native_rate_hz(paths: Sequence[str | Path]) -> tuple[float, Path]:
+    """The rate of the first sentence file among ``paths`` (files or folders), and that file.
+
+    Raises
+    ------
+    LoaderOptionError
+        No sentence file in ``paths``.
+    RecordingError
+        The first file cannot be read.
+    """
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.c3d_io import read_marker_file
+    from facestream.calibration.recordings import sentence_files
+
+    for p in map(Path, paths):
+        if not p.exists():
+            continue  # the loader names the missing paths
+        files = sentence_files(p) if p.is_dir() else [p]
+        if files:
+            return float(read_marker_file(files[0]).rate_hz), Path(files[0])
+    raise LoaderOptionError(f"--rate native: no sentence file in {', '.join(map(str, paths))}")
 
 
 def parse_rest_frames(text: str | None) -> tuple[int, int] | None:
@@ -211,6 +278,7 @@ def loader_options(
     layout: Layout | None = None,
     *,
     default_head_markers: tuple[str, ...] = DEFAULT_HEAD_MARKERS,
+    rate_hz: float | None = None,
 ) -> LoaderOptions:
     """Read the options added by :func:`add_loader_arguments`.
 
@@ -222,6 +290,9 @@ def loader_options(
         name the same markers.
     default_head_markers : tuple of str
         Head markers used when ``--head-markers`` is not given.
+    rate_hz : float, optional
+        The rate to load at (a model's); else ``--rate`` where the command
+        has it, else :data:`MODEL_RATE_HZ`.
 
     Raises
     ------
@@ -257,4 +328,5 @@ def loader_options(
         head_marker_names=heads,
         head_alignment=mode,
         rest_frame_range=parse_rest_frames(getattr(args, "rest_frames", None)),
+        rate_hz=rate_hz if rate_hz is not None else parse_rate(getattr(args, "rate", None)),
     )

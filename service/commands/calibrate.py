@@ -19,6 +19,7 @@ import hashlib
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,12 @@ from facestream.calibration.matrix import (
 from facestream.calibration.model_file import RegionModelFile, save_model
 from facestream.calibration.selection import METHODS
 from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
-from facestream.service.commands._loader_options import add_loader_arguments, loader_options
+from facestream.service.commands._loader_options import (
+    add_loader_arguments,
+    add_rate_argument,
+    loader_options,
+    native_rate_hz,
+)
 from facestream.service.commands._selection_options import (
     add_constraint_arguments,
     add_optimal_arguments,
@@ -81,7 +87,10 @@ def register(subparsers: Any) -> None:
     add_constraint_arguments(p)
     p.add_argument("--mesh", default="default", help="default | none | PATH to an OBJ/PLY mesh")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite an existing --out (and --json) file")
     add_loader_arguments(p)
+    add_rate_argument(p)
     p.set_defaults(func=run)
 
 
@@ -170,7 +179,15 @@ def run(args: argparse.Namespace) -> int:
     from facestream.calibration.recordings import estimate_rest_pose
     from facestream.calibration.regions import KinematicRegions, parse_k_rule
 
+    for target in (args.out, args.json_path):
+        if target and Path(target).exists() and not args.force:
+            raise CommandError(f"{target} already exists (use --force to overwrite)")
     opts = loader_options(args)
+    rate_hz = opts.rate_hz
+    if rate_hz is None:  # --rate native: the first training file's rate
+        rate_hz, first = native_rate_hz(args.train)
+        print(f"model rate {rate_hz:g} Hz (native: {first})")
+        opts = replace(opts, rate_hz=rate_hz)
     layout = opts.layout
     heads = opts.head_marker_names
     rule = parse_k_rule(args.k_rule)
@@ -244,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
         selected_ids=est.selected_ids_,
         coefficients=est.coefficients_,
         head_marker_ids=tuple(layout.ids[layout.index_of_name(n)] for n in heads),
-        rate_hz=float(getattr(train[0], "rate_hz", 120.0)),
+        rate_hz=float(rate_hz),  # every file was loaded (resampled) at this rate
         method=args.method,
         metrics=metrics,
         provenance=provenance,

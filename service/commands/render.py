@@ -59,7 +59,11 @@ from facestream.service.commands._conventions import (
     plain_text,
     progress_bar,
 )
-from facestream.service.commands._loader_options import add_loader_arguments, loader_options
+from facestream.service.commands._loader_options import (
+    MODEL_RATE_HZ,
+    add_loader_arguments,
+    loader_options,
+)
 from facestream.service.logfile import iter_log
 from facestream.service.pipeline import FramePipeline
 from numpy.typing import NDArray
@@ -257,7 +261,8 @@ def _load_kwargs(args: argparse.Namespace, model: Any) -> dict[str, Any]:
     """Loader keyword arguments; default head markers are the model's."""
     layout = model.layout
     heads = tuple(layout.names[i] for i in layout.indices_of_ids(list(model.head_marker_ids)))
-    opts = loader_options(args, layout, default_head_markers=heads)
+    opts = loader_options(args, layout, default_head_markers=heads,
+                          rate_hz=float(getattr(model, "rate_hz", MODEL_RATE_HZ)))
     return opts.load_kwargs()
 
 

@@ -3,9 +3,10 @@
 A device streams only the model's selected markers (plus its head-fixed
 reference markers). This command plays that device from a full recording:
 it loads every sentence of a session (``facestream.calibration.recordings.load_session``,
-resampled to 120 Hz, head coordinates, NaN where a marker is missing), keeps
-the model's ``selected_ids`` followed by its ``head_marker_ids``, and writes
-one version-1 marker packet per frame into a replay log
+resampled to the model's rate (120 Hz unless calibrated with ``--rate``), head
+coordinates, NaN where a marker is missing), keeps the model's ``selected_ids``
+followed by its ``head_marker_ids``, and writes one version-1 marker packet per
+frame into a replay log
 (``facestream.protocol.replay_log`` format, via ``facestream.service.logfile.LogWriter``).
 
 The sentences are *not* head-aligned here: a device streams lab coordinates,
@@ -18,8 +19,8 @@ are the same as for ``calibrate``. A session whose head markers move while
 the model has none gets a warning: the server could not remove that motion.
 
 Frame numbers run on across sentences without a break, from ``--first-frame``;
-``device_time_us`` is the frame index at 120 Hz
-(``round(frame_index * 1e6 / 120)``), and each record's receive time equals
+``device_time_us`` is the frame index at the model's rate
+(``round(frame_index * 1e6 / rate_hz)``), and each record's receive time equals
 its frame's device time, so a replay paces the frames exactly as captured.
 With ``--framing serial`` each record holds one COBS frame with its 0x00
 delimiter; with ``--framing udp`` one bare packet (a datagram).
@@ -53,6 +54,7 @@ from facestream.service.commands._loader_options import (
 from facestream.service.logfile import LogWriter
 
 RATE_HZ = 120.0
+"""The default model rate; a log is written at its model's rate (``calibrate --rate``)."""
 
 __all__ = ["StreamLogError", "build_stream_log", "register", "run", "streamed_ids"]
 
@@ -135,12 +137,13 @@ def build_stream_log(
         Header start time (default: now).
     """
     layout = model.layout
+    rate_hz = float(getattr(model, "rate_hz", RATE_HZ))  # the model's (calibrate --rate)
     ids = streamed_ids(model)
     cols = np.array(layout.indices_of_ids(list(ids)), dtype=np.intp)
     numbers = sentence_numbers or list(range(1, len(recordings) + 1))
     for rec in (recordings[n - 1] for n in numbers):
-        if abs(float(rec.rate_hz) - RATE_HZ) > 1e-6:
-            raise StreamLogError(f"{rec.name}: recorded at {rec.rate_hz} Hz, expected {RATE_HZ}")
+        if abs(float(rec.rate_hz) - rate_hz) > 1e-6 * rate_hz:
+            raise StreamLogError(f"{rec.name}: recorded at {rec.rate_hz} Hz, expected {rate_hz:g}")
         if rec.positions_mm.ndim != 3 or rec.positions_mm.shape[1:] != (layout.n_markers, 3):
             raise StreamLogError(
                 f"{rec.name}: positions of shape {rec.positions_mm.shape} do not match "
@@ -159,7 +162,7 @@ def build_stream_log(
         start += n_frames
     header = LogHeader(
         layout_name=layout.name,
-        rate_hz=RATE_HZ,
+        rate_hz=rate_hz,
         source=source,
         framing=framing,
         start_unix_ns=time.time_ns() if start_unix_ns is None else start_unix_ns,
@@ -179,7 +182,7 @@ def build_stream_log(
         for n in numbers:
             sel = np.ascontiguousarray(recordings[n - 1].positions_mm[:, cols, :], dtype=np.float64)
             for frame_pos in sel.tolist():
-                time_us = round(index * 1_000_000 / RATE_HZ)
+                time_us = round(index * 1_000_000 / rate_hz)
                 frame = MarkerFrame(
                     (first_frame + index) & 0xFFFFFFFF, time_us, ids, tuple(map(tuple, frame_pos))
                 )
@@ -231,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import load_session
 
-    opts = loader_options(args, model.layout)
+    opts = loader_options(args, model.layout, rate_hz=float(model.rate_hz))
     recordings = list(load_session(inp, model.layout, **opts.load_kwargs()))
     if not recordings:
         raise StreamLogError(f"no sentence recordings found in {inp}")
@@ -250,9 +253,10 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.force,
     )
     if not args.quiet:
-        seconds = summary["frames"] / RATE_HZ
+        rate_hz = float(model.rate_hz)
+        seconds = summary["frames"] / rate_hz
         print(
-            f"wrote {out}: {summary['frames']} frames ({seconds:.1f} s at {RATE_HZ:g} Hz) "
+            f"wrote {out}: {summary['frames']} frames ({seconds:.1f} s at {rate_hz:g} Hz) "
             f"from {len(numbers)} sentence(s), {len(summary['marker_ids'])} markers "
             f"{list(summary['marker_ids'])}, {args.framing} framing, "
             f"{summary['payload_bytes']} payload bytes"

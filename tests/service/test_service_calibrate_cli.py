@@ -128,7 +128,8 @@ def moving_head(tmp_path_factory) -> Path:
 def _calibrate(folder: Path, tmp_path: Path, *extra: str) -> dict:
     report = tmp_path / "r.json"
     rc = main(["calibrate", str(folder), "--train", "1-3", "--heldout", "4", "--mesh", "none",
-               "--out", str(tmp_path / "m.npz"), "--json", str(report), "--quiet", *extra])
+               "--out", str(tmp_path / "m.npz"), "--json", str(report), "--quiet", "--force",
+               *extra])
     assert rc == 0
     return json.loads(report.read_text())
 
@@ -195,7 +196,7 @@ def test_label_map_and_rest_frames_reach_calibrate(sessions: Path, tmp_path: Pat
     lm = tmp_path / "map.csv"
     lm.write_text("label,name\n" + "".join(f"V{j:02d},{n}\n" for j, n in enumerate(raw.labels)))
     args = ["calibrate", str(folder), "--k", "4", "--train", "1-2", "--heldout", "3",
-            "--mesh", "none", "--out", str(tmp_path / "m.npz"), "--quiet"]
+            "--mesh", "none", "--out", str(tmp_path / "m.npz"), "--quiet", "--force"]
     assert main(args) == 1
     assert "no label" in capsys.readouterr().err
     rep_path = tmp_path / "r.json"
