@@ -79,6 +79,7 @@ HEALTH_NAMES = (
     "latency_p99_us",
     "server_time_s",
 )
+_MAX_TEXT = 500  # characters of an annotation shown: a runaway one cannot swell every INFO
 WEB_DIR = Path(str(files("facestream.service") / "web"))
 _THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
 
@@ -194,9 +195,9 @@ class WebConsoleSink:
             "layout": layout.name,
             "recording": recording or "",
             "sources": list(sources),
-            "source_state": stats.source_state,
+            "source_state": stats.source_state[:_MAX_TEXT],
             # The current annotation or trial label (ServerStats.count_annotation).
-            "annotation": stats.last_annotation,
+            "annotation": stats.last_annotation[:_MAX_TEXT],
             "annotation_time_us": stats.last_annotation_time_us,
             "annotations": stats.annotations,
             "marker_names": list(layout.names),
@@ -408,8 +409,8 @@ class WebConsoleSink:
             or s.source_state != self.context["source_state"]
         ):
             self.context.update(
-                source_state=s.source_state,
-                annotation=s.last_annotation,
+                source_state=s.source_state[:_MAX_TEXT],
+                annotation=s.last_annotation[:_MAX_TEXT],
                 annotation_time_us=s.last_annotation_time_us,
                 annotations=s.annotations,
             )

@@ -22,8 +22,12 @@ function fillTable(table, rows) {
   }
 }
 
-// A file's name without its folders (the whole path is the cell's tooltip).
-const baseName = (path) => path.replace(/^(\w+:\/\/)?.*\//, "$1");
+// A file's name without its folders, the URL scheme kept (the whole path is the
+// cell's tooltip): replay:///data/s1/take3.log -> replay://take3.log.
+function baseName(path) {
+  const [, scheme = "", rest] = path.match(/^(\w+:\/\/)?(.*)$/s);
+  return scheme + rest.slice(rest.lastIndexOf("/") + 1);
+}
 
 // The health values' names as the operator reads them.
 function healthLabel(name) {

@@ -220,6 +220,10 @@ async def test_a_new_annotation_resends_the_info_with_it(model) -> None:
         # A later browser gets the current annotation in its first INFO.
         async with c.ws() as late:
             assert (await _next_of(late, ConsoleInfo)).context["annotation"] == "trial 7: /ba/"
+        # A runaway annotation is shown cut, not sent whole in every INFO.
+        c.srv.server.stats.count_annotation("x" * 5000, 2_000_000)
+        info = await _next_of(ws, ConsoleInfo)
+        assert info.context["annotation"] == "x" * 500 and info.context["annotations"] == 2
 
 
 @pytest.mark.asyncio
