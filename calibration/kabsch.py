@@ -14,8 +14,12 @@ How it is solved
     built linearly from ``H``: that eigenvector is the unit quaternion of
     ``R``. Unlike the SVD form of Kabsch, a quaternion always gives a proper
     rotation, so no reflection fix is needed; and one stacked ``eigh`` over
-    ``(N, 4, 4)`` serves a single frame and a thousand alike. Then
-    ``t = d̄ - R s̄``.
+    ``(N, 4, 4)`` serves a thousand frames. A stack of one (a live frame) is
+    evaluated in scalar arithmetic where the eigen-gap is wide
+    (:mod:`facestream.calibration.rigid_qcp`, Theobald's QCP: the same
+    eigenvalue and eigenvector, without LAPACK's call overhead) and by the
+    same ``eigh`` where it is not, so the rule below is decided by ``eigh``
+    wherever it is close. Then ``t = d̄ - R s̄``.
 
 The degeneracy rule (the only one in the project)
     Let ``λ1 >= λ2`` be the two largest eigenvalues of ``K``. In terms of the
@@ -55,6 +59,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from facestream.calibration.rigid_qcp import solve_one
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -238,6 +243,16 @@ def solve_rigid(
     """
     src, dst = source_mm, target_mm
     m = src.shape[1]
+    if src.shape[0] == 1 and m >= 3 and weights is None and (mask is None or mask.all()):
+        # A stack of one (a live frame): scalar QCP where the eigen-gap is
+        # wide, else the stacked eigh below decides (one rule; rigid_qcp).
+        one = solve_one(src[0].tolist(), (dst if dst.ndim == 2 else dst[0]).tolist())
+        if one is not None:
+            rot9, trans3, rms1, quat4 = one
+            return RigidFits(
+                np.array(rot9).reshape(1, 3, 3), np.array((trans3,)), np.array((rms1,)),
+                _OK_ONE, np.array((quat4,)),
+            )
     enough: NDArray[np.bool_] | None = None if m >= 3 else np.zeros(src.shape[0], dtype=bool)
     # One (N or 1, m + 1, m) "projector" weights and centres: its first m
     # rows map points x to sqrt(w_i) (x_i - x̄), its last row to the weighted
@@ -289,6 +304,8 @@ def solve_rigid(
 
 
 _QUAT_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+_OK_ONE = np.ones(1, dtype=bool)
+_OK_ONE.setflags(write=False)
 
 
 def _canonical_sign(q: FloatArray) -> FloatArray:

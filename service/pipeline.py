@@ -12,9 +12,9 @@ a run of one). For each run it
    ``max_abs_mm``, 10 m) as an unobserved marker, head markers included;
 3. removes rigid head motion when the frames carry the model's head
    reference markers: one stacked rigid fit
-   (:func:`facestream.calibration.kabsch.solve_rigid`) of the observed
-   reference markers onto their rest positions maps each frame into head
-   coordinates, and the inverse is the head pose forwarded to sinks;
+   (:func:`facestream.calibration.kabsch.solve_rigid`) of their rest
+   positions onto the observed reference markers is the head pose forwarded
+   to sinks, and its inverse maps each frame into head coordinates;
 4. fills occluded or absent selected markers by least squares
    (:mod:`facestream.service.occlusion`); when too few remain it holds the
    last good frame;
@@ -308,19 +308,23 @@ class FramePipeline:
         b.device_times_us[:count] = run.device_times_us
         inp = run.positions_mm
         bound = self.max_abs_mm
-        # fmax skips NaN (an occluded marker), so a finite 5 km value next to
-        # one is still caught; ±inf and the implausible become unobserved.
-        if np.fmax.reduce(np.abs(inp), axis=None) > bound:
+        # One test for the common case: max propagates NaN, so every value
+        # is finite and plausible iff the run's largest |x| is within bound.
+        # Otherwise NaN, ±inf and the implausible (a 5 km value next to an
+        # occluded marker too) all become unobserved.
+        finite = bool(np.abs(inp).max() <= bound)
+        if not finite:
             inp = np.where(np.abs(inp) <= bound, inp, np.nan)
         if mapping.n_absent:  # absent selected markers read an all-NaN row
             inp = np.concatenate((inp, np.full((count, 1, 3), np.nan)), axis=1)
+            finite = False
         sel = self._sel[:count]
         np.take(inp, mapping.sel_rows, axis=1, out=sel)
         flags = b.flags[:count]
         flags[:] = 0
         if mapping.head_rows.size >= 3:
             stats.head_frames += self._remove_head_motion(
-                inp, mapping, sel, flags, b.head_pose[:count], b.head_rms_mm[:count]
+                inp, mapping, sel, flags, b.head_pose[:count], b.head_rms_mm[:count], finite
             )
         else:
             b.head_rms_mm[:count] = np.nan
@@ -329,7 +333,7 @@ class FramePipeline:
         disp = b.disp_selected_mm[:count]
         np.subtract(sel, self.rest_sel_mm, out=disp)
         n_missing = b.n_missing[:count]
-        if np.isfinite(disp.sum()):
+        if finite or np.isfinite(disp.sum()):
             n_missing[:] = 0
             b.unobserved[:count] = False
             self._last_disp[...] = disp[count - 1]
@@ -404,44 +408,47 @@ class FramePipeline:
         flags: NDArray[np.int64],
         poses: FloatArray,
         head_rms_mm: FloatArray,
+        finite: bool,
     ) -> int:
         """Map each frame's selected markers into head coordinates; write the head poses.
 
         Frames with fewer than 3 usable reference markers, or degenerate ones
-        (collinear), keep stream coordinates and get no pose. Returns the
-        number of frames that got one.
+        (collinear), keep stream coordinates and get no pose. ``finite``
+        says the whole run is finite (nothing to mask). Returns the number
+        of frames that got one.
         """
         head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
         usable: NDArray[np.bool_] | None = None  # every reference marker observed
-        if not np.isfinite(head.sum()):
+        if not (finite or np.isfinite(head.sum())):
             usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
-        fits = solve_rigid(head, mapping.head_rest, usable)
+        # Fitted rest -> stream, the fit is the head pose itself (position and
+        # quaternion as sent); its inverse maps the selected markers into head
+        # coordinates, x_head = Rᵀ(x - t). The RMS and the degeneracy rule are
+        # the same in either direction.
+        rest = mapping.head_rest[None]
+        if head.shape[0] > 1:
+            rest = np.broadcast_to(rest, head.shape)
+        fits = solve_rigid(rest, head, usable)
         ok = fits.ok
         np.copyto(head_rms_mm, fits.rms_mm)
+        rot, trans = fits.rotation, fits.translation_mm
         if ok.all():
-            rot, trans, quat = fits.rotation, fits.translation_mm, fits.quaternion
-            rows: IndexArray | slice = slice(None)
-            n_ok = int(ok.shape[0])
-        else:
-            flags[~ok] |= FLAG_HEAD_LOST
-            rows = np.flatnonzero(ok)
-            n_ok = int(rows.size)
-            if n_ok == 0:
-                return 0
-            rot, trans = fits.rotation[rows], fits.translation_mm[rows]
-            quat = fits.quaternion[rows]
-        # x_head = R x_stream + t for the selected markers.
-        if n_ok == sel.shape[0]:
-            np.matmul(sel, rot.transpose(0, 2, 1), out=sel)
-            sel += trans[:, None, :]
-        else:
-            sel[rows] = np.matmul(sel[rows], rot.transpose(0, 2, 1)) + trans[:, None, :]
+            sel -= trans[:, None, :]
+            np.matmul(sel, rot, out=sel)  # row vectors: (x - t)ᵀ R
+            flags |= FLAG_HEAD_POSE
+            poses[:, :3] = trans
+            poses[:, 3:] = fits.quaternion
+            return int(ok.shape[0])
+        flags[~ok] |= FLAG_HEAD_LOST
+        rows = np.flatnonzero(ok)
+        if rows.size == 0:
+            return 0
+        trans = trans[rows]
+        sel[rows] = np.matmul(sel[rows] - trans[:, None, :], rot[rows])
         flags[rows] |= FLAG_HEAD_POSE
-        # The head pose in the stream frame is the inverse transform.
-        poses[rows, :3] = -np.einsum("gji,gj->gi", rot, trans)
-        poses[rows, 3] = quat[:, 0]
-        poses[rows, 4:] = -quat[:, 1:]
-        return n_ok
+        poses[rows, :3] = trans
+        poses[rows, 3:] = fits.quaternion[rows]
+        return int(rows.size)
 
     def channel_labels(self) -> list[str]:
         """Channel labels ``NAME_x, NAME_y, NAME_z`` for all markers in layout order."""

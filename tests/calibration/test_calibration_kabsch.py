@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from facestream.calibration.kabsch import (
+    DEGENERATE_GAP_RTOL,
     KabschError,
     RigidTransform,
     fit_rigid,
@@ -315,3 +316,48 @@ def test_solver_quaternion_is_the_one_convention() -> None:
     np.testing.assert_allclose(fits.quaternion, q * np.sign(q[:, :1]), atol=1e-9)
     one = solve_rigid(src[:1], dst[:1])
     np.testing.assert_allclose(one.quaternion, fits.quaternion[:1], atol=1e-12)
+
+
+def _stacked_eigh(observed: np.ndarray, target: np.ndarray):  # type: ignore[no-untyped-def]
+    # Two copies of the frame: a stack of two never takes the scalar path.
+    return solve_rigid(np.concatenate([observed, observed]), target)
+
+
+@settings(max_examples=80, deadline=None)
+@given(quats, shifts, st.floats(0.0, 2.0), st.integers(0, 2**32 - 1))
+def test_scalar_single_frame_equals_the_stacked_eigh(q, shift, noise_mm, seed) -> None:
+    # A live frame is solved in scalars (rigid_qcp) where the gap is wide: it
+    # must give the stacked eigh's rotation, translation, RMS and quaternion,
+    # signs included, for any rotation (half-turns too) and noise.
+    from facestream.calibration.rigid_qcp import solve_one
+
+    rng = np.random.default_rng(seed)
+    rot = _rotation_from_quaternion(np.array(q))
+    observed = (HEAD_MM @ rot.T + np.array(shift) + rng.normal(0, noise_mm, HEAD_MM.shape))[None]
+    one = solve_rigid(observed, HEAD_MM)
+    stacked = _stacked_eigh(observed, HEAD_MM)
+    assert one.ok[0] and stacked.ok[0]
+    assert solve_one(observed[0].tolist(), HEAD_MM.tolist()) is not None  # the scalar path ran
+    np.testing.assert_allclose(one.rotation[0], stacked.rotation[0], atol=1e-12)
+    np.testing.assert_allclose(one.translation_mm[0], stacked.translation_mm[0], atol=1e-9)
+    np.testing.assert_allclose(one.rms_mm[0], stacked.rms_mm[0], atol=1e-9)
+    want = stacked.quaternion[0]
+    if abs(want[0]) < 1e-9:  # a half-turn: w's sign is rounding on either path
+        want = want * np.sign(want @ one.quaternion[0])
+    np.testing.assert_allclose(one.quaternion[0], want, atol=1e-12)
+
+
+def test_scalar_path_defers_narrow_gaps_to_eigh() -> None:
+    from facestream.calibration.rigid_qcp import WIDE_GAP, solve_one
+
+    rng = np.random.default_rng(5)
+    observed, rest, _ = _near_collinear_trials(rng, np.full(20, 0.5))  # gap ~1e-4: narrow
+    for i in range(len(observed)):
+        assert solve_one(observed[i].tolist(), rest[i].tolist()) is None
+    # A flat but wide set is solved in scalars, and agrees.
+    flat = HEAD_MM.copy()
+    flat[:, 2] = 0.0
+    got = solve_one(flat.tolist(), flat.tolist())
+    assert got is not None
+    np.testing.assert_allclose(np.array(got[0]).reshape(3, 3), np.eye(3), atol=1e-12)
+    assert WIDE_GAP > 1e3 * DEGENERATE_GAP_RTOL
