@@ -71,7 +71,21 @@ def register(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--model", required=True, help="region model file (facestream calibrate)")
-    p.add_argument("--input", required=True, help="folder (or file) of sentence recordings")
+    given = p.add_mutually_exclusive_group(required=True)
+    given.add_argument(
+        "source", nargs="?", metavar="INPUT",
+        help="recording.xdf (LabRecorder) or a replay log to cut; or give --input",
+    )
+    given.add_argument("--input", help="folder (or file) of sentence recordings, .xdf or .log")
+    p.add_argument(
+        "--stream", metavar="NAME",
+        help="the XDF stream to convert (default: the file's only MoCap stream)",
+    )
+    p.add_argument(
+        "--annotation", metavar="TEXT",
+        help="keep only the span from the annotation TEXT to the next one (an .xdf's "
+        "Markers streams, or a replay log's annotations), e.g. 'trial 12'",
+    )
     p.add_argument("--out", required=True, help="replay log to create")
     p.add_argument(
         "--framing",
@@ -221,6 +235,14 @@ def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.input is None:
+        args.input = args.source
+    if Path(args.input).suffix.lower() in (".xdf", ".log"):
+        from facestream.service.commands.stream_log_inputs import run_from_file
+
+        return run_from_file(args, StreamLogError)
+    if args.stream or args.annotation:
+        raise StreamLogError("--stream and --annotation need an .xdf or .log input")
     model_path = Path(args.model)
     if not model_path.is_file():
         raise StreamLogError(f"model file {model_path} not found")
