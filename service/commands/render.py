@@ -64,7 +64,7 @@ from facestream.service.commands._loader_options import (
     add_loader_arguments,
     loader_options,
 )
-from facestream.service.logfile import iter_log
+from facestream.service.logfile import annotation_span, iter_log, read_log
 from facestream.service.pipeline import FramePipeline
 from numpy.typing import NDArray
 
@@ -110,6 +110,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--fps", type=float_above(0.0), default=30.0,
                    help="frame rate of the output (default 30)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--annotation", metavar="TEXT",
+                   help="a replay log: render only the span from the annotation TEXT to the "
+                   "next one, e.g. 'trial 12'")
     add_loader_arguments(
         p, rest_frames=False,
         layout_help="layout CSV; must match the model's layout (default: the model's)",
@@ -244,7 +247,9 @@ def _load_clips(
     if path.is_file() and path.suffix.lower() in LOG_SUFFIXES:
         if args.sentences:
             raise RenderCommandError("--sentences applies to a session folder, not a replay log")
-        return _clips_from_log(path, model, needs_truth)
+        return _clips_from_log(path, model, needs_truth, getattr(args, "annotation", None))
+    if getattr(args, "annotation", None):
+        raise RenderCommandError("--annotation applies to a replay log (annotations recorded)")
     recordings = _load_recordings(path, model, args.sentences, _load_kwargs(args, model))
     rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
     clips: list[Clip] = []
@@ -305,9 +310,15 @@ def _hold_gaps(disp: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _log_frames(path: Path) -> tuple[LogHeader, Iterator[MarkerFrame]]:
-    """The header and the MarkerFrames of a replay log, through protocol's decoders."""
+def _log_frames(
+    path: Path, span_us: tuple[int, int | None] | None = None
+) -> tuple[LogHeader, Iterator[MarkerFrame]]:
+    """The header and the MarkerFrames of a replay log, through protocol's decoders.
+
+    ``span_us`` keeps the records received in ``[start, end)`` (an annotation's span).
+    """
     events = iter_log(path)
+    start_us, end_us = span_us if span_us is not None else (0, None)
     header = next(events)
     if not isinstance(header, LogHeader):
         raise RenderCommandError(f"{path}: not a replay log")
@@ -317,6 +328,10 @@ def _log_frames(path: Path) -> tuple[LogHeader, Iterator[MarkerFrame]]:
         for rec in events:
             if isinstance(rec, LogHeader):
                 continue
+            if rec.receive_time_us < start_us:
+                continue
+            if end_us is not None and rec.receive_time_us >= end_us:
+                break
             payload = bytes(rec.payload)
             if decoder is not None:
                 decoder.feed(payload)
@@ -339,9 +354,12 @@ def _log_frames(path: Path) -> tuple[LogHeader, Iterator[MarkerFrame]]:
 
 
 def _clips_from_log(
-    path: Path, model: RegionModelFile, needs_truth: bool
+    path: Path, model: RegionModelFile, needs_truth: bool, annotation: str | None = None
 ) -> tuple[list[Clip], float]:
-    header, frames = _log_frames(path)
+    span = None
+    if annotation:
+        span = annotation_span(read_log(path).annotations, annotation, what=str(path))
+    header, frames = _log_frames(path, span)
     pipe = FramePipeline(model, compute_mesh=False)
     layout = model.layout
     col_of = {int(i): j for j, i in enumerate(layout.ids)}
