@@ -174,7 +174,7 @@ class Ingest:
             return
         for item in items:
             if isinstance(item, CorruptFrame):
-                stats.count_corrupt(item.reason.value)
+                stats.count_corrupt(item.reason.value, item.detail, source)
                 continue
             try:
                 self._process_run(item, times_ns[item.payload_index], source)

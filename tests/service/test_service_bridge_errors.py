@@ -65,11 +65,6 @@ def test_the_reasons_are_counted_per_source_and_the_last_is_kept() -> None:
 
 
 @pytest.mark.asyncio
-@pytest.mark.xfail(
-    strict=True,
-    reason="service/ingest.py must pass the decoder's words and the source: "
-    "stats.count_corrupt(item.reason.value, item.detail, source) (the lead's file)",
-)
 async def test_each_wrong_type_osc_input_gets_its_reason_printed() -> None:
     model = build_model()
     async with (
