@@ -7,6 +7,7 @@ import dataclasses
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 from facestream.protocol.marker_packet import encode_packet
 from facestream.protocol.osc_input import encode_osc_input
@@ -154,3 +155,26 @@ async def test_lsl_markers_during_a_replay_reach_the_log_and_the_osc_output(
     assert first < t1 < t2 < last
     assert (t2 - t1) / 1e6 == pytest.approx(0.3, abs=0.1)
     assert srv.server.stats.last_annotation == "trial 2"
+
+
+# ------------------------------------------------------------ render's cut
+
+
+def test_render_reads_only_the_span_of_an_annotation(model, tmp_path: Path) -> None:
+    from facestream.service.commands.render import _clips_from_log
+
+    path = tmp_path / "trials.log"
+    with LogWriter(path, dataclasses.replace(HEADER, format_version=2)) as log:
+        for i in range(30):
+            if i in (10, 20):
+                log.append_annotation(i * 8333, f"trial {i // 10}")
+            log.append(i * 8333, encode_packet(make_frame(model, i)))
+    whole, _ = _clips_from_log(path, model, False)
+    trial, _ = _clips_from_log(path, model, False, "trial 1")
+    last, _ = _clips_from_log(path, model, False, "trial 2")
+    assert whole[0][0].shape[0] == 30
+    assert trial[0][0].shape[0] == 10  # frames 10..19
+    assert last[0][0].shape[0] == 10  # frames 20..29: to the end
+    np.testing.assert_array_equal(trial[0][0], whole[0][0][10:20])
+    with pytest.raises(LogFileError, match="no annotation 'trial 7'"):
+        _clips_from_log(path, model, False, "trial 7")
