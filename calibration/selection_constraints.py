@@ -128,6 +128,25 @@ class SelectionConstraints:
                 raise SelectionError("positions_mm must be a finite (n, 3) array")
             object.__setattr__(self, "positions_mm", p)
 
+    def as_dict(self, ids: Sequence[int] | None = None) -> dict[str, object]:
+        """JSON-ready description; markers as layout ``ids`` when given, else indices."""
+
+        def name(i: int) -> int:
+            return int(ids[i]) if ids is not None else int(i)
+
+        out: dict[str, object] = {
+            "include": [name(i) for i in self.include],
+            "exclude": [name(i) for i in self.exclude],
+            "quotas": [
+                {"region": q.name, "min": q.min_count, "max": q.max_count} for q in self.quotas
+            ],
+            "min_spacing_mm": float(self.min_spacing_mm),
+        }
+        if self.costs is not None:
+            out["costs"] = {str(name(i)): float(c) for i, c in enumerate(self.costs)}
+            out["max_cost"] = self.max_cost
+        return out
+
     # ------------------------------------------------------------------ queries
 
     @property

@@ -305,7 +305,8 @@ def residual_matrix(r: FloatArray, s: list[int]) -> FloatArray:
     if not s:
         return r.copy()
     q, _ = np.linalg.qr(r[:, s])
-    return r - q @ (q.T @ r)
+    out: FloatArray = r - q @ (q.T @ r)
+    return out
 
 
 def _residual_sq(r: FloatArray, s: list[int]) -> float:

@@ -198,7 +198,7 @@ def strong_rrqr(
         inv_omega = np.linalg.norm(r11_inv, axis=1)  # 1/ω_i = ‖row i of R11⁻¹‖
         rho = b * b + np.outer(inv_omega, gamma) ** 2
         if cons is None:
-            i, j = np.unravel_index(int(np.argmax(rho)), rho.shape)
+            i, j = (int(v) for v in np.unravel_index(int(np.argmax(rho)), rho.shape))
         else:
             i, j = _feasible_swap(rho, perm, k, f, cons)
         rho_max = float(np.sqrt(rho[i, j])) if i >= 0 else 0.0

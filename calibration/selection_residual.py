@@ -183,7 +183,7 @@ def fssr(
             # Relative margin: a tie or a rounding-level gain is not an improvement.
             limit = f0 - 1e-10 * max(f0, 1e-300)
             if cons is None:
-                a, j = np.unravel_index(int(np.argmin(obj)), obj.shape)
+                a, j = (int(v) for v in np.unravel_index(int(np.argmin(obj)), obj.shape))
                 if not obj[a, j] < limit:
                     break
             else:

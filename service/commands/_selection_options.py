@@ -133,5 +133,5 @@ def constraints_from_args(
     return SelectionConstraints(
         include=include, exclude=exclude, quotas=quotas, min_spacing_mm=spacing,
         positions_mm=np.asarray(rest_positions_mm, dtype=np.float64) if spacing > 0 else None,
-        costs=costs, max_cost=None if costs is None else float(args.max_cost),
+        costs=costs, max_cost=None if args.max_cost is None else float(args.max_cost),
     )
