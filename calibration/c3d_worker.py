@@ -75,9 +75,19 @@ R = TypeVar("R")
 # ----------------------------------------------------------------- worker side
 
 
+# True in a pool worker (set by _init_worker). There the worker is itself the
+# guard, so shared_pool() reads C3D files in the worker's own process: a
+# function run in the pool (a whole sentence load, calibration/gram.py) may
+# go through the ordinary reader instead of starting a pool of its own.
+_IN_WORKER = False
+
+
 def _init_worker(memory_limit_mb: int) -> None:
     """Limit the worker: address space capped, the timer's signal fatal, ^C left to the caller."""
     import resource
+
+    global _IN_WORKER
+    _IN_WORKER = True
 
     signal.signal(signal.SIGALRM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -383,10 +393,34 @@ _shared: C3DWorkerPool | None = None
 _shared_lock = threading.Lock()
 
 
+class _InWorkerReader(C3DWorkerPool):
+    """``read`` inside a pool worker: ezc3d in this process, under the worker's limits.
+
+    A crash or a hang still ends only the worker; the caller's pool reports it
+    for the file that was in flight.
+    """
+
+    def read(self, paths: Sequence[Path]) -> list[RawMarkers | MarkerFileError]:
+        out: list[RawMarkers | MarkerFileError] = []
+        for p in paths:
+            try:
+                out.append(replace(parse_c3d(os.path.abspath(p)), path=p))
+            except MemoryError:
+                out.append(MarkerFileError(f"{p}: ezc3d used more than "
+                                           f"{self.memory_limit_mb} MB reading it"))
+            except Exception as exc:  # ezc3d raises bare RuntimeError/IOError on bad files
+                text = " ".join(str(exc).split()) or type(exc).__name__
+                out.append(MarkerFileError(f"{p}: ezc3d cannot read it: {text}"))
+        return out
+
+
 def shared_pool() -> C3DWorkerPool:
-    """The process's pool, made on first use with the module's limits."""
+    """The process's pool, made on first use with the module's limits.
+
+    In a pool worker, a reader that parses in the worker's own process.
+    """
     global _shared
     with _shared_lock:
         if _shared is None:
-            _shared = C3DWorkerPool()
+            _shared = _InWorkerReader() if _IN_WORKER else C3DWorkerPool()
         return _shared

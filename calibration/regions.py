@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from facestream.calibration.gram import StreamedGram, factor_streamed_gram
 from facestream.calibration.matrix import (
     CalibrationError,
     DisplacementMatrix,
@@ -64,7 +65,9 @@ __all__ = [
     "rms_errors",
 ]
 
-TrainingInput = Sequence[RecordingLike] | DisplacementMatrix | FloatArray
+# A StreamedGram (calibration/gram.py) is AᵀA built one sentence at a time;
+# it is already relative to the rest pose it was made with.
+TrainingInput = Sequence[RecordingLike] | DisplacementMatrix | StreamedGram | FloatArray
 
 
 class NotFittedError(CalibrationError, AttributeError):
@@ -163,6 +166,14 @@ class KinematicRegions:
     # ------------------------------------------------------------------ fitting
 
     def _factor(self, x: TrainingInput, rest: FloatArray | None, what: str) -> _Factored:
+        if isinstance(x, StreamedGram):
+            return _Factored(
+                factor_streamed_gram(x),
+                x.n_frames_used,
+                x.fro2_mm2,
+                x.n_frames_dropped,
+                x.sentence_names,
+            )
         if isinstance(x, DisplacementMatrix):
             dm = x
         elif isinstance(x, np.ndarray):
@@ -229,7 +240,7 @@ class KinematicRegions:
                 f"unknown selection method {self.method!r}; choose one of {', '.join(METHODS)}"
             )
         rule = parse_k_rule(self.k_rule)
-        is_recs = not isinstance(x, (np.ndarray, DisplacementMatrix))
+        is_recs = not isinstance(x, (np.ndarray, DisplacementMatrix, StreamedGram))
         if is_recs and rest_positions_mm is None:
             rest_positions_mm = np.asarray(estimate_rest_pose(list(x)), dtype=np.float64)  # type: ignore[arg-type]
         rest = None if rest_positions_mm is None else np.asarray(rest_positions_mm, np.float64)
