@@ -74,6 +74,7 @@ surface.visible = false;
 face.add(surface);
 
 function applyMesh(faces) {
+  state.meshTriangles = faces.length / 3;
   surface.geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(faces), 1));
   surface.visible = true;
   meshPoints.visible = false;
@@ -110,7 +111,7 @@ function resize() {
 }
 
 // ------------------------------------------------------------------ state
-const state = { info: null, frames: 0, last: null, centre: null, connected: false };
+const state = { info: null, frames: 0, last: null, centre: null, connected: false, meshTriangles: 0 };
 window.faceConsole = state; // for the browser test and curious operators
 
 function applyInfo(info) {

@@ -5,13 +5,16 @@ chromium instead and the test points playwright at it (``executable_path``).
 It skips, saying why, where chromium, playwright or the npm-installed
 three.js is missing.
 
-Set ``FACESTREAM_CONSOLE_SCREENSHOT=docs/console.png`` to save the page as
-the README's screenshot.
+It runs twice: with the 57 markers only, and with the shaded default mesh
+(the triangles of the MESH message, the vertices of every FRAME). Set
+``FACESTREAM_CONSOLE_SCREENSHOT=docs/console.png`` to save the page with the
+mesh as the README's screenshot.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import io
 import os
 import shutil
@@ -81,9 +84,24 @@ async def _wait(page, script: str, timeout_s: float = 20.0) -> None:
     await page.wait_for_function(script, timeout=timeout_s * 1000)
 
 
+def _with_default_mesh(model):
+    from facestream.calibration.mesh import mesh_for_model
+
+    mesh = mesh_for_model(
+        "default",
+        model.layout,
+        model.rest_positions_mm,
+        model.selected_indices,
+        model.coefficients,
+        target_vertices=3000,
+    )
+    return dataclasses.replace(model, mesh=mesh, model_id="")  # the id recomputed with it
+
+
 @pytest.mark.asyncio
-async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
-    model = build_model()
+@pytest.mark.parametrize("mesh", [False, True], ids=["markers", "shaded-mesh"])
+async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> None:
+    model = _with_default_mesh(build_model()) if mesh else build_model()
     replay = tmp_path / "session.log"
     _replay(model, replay, seconds=40.0)
     occluded_name = model.layout.names[model.selected_indices[OCCLUDED]]
@@ -137,6 +155,16 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
             h, w = shot_a.shape[:2]
             centre = (slice(h // 4, 3 * h // 4), slice(w // 4, 3 * w // 4))
             assert np.abs(shot_a[centre] - shot_b[centre]).max() > 0, "the face does not move"
+            # The shaded surface covers much of the view; the markers alone a few per cent.
+            background = np.array([0x15, 0x18, 0x1C], dtype=np.float64)
+            covered = (np.abs(shot_a - background).sum(axis=2) > 30).mean()
+            if mesh:
+                assert await page.evaluate("window.faceConsole.meshTriangles") == len(
+                    model.mesh.faces
+                )
+                assert covered > 0.10, f"the shaded mesh covers {covered:.1%} of the view"
+            else:
+                assert covered < 0.05, f"markers only, yet {covered:.1%} of the view is covered"
 
             # The occluded marker is shown as occluded (filled from the others), the
             # others as measured: one condition, read at one instant (the replay
@@ -203,7 +231,7 @@ async def test_the_console_in_headless_chromium(tmp_path: Path) -> None:
             assert plot.std() > 1.0, "the health plot is blank"
 
             target = os.environ.get("FACESTREAM_CONSOLE_SCREENSHOT")
-            if target:  # the README's picture: the whole panel, from its top
+            if target and mesh:  # the README's picture: the whole panel, from its top
                 await page.set_viewport_size({"width": 1024, "height": 960})
                 await page.eval_on_selector("aside", "panel => { panel.scrollTop = 0; }")
                 await asyncio.sleep(0.5)  # a few frames drawn at the new size
