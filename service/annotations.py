@@ -15,6 +15,10 @@ hub handles them:
   source's handler is the tap, which takes these datagrams out of each batch
   before :class:`facestream.service.ingest.Ingest` (which would count them
   as corrupt marker frames) and passes every other datagram on unchanged.
+* A replayed log's own annotation records (:class:`ReplayAnnotationTap`):
+  each is announced again just before the first record received after it,
+  so a replay sends ``/face/event`` where the session had it, and a
+  recording of the replay keeps it.
 
 :class:`AnnotationHub` does the same for both: it makes the annotation the
 current one (:meth:`facestream.service.status.ServerStats.count_annotation`,
@@ -37,14 +41,14 @@ import numpy as np
 from facestream.protocol.errors import ProtocolError, RemoteProtocolError
 from facestream.protocol.osc_input import decode_osc_event, is_osc_event
 from facestream.protocol.osc_output import encode_osc_event
-from facestream.protocol.replay_log import MAX_ANNOTATION_BYTES
+from facestream.protocol.replay_log import MAX_ANNOTATION_BYTES, LogAnnotation
 from facestream.service.logfile import LogWriter
 from facestream.service.osc_output import OscTargetSink
 from facestream.service.sinks import RecorderSink
 from facestream.service.sources import PacketHandler
 from facestream.service.status import ServerStats
 
-__all__ = ["AnnotationHub", "LslMarkerSource", "OscEventTap"]
+__all__ = ["AnnotationHub", "LslMarkerSource", "OscEventTap", "ReplayAnnotationTap"]
 
 
 class AnnotationHub:
@@ -168,6 +172,80 @@ class OscEventTap:
         keep = [i for i in range(len(payloads)) if i not in taken]
         if keep:
             self.handler.on_batch(kind, [payloads[i] for i in keep], times[keep].tolist(), source)
+
+    def warm(self) -> None:
+        self.handler.warm()
+
+    def on_source_state(self, source: str, state: str) -> None:
+        self.handler.on_source_state(source, state)
+
+
+class ReplayAnnotationTap:
+    """The handler of a replay source whose log holds annotations.
+
+    Parameters
+    ----------
+    handler : PacketHandler
+        The ingest.
+    hub : AnnotationHub
+    record_times_us : sequence of int
+        The log's records' receive times, file order (what the source plays).
+    annotations : sequence of LogAnnotation
+        The log's annotation records.
+    """
+
+    def __init__(
+        self,
+        handler: PacketHandler,
+        hub: AnnotationHub,
+        record_times_us: Sequence[int],
+        annotations: Sequence[LogAnnotation],
+    ) -> None:
+        self.handler = handler
+        self.hub = hub
+        self._times = list(record_times_us)
+        self._marks = sorted(annotations, key=lambda a: a.time_us)
+        self._next_record = 0  # of this lap (a looped replay starts over)
+        self._next_mark = 0
+
+    def on_data(self, kind: str, payload: bytes, receive_ns: int, source: str) -> None:
+        self.on_batch(kind, (payload,), receive_ns, source)
+
+    def on_batch(
+        self, kind: str, payloads: Sequence[bytes], receive_ns: int | Sequence[int], source: str
+    ) -> None:
+        # A batch is split where an annotation falls, so that each is announced
+        # just before the first record received at or after its time.
+        times, marks = self._times, self._marks
+        n = len(payloads)
+        ns = None if isinstance(receive_ns, int) else list(receive_ns)
+        start = 0
+        while start < n:
+            stop = n
+            if self._next_mark < len(marks):
+                t_us = marks[self._next_mark].time_us
+                base = self._next_record
+                for i in range(start, n):
+                    if base + i - start >= len(times) or times[base + i - start] >= t_us:
+                        stop = i
+                        break
+            if stop > start:
+                part = payloads[start:stop]
+                if ns is None:
+                    self.handler.on_batch(kind, part, receive_ns, source)
+                else:
+                    self.handler.on_batch(kind, part, ns[start:stop], source)
+                self._next_record += stop - start
+                start = stop
+            if stop < n:
+                at = receive_ns if ns is None else ns[stop]
+                self.hub.annotate(marks[self._next_mark].text, int(at), source)
+                self._next_mark += 1
+        if self._next_record >= len(times):  # the lap's end: what came after its last record
+            last = receive_ns if ns is None else ns[-1]
+            for mark in marks[self._next_mark :]:
+                self.hub.annotate(mark.text, int(last), source)
+            self._next_record = self._next_mark = 0
 
     def warm(self) -> None:
         self.handler.warm()

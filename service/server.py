@@ -39,7 +39,12 @@ from typing import TextIO
 
 from facestream.calibration.model_file import ModelFileError, RegionModelFile, load_model
 from facestream.protocol.replay_log import LogHeader
-from facestream.service.annotations import AnnotationHub, LslMarkerSource, OscEventTap
+from facestream.service.annotations import (
+    AnnotationHub,
+    LslMarkerSource,
+    OscEventTap,
+    ReplayAnnotationTap,
+)
 from facestream.service.avatar_output import AvatarOutput
 from facestream.service.blas import limit_blas_threads
 from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_web_address
@@ -268,12 +273,22 @@ class StreamServer:
         model_note = replay_model_note(spec.target, replay.header, self.model.model_id)
         if model_note is not None:
             self.say(model_note)
+        handler = self.ingest
+        if replay.annotations:  # announced again as the replay reaches them
+            handler = ReplayAnnotationTap(
+                self.ingest, self.annotations, [t for t, _p in replay.records], replay.annotations
+            )
         return ReplaySource(
-            spec, self.ingest, replay.records, kind=replay.kind, repeat=cfg.loop_replay
+            spec, handler, replay.records, kind=replay.kind, repeat=cfg.loop_replay
         )
 
     def _annotation_sources(self) -> bool:
-        return self.lsl_markers is not None or any(s.kind == "osc" for s in self.specs)
+        return (
+            self.lsl_markers is not None
+            or any(s.kind == "osc" for s in self.specs)
+            or any(isinstance(getattr(s, "handler", None), ReplayAnnotationTap)
+                   for s in self.sources)
+        )
 
     def _recorded_kind(self) -> str:
         # Sources that decode their own wire (QTM, NatNet) are recorded as v1 UDP packets.

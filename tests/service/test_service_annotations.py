@@ -178,3 +178,36 @@ def test_render_reads_only_the_span_of_an_annotation(model, tmp_path: Path) -> N
     np.testing.assert_array_equal(trial[0][0], whole[0][0][10:20])
     with pytest.raises(LogFileError, match="no annotation 'trial 7'"):
         _clips_from_log(path, model, False, "trial 7")
+
+
+# ------------------------------------------------------- a replay's own annotations
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("speed", [0, 4])
+async def test_a_replayed_log_announces_its_annotations_again(model, tmp_path: Path,
+                                                              speed: float) -> None:
+    log = tmp_path / "trials.log"
+    with LogWriter(log, dataclasses.replace(HEADER, format_version=2)) as w:
+        for i in range(120):
+            if i in (30, 90):
+                w.append_annotation(i * 8333, f"trial {i // 30}")
+            w.append(i * 8333, encode_packet(make_frame(model, i)))
+        w.append_annotation(120 * 8333, "end")
+    record = tmp_path / "again.log"
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        running_server(model, sources=[f"replay://{log}?speed={speed}"], record=str(record),
+                       status_interval=0) as srv,
+    ):
+        summary = await srv.wait_stopped()
+        await srv.wait_for_frames(120 + 3)
+    assert summary.reason == "end of replay"
+    sent = srv.datagrams
+    assert _events_sent(sent) == ["trial 1", "trial 3", "end"]
+    # Each event goes out just before the frame received after it.
+    frames_before = [i for i, d in enumerate(sent) if d.startswith(b"/face/event\0")]
+    assert [i - k for k, i in enumerate(frames_before)] == [30, 90, 120]
+    again = read_log(record)
+    assert [a.text for a in again.annotations] == ["trial 1", "trial 3", "end"]
+    assert len(again.records) == 120
