@@ -28,7 +28,10 @@ capture time, e.g. from :class:`facestream.protocol.clock.CaptureClock`):
 * ``/face/regions 3k·f`` optional, the k driver markers' displacements, mm.
 
 Other layouts: per-marker messages ``/face/marker/<name> fff``, features
-only, no bundles, any prefix. When a frame does not fit in one datagram of
+only, no bundles, any prefix, and the frame number for Pd/Max, whose numbers
+are 32-bit floats exact only to 2**24 (``OscOutputLayout.frame_number``:
+``/face/frame iii`` with its high and low 16 bits, or ``si`` with ten
+digits). When a frame does not fit in one datagram of
 ``max_datagram_bytes`` (1472, the UDP payload of a 1500-byte Ethernet MTU),
 messages are packed in order into several bundles with the same timetag, and
 a ``/face/markers`` or ``/face/regions`` message too big for any datagram is
@@ -37,10 +40,12 @@ first marker (or region) in the chunk, total count, then 3 floats per item.
 The 57-marker default layout (1024 bytes; 1196 with k = 10 regions) fits in one datagram.
 
 **Input**: ``/face/in/markers ,i(ifff)*``: frame_number, then for each marker
-its layout id and x, y, z in mm. In a bundle, the bundle's timetag is the
-capture time; a bare message is stamped with the receive time the caller
-passes. :func:`decode_osc_input` returns the same :class:`MarkerFrame` as the
-serial decoder.
+its layout id and x, y, z in mm (an int64 ``h`` frame number is accepted when
+it fits u32; doubles, float ids and another address are refused with a reason
+that says what to send). In a bundle, the bundle's timetag is the capture
+time; a bare message is stamped with the receive time the caller passes.
+:func:`decode_osc_input` returns the same :class:`MarkerFrame` as the serial
+decoder.
 """
 
 from __future__ import annotations

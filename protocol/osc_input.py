@@ -1,7 +1,11 @@
 """OSC input: ``/face/in/markers``, a marker frame sent by a bridge over OSC.
 
 ``,i(ifff)*``: frame_number, then for each marker its layout id and x, y, z
-in mm (``docs/protocol.md`` section 3.5). In a bundle, the bundle's timetag
+in mm (``docs/protocol.md`` section 3.5). The frame number may also come as
+an int64 (``,h``: python-osc sends ints >= 2**31 so) when it fits u32. The
+usual mistakes of bridges are refused with a reason in the sender's terms
+(:func:`_tag_problem`): doubles, floats where an int32 belongs (Pd and Max
+send every number as a float), another address. In a bundle, the bundle's timetag
 is the capture time; a bare message is stamped with the receive time the
 caller passes. :func:`decode_osc_input` returns the same
 :class:`~facestream.protocol.frames.MarkerFrame` as the serial decoder.
