@@ -8,24 +8,24 @@ the mesh vertices, the per-region map ``disp_selected_mm`` that OSC's
 ``/face/regions`` carries, the head RMS and the selected markers' states) at
 most ``max_rate_hz`` times a second, after the OSC datagrams of the tick have
 gone, into every client's one-message slot: the newest frame wins, and a
-message that replaces one not yet sent is counted as dropped.
-
-A second timer, every ``health_interval_s``, recomputes the health values
-(read by the next frames), re-sends the INFO when the context changed (a new
-annotation in :class:`ServerStats`, the source's state) and, when no frame
-went out since its last run (an outage), sends a HEALTH message instead, so
-the page's counters and plot go on. Each client
+message that replaces one not yet sent is counted as dropped. Each client
 has its own writer task, so a stalled browser (its TCP window full,
 ``send_bytes`` waiting) holds up nobody: neither the pipeline, which never
 awaits here, nor the other clients, nor the OSC sink, which is fed before
 this one.
 
+A second timer, every ``health_interval_s``, recomputes the health values
+(read by the next frames), re-sends the INFO when the context changed (a new
+annotation in :class:`ServerStats`, the source's state) and, when no frame
+went out since its last run (an outage), sends a HEALTH message instead, so
+the page's counters and plot go on.
+
 The server. aiohttp serves ``GET /`` (the page, package data under
-``service/web/``), ``/app.js`` and ``/panel.js``, ``/vendor/three.module.js`` (three.js from
-npm, installed by ``setup.sh`` under ``service/web/node_modules``) and
-``GET /ws`` (the WebSocket). With a token, ``/ws`` needs ``?token=...`` and
-answers 403 otherwise; the page itself holds no data. The console is
-read-only: what a browser sends is read and ignored.
+``service/web/``), ``/app.js`` and ``/panel.js``, ``/vendor/three.module.js``
+(three.js from npm, installed by ``setup.sh`` under
+``service/web/node_modules``) and ``GET /ws`` (the WebSocket). With a token,
+``/ws`` needs ``?token=...`` and answers 403 otherwise; the page itself holds
+no data. The console is read-only: what a browser sends is read and ignored.
 """
 
 from __future__ import annotations
