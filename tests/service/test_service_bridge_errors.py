@@ -122,3 +122,29 @@ def test_gaps_and_a_reset_do_not_move_the_measured_rate() -> None:
         "stream rate (device times) 200.0 Hz; matches the model's 200 Hz"
     )
     assert said == [] and monitor.note() == ""
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    ("mode", "expected"),
+    [("int", [(1 << 24) + 1]), ("split", [256, 1]), ("string", ["0016777217"])],
+)
+async def test_serve_sends_the_frame_number_as_osc_frame_number_says(
+    mode: str, expected: list[object]
+) -> None:
+    from facestream.protocol.frames import MarkerFrame
+    from facestream.protocol.marker_packet import encode_packet
+    from service_helpers import make_frame, osc_messages
+
+    model = build_model()
+    number = (1 << 24) + 1  # the first frame number a Pd float cannot hold
+    frame = make_frame(model, 3)
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        running_server(model, osc_frame_number=mode) as srv,
+    ):
+        tx = await srv.udp_sender()
+        tx.sendto(encode_packet(MarkerFrame(number, 25_000, frame.marker_ids, frame.positions_mm)))
+        await srv.wait_for_frames(1)
+    args = osc_messages(srv.datagrams[0])["/face/frame"]
+    assert args[:-1] == expected  # then the flags
