@@ -38,7 +38,8 @@ from facestream.service.recording_files import describe_log, read_log_contents
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "inspect",
-        help="print markers, rate, frames, gaps, units and layout match of marker files",
+        help="print what marker files (rate, frames, gaps, units, layout match), replay logs "
+        "(header, duration, frames, counter gaps, markers) and model files hold",
         description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
