@@ -259,6 +259,16 @@ async def test_two_clients_and_a_stalled_one_hold_up_nobody() -> None:
                 slow = max(c.sink.clients, key=lambda client: client.dropped)
                 assert slow.dropped > 0
                 assert c.sink.status().dropped >= slow.dropped
+                # New annotations while it is stalled: its INFO not yet sent is
+                # replaced by the newest, so its control messages stay few.
+                for j in range(12):
+                    srv.server.stats.count_annotation(f"trial {j}", j)
+                    await asyncio.sleep(0.1)
+                await asyncio.sleep(0.3)  # one more tick reads the last one
+                pending = [decode_console_message(m) for m in slow.control]
+                infos = [m for m in pending if isinstance(m, ConsoleInfo)]
+                assert len(infos) == 1 and len(pending) <= 2, pending
+                assert infos[0].context["annotation"] == "trial 11"
         finally:
             stalled.close()
         summary = await srv.stop()
