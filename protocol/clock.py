@@ -47,6 +47,10 @@ SLEW_S_PER_FRAME = 1e-5
 """How far the offset may rise per frame, seconds (10 µs)."""
 REBASE_JUMP_S = 0.5
 """A ``seen`` offset this much above the estimate re-bases it, seconds."""
+MAX_DRIFT_PPM = 1000.0
+"""Largest drift :class:`DriftClock` believes, ppm: crystals are within
+±100 ppm; a steeper envelope (a replay faster or slower than real time) is
+not a clock, and the running minimum is used instead."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -226,6 +230,9 @@ class DriftClock:
         # Down to the envelope: the line passes under every least-delayed
         # frame, so a frame is never placed after it was received.
         offset = float(seen.mean() - np.max(line - seen))
+        if abs(slope) * 1e6 > MAX_DRIFT_PPM:
+            self._fit = None
+            return
         self._fit = (ref, offset, slope)
         self.drift_ppm = slope * 1e6
 

@@ -90,3 +90,14 @@ def test_bad_arguments_are_the_callers_fault() -> None:
         DriftClock().host_times_s(np.array([0.5, 1.5]), now_s=1.0)
     with pytest.raises(LocalProtocolError, match="block_s > 0"):
         DriftClock(block_s=0.0)
+
+
+def test_a_slope_no_clock_has_is_not_taken_for_drift() -> None:
+    # Device time running twice as fast as the host's (a replay at speed 2).
+    clock = DriftClock()
+    dev_us = np.round(np.arange(600) * 1e6 / RATE_HZ).astype(np.int64)
+    recv_s = 10.0 + dev_us * 0.5e-6 + 0.001
+    pairs = zip(dev_us.tolist(), recv_s.tolist(), strict=True)
+    mapped = np.array([clock.host_time_s(d, r) for d, r in pairs])
+    assert clock.drift_ppm == 0.0
+    assert np.all(mapped <= recv_s)
