@@ -176,6 +176,8 @@ class LogContents:
     last_frame: int | None = None
     damage: list[str] = field(default_factory=list)
     truncated: bool = False
+    annotations: list[tuple[float, str]] = field(default_factory=list)
+    """Experiment annotations (version-2 logs): seconds from the start, text."""
 
 
 _Run = tuple[tuple[int, ...], list[int], list[int]]  # marker ids, frame numbers, device times
@@ -219,6 +221,7 @@ def read_log_contents(path: str | Path) -> LogContents:
     result = read_log(path)
     info = LogContents(Path(path), result.header, damage=list(result.errors))
     info.truncated = result.truncated
+    info.annotations = [(a.time_us * 1e-6, a.text) for a in result.annotations]
     records = result.records
     info.records = len(records)
     if records:
@@ -285,6 +288,13 @@ def describe_log(info: LogContents, *, marker_names: dict[int, str] | None = Non
             else ""
         )
     )
+    if info.annotations:
+        shown_events = ", ".join(f"{t:.3f} s {text!r}" for t, text in info.annotations[:20])
+        more = len(info.annotations) - 20
+        lines.append(
+            f"  annotations ({len(info.annotations)}): {shown_events}"
+            + (f" ... and {more} more" if more > 0 else "")
+        )
     for text in info.damage:
         lines.append(f"  damage: {text}")
     return "\n".join(lines)

@@ -141,3 +141,19 @@ def test_a_replay_of_another_models_log_says_so(tmp_path: Path) -> None:
     (tmp_path / "in.log").unlink()
     _write_log(tmp_path / "in.log", model, range(N_FRAMES), model_id=model.model_id)
     assert "recorded with model" not in _serve(tmp_path).stderr
+
+
+def test_inspect_lists_a_logs_annotations(tmp_path: Path) -> None:
+    model = build_model()
+    header = LogHeader(layout_name="face57", rate_hz=120.0, source="test", framing="udp",
+                       start_unix_ns=0, format_version=2)
+    with LogWriter(tmp_path / "s.log", header) as w:
+        for i in range(10):
+            if i == 4:
+                w.append_annotation(i * 8333, "trial 12")
+            w.append(i * 8333, encode_packet(make_frame(model, i)))
+    proc = subprocess.run([*FACESTREAM, "inspect", str(tmp_path / "s.log")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "annotations (1): 0.033 s 'trial 12'" in proc.stdout
+    assert "10 records, 10 frames" in proc.stdout and "corrupt packets" not in proc.stdout
