@@ -56,7 +56,6 @@ from facestream.service.osc_output import OscTargetSink
 from facestream.service.results import FLAG_HEAD_POSE, FLAG_HELD, BatchResult
 from facestream.service.status import LatencyRecorder, SinkStatus
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 __all__ = ["NAMES_EVERY_S", "AvatarOutput", "HeadReference", "load_rig_for_model"]
 
@@ -94,12 +93,16 @@ class HeadReference:
 
     ``relative(poses, valid)`` maps head poses (N, 7) in stream coordinates
     (position mm, quaternion w, x, y, z: head to stream) to the pose in the
-    reference frame's head coordinates: rotation ``R_ref^T R_t`` and position
-    ``R_ref^T (p_t - p_ref)``. The first valid row seen becomes the reference.
+    reference frame's head coordinates: rotation ``q_ref* q_t`` (``R_ref^T
+    R_t``) and position ``R_ref^T (p_t - p_ref)``. The first valid row seen
+    becomes the reference, and both maps are linear then: a 4 x 4 and a
+    3 x 3 matrix, so a frame costs two small products (the general rotation
+    libraries cost ten times as much on a row or two).
     """
 
     def __init__(self) -> None:
-        self._inverse: Rotation | None = None
+        self._left: NDArray[np.float64] | None = None  # q -> q_ref* q, as rows @ this
+        self._rotation = np.eye(3)  # v -> R_ref^T v, as rows @ this
         self._origin_mm = np.zeros(3)
 
     def relative(
@@ -117,15 +120,33 @@ class HeadReference:
         rows = np.flatnonzero(valid)
         if rows.size == 0:
             return pose_out, angles
-        quat_xyzw = poses[rows][:, [4, 5, 6, 3]]
-        if self._inverse is None:
-            self._inverse = Rotation.from_quat(quat_xyzw[0]).inv()
-            self._origin_mm = np.array(poses[rows[0], :3])
-        rel = self._inverse * Rotation.from_quat(quat_xyzw)
-        pose_out[rows, :3] = self._inverse.apply(poses[rows, :3] - self._origin_mm)
-        pose_out[rows, 3:] = rel.as_quat()[:, [3, 0, 1, 2]]
-        angles[rows] = rel.as_euler("YXZ")
+        if self._left is None:
+            self._set_reference(poses[rows[0]])
+        assert self._left is not None
+        q = poses[rows, 3:] @ self._left
+        pose_out[rows, 3:] = q
+        pose_out[rows, :3] = (poses[rows, :3] - self._origin_mm) @ self._rotation
+        w, x, y, z = q.T
+        # The entries of R(q) that R = R_y(yaw) R_x(pitch) R_z(roll) pins down.
+        angles[rows, 0] = np.arctan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))
+        angles[rows, 1] = np.arcsin(np.clip(2.0 * (w * x - y * z), -1.0, 1.0))
+        angles[rows, 2] = np.arctan2(2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z))
         return pose_out, angles
+
+    def _set_reference(self, pose: NDArray[np.float64]) -> None:
+        w, x, y, z = pose[3:]
+        # Left multiplication by the conjugate (w, -x, -y, -z), a linear map of q.
+        conj_left = np.array([[w, x, y, z], [-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
+        self._left = conj_left.T
+        # R(q_ref), the usual unit-quaternion formula; rows v @ R = (R^T v)^T.
+        self._rotation = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        self._origin_mm = np.array(pose[:3])
 
 
 class AvatarOutput:
