@@ -210,24 +210,34 @@ def _leaf_values(
     return values, np.column_stack([pool[iu], pool[ju]])
 
 
-def _bound(g: FloatArray, pool: NDArray[np.int64], t: int, ridge: float) -> float:
-    """Ky Fan bound of node (F, pool) with t columns left: ‖E‖² − top-t eig(Eᵀ P_U E).
+def _bounds(
+    grams: list[FloatArray], pools: list[NDArray[np.int64]], ts: list[int], ridge: float
+) -> list[float]:
+    """Ky Fan bounds of nodes (G, pool, t): ‖E‖² − top-t eig(Eᵀ P_U E), batched.
 
     With G = EᵀE and L Lᵀ = G_UU (plus a rounding-level ridge), the nonzero
     eigenvalues of Eᵀ P_U E = G_{:,U} G_UU⁻¹ G_{U,:} are those of L⁻¹ G_{U,:} G_{:,U} L⁻ᵀ.
+    Nodes whose pools have one size share one stacked Cholesky, solve and
+    eigenvalue call (the two children of a branching always do).
     """
-    x = g[:, pool]
-    kk = x[pool, :] + np.eye(pool.size) * ridge
+    if len({p.size for p in pools}) > 1:
+        return [_bounds([g], [p], [t], ridge)[0] for g, p, t in zip(grams, pools, ts, strict=True)]
+    x = np.stack([g[:, p] for g, p in zip(grams, pools, strict=True)])  # (c, n, m)
+    idx = np.stack(pools)
+    kk = np.take_along_axis(x, idx[:, :, None], axis=1) + np.eye(idx.shape[1]) * ridge
     try:
         low = np.linalg.cholesky(kk)
-        y = np.linalg.solve(low, x.T)
+        y = np.linalg.solve(low, x.transpose(0, 2, 1))
     except np.linalg.LinAlgError:
         # Numerically dependent pool columns: a pseudo-inverse square root.
         vals, vecs = np.linalg.eigh(kk)
         inv_sqrt = np.where(vals > ridge * 10, 1.0 / np.sqrt(np.maximum(vals, ridge)), 0.0)
-        y = (vecs * inv_sqrt).T @ x.T
-    ev = np.linalg.eigvalsh(y @ y.T)
-    return float(np.trace(g) - np.sum(ev[-t:]))
+        y = (vecs * inv_sqrt[:, None, :]).transpose(0, 2, 1) @ x.transpose(0, 2, 1)
+    ev = np.linalg.eigvalsh(y @ y.transpose(0, 2, 1))  # ascending
+    return [
+        float(np.trace(g) - np.sum(ev[i, -t:]))
+        for i, (g, t) in enumerate(zip(grams, ts, strict=True))
+    ]
 
 
 def _residual_search(
@@ -288,16 +298,17 @@ def _residual_search(
             pool_in = rest
         else:
             pool_in = np.asarray(cons.candidates(child_f, rest, n), dtype=np.int64)
+        kids: list[tuple[tuple[int, ...], FloatArray, NDArray[np.int64], int]] = []
         if pool_in.size >= t - 1 and (cons.trivial or cons.can_complete(child_f, pool_in, k, n)):
-            b_in = max(_bound(g_in, pool_in, t - 1, ridge), lb)
-            if b_in < thr:
-                heapq.heappush(
-                    heap, (b_in, -len(child_f), next(tie), child_f, tuple(int(v) for v in pool_in))
-                )
+            kids.append((child_f, g_in, pool_in, t - 1))
         if rest.size >= t and (cons.trivial or cons.can_complete(f, rest, k, n)):
-            b_out = max(_bound(g, rest, t, ridge), lb)
-            if b_out < thr:
-                heapq.heappush(heap, (b_out, -len(f), next(tie), f, tuple(int(v) for v in rest)))
+            kids.append((f, g, rest, t))
+        if kids:
+            bs = _bounds([x[1] for x in kids], [x[2] for x in kids], [x[3] for x in kids], ridge)
+            for (kf, _, kp, _), b in zip(kids, bs, strict=True):
+                b = max(b, lb)
+                if b < thr:
+                    heapq.heappush(heap, (b, -len(kf), next(tie), kf, tuple(int(v) for v in kp)))
     if not best.items:
         raise SelectionError("no feasible subset found within the budget")
     value, subset = best.items[0]
