@@ -273,7 +273,7 @@ class StreamServer:
         model_note = replay_model_note(spec.target, replay.header, self.model.model_id)
         if model_note is not None:
             self.say(model_note)
-        handler = self.ingest
+        handler: Ingest | ReplayAnnotationTap = self.ingest
         if replay.annotations:  # announced again as the replay reaches them
             handler = ReplayAnnotationTap(
                 self.ingest, self.annotations, [t for t, _p in replay.records], replay.annotations
