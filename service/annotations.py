@@ -219,6 +219,7 @@ class ReplayAnnotationTap:
         times, marks = self._times, self._marks
         n = len(payloads)
         ns = None if isinstance(receive_ns, int) else list(receive_ns)
+        one_ns = receive_ns if isinstance(receive_ns, int) else 0
         start = 0
         while start < n:
             stop = n
@@ -238,11 +239,11 @@ class ReplayAnnotationTap:
                 self._next_record += stop - start
                 start = stop
             if stop < n:
-                at = receive_ns if ns is None else ns[stop]
+                at = one_ns if ns is None else ns[stop]
                 self.hub.annotate(marks[self._next_mark].text, int(at), source)
                 self._next_mark += 1
         if self._next_record >= len(times):  # the lap's end: what came after its last record
-            last = receive_ns if ns is None else ns[-1]
+            last = one_ns if ns is None else ns[-1]
             for mark in marks[self._next_mark :]:
                 self.hub.annotate(mark.text, int(last), source)
             self._next_record = self._next_mark = 0
