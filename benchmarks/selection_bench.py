@@ -8,6 +8,10 @@ Compares, in one run and on the same A (3T x 57, T ≈ 10,800 frames):
 2. FSSR at k = 10 on R. Target: < 50 ms.
 3. Peak memory of each path: tracemalloc peak of Python/numpy allocations,
    and the process's ru_maxrss.
+4. With the session folder: the certified best 10 markers of session a
+   (or the certified gap at the 60 s budget), the heuristics' ratios to it,
+   and ``facestream compare`` against ``benchmarks/compare_baseline.py``
+   (see ``benchmarks/selection_bench_optimal.py``).
 
 The peer is PySensors, whose default QR path forms an m x m Q; on a
 32,400-row A that is 32,400² x 8 B ≈ 8.4 GB and runs out of memory. It is
@@ -123,6 +127,15 @@ def main() -> int:
     print(f"process peak RSS (ru_maxrss): {rss_mb:.0f} MB")
     print(f"peer: PySensors' default QR path forms an {m} x {m} Q = {q_gb:.1f} GB of float64 "
           "(out of memory on this A); not installed, figure is that arithmetic")
+    if folder.is_dir():
+        # The certified optimum at k = 10 and compare's wall time: selection_bench_optimal.py.
+        from selection_bench_optimal import command_figures, optimal_figures, training_factor
+
+        print()
+        optimal_figures(training_factor(folder))
+        if folder.with_name("b").is_dir():
+            print()
+            command_figures(folder, folder.with_name("b"))
     return 0
 
 
