@@ -19,8 +19,8 @@ a run of one). For each run it
    (:mod:`facestream.service.occlusion`); when too few remain it holds the
    last good frame;
 5. reconstructs every marker as ``rest + Cᵀ·disp_selected`` with one GEMM for
-   the whole run, and, when asked, every mesh vertex as
-   ``rest_mesh + W·disp_selected``.
+   the whole run (a live frame is a run of one), and, when asked, every mesh
+   vertex as ``rest_mesh + W·disp_selected``.
 
 The result buffers (:class:`facestream.service.results.BatchResult`) are
 reused from run to run; sinks that keep data must copy it.
@@ -52,7 +52,6 @@ __all__ = ["ArrayRun", "FramePipeline", "MarkerRun", "run_of_frame"]
 FloatArray = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
 
-_SMALL_RUN = 8  # up to this many frames, per-frame products beat one big GEMM
 
 
 class MarkerRun(Protocol):
@@ -190,6 +189,12 @@ class FramePipeline:
         self.rest_sel_mm = np.ascontiguousarray(rest[list(model.selected_indices)])
         self._rest_by_id = {mid: rest[j] for j, mid in enumerate(self.layout_ids)}
         self._ct = np.ascontiguousarray(np.asarray(model.coefficients, dtype=np.float64).T)
+        # positions (N, 3n) = [disp (N, 3k) | 1] @ [kron(Cᵀ, I3)ᵀ; rest (1, 3n)]:
+        # one GEMM straight into the (N, n, 3) output, the rest pose folded in,
+        # for a live frame and a replay's thousands alike (no transposes).
+        self._recon = np.ascontiguousarray(
+            np.vstack((np.kron(self._ct, np.eye(3)).T, rest.reshape(1, -1)))
+        )
         mesh = model.mesh
         self.has_mesh = mesh is not None and compute_mesh
         self.mesh_every_frame = bool(mesh_every_frame) and self.has_mesh
@@ -235,10 +240,13 @@ class FramePipeline:
     def _allocate(self, capacity: int) -> BatchResult:
         batch = BatchResult(capacity, self.n, self.k, self._mesh_of if self.has_mesh else None)
         self._sel = np.empty((capacity, self.k, 3))
-        # Flat buffers: a (rows, N·3) view of their head is C-contiguous for
-        # any N, as np.dot(out=) requires.
-        self._disp_t_flat = np.empty(self.k * capacity * 3)
-        self._pos_t_flat = np.empty(self.n * capacity * 3)
+        # The displacements live in the left factor of the reconstruction
+        # GEMM, [disp | 1]: each frame's (k, 3) block stays C-contiguous.
+        k3 = 3 * self.k
+        self._disp_aug = np.zeros((capacity, k3 + 1))
+        self._disp_aug[:, k3] = 1.0
+        batch.disp_selected_mm = self._disp_aug[:, :k3].reshape(capacity, self.k, 3)
+        assert np.shares_memory(batch.disp_selected_mm, self._disp_aug)
         if self.mesh_every_frame:
             lhs = np.zeros((capacity, 3, self.k + 3))
             lhs[:, 0, self.k] = lhs[:, 1, self.k + 1] = lhs[:, 2, self.k + 2] = 1.0
@@ -340,19 +348,7 @@ class FramePipeline:
             self.has_good_frame = True
         else:
             self._fill_occluded(disp, flags, n_missing, stats)
-        pos = b.positions_mm[:count]
-        if count <= _SMALL_RUN:
-            # A live frame: one small product per frame beats the transposes.
-            np.matmul(self._ct, disp, out=pos)
-        else:
-            # positions (N, n, 3) = Cᵀ·disp as one GEMM, (n, k) @ (k, N·3).
-            k3 = count * 3
-            disp_t = self._disp_t_flat[: self.k * k3].reshape(self.k, k3)
-            np.copyto(disp_t.reshape(self.k, count, 3), disp.transpose(1, 0, 2))
-            pos_t = self._pos_t_flat[: self.n * k3].reshape(self.n, k3)
-            np.dot(self._ct, disp_t, out=pos_t)
-            np.copyto(pos, pos_t.reshape(self.n, count, 3).transpose(1, 0, 2))
-        pos += self.rest_all_mm
+        np.dot(self._disp_aug[:count], self._recon, out=b.positions_mm[:count].reshape(count, -1))
         if self.mesh_every_frame:
             k3 = count * 3
             lhs = self._mesh_lhs[:count]
