@@ -152,3 +152,20 @@ async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: P
     assert not np.any(fi[:, labels.index("frame_flags")].astype(int) & FLAG_HEAD_POSE)
     assert "lip_aperture" in labels and "unobserved_LIP_LCN" in labels
     np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
+
+    # And back: the XDF replays as a log (stream-log's XDF input) with the same markers.
+    from facestream.calibration.model_file import save_model
+    from facestream.protocol.marker_packet import decode_packet
+    from facestream.service.cli import main
+    from facestream.service.logfile import read_log
+
+    model_path = tmp_path / "model.npz"
+    save_model(model_path, model)
+    back = tmp_path / "back.log"
+    assert main(["stream-log", str(path), "--model", str(model_path), "--out", str(back),
+                 "--stream", name, "--framing", "udp", "--quiet"]) == 0
+    frames_back = [decode_packet(r.payload) for r in read_log(back).records]
+    assert len(frames_back) == N_FRAMES
+    cols = [model.layout.index_of_id(i) for i in frames_back[0].marker_ids]
+    xyz = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
+    np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
