@@ -39,7 +39,9 @@ from facestream.service.pipeline import ArrayRun, FramePipeline  # noqa: E402
 from service_helpers import build_model  # noqa: E402
 
 
-def best_us(cases: dict[str, Callable[[], object]], number: int, rounds: int = 25) -> dict[str, float]:
+def best_us(
+    cases: dict[str, Callable[[], object]], number: int, rounds: int = 25
+) -> dict[str, float]:
     """Best time per call (µs) of each case, interleaved round by round (noise hits all alike)."""
     best = {name: float("inf") for name in cases}
     pc = time.perf_counter
@@ -63,39 +65,36 @@ def markers_run(model: RegionModelFile, n_frames: int) -> ArrayRun:
     return ArrayRun(ids, frames, frames * 8333, pos)
 
 
-def markers_only(model: RegionModelFile) -> None:
-    pipe = FramePipeline(model, compute_mesh=False)
+def _markers_size(pipe: FramePipeline, model: RegionModelFile, n_frames: int) -> dict[str, float]:
     ct = pipe._ct  # the pipeline's own (n, k) factor: the same product
     rest = pipe.rest_all_mm
     n, k = ct.shape
+    run = markers_run(model, n_frames)
+    disp = run.positions_mm - pipe.rest_sel_mm
+    floor: Callable[[], object]
+    plain: Callable[[], object]
+    if n_frames == 1:
+        d1 = np.ascontiguousarray(disp[0])
+        out = np.empty((n, 3))
+        floor = lambda: np.matmul(ct, d1, out=out)  # noqa: E731
+        plain = lambda: rest + ct @ d1  # noqa: E731
+    else:
+        disp_t = np.ascontiguousarray(disp.transpose(1, 0, 2).reshape(k, -1))
+        out_t = np.empty((n, n_frames * 3))
+        floor = lambda: np.dot(ct, disp_t, out=out_t)  # noqa: E731
+        plain = lambda: rest + np.einsum("nk,fkc->fnc", ct, disp)  # noqa: E731
+    number = max(20, 4000 // n_frames)
+    got = best_us({"pipe": lambda: pipe.process_batch(run), "floor": floor, "plain": plain}, number)
+    return {key: v / n_frames for key, v in got.items()}
+
+
+def markers_only(model: RegionModelFile) -> None:
+    pipe = FramePipeline(model, compute_mesh=False)
+    n, k = pipe._ct.shape
     print(f"markers only: n = {n}, k = {k}; µs per frame (best of interleaved rounds)")
     print(f"{'N':>6} {'process_batch':>14} {'preallocated':>13} {'plain':>8} {'ratio':>7}")
     for n_frames in (1, 8, 64, 512):
-        run = markers_run(model, n_frames)
-        disp = run.positions_mm - pipe.rest_sel_mm
-        if n_frames == 1:
-            d1 = np.ascontiguousarray(disp[0])
-            out = np.empty((n, 3))
-
-            def floor() -> object:
-                return np.matmul(ct, d1, out=out)
-
-            def plain() -> object:
-                return rest + ct @ d1
-        else:
-            disp_t = np.ascontiguousarray(disp.transpose(1, 0, 2).reshape(k, -1))
-            out_t = np.empty((n, n_frames * 3))
-
-            def floor() -> object:
-                return np.dot(ct, disp_t, out=out_t)
-
-            def plain() -> object:
-                return rest + np.einsum("nk,fkc->fnc", ct, disp)
-        number = max(20, 4000 // n_frames)
-        got = best_us(
-            {"pipe": lambda: pipe.process_batch(run), "floor": floor, "plain": plain}, number
-        )
-        per = {key: v / n_frames for key, v in got.items()}
+        per = _markers_size(pipe, model, n_frames)
         print(
             f"{n_frames:>6} {per['pipe']:>14.3f} {per['floor']:>13.3f} {per['plain']:>8.3f} "
             f"{per['pipe'] / per['floor']:>6.2f}x"
@@ -103,24 +102,26 @@ def markers_only(model: RegionModelFile) -> None:
     print("  (target: process_batch within 2x of the preallocated product)")
 
 
+def _mesh_size(pipe: FramePipeline, model: RegionModelFile, n_frames: int) -> dict[str, float]:
+    w_aug = pipe._w_aug
+    run = markers_run(model, n_frames)
+    lhs = np.ones((n_frames * 3, model.k + 3))
+    out = np.empty((n_frames * 3, w_aug.shape[1]))
+    return best_us(
+        {
+            "pipe": lambda: pipe.process_batch(run),
+            "gemm": lambda: np.dot(lhs, w_aug, out=out),
+        },
+        max(5, 400 // n_frames),
+        rounds=9,
+    )
+
+
 def mesh(vertices: int) -> None:
     model = build_model(mesh_vertices=vertices)
     pipe = FramePipeline(model, mesh_every_frame=True)
-    w_aug = pipe._w_aug
-    k3 = model.k + 3
     for n_frames in (1, 64):
-        run = markers_run(model, n_frames)
-        lhs = np.ones((n_frames * 3, k3))
-        out = np.empty((n_frames * 3, w_aug.shape[1]))
-        number = max(5, 400 // n_frames)
-        got = best_us(
-            {
-                "pipe": lambda: pipe.process_batch(run),
-                "gemm": lambda: np.dot(lhs, w_aug, out=out),
-            },
-            number,
-            rounds=9,
-        )
+        got = _mesh_size(pipe, model, n_frames)
         fps = n_frames / (got["pipe"] * 1e-6)
         gemm_fps = n_frames / (got["gemm"] * 1e-6)
         print(
