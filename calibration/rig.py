@@ -13,12 +13,22 @@ small ridge ``lambda`` (``regularization_mm2``) picks the smaller of two
 explanations when antagonist shapes (``eyeBlinkLeft``/``eyeWideLeft``) could
 cancel, so they are not both driven.
 
+Optional temporal smoothing adds ``mu ||w - w_prev||^2`` (``smoothing_mm2``),
+pulling each frame toward the previous frame's weights: marker noise that
+flickers a weight from frame to frame is damped, and a held pose converges
+to the unsmoothed weights (at a fixed point ``w = w_prev`` the term
+vanishes). The pull is a lag: a step settles within a few frames when
+``mu`` is a fraction of a shape's ``||field||^2`` (the default rig's shapes
+have 5 to 900 mm^2, jawOpen 13,500; ``mu`` = 10 to 50 mm^2 damps most).
+
 Cost. Only the shapes the markers can see enter the solve (the gaze and
 tongue shapes have zero fields and always come out 0). The normal equations
 are factored once: with ``G = B^T B + lambda I = L L^T``, the objective equals
 ``||L^T w - L^{-1} B^T d||^2`` up to a constant, so a frame costs one
 (S x 3n) product and an NNLS on the small square system ``L^T`` (S x S)
-instead of on the tall 3n x S one.
+instead of on the tall 3n x S one. With smoothing, ``G`` gains ``mu I`` and
+the right side ``mu L^{-1} w_prev`` (one S x S product a frame); each
+smoothing value's factors are computed once and kept.
 
 The file is a NumPy ``.npz`` read with ``allow_pickle=False`` (numeric arrays
 plus a one-element str array ``metadata`` holding JSON), written atomically;
@@ -173,18 +183,35 @@ class Rig:
         out = self.solve_displacements(m - rest)
         return out[0:1] if single else out
 
-    def solve_displacements(self, disp_mm: FloatArray) -> FloatArray:
+    def solve_displacements(
+        self,
+        disp_mm: FloatArray,
+        *,
+        smoothing_mm2: float = 0.0,
+        previous: FloatArray | None = None,
+    ) -> FloatArray:
         """Weights of marker displacements: the lean per-frame entry point.
 
         No checks beyond numpy's: the caller hands finite (N, n, 3) mm
         displacements from the rig's rest pose (the service's own arrays).
+
+        Parameters
+        ----------
+        disp_mm : ndarray, shape (N, n, 3)
+        smoothing_mm2 : float
+            Temporal smoothing ``mu`` (>= 0; 0, the default, is none): each
+            frame is pulled toward the weights of the frame before it.
+        previous : ndarray, shape (S,), optional
+            The weights of the frame before the first (default zeros); a
+            stream passes its last frame's weights.
 
         Returns
         -------
         ndarray, shape (N, S), in [0, 1]
         """
         solver: _Solver = object.__getattribute__(self, "_solver")
-        return solver.solve(np.asarray(disp_mm, dtype=np.float64).reshape(len(disp_mm), -1))
+        flat = np.asarray(disp_mm, dtype=np.float64).reshape(len(disp_mm), -1)
+        return solver.solve(flat, smoothing_mm2, previous)
 
     def save(self, path: str | Path) -> None:
         """Write the rig file atomically (temporary file, fsync, rename)."""
@@ -282,16 +309,11 @@ def _validate(rig: Rig, source: str) -> None:
         raise RigFileError(f"{source}: regularization_mm2 must be >= 0, got {lam!r}")
 
 
-class _Solver:
-    """The factored NNLS of one rig (see the module docstring)."""
+class _Factors:
+    """``L^T``, ``L^-1 B^T`` and ``mu L^-1`` of ``G = B^T B + (lambda + mu) I = L L^T``."""
 
-    def __init__(self, displacements_mm: FloatArray, regularization_mm2: float) -> None:
-        s = displacements_mm.shape[0]
-        basis = displacements_mm.reshape(s, -1).T  # (3n, S)
-        self.n_shapes = s
-        self.seen = np.flatnonzero(np.any(basis != 0.0, axis=0))
-        b = basis[:, self.seen]
-        gram = b.T @ b + regularization_mm2 * np.eye(len(self.seen))
+    def __init__(self, b: FloatArray, ridge_mm2: float, smoothing_mm2: float) -> None:
+        gram = b.T @ b + (ridge_mm2 + smoothing_mm2) * np.eye(b.shape[1])
         try:
             lower = cholesky(gram, lower=True)
             diag = np.abs(np.diag(lower))
@@ -304,12 +326,45 @@ class _Solver:
             ) from None
         self.upper = np.ascontiguousarray(lower.T)  # L^T, (S', S')
         self.project = np.ascontiguousarray(solve_triangular(lower, b.T, lower=True))  # L^-1 B^T
+        inv_lower = solve_triangular(lower, np.eye(b.shape[1]), lower=True)
+        self.pull = np.ascontiguousarray(smoothing_mm2 * inv_lower)  # mu L^-1
 
-    def solve(self, disp_flat: FloatArray) -> FloatArray:
-        out = np.zeros((disp_flat.shape[0], self.n_shapes))
-        rhs = disp_flat @ self.project.T  # (N, S')
-        seen_out = np.empty((disp_flat.shape[0], len(self.seen)))
-        for t in range(disp_flat.shape[0]):
-            seen_out[t] = nnls(self.upper, rhs[t])[0]
+
+class _Solver:
+    """The factored NNLS of one rig (see the module docstring)."""
+
+    def __init__(self, displacements_mm: FloatArray, regularization_mm2: float) -> None:
+        s = displacements_mm.shape[0]
+        basis = displacements_mm.reshape(s, -1).T  # (3n, S)
+        self.n_shapes = s
+        self.seen = np.flatnonzero(np.any(basis != 0.0, axis=0))
+        self._b = basis[:, self.seen]
+        self._ridge_mm2 = regularization_mm2
+        self._factors = {0.0: _Factors(self._b, regularization_mm2, 0.0)}
+
+    def factors(self, smoothing_mm2: float) -> _Factors:
+        mu = float(smoothing_mm2)
+        found = self._factors.get(mu)
+        if found is None:
+            if not (math.isfinite(mu) and mu >= 0):
+                raise ValueError(f"smoothing_mm2 must be >= 0, got {smoothing_mm2!r}")
+            found = self._factors[mu] = _Factors(self._b, self._ridge_mm2, mu)
+        return found
+
+    def solve(
+        self, disp_flat: FloatArray, smoothing_mm2: float, previous: FloatArray | None
+    ) -> FloatArray:
+        f = self.factors(smoothing_mm2)
+        n = disp_flat.shape[0]
+        out = np.zeros((n, self.n_shapes))
+        rhs = disp_flat @ f.project.T  # (N, S')
+        seen_out = np.empty((n, len(self.seen)))
+        if smoothing_mm2 == 0.0:
+            for t in range(n):
+                seen_out[t] = nnls(f.upper, rhs[t])[0]
+        else:  # each frame pulled toward the clipped weights of the one before
+            last = np.zeros(len(self.seen)) if previous is None else previous[self.seen]
+            for t in range(n):
+                last = seen_out[t] = np.minimum(nnls(f.upper, rhs[t] + f.pull @ last)[0], 1.0)
         out[:, self.seen] = np.minimum(seen_out, 1.0)
         return out

@@ -126,3 +126,37 @@ def test_dependent_shapes_without_regularization_are_refused(rig: Rig) -> None:
             layout_name=rig.layout_name,
             regularization_mm2=0.0,
         )
+
+
+def test_smoothing_damps_noise_flicker_and_settles_on_the_unsmoothed_pose(rig: Rig) -> None:
+    rng = np.random.default_rng(21)
+    w = np.zeros(52)
+    w[ARKIT_NAMES.index("jawOpen")] = 0.6
+    w[ARKIT_NAMES.index("mouthSmileLeft")] = 0.4
+    disp = rig.displacements(np.tile(w, (300, 1))) + rng.normal(0.0, 0.2, (300, rig.n_markers, 3))
+    plain = rig.solve_displacements(disp)
+    np.testing.assert_array_equal(rig.solve_displacements(disp, smoothing_mm2=0.0), plain)
+    smooth = rig.solve_displacements(disp, smoothing_mm2=50.0)
+    flicker = [float(np.abs(np.diff(x[100:], axis=0)).mean()) for x in (plain, smooth)]
+    assert flicker[1] < 0.4 * flicker[0]
+    assert float(np.abs(smooth[100:] - w).mean()) < float(np.abs(plain[100:] - w).mean())
+    # A step from rest lags, then settles where the unsmoothed solve is.
+    assert np.abs(smooth[0] - w).max() > 0.1
+    assert np.abs(smooth[100:].mean(axis=0) - w).max() < 0.05  # NNLS keeps a noise bias
+    assert smooth.min() >= 0.0 and smooth.max() <= 1.0
+
+
+def test_smoothing_continues_from_the_previous_weights(rig: Rig) -> None:
+    w = np.zeros(52)
+    w[ARKIT_NAMES.index("browInnerUp")] = 0.7
+    disp = rig.displacements(np.tile(w, (4, 1)))
+    # Split in two calls, the second told where the first ended: the same as one call.
+    whole = rig.solve_displacements(disp, smoothing_mm2=30.0)
+    first = rig.solve_displacements(disp[:2], smoothing_mm2=30.0)
+    second = rig.solve_displacements(disp[2:], smoothing_mm2=30.0, previous=first[-1])
+    np.testing.assert_allclose(np.vstack([first, second]), whole, atol=1e-12)
+    # Already at the pose: no lag.
+    held = rig.solve_displacements(disp[:1], smoothing_mm2=30.0, previous=w)
+    np.testing.assert_allclose(held[0], w, atol=1e-3)  # the ridge alone moves it
+    with pytest.raises(ValueError, match="smoothing_mm2 must be >= 0, got -1.0"):
+        rig.solve_displacements(disp, smoothing_mm2=-1.0)
