@@ -375,8 +375,9 @@ class UdpSource:
     Each wake-up of the loop drains what the socket holds (up to
     ``max_batch``) and hands it to the handler as one batch, as the serial
     source does with a chunk. The kernel's drop counter (SO_MEMINFO, Linux)
-    is read after each wake-up, on every status tick (:meth:`refresh_drops`)
-    and when the source stops, into ``kernel_drops`` and the server's stats.
+    is read on every status tick (:meth:`refresh_drops`), after a wake-up
+    that found a backlog (``max_batch`` datagrams) and when the source
+    stops, into ``kernel_drops`` and the server's stats.
     """
 
     def __init__(
@@ -442,10 +443,12 @@ class UdpSource:
             return
         payloads: list[bytes] = []
         allowed = self.allowed_senders
+        backlog = True  # read max_batch datagrams: the buffer may have overflowed
         for _ in range(self.max_batch):
             try:
                 data, addr = sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
+                backlog = False
                 break
             except OSError:
                 self.errors += 1
@@ -456,7 +459,8 @@ class UdpSource:
             payloads.append(data)
         if payloads:
             self.handler.on_batch(self.kind, payloads, time.perf_counter_ns(), self.name)
-        self.refresh_drops()
+        if backlog:  # a live stream's wake-ups pay no syscall for the counter
+            self.refresh_drops()
 
     def refresh_drops(self) -> None:
         """Read the kernel's count of datagrams dropped for a full receive buffer."""
