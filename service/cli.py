@@ -44,7 +44,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "regions",
         "write PNG maps of a model's independent regions and its error-vs-k curve",
     ),
-    ("stream-log", "stream_log", "write a replay log of the selected markers from a C3D session"),
+    (
+        "stream-log",
+        "stream_log",
+        "write a replay log of the selected markers from a C3D session or an XDF recording",
+    ),
     (
         "serve",
         "serve",

@@ -66,7 +66,7 @@ class StreamLogError(CommandError, ValueError):
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "stream-log",
-        help="write a replay log of the selected markers from a C3D session",
+        help="write a replay log of the selected markers from a C3D session or an XDF recording",
         description=plain_text(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
