@@ -25,6 +25,13 @@ its frame's device time, so a replay paces the frames exactly as captured.
 With ``--framing serial`` each record holds one COBS frame with its 0x00
 delimiter; with ``--framing udp`` one bare packet (a datagram).
 
+Other inputs (``service/commands/stream_log_inputs.py``): ``recording.xdf``, a
+LabRecorder session, converts its mocap stream (``--stream NAME``, default the
+only MoCap stream; channel markers matched to the layout) and keeps its
+Markers streams as annotations; a replay log ``.log`` is cut. ``--annotation
+TEXT`` keeps the span from that annotation to the next (``docs/loading.md``
+section 8).
+
 Example::
 
     facestream stream-log --model model.npz --input data/synth/b \\
