@@ -163,6 +163,8 @@ class AvatarOutput:
         datagrams: the Live Link Face ones too.)
     vmc_head : bool
         Also send the head pose to the VMC receivers.
+    smoothing_mm2 : float
+        Temporal smoothing of the weights (:meth:`Rig.solve_displacements`).
     prefix : str
         Address prefix of ``/face/blend``.
     bundles : bool
@@ -180,6 +182,7 @@ class AvatarOutput:
         blend_targets: list[OscTargetSink],
         livelink_targets: list[OscTargetSink] | None = None,
         vmc_head: bool = False,
+        smoothing_mm2: float = 0.0,
         prefix: str = "/face",
         bundles: bool = True,
         wall_clock_s: Callable[[], float] = time.time,
@@ -192,6 +195,7 @@ class AvatarOutput:
         self.livelink_targets = livelink_targets or []
         self.livelink: LiveLinkFaceEncoder | None = None
         self.vmc_head = bool(vmc_head)
+        self.smoothing_mm2 = float(smoothing_mm2)
         self.head = HeadReference()
         self._last_head_rad = np.zeros(3)
         if self.livelink_targets:
@@ -245,6 +249,7 @@ class AvatarOutput:
             blend_targets=blend,
             livelink_targets=livelink,
             vmc_head=config.vmc_head,
+            smoothing_mm2=config.rig_smoothing,
             prefix=config.osc_prefix,
             bundles=config.osc_bundles,
         )
@@ -260,7 +265,11 @@ class AvatarOutput:
         out = np.empty((n, self.rig.n_shapes))
         live = np.flatnonzero(~held)
         if len(live):
-            out[live] = self.rig.solve_displacements(batch.positions_mm[live] - self.rest_mm)
+            out[live] = self.rig.solve_displacements(
+                batch.positions_mm[live] - self.rest_mm,
+                smoothing_mm2=self.smoothing_mm2,
+                previous=self._last_weights,
+            )
         last = self._last_weights
         for i in range(n):
             if held[i]:

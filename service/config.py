@@ -158,6 +158,8 @@ OPTION_RANGES: dict[str, OptionRange] = {
     # Slower than 1/100 turns a minute of log into more than an hour and a half.
     "speed": OptionRange(0.01, 1000.0, special=0.0, special_meaning="as fast as possible"),
     "loop_replay": OptionRange(1, 1_000_000, integer=True),
+    # The blendshape solve's temporal smoothing (docs/rig.md); 0 is none.
+    "rig_smoothing": OptionRange(0.0, 1e6, "mm^2"),
 }
 
 
@@ -270,6 +272,8 @@ class ServeConfig:
         Blendshape rig file (``.npz``); default the rig authored for the model's layout.
     vmc_head : bool
         Also send the head pose to the ``vmc`` receivers (``/VMC/Ext/Bone/Pos Head``).
+    rig_smoothing : float
+        Temporal smoothing of the blendshape weights, mm^2 (0: none; docs/rig.md).
 
     Every numeric field has a range, :data:`OPTION_RANGES`; :meth:`validate`
     checks them and the rest.
@@ -311,6 +315,7 @@ class ServeConfig:
     blend: bool = False
     rig: str | None = None
     vmc_head: bool = False
+    rig_smoothing: float = 0.0
     config: str | None = field(default=None, compare=False)
 
     def validate(self) -> ServeConfig:

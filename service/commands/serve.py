@@ -233,6 +233,13 @@ def register(subparsers: Any) -> None:
         help="also send the head pose to --vmc (/VMC/Ext/Bone/Pos Head, relative to the "
         "first tracked frame)",
     )
+    _add_ranged(
+        p,
+        "rig_smoothing",
+        "temporal smoothing of the blendshape weights, mm^2 (default 0: none; 10-50 damps "
+        "marker noise)",
+        metavar="MM2",
+    )
     p.set_defaults(func=run)
 
 

@@ -121,3 +121,23 @@ def test_livelink_packets_carry_the_solved_weights() -> None:
     values = struct.unpack_from(">61f", packet, pos + 17)
     np.testing.assert_allclose(values[:52], expected, atol=1e-6)
     assert parse_livelink_target("127.0.0.2") == ("127.0.0.2", 11111)
+
+
+def test_rig_smoothing_chains_across_batches_and_is_a_ranged_option() -> None:
+    model = build_model(head=())
+    rig = default_rig(model.layout)
+    out = AvatarOutput(model, rig, vmc_targets=[], blend_targets=[], smoothing_mm2=40.0)
+    pipeline = FramePipeline(model)
+    got, disp = [], []
+    for i in range(12):  # one frame a batch, as a live stream delivers them
+        batch = pipeline.process_frame(make_frame(model, i))
+        disp.append(batch.positions_mm[0] - model.rest_positions_mm)
+        got.append(out.weights_of(batch)[0])
+    want = rig.solve_displacements(np.stack(disp), smoothing_mm2=40.0)
+    np.testing.assert_allclose(np.stack(got), want, atol=1e-12)
+    assert np.abs(want - rig.solve_displacements(np.stack(disp))).max() > 0.01  # it smooths
+    config = ServeConfig(model="m", source=("udp://127.0.0.1:9",), vmc=("127.0.0.1",),
+                         rig_smoothing=40.0).validate()
+    assert AvatarOutput.from_config(config, model, latency=None).smoothing_mm2 == 40.0
+    with pytest.raises(ConfigError, match="rig_smoothing must be in 0..1e\\+06 mm\\^2, got -1"):
+        ServeConfig(model="m", source=("udp://127.0.0.1:9",), rig_smoothing=-1.0).validate()
