@@ -327,7 +327,7 @@ class FramePipeline:
             inp = np.concatenate((inp, np.full((count, 1, 3), np.nan)), axis=1)
             finite = False
         sel = self._sel[:count]
-        np.take(inp, mapping.sel_rows, axis=1, out=sel)
+        inp.take(mapping.sel_rows, axis=1, out=sel)
         flags = b.flags[:count]
         flags[:] = 0
         if mapping.head_rows.size >= 3:
@@ -413,7 +413,7 @@ class FramePipeline:
         says the whole run is finite (nothing to mask). Returns the number
         of frames that got one.
         """
-        head = np.take(inp, mapping.head_rows, axis=1)  # (N, h, 3)
+        head = inp.take(mapping.head_rows, axis=1)  # (N, h, 3)
         usable: NDArray[np.bool_] | None = None  # every reference marker observed
         if not (finite or np.isfinite(head.sum())):
             usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
