@@ -220,7 +220,10 @@ def _event_head(prefix: str) -> bytes:
 
 def is_osc_event(datagram: bytes | bytearray | memoryview, *, prefix: str = "/face") -> bool:
     """Whether a datagram is a bare ``/face/in/event`` message (its address only: cheap)."""
-    return bytes(datagram[:64]).startswith(_event_head(prefix))
+    head = _event_head(prefix)
+    if isinstance(datagram, bytes):
+        return datagram.startswith(head)
+    return bytes(datagram[: len(head)]) == head
 
 
 def decode_osc_event(datagram: bytes | bytearray | memoryview, *, prefix: str = "/face") -> str:

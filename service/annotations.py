@@ -101,9 +101,10 @@ class AnnotationHub:
         self.stats.count_annotation(text, time_us)
         self.say(f"annotation {text!r} from {source}", key="annotation")
         recorder = self.recorder
-        if recorder is not None and isinstance(recorder.writer, LogWriter):
+        writer = recorder.writer if recorder is not None else None
+        if isinstance(writer, LogWriter) and not writer.closed:  # closed: the server stops
             try:
-                recorder.writer.append_annotation(time_us, text)
+                writer.append_annotation(time_us, text)
                 self.recorded += 1
             except Exception as exc:  # a full disk costs the annotation, not the stream
                 self._error(f"annotation not recorded: {type(exc).__name__}: {exc}")
