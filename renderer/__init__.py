@@ -23,6 +23,7 @@ renderer.shaders: the GLSL sources; renderer.topology: ``vertex_one_rings``,
 ``locality_order``
 renderer.video: ``open_writer``, ``Mp4Writer``, ``PngFolderWriter``, ``ArrayWriter``
 renderer.region_view: ``render_region_views``, ``model_mesh``
+renderer.gltf_export: ``face_gltf``, ``write_face_glb``, ``MorphSet`` (pygltflib; no GL)
 """
 
 if not __name__.startswith("facestream."):
