@@ -136,6 +136,11 @@ def main() -> int:
         if folder.with_name("b").is_dir():
             print()
             command_figures(folder, folder.with_name("b"))
+    # CPQR at 50k, 1M and 3M rows; the streaming calibrate's memory on 1,000 files.
+    from selection_bench_scale import main as scale_figures
+
+    print()
+    scale_figures([])
     return 0
 
 

@@ -1,0 +1,245 @@
+"""Benchmark: the selection pipeline at scale (part of ``selection_bench.py``).
+
+Two figures, each beside its baseline in the same run:
+
+1. CPQR against scipy's ``qr(A, pivoting=True)`` (LAPACK dgeqp3 on all of A)
+   at 50k, 1M and 3M rows of a synthetic face-like A (rank-14 signal plus
+   noise, 57 columns): the project factors R of A in row blocks (the Gram
+   pass) and pivots the 57 x 57 R. Pivots must be identical. The Gram pass
+   itself is timed three ways: numpy's ``A.T @ A`` on one buffer (numpy hands
+   that to BLAS dsyrk, one triangle), ``scipy.linalg.blas.dsyrk``, and a
+   dgemm on two buffers (both triangles).
+2. The streaming calibrate (:mod:`facestream.calibration.gram`) on a corpus
+   of synthetic sentence files generated in a temporary folder (default
+   1,000 files, about 350k frames): peak memory of the process (traced numpy
+   allocations and ru_maxrss) and of the worker processes, at a tenth of the
+   corpus and at all of it, beside the size A itself would have.
+
+Run: ``.venv/bin/python benchmarks/selection_bench_scale.py [--files N] [--rows R,R,R]``.
+Prints figures; no pass/fail. The corpus is deleted afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import tempfile
+import time
+import tracemalloc
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+from scipy.linalg.blas import dsyrk
+
+N_MARKERS = 57
+# The spline fill: the default per-file gap model (recording_fill) costs ~1 s a
+# file here, the same in both paths, and is not what is measured.
+LOAD = {"gap_fill": "spline"}
+
+
+def _best(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
+    out = fn()
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _face_like(m: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = np.empty((m, N_MARKERS))
+    mix = rng.normal(size=(14, N_MARKERS)) * 5
+    for start in range(0, m, 1 << 18):  # built in blocks: no second m x n temporary
+        stop = min(m, start + (1 << 18))
+        a[start:stop] = rng.normal(size=(stop - start, 14)) @ mix
+        a[start:stop] += 0.2 * rng.normal(size=(stop - start, N_MARKERS))
+    return a
+
+
+def cpqr_scaling(rows: Sequence[int] = (50_000, 1_000_000, 3_000_000)) -> None:
+    """Print CPQR against scipy's dgeqp3, and the Gram pass three ways, per row count."""
+    from facestream.calibration.selection import select, triangular_factor
+
+    w = 12
+    print("CPQR of A (m x 57), project (R by the Gram pass, then dgeqp3 on R) against scipy")
+    print(
+        f"{'rows':>{w}}{'scipy (s)':>{w}}{'project (s)':>{w}}{'ratio':>8}{'pivots':>10}"
+        f"{'A.T@A (s)':>{w}}{'dsyrk (s)':>{w}}{'dgemm (s)':>{w}}{'GFlop/s':>9}"
+    )
+    for m in rows:
+        a = _face_like(m)
+        b = a.copy()  # a second buffer: A.T @ B cannot use syrk
+        rep = 3 if m <= 100_000 else 1
+        t_scipy, piv = _best(lambda: sla.qr(a, mode="r", pivoting=True)[1], rep)
+        t_proj, sel = _best(lambda: select("cpqr", triangular_factor(a), N_MARKERS).indices, rep)
+        same = tuple(int(i) for i in piv) == tuple(sel)
+        t_syrk_np, _ = _best(lambda: a.T @ a, rep + 1)
+        t_syrk_sp, _ = _best(lambda: dsyrk(1.0, a.T, trans=0), rep + 1)
+        t_gemm, _ = _best(lambda: a.T @ b, rep + 1)
+        gflops = m * N_MARKERS * (N_MARKERS + 1) / t_syrk_np / 1e9  # one triangle
+        print(
+            f"{m:>{w},}{t_scipy:>{w}.4f}{t_proj:>{w}.4f}{t_scipy / t_proj:>7.1f}x"
+            f"{'same' if same else 'DIFFER':>10}{t_syrk_np:>{w}.4f}{t_syrk_sp:>{w}.4f}"
+            f"{t_gemm:>{w}.4f}{gflops:>9.1f}"
+        )
+        del a, b
+    print(
+        "  A.T@A: numpy on one buffer (BLAS dsyrk inside numpy); dsyrk: scipy.linalg.blas "
+        "(scipy's own OpenBLAS); dgemm: A.T @ B, two buffers, both triangles"
+    )
+
+
+def _rss_mb(who: int) -> float:
+    return resource.getrusage(who).ru_maxrss / 1024
+
+
+def _workers_peak_mb() -> float:
+    """Largest VmHWM (peak RSS) among this process's descendants (the pool's workers).
+
+    They are children of the forkserver, not of this process, so
+    RUSAGE_CHILDREN does not see them; /proc does (Linux).
+    """
+    parent: dict[int, int] = {}
+    hwm: dict[int, float] = {}
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(
+                line.split(":", 1) for line in status.read_text().splitlines() if ":" in line
+            )
+        except OSError:
+            continue
+        pid = int(status.parent.name)
+        parent[pid] = int(fields.get("PPid", "0").strip() or 0)
+        hwm[pid] = float(fields.get("VmHWM", "0 kB").split()[0]) / 1024
+    me = os.getpid()
+    best = 0.0
+    for pid in parent:
+        p, seen = parent.get(pid, 0), 0
+        while p and p != me and seen < 64:
+            p, seen = parent.get(p, 0), seen + 1
+        if p == me and pid != me:
+            best = max(best, hwm.get(pid, 0.0))
+    return best
+
+
+def _stream_fit(files: Sequence[Path]) -> tuple[float, int, int, float, Any]:
+    """Streaming calibrate: stream, rest pose, fit.
+
+    Returns seconds, traced peak bytes, frames, the workers' peak RSS (MB), the estimator.
+    """
+    from facestream.calibration.gram import MomentSum, stream_sentences
+    from facestream.calibration.layout import default_layout
+    from facestream.calibration.recordings import estimate_rest_pose
+    from facestream.calibration.regions import KinematicRegions
+
+    layout = default_layout()
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    acc = MomentSum(layout.n_markers)
+    heads = []
+    workers_mb = 0.0
+    for i, s in enumerate(stream_sentences(files, layout, load_kwargs=LOAD)):
+        acc.add(s.moments)
+        heads.append(s.head)
+        if i % 50 == 0 or i == len(files) - 1:
+            workers_mb = max(workers_mb, _workers_peak_mb())
+    rest = estimate_rest_pose(heads)
+    est = KinematicRegions(k=10).fit(acc.gram(rest), rest_positions_mm=rest, marker_ids=layout.ids)
+    elapsed = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return elapsed, peak, acc.n_frames_used, workers_mb, est
+
+
+def _in_memory_fit(files: Sequence[Path]) -> tuple[float, int, Any]:
+    """The in-memory path on the same files: load all, stack A, fit. (s, traced peak, est)."""
+    from facestream.calibration.layout import default_layout
+    from facestream.calibration.recordings import estimate_rest_pose, load_recording
+    from facestream.calibration.regions import KinematicRegions
+
+    layout = default_layout()
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    recs = [load_recording(p, layout, **LOAD) for p in files]
+    rest = estimate_rest_pose(recs)
+    est = KinematicRegions(k=10).fit(recs, rest_positions_mm=rest, marker_ids=layout.ids)
+    elapsed = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return elapsed, peak, est
+
+
+def streaming_memory(n_files: int = 1000) -> None:
+    """Print the streaming calibrate's peak memory on a generated corpus of ``n_files``."""
+    from facestream.calibration.recordings import sentence_files
+    from facestream.calibration.synth import write_sessions
+
+    with tempfile.TemporaryDirectory(prefix="facestream_corpus_") as tmp:
+        t0 = time.perf_counter()
+        write_sessions(tmp, seed=11, sessions=("corpus",), n_sentences=n_files)
+        files = sentence_files(Path(tmp) / "corpus")
+        t_gen = time.perf_counter() - t0
+        print()
+        print(
+            f"streaming calibrate on {len(files)} generated sentence files "
+            f"(generated in {t_gen:.0f} s, deleted afterwards)"
+        )
+        tenth = files[: max(1, len(files) // 10)]
+        rows = []
+        for part in (tenth, files):
+            t, peak, frames, workers_mb, est = _stream_fit(part)
+            a_mb = 3 * frames * N_MARKERS * 8 / 1e6
+            rows.append(
+                (f"streaming, {len(part)} files", frames, t, peak / 1e6, workers_mb, a_mb, est)
+            )
+        t_mem, peak_mem, est_mem = _in_memory_fit(tenth)
+        frames_tenth = rows[0][1]
+        rows.insert(
+            1,
+            (
+                f"in memory, {len(tenth)} files",
+                frames_tenth,
+                t_mem,
+                peak_mem / 1e6,
+                float("nan"),
+                3 * frames_tenth * N_MARKERS * 8 / 1e6,
+                est_mem,
+            ),
+        )
+        print(
+            f"{'':<26}{'frames':>10}{'time (s)':>10}{'traced peak (MB)':>18}"
+            f"{'worker peak RSS (MB)':>22}{'A is (MB)':>11}"
+        )
+        for what, frames, t, peak_mb, w_mb, a_mb, _ in rows:
+            print(f"{what:<26}{frames:>10,}{t:>10.1f}{peak_mb:>18.1f}{w_mb:>22.0f}{a_mb:>11.1f}")
+        same = rows[0][-1].selected_ids_ == est_mem.selected_ids_
+        print(f"  same selection streaming and in memory ({len(tenth)} files): {same}")
+        print(f"  selected on all files (k=10, layout ids): {list(rows[-1][-1].selected_ids_)}")
+        print(
+            f"  this process's peak RSS (ru_maxrss) {_rss_mb(resource.RUSAGE_SELF):.0f} MB, "
+            "including the CPQR runs above; traced peak = numpy/Python allocations of the "
+            "calibrate: one window of results plus the rest-pose frames (first 250 ms of "
+            "each file, kept for the median)"
+        )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--files", type=int, default=1000, help="corpus size (sentence files)")
+    p.add_argument("--rows", default="50000,1000000,3000000", help="row counts for CPQR")
+    args = p.parse_args(argv)
+    cpqr_scaling([int(r) for r in args.rows.split(",") if r])
+    if args.files > 0:
+        streaming_memory(args.files)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
