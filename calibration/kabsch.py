@@ -54,11 +54,11 @@ This module imports numpy only: the online service uses it too.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from facestream.calibration.horn_maps import KEY_MAP, OUTER_MAP, OUTER_OFFSET, ROTATION_T_MAP
 from facestream.calibration.rigid_qcp import solve_one
 from numpy.typing import ArrayLike, NDArray
 
@@ -83,67 +83,6 @@ class KabschError(ValueError):
     """The point sets cannot determine a rigid transform (too few, collinear, NaN)."""
 
 
-# --------------------------------------------------------------------------
-# the constant linear maps of Horn's method, built from their formulas
-
-
-def _key_matrix(s: FloatArray) -> FloatArray:
-    """Horn's 4 x 4 key matrix of a cross-covariance ``s[i, j] = sum a_i b_j``."""
-    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = s
-    return np.array(
-        [
-            [xx + yy + zz, yz - zy, zx - xz, xy - yx],
-            [yz - zy, xx - yy - zz, xy + yx, zx + xz],
-            [zx - xz, xy + yx, -xx + yy - zz, yz + zy],
-            [xy - yx, zx + xz, yz + zy, -xx - yy + zz],
-        ]
-    )
-
-
-def _rotation_of(q: FloatArray) -> FloatArray:
-    """The rotation of a unit quaternion ``(w, x, y, z)``: a quadratic form in q."""
-    w, x, y, z = q
-    return np.array(
-        [
-            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
-        ]
-    )
-
-
-def _outer_of_rotation(r: FloatArray) -> FloatArray:
-    """``4 q q^T`` of a rotation ``r = R(q)``: affine in r (Shepperd 1978)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
-    return np.array(
-        [
-            [1 + r00 + r11 + r22, r21 - r12, r02 - r20, r10 - r01],
-            [r21 - r12, 1 + r00 - r11 - r22, r01 + r10, r02 + r20],
-            [r02 - r20, r01 + r10, 1 - r00 + r11 - r22, r12 + r21],
-            [r10 - r01, r02 + r20, r12 + r21, 1 - r00 - r11 + r22],
-        ]
-    )
-
-
-def _affine_map(f: Callable[[FloatArray], FloatArray]) -> tuple[FloatArray, FloatArray]:
-    """``(A, c)`` with ``f(x).ravel() == x.ravel() @ A + c`` for an affine f of a 3 x 3 x."""
-    c = f(np.zeros((3, 3))).ravel()
-    rows = [f(np.eye(9)[i].reshape(3, 3)).ravel() - c for i in range(9)]
-    return np.array(rows), c
-
-
-def _quadratic_map(f: Callable[[FloatArray], FloatArray]) -> FloatArray:
-    """``B`` with ``f(q).ravel() == np.outer(q, q).ravel() @ B`` for a quadratic form f."""
-    e = np.eye(4)
-    rows = [0.5 * (f(e[a] + e[b]) - f(e[a]) - f(e[b])) if a != b else f(e[a])
-            for a in range(4) for b in range(4)]
-    return np.array([r.ravel() for r in rows])
-
-
-# H (flattened, 9) -> K (16); q ⊗ q (16) -> R^T (9); R (9) -> 4 q q^T (16).
-_KEY_MAP, _ = _affine_map(_key_matrix)
-_ROTATION_T_MAP = _quadratic_map(lambda q: _rotation_of(q).T)
-_OUTER_MAP, _OUTER_OFFSET = _affine_map(_outer_of_rotation)
 # lam @ _GAP > 0  <=>  (λ1 - λ2) > rtol (λ1 + λ2), with eigh's ascending order.
 _GAP = np.array([0.0, 0.0, -(1.0 + DEGENERATE_GAP_RTOL), 1.0 - DEGENERATE_GAP_RTOL])
 _EYE3 = np.eye(3)
@@ -278,10 +217,10 @@ def solve_rigid(
     p_dst = proj @ dst
     # H = sum_i w_i (s_i - s̄)(d_i - d̄)^T, then Horn's K from it, linearly.
     cov = p_src[:, :m].transpose(0, 2, 1) @ p_dst[:, :m]
-    key = (cov.reshape(-1, 9) @ _KEY_MAP).reshape(-1, 4, 4)
+    key = (cov.reshape(-1, 9) @ KEY_MAP).reshape(-1, 4, 4)
     lam, vec = np.linalg.eigh(key)
     q = vec[:, :, 3:]  # (N, 4, 1): the eigenvector of the largest eigenvalue
-    rot_t = ((q @ q.transpose(0, 2, 1)).reshape(-1, 16) @ _ROTATION_T_MAP).reshape(-1, 3, 3)
+    rot_t = ((q @ q.transpose(0, 2, 1)).reshape(-1, 16) @ ROTATION_T_MAP).reshape(-1, 3, 3)
     # Rows 0..m-1: the weighted residuals sqrt(w_i) (d_i - d̄ - R (s_i - s̄));
     # row m: the translation d̄ - R s̄.
     split = p_dst - p_src @ rot_t
@@ -346,7 +285,7 @@ def quaternions_from_rotations(rotation: ArrayLike) -> FloatArray:
     """
     r = np.asarray(rotation, dtype=np.float64)
     lead = r.shape[:-2]
-    outer = r.reshape(-1, 9) @ _OUTER_MAP + _OUTER_OFFSET  # (n, 16): 4 q q^T
+    outer = r.reshape(-1, 9) @ OUTER_MAP + OUTER_OFFSET  # (n, 16): 4 q q^T
     pivot = outer[:, ::5].argmax(axis=1)  # the diagonal's largest entry
     row = outer.reshape(-1, 4, 4)[np.arange(outer.shape[0]), pivot]  # 4 q_k q
     q = _canonical_sign(row / np.sqrt((row * row).sum(axis=1))[:, None])

@@ -111,7 +111,7 @@ def solve_one(source: list[Point], target: list[Point]) -> Solution | None:
         zx += az * bx
         zy += az * by
         zz += az * bz
-    # Horn's key matrix (the layout of kabsch._key_matrix).
+    # Horn's key matrix (the layout of horn_maps.key_matrix).
     k00, k01, k02, k03 = xx + yy + zz, yz - zy, zx - xz, xy - yx
     k11, k12, k13 = xx - yy - zz, xy + yx, zx + xz
     k22, k23 = -xx + yy - zz, yz + zy
