@@ -63,10 +63,28 @@ def _face_like(m: int, seed: int = 0) -> np.ndarray:
     return a
 
 
-def cpqr_scaling(rows: Sequence[int] = (50_000, 1_000_000, 3_000_000)) -> None:
-    """Print CPQR against scipy's dgeqp3, and the Gram pass three ways, per row count."""
+def _one_size(m: int, w: int) -> str:
     from facestream.calibration.selection import select, triangular_factor
 
+    a = _face_like(m)
+    b = a.copy()  # a second buffer: A.T @ B cannot use syrk
+    rep = 3 if m <= 100_000 else 1
+    t_scipy, piv = _best(lambda: sla.qr(a, mode="r", pivoting=True)[1], rep)
+    t_proj, sel = _best(lambda: select("cpqr", triangular_factor(a), N_MARKERS).indices, rep)
+    same = tuple(int(i) for i in piv) == tuple(sel)
+    t_syrk_np, _ = _best(lambda: a.T @ a, rep + 1)
+    t_syrk_sp, _ = _best(lambda: dsyrk(1.0, a.T, trans=0), rep + 1)
+    t_gemm, _ = _best(lambda: a.T @ b, rep + 1)
+    gflops = m * N_MARKERS * (N_MARKERS + 1) / t_syrk_np / 1e9  # one triangle
+    return (
+        f"{m:>{w},}{t_scipy:>{w}.4f}{t_proj:>{w}.4f}{t_scipy / t_proj:>7.1f}x"
+        f"{'same' if same else 'DIFFER':>10}{t_syrk_np:>{w}.4f}{t_syrk_sp:>{w}.4f}"
+        f"{t_gemm:>{w}.4f}{gflops:>9.1f}"
+    )
+
+
+def cpqr_scaling(rows: Sequence[int] = (50_000, 1_000_000, 3_000_000)) -> None:
+    """Print CPQR against scipy's dgeqp3, and the Gram pass three ways, per row count."""
     w = 12
     print("CPQR of A (m x 57), project (R by the Gram pass, then dgeqp3 on R) against scipy")
     print(
@@ -74,22 +92,7 @@ def cpqr_scaling(rows: Sequence[int] = (50_000, 1_000_000, 3_000_000)) -> None:
         f"{'A.T@A (s)':>{w}}{'dsyrk (s)':>{w}}{'dgemm (s)':>{w}}{'GFlop/s':>9}"
     )
     for m in rows:
-        a = _face_like(m)
-        b = a.copy()  # a second buffer: A.T @ B cannot use syrk
-        rep = 3 if m <= 100_000 else 1
-        t_scipy, piv = _best(lambda: sla.qr(a, mode="r", pivoting=True)[1], rep)
-        t_proj, sel = _best(lambda: select("cpqr", triangular_factor(a), N_MARKERS).indices, rep)
-        same = tuple(int(i) for i in piv) == tuple(sel)
-        t_syrk_np, _ = _best(lambda: a.T @ a, rep + 1)
-        t_syrk_sp, _ = _best(lambda: dsyrk(1.0, a.T, trans=0), rep + 1)
-        t_gemm, _ = _best(lambda: a.T @ b, rep + 1)
-        gflops = m * N_MARKERS * (N_MARKERS + 1) / t_syrk_np / 1e9  # one triangle
-        print(
-            f"{m:>{w},}{t_scipy:>{w}.4f}{t_proj:>{w}.4f}{t_scipy / t_proj:>7.1f}x"
-            f"{'same' if same else 'DIFFER':>10}{t_syrk_np:>{w}.4f}{t_syrk_sp:>{w}.4f}"
-            f"{t_gemm:>{w}.4f}{gflops:>9.1f}"
-        )
-        del a, b
+        print(_one_size(m, w))
     print(
         "  A.T@A: numpy on one buffer (BLAS dsyrk inside numpy); dsyrk: scipy.linalg.blas "
         "(scipy's own OpenBLAS); dgemm: A.T @ B, two buffers, both triangles"
