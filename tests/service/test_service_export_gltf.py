@@ -5,7 +5,8 @@ Its morph targets are re-evaluated here from the file's own bytes
 with the mesh the pipeline computes for the same frame (``rest + W·disp``)
 to 1e-4 mm. The Khronos glTF validator (npm ``gltf-validator``, installed
 by setup.sh's ``npm ci --prefix service/web``) runs where Node.js and the
-package are present.
+package are present, and so does three.js's own GLTFLoader (the console's
+pinned three.js), which must find the named morph targets and both clips.
 """
 
 from __future__ import annotations
@@ -29,7 +30,25 @@ from facestream.service.pipeline import FramePipeline
 from service_helpers import HEAD_IDS, build_model, make_frame
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-VALIDATOR = REPO_ROOT / "service" / "web" / "node_modules" / "gltf-validator"
+NODE_MODULES = REPO_ROOT / "service" / "web" / "node_modules"
+VALIDATOR = NODE_MODULES / "gltf-validator"
+THREE_LOADER = NODE_MODULES / "three" / "examples" / "jsm" / "loaders" / "GLTFLoader.js"
+# three.js's own GLTFLoader, run in Node: what a three.js page gets from the file.
+THREE_SCRIPT = """
+import { readFileSync } from 'node:fs';
+const { GLTFLoader } = await import(process.argv[1]);
+const data = readFileSync(process.argv[2]);
+const buf = data.buffer.slice(data.byteOffset, data.byteOffset + data.byteLength);
+new GLTFLoader().parse(buf, '', (gltf) => {
+  let mesh = null;
+  gltf.scene.traverse((o) => { if (o.isMesh) mesh = o; });
+  console.log(JSON.stringify({
+    animations: gltf.animations.map((a) => [a.name, a.duration]),
+    targets: Object.keys(mesh.morphTargetDictionary),
+    vertices: mesh.geometry.attributes.position.count,
+  }));
+}, (e) => { console.error(String(e)); process.exit(2); });
+"""
 N_FRAMES = 24
 TOLERANCE_MM = 1e-4
 _COMPONENTS = {"SCALAR": 1, "VEC3": 3}
@@ -167,6 +186,29 @@ def test_c3d_export_with_the_default_rig_adds_an_arkit_set(tmp_path, lip_model, 
 
     issues = _validate(out)
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+
+
+def test_three_js_loads_the_morph_targets_and_animations(tmp_path, lip_model) -> None:
+    if shutil.which("node") is None or not THREE_LOADER.exists():
+        pytest.skip("Node.js or three.js missing: run 'npm ci --prefix service/web' (setup.sh)")
+    from facestream.calibration.c3d_io import write_c3d
+    from facestream.calibration.rig import ARKIT_NAMES
+
+    save_model(tmp_path / "model.npz", lip_model)
+    pos = np.repeat(LAYOUT.rest_positions_mm[None], N_FRAMES, axis=0).copy()
+    pos[:, LOWER_LIP, 1] -= np.linspace(0.0, 8.0, N_FRAMES)
+    write_c3d(tmp_path / "s01.c3d", LAYOUT.names, pos, 120.0)
+    out = tmp_path / "face.glb"
+    assert main(["export-gltf", "--model", str(tmp_path / "model.npz"), "--input",
+                 str(tmp_path / "s01.c3d"), "--out", str(out), "--rig", "default"]) == 0
+    run = subprocess.run(["node", "--input-type=module", "-e", THREE_SCRIPT, str(THREE_LOADER),
+                          str(out)], capture_output=True, text=True, timeout=120, check=True)
+    got = json.loads(run.stdout)
+    assert got["targets"] == ["LIP_LCN.x", "LIP_LCN.y", "LIP_LCN.z", *ARKIT_NAMES]
+    assert got["vertices"] == lip_model.mesh.vertices_mm.shape[0]
+    duration = (N_FRAMES - 1) / 120.0
+    assert [name for name, _ in got["animations"]] == ["markers", "arkit"]
+    assert all(abs(d - duration) < 1e-6 for _, d in got["animations"])
 
 
 def test_validator_accepts_the_replay_log_export(tmp_path) -> None:
