@@ -312,7 +312,7 @@ class AvatarOutput:
             if self.livelink is not None and head_angles is not None:
                 for i in range(n):  # a frame without a pose repeats the last angles
                     if head_valid[i]:
-                        self._last_head_rad = head_angles[i]
+                        self._last_head_rad = head_angles[i].copy()
                     else:
                         head_angles[i] = self._last_head_rad
                 livelink_lists = [
