@@ -305,20 +305,24 @@ class LslSink:
             put((times[i], samples[i], None if info is None else info[i]))
 
     def _push_queued(self) -> None:
+        # One push_chunk per outlet for everything queued: pylsl's numpy path
+        # hands liblsl one buffer (push_sample converts value by value, ~80 µs
+        # for 172 channels), with one time stamp per sample.
         queue = self.queue
-        push = self.outlet.push_sample
-        info_outlet = self.info_outlet
-        while queue:
-            stamp, sample, info = queue.popleft()
-            try:
-                push(sample, stamp)
-                if info_outlet is not None and info is not None:
-                    info_outlet.push_sample(info, stamp)
-            except Exception as exc:
-                self.errors += 1
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                continue
-            self.sent += 1
+        if not queue:
+            return
+        items = [queue.popleft() for _ in range(len(queue))]
+        stamps = [it[0] for it in items]
+        try:
+            self.outlet.push_chunk(np.stack([it[1] for it in items]), stamps)
+            info_outlet = self.info_outlet
+            if info_outlet is not None and items[0][2] is not None:
+                info_outlet.push_chunk(np.stack([it[2] for it in items]), stamps)
+        except Exception as exc:
+            self.errors += len(items)
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return
+        self.sent += len(items)
 
     async def run(self) -> None:
         queue = self.queue
