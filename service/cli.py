@@ -72,8 +72,9 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     (
         "emulate",
         "emulate",
-        "play a session as a mocap system (QTM RT or NatNet server on 127.0.0.1)",
+        "play a session as a mocap system (QTM, NatNet, v1 serial on a pty, v1 UDP)",
     ),
+    ("discover", "discover", "list the QTM servers that answer UDP discovery"),
 )
 
 #: argparse's exit status for a usage error (``_conventions.EXIT_USAGE``; not

@@ -104,6 +104,7 @@ def _missing_input_argv(command: str, tmp: Path) -> list[str]:
                         "--out", str(tmp / "o.glb")],
         "rig": ["rig", "fit", gone, "--poses", gone, "--out", str(tmp / "rig.npz")],
         "emulate": ["emulate", "qtm", "--session", gone],
+        "discover": ["discover", "qtm", "--interface", gone],
     }[command]
 
 
