@@ -92,6 +92,7 @@ def estimate_tree(
     root: tuple[tuple[int, ...], tuple[int, ...]],
     probes: int = PROBES,
     seed: int = 0,
+    stop_s: float | None = None,
 ) -> tuple[float, float]:
     """Knuth's estimate of the search's node count, and the seconds per node it measured."""
     n = r.shape[1]
@@ -99,7 +100,13 @@ def estimate_tree(
     total = 0.0
     visits = 0
     t0 = time.perf_counter()
-    for _ in range(probes):
+    done = 0
+    while done < probes:
+        if done >= 8 and stop_s is not None:
+            per_node = (time.perf_counter() - t0) / visits
+            if total / done * per_node > 10 * stop_s:
+                break  # "far beyond the budget" needs no precision
+        done += 1
         f, pool = root
         weight = 1.0
         while True:
@@ -117,7 +124,7 @@ def estimate_tree(
             weight *= len(alive)
             f, pool = alive[int(rng.integers(len(alive)))]
     per_node = (time.perf_counter() - t0) / max(visits, 1)
-    return total / probes, per_node
+    return total / max(done, 1), per_node
 
 
 def sigma_search(
@@ -134,7 +141,7 @@ def sigma_search(
     root_f = tuple(cons.include)
     root = (root_f, tuple(cons.candidates(root_f, range(n), n)))
     root_bound = float(np.linalg.svd(r[:, list(cons.allowed(n))], compute_uv=False)[k - 1])
-    est_nodes, per_node = estimate_tree(r, k, best[0][0], cons, root)
+    est_nodes, per_node = estimate_tree(r, k, best[0][0], cons, root, stop_s=budget_s)
     est_s = est_nodes * per_node
     base: dict[str, Any] = {
         "objective": "sigma",
