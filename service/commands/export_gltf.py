@@ -18,8 +18,8 @@ occlusions filled by the service's pipeline).
 With --rig RIG (a rig file, or 'default' for the default face57 rig) a
 second morph set follows: the rig's shapes (ARKit names) carried to the
 mesh (W x each shape's field on the selected markers), animated by the
-weights 'serve --vmc' would send for the same frames, in an animation
-"arkit".
+weights 'serve --vmc' would send for the same frames (with the same
+--rig-smoothing), in an animation "arkit".
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from facestream.service.commands._conventions import CommandError, plain_text
 from facestream.service.commands._loader_options import add_loader_arguments
+from facestream.service.commands.serve import ranged
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
@@ -60,6 +61,14 @@ def register(subparsers: Any) -> None:
         metavar="RIG",
         help="also export the rig's ARKit shapes as a second morph set: a rig file "
         "(.npz) or 'default' (the default face57 rig)",
+    )
+    p.add_argument(
+        "--rig-smoothing",
+        type=ranged("rig_smoothing"),
+        default=0.0,
+        metavar="MM2",
+        help="temporal smoothing of the ARKit weights, mm^2, as 'serve --rig-smoothing' "
+        "(default 0: none)",
     )
     add_loader_arguments(
         p,
@@ -91,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     mesh = model_mesh(model)
     extra = None
     if args.rig is not None:
-        extra = _arkit_set(args.rig, model, mesh.weights, disp_sel)
+        extra = _arkit_set(args.rig, model, mesh.weights, disp_sel, args.rig_smoothing)
     names = [model.layout.names[i] for i in selected]
     gltf = face_gltf(mesh, disp_sel, rate_hz, selected_names=names, extra=extra)
     size = write_face_glb(gltf, out)
@@ -108,6 +117,7 @@ def _arkit_set(
     model: RegionModelFile,
     mesh_weights: NDArray[np.float64],
     disp_sel: NDArray[np.float64],
+    smoothing_mm2: float,
 ) -> MorphSet:
     """The rig's shapes on the mesh and their weights per frame, as ``serve`` solves them."""
     from facestream.renderer.gltf_export import MorphSet
@@ -123,5 +133,5 @@ def _arkit_set(
     # The mesh follows the selected markers only: a shape moves it by W times its field there.
     deltas = np.einsum("vk,skc->svc", w, rig.displacements_mm[:, selected])
     # serve solves on every reconstructed marker's displacement from the session's rest.
-    weights = rig.solve_displacements(model.reconstruct(disp_sel))
+    weights = rig.solve_displacements(model.reconstruct(disp_sel), smoothing_mm2=smoothing_mm2)
     return MorphSet("arkit", tuple(rig.names), deltas, weights)

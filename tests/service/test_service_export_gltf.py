@@ -183,6 +183,16 @@ def test_c3d_export_with_the_default_rig_adds_an_arkit_set(tmp_path, lip_model, 
     arkit_expected = lip_model.mesh.vertices_mm[None] + np.einsum(
         "ts,vk,skc->tvc", weights, w, fields)
     assert np.abs(_evaluate_mm(gltf, 1) - arkit_expected).max() < TOLERANCE_MM
+    # --rig-smoothing: the smoothed weights serve --rig-smoothing would send.
+    smooth = tmp_path / "smooth.glb"
+    assert main(["export-gltf", "--model", str(tmp_path / "model.npz"), "--input",
+                 str(tmp_path / "s01.c3d"), "--out", str(smooth), "--rig", "default",
+                 "--rig-smoothing", "40"]) == 0
+    smoothed = pygltflib.GLTF2.load(str(smooth))
+    got = _accessor(smoothed, smoothed.animations[1].samplers[0].output).reshape(N_FRAMES, -1)
+    want = rig.solve_displacements(lip_model.reconstruct(disp), smoothing_mm2=40.0)
+    np.testing.assert_allclose(got[:, 3:], want, atol=1e-6)
+    assert np.abs(want - weights).max() > 0.01
 
     issues = _validate(out)
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
