@@ -99,11 +99,12 @@ class DiscoveryResponder:
     def answer(self) -> bytes:
         info = self.info.encode() + b"\x00"
         size = QRTDiscoveryP1.size + len(info) + QRTDiscoveryBasePort.size
-        return (
+        packet: bytes = (
             QRTDiscoveryP1.pack(size, _DISCOVER)
             + info
             + QRTDiscoveryBasePort.pack(self.rt_port - 1)
         )
+        return packet
 
     async def start(self, host: str = "127.0.0.1", port: int = DISCOVERY_PORT) -> int:
         """Listen; return the port (a free one when ``port`` is 0)."""
