@@ -29,7 +29,11 @@ right-handed with +x toward the subject's *left*, +y up, +z forward, in
 mm. The change is a mirror of x: ``p_unity = 0.001 (-x, y, z)``, and a
 rotation ``q = (w, x, y, z)`` becomes ``(x, -y, -z, w)`` in VMC's (x, y, z,
 w) order (a mirror turns a rotation about axis ``a`` into one about ``(a_x,
--a_y, -a_z)`` by the same angle).
+-a_y, -a_z)`` by the same angle). VMC's bone position is the bone's local
+position on the avatar, which a face tracker cannot know; the caller's
+position (the service sends the head's movement since the first frame) is
+sent as it is, and a receiver that applies bone positions should have that
+off for this sender (docs/protocol.md section 7).
 
 A held frame (:data:`~facestream.protocol.frame_flags.FLAG_HELD`) repeats
 the last good frame's weights, and VMC's ``/VMC/Ext/OK`` then reports
