@@ -149,7 +149,7 @@ class NatNetEmulator:
         if self._transport is None or not self.clients:
             return False
         frame = positions_mm.astype(np.float64)
-        occluded = [bool(o) for o in np.isnan(frame).any(axis=1)]
+        occluded = [bool(np.isnan(row).any()) for row in frame]
         labeled = [
             (0x10000 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
             for j, (xyz, occ) in enumerate(zip(frame.tolist(), occluded, strict=True))
