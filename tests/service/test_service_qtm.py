@@ -197,7 +197,8 @@ async def test_emulate_command_streams_to_the_real_client():
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", "emulate", "qtm",
         "--session", str(synthetic_sentence_b()), "--port", "0", "--speed", "4",
-        "--occlude", "LIP_UC", "--discovery-port", "-1", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        "--occlude", "LIP_UC", "--discovery-port", "-1",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )
     try:
         async with asyncio.timeout(TIMEOUT_S):
