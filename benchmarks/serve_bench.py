@@ -290,8 +290,9 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument(
         "--parts",
-        default="latency,throughput,memory",
-        help="comma-separated subset of latency,throughput,memory",
+        default="latency,throughput,memory,vmc",
+        help="comma-separated subset of latency,throughput,memory,vmc (vmc: the rig solve and "
+        "serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds or 20 s)",
     )
     ap.add_argument(
         "--repeats", type=int, default=3, help="interleaved rounds of the throughput runs"
@@ -428,6 +429,12 @@ def main() -> int:
                 f" growth {last - first:+.1f} MiB over {summary.frames_in - n_records} frames "
                 f"({summary.frames_in / wall:.0f} frames/s)"
             )
+        if "vmc" in parts:
+            # Imported here: serve_bench_vmc imports this module's helpers.
+            from serve_bench_vmc import run_part
+
+            print("\n[4] serve --vmc: the ARKit rig solve and the VMC bundles", flush=True)
+            run_part(model, log, workdir, args.latency_seconds or 20.0)
     finally:
         rx.close()
     return 0

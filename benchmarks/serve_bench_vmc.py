@@ -17,6 +17,8 @@ Target (issue 14): latency p99 with ``--vmc`` < 2 ms.
 Usage::
 
     .venv/bin/python benchmarks/serve_bench_vmc.py [--seconds 20] [--workdir DIR]
+
+or, beside the other figures, ``benchmarks/serve_bench.py --parts vmc``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import rig_bench  # noqa: E402
 from serve_bench import REPO, Receiver, prepare, truncate_log  # noqa: E402
 
 sys.path.insert(0, str(REPO))
@@ -65,33 +68,28 @@ def run(model, log: Path, osc_port: int, vmc_port: int, *, osc: bool, vmc: bool)
     return asyncio.run(main())
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=20.0, help="seconds played at 120 Hz")
-    ap.add_argument("--workdir", type=Path, default=None)
-    args = ap.parse_args()
-    if not (REPO / "data/synth/a").is_dir():
-        print("data/synth/a not found: run 'facestream synth --out data/synth' first")
-        return 2
-    workdir = args.workdir or Path(tempfile.mkdtemp(prefix="facestream-vmc-bench-"))
-    workdir.mkdir(parents=True, exist_ok=True)
-    model_path, log = prepare(workdir)
-    model = load_model(model_path)
-    short = truncate_log(log, workdir / "vmc_short.log", args.seconds)
+def run_part(model, log: Path, workdir: Path, seconds: float) -> dict[str, float]:
+    """The three runs of the module docstring on ``seconds`` of ``log``; returns their p99, ms.
+
+    ``serve_bench.py --parts vmc`` calls this with its own model and log.
+    """
+    print("the rig solve alone (benchmarks/rig_bench.py):", flush=True)
+    rig_bench.main(n_frames=1000)
+    short = truncate_log(log, workdir / "vmc_short.log", seconds)
     osc_rx, vmc_rx = Receiver(), Receiver()
     try:
-        print(f"latency at 120 Hz, {args.seconds:g} s of session a (p50 / p99 / max, ms)")
+        print(f"latency at 120 Hz, {seconds:g} s of session a (p50 / p99 / max, ms)", flush=True)
         p99 = {}
         for label, osc, vmc in RUNS:
             s, _ = run(model, short, osc_rx.port, vmc_rx.port, osc=osc, vmc=vmc)
             got_osc, got_vmc = osc_rx.take_count(), vmc_rx.take_count()
-            p99[label] = s.latency_p99_ms
+            p99[label.strip()] = s.latency_p99_ms
             print(
                 f"   {label}: {s.latency_p50_ms:.3f} / {s.latency_p99_ms:.3f} / "
                 f"{s.latency_max_ms:.3f}; frames out {s.frames_out}, datagrams received: "
                 f"OSC {got_osc}, VMC {got_vmc}"
             )
-        base, with_vmc, vmc_only = (p99[label] for label, _, _ in RUNS)
+        base, with_vmc, vmc_only = p99.values()
         print(
             f"   p99 with --vmc: {with_vmc:.3f} ms beside OSC ({with_vmc / base:.2f}x the "
             f"baseline's {base:.3f} ms), {vmc_only:.3f} ms on VMC alone (target < 2 ms)"
@@ -99,6 +97,21 @@ def main() -> int:
     finally:
         osc_rx.close()
         vmc_rx.close()
+    return p99
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="seconds played at 120 Hz")
+    ap.add_argument("--workdir", type=Path, default=None, help="folder for the model and logs")
+    args = ap.parse_args()
+    if not (REPO / "data/synth/a").is_dir():
+        print("data/synth/a not found: run 'facestream synth --out data/synth' first")
+        return 2
+    workdir = args.workdir or Path(tempfile.mkdtemp(prefix="facestream-vmc-bench-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    model_path, log = prepare(workdir)
+    run_part(load_model(model_path), log, workdir, args.seconds)
     return 0
 
 
