@@ -132,6 +132,10 @@ class KinematicRegions:
         Per k: ``k, sigma_k, residual_fro_mm, train_rms_mm, heldout_rms_mm``.
     selection_ : SelectionResult
     n_frames_train_, n_frames_dropped_ : int
+        Complete training frames; frames dropped (a marker missing) in the
+        training and held-out sentences together.
+    n_frames_dropped_train_, n_frames_dropped_heldout_ : int
+        The dropped frames of each part (their sum is ``n_frames_dropped_``).
     factor_time_s_, selection_time_s_ : float
 
     Examples
@@ -325,7 +329,9 @@ class KinematicRegions:
         self.r_diag_ = r_diag
         self.k_curve_ = curve
         self.n_frames_train_ = train.n_frames
-        self.n_frames_dropped_ = train.n_dropped + (ho.n_dropped if ho is not None else 0)
+        self.n_frames_dropped_train_ = train.n_dropped
+        self.n_frames_dropped_heldout_ = ho.n_dropped if ho is not None else 0
+        self.n_frames_dropped_ = self.n_frames_dropped_train_ + self.n_frames_dropped_heldout_
         self.train_sentences_ = train.sentence_names
         self.heldout_sentences_ = ho.sentence_names if ho is not None else ()
         self.factor_time_s_ = factor_time
@@ -452,6 +458,8 @@ class KinematicRegions:
             "n_frames_train": self.n_frames_train_,
             "n_frames_heldout": self.n_frames_heldout_,
             "n_frames_dropped": self.n_frames_dropped_,
+            "n_frames_dropped_train": self.n_frames_dropped_train_,
+            "n_frames_dropped_heldout": self.n_frames_dropped_heldout_,
             "timing_s": {
                 "factor": self.factor_time_s_,
                 "selection": self.selection_time_s_,

@@ -332,7 +332,8 @@ def print_summary(est: Any, layout: Layout, model_id: str, out: Path) -> None:
     ho = "n/a" if est.heldout_rms_mm_ is None else f"{est.heldout_rms_mm_:.3f} mm"
     print(f"model {model_id} -> {out}")
     print(f"method {est.method}, k={est.k_} ({est.k_rule_}), "
-          f"{est.n_frames_train_} training frames, {est.n_frames_dropped_} dropped")
+          f"{est.n_frames_train_} training frames ({est.n_frames_dropped_train_} dropped), "
+          f"{est.n_frames_heldout_} held-out frames ({est.n_frames_dropped_heldout_} dropped)")
     print("selected (order): " + ", ".join(names))
     print(f"sigma_k {est.sigma_k_:.2f} mm   residual {est.residual_fro_mm_:.1f} mm "
           f"(relative {est.relative_residual_:.4f})")
