@@ -34,7 +34,8 @@ The JSON has ``methods.<name>.a|b.selected_ids|sigma_k|residual_fro_mm|
 heldout_rms_mm|time_s|residual_ratio|sigma_ratio`` and
 ``methods.<name>.stability.{overlap,...}``; ``methods.optimal.a|b`` adds
 ``certified``, ``gap``, ``bound_mm``, ``nbest`` and ``sigma_search``; the paper's published
-figures for CPQR and FSSR at k = 10 are under ``paper``.
+figures for CPQR and FSSR at k = 10 are under ``paper`` (for the face57 layout only:
+the paper's ids are face57 ids; another layout's results carry its own ids).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.calibration.layout import Layout, default_layout
 from facestream.calibration.matrix import (
     DEFAULT_HELDOUT_RANGE,
     DEFAULT_TRAIN_RANGE,
@@ -246,7 +248,8 @@ def run(args: argparse.Namespace) -> int:
             f"on b over the methods run ({best_method}); transfer_regret_same_method divides "
             "by the same method's own residual on b"),
         "methods": results,
-        "paper": PAPER if k == 10 else None,
+        # The paper's ids are face57 ids: beside another layout's results they would mislabel.
+        "paper": PAPER if k == 10 and is_face57(layout) else None,
     }
     print(format_table(report))
     if args.json_path:
@@ -255,6 +258,11 @@ def run(args: argparse.Namespace) -> int:
     if args.plots:
         write_plots(Path(args.plots), report, fac, layout)
     return 0
+
+
+def is_face57(layout: Layout) -> bool:
+    """True for the paper's 57-marker layout (ids, names and rest positions)."""
+    return layout.same_as(default_layout())
 
 
 def _entry(res: Any, layout: Any, fac: dict[str, Any]) -> dict[str, Any]:
@@ -410,12 +418,13 @@ def write_plots(
             labels=labels, title=f"{m}: selected markers, sessions a and b (k={report['k']})",
         )
     # Regions of the paper's Figs. 2-3 (lower-lip centre, lip corners, upper-lip centre)
-    # for CPQR, where those markers were selected; else the first four selected.
+    # for CPQR (face57 ids), where those markers were selected; else the first four selected.
     if "cpqr" in report["methods"] and "skipped" not in report["methods"]["cpqr"]:
         for ses in ("a", "b"):
             s = report["methods"]["cpqr"][ses]["selected_indices"]
             c = fit_coefficients(fac[ses]["r"], s)
-            wanted = [layout.ids.index(i) for i in (40, 34, 38, 36) if i in layout.ids]
+            wanted = ([layout.ids.index(i) for i in (40, 34, 38, 36)]
+                      if is_face57(layout) else [])
             show = [i for i in wanted if i in s] or list(s[:4])
             for idx in show:
                 row = s.index(idx)
