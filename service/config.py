@@ -216,6 +216,9 @@ class ServeConfig:
         (:func:`facestream.service.recording_files.expand_record_pattern`).
     force : bool
         Overwrite an existing ``record`` file instead of refusing to start.
+    record_with_capture : bool
+        Record only while QTM captures (or Motive records), for ``qtm://``
+        and ``natnet://`` sources (:mod:`facestream.service.capture_gate`).
     note : str or None
         A note for the recording's header (participant, condition).
     render : str or None
@@ -289,6 +292,7 @@ class ServeConfig:
     osc_frame_number: str = "int"
     record: str | None = None
     force: bool = False
+    record_with_capture: bool = False
     note: str | None = None
     render: str | None = None
     render_size: int = 512

@@ -144,6 +144,14 @@ def register(subparsers: Any) -> None:
         help="overwrite an existing --record file (default: refuse to start)",
     )
     p.add_argument(
+        "--record-with-capture",
+        dest="record_with_capture",
+        action="store_const",
+        const=True,
+        help="qtm, natnet sources: record only while QTM captures (or Motive records); "
+        "the frames flow to the other outputs all the time",
+    )
+    p.add_argument(
         "--note",
         metavar="TEXT",
         help="a note written into the recording's header (participant, condition)",
