@@ -276,6 +276,8 @@ class LslSink:
         # is read once per batch (both are monotonic; they need not be equal).
         base_s = self._local_clock() - time.perf_counter_ns() * 1e-9
         host = self.clock.host_time_s
+        if n == 1:  # a live frame: no array conversions
+            return [host(int(batch.device_times_us[0]), base_s + int(receive_ns[0]) * 1e-9)]
         recv = np.broadcast_to(np.asarray(receive_ns, dtype=np.int64), (n,)).tolist()
         dev = batch.device_times_us[:n].tolist()
         return [host(d, base_s + r * 1e-9) for d, r in zip(dev, recv, strict=True)]
@@ -313,11 +315,20 @@ class LslSink:
             return
         items = [queue.popleft() for _ in range(len(queue))]
         stamps = [it[0] for it in items]
+        one = len(items) == 1  # the live case: a view, no copy
         try:
-            self.outlet.push_chunk(np.stack([it[1] for it in items]), stamps)
+            rows = items[0][1][None] if one else np.stack([it[1] for it in items])
+            self.outlet.push_chunk(rows, stamps)
             info_outlet = self.info_outlet
-            if info_outlet is not None and items[0][2] is not None:
-                info_outlet.push_chunk(np.stack([it[2] for it in items]), stamps)
+            first_info = items[0][2]
+            if info_outlet is not None and first_info is not None:
+                infos = (
+                    first_info[None]
+                    if one
+                    # every item has its info row when the info outlet exists
+                    else np.stack([i for _t, _s, i in items if i is not None])
+                )
+                info_outlet.push_chunk(infos, stamps)
         except Exception as exc:
             self.errors += len(items)
             self.last_error = f"{type(exc).__name__}: {exc}"

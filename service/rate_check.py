@@ -68,7 +68,9 @@ class StreamRateMonitor:
         self.check_every = check_every
         self.rate_hz = math.nan
         self.mismatch_said = False
-        self._ring = np.zeros(window, dtype=np.int64)
+        # Plain ints: a live frame's few scalar steps cost less than numpy element access.
+        self._ring = [0] * window
+        self._window = window
         self._pos = 0
         self._filled = 0
         self._since_check = 0
@@ -79,12 +81,15 @@ class StreamRateMonitor:
         times = batch.device_times_us
         last = self._last_us
         if n == 1:  # a live frame: scalar work only
-            now = int(times[0])
+            now = times.item(0)
             self._last_us = now
             if last is not None and 0 < now - last <= _MAX_INTERVAL_US:
-                self._ring[self._pos] = now - last
-                self._pos = (self._pos + 1) % self._ring.shape[0]
-                self._filled = min(self._filled + 1, self._ring.shape[0])
+                pos = self._pos
+                self._ring[pos] = now - last
+                pos += 1
+                self._pos = 0 if pos == self._window else pos
+                if self._filled < self._window:
+                    self._filled += 1
                 self._since_check += 1
         else:
             t = times[:n]
@@ -96,18 +101,17 @@ class StreamRateMonitor:
             self._measure()
 
     def _push(self, steps: NDArray[np.int64]) -> None:
-        w = self._ring.shape[0]
-        steps = steps[-w:]
-        m = steps.shape[0]
-        idx = (self._pos + np.arange(m)) % w
-        self._ring[idx] = steps
-        self._pos = (self._pos + m) % w
-        self._filled = min(self._filled + m, w)
-        self._since_check += m
+        w = self._window
+        values = steps[-w:].tolist()
+        for v in values:  # at most one window of ints per batch
+            self._ring[self._pos] = v
+            self._pos = (self._pos + 1) % w
+        self._filled = min(self._filled + len(values), w)
+        self._since_check += len(values)
 
     def _measure(self) -> None:
         self._since_check = 0
-        median_us = float(np.median(self._ring[: self._filled]))
+        median_us = float(np.median(self._ring[: self._filled]))  # every check_every frames
         if median_us <= 0:
             return
         self.rate_hz = 1e6 / median_us
