@@ -85,6 +85,7 @@ LABELED_MARKER_DTYPE = np.dtype(
 )
 """One labelled marker on the wire (3.0+): 26 bytes."""
 OCCLUDED = 0x01
+RECORDING = 0x01  # of the frame suffix's params
 MODELS_CHANGED = 0x02
 
 
@@ -140,6 +141,8 @@ class NatNetFrame:
         Bit 0 of each labelled marker's params.
     tracked_models_changed : bool
         Bit 1 of the suffix params: the model definition changed; ask for it again.
+    recording : bool
+        Bit 0 of the suffix params: Motive is recording a take.
     """
 
     frame_number: int
@@ -149,6 +152,7 @@ class NatNetFrame:
     labeled_mm: NDArray[np.float64] = field(repr=False)
     occluded: NDArray[np.bool_] = field(repr=False)
     tracked_models_changed: bool = False
+    recording: bool = False
 
 
 class _Reader:
@@ -345,15 +349,16 @@ def decode_frame(payload: bytes, version: tuple[int, int]) -> NatNetFrame:
     timestamp_s = float(_SUFFIX_3.unpack_from(payload, at)[2])
     if sized:
         r.take(_SUFFIX_41_EXTRA)
-    params = struct.unpack_from("<h", payload, r.take(2))[0]  # bit 0 recording
+    params = struct.unpack_from("<h", payload, r.take(2))[0]
     return NatNetFrame(frame_number, timestamp_s, tuple(sets), rec["id"].astype(np.int32),
-                       labeled, occluded, bool(params & MODELS_CHANGED))
+                       labeled, occluded, bool(params & MODELS_CHANGED), bool(params & RECORDING))
 
 
 def encode_frame(frame_number: int, timestamp_s: float,
                  marker_sets: list[tuple[str, NDArray[np.float64]]],
                  labeled: Sequence[tuple[int, Sequence[float], bool]],
-                 version: tuple[int, int], *, models_changed: bool = False) -> bytes:
+                 version: tuple[int, int], *, models_changed: bool = False,
+                 recording: bool = False) -> bytes:
     """A ``NAT_FRAMEOFDATA`` payload (no rigid bodies, skeletons, plates or devices).
 
     Positions are given in mm and written in metres, as Motive streams them.
@@ -377,5 +382,6 @@ def encode_frame(frame_number: int, timestamp_s: float,
     out += section(len(labeled), rec.tobytes()) + section(0, b"") + section(0, b"")
     out += _SUFFIX_3.pack(0, 0, timestamp_s, 0, 0, 0)
     out += b"\x00" * _SUFFIX_41_EXTRA if sized else b""
-    out += struct.pack("<h", MODELS_CHANGED if models_changed else 0)
+    out += struct.pack("<h", (MODELS_CHANGED if models_changed else 0)
+                       | (RECORDING if recording else 0))
     return out

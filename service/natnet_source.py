@@ -28,7 +28,7 @@ import socket
 import struct
 import time
 import urllib.parse
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -119,14 +119,20 @@ class _Endpoint(asyncio.DatagramProtocol):
 
 
 class NatNetSource:
-    """Stream Motive's marker sets into the ingest (parameters as :class:`QtmSource`)."""
+    """Stream Motive's marker sets into the ingest (parameters as :class:`QtmSource`).
+
+    ``on_capture`` is told when the *recording* bit of Motive's frames changes.
+    """
 
     kind = "natnet"
 
     def __init__(self, text: str, handler: RunHandler, layout: Layout, *,
                  needed: Mapping[str, Sequence[int]],
-                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0) -> None:
+                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0,
+                 on_capture: Callable[[bool], None] | None = None) -> None:
         self.text = text
+        self.on_capture = on_capture
+        self.recording: bool | None = None  # Motive's recording bit, once a frame said
         self.options = parse_natnet_url(text)
         self.name = f"natnet {self.options.server}:{self.options.command_port}"
         self.handler = handler
@@ -237,6 +243,13 @@ class NatNetSource:
             return
         frame = decode_frame(payload, self.version)
         self._last_rx = time.monotonic()
+        if frame.recording != self.recording:
+            if self.recording is not None or frame.recording:
+                self._state(f"Motive {'started' if frame.recording else 'stopped'} "
+                            f"recording at frame {frame.frame_number}")
+            self.recording = frame.recording
+            if self.on_capture is not None:
+                self.on_capture(frame.recording)
         mapping = self.mapping
         if frame.tracked_models_changed and not self._stale:
             self._stale = True

@@ -32,7 +32,7 @@ import contextlib
 import time
 import urllib.parse
 import xml.etree.ElementTree as ET
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -56,6 +56,7 @@ _RELABEL_EVENTS = (
     QRTEvent.EventRTfromFileStarted,
     QRTEvent.EventCameraSettingsChanged,
 )
+_CAPTURE_EVENTS = (QRTEvent.EventCaptureStarted, QRTEvent.EventCaptureStopped)
 _EVENT_TEXT = {
     QRTEvent.EventConnected: "connected",
     QRTEvent.EventConnectionClosed: "connection closed",
@@ -190,14 +191,19 @@ class QtmSource:
         Ids the model needs, by role (``{"selected": ..., "head": ...}``).
     reconnect_min_s, reconnect_max_s : float
         The reconnect backoff, s.
+    on_capture : callable, optional
+        Told True when QTM's capture starts and False when it stops (and the
+        state on every connect, from ``GetState``): ``--record-with-capture``.
     """
 
     kind = "qtm"
 
     def __init__(self, text: str, handler: RunHandler, layout: Layout, *,
                  needed: Mapping[str, Sequence[int]],
-                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0) -> None:
+                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0,
+                 on_capture: Callable[[bool], None] | None = None) -> None:
         self.text = text
+        self.on_capture = on_capture
         self.options = parse_qtm_url(text)
         self.name = f"qtm {self.options.host}:{self.options.port}"
         self.handler = handler
@@ -259,6 +265,10 @@ class QtmSource:
                     self._state("in control of QTM")
                 except QRTCommandException as exc:
                     self._state(f"could not take control ({exc}); streaming as a regular client")
+            if self.on_capture is not None:
+                # A capture may be running already (or have stopped while we were away).
+                state = await asyncio.wait_for(conn.get_state(), 5)
+                self.on_capture(state == QRTEvent.EventCaptureStarted)
             await self._read_labels(conn, connected=True)
             with contextlib.suppress(asyncio.TimeoutError):
                 # qtm-rt waits for the first frame; QTM may not be measuring yet.
@@ -283,6 +293,7 @@ class QtmSource:
         return True
 
     async def _read_labels(self, conn: qtm_rt.QRTConnection, *, connected: bool = False) -> None:
+        self._relabel.clear()  # this read answers every relabel asked for so far
         labels = labels_of_parameters(await conn.get_parameters(["3d"]))
         old = self.mapping
         mapping = LabelMapping(labels, self.layout, self.label_map, source=self.name)
@@ -301,6 +312,8 @@ class QtmSource:
         if event in _RELABEL_EVENTS:
             self._stale = True
             self._relabel.set()
+        if self.on_capture is not None and event in _CAPTURE_EVENTS:
+            self.on_capture(event == QRTEvent.EventCaptureStarted)
 
     def _on_packet(self, packet: QRTPacket) -> None:
         receive_ns = time.perf_counter_ns()

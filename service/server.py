@@ -47,6 +47,7 @@ from facestream.service.annotations import (
 )
 from facestream.service.avatar_output import AvatarOutput
 from facestream.service.blas import limit_blas_threads
+from facestream.service.capture_gate import CaptureGate
 from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_web_address
 from facestream.service.console import OperatorConsole
 from facestream.service.ingest import Ingest
@@ -178,6 +179,9 @@ class StreamServer:
             self.stats, self.ingest.receive_time_us, targets=self.osc_targets,
             prefix=config.osc_prefix, say=self.say,
         )
+        self.capture_gate = CaptureGate.from_config(
+            config, (self.ingest, self.annotations), self.say
+        )
         self.lsl_markers = (
             LslMarkerSource(config.lsl_markers, self.annotations, say=self.say)
             if config.lsl_markers else None
@@ -261,6 +265,7 @@ class StreamServer:
                 spec.text, self.ingest, model.layout,
                 needed={"selected": model.selected_ids, "head": model.head_marker_ids},
                 reconnect_min_s=cfg.reconnect_min_s, reconnect_max_s=cfg.reconnect_max_s,
+                on_capture=self.capture_gate.on_capture if self.capture_gate else None,
             )
         if cfg.speed is not None:
             spec = SourceSpec(spec.kind, spec.target, speed=cfg.speed, text=spec.text)
@@ -413,6 +418,8 @@ class StreamServer:
             self.ingest.recorder = self.recorder
             self.annotations.recorder = self.recorder
             self.say(f"recording every received packet to {record_path}")
+            if self.capture_gate is not None:
+                self.capture_gate.attach(self.recorder)
         if self.renderer is not None:
             self.renderer.start()
         if self.web is not None:

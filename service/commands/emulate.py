@@ -35,9 +35,11 @@ serial, udp: silent half a second; each with the frame counter back at 1),
 ``--disconnect-after S`` disconnects once (qtm: connections closed; natnet:
 clients forgotten; serial: the pty closed and a new one opened; udp: half
 a second of frames lost), ``--wrong-units`` sends metres instead of mm
-(natnet: mm instead of metres). qtm only: ``--password PW`` refuses
-``TakeControl`` without it, ``--capture START,STOP`` sends QTM's capture
-started and stopped events that many seconds after streaming began.
+(natnet: mm instead of metres). ``--capture START,STOP`` rehearses
+``serve --record-with-capture``: qtm sends QTM's capture started and stopped
+events, natnet sets its frames' recording bit, that many seconds after
+streaming began. qtm only: ``--password PW`` refuses ``TakeControl``
+without it.
 
 Example::
 
@@ -124,7 +126,8 @@ def register(subparsers: Any) -> None:
         type=_capture_times,
         default=None,
         metavar="START,STOP",
-        help="qtm: send capture started and stopped, START and STOP s after streaming began",
+        help="qtm, natnet: a capture (QTM's events, Motive's recording bit) from START to STOP "
+        "s after streaming began",
     )
     p.add_argument("--link", default=None, metavar="PATH", help="serial: keep a symlink to the pty")
     p.add_argument(
@@ -201,7 +204,9 @@ def run(args: argparse.Namespace) -> int:
             emulator = QtmEmulator(take, password=args.password, capture_s=args.capture, **common)
         elif device == "natnet":
             major, minor = (int(v) for v in args.natnet_version.split("."))
-            emulator = NatNetEmulator(take, version=(major, minor), **common)
+            emulator = NatNetEmulator(
+                take, version=(major, minor), capture_s=args.capture, **common
+            )
         else:
             label_map = load_label_map(args.label_map) if args.label_map else None
             kind = SerialEmulator if device == "serial" else UdpEmulator

@@ -9,7 +9,9 @@ Faults (:class:`facestream.service.emulators.player.Faults`): drop every
 n-th frame, occlude one label (NaN in the marker set, the occluded bit in
 the labelled markers), mm instead of metres, restart (silence for a while,
 clients forgotten, frame counter reset), disconnect (clients forgotten: they
-must connect again), rename a label (the marker set changes).
+must connect again), rename a label (the marker set changes). ``capture_s``
+sets the frames' *recording* bit for a while, as Motive does while it
+records a take.
 """
 
 from __future__ import annotations
@@ -64,8 +66,12 @@ class NatNetEmulator:
         speed: float = 1.0,
         loop: bool = False,
         faults: Faults = NO_FAULTS,
+        capture_s: tuple[float, float] | None = None,
         say: Callable[[str], None] = lambda _: None,
     ) -> None:
+        self.capture_s = capture_s
+        self._t_first: float | None = None
+        self._recording = False
         self.player = TakePlayer(take, speed=speed, loop=loop, faults=faults, say=say)
         self.take = take
         self.labels = list(take.labels)
@@ -145,6 +151,20 @@ class NatNetEmulator:
     def end_of_take(self) -> None:
         pass
 
+    def _recording_now(self) -> bool:
+        """The recording bit: on from ``capture_s[0]`` to ``capture_s[1]`` after the first frame."""
+        now = time.perf_counter()
+        if self._t_first is None:
+            self._t_first = now
+        if self.capture_s is None:
+            return False
+        start_s, stop_s = self.capture_s
+        recording = start_s <= now - self._t_first < stop_s
+        if recording != self._recording:
+            self._recording = recording
+            self.say(f"recording {'started' if recording else 'stopped'}")
+        return recording
+
     def send_frame(self, number: int, timestamp_us: int, positions_mm: NDArray[np.float32]) -> bool:
         if self._transport is None or not self.clients:
             return False
@@ -161,6 +181,7 @@ class NatNetEmulator:
             labeled,
             self.version,
             models_changed=self._models_changed,
+            recording=self._recording_now(),
         )
         datagram = encode_message(NAT_FRAMEOFDATA, payload)
         for addr in list(self.clients):

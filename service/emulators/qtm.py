@@ -309,9 +309,11 @@ class QtmEmulator:
         start_s, stop_s = self.capture_s
         await asyncio.sleep(start_s)
         self.say("capture started")
+        self.state_event = QTM_EVENTS["capture_started"]  # what GetState answers from now
         self.broadcast_event("capture_started")
         await asyncio.sleep(max(0.0, stop_s - start_s))
         self.say("capture stopped")
+        self.state_event = QTM_EVENTS["capture_stopped"]
         self.broadcast_event("capture_stopped")
 
     def listening(self) -> bool:
