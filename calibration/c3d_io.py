@@ -150,7 +150,8 @@ def write_c3d(
     path : str or Path
     labels : sequence of str, length n_markers
     positions : array_like, shape (n_frames, n_markers, 3)
-        Coordinates in ``units``; NaN = missing (stored with residual -1).
+        Coordinates in ``units``; NaN = missing (stored as residual -1 with
+        zero coordinates, the C3D convention; valid samples get residual 0).
     rate_hz : float
     units : str
         ``POINT:UNITS``, default ``"mm"``.
@@ -163,9 +164,17 @@ def write_c3d(
     c["parameters"]["POINT"]["RATE"]["value"] = [float(rate_hz)]
     c["parameters"]["POINT"]["LABELS"]["value"] = list(labels)
     c["parameters"]["POINT"]["UNITS"]["value"] = [units]
+    missing: NDArray[np.bool_] = ~np.all(np.isfinite(pos), axis=2)  # (n_frames, n_markers)
     pts = np.ones((4, pos.shape[1], pos.shape[0]))
-    pts[:3] = np.transpose(pos, (2, 1, 0))
+    # C3D's convention for a missing sample: residual -1 (and zero
+    # coordinates), so that every reader, not only ezc3d, skips it.
+    pts[:3] = np.transpose(np.where(missing[..., None], 0.0, pos), (2, 1, 0))
     c["data"]["points"] = pts
+    residuals = np.where(missing.T, -1.0, 0.0)[None]  # (1, n_markers, n_frames)
+    c["data"]["meta_points"] = {
+        "residuals": residuals,
+        "camera_masks": np.zeros((7, pos.shape[1], pos.shape[0]), dtype=bool),
+    }
     with atomic_path(p, suffix=".c3d") as tmp:
         c.write(str(tmp))
 

@@ -1,29 +1,65 @@
 """Head alignment: moving lab-coordinate data into head coordinates.
 
-With head-fixed markers named, each frame is moved by the rigid transform
-(Kabsch, :func:`facestream.calibration.kabsch.fit_rigid_frames`) that maps its
-head-fixed markers onto their layout rest positions (:func:`align_head`);
-frames with fewer than three valid head markers become NaN. In ``"auto"``
-mode a file is aligned only when it needs it (:func:`head_alignment_needed`):
-when its head markers move by more than :data:`HEAD_MOTION_THRESHOLD_MM` over
-the file, or sit more than :data:`HEAD_OFFSET_THRESHOLD_MM` from the layout
-(another coordinate frame). Data already in head coordinates is then left
-untouched, so marker noise on the head markers is not spread over the face
-by a needless fit.
+With head-fixed markers named (three or more; any number), every frame's
+rigid pose is fitted on them (:func:`facestream.calibration.kabsch.solve_rigid`,
+stacked over frames, occluded markers masked), the pose *sequence* is
+smoothed (:func:`facestream.calibration.pose_filter.smooth_poses`: zero-phase
+Butterworth at :data:`~facestream.calibration.pose_filter.DEFAULT_POSE_CUTOFF_HZ`
+on quaternion and centroid), and each frame is moved by its smoothed pose
+(:func:`align_head`). Per-frame fits would put the head markers' noise on
+every facial marker (issue 10: 0.4-0.6 mm RMS at 4 markers), the smoothed
+pose keeps the head's slow motion and drops most of that noise.
+
+Reference shape. The frames are fitted onto the head markers' own rigid
+shape (:func:`head_reference_shape`: the mean of the per-frame fits onto the
+layout, over the session), placed where the layout puts them. A re-attached
+or scaled face does not match the layout's nominal positions by a few mm;
+fitting onto the layout itself would report that as non-rigid motion.
+
+Robust weighting. With four or more head markers, each is predicted from
+a fit on the others (leave one out). Its error is divided by the error that
+noise alone would give it in this geometry (simulated); a marker whose ratio
+exceeds :data:`LEAVE_OUT_FACTOR` times the median ratio (and whose error
+exceeds :data:`LEAVE_OUT_FLOOR_MM`) slides on the skin or is mislabelled: it
+is down-weighted and named in the report. The file's median per-frame fit RMS
+is reported, with a warning above :data:`KABSCH_RMS_WARN_MM`.
+
+One decision per session. In ``"auto"`` mode :func:`head_alignment_needed`
+judges each file (head markers move by more than
+:data:`HEAD_MOTION_THRESHOLD_MM`, or sit more than
+:data:`HEAD_OFFSET_THRESHOLD_MM` from the layout) and
+:func:`decide_session_alignment` aligns every file of the session if any
+needs it, naming the files that disagreed and why: a session mixing head and
+lab coordinates inflates every singular value of A.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
-from facestream.calibration.kabsch import fit_rigid_frames
+from facestream.calibration.kabsch import RigidFits, solve_rigid
 from facestream.calibration.layout import Layout
+from facestream.calibration.pose_filter import (
+    DEFAULT_POSE_CUTOFF_HZ,
+    OFFLINE_ORDER,
+    rotations_of_quaternions,
+    smooth_poses,
+)
 from numpy.typing import NDArray
 
 __all__ = [
     "HEAD_MOTION_THRESHOLD_MM",
     "HEAD_OFFSET_THRESHOLD_MM",
+    "KABSCH_RMS_WARN_MM",
+    "LEAVE_OUT_FACTOR",
+    "LEAVE_OUT_FLOOR_MM",
+    "HeadAlignment",
     "align_head",
+    "decide_session_alignment",
     "head_alignment_needed",
+    "head_reference_shape",
 ]
 
 
@@ -37,35 +73,268 @@ HEAD_MOTION_THRESHOLD_MM = 1.0
 #: A subject's face differs from the nominal layout by a few mm, a lab origin
 #: by tens or hundreds.
 HEAD_OFFSET_THRESHOLD_MM = 10.0
+#: Median per-frame RMS of the rigid fit (mm) above which a file's head
+#: markers are reported as not rigid. Marker noise of 0.1-0.3 mm gives
+#: 0.1-0.4 mm; a sliding forehead marker on a real take gave 1.3-1.6 mm.
+KABSCH_RMS_WARN_MM = 0.8
+#: A head marker whose leave-one-out prediction error, relative to what noise
+#: alone gives it, exceeds this many times the median over the head markers
+#: is down-weighted...
+LEAVE_OUT_FACTOR = 2.5
+#: ...provided the error also exceeds this, mm (noise alone stays below).
+LEAVE_OUT_FLOOR_MM = 0.6
+#: Weight of a down-weighted head marker, relative to 1 for the others.
+DOWN_WEIGHT = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class HeadAlignment:
+    """What :func:`align_head` did.
+
+    Parameters
+    ----------
+    positions_mm : ndarray, shape (n_frames, n_markers, 3)
+        Head coordinates; NaN in frames with no pose.
+    rms_mm : float
+        Median per-frame RMS of the equal-weight rigid fit, mm (the
+        rigidity diagnostic; NaN without a fit).
+    marker_names : tuple of str
+        The head markers, in the order of the per-marker figures.
+    leave_out_mm : tuple of float
+        Per head marker, RMS error of its prediction from the others, mm
+        (NaN with fewer than four head markers).
+    weights : tuple of float
+        Per head marker, the weight it got.
+    downweighted : tuple of str
+        Head markers down-weighted as non-rigid.
+    pose_filter : str
+        How the pose was filtered.
+    frames_without_pose : int
+    warnings : tuple of str
+    """
+
+    positions_mm: NDArray[np.float64]
+    rms_mm: float
+    marker_names: tuple[str, ...]
+    leave_out_mm: tuple[float, ...]
+    weights: tuple[float, ...]
+    downweighted: tuple[str, ...]
+    pose_filter: str
+    frames_without_pose: int
+    warnings: tuple[str, ...]
+
+
+def _fit(
+    reference_mm: NDArray[np.float64],
+    head_mm: NDArray[np.float64],
+    weights: NDArray[np.float64] | None = None,
+) -> RigidFits:
+    """Per-frame head -> lab fits of the reference shape onto the recorded head markers."""
+    mask: NDArray[np.bool_] = np.all(np.isfinite(head_mm), axis=2)
+    target = np.where(mask[..., None], head_mm, 0.0)
+    source = np.broadcast_to(reference_mm, head_mm.shape)
+    return solve_rigid(source, target, mask, weights)
+
+
+def head_reference_shape(
+    head_mm: Sequence[NDArray[np.float64]], layout_head_mm: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The head markers' rigid shape over a session, placed on the layout.
+
+    Parameters
+    ----------
+    head_mm : sequence of ndarray, shape (n_frames_i, m, 3)
+        The recorded head markers of each file (NaN = missing).
+    layout_head_mm : ndarray, shape (m, 3)
+        Their layout rest positions (head coordinates).
+
+    Returns
+    -------
+    ndarray, shape (m, 3)
+        Mean of the markers after fitting each frame onto the layout (one
+        generalised Procrustes step): the true shape, up to noise / sqrt(N),
+        where the layout places it. Falls back to the layout positions for a
+        marker never seen with three others.
+    """
+    acc = np.zeros_like(layout_head_mm)
+    count = np.zeros(len(layout_head_mm))
+    for h in head_mm:
+        fits = _fit(layout_head_mm, h)
+        if not fits.ok.any():
+            continue
+        r, t = fits.rotation[fits.ok], fits.translation_mm[fits.ok]
+        back = np.einsum("fji,fmj->fmi", r, h[fits.ok] - t[:, None, :])  # lab -> head
+        seen = np.isfinite(back).all(axis=2)
+        acc += np.where(seen[..., None], back, 0.0).sum(axis=0)
+        count += seen.sum(axis=0)
+    out = layout_head_mm.copy()
+    ok = count > 0
+    out[ok] = acc[ok] / count[ok, None]
+    return out
+
+
+def _expected_leave_out(reference_mm: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per head marker, the leave-one-out error that unit isotropic noise alone gives.
+
+    It depends on the geometry: a marker far from the line of the others
+    (the nose bridge below three forehead markers) is predicted through a
+    poorly determined rotation. Simulated (fixed seed, 256 frames).
+    """
+    rng = np.random.default_rng([7, reference_mm.shape[0]])
+    noisy = reference_mm + rng.normal(0.0, 1.0, size=(256, *reference_mm.shape))
+    return _leave_out(reference_mm, noisy)
+
+
+def _leave_out(
+    reference_mm: NDArray[np.float64], head_mm: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Per head marker, RMS distance of its prediction from a fit on the others."""
+    m = reference_mm.shape[0]
+    out = np.full(m, np.nan)
+    if m < 4:
+        return out
+    for j in range(m):
+        w = np.ones(m)
+        w[j] = 0.0
+        fits = _fit(reference_mm, head_mm, w)
+        pred = np.einsum("fij,j->fi", fits.rotation, reference_mm[j]) + fits.translation_mm
+        err = np.linalg.norm(pred - head_mm[:, j], axis=1)[fits.ok]
+        err = err[np.isfinite(err)]
+        if err.size:
+            out[j] = float(np.sqrt(np.mean(err**2)))
+    return out
 
 
 def align_head(
-    positions: NDArray[np.float64], layout: Layout, head_idx: list[int]
-) -> tuple[NDArray[np.float64], float]:
-    """Move every frame rigidly so that its head markers meet their layout positions.
+    positions: NDArray[np.float64],
+    layout: Layout,
+    head_idx: list[int],
+    *,
+    rate_hz: float = 120.0,
+    cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ,
+    reference_mm: NDArray[np.float64] | None = None,
+    robust: bool = True,
+    source: str = "",
+) -> HeadAlignment:
+    """Move every frame rigidly into head coordinates by its smoothed head pose.
 
     Parameters
     ----------
     positions : ndarray, shape (n_frames, n_markers, 3)
         Layout order, lab coordinates, mm; NaN = missing.
     layout : Layout
-        Its rest positions are the head-coordinate targets.
     head_idx : list of int
-        Layout indices of the head-fixed markers (at least 3).
+        Layout indices of the head-fixed markers (at least 3, any number).
+    rate_hz : float
+        Frame rate, Hz.
+    cutoff_hz : float
+        Pose smoother cutoff, Hz; 0 aligns each frame on its own fit.
+    reference_mm : ndarray, shape (m, 3), optional
+        The head markers' shape in head coordinates
+        (:func:`head_reference_shape` of the session); default: this file's.
+    robust : bool
+        Down-weight a head marker that moves against the others.
+    source : str
+        File name for the warnings.
 
     Returns
     -------
-    positions : ndarray, shape (n_frames, n_markers, 3)
-        Head coordinates, mm; NaN in frames the fit could not place.
-    rms_mm : float
-        Median per-frame RMS of the fit on the head markers, mm (NaN if no
-        frame was placed).
+    HeadAlignment
     """
-    ref = layout.rest_positions_mm[head_idx]
-    rot, trans, rms = fit_rigid_frames(positions[:, head_idx], ref)
-    out = np.einsum("fij,fmj->fmi", rot, positions) + trans[:, None, :]
-    med = float(np.nanmedian(rms)) if np.any(np.isfinite(rms)) else float("nan")
-    return out, med
+    names = tuple(layout.names[i] for i in head_idx)
+    head = positions[:, head_idx]
+    layout_ref = layout.rest_positions_mm[head_idx]
+    ref = head_reference_shape([head], layout_ref) if reference_mm is None else reference_mm
+    m = len(head_idx)
+    plain = _fit(ref, head)
+    rms = float(np.nanmedian(plain.rms_mm)) if plain.ok.any() else float("nan")
+    loo = _leave_out(ref, head) if robust else np.full(m, np.nan)
+    weights = np.ones(m)
+    if robust and np.isfinite(loo).all():
+        # Each marker's error relative to what noise alone would give it.
+        ratio = loo / _expected_leave_out(ref)
+        bad = (ratio > LEAVE_OUT_FACTOR * float(np.median(ratio))) & (loo > LEAVE_OUT_FLOOR_MM)
+        if bad.sum() <= m - 3:
+            weights[bad] = DOWN_WEIGHT
+    fits = _fit(ref, head, None if (weights == 1.0).all() else weights)
+    centre = ref.mean(axis=0)
+    # Filter the pose of the markers' centroid, not of the far head origin:
+    # rotation noise would leak into a translation through the lever arm.
+    point = np.einsum("fij,j->fi", fits.rotation, centre) + fits.translation_mm
+    q, p, has_pose = smooth_poses(fits.quaternion, point, fits.ok, rate_hz, cutoff_hz)
+    rot = rotations_of_quaternions(q)
+    # lab = R (head - c) + p  =>  head = R^T (lab - p) + c
+    out = np.einsum("fji,fmj->fmi", rot, positions - p[:, None, :]) + centre
+    out[~has_pose] = np.nan
+    down = tuple(n for n, w in zip(names, weights, strict=True) if w < 1.0)
+    warnings: list[str] = []
+    where = f"{source}: " if source else ""
+    if rms > KABSCH_RMS_WARN_MM:
+        figures = ", ".join(f"{n} {e:.2f}" for n, e in zip(names, loo, strict=True))
+        warnings.append(
+            f"{where}head markers are not rigid: median rigid-fit RMS {rms:.2f} mm > "
+            f"{KABSCH_RMS_WARN_MM:g} mm (leave-one-out error, mm: {figures or 'n/a'})"
+        )
+    if down:
+        warnings.append(
+            f"{where}head marker(s) {', '.join(down)} move against the others and were "
+            f"down-weighted (weight {DOWN_WEIGHT:g})"
+        )
+    filt = (
+        f"zero-phase Butterworth order {OFFLINE_ORDER}, {cutoff_hz:g} Hz, on quaternion "
+        "and head-marker centroid"
+        if cutoff_hz > 0
+        else "none (each frame on its own rigid fit)"
+    )
+    return HeadAlignment(
+        out,
+        rms,
+        names,
+        tuple(float(x) for x in loo),
+        tuple(float(w) for w in weights),
+        down,
+        filt,
+        int(np.count_nonzero(~has_pose)),
+        tuple(warnings),
+    )
+
+
+def decide_session_alignment(
+    file_names: Sequence[str], decisions: Sequence[tuple[bool, str]]
+) -> tuple[bool, list[str]]:
+    """One alignment decision for a session: align every file or none.
+
+    Parameters
+    ----------
+    file_names : sequence of str
+    decisions : sequence of (bool, str)
+        Each file's :func:`head_alignment_needed`.
+
+    Returns
+    -------
+    align : bool
+        True when any file needs alignment: then every file is aligned, so
+        the session stays in one coordinate frame.
+    notes : list of str
+        One per file: its own figures and what the session decided.
+    """
+    needed = [n for n, (d, _) in zip(file_names, decisions, strict=True) if d]
+    align = bool(needed)
+    n_all = len(file_names)
+    notes = []
+    for need, why in decisions:
+        if not align:
+            notes.append(why)
+        elif need:
+            notes.append(f"aligned ({why})")
+        else:
+            shown = ", ".join(needed[:5]) + (" ..." if len(needed) > 5 else "")
+            notes.append(
+                f"aligned with the session: {len(needed)} of {n_all} files need it ({shown}), "
+                f"this one does not ({why.removeprefix('not needed: ')}); one coordinate frame "
+                "per session"
+            )
+    return align, notes
 
 
 def head_alignment_needed(

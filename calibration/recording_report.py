@@ -47,6 +47,19 @@ class LoadReport:
     warnings : tuple of str
     head_alignment_note : str
         Why the file was or was not aligned (``"auto"`` mode), else empty.
+    head_pose_filter : str
+        How the head pose was filtered (empty: not aligned).
+    head_leave_out_mm : dict
+        Head marker -> RMS error of its prediction from the others, mm.
+    head_downweighted : tuple of str
+        Head markers down-weighted as non-rigid.
+    filled_by_method : dict
+        ``"spline"`` / ``"low-rank"`` -> samples filled that way.
+    fill_model_rank : int
+        Rank of the session's gap model (0: none).
+    fill_error_mm : float
+        The gap model's leave-out fill error against recorded samples, mm
+        (NaN without a model).
     """
 
     path: Path | None
@@ -68,6 +81,12 @@ class LoadReport:
     head_alignment_rms_mm: float = float("nan")
     warnings: tuple[str, ...] = ()
     head_alignment_note: str = ""
+    head_pose_filter: str = ""
+    head_leave_out_mm: dict[str, float] = field(default_factory=dict)
+    head_downweighted: tuple[str, ...] = ()
+    filled_by_method: dict[str, int] = field(default_factory=dict)
+    fill_model_rank: int = 0
+    fill_error_mm: float = float("nan")
 
     def format_text(self, *, layout_name: str = "layout", n_layout: int | None = None) -> str:
         """A human-readable multi-line report."""
@@ -116,15 +135,24 @@ class LoadReport:
             lines.append(f"    label-map entries not in this file: {', '.join(m.map_unused[:8])}")
         if self.filled_frames_per_marker:
             filled = sum(self.filled_frames_per_marker.values())
+            how = ", ".join(f"{k} {v}" for k, v in self.filled_by_method.items())
             lines.append(
-                f"  filled {filled} samples in gaps up to the limit; "
+                f"  filled {filled} samples in gaps up to the limit ({how}); "
                 f"dropped frames {self.dropped_frames}"
             )
+            if self.filled_by_method.get("low-rank"):
+                lines.append(
+                    f"    low-rank gap model: rank {self.fill_model_rank}, leave-out fill "
+                    f"error {self.fill_error_mm:.2f} mm RMS (against recorded samples)"
+                )
         if self.head_markers:
             lines.append(
                 f"  head alignment on {', '.join(self.head_markers)}: "
-                f"median RMS {self.head_alignment_rms_mm:.3f} mm"
+                f"median rigid-fit RMS {self.head_alignment_rms_mm:.3f} mm; pose filter: "
+                f"{self.head_pose_filter}"
             )
+            if self.head_downweighted:
+                lines.append(f"    down-weighted: {', '.join(self.head_downweighted)}")
         if self.head_alignment_note:
             lines.append(f"  head alignment: {self.head_alignment_note}")
         for w in self.warnings:

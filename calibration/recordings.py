@@ -20,22 +20,30 @@ marker is missing. The steps, in order:
    sample whose neighbouring original samples are not both valid stays NaN,
    so resampling never bridges a gap. With ``resample=False`` a different
    rate is refused with a message that says how to allow it.
-5. Fill gaps: a NaN run bounded by valid samples on both sides and no longer
-   than ``max_gap_ms`` is filled by the same cubic spline; longer runs, and
-   runs touching the start or end, stay NaN. Frames that still hold a NaN are
-   *dropped* from fits (they stay in the array as NaN) and counted in
-   ``Recording.dropped_frames``.
-6. Head alignment (data in lab coordinates): with ``head_marker_names``, each
-   frame is moved by the rigid transform (Kabsch, ``facestream.calibration.kabsch``)
-   that maps its head-fixed markers onto their layout rest positions. Frames
-   with fewer than three valid head markers become NaN (and dropped). With
-   ``head_alignment="auto"`` (what the commands use for their default head
-   markers) the file is aligned only when it needs it
-   (:func:`head_alignment_needed`): when its head markers move by more than
-   ``HEAD_MOTION_THRESHOLD_MM`` over the file, or sit more than
-   ``HEAD_OFFSET_THRESHOLD_MM`` from the layout (another coordinate frame).
-   Data already in head coordinates is then left untouched, so marker noise
-   on the head markers is not spread over the face by a needless fit.
+5. Head alignment (data in lab coordinates): with ``head_marker_names`` (three
+   or more), each frame's pose is fitted on the head-fixed markers (Kabsch,
+   ``facestream.calibration.kabsch.solve_rigid``), the pose sequence is
+   smoothed (zero-phase, ``pose_cutoff_hz``, default 2 Hz; 0 = per frame)
+   and each frame is moved by its smoothed pose onto the session's head
+   shape, placed on the layout; a head marker that moves against the others
+   is down-weighted and reported (:mod:`facestream.calibration.recording_alignment`).
+   Frames with fewer than three valid head markers get a pose bridged from
+   their neighbours inside the file; at its ends they become NaN (dropped).
+   With ``head_alignment="auto"`` (what the commands use for their default
+   head markers) the *session* is aligned when any of its files needs it
+   (:func:`head_alignment_needed`: head markers moving by more than
+   ``HEAD_MOTION_THRESHOLD_MM``, or more than ``HEAD_OFFSET_THRESHOLD_MM``
+   from the layout), and then every file is, so that one session never
+   mixes two coordinate frames; the notes say which files disagreed. Data
+   already in head coordinates is left untouched.
+6. Fill gaps (in head coordinates): a NaN run bounded by valid samples on
+   both sides and no longer than ``max_gap_ms`` is filled; up to
+   ``SPLINE_MAX_FRAMES`` frames by the cubic spline, longer ones from the
+   other markers by the session's low-rank structure
+   (:mod:`facestream.calibration.recording_fill`; ``gap_fill="spline"``
+   fills every gap by spline). Runs touching the start or end stay NaN.
+   Frames that still hold a NaN are *dropped* from fits (they stay in the
+   array as NaN) and counted in ``Recording.dropped_frames``.
 
 ``estimate_rest_pose`` then gives the neutral face: the median over a given
 frame range, or over the quiet opening segment (the first ``quiet_ms``) of
@@ -55,7 +63,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,14 +74,24 @@ from facestream.calibration.c3d_io import (
     read_marker_file,
 )
 from facestream.calibration.layout import Layout
+from facestream.calibration.pose_filter import DEFAULT_POSE_CUTOFF_HZ
 from facestream.calibration.recording_alignment import (
     HEAD_MOTION_THRESHOLD_MM,
     HEAD_OFFSET_THRESHOLD_MM,
+    HeadAlignment,
     align_head,
+    decide_session_alignment,
     head_alignment_needed,
+    head_reference_shape,
+)
+from facestream.calibration.recording_fill import (
+    DEFAULT_MAX_GAP_MS,
+    GapFillModel,
+    fill_gaps_model,
+    fit_fill_model,
 )
 from facestream.calibration.recording_gaps import RESAMPLE_METHOD as RESAMPLE_METHOD
-from facestream.calibration.recording_gaps import fill_gaps, gap_stats, resample_positions
+from facestream.calibration.recording_gaps import gap_stats, resample_positions
 from facestream.calibration.recording_labels import LabelMatch, load_label_map, match_labels
 from facestream.calibration.recording_report import LoadReport
 from numpy.typing import NDArray
@@ -95,6 +113,8 @@ __all__ = [
     "UNIT_SCALE_TO_MM",
     "HEAD_MOTION_THRESHOLD_MM",
     "HEAD_OFFSET_THRESHOLD_MM",
+    "DEFAULT_MAX_GAP_MS",
+    "DEFAULT_POSE_CUTOFF_HZ",
 ]
 
 UNIT_SCALE_TO_MM = {
@@ -204,11 +224,16 @@ def load_recording(
     label_map: Mapping[str, str] | str | Path | None = None,
     target_rate_hz: float = 120.0,
     resample: bool = True,
-    max_gap_ms: float = 100.0,
+    max_gap_ms: float = DEFAULT_MAX_GAP_MS,
     head_marker_names: Sequence[str] | None = None,
     head_alignment: str = "always",
+    pose_cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ,
+    gap_fill: str = "model",
 ) -> Recording:
     """Load one sentence file into layout order, mm, model rate and head coordinates.
+
+    A session of one file (:func:`load_session`): its own head shape and gap
+    model.
 
     Parameters
     ----------
@@ -223,14 +248,20 @@ def load_recording(
         Resample a file at another rate (cubic spline per marker, gaps kept);
         if False such a file is refused.
     max_gap_ms : float
-        Longest gap filled by interpolation, ms.
+        Longest gap filled, ms.
     head_marker_names : sequence of str, optional
-        Layout names of head-fixed markers (at least 3); when given, frames
-        are rigidly aligned on them to their layout rest positions.
+        Layout names of head-fixed markers (at least 3, any number); when
+        given, frames are rigidly aligned on them to head coordinates.
     head_alignment : {"always", "auto"}
         ``"always"`` aligns every file on ``head_marker_names``; ``"auto"``
-        only a file that needs it (:func:`head_alignment_needed`), and the
-        report's ``head_alignment_note`` says which.
+        only a session that needs it (:func:`head_alignment_needed`), and the
+        report's ``head_alignment_note`` says why.
+    pose_cutoff_hz : float
+        Cutoff of the zero-phase head-pose smoother, Hz; 0 aligns each frame
+        on its own rigid fit.
+    gap_fill : {"model", "spline"}
+        Fill gaps longer than a few frames from the other markers (the
+        session's low-rank structure) or by spline.
 
     Returns
     -------
@@ -243,8 +274,39 @@ def load_recording(
         missing from the file (unknown labels), an all-NaN marker, a refused
         rate, or a head marker not in the layout. The message names the file.
     """
-    if isinstance(label_map, (str, Path)):
-        label_map = load_label_map(label_map)
+    (rec,) = _load_files(
+        [Path(path)],
+        layout,
+        label_map=label_map,
+        target_rate_hz=target_rate_hz,
+        resample=resample,
+        max_gap_ms=max_gap_ms,
+        head_marker_names=head_marker_names,
+        head_alignment=head_alignment,
+        pose_cutoff_hz=pose_cutoff_hz,
+        gap_fill=gap_fill,
+    )
+    return rec
+
+
+@dataclass(frozen=True, eq=False)
+class _Read:
+    """One file read, matched, in mm and at the model rate (before alignment and filling)."""
+
+    path: Path
+    positions_mm: NDArray[np.float64]
+    rate_hz: float
+    resampled: bool
+    report: LoadReport
+
+
+def _read_one(
+    path: Path,
+    layout: Layout,
+    label_map: Mapping[str, str] | None,
+    target_rate_hz: float,
+    resample: bool,
+) -> _Read:
     raw, report = inspect_file(path, layout, label_map=label_map)
     src = str(raw.path)
     if raw.n_frames == 0:
@@ -282,60 +344,116 @@ def load_recording(
         pos = resample_positions(pos, rate, target_rate_hz)
         rate = target_rate_hz
         resampled = True
-    pos, filled = fill_gaps(pos, rate, max_gap_ms)
-    head_names: tuple[str, ...] = ()
-    head_rms = float("nan")
-    head_note = ""
+    return _Read(path if raw.path is None else raw.path, pos, rate, resampled, report)
+
+
+def _head_indices(
+    head_marker_names: Sequence[str], layout: Layout, src: str
+) -> list[int]:
+    unknown = [h for h in head_marker_names if h not in layout.names]
+    if unknown:
+        raise RecordingError(
+            f"{src}: head marker(s) not in layout {layout.name!r}: {', '.join(unknown)}"
+        )
+    if len(head_marker_names) < 3:
+        raise RecordingError(f"{src}: head alignment needs at least 3 head-fixed markers")
+    return [layout.index_of_name(h) for h in head_marker_names]
+
+
+def _load_files(
+    paths: Sequence[Path],
+    layout: Layout,
+    *,
+    label_map: Mapping[str, str] | str | Path | None,
+    target_rate_hz: float,
+    resample: bool,
+    max_gap_ms: float,
+    head_marker_names: Sequence[str] | None,
+    head_alignment: str,
+    pose_cutoff_hz: float,
+    gap_fill: str,
+) -> list[Recording]:
+    """The session path: read all, one alignment decision, one gap model, then finish each."""
     if head_alignment not in ("always", "auto"):
         raise RecordingError(f"head_alignment must be 'always' or 'auto', got {head_alignment!r}")
+    if gap_fill not in ("model", "spline"):
+        raise RecordingError(f"gap_fill must be 'model' or 'spline', got {gap_fill!r}")
+    if isinstance(label_map, (str, Path)):
+        label_map = load_label_map(label_map)
+    reads = [_read_one(p, layout, label_map, target_rate_hz, resample) for p in paths]
+    n = len(reads)
+    notes = [""] * n
+    aligned: list[HeadAlignment | None] = [None] * n
     if head_marker_names:
-        unknown = [h for h in head_marker_names if h not in layout.names]
-        if unknown:
-            raise RecordingError(
-                f"{src}: head marker(s) not in layout {layout.name!r}: {', '.join(unknown)}"
-            )
-        if len(head_marker_names) < 3:
-            raise RecordingError(f"{src}: head alignment needs at least 3 head-fixed markers")
-        head_idx = [layout.index_of_name(h) for h in head_marker_names]
-        needed = True
+        head_idx = _head_indices(head_marker_names, layout, str(reads[0].path))
+        layout_ref = layout.rest_positions_mm[head_idx]
+        align = True
         if head_alignment == "auto":
-            needed, head_note = head_alignment_needed(
-                pos[:, head_idx], layout.rest_positions_mm[head_idx]
-            )
-            head_note = (f"aligned ({head_note})" if needed else head_note)
-        if needed:
-            head_names = tuple(head_marker_names)
-            pos, head_rms = align_head(pos, layout, head_idx)
+            decisions = [head_alignment_needed(r.positions_mm[:, head_idx], layout_ref)
+                         for r in reads]
+            align, notes = decide_session_alignment([r.path.name for r in reads], decisions)
+        if align:
+            ref = head_reference_shape([r.positions_mm[:, head_idx] for r in reads], layout_ref)
+            aligned = [
+                align_head(r.positions_mm, layout, head_idx, rate_hz=r.rate_hz,
+                           cutoff_hz=pose_cutoff_hz, reference_mm=ref, source=str(r.path))
+                for r in reads
+            ]
+    head_coords = [
+        r.positions_mm if a is None else a.positions_mm
+        for r, a in zip(reads, aligned, strict=True)
+    ]
+    model: GapFillModel | None = None
+    if gap_fill == "model" and max_gap_ms > 0:
+        model = fit_fill_model(head_coords)
+    return [
+        _finish(r, pos, a, note, model, max_gap_ms, layout)
+        for r, pos, a, note in zip(reads, head_coords, aligned, notes, strict=True)
+    ]
+
+
+def _finish(
+    read: _Read,
+    positions: NDArray[np.float64],
+    aligned: HeadAlignment | None,
+    note: str,
+    model: GapFillModel | None,
+    max_gap_ms: float,
+    layout: Layout,
+) -> Recording:
+    pos, fill = fill_gaps_model(positions, model, read.rate_hz, max_gap_ms)
     dropped = int(np.count_nonzero(~np.all(np.isfinite(pos), axis=(1, 2))))
     if dropped == pos.shape[0]:
         raise RecordingError(
-            f"{src}: every frame has a marker missing after gap filling; nothing usable"
+            f"{read.path}: every frame has a marker missing after gap filling; nothing usable"
         )
-    report = LoadReport(
-        path=report.path,
-        format=report.format,
-        file_labels=report.file_labels,
-        source_rate_hz=report.source_rate_hz,
-        rate_hz=rate,
-        source_frames=report.source_frames,
+    base = read.report
+    filled = {nm: c for nm, c in zip(layout.names, fill.filled_per_marker, strict=True) if c}
+    report = replace(
+        base,
+        rate_hz=read.rate_hz,
         n_frames=pos.shape[0],
-        units=report.units,
-        unit_scale_to_mm=report.unit_scale_to_mm,
-        match=match,
-        gaps_per_marker=report.gaps_per_marker,
-        filled_frames_per_marker={n: c for n, c in zip(layout.names, filled, strict=True) if c},
+        filled_frames_per_marker=filled,
         dropped_frames=dropped,
-        resampled=resampled,
-        resample_method=RESAMPLE_METHOD if resampled else "",
-        head_markers=head_names,
-        head_alignment_rms_mm=head_rms,
-        warnings=report.warnings,
-        head_alignment_note=head_note,
+        resampled=read.resampled,
+        resample_method=RESAMPLE_METHOD if read.resampled else "",
+        head_markers=() if aligned is None else aligned.marker_names,
+        head_alignment_rms_mm=float("nan") if aligned is None else aligned.rms_mm,
+        warnings=base.warnings + (() if aligned is None else aligned.warnings),
+        head_alignment_note=note,
+        head_pose_filter="" if aligned is None else aligned.pose_filter,
+        head_leave_out_mm={} if aligned is None else dict(
+            zip(aligned.marker_names, aligned.leave_out_mm, strict=True)
+        ),
+        head_downweighted=() if aligned is None else aligned.downweighted,
+        filled_by_method={k: v for k, v in fill.by_method.items() if v},
+        fill_model_rank=0 if model is None else model.rank,
+        fill_error_mm=float("nan") if model is None else model.leave_out_rms_mm,
     )
     return Recording(
-        name=Path(path).stem,
-        path=raw.path,
-        rate_hz=rate,
+        name=read.path.stem,
+        path=read.path,
+        rate_hz=read.rate_hz,
         positions_mm=pos,
         layout=layout,
         dropped_frames=dropped,
@@ -378,13 +496,17 @@ def load_session(
 ) -> list[Recording]:
     """Load a session: a folder of sentence files, or an explicit list of files.
 
+    The files are one session: one head-alignment decision and one head
+    shape for all of them, and one low-rank gap model fitted on all.
+
     Parameters
     ----------
     paths_or_folder : path or iterable of paths
         A folder (its sentence files, natural sort: ``s2`` before ``s10``) or files.
     layout : Layout
     **kw
-        Passed to :func:`load_recording`. A label map given as a path is read once.
+        The keyword arguments of :func:`load_recording`. A label map given as
+        a path is read once.
 
     Returns
     -------
@@ -399,10 +521,21 @@ def load_session(
         files = [Path(paths_or_folder)]
     else:
         files = [Path(p) for p in paths_or_folder]
-    lm = kw.get("label_map")
-    if isinstance(lm, (str, Path)):
-        kw["label_map"] = load_label_map(lm)
-    return [load_recording(p, layout, **kw) for p in files]  # type: ignore[arg-type]
+    opts: dict[str, object] = {
+        "label_map": None,
+        "target_rate_hz": 120.0,
+        "resample": True,
+        "max_gap_ms": DEFAULT_MAX_GAP_MS,
+        "head_marker_names": None,
+        "head_alignment": "always",
+        "pose_cutoff_hz": DEFAULT_POSE_CUTOFF_HZ,
+        "gap_fill": "model",
+    }
+    unknown = set(kw) - set(opts)
+    if unknown:
+        raise TypeError(f"load_session: unknown keyword(s) {', '.join(sorted(unknown))}")
+    opts.update(kw)
+    return _load_files(files, layout, **opts)  # type: ignore[arg-type]
 
 
 def estimate_rest_pose(

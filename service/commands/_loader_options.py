@@ -14,8 +14,11 @@ Head markers. By default the layout's head-fixed markers
 file is rigidly aligned on them only when it needs it (its head markers move,
 or sit in another coordinate frame; see
 :func:`facestream.calibration.recordings.head_alignment_needed`). ``--head-markers
-none`` turns alignment off; an explicit list aligns every file. The loader
-behaviour as a whole is described in ``docs/loading.md``.
+none`` turns alignment off; an explicit list aligns every file. Either way
+one decision holds for the whole session, the head pose is smoothed
+(``--pose-cutoff-hz``) and gaps are filled from the other markers
+(``--gap-fill``). The loader behaviour as a whole is described in
+``docs/loading.md``; ``facestream clean`` writes what it produces.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from facestream.calibration.layout import Layout, load_layout
+from facestream.calibration.pose_filter import DEFAULT_POSE_CUTOFF_HZ
 
 __all__ = [
     "DEFAULT_HEAD_MARKERS",
@@ -43,7 +47,10 @@ __all__ = [
 ]
 
 DEFAULT_HEAD_MARKERS = ("FH_R", "FH_C", "FH_L", "NBR")
-DEFAULT_MAX_GAP_MS = 100.0
+# = facestream.calibration.recording_fill.DEFAULT_MAX_GAP_MS (a test checks);
+# not imported from there, which would load scipy before --help.
+DEFAULT_MAX_GAP_MS = 400.0
+GAP_FILL_METHODS = ("model", "spline")
 MODEL_RATE_HZ = 120.0
 
 
@@ -76,6 +83,10 @@ class LoaderOptions:
         The model rate files are loaded at, Hz (``calibrate --rate``; the
         model's own rate for the commands that read a model). None:
         ``--rate native``, resolved with :func:`native_rate_hz` before loading.
+    pose_cutoff_hz : float
+        Cutoff of the zero-phase head-pose smoother, Hz (0: per frame).
+    gap_fill : str
+        ``"model"`` (low-rank fill beyond a few frames) or ``"spline"``.
     """
 
     layout: Layout
@@ -86,6 +97,8 @@ class LoaderOptions:
     head_alignment: str
     rest_frame_range: tuple[int, int] | None
     rate_hz: float | None = MODEL_RATE_HZ
+    pose_cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ
+    gap_fill: str = "model"
 
     def load_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``load_session`` / ``load_recording``."""
@@ -96,10 +109,12 @@ class LoaderOptions:
             "max_gap_ms": self.max_gap_ms,
             "resample": self.resample,
             "target_rate_hz": self.rate_hz,
+            "gap_fill": self.gap_fill,
         }
         if self.head_alignment != "off" and self.head_marker_names:
             kw["head_marker_names"] = list(self.head_marker_names)
             kw["head_alignment"] = self.head_alignment
+            kw["pose_cutoff_hz"] = self.pose_cutoff_hz
         return kw
 
     def rest_kwargs(self) -> dict[str, Any]:
@@ -133,8 +148,12 @@ def add_loader_arguments(
                    help="CSV ('vendor label,layout name' rows) or JSON object mapping file "
                         "labels to layout names; tried before exact/prefix/case matching")
     g.add_argument("--max-gap-ms", type=float, default=DEFAULT_MAX_GAP_MS, metavar="MS",
-                   help=f"fill gaps up to this long by cubic spline (default "
-                        f"{DEFAULT_MAX_GAP_MS:g} ms); frames with longer gaps are dropped")
+                   help=f"fill gaps up to this long (default {DEFAULT_MAX_GAP_MS:g} ms); "
+                        "frames with longer gaps are dropped")
+    g.add_argument("--gap-fill", choices=GAP_FILL_METHODS, default="model",
+                   help="model: gaps longer than 3 frames are filled from the other markers by "
+                        "the session's low-rank structure, shorter ones by cubic spline "
+                        "(default); spline: every gap by cubic spline")
     g.add_argument("--no-resample", action="store_true",
                    help="refuse files not recorded at the model rate (calibrate: --rate, "
                         f"default {MODEL_RATE_HZ:g} Hz) instead of resampling them (cubic "
@@ -148,7 +167,13 @@ def add_loader_arguments(
                        help="comma-separated head-fixed markers for rigid (Kabsch) head "
                             "alignment, applied to every file; 'none' disables; default "
                             f"{','.join(DEFAULT_HEAD_MARKERS)} (those in the layout), applied "
-                            "only to files whose head markers move or sit in another frame")
+                            "to every file of a session when any of its files' head markers "
+                            "move or sit in another frame")
+        g.add_argument("--pose-cutoff-hz", type=float, default=DEFAULT_POSE_CUTOFF_HZ,
+                       metavar="HZ",
+                       help="low-pass the head pose (zero phase) at this cutoff before "
+                            f"aligning (default {DEFAULT_POSE_CUTOFF_HZ:g} Hz); 0 aligns each "
+                            "frame on its own rigid fit")
 
 
 def add_rate_argument(parser: argparse.ArgumentParser) -> None:
@@ -320,6 +345,9 @@ def loader_options(
         heads, mode = parse_head_markers(args.head_markers, layout, default_head_markers)
     else:
         heads, mode = (), "off"
+    cutoff = float(getattr(args, "pose_cutoff_hz", DEFAULT_POSE_CUTOFF_HZ))
+    if not cutoff >= 0:
+        raise LoaderOptionError(f"--pose-cutoff-hz must be >= 0, got {cutoff:g}")
     return LoaderOptions(
         layout=layout,
         label_map=label_map,
@@ -329,4 +357,6 @@ def loader_options(
         head_alignment=mode,
         rest_frame_range=parse_rest_frames(getattr(args, "rest_frames", None)),
         rate_hz=rate_hz if rate_hz is not None else parse_rate(getattr(args, "rate", None)),
+        pose_cutoff_hz=cutoff,
+        gap_fill=str(getattr(args, "gap_fill", "model")),
     )

@@ -1,0 +1,183 @@
+"""Report: the loading stage on generator-2.0 sessions, measured against the true head coordinates.
+
+For each seed, the synthetic talker's sessions ``a`` and ``b`` are recorded
+as a lab records them (``write_sessions(..., recorded=True)``: re-attached
+markers, scale, speaking rate, 0.1-0.3 mm noise, 2-4 degrees / 2-5 mm head
+motion in a lab frame, 5-40 frame gaps) and loaded the way the commands load
+them (the default loader options: head markers FH_R, FH_C, FH_L, NBR in
+``auto`` mode, head pose smoothed at 2 Hz, low-rank gap filling up to
+400 ms). Beside it, in the same run, the baseline: per-frame alignment
+(``pose_cutoff_hz=0``) and spline gap filling with the former 100 ms limit.
+
+Figures (issue 10, "What it must show"):
+
+* **align** - head-alignment error against the true head coordinates, RMS
+  per marker (3-D distance, over frames, then the mean over markers; the
+  worst marker in brackets), after removing one constant rigid transform
+  per session (the placement of the head frame). Samples that were
+  recorded only. Target < 0.15 mm.
+* **fill** - error of the filled samples of the 5-40 frame gaps (all in
+  speech) against their true noise-free positions, RMS. Target < 0.6 mm.
+* **dropped** - frames still holding a NaN, share of all frames. Target < 2 %.
+* **CPQR** - whether CPQR (k = 10, sentences 1-30, rest from the quiet
+  opening) on the cleaned data selects the same markers as on the true head
+  coordinates. Target: 4 of 5 seeds (both sessions).
+
+Run: ``.venv/bin/python benchmarks/recordings_report.py [--seeds 0 1 2 3 4]
+[--sentences 50]``. Prints a table; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+from facestream.calibration.c3d_io import read_c3d
+from facestream.calibration.kabsch import solve_rigid
+from facestream.calibration.layout import default_layout
+from facestream.calibration.matrix import build_displacement_matrix
+from facestream.calibration.recordings import load_session
+from facestream.calibration.selection import select_columns
+from facestream.calibration.synth import TRUTH_FILE, read_truth, write_sessions
+
+HEADS = ["FH_R", "FH_C", "FH_L", "NBR"]
+K = 10
+TRAIN = 30
+
+
+def _truth(folder: Path) -> tuple[list[np.ndarray], list[Any], list[dict[str, Any]]]:
+    truths = read_truth(folder / TRUTH_FILE)
+    man = json.loads((folder / "manifest.json").read_text())
+    heads, tr_list = [], []
+    for s in man["sentences"]:
+        name = Path(s["file"]).stem
+        raw = read_c3d(folder / s["file"])
+        heads.append(truths[name].head_positions_mm(raw.positions))
+        tr_list.append(truths[name])
+    return heads, tr_list, man["sentences"]
+
+
+def _constant_transform(cleaned: list[np.ndarray], truth: list[np.ndarray], mask: list[np.ndarray]):  # type: ignore[no-untyped-def]
+    """One rigid transform cleaned -> truth over all recorded samples of the session."""
+    src = np.concatenate([c[m] for c, m in zip(cleaned, mask, strict=True)])
+    dst = np.concatenate([t[m] for t, m in zip(truth, mask, strict=True)])
+    ok = np.isfinite(src).all(axis=1)
+    fit = solve_rigid(src[ok][None], dst[ok][None])
+    return fit.rotation[0], fit.translation_mm[0]
+
+
+def _cpqr(positions: list[np.ndarray]) -> tuple[int, ...]:
+    recs = [SimpleNamespace(name=f"s{i}", positions_mm=p) for i, p in enumerate(positions)]
+    rest = np.nanmedian(np.concatenate([p[:30] for p in positions]), axis=0)
+    dm = build_displacement_matrix(recs, rest)
+    return tuple(sorted(select_columns(dm.matrix_mm, K, "cpqr").indices))
+
+
+def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
+    truth, truths, sentences = _truth(folder)
+    t0 = time.perf_counter()
+    recs = load_session(folder, lay, head_marker_names=HEADS, head_alignment="auto", **load_kw)
+    load_s = time.perf_counter() - t0
+    cleaned = [r.positions_mm for r in recs]
+    recorded = [~tr.gap_mask(lay.n_markers) for tr in truths]
+    keep = [m & np.isfinite(c).all(axis=2) for m, c in zip(recorded, cleaned, strict=True)]
+    rot, trans = _constant_transform(cleaned, truth, keep)
+    moved = [c @ rot.T + trans for c in cleaned]
+    sq = np.zeros(lay.n_markers)
+    cnt = np.zeros(lay.n_markers)
+    for mv, tr, k in zip(moved, truth, keep, strict=True):
+        e2 = np.sum((mv - tr) ** 2, axis=2)
+        sq += np.where(k, e2, 0.0).sum(axis=0)
+        cnt += k.sum(axis=0)
+    per_marker = np.sqrt(sq / np.maximum(cnt, 1))
+    fill_sq, fill_n = 0.0, 0
+    for mv, tr, s in zip(moved, truths, sentences, strict=True):
+        lut = {(int(f), int(m)): i for i, (f, m) in enumerate(
+            zip(tr.gap_frames, tr.gap_markers, strict=True))}
+        for g in s["gaps"]:
+            if not 5 <= g["n_frames"] <= 40:
+                continue
+            m = lay.index_of_name(g["marker"])
+            for f in range(g["start_frame"], g["start_frame"] + g["n_frames"]):
+                v = mv[f, m]
+                if np.isfinite(v).all():
+                    fill_sq += float(np.sum((v - tr.gap_clean_mm[lut[(f, m)]]) ** 2))
+                    fill_n += 1
+    frames = sum(c.shape[0] for c in cleaned)
+    dropped = sum(r.dropped_frames for r in recs)
+    sel_clean = _cpqr(cleaned[:TRAIN])
+    sel_true = _cpqr(truth[:TRAIN])
+    return {
+        "align_mm": float(per_marker.mean()),
+        "align_worst_mm": float(per_marker.max()),
+        "worst_marker": lay.names[int(per_marker.argmax())],
+        "fill_mm": float(np.sqrt(fill_sq / fill_n)) if fill_n else float("nan"),
+        "fill_samples": fill_n,
+        "dropped_pct": 100.0 * dropped / frames,
+        "same_cpqr": sel_clean == sel_true,
+        "n_common": len(set(sel_clean) & set(sel_true)),
+        "load_s": load_s,
+        "warnings": sum(len(r.report.warnings) for r in recs),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--sentences", type=int, default=50)
+    args = ap.parse_args(argv)
+    lay = default_layout()
+    variants = {
+        "this code": {},
+        "baseline": {"pose_cutoff_hz": 0.0, "gap_fill": "spline", "max_gap_ms": 100.0},
+    }
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="fs-recordings-") as tmp:
+        for seed in args.seeds:
+            out = Path(tmp) / f"seed{seed}"
+            write_sessions(out, seed=seed, n_sentences=args.sentences, recorded=True)
+            for ses in ("a", "b"):
+                for name, kw in variants.items():
+                    r = _measure(out / ses, lay, **kw)
+                    rows.append((seed, ses, name, r))
+                    print(
+                        f"seed {seed} {ses} {name:9s}: align {r['align_mm']:.3f} mm "
+                        f"(worst {r['worst_marker']} {r['align_worst_mm']:.3f}), fill "
+                        f"{r['fill_mm']:.3f} mm ({r['fill_samples']} samples), dropped "
+                        f"{r['dropped_pct']:.2f} %, CPQR same as truth {r['same_cpqr']} "
+                        f"({r['n_common']}/{K}), load {r['load_s']:.1f} s, "
+                        f"{r['warnings']} warnings",
+                        flush=True,
+                    )
+    print("\n| variant | align RMS/marker mm (worst) | fill RMS mm | dropped % | "
+          "CPQR = truth (sessions) |")
+    print("|---|---|---|---|---|")
+    for name in variants:
+        sel = [r for _, _, n, r in rows if n == name]
+        print(
+            f"| {name} | {np.mean([r['align_mm'] for r in sel]):.3f} "
+            f"({max(r['align_worst_mm'] for r in sel):.3f}) | "
+            f"{np.mean([r['fill_mm'] for r in sel]):.3f} "
+            f"(max {max(r['fill_mm'] for r in sel):.3f}) | "
+            f"{np.mean([r['dropped_pct'] for r in sel]):.2f} "
+            f"(max {max(r['dropped_pct'] for r in sel):.2f}) | "
+            f"{sum(r['same_cpqr'] for r in sel)} of {len(sel)} |"
+        )
+    seeds_ok = {
+        s for s in args.seeds
+        if all(r["same_cpqr"] for sd, _, n, r in rows if sd == s and n == "this code")
+    }
+    print(f"\nCPQR on cleaned data = CPQR on the truth in both sessions: {len(seeds_ok)} of "
+          f"{len(args.seeds)} seeds ({sorted(seeds_ok)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
