@@ -35,10 +35,12 @@ position (the service sends the head's movement since the first frame) is
 sent as it is, and a receiver that applies bone positions should have that
 off for this sender (docs/protocol.md section 7).
 
-A held frame (:data:`~facestream.protocol.frame_flags.FLAG_HELD`) repeats
-the last good frame's weights, and VMC's ``/VMC/Ext/OK`` then reports
-tracking status 0 ("lost"), so an avatar app can show that the face is not
-being tracked; a measured or filled frame reports 1.
+A frame the face is not tracked in (held,
+:data:`~facestream.protocol.frame_flags.FLAG_HELD`, or head lost,
+:data:`~facestream.protocol.frame_flags.FLAG_HEAD_LOST`) repeats the last
+good frame's weights, and VMC's ``/VMC/Ext/OK`` then reports tracking status
+0 ("lost"), so an avatar app can show that the face is not being tracked; a
+measured or filled frame reports 1. The caller says which (``tracking``).
 """
 
 from __future__ import annotations
@@ -165,8 +167,8 @@ class VmcBlendEncoder:
         timetags_s : array_like, shape (N,)
             Capture times, unix s, for the bundle timetags.
         tracking : array_like of bool, shape (N,), optional
-            False for a held frame (``/VMC/Ext/OK`` tracking status 0);
-            default all True.
+            False for a frame the face is not tracked in (held, head lost):
+            ``/VMC/Ext/OK`` tracking status 0; default all True.
         head_poses : array_like, shape (N, 7), optional
             The head bone's pose in head coordinates: position mm, then
             quaternion (w, x, y, z); sent as ``/VMC/Ext/Bone/Pos Head`` in

@@ -17,9 +17,15 @@ stalled stream.
   ``/face/blend/names`` before the first frame and every
   :data:`NAMES_EVERY_S` seconds after, for receivers that join late.
 
-Held frames (the pipeline repeats the last good frame) are not solved again:
-they repeat the last weights, and VMC's ``/VMC/Ext/OK`` reports tracking
-status 0 for them.
+Frames the face is not tracked in are not solved: they repeat the last
+weights, and VMC's ``/VMC/Ext/OK`` reports tracking status 0 for them. They
+are the held frames (flags bit 1: too few selected markers were seen, the
+pipeline repeats the last good frame) and the head-lost ones (bit 3: the
+stream carries head reference markers but this frame's gave no pose, so its
+markers are still in the stream's coordinates, not the head's, and the
+rig's fields, measured from the rest pose in head coordinates, would read
+the head's place in the room as expressions). A filled frame (bit 0) is
+solved as a measured one.
 
 The head. ``BatchResult.head_pose`` is the head's pose in the stream's
 (lab's) coordinates, where a tracker cannot know which way the avatar's
@@ -53,14 +59,23 @@ from facestream.service.config import (
     parse_vmc_target,
 )
 from facestream.service.osc_output import OscTargetSink
-from facestream.service.results import FLAG_HEAD_POSE, FLAG_HELD, BatchResult
+from facestream.service.results import FLAG_HEAD_LOST, FLAG_HEAD_POSE, FLAG_HELD, BatchResult
 from facestream.service.status import LatencyRecorder, SinkStatus
 from numpy.typing import NDArray
 
-__all__ = ["NAMES_EVERY_S", "AvatarOutput", "HeadReference", "load_rig_for_model"]
+__all__ = [
+    "NAMES_EVERY_S",
+    "UNTRACKED_FLAGS",
+    "AvatarOutput",
+    "HeadReference",
+    "load_rig_for_model",
+]
 
 NAMES_EVERY_S = 3.0
 """Seconds between repeats of ``/face/blend/names``."""
+
+UNTRACKED_FLAGS = FLAG_HELD | FLAG_HEAD_LOST
+"""Flags of a frame whose markers give no weights (module docstring)."""
 
 
 def load_rig_for_model(path: str | None, model: RegionModelFile) -> Rig:
@@ -259,11 +274,11 @@ class AvatarOutput:
         return self.vmc_targets + self.blend_targets + self.livelink_targets
 
     def weights_of(self, batch: BatchResult) -> NDArray[np.float64]:
-        """The (N, S) weights of a batch; held frames repeat the last weights."""
+        """The (N, S) weights of a batch; held and head-lost frames repeat the last weights."""
         n = batch.count
-        held = (batch.flags[:n] & FLAG_HELD) != 0
+        untracked = (batch.flags[:n] & UNTRACKED_FLAGS) != 0
         out = np.empty((n, self.rig.n_shapes))
-        live = np.flatnonzero(~held)
+        live = np.flatnonzero(~untracked)
         if len(live):
             out[live] = self.rig.solve_displacements(
                 batch.positions_mm[live] - self.rest_mm,
@@ -272,7 +287,7 @@ class AvatarOutput:
             )
         last = self._last_weights
         for i in range(n):
-            if held[i]:
+            if untracked[i]:
                 out[i] = last
             else:
                 last = out[i]
@@ -297,7 +312,7 @@ class AvatarOutput:
                     weights,
                     times_s=(device_us - self._first_device_us) * 1e-6,
                     timetags_s=tags,
-                    tracking=(batch.flags[:n] & FLAG_HELD) == 0,
+                    tracking=(batch.flags[:n] & UNTRACKED_FLAGS) == 0,
                     head_poses=head_poses if self.vmc_head else None,
                     head_valid=head_valid,
                 )

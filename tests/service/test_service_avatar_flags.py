@@ -1,0 +1,145 @@
+"""The avatar outputs honour each frame's state flags (docs/protocol.md sections 3.1, 7, 8).
+
+A take in lab coordinates (the head turned and moved in a room whose origin
+is 1.6 m away) is replayed through ``serve --vmc --vmc-head --livelink
+--blend`` with, in turn, measured frames, filled frames (one lip marker
+hidden), held frames (every selected marker gone) and head-lost frames (two
+of the three forehead markers hidden: the frame keeps the lab's coordinates).
+The receivers must see:
+
+* a filled frame solved like a measured one, tracking status 1;
+* a held or head-lost frame repeating the last tracked weights, with VMC
+  tracking status 0; a head-lost frame's own markers, solved, would read the
+  room as an expression;
+* the head bone in every frame with a pose (held frames too), none in a
+  head-lost frame, whose Live Link yaw, pitch and roll repeat the last pose's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+
+import numpy as np
+import pytest
+from facestream.calibration.rig_default import default_rig
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import decode_packet, encode_packet
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.logfile import LogWriter
+from facestream.service.pipeline import FramePipeline
+from facestream.service.results import FLAG_FILLED, FLAG_HEAD_LOST, FLAG_HEAD_POSE, FLAG_HELD
+from pythonosc.osc_bundle import OscBundle
+from pythonosc.osc_message import OscMessage
+from scipy.spatial.transform import Rotation
+from service_helpers import (
+    HEAD_IDS,
+    SELECTED_IDS,
+    build_model,
+    make_frame,
+    running_server,
+    start_collector,
+)
+
+N_FRAMES = 20
+FILLED = (6, 7)
+HELD = (10, 11)
+HEAD_LOST = (14, 15)
+LAB = Rotation.from_euler("x", 90, degrees=True)
+LAB_ORIGIN_MM = np.array([150.0, 1550.0, 600.0])
+
+
+def _lab_frame(model, i: int) -> MarkerFrame:
+    drop = SELECTED_IDS if i in HELD else ()
+    frame = make_frame(model, i, extra_ids=HEAD_IDS, drop_ids=drop,
+                       occlude=0 if i in FILLED else None)
+    s = i / N_FRAMES
+    head = Rotation.from_euler("YXZ", [0.4 * s, -0.2 * s, 0.1 * s])
+    pos = (LAB * head).apply(np.array(frame.positions_mm)) + LAB_ORIGIN_MM
+    if i in HEAD_LOST:
+        pos[-3:-1] = np.nan  # FH_R and FH_C hidden: two reference markers give no pose
+    return MarkerFrame(frame.frame_number, frame.device_time_us, frame.marker_ids,
+                       tuple(tuple(float(v) for v in p) for p in pos))
+
+
+def _vmc_frames(datagrams: list[bytes]) -> list[list[OscMessage]]:
+    assert all(len(d) <= 1500 for d in datagrams)
+    frames: list[list[OscMessage]] = [[]]
+    for d in datagrams:
+        for m in OscBundle(d):
+            frames[-1].append(m)
+            if m.address == "/VMC/Ext/Blend/Apply":
+                frames.append([])
+    assert frames[-1] == []
+    return frames[:-1]
+
+
+@pytest.mark.asyncio
+async def test_held_and_head_lost_frames_repeat_the_last_tracked_weights(tmp_path) -> None:
+    model = build_model()
+    packets = [encode_packet(_lab_frame(model, i)) for i in range(N_FRAMES)]
+    log = tmp_path / "take.log"
+    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
+    with LogWriter(log, header) as writer:
+        for i, p in enumerate(packets):
+            writer.append(i * 8333, p)
+
+    # What the server's pipeline makes of the frames, and the rig's solve of each.
+    pipeline = FramePipeline(model)
+    flags, positions = [], []
+    for p in packets:
+        batch = pipeline.process_frame(decode_packet(p))
+        flags.append(int(batch.flags[0]))
+        positions.append(np.array(batch.positions_mm[0]))
+    flags_arr = np.array(flags)
+    for rows, bit in ((FILLED, FLAG_FILLED), (HELD, FLAG_HELD), (HEAD_LOST, FLAG_HEAD_LOST)):
+        assert (flags_arr[list(rows)] & bit).all(), (rows, flags)
+    assert not (flags_arr[list(HEAD_LOST)] & FLAG_HEAD_POSE).any()
+    assert (flags_arr[list(HELD)] & FLAG_HEAD_POSE).all()
+    solved = default_rig(model.layout).solve(np.stack(positions), rest_mm=model.rest_positions_mm)
+    untracked = list(HELD + HEAD_LOST)
+    expected = solved.copy()
+    for i in untracked:
+        expected[i] = expected[i - 1]
+    # Solved in the room's coordinates, a head-lost frame would be a different face.
+    assert np.abs(solved[list(HEAD_LOST)] - expected[list(HEAD_LOST)]).max() > 0.2
+
+    vmc_transport, vmc, vmc_port = await start_collector()
+    ll_transport, livelink, ll_port = await start_collector()
+    try:
+        async with (
+            asyncio.timeout(30),
+            running_server(model, sources=[f"replay://{log}?speed=4"],
+                           vmc=(f"127.0.0.1:{vmc_port}",), vmc_head=True,
+                           livelink=(f"127.0.0.1:{ll_port}",), blend=True) as srv,
+        ):
+            summary = await srv.wait_stopped()
+            await vmc.wait_for(2 * N_FRAMES, 10)
+            await livelink.wait_for(N_FRAMES, 10)
+            assert summary.reason == "end of replay"
+    finally:
+        vmc_transport.close()
+        ll_transport.close()
+
+    frames = _vmc_frames(vmc.datagrams)
+    assert len(frames) == N_FRAMES
+    for i, msgs in enumerate(frames):
+        assert msgs[0].address == "/VMC/Ext/OK"
+        assert msgs[0].params[3] == (0 if i in untracked else 1), i
+        bones = [m for m in msgs if m.address == "/VMC/Ext/Bone/Pos"]
+        assert len(bones) == (0 if i in HEAD_LOST else 1), i
+        vals = [m.params[1] for m in msgs if m.address == "/VMC/Ext/Blend/Val"]
+        np.testing.assert_allclose(vals, expected[i], atol=1e-4, err_msg=f"frame {i}")
+
+    blend = [m.params for d in srv.datagrams for m in OscBundle(d)
+             if d.startswith(b"#bundle") and m.address == "/face/blend"]
+    np.testing.assert_allclose(blend, expected, atol=1e-4)
+
+    angles = np.array([struct.unpack_from(">61f", p, len(p) - 244)[52:55]
+                       for p in livelink.datagrams])
+    weights = np.array([struct.unpack_from(">52f", p, len(p) - 244) for p in livelink.datagrams])
+    np.testing.assert_allclose(weights, expected, atol=1e-4)
+    first, last = HEAD_LOST[0], HEAD_LOST[-1]
+    np.testing.assert_array_equal(angles[first : last + 1], angles[[first - 1] * len(HEAD_LOST)])
+    assert np.abs(angles[last + 1] - angles[first - 1]).max() > 1e-3  # the pose moves again
