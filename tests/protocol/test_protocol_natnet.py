@@ -96,6 +96,22 @@ def test_encoder_round_trip(version: tuple[int, int]) -> None:
     assert decode_model_def(encode_model_def(sets, version), version).marker_sets == tuple(sets)
 
 
+@pytest.mark.parametrize("name", ["frame_3_1", "frame_4_1"])
+def test_suffix_params_recording_and_models_changed(name: str) -> None:
+    """The vectors' last two bytes are the params (0); bit 0 recording, bit 1 models changed."""
+    vec = VECTORS[name]
+    payload = decode_message(stream_bytes(vec["message"]))[1]
+    assert payload[-2:] == b"\x00\x00"
+    got = {}
+    for params in (0, 1, 2, 3):
+        frame = decode_frame(payload[:-2] + bytes([params, 0]), _version(vec))
+        got[params] = (frame.recording, frame.tracked_models_changed)
+    assert got == {0: (False, False), 1: (True, False), 2: (False, True), 3: (True, True)}
+    again = decode_frame(encode_frame(1, 0.0, [], [], _version(vec), recording=True,
+                                      models_changed=True), _version(vec))
+    assert (again.recording, again.tracked_models_changed) == (True, True)
+
+
 def test_truncation_is_a_remote_error() -> None:
     payload = decode_message(stream_bytes(VECTORS["frame_4_1"]["message"]))[1]
     for cut in range(len(payload)):
