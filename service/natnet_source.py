@@ -55,7 +55,12 @@ from facestream.protocol.natnet import (
 )
 from facestream.service.config import ConfigError, parse_host_port
 from facestream.service.pipeline import ArrayRun
-from facestream.service.qtm_source import LabelMapping, RunHandler, describe_label_change
+from facestream.service.qtm_source import (
+    LabelMapping,
+    RunHandler,
+    describe_label_change,
+    unit_warning,
+)
 
 __all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
 
@@ -146,6 +151,7 @@ class NatNetSource:
         self.set_sizes: tuple[int, ...] = ()
         self._set_names: tuple[str, ...] = ()
         self._stale = False
+        self._check_units = True
         self._epoch = 0
         self.frames_held_back = 0
         self.corrupt = 0
@@ -231,6 +237,7 @@ class NatNetSource:
                         f"{describe_label_change(old.labels, mapping.labels)}")
         self.mapping = mapping
         self._stale = False
+        self._check_units = True
         self.set_sizes = tuple(len(ms.labels) for ms in sets)
         self._set_names = tuple(ms.name for ms in sets)
         text = mapping.report("Motive", self.needed)
@@ -278,6 +285,11 @@ class NatNetSource:
             self._state(f"Motive's frame counter restarted at {frame.frame_number} "
                         f"(was {self._last_frame})")
         self._last_frame = frame.frame_number
+        if self._check_units:  # the first frame of each model definition
+            self._check_units = False
+            warning = unit_warning(xyz[mapping.columns])
+            if warning:
+                self._state(f"UNITS? {warning}")
         run = ArrayRun(
             mapping.ids,
             np.array([frame.frame_number], dtype=np.int64),
