@@ -1,8 +1,9 @@
-"""renderer.gltf_export without a GL context: normals, the document's structure, refusals."""
+"""renderer.gltf_export: normals, the document's structure, refusals, and the GPU's mesh."""
 
 from __future__ import annotations
 
 import numpy as np
+import pygltflib
 import pytest
 from facestream.calibration.model_file import MeshData
 from facestream.renderer.gltf_export import (
@@ -10,6 +11,7 @@ from facestream.renderer.gltf_export import (
     face_gltf,
     marker_target_names,
     vertex_normals,
+    write_face_glb,
 )
 
 
@@ -62,3 +64,41 @@ def test_refusals_name_the_problem() -> None:
         face_gltf(mesh, good, 120.0, selected_names=["A", "B"], extra=short)
     with pytest.raises(ValueError, match=r"deltas must have shape \(2, V, 3\)"):
         MorphSet("x", ("a", "b"), np.ones((1, 5, 3)), np.zeros((2, 2)))
+
+
+def _evaluate_mm(gltf, animation: int = 0) -> np.ndarray:
+    """Each keyframe's vertices (T, V, 3), mm, from the document's morph targets and weights."""
+    blob = gltf.binary_blob()
+
+    def read(index: int) -> np.ndarray:
+        acc = gltf.accessors[index]
+        view = gltf.bufferViews[acc.bufferView]
+        width = {"SCALAR": 1, "VEC3": 3}[acc.type]
+        start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        raw = np.frombuffer(blob, dtype="<f4", count=acc.count * width, offset=start)
+        return raw.reshape(acc.count, width).astype(np.float64)
+
+    prim = gltf.meshes[0].primitives[0]
+    base = read(prim.attributes.POSITION)
+    targets = np.stack([read(t["POSITION"]) for t in prim.targets])
+    weights = read(gltf.animations[animation].samplers[0].output).reshape(-1, len(targets))
+    return 1000.0 * (base[None] + np.einsum("tm,mvc->tvc", weights, targets))
+
+
+def test_morph_targets_replay_the_renderers_mesh_at_every_frame(
+    gl_ctx, lip_mesh, tmp_path
+) -> None:
+    """The written GLB, evaluated frame by frame, is the GPU's blended mesh to 1e-4 mm."""
+    from facestream.renderer.face import FaceRenderer
+
+    t = np.linspace(0.0, 1.0, 12)
+    disp = np.stack([1.5 * np.sin(6 * t), -9.0 * t, 2.0 * np.cos(4 * t)], axis=1)[:, None, :]
+    write_face_glb(face_gltf(lip_mesh, disp, 120.0, selected_names=["LIP_LCN"]),
+                   tmp_path / "lip.glb")
+    got = _evaluate_mm(pygltflib.GLTF2.load(str(tmp_path / "lip.glb")))
+    with FaceRenderer(gl_ctx, lip_mesh, size=(32, 32)) as renderer:
+        for i in range(len(disp)):
+            renderer.render(disp[i])
+            gpu = renderer.blended_vertices().astype(np.float64)
+            assert np.abs(got[i] - gpu).max() < 1e-4, i
+    assert np.abs(got[-1] - lip_mesh.vertices_mm).max() > 5.0  # the lip does move
