@@ -206,6 +206,13 @@ class OscTargetSink:
         """Send each frame's datagrams now if possible, else queue (the oldest is dropped)."""
         transport = self.transport
         queue = self.queue
+        if len(datagram_lists) == 1 and transport is not None and not (self.paused or queue):
+            # A live frame: the same steps as the loop below, without its lists.
+            if self._sendto(transport, datagram_lists[0]):
+                self.sent += 1
+                if self.latency is not None:
+                    self.latency.add_ns(time.perf_counter_ns() - int(receive_ns[0]))
+            return
         sent: list[int] = []  # frames that went out, for the latency stamps
         for i, datagrams in enumerate(datagram_lists):
             if transport is None or self.paused or queue:

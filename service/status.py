@@ -82,6 +82,9 @@ class LatencyRecorder:
 
     def add_many_ns(self, now_ns: int, receive_ns: NDArray[np.int64] | Sequence[int]) -> None:
         """Record ``now_ns - receive_ns[i]`` for each i (a batch sent at ``now_ns``)."""
+        if len(receive_ns) == 1:  # a live frame: the scalar form, no array work
+            self.add_ns(now_ns - int(receive_ns[0]))
+            return
         lat_us = (now_ns - np.asarray(receive_ns, dtype=np.int64)) * 1e-3
         count = lat_us.shape[0]
         if count == 0:
