@@ -39,7 +39,8 @@ lower σ_min (interlacing), and σ_min of k columns of a matrix is at most its
 k-th singular value. That bound is weak for large k, so the search first
 estimates its own tree size (Knuth's random-probe estimator, a few hundred
 dives) and, when that will not fit the budget, says so up front and returns
-the strong-RRQR subset with the gap certified by the root bound σ_k(A),
+the best subset of strong RRQR, GKS and CPQR with the gap certified by the
+root bound σ_k(A),
 instead of burning the budget.
 
 Budget. ``budget_s`` (default 60 s) bounds the search. When it runs out the

@@ -18,7 +18,8 @@ the root to a leaf, at each node picking one of the children that survive
 the incumbent at random, and the product of the survivor counts along the
 dive is an unbiased estimate of the number of nodes at that depth. When the
 estimate, at the node rate the probes measured, will not fit the budget,
-the search is not run: the strong-RRQR subset is returned with
+the search is not run: the incumbent (the best σ_k of strong RRQR, GKS and
+CPQR) is returned with
 ``certified=False``, the reason, and the gap certified by the root bound
 σ_k(A) (no k columns can have a larger σ_min).
 """
@@ -131,13 +132,19 @@ def sigma_search(
     r: FloatArray, k: int, budget_s: float, nbest: int, cons: SelectionConstraints
 ) -> tuple[list[int], dict[str, Any]]:
     """Branch and bound for the largest σ_min (see the module docstring)."""
-    from facestream.calibration.selection_qr import strong_rrqr
+    from facestream.calibration.selection_qr import cpqr, gks, strong_rrqr
 
     t_start = time.perf_counter()
     n = r.shape[1]
-    inc, _ = strong_rrqr(r, k, constraints=None if cons.trivial else cons)
-    inc_t = tuple(sorted(inc))
-    best: list[tuple[float, tuple[int, ...]]] = [(_smin(r, inc_t), inc_t)]
+    # The incumbent: the best σ_k of the independence heuristics (a few ms together).
+    # None dominates: strong RRQR often equals CPQR, and GKS beats both on face data.
+    active = None if cons.trivial else cons
+    tried = []
+    for name, fn in (("srrqr", strong_rrqr), ("gks", gks), ("cpqr", cpqr)):
+        cand = tuple(sorted(fn(r, k, constraints=active)[0]))
+        tried.append((_smin(r, cand), name, cand))
+    inc_v, inc_name, inc_t = max(tried, key=lambda x: x[0])  # first of equals: srrqr
+    best: list[tuple[float, tuple[int, ...]]] = [(inc_v, inc_t)]
     root_f = tuple(cons.include)
     root = (root_f, tuple(cons.candidates(root_f, range(n), n)))
     root_bound = float(np.linalg.svd(r[:, list(cons.allowed(n))], compute_uv=False)[k - 1])
@@ -145,7 +152,7 @@ def sigma_search(
     est_s = est_nodes * per_node
     base: dict[str, Any] = {
         "objective": "sigma",
-        "incumbent": "srrqr",
+        "incumbent": inc_name,
         "estimated_nodes": est_nodes,
         "estimated_s": est_s,
     }

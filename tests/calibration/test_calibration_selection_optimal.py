@@ -108,6 +108,18 @@ def test_sigma_search_says_up_front_when_it_cannot_finish():
     assert d["bound"] >= res.sigma_k
 
 
+def test_sigma_search_starts_from_the_best_independence_heuristic():
+    # Refused up front or not, the σ_k answer is never below what GKS, CPQR or
+    # strong RRQR found: the incumbent is the best of them, and its name is reported.
+    for seed in range(4):
+        r = triangular_factor(face_like(30, rank=12, noise=0.3, seed=seed))
+        res = select("optimal", r, 10, objective="sigma", budget_s=0.2)
+        heur = {m: select(m, r, 10).sigma_k for m in ("gks", "cpqr", "srrqr")}
+        assert res.sigma_k >= max(heur.values()) * (1 - 1e-12), (seed, heur)
+        assert res.details["incumbent"] in heur
+        assert heur[res.details["incumbent"]] == pytest.approx(max(heur.values()))
+
+
 def test_optimal_rejects_bad_parameters():
     r = triangular_factor(face_like(6))
     with pytest.raises(SelectionError, match="objective must be 'residual' or 'sigma'"):
