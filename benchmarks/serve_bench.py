@@ -290,9 +290,11 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument(
         "--parts",
-        default="latency,throughput,memory,vmc",
-        help="comma-separated subset of latency,throughput,memory,vmc (vmc: the rig solve and "
-        "serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds or 20 s)",
+        default="latency,throughput,memory,vmc,web",
+        help="comma-separated subset of latency,throughput,memory,vmc,web (vmc: the rig solve and "
+        "serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds or 20 s; "
+        "web: OSC latency and throughput with --web and two console clients, "
+        "benchmarks/serve_bench_web.py)",
     )
     ap.add_argument(
         "--repeats", type=int, default=3, help="interleaved rounds of the throughput runs"
@@ -435,6 +437,13 @@ def main() -> int:
 
             print("\n[4] serve --vmc: the ARKit rig solve and the VMC bundles", flush=True)
             run_part(model, log, workdir, args.latency_seconds or 20.0)
+        if "web" in parts:
+            from serve_bench_web import web_part  # imports this module's helpers
+
+            print("\n[5] serve --web: the operator console with two clients", flush=True)
+            web_part(
+                model, log, rx, workdir, seconds=args.latency_seconds or 20.0, rounds=args.repeats
+            )
     finally:
         rx.close()
     return 0
