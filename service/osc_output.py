@@ -132,9 +132,14 @@ class ModelOscEncoder:
         )
 
 
+_REOPEN_FIRST_S = 0.05  # first retry after a failed reopen; doubles up to the cap
+_REOPEN_MAX_S = 2.0
+
+
 class _TargetProtocol(asyncio.DatagramProtocol):
     def __init__(self, sink: OscTargetSink) -> None:
         self.sink = sink
+        self.transport: asyncio.BaseTransport | None = None
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable (receiver not running) and friends: count, go on.
@@ -150,8 +155,16 @@ class _TargetProtocol(asyncio.DatagramProtocol):
         self.sink.paused = False
         self.sink.queue.wake()
 
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport
+
     def connection_lost(self, exc: Exception | None) -> None:
-        self.sink.transport = None
+        # Only this protocol's own transport: a reopened one must stay.
+        if self.sink.transport is self.transport:
+            self.sink.transport = None
+            if exc is not None:
+                self.sink.errors += 1
+                self.sink.last_error = f"socket lost: {exc}"
 
 
 class OscTargetSink:
@@ -182,6 +195,8 @@ class OscTargetSink:
         self.datagrams = 0
         self.errors = 0
         self.last_error = ""
+        self.reopened = 0  # transports re-created after one was lost
+        self._closed = False
 
     async def start(self) -> None:
         """Create the connected datagram endpoint (resolves the host)."""
@@ -233,22 +248,43 @@ class OscTargetSink:
                 self.latency.add_ns(time.perf_counter_ns() - receive_ns)
 
     async def run(self) -> None:
-        """Drain the queue whenever the transport accepts data again."""
+        """Drain the queue whenever the transport accepts data again.
+
+        A transport that asyncio closed under us (``connection_lost`` after a
+        fatal socket error) is opened again, with a capped backoff, so one
+        bad moment does not silence this receiver for the rest of the run.
+        """
         queue = self.queue
+        backoff_s = _REOPEN_FIRST_S
         while True:
             await queue.wait()
+            if self.transport is None and not self._closed:
+                try:
+                    await self.start()
+                except OSError as exc:
+                    self.errors += 1
+                    self.last_error = f"reopening: {exc.strerror or exc}"
+                    await asyncio.sleep(backoff_s)
+                    backoff_s = min(2 * backoff_s, _REOPEN_MAX_S)
+                    continue
+                self.reopened += 1
+                backoff_s = _REOPEN_FIRST_S
             while queue and not self.paused and self.transport is not None:
                 self.send_queued()
             if queue:
-                await asyncio.sleep(0.005)  # paused or no transport: retry shortly
+                await asyncio.sleep(0.005)  # paused: retry shortly
 
     def close(self) -> None:
+        self._closed = True
         if self.transport is not None:
             self.transport.close()
             self.transport = None
 
     def status(self) -> SinkStatus:
         note = f"last error: {self.last_error}" if self.errors else ""
+        if self.reopened:
+            note = f"{note}; " if note else ""
+            note += f"socket reopened {self.reopened}x"
         return SinkStatus(self.name, self.sent, self.queue.dropped, self.errors, note)
 
 
