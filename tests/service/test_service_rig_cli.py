@@ -54,7 +54,7 @@ def test_rom_takes_recover_the_rig_that_made_them(tmp_path, capsys) -> None:
     pos2, spans2 = _take(truth, [(n, {n: 1.0}) for n in seen[half:]]
                          + [("smile, half", {"mouthSmileLeft": 0.5, "mouthSmileRight": 0.5})],
                          rng)
-    # A marker lost for 125 ms (longer than the 100 ms filled) inside the jawOpen pose.
+    # A marker lost for 125 ms inside the jawOpen pose, longer than --max-gap-ms 100 fills.
     jaw = next(s for s in spans1 + spans2 if s[0] == "jawOpen")
     jaw_take = pos1 if jaw in spans1 else pos2
     lost = int(round(jaw[1] * RATE_HZ)) + 2
@@ -66,7 +66,8 @@ def test_rom_takes_recover_the_rig_that_made_them(tmp_path, capsys) -> None:
 
     out = tmp_path / "rig.npz"
     rc = main(["rig", "fit", str(tmp_path / "rom1.c3d"), str(tmp_path / "rom2.c3d"),
-               "--poses", str(poses), "--out", str(out), "--head-markers", "none"])
+               "--poses", str(poses), "--out", str(out), "--head-markers", "none",
+               "--max-gap-ms", "100"])
     assert rc == 0, capsys.readouterr().err
     text = capsys.readouterr().out
     fitted = Rig.load(out)
