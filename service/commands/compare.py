@@ -30,12 +30,26 @@ second) fits its node budget; otherwise it is reported as skipped up front.
 Constraints (``--include``, ``--exclude``, ``--quota``, ``--min-spacing-mm``,
 ``--cost``/``--max-cost``) apply to every method, the certified one included.
 
+Noise. One session pair is one draw: a marker more or less in the overlap may
+be chance. ``--bootstrap N`` (default 200) resamples each session's training
+sentences with replacement (seeded by ``--bootstrap-seed``) and reruns the
+selectors on every resample, from the sentences' own Grams (nothing is
+reloaded; see :mod:`facestream.calibration.bootstrap`). The table then gives
+each method's overlap, transfer regret and σ_k as mean ± sd with a 95 %
+interval, and each method's paired difference to CPQR (same resamples),
+within the noise when its interval holds 0. Exhaustive and optimal searches
+are not bootstrapped (a budget per run); FSSR is the slow one (~0.1 s a run).
+
 The JSON has ``methods.<name>.a|b.selected_ids|sigma_k|residual_fro_mm|
 heldout_rms_mm|time_s|residual_ratio|sigma_ratio`` and
 ``methods.<name>.stability.{overlap,...}``; ``methods.optimal.a|b`` adds
 ``certified``, ``gap``, ``bound_mm``, ``nbest`` and ``sigma_search``; the paper's published
 figures for CPQR and FSSR at k = 10 are under ``paper`` (for the face57 layout only:
 the paper's ids are face57 ids; another layout's results carry its own ids).
+``bootstrap`` has ``n_resamples``, ``seed``, ``level``, ``methods.<name>.<figure>`` and
+``contrasts.<name>.<figure>`` (each ``mean``, ``sd``, ``low``, ``median``, ``high``; contrasts
+add ``within_noise``) for the figures overlap, mean_matched_distance_mm, transfer_regret,
+transfer_regret_same_method, sigma_k_a/b and residual_a/b_mm; null with ``--bootstrap 0``.
 """
 
 from __future__ import annotations
@@ -76,6 +90,11 @@ from facestream.service.commands._selection_options import (
     optimal_params,
 )
 from facestream.service.commands.calibrate import load_sentences, split_recordings
+from facestream.service.commands.compare_bootstrap import (
+    add_bootstrap_arguments,
+    bootstrap_methods,
+    format_bootstrap,
+)
 
 # Lucero & Munhall, Table 1 and section 4 (S2a / S2b, first 30 sentences, k = 10).
 PAPER = {
@@ -128,6 +147,7 @@ def register(subparsers: Any) -> None:
                    help="write the full comparison as JSON (written atomically)")
     p.add_argument("--plots", default=None, help="folder for selection and region PNGs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_bootstrap_arguments(p)
     add_constraint_arguments(p)
     add_loader_arguments(p)
     p.set_defaults(func=run)
@@ -138,6 +158,7 @@ def _session_factor(
 ) -> dict[str, Any]:
     """Training factor R, rest pose and held-out factor of one session."""
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.bootstrap import sentence_grams
     from facestream.calibration.recordings import estimate_rest_pose
 
     recs = load_sentences([path], opts.layout, **opts.load_kwargs())
@@ -150,6 +171,8 @@ def _session_factor(
         "fro_mm": float(np.linalg.norm(dm.matrix_mm)), "heldout_sentences": list(ho_nums),
         "r_heldout": None, "heldout_frames": 0,
         "head_aligned_files": sum(1 for r in recs if r.report.head_markers),
+        # Each training sentence's own AᵀA: what the bootstrap resamples.
+        "grams": sentence_grams(train, rest),
     }
     if heldout:
         dh = build_displacement_matrix(heldout, rest)
@@ -182,8 +205,10 @@ def run(args: argparse.Namespace) -> int:
             f"unknown method(s) {', '.join(bad)}; choose from {', '.join(METHODS)}"
         )
     k = int(args.k)
+    boot_methods = bootstrap_methods(args, methods)
+    n_boot = args.bootstrap if boot_methods else 0
     sessions = {"a": args.session_a, "b": args.session_b}
-    bar = progress_bar(2 + 2 * len(methods), "compare", quiet=args.quiet)
+    bar = progress_bar(2 + 2 * len(methods) + n_boot, "compare", quiet=args.quiet)
     fac: dict[str, dict[str, Any]] = {}
     for name, path in sessions.items():
         bar.set_postfix_str(f"loading {name}")
@@ -223,7 +248,6 @@ def run(args: argparse.Namespace) -> int:
                 entry[name] |= _optimal_extra(res, layout, fac[name]["r"], k, run_params)
             bar.update(1)
         results[m] = entry
-    bar.close()
     ok = {m: e for m, e in results.items() if "skipped" not in e}
     _ratios_to_optimal(ok)
     # The issue's "best residual on b": the smallest over every method run here.
@@ -235,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
             r_b=fac["b"]["r"], positions_mm=layout.rest_positions_mm, best_residual_b=best_b,
         )
         e["stability"] = st.as_dict() | {"best_residual_method": best_method}
-    report = {
+    report: dict[str, Any] = {
         "k": k,
         "sessions": {n: {"path": p, "train_sentences": fac[n]["sentences"],
                          "heldout_sentences": fac[n]["heldout_sentences"],
@@ -250,14 +274,50 @@ def run(args: argparse.Namespace) -> int:
         "methods": results,
         # The paper's ids are face57 ids: beside another layout's results they would mislabel.
         "paper": PAPER if k == 10 and is_face57(layout) else None,
+        "bootstrap": None,
     }
+    if boot_methods:
+        report["bootstrap"] = _bootstrap(args, boot_methods, k, fac, cons, layout, bar)
+    bar.close()
     print(format_table(report))
+    if report["bootstrap"] is not None:
+        print()
+        print(format_bootstrap(report["bootstrap"], report))
     if args.json_path:
         atomic_write_bytes(args.json_path,
                            (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
     if args.plots:
         write_plots(Path(args.plots), report, fac, layout)
     return 0
+
+
+def _bootstrap(
+    args: argparse.Namespace, methods: list[str], k: int, fac: dict[str, dict[str, Any]],
+    cons: dict[str, Any], layout: Layout, bar: Any,
+) -> dict[str, Any]:
+    """The bootstrap over both sessions' training sentences, as JSON."""
+    # Lazy: scipy.stats (via stability) costs ~0.4 s of imports, which --help must not pay.
+    from facestream.calibration.bootstrap import bootstrap_compare
+
+    params = {ses: {m: ({"f": args.srrqr_f} if m == "srrqr" else {})
+                    | ({} if cons[ses] is None else {"constraints": cons[ses]})
+                    for m in methods} for ses in ("a", "b")}
+    bar.set_postfix_str("bootstrap")
+    boot = bootstrap_compare(
+        fac["a"]["grams"], fac["b"]["grams"], methods, k,
+        positions_mm=layout.rest_positions_mm, n_resamples=args.bootstrap,
+        seed=args.bootstrap_seed, level=args.bootstrap_level, params=params["a"],
+        params_b=params["b"], progress=lambda done, total: bar.update(1),
+    )
+    ref = "cpqr" if "cpqr" in methods else methods[0]
+    return boot.as_dict(reference=ref) | {
+        "definition": (
+            "each session's training sentences resampled with replacement (independently for a "
+            "and b, the same resamples for every method); per figure the mean, sd and "
+            "percentile interval over the resamples; contrasts are paired differences "
+            f"method - {ref}, within_noise when the interval holds 0; regret over the best "
+            "residual on b among the methods bootstrapped; rest pose and dropped frames fixed "
+            "at the full data's")}
 
 
 def is_face57(layout: Layout) -> bool:

@@ -69,7 +69,7 @@ def test_compare_reports_every_method(sessions: Path, tmp_path: Path, capsys) ->
     js, plots = tmp_path / "compare.json", tmp_path / "plots"
     rc = main(["compare", str(sessions / "a"), str(sessions / "b"), "--k", "4",
                "--train", "1-4", "--json", str(js), "--plots", str(plots), "--quiet",
-               "--exhaustive-max-nodes", "3000"])
+               "--exhaustive-max-nodes", "3000", "--bootstrap", "0"])
     assert rc == 0, capsys.readouterr().err
     rep = json.loads(js.read_text())
     for m in ("cpqr", "fssr", "forward", "backward", "gks", "srrqr"):
@@ -233,7 +233,7 @@ def test_compare_reports_heldout_error_time_and_regret(sessions: Path, tmp_path:
     js = tmp_path / "c.json"
     rc = main(["compare", str(sessions / "a"), str(sessions / "b"), "--k", "3",
                "--methods", "cpqr,fssr,gks", "--train", "1-4", "--heldout", "5-6",
-               "--json", str(js), "--quiet"])
+               "--json", str(js), "--quiet", "--bootstrap", "0"])
     assert rc == 0, capsys.readouterr().err
     rep = json.loads(js.read_text())
     assert rep["sessions"]["a"]["heldout_sentences"] == [5, 6]

@@ -30,7 +30,7 @@ def _compare(sessions: Path, tmp_path: Path, capsys, *extra: str) -> tuple[dict,
     js = tmp_path / "c.json"
     rc = main(["compare", str(sessions / "a"), str(sessions / "b"), "--k", "10",
                "--methods", "cpqr,fssr", "--train", "1-4", "--heldout", "5-6",
-               "--json", str(js), "--quiet", *extra])
+               "--bootstrap", "0", "--json", str(js), "--quiet", *extra])
     assert rc == 0, capsys.readouterr().err
     return json.loads(js.read_text()), capsys.readouterr().out
 

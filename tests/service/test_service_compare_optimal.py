@@ -23,7 +23,7 @@ def sessions(tmp_path_factory) -> Path:
 def _compare(sessions: Path, tmp_path: Path, *extra: str) -> dict:
     js = tmp_path / "c.json"
     rc = main(["compare", str(sessions / "a"), str(sessions / "b"), "--train", "1-4",
-               "--heldout", "5", "--json", str(js), "--quiet", *extra])
+               "--heldout", "5", "--json", str(js), "--quiet", "--bootstrap", "0", *extra])
     assert rc == 0
     return json.loads(js.read_text())
 

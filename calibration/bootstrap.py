@@ -1,0 +1,392 @@
+"""How much of a selection comparison is noise: the bootstrap over sentences.
+
+``facestream compare`` says, for example, that CPQR keeps 7 of its 10
+markers between two sessions and FSSR 8. Whether that one marker means
+anything depends on how much the figures move when the sessions had been
+made of other sentences of the same talker. The sentences are the sampling
+unit (frames within a sentence are strongly correlated, sentences nearly
+independent), so this module resamples *sentences* with replacement, each
+session on its own, and reruns the selectors on every resample:
+
+1. Each training sentence s of a session is reduced once to its own Gram
+   G_s = A_sᵀA_s about the session's rest pose (the Gram pass of
+   :mod:`facestream.calibration.gram` on that sentence alone). The Gram
+   of a resample that takes sentence s c_s times is Σ_s c_s G_s exactly, so
+   no sentence is reloaded or restacked; a resample costs one n x n weighted
+   sum and one Cholesky factor.
+2. On resample i, sessions a and b get independent multinomial counts
+   (T sentences drawn from T, equal chances), from one seeded generator:
+   the same seed gives the same resamples, bit for bit.
+3. Every method runs on the same pair of resampled factors, so differences
+   between methods are *paired*: their spread is that of the difference, not
+   of each figure alone.
+4. Per resample and method: σ_k and the residual ‖A − A_S C‖_F on each
+   session, and the stability figures of
+   :func:`facestream.calibration.stability.compare_selections` (overlap,
+   mean matched distance, the transfer regret over the best residual on b
+   *among the methods bootstrapped*, and the same-method regret).
+
+The summary of a figure is its bootstrap mean, standard deviation (the
+standard error of the full-data figure) and the percentile interval (95 %
+by default). A difference between two methods is *within the noise* when its
+interval holds 0.
+
+What is held fixed: the rest pose and each sentence's dropped frames are
+those of the full data (the bootstrap is conditional on the loading step).
+Budgeted searches (``exhaustive``, ``optimal``) are not bootstrapped: they
+would run their budget on every resample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from facestream.calibration.matrix import CalibrationError
+from facestream.calibration.selection import select
+from numpy.typing import NDArray
+
+__all__ = [
+    "BOOTSTRAP_FIGURES",
+    "DEFAULT_RESAMPLES",
+    "NOT_BOOTSTRAPPED",
+    "BootstrapComparison",
+    "SentenceGrams",
+    "Spread",
+    "bootstrap_compare",
+    "resample_counts",
+    "sentence_grams",
+]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+DEFAULT_RESAMPLES = 200
+#: Methods left out of the bootstrap: each run spends a search budget.
+NOT_BOOTSTRAPPED = ("exhaustive", "optimal")
+#: The figures drawn per resample and method (the keys of ``BootstrapComparison.draws``).
+BOOTSTRAP_FIGURES = (
+    "overlap",
+    "mean_matched_distance_mm",
+    "transfer_regret",
+    "transfer_regret_same_method",
+    "sigma_k_a",
+    "sigma_k_b",
+    "residual_a_mm",
+    "residual_b_mm",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class SentenceGrams:
+    """Each sentence's own AᵀA about one rest pose: what a resample sums.
+
+    Parameters
+    ----------
+    grams_mm2 : ndarray, shape (T, n, n)
+        A_sᵀA_s of sentence s (displacements from the rest pose), mm².
+    n_frames : ndarray of int, shape (T,)
+        Complete frames of each sentence.
+    names : tuple of str, length T
+    """
+
+    grams_mm2: FloatArray
+    n_frames: IntArray
+    names: tuple[str, ...]
+
+    @property
+    def n_sentences(self) -> int:
+        return int(self.grams_mm2.shape[0])
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.grams_mm2.shape[1])
+
+    def total(self) -> FloatArray:
+        """AᵀA of all the sentences once each, shape (n, n)."""
+        out: FloatArray = self.grams_mm2.sum(axis=0)
+        return out
+
+    def resampled(self, counts: IntArray) -> FloatArray:
+        """AᵀA of resamples that take sentence s ``counts[..., s]`` times.
+
+        Parameters
+        ----------
+        counts : ndarray of int, shape (T,) or (B, T)
+
+        Returns
+        -------
+        ndarray, shape (n, n) or (B, n, n)
+        """
+        c = np.asarray(counts, dtype=np.float64)
+        if c.shape[-1] != self.n_sentences:
+            raise CalibrationError(
+                f"counts for {c.shape[-1]} sentences, the session has {self.n_sentences}"
+            )
+        out: FloatArray = np.tensordot(c, self.grams_mm2, axes=([-1], [0]))
+        return out
+
+
+def sentence_grams(recordings: Sequence[Any], rest_positions_mm: FloatArray) -> SentenceGrams:
+    """Reduce loaded sentences to their own Grams about ``rest_positions_mm``.
+
+    Parameters
+    ----------
+    recordings : sequence of Recording
+        Each with ``name`` and ``positions_mm`` (n_frames, n, 3), head
+        coordinates, mm, NaN = missing (frames with a NaN are dropped, as
+        :func:`~facestream.calibration.matrix.build_displacement_matrix` does).
+    rest_positions_mm : ndarray, shape (n, 3)
+
+    Returns
+    -------
+    SentenceGrams
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from types import SimpleNamespace
+    >>> pos = np.random.default_rng(0).normal(size=(2, 30, 4, 3))
+    >>> recs = [SimpleNamespace(name=f"s{i}", positions_mm=p) for i, p in enumerate(pos)]
+    >>> sg = sentence_grams(recs, np.zeros((4, 3)))
+    >>> a = pos.reshape(60, 4, 3).transpose(2, 0, 1).reshape(180, 4)
+    >>> sg.n_sentences, bool(np.allclose(sg.total(), a.T @ a))
+    (2, True)
+    """
+    # Lazy: gram imports the loader (scipy.interpolate); compare --help reads this module.
+    from facestream.calibration.gram import MomentSum, sentence_moments
+
+    if len(recordings) == 0:
+        raise CalibrationError("no sentences to bootstrap")
+    grams, frames = [], []
+    for r in recordings:
+        m = sentence_moments(r.positions_mm, r.name)
+        one = MomentSum(m.mean_mm.shape[1])
+        one.add(m)
+        frames.append(m.n_frames_used)
+        # A sentence without a complete frame adds nothing to any resample.
+        grams.append(one.gram(rest_positions_mm).gram_mm2 if m.n_frames_used
+                     else np.zeros((one.n_markers, one.n_markers)))
+    return SentenceGrams(
+        grams_mm2=np.stack(grams),
+        n_frames=np.array(frames, dtype=np.int64),
+        names=tuple(r.name for r in recordings),
+    )
+
+
+def resample_counts(n_sentences: int, n_resamples: int, rng: np.random.Generator) -> IntArray:
+    """How often each sentence is drawn in each resample (with replacement).
+
+    Parameters
+    ----------
+    n_sentences : int
+        T; every resample draws T sentences.
+    n_resamples : int
+        B.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    ndarray of int, shape (B, T)
+        Each row sums to T.
+    """
+    if n_sentences < 1:
+        raise CalibrationError("no sentences to resample")
+    p = np.full(n_sentences, 1.0 / n_sentences)
+    out: IntArray = rng.multinomial(n_sentences, p, size=int(n_resamples)).astype(np.int64)
+    return out
+
+
+@dataclass(frozen=True)
+class Spread:
+    """One figure's bootstrap distribution, summarised.
+
+    Parameters
+    ----------
+    mean, sd : float
+        Mean and standard deviation over the resamples (sd: the standard
+        error of the figure).
+    low, median, high : float
+        Percentiles: ``low`` and ``high`` bound the central ``level``
+        interval.
+    level : float
+    n : int
+        Resamples.
+    """
+
+    mean: float
+    sd: float
+    low: float
+    median: float
+    high: float
+    level: float
+    n: int
+
+    @classmethod
+    def of(cls, values: FloatArray, level: float = 0.95) -> Spread:
+        v = np.asarray(values, dtype=np.float64)
+        if v.size == 0:
+            raise CalibrationError("no resamples to summarise")
+        tail = 0.5 * (1.0 - level)
+        lo, med, hi = np.quantile(v, [tail, 0.5, 1.0 - tail])
+        sd = float(v.std(ddof=1)) if v.size > 1 else 0.0
+        return cls(float(v.mean()), sd, float(lo), float(med), float(hi), float(level), v.size)
+
+    @property
+    def holds_zero(self) -> bool:
+        """The interval holds 0: as a difference, within the noise."""
+        return self.low <= 0.0 <= self.high
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"mean": self.mean, "sd": self.sd, "low": self.low, "median": self.median,
+                "high": self.high, "level": self.level, "n": self.n}
+
+
+@dataclass(frozen=True, eq=False)
+class BootstrapComparison:
+    """The figures of every method on every resample (see the module doc).
+
+    Parameters
+    ----------
+    draws : dict of str to dict of str to ndarray, shape (B,)
+        ``draws[method][figure]`` for each figure of :data:`BOOTSTRAP_FIGURES`.
+    n_resamples : int
+    seed : int
+    level : float
+        The intervals' coverage.
+    k : int
+    """
+
+    draws: dict[str, dict[str, FloatArray]]
+    n_resamples: int
+    seed: int
+    level: float
+    k: int
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return tuple(self.draws)
+
+    def spread(self, method: str, figure: str) -> Spread:
+        """The distribution of one method's figure."""
+        return Spread.of(self.draws[method][figure], self.level)
+
+    def contrast(self, method: str, reference: str, figure: str) -> Spread:
+        """The paired difference ``method − reference`` on the same resamples."""
+        return Spread.of(self.draws[method][figure] - self.draws[reference][figure], self.level)
+
+    def as_dict(self, reference: str | None = None) -> dict[str, Any]:
+        """JSON-ready: per method and figure a :class:`Spread`; contrasts to ``reference``."""
+        ref = reference if reference in self.draws else None
+        out: dict[str, Any] = {
+            "n_resamples": self.n_resamples, "seed": self.seed, "level": self.level,
+            "methods": {m: {f: self.spread(m, f).as_dict() for f in BOOTSTRAP_FIGURES}
+                        for m in self.draws},
+            "reference": ref, "contrasts": {},
+        }
+        if ref is not None:
+            for m in self.draws:
+                if m == ref:
+                    continue
+                out["contrasts"][m] = {
+                    f: self.contrast(m, ref, f).as_dict()
+                    | {"within_noise": self.contrast(m, ref, f).holds_zero}
+                    for f in BOOTSTRAP_FIGURES
+                }
+        return out
+
+
+def bootstrap_compare(
+    grams_a: SentenceGrams,
+    grams_b: SentenceGrams,
+    methods: Sequence[str],
+    k: int,
+    *,
+    positions_mm: FloatArray,
+    n_resamples: int = DEFAULT_RESAMPLES,
+    seed: int = 0,
+    level: float = 0.95,
+    params: Mapping[str, Mapping[str, Any]] | None = None,
+    params_b: Mapping[str, Mapping[str, Any]] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> BootstrapComparison:
+    """Run the selectors on resamples of each session's sentences.
+
+    Parameters
+    ----------
+    grams_a, grams_b : SentenceGrams
+        The training sentences of sessions a and b (same markers).
+    methods : sequence of str
+        Selectors (:data:`facestream.calibration.selection.METHODS`, less
+        :data:`NOT_BOOTSTRAPPED`).
+    k : int
+    positions_mm : ndarray, shape (n, 3)
+        Marker positions for the matched distance (the layout's nominal rest).
+    n_resamples : int
+        B (default 200).
+    seed : int
+        Seed of the resampling generator (``numpy.random.default_rng``).
+    level : float
+        Coverage of the percentile intervals.
+    params : mapping of method to mapping, optional
+        Keyword arguments of :func:`~facestream.calibration.selection.select`
+        per method (e.g. ``{"srrqr": {"f": 2.0}}``, constraints).
+    params_b : mapping of method to mapping, optional
+        The same for session b, where it differs (constraints built from b's
+        rest pose); default ``params``.
+    progress : callable (done, total), optional
+
+    Returns
+    -------
+    BootstrapComparison
+
+    Raises
+    ------
+    CalibrationError
+        No resamples, markers that differ between the sessions, or a budgeted
+        method.
+    """
+    # Lazy: scipy.stats and the loader cost ~0.8 s of imports; compare --help reads this module.
+    from facestream.calibration.gram import factor_streamed_gram
+    from facestream.calibration.stability import compare_selections
+
+    ms = list(methods)
+    bad = [m for m in ms if m in NOT_BOOTSTRAPPED]
+    if bad:
+        raise CalibrationError(f"{', '.join(bad)} cannot be bootstrapped (a search budget per run)")
+    if not ms:
+        raise CalibrationError("no methods to bootstrap")
+    if n_resamples < 2:
+        raise CalibrationError(f"the bootstrap needs at least 2 resamples, got {n_resamples}")
+    if grams_a.n_markers != grams_b.n_markers:
+        raise CalibrationError(
+            f"session a has {grams_a.n_markers} markers, session b {grams_b.n_markers}"
+        )
+    if not 0.0 < level < 1.0:
+        raise CalibrationError(f"interval level {level} is not in (0, 1)")
+    rng = np.random.default_rng(seed)
+    counts_a = resample_counts(grams_a.n_sentences, n_resamples, rng)
+    counts_b = resample_counts(grams_b.n_sentences, n_resamples, rng)
+    draws = {m: {f: np.empty(n_resamples) for f in BOOTSTRAP_FIGURES} for m in ms}
+    kw = {m: dict((params or {}).get(m, {})) for m in ms}
+    kw_b = kw if params_b is None else {m: dict(params_b.get(m, {})) for m in ms}
+    for i in range(n_resamples):
+        r_a = factor_streamed_gram(grams_a.resampled(counts_a[i]))
+        r_b = factor_streamed_gram(grams_b.resampled(counts_b[i]))
+        runs = {m: (select(m, r_a, k, **kw[m]), select(m, r_b, k, **kw_b[m])) for m in ms}
+        best_b = min(rb.residual_fro for _, rb in runs.values())
+        for m, (ra, rb) in runs.items():
+            st = compare_selections(list(ra.indices), list(rb.indices), r_a=r_a, r_b=r_b,
+                                    positions_mm=positions_mm, best_residual_b=best_b)
+            d = draws[m]
+            d["overlap"][i] = st.overlap
+            d["mean_matched_distance_mm"][i] = st.mean_matched_distance_mm
+            d["transfer_regret"][i] = st.transfer_regret
+            d["transfer_regret_same_method"][i] = st.transfer_regret_same_method
+            d["sigma_k_a"][i], d["sigma_k_b"][i] = ra.sigma_k, rb.sigma_k
+            d["residual_a_mm"][i], d["residual_b_mm"][i] = ra.residual_fro, rb.residual_fro
+        if progress is not None:
+            progress(i + 1, n_resamples)
+    return BootstrapComparison(draws, int(n_resamples), int(seed), float(level), int(k))

@@ -1,0 +1,113 @@
+"""``facestream compare``'s bootstrap: each figure's spread over resamples of sentences.
+
+The science is :mod:`facestream.calibration.bootstrap`; this module holds the
+command's options, runs it on the sessions ``compare`` loaded (their
+per-sentence Grams, no file is read again) and formats its table.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from facestream.calibration.bootstrap import DEFAULT_RESAMPLES, NOT_BOOTSTRAPPED
+from facestream.calibration.selection import METHODS, SelectionError
+
+#: The figures of the terminal table: JSON key, column title, format.
+_COLUMNS = (
+    ("overlap", "overlap", "{:.1f}"),
+    ("transfer_regret", "regret", "{:.3f}"),
+    ("sigma_k_a", "sigma_k a", "{:.1f}"),
+    ("sigma_k_b", "sigma_k b", "{:.1f}"),
+)
+#: The contrasts printed (each method minus the reference, paired).
+_CONTRASTS = (("overlap", "overlap", "{:+.1f}"), ("transfer_regret", "regret", "{:+.3f}"),
+              ("sigma_k_a", "sigma_k a", "{:+.1f}"))
+
+
+def add_bootstrap_arguments(p: argparse.ArgumentParser) -> None:
+    """``--bootstrap N``, ``--bootstrap-seed``, ``--bootstrap-methods``, ``--bootstrap-level``."""
+    p.add_argument("--bootstrap", type=int, default=DEFAULT_RESAMPLES, metavar="N",
+                   help=f"resamples of each session's training sentences for the spread of "
+                        f"overlap, regret and sigma_k (default {DEFAULT_RESAMPLES}; 0: none)")
+    p.add_argument("--bootstrap-seed", type=int, default=0, metavar="SEED",
+                   help="seed of the resampling (default 0; the same seed gives the same "
+                        "resamples)")
+    p.add_argument("--bootstrap-methods", default=None, metavar="LIST",
+                   help="comma-separated methods to bootstrap (default: every method run "
+                        f"except {' and '.join(NOT_BOOTSTRAPPED)}, which spend a search "
+                        "budget per run)")
+    p.add_argument("--bootstrap-level", type=float, default=0.95, metavar="P",
+                   help="coverage of the percentile intervals (default 0.95)")
+
+
+def bootstrap_methods(args: argparse.Namespace, methods: list[str]) -> list[str]:
+    """The methods to bootstrap: those asked for, or every method run that can be."""
+    if args.bootstrap < 0:
+        raise SelectionError(f"--bootstrap {args.bootstrap}: give 0 (none) or a count >= 2")
+    if args.bootstrap == 0:
+        return []
+    if args.bootstrap < 2:
+        raise SelectionError("--bootstrap needs at least 2 resamples (or 0 for none)")
+    if not 0.0 < args.bootstrap_level < 1.0:
+        raise SelectionError(f"--bootstrap-level {args.bootstrap_level} is not in (0, 1)")
+    if args.bootstrap_methods is None:
+        return [m for m in methods if m not in NOT_BOOTSTRAPPED]
+    wanted = [m.strip() for m in args.bootstrap_methods.split(",") if m.strip()]
+    bad = [m for m in wanted if m not in METHODS]
+    if bad:
+        raise SelectionError(f"--bootstrap-methods: unknown method(s) {', '.join(bad)}")
+    budget = [m for m in wanted if m in NOT_BOOTSTRAPPED]
+    if budget:
+        raise SelectionError(f"--bootstrap-methods: {', '.join(budget)} cannot be bootstrapped "
+                             "(a search budget per run)")
+    missing = [m for m in wanted if m not in methods]
+    if missing:
+        raise SelectionError(f"--bootstrap-methods: {', '.join(missing)} not in --methods")
+    return wanted
+
+
+def format_bootstrap(boot: dict[str, Any], report: dict[str, Any]) -> str:
+    """The bootstrap table: per method mean ± sd [interval], then the paired contrasts."""
+    level = 100 * boot["level"]
+    lines = [f"bootstrap over sentences: {boot['n_resamples']} resamples of each session's "
+             f"training sentences (seed {boot['seed']}); mean ± sd [{level:g} % interval]; "
+             "regret over the best residual on b among the methods bootstrapped"]
+    width = 30
+    head = f"{'method':<11}" + "".join(f"{t:<{width}}" for _, t, _ in _COLUMNS)
+    lines += [head, "-" * len(head)]
+    for m, figs in boot["methods"].items():
+        cells = []
+        for key, _, fmt in _COLUMNS:
+            s = figs[key]
+            cells.append(f"{fmt.format(s['mean'])} ± {fmt.format(s['sd'])} "
+                         f"[{fmt.format(s['low'])}, {fmt.format(s['high'])}]")
+        lines.append(f"{m:<11}" + "".join(f"{c:<{width}}" for c in cells))
+    ref = boot.get("reference")
+    if ref and boot["contrasts"]:
+        lines.append("")
+        lines.append(f"differences to {ref} (method − {ref}): on the full data, then the "
+                     "bootstrap's mean and interval on the same resamples; within the noise "
+                     "when the interval holds 0")
+        for m, con in boot["contrasts"].items():
+            parts = []
+            for key, title, fmt in _CONTRASTS:
+                c = con[key]
+                full = _full_difference(report, m, ref, key)
+                full_txt = "" if full is None else f"{fmt.format(full)} "
+                verdict = "within the noise" if c["within_noise"] else "OUTSIDE the noise"
+                parts.append(f"{title} {full_txt}(bootstrap {fmt.format(c['mean'])} "
+                             f"[{fmt.format(c['low'])}, {fmt.format(c['high'])}]) {verdict}")
+            lines.append(f"  {m:<9}" + "; ".join(parts))
+    return "\n".join(lines)
+
+
+def _full_difference(report: dict[str, Any], m: str, ref: str, key: str) -> float | None:
+    """The same difference on the full data (compare's point figures)."""
+    em, er = report["methods"].get(m, {}), report["methods"].get(ref, {})
+    if "stability" not in em or "stability" not in er:
+        return None
+    if key in ("overlap", "transfer_regret"):
+        return float(em["stability"][key] - er["stability"][key])
+    ses = key.rsplit("_", 1)[1]
+    return float(em[ses]["sigma_k"] - er[ses]["sigma_k"])
