@@ -116,10 +116,24 @@ class MarkerSetDescription:
 
 @dataclass(frozen=True)
 class ModelDef:
-    """The marker sets of a ``NAT_MODELDEF``; ``complete`` is False if some were not reached."""
+    """What a ``NAT_MODELDEF`` says about markers.
+
+    Parameters
+    ----------
+    marker_sets : tuple of MarkerSetDescription
+    complete : bool
+        False if reading stopped at a description it could not walk (before
+        NatNet 4.1), so that later marker sets may be missing.
+    labeled_names : tuple of (int, str)
+        Labelled-marker ids (``model_id << 16 | marker_id``) and their names
+        (``Model:Marker``), from the rigid bodies (NatNet 4.0+, which name
+        their markers; marker ``j`` is id ``j + 1``) and the assets (4.1+,
+        each marker with its own id).
+    """
 
     marker_sets: tuple[MarkerSetDescription, ...]
     complete: bool = True
+    labeled_names: tuple[tuple[int, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -250,37 +264,103 @@ def _sized(version: tuple[int, int]) -> bool:
 
 
 def decode_model_def(payload: bytes, version: tuple[int, int]) -> ModelDef:
-    """The marker sets of a ``NAT_MODELDEF`` payload for the given NatNet (major, minor)."""
+    """The marker sets and marker names of a ``NAT_MODELDEF`` for NatNet (major, minor).
+
+    Marker sets (type 0), rigid bodies (1), skeletons (2) and, from 4.1 on,
+    assets (6) are read; from 4.1 on every other description is skipped by
+    its size (and so is a rigid body or asset this reader cannot walk).
+    Before 4.1 reading stops at any other type (``complete`` False).
+    """
     r = _Reader(payload, "NAT_MODELDEF")
     n = r.count("description")
     sets: list[MarkerSetDescription] = []
+    names: list[tuple[int, str]] = []
     for _ in range(n):
         kind = r.i32()
         size = r.count("description byte") if _sized(version) else -1
         start = r.offset
-        if kind != 0:
-            if size < 0:
-                return ModelDef(tuple(sets), complete=False)
-            r.take(size)
+        if kind == 0:
+            name = r.text()
+            labels = tuple(r.text() for _ in range(r.count("marker")))
+            if size >= 0 and r.offset - start != size:
+                raise RemoteProtocolError(
+                    f"NAT_MODELDEF: marker set {name!r} is {r.offset - start} bytes, "
+                    f"size says {size}",
+                    CorruptReason.LENGTH,
+                )
+            sets.append(MarkerSetDescription(name, labels))
             continue
-        name = r.text()
-        labels = tuple(r.text() for _ in range(r.count("marker")))
-        if size >= 0 and r.offset - start != size:
-            raise RemoteProtocolError(
-                f"NAT_MODELDEF: marker set {name!r} is {r.offset - start} bytes, size says {size}",
-                CorruptReason.LENGTH,
-            )
-        sets.append(MarkerSetDescription(name, labels))
-    return ModelDef(tuple(sets))
+        if size < 0 and kind not in (1, 2):
+            return ModelDef(tuple(sets), False, tuple(names))
+        body = _Reader(payload[start:start + size] if size >= 0 else payload[start:],
+                       "NAT_MODELDEF")
+        try:
+            if kind == 1:
+                names += _rigid_body_names(body, version)
+            elif kind == 2:
+                body.text()
+                body.i32()
+                for _ in range(body.count("skeleton bone")):
+                    _rigid_body_names(body, version)
+            elif kind == 6 and version >= (4, 1):
+                names += _asset_names(body, version)
+        except RemoteProtocolError:
+            if size < 0:  # no size to skip it by: what follows cannot be found
+                return ModelDef(tuple(sets), False, tuple(names))
+        r.take(size if size >= 0 else body.offset)
+    return ModelDef(tuple(sets), True, tuple(names))
 
 
-def encode_model_def(marker_sets: list[MarkerSetDescription],
-                     version: tuple[int, int]) -> bytes:
-    out = _I32.pack(len(marker_sets))
+def _rigid_body_names(r: _Reader, version: tuple[int, int]) -> list[tuple[int, str]]:
+    """Walk a rigid-body description; its named markers as (labelled id, ``Body:Marker``)."""
+    name = r.text()
+    body_id = r.i32()
+    r.take(4 + 12 + (16 if version >= (4, 2) else 0))  # parent id, offset, (4.2+) rotation
+    n = r.count("rigid body marker")
+    r.take(12 * n + 4 * n)  # marker offsets, active labels
+    if version < (4, 0):
+        return []  # 3.x rigid bodies do not name their markers
+    return [((body_id & 0xFFFF) << 16 | (j + 1), f"{name}:{r.text()}") for j in range(n)]
+
+
+def _asset_names(r: _Reader, version: tuple[int, int]) -> list[tuple[int, str]]:
+    """Walk an asset description (4.1+); its markers as (labelled id, ``Asset:Marker``)."""
+    name = r.text()
+    r.i32()  # asset type
+    asset_id = r.i32()
+    for _ in range(r.count("asset rigid body")):
+        _rigid_body_names(r, version)
+    out = []
+    for _ in range(r.count("asset marker")):
+        marker = r.text()
+        marker_id = r.i32()
+        r.take(12 + 4 + 2)  # initial position, size, params
+        out.append(((asset_id & 0xFFFF) << 16 | (marker_id & 0xFFFF), f"{name}:{marker}"))
+    return out
+
+
+def encode_model_def(marker_sets: Sequence[MarkerSetDescription],
+                     version: tuple[int, int],
+                     assets: Sequence[tuple[str, int, Sequence[str]]] = ()) -> bytes:
+    """A ``NAT_MODELDEF`` payload: the marker sets, then ``assets`` (4.1+).
+
+    Each asset is ``(name, asset_id, marker labels)``: no rigid bodies, marker
+    ``j`` with id ``j + 1`` (labelled-marker id ``asset_id << 16 | j + 1``).
+    """
+    if assets and not _sized(version):
+        raise LocalProtocolError("NatNet assets need version 4.1 or later")
+    sized = _sized(version)
+    out = _I32.pack(len(marker_sets) + len(assets))
     for ms in marker_sets:
         body = ms.name.encode() + b"\x00" + _I32.pack(len(ms.labels))
         body += b"".join(lab.encode() + b"\x00" for lab in ms.labels)
-        out += _I32.pack(0) + (_I32.pack(len(body)) if _sized(version) else b"") + body
+        out += _I32.pack(0) + (_I32.pack(len(body)) if sized else b"") + body
+    for name, asset_id, labels in assets:
+        body = name.encode() + b"\x00" + struct.pack("<iii", 0, asset_id, 0)
+        body += _I32.pack(len(labels)) + b"".join(
+            lab.encode() + b"\x00" + struct.pack("<i3ffh", j + 1, 0.0, 0.0, 0.0, 0.01, 0)
+            for j, lab in enumerate(labels))
+        out += _I32.pack(6) + _I32.pack(len(body)) + body
     return out
 
 

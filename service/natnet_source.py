@@ -47,6 +47,7 @@ from facestream.protocol.natnet import (
     NAT_REQUEST_MODELDEF,
     NAT_SERVERINFO,
     ModelDef,
+    NatNetFrame,
     decode_frame,
     decode_message,
     decode_model_def,
@@ -61,6 +62,7 @@ from facestream.service.qtm_source import (
     describe_label_change,
     unit_warning,
 )
+from numpy.typing import NDArray
 
 __all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
 
@@ -150,6 +152,9 @@ class NatNetSource:
         self.mapping: LabelMapping | None = None
         self.set_sizes: tuple[int, ...] = ()
         self._set_names: tuple[str, ...] = ()
+        # Labelled-marker mode: the model definition's ids, sorted, and their order.
+        self._labeled_sorted: NDArray[np.int64] | None = None
+        self._labeled_order: NDArray[np.intp] | None = None
         self._stale = False
         self._check_units = True
         self._epoch = 0
@@ -228,9 +233,21 @@ class NatNetSource:
 
     def _on_model_def(self, model: ModelDef) -> None:
         sets = [ms for ms in model.marker_sets if ms.name.lower() != "all"]
-        labels = [f"{ms.name}:{lab}" for ms in sets for lab in ms.labels]
+        mapping = LabelMapping([f"{ms.name}:{lab}" for ms in sets for lab in ms.labels],
+                               self.layout, self.label_map, source=self.name)
+        what = "marker sets"
+        self._labeled_order = self._labeled_sorted = None
+        if model.labeled_names:
+            # The labelled markers of Motive's rigid bodies and assets, by id: used
+            # when they name more of the model's markers than the marker sets do.
+            ids = np.array([i for i, _ in model.labeled_names], dtype=np.int64)
+            labeled = LabelMapping([n for _, n in model.labeled_names], self.layout,
+                                   self.label_map, source=self.name)
+            if self._needed_matched(labeled) > self._needed_matched(mapping):
+                mapping, what = labeled, "labelled markers"
+                self._labeled_order = np.argsort(ids, kind="stable")
+                self._labeled_sorted = ids[self._labeled_order]
         old = self.mapping
-        mapping = LabelMapping(labels, self.layout, self.label_map, source=self.name)
         if old is not None and old.labels != mapping.labels:
             self.relabels += 1
             self._state(f"LABELS CHANGED after frame {self._last_frame}: "
@@ -240,10 +257,26 @@ class NatNetSource:
         self._check_units = True
         self.set_sizes = tuple(len(ms.labels) for ms in sets)
         self._set_names = tuple(ms.name for ms in sets)
-        text = mapping.report("Motive", self.needed)
+        text = f"{mapping.report('Motive', self.needed)} (from its {what})"
         if not model.complete:
-            text += "; some descriptions after the marker sets were not read (NatNet < 4.1)"
+            text += "; some descriptions were not read (NatNet < 4.1 cannot skip them)"
         self._state(text)
+
+    def _needed_matched(self, mapping: LabelMapping) -> tuple[int, int]:
+        """How many needed markers, then how many markers, a mapping matches."""
+        needed = {i for ids in self.needed.values() for i in ids}
+        return len(needed.intersection(mapping.ids)), len(mapping.ids)
+
+    def _labeled_positions(self, frame: NatNetFrame) -> NDArray[np.float64]:
+        """The frame's labelled markers in model-definition order (NaN: absent or occluded)."""
+        assert self._labeled_sorted is not None and self._labeled_order is not None
+        known = self._labeled_sorted
+        out = np.full((known.size, 3), np.nan)
+        at = np.searchsorted(known, frame.labeled_ids)
+        ok = at < known.size
+        ok[ok] = known[at[ok]] == frame.labeled_ids[ok]
+        out[self._labeled_order[at[ok]]] = frame.labeled_mm[ok]
+        return out
 
     def _on_frame(self, payload: bytes, receive_ns: int) -> None:
         if self.version is None:
@@ -267,7 +300,9 @@ class NatNetSource:
             self.frames_held_back += 1
             return
         sets = [(n, xyz) for n, xyz in frame.marker_sets if n.lower() != "all"]
-        if mapping is None or tuple(len(x) for _, x in sets) != self.set_sizes or tuple(
+        if mapping is not None and self._labeled_sorted is not None:
+            xyz = self._labeled_positions(frame)
+        elif mapping is None or tuple(len(x) for _, x in sets) != self.set_sizes or tuple(
             n for n, _ in sets
         ) != self._set_names:
             self.frames_held_back += 1
@@ -276,7 +311,8 @@ class NatNetSource:
                             f"({self.frames_held_back}); asking Motive again")
                 self._send(NAT_REQUEST_MODELDEF)
             return
-        xyz = np.concatenate([x for _, x in sets]) if sets else np.zeros((0, 3))
+        else:
+            xyz = np.concatenate([x for _, x in sets]) if sets else np.zeros((0, 3))
         if self.options.up == "y":
             xyz = np.stack([xyz[:, 0], -xyz[:, 2], xyz[:, 1]], axis=1)
         if frame.frame_number < self._last_frame:

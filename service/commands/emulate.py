@@ -10,7 +10,9 @@ QTM's discovery (``facestream discover qtm``) on UDP 127.0.0.1:22226
 port 1510 unless ``--port``; NatNet ``--natnet-version`` 4.1 or 3.1): it
 answers ``NAT_CONNECT`` and ``NAT_REQUEST_MODELDEF`` and sends frames of
 data, in metres, unicast to every client that connected
-(``facestream serve --source natnet://127.0.0.1``).
+(``facestream serve --source natnet://127.0.0.1``); ``--natnet-asset``
+streams the face as a 4.1 asset (labelled markers named in the model
+definition) instead of a marker set.
 
 ``facestream emulate serial`` writes the project's version-1 packets (COBS
 framed) to a pseudo-terminal and prints its path
@@ -120,6 +122,12 @@ def register(subparsers: Any) -> None:
         default="4.1",
         help="NatNet bitstream version to send (natnet; default 4.1)",
     )
+    p.add_argument(
+        "--natnet-asset",
+        action="store_true",
+        help="natnet (4.1): stream the face as an asset, labelled markers named in the model "
+        "definition, instead of a marker set",
+    )
     p.add_argument("--password", default="", help="password TakeControl needs (qtm; default none)")
     p.add_argument(
         "--capture",
@@ -205,7 +213,8 @@ def run(args: argparse.Namespace) -> int:
         elif device == "natnet":
             major, minor = (int(v) for v in args.natnet_version.split("."))
             emulator = NatNetEmulator(
-                take, version=(major, minor), capture_s=args.capture, **common
+                take, version=(major, minor), capture_s=args.capture, asset=args.natnet_asset,
+                **common,
             )
         else:
             label_map = load_label_map(args.label_map) if args.label_map else None

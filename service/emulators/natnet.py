@@ -9,9 +9,11 @@ Faults (:class:`facestream.service.emulators.player.Faults`): drop every
 n-th frame, occlude one label (NaN in the marker set, the occluded bit in
 the labelled markers), mm instead of metres, restart (silence for a while,
 clients forgotten, frame counter reset), disconnect (clients forgotten: they
-must connect again), rename a label (the marker set changes). ``capture_s``
-sets the frames' *recording* bit for a while, as Motive does while it
-records a take.
+must connect again), rename a label (the marker set changes). With ``asset``
+(4.1+) the face is an asset (a trained markerset: its markers named in the
+model definition, streamed as labelled markers only) instead of a marker
+set. ``capture_s`` sets the frames' *recording* bit for a while, as Motive
+does while it records a take.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from numpy.typing import NDArray
 __all__ = ["NatNetEmulator"]
 
 SET_NAME = "Face"
+ASSET_ID = 1  # the face's model id in its labelled markers' ids
 
 
 class _Server(asyncio.DatagramProtocol):
@@ -67,8 +70,12 @@ class NatNetEmulator:
         loop: bool = False,
         faults: Faults = NO_FAULTS,
         capture_s: tuple[float, float] | None = None,
+        asset: bool = False,
         say: Callable[[str], None] = lambda _: None,
     ) -> None:
+        if asset and version < (4, 1):
+            raise ValueError("an asset needs NatNet 4.1 or later")
+        self.asset = asset
         self.capture_s = capture_s
         self._t_first: float | None = None
         self._recording = False
@@ -136,12 +143,13 @@ class NatNetEmulator:
             self.player.start(self)
         elif message_id == NAT_REQUEST_MODELDEF:
             self._models_changed = False
-            sets = [
-                MarkerSetDescription(SET_NAME, tuple(self.labels)),
-                MarkerSetDescription("all", tuple(self.labels)),
-            ]
+            labels = tuple(self.labels)
+            sets = [MarkerSetDescription("all", labels)]
+            if not self.asset:
+                sets.insert(0, MarkerSetDescription(SET_NAME, labels))
+            assets = [(SET_NAME, ASSET_ID, labels)] if self.asset else []
             self._transport.sendto(
-                encode_message(NAT_MODELDEF, encode_model_def(sets, self.version)), addr
+                encode_message(NAT_MODELDEF, encode_model_def(sets, self.version, assets)), addr
             )
 
     def listening(self) -> bool:
@@ -171,13 +179,13 @@ class NatNetEmulator:
         frame = positions_mm.astype(np.float64)
         occluded = [bool(np.isnan(row).any()) for row in frame]
         labeled = [
-            (0x10000 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
+            (ASSET_ID << 16 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
             for j, (xyz, occ) in enumerate(zip(frame.tolist(), occluded, strict=True))
         ]
         payload = encode_frame(
             number,
             (number - 1) / self.take.rate_hz,
-            [(SET_NAME, frame), ("all", frame)],
+            [("all", frame)] if self.asset else [(SET_NAME, frame), ("all", frame)],
             labeled,
             self.version,
             models_changed=self._models_changed,

@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 import pytest
-from facestream.protocol.errors import RemoteProtocolError
+from facestream.protocol.errors import LocalProtocolError, RemoteProtocolError
 from facestream.protocol.natnet import (
     NAT_FRAMEOFDATA,
     NAT_MODELDEF,
@@ -80,6 +80,27 @@ def test_server_info_and_model_def_vectors() -> None:
         assert message_id == NAT_MODELDEF
         assert model.marker_sets == (MarkerSetDescription("Face", tuple(vec["labels"].split())),)
         assert model.complete == bool(int(vec["complete"]))
+
+
+@pytest.mark.parametrize("name", ["modeldef_4_1_named", "modeldef_3_1_rigid_body"])
+def test_model_def_names_labelled_markers(name: str) -> None:
+    vec = VECTORS[name]
+    message_id, payload = decode_message(stream_bytes(vec["message"]))
+    model = decode_model_def(payload, _version(vec))
+    assert message_id == NAT_MODELDEF and model.complete == bool(int(vec["complete"]))
+    labels = tuple(vec["labels"].split())
+    assert model.marker_sets == ((MarkerSetDescription("Face", labels),) if labels else ())
+    named = [item.split("=") for item in vec["named"].split()]
+    assert model.labeled_names == tuple((int(i, 16), n) for i, n in named)
+
+
+def test_encoded_assets_are_named_by_their_marker_ids() -> None:
+    payload = encode_model_def([MarkerSetDescription("all", ("A", "B"))], (4, 1),
+                               [("Face", 3, ("A", "B"))])
+    model = decode_model_def(payload, (4, 1))
+    assert model.labeled_names == ((0x30001, "Face:A"), (0x30002, "Face:B"))
+    with pytest.raises(LocalProtocolError):
+        encode_model_def([], (3, 1), [("Face", 3, ("A",))])
 
 
 @pytest.mark.parametrize("version", [(3, 0), (3, 1), (4, 0), (4, 1), (4, 2)])
