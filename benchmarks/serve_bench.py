@@ -290,11 +290,12 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument(
         "--parts",
-        default="latency,throughput,memory,vmc,web",
-        help="comma-separated subset of latency,throughput,memory,vmc,web (vmc: the rig solve and "
-        "serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds or 20 s; "
-        "web: OSC latency and throughput with --web and two console clients, "
-        "benchmarks/serve_bench_web.py)",
+        default="latency,throughput,memory,vmc,web,mocap",
+        help="comma-separated subset of latency,throughput,memory,vmc,web,mocap (vmc: the rig "
+        "solve and serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds "
+        "or 20 s; web: OSC latency and throughput with --web and two console clients, "
+        "benchmarks/serve_bench_web.py; mocap: qtm:// and natnet:// latency beside the v1 UDP "
+        "source's, benchmarks/serve_bench_mocap.py)",
     )
     ap.add_argument(
         "--repeats", type=int, default=3, help="interleaved rounds of the throughput runs"
@@ -444,6 +445,11 @@ def main() -> int:
             web_part(
                 model, log, rx, workdir, seconds=args.latency_seconds or 20.0, rounds=args.repeats
             )
+        if "mocap" in parts:
+            from serve_bench_mocap import mocap_part  # imports this module's helpers
+
+            print("\n[6] --source qtm:// and natnet:// beside the v1 UDP source", flush=True)
+            mocap_part(model, args.latency_seconds or 10.0, args.repeats)
     finally:
         rx.close()
     return 0
