@@ -121,7 +121,7 @@ def test_a_server_error_with_a_stalled_output_still_exits(model_file: Path) -> N
                              source=f"udp://127.0.0.1:{busy.getsockname()[1]}")
         try:
             try:
-                rc = serve.proc.wait(5.0)
+                rc = serve.proc.wait(20.0)  # start-up alone took > 5 s on a loaded machine
             except subprocess.TimeoutExpired:
                 rc = None
             assert rc == 1
