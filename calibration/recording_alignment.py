@@ -16,13 +16,19 @@ layout, over the session), placed where the layout puts them. A re-attached
 or scaled face does not match the layout's nominal positions by a few mm;
 fitting onto the layout itself would report that as non-rigid motion.
 
-Robust weighting. With four or more head markers, each is predicted from
-a fit on the others (leave one out). Its error is divided by the error that
-noise alone would give it in this geometry (simulated); a marker whose ratio
-exceeds :data:`LEAVE_OUT_FACTOR` times the median ratio (and whose error
-exceeds :data:`LEAVE_OUT_FLOOR_MM`) slides on the skin or is mislabelled: it
-is down-weighted and named in the report. The file's median per-frame fit RMS
-is reported, with a warning above :data:`KABSCH_RMS_WARN_MM`.
+Robust weighting. A rigid body keeps the distances between its markers. With
+four or more head markers, each marker's *drift* is the median, over the
+other head markers, of the RMS change of its distance to them over the file
+(noise alone gives about ``sqrt(2)`` x the per-coordinate noise, 0.15-0.4
+mm). A marker that slides on the skin changes its distance to every other
+marker; a rigid one only to the slider, so its median stays at the noise. A
+marker whose drift exceeds :data:`DRIFT_FACTOR` times the median drift (and
+:data:`DRIFT_FLOOR_MM`) is down-weighted (:data:`DOWN_WEIGHT`) and named in
+the report. (A leave-one-out prediction was tried first: with four markers
+every fit but one contains the slider, and predicting the nose bridge from
+three nearly collinear forehead markers amplifies noise tenfold, so a 5 mm
+slide was not singled out.) The file's median per-frame fit RMS is
+reported, with a warning above :data:`KABSCH_RMS_WARN_MM`.
 
 One decision per session. In ``"auto"`` mode :func:`head_alignment_needed`
 judges each file (head markers move by more than
@@ -53,13 +59,15 @@ __all__ = [
     "HEAD_MOTION_THRESHOLD_MM",
     "HEAD_OFFSET_THRESHOLD_MM",
     "KABSCH_RMS_WARN_MM",
-    "LEAVE_OUT_FACTOR",
-    "LEAVE_OUT_FLOOR_MM",
+    "DOWN_WEIGHT",
+    "DRIFT_FACTOR",
+    "DRIFT_FLOOR_MM",
     "HeadAlignment",
     "align_head",
     "decide_session_alignment",
     "head_alignment_needed",
     "head_reference_shape",
+    "marker_drift",
 ]
 
 
@@ -77,12 +85,11 @@ HEAD_OFFSET_THRESHOLD_MM = 10.0
 #: markers are reported as not rigid. Marker noise of 0.1-0.3 mm gives
 #: 0.1-0.4 mm; a sliding forehead marker on a real take gave 1.3-1.6 mm.
 KABSCH_RMS_WARN_MM = 0.8
-#: A head marker whose leave-one-out prediction error, relative to what noise
-#: alone gives it, exceeds this many times the median over the head markers
-#: is down-weighted...
-LEAVE_OUT_FACTOR = 2.5
-#: ...provided the error also exceeds this, mm (noise alone stays below).
-LEAVE_OUT_FLOOR_MM = 0.6
+#: A head marker whose drift (median RMS change of its distances to the other
+#: head markers) exceeds this many times the median drift is down-weighted...
+DRIFT_FACTOR = 2.5
+#: ...provided its drift also exceeds this, mm (noise of 0.3 mm gives 0.4).
+DRIFT_FLOOR_MM = 0.6
 #: Weight of a down-weighted head marker, relative to 1 for the others.
 DOWN_WEIGHT = 0.05
 
@@ -100,9 +107,9 @@ class HeadAlignment:
         rigidity diagnostic; NaN without a fit).
     marker_names : tuple of str
         The head markers, in the order of the per-marker figures.
-    leave_out_mm : tuple of float
-        Per head marker, RMS error of its prediction from the others, mm
-        (NaN with fewer than four head markers).
+    drift_mm : tuple of float
+        Per head marker, the median over the other head markers of the RMS
+        change of its distance to them, mm (NaN with fewer than four).
     weights : tuple of float
         Per head marker, the weight it got.
     downweighted : tuple of str
@@ -116,7 +123,7 @@ class HeadAlignment:
     positions_mm: NDArray[np.float64]
     rms_mm: float
     marker_names: tuple[str, ...]
-    leave_out_mm: tuple[float, ...]
+    drift_mm: tuple[float, ...]
     weights: tuple[float, ...]
     downweighted: tuple[str, ...]
     pose_filter: str
@@ -173,35 +180,33 @@ def head_reference_shape(
     return out
 
 
-def _expected_leave_out(reference_mm: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Per head marker, the leave-one-out error that unit isotropic noise alone gives.
+def marker_drift(head_mm: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per head marker, how much its distances to the other head markers change.
 
-    It depends on the geometry: a marker far from the line of the others
-    (the nose bridge below three forehead markers) is predicted through a
-    poorly determined rotation. Simulated (fixed seed, 256 frames).
+    Parameters
+    ----------
+    head_mm : ndarray, shape (n_frames, m, 3)
+        The head markers, mm; NaN = missing.
+
+    Returns
+    -------
+    ndarray, shape (m,)
+        Median over the other markers of the RMS deviation of the distance
+        from its mean over the frames where both are seen, mm; NaN with
+        fewer than four markers (each then has too few others to outvote a
+        slider).
     """
-    rng = np.random.default_rng([7, reference_mm.shape[0]])
-    noisy = reference_mm + rng.normal(0.0, 1.0, size=(256, *reference_mm.shape))
-    return _leave_out(reference_mm, noisy)
-
-
-def _leave_out(
-    reference_mm: NDArray[np.float64], head_mm: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Per head marker, RMS distance of its prediction from a fit on the others."""
-    m = reference_mm.shape[0]
+    m = head_mm.shape[1]
     out = np.full(m, np.nan)
     if m < 4:
         return out
+    dist = np.linalg.norm(head_mm[:, :, None, :] - head_mm[:, None, :, :], axis=3)  # (F, m, m)
+    spread = np.nanstd(np.where(np.isfinite(dist), dist, np.nan), axis=0)  # (m, m)
     for j in range(m):
-        w = np.ones(m)
-        w[j] = 0.0
-        fits = _fit(reference_mm, head_mm, w)
-        pred = np.einsum("fij,j->fi", fits.rotation, reference_mm[j]) + fits.translation_mm
-        err = np.linalg.norm(pred - head_mm[:, j], axis=1)[fits.ok]
-        err = err[np.isfinite(err)]
-        if err.size:
-            out[j] = float(np.sqrt(np.mean(err**2)))
+        others = np.delete(spread[j], j)
+        others = others[np.isfinite(others)]
+        if others.size:
+            out[j] = float(np.median(others))
     return out
 
 
@@ -248,12 +253,10 @@ def align_head(
     m = len(head_idx)
     plain = _fit(ref, head)
     rms = float(np.nanmedian(plain.rms_mm)) if plain.ok.any() else float("nan")
-    loo = _leave_out(ref, head) if robust else np.full(m, np.nan)
+    drift = marker_drift(head) if robust else np.full(m, np.nan)
     weights = np.ones(m)
-    if robust and np.isfinite(loo).all():
-        # Each marker's error relative to what noise alone would give it.
-        ratio = loo / _expected_leave_out(ref)
-        bad = (ratio > LEAVE_OUT_FACTOR * float(np.median(ratio))) & (loo > LEAVE_OUT_FLOOR_MM)
+    if robust and np.isfinite(drift).all():
+        bad = (drift > DRIFT_FACTOR * float(np.median(drift))) & (drift > DRIFT_FLOOR_MM)
         if bad.sum() <= m - 3:
             weights[bad] = DOWN_WEIGHT
     fits = _fit(ref, head, None if (weights == 1.0).all() else weights)
@@ -270,10 +273,12 @@ def align_head(
     warnings: list[str] = []
     where = f"{source}: " if source else ""
     if rms > KABSCH_RMS_WARN_MM:
-        figures = ", ".join(f"{n} {e:.2f}" for n, e in zip(names, loo, strict=True))
+        figures = ", ".join(
+            f"{n} {e:.2f}" for n, e in zip(names, drift, strict=True) if np.isfinite(e)
+        )
         warnings.append(
             f"{where}head markers are not rigid: median rigid-fit RMS {rms:.2f} mm > "
-            f"{KABSCH_RMS_WARN_MM:g} mm (leave-one-out error, mm: {figures or 'n/a'})"
+            f"{KABSCH_RMS_WARN_MM:g} mm (drift of their distances, mm: {figures or 'n/a'})"
         )
     if down:
         warnings.append(
@@ -290,7 +295,7 @@ def align_head(
         out,
         rms,
         names,
-        tuple(float(x) for x in loo),
+        tuple(float(x) for x in drift),
         tuple(float(w) for w in weights),
         down,
         filt,

@@ -49,8 +49,9 @@ class LoadReport:
         Why the file was or was not aligned (``"auto"`` mode), else empty.
     head_pose_filter : str
         How the head pose was filtered (empty: not aligned).
-    head_leave_out_mm : dict
-        Head marker -> RMS error of its prediction from the others, mm.
+    head_drift_mm : dict
+        Head marker -> median RMS change of its distances to the other head
+        markers, mm (the rigidity of each; noise alone gives 0.15-0.4 mm).
     head_downweighted : tuple of str
         Head markers down-weighted as non-rigid.
     filled_by_method : dict
@@ -82,7 +83,7 @@ class LoadReport:
     warnings: tuple[str, ...] = ()
     head_alignment_note: str = ""
     head_pose_filter: str = ""
-    head_leave_out_mm: dict[str, float] = field(default_factory=dict)
+    head_drift_mm: dict[str, float] = field(default_factory=dict)
     head_downweighted: tuple[str, ...] = ()
     filled_by_method: dict[str, int] = field(default_factory=dict)
     fill_model_rank: int = 0

@@ -442,8 +442,8 @@ def _finish(
         warnings=base.warnings + (() if aligned is None else aligned.warnings),
         head_alignment_note=note,
         head_pose_filter="" if aligned is None else aligned.pose_filter,
-        head_leave_out_mm={} if aligned is None else dict(
-            zip(aligned.marker_names, aligned.leave_out_mm, strict=True)
+        head_drift_mm={} if aligned is None else dict(
+            zip(aligned.marker_names, aligned.drift_mm, strict=True)
         ),
         head_downweighted=() if aligned is None else aligned.downweighted,
         filled_by_method={k: v for k, v in fill.by_method.items() if v},
