@@ -10,8 +10,9 @@ its baseline measured in the same run, as a ratio:
 2. A batch (N = 1000, per frame): ``solve_rigid`` against the former stacked
    SVD of ``FramePipeline._apply_head_batch``. Target: ratio <= 1.
 
-Both baselines are copied below from commit 0ea9d41 (the pipeline was
-rewritten after it and calls ``solve_rigid``); they are the baseline only.
+Baseline 1 is read from commit 0ea9d41 through git (benchmarks/git_baseline.py),
+baseline 2 is condensed from the same commit (the pipeline was rewritten after
+it and calls ``solve_rigid``); they are the baseline only.
 Extra lines give ``solve_rigid`` with a mask (one occluded marker, and 5 %
 of the frames with one occluded), ``fit_rigid`` (the validating boundary)
 and ``quaternions_from_rotations``.
@@ -29,139 +30,18 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.kabsch import fit_rigid, quaternions_from_rotations, solve_rigid
+from git_baseline import load_functions
 from numpy.typing import NDArray
 
 REST_MM = np.array([[-35.0, 55, 76.7], [0, 60, 83.8], [35, 55, 76.7], [0, 2, 102.9]])
 
 # --------------------------------------------------------------------------
-# baseline 1: the former single-frame solver, service/pipeline.py @ 0ea9d41
+# baseline 1: the former single-frame solver, read from service/pipeline.py
+# at 0ea9d41 (git history; benchmarks/git_baseline.py), not copied here.
 
-
-def _det3(
-    a: float, b: float, c: float, d: float, e: float, f: float, g: float, h: float, i: float
-) -> float:
-    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-
-
-def _fast_rigid(
-    src: NDArray[np.float64], tgt: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float, float, float]] | None:
-    # Horn's quaternion method with Theobald's QCP trick: the largest
-    # eigenvalue of the traceless 4x4 key matrix K comes from Newton steps on
-    # its characteristic polynomial λ⁴ + c2 λ² + c1 λ + c0 (c2 = -2 ΣS²,
-    # c1 = -8 det S, c0 = det K) started at the upper bound (|a|² + |b|²)/2,
-    # and its eigenvector is a row of adj(K - λI). All scalar arithmetic: no
-    # LAPACK call, which costs more than the whole solve for a 3 x 3 problem.
-    # One pass over raw sums: S = Σ a bᵀ - m·c_a c_bᵀ (centred cross-covariance).
-    sax = say = saz = sbx = sby = sbz = 0.0
-    sxx = sxy = sxz = syx = syy = syz = szx = szy = szz = 0.0
-    g = 0.0
-    m = 0
-    for (ax, ay, az), (bx, by, bz) in zip(src.tolist(), tgt.tolist(), strict=True):
-        m += 1
-        sax += ax
-        say += ay
-        saz += az
-        sbx += bx
-        sby += by
-        sbz += bz
-        g += ax * ax + ay * ay + az * az + bx * bx + by * by + bz * bz
-        sxx += ax * bx
-        sxy += ax * by
-        sxz += ax * bz
-        syx += ay * bx
-        syy += ay * by
-        syz += ay * bz
-        szx += az * bx
-        szy += az * by
-        szz += az * bz
-    inv_m = 1.0 / m
-    csx, csy, csz = sax * inv_m, say * inv_m, saz * inv_m
-    ctx, cty, ctz = sbx * inv_m, sby * inv_m, sbz * inv_m
-    sxx -= m * csx * ctx
-    sxy -= m * csx * cty
-    sxz -= m * csx * ctz
-    syx -= m * csy * ctx
-    syy -= m * csy * cty
-    syz -= m * csy * ctz
-    szx -= m * csz * ctx
-    szy -= m * csz * cty
-    szz -= m * csz * ctz
-    g -= m * (csx * csx + csy * csy + csz * csz + ctx * ctx + cty * cty + ctz * ctz)
-    e0 = 0.5 * g
-    k00, k01, k02, k03 = sxx + syy + szz, syz - szy, szx - sxz, sxy - syx
-    k11, k12, k13 = sxx - syy - szz, sxy + syx, szx + sxz
-    k22, k23 = -sxx + syy - szz, syz + szy
-    k33 = -sxx - syy + szz
-    c2 = -2.0 * (sxx * sxx + sxy * sxy + sxz * sxz + syx * syx + syy * syy + syz * syz
-                 + szx * szx + szy * szy + szz * szz)
-    c1 = -8.0 * _det3(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
-    # det K by Laplace expansion over the 2 x 2 minors of rows (0, 1) and (2, 3).
-    s0 = k00 * k11 - k01 * k01
-    s1 = k00 * k12 - k02 * k01
-    s2 = k00 * k13 - k03 * k01
-    s3 = k01 * k12 - k02 * k11
-    s4 = k01 * k13 - k03 * k11
-    s5 = k02 * k13 - k03 * k12
-    t5 = k22 * k33 - k23 * k23
-    t4 = k12 * k33 - k13 * k23
-    t3 = k12 * k23 - k13 * k22
-    t2 = k02 * k33 - k03 * k23
-    t1 = k02 * k23 - k03 * k22
-    t0 = k02 * k13 - k03 * k12
-    c0 = s0 * t5 - s1 * t4 + s2 * t3 + s3 * t2 - s4 * t1 + s5 * t0
-    lam = e0
-    for _ in range(60):
-        lam2 = lam * lam
-        poly = (lam2 + c2) * lam2 + c1 * lam + c0
-        slope = (4.0 * lam2 + 2.0 * c2) * lam + c1
-        if slope == 0.0:
-            break
-        step = poly / slope
-        lam -= step
-        if abs(step) <= 1e-13 * abs(lam):
-            break
-    m00, m11, m22, m33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
-    rows = (
-        (m00, k01, k02, k03),
-        (k01, m11, k12, k13),
-        (k02, k12, m22, k23),
-        (k03, k13, k23, m33),
-    )
-    # Row 0 of adj(K - λI); the other rows only when row 0 vanishes.
-    best = [
-        _det3(m11, k12, k13, k12, m22, k23, k13, k23, m33),
-        -_det3(k01, k12, k13, k02, m22, k23, k03, k23, m33),
-        _det3(k01, m11, k13, k02, k12, k23, k03, k13, m33),
-        -_det3(k01, m11, k12, k02, k12, m22, k03, k13, k23),
-    ]
-    best_norm = sum(v * v for v in best)
-    if best_norm <= 1e-6 * (abs(lam) + 1e-300) ** 6:
-        for r in range(1, 4):
-            others = [rows[j] for j in range(4) if j != r]
-            q = []
-            for col in range(4):
-                cols = [c for c in range(4) if c != col]
-                minor = _det3(*(others[i][c] for i in range(3) for c in cols))
-                q.append(minor if (r + col) % 2 == 0 else -minor)
-            norm = sum(v * v for v in q)
-            if norm > best_norm:
-                best, best_norm = q, norm
-    scale = (abs(lam) + 1e-300) ** 6
-    if best_norm <= 1e-16 * scale:  # double eigenvalue: collinear points
-        return None
-    inv = 1.0 / best_norm**0.5
-    w, x, y, z = best[0] * inv, best[1] * inv, best[2] * inv, best[3] * inv
-    rot = np.array(
-        [
-            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
-        ]
-    )
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    return rot, np.array([ctx, cty, ctz]) - rot @ np.array([csx, csy, csz]), (w, x, y, z)
+_fast_rigid = load_functions("0ea9d41", "service/pipeline.py", ("_det3", "_fast_rigid"))[
+    "_fast_rigid"
+]
 
 
 # --------------------------------------------------------------------------
