@@ -20,8 +20,14 @@ every byte they emit (through :mod:`facestream.protocol.osc_wire`):
   ``/face/blend/names`` with the S names as strings, which the sender repeats
   every few seconds so that a receiver started late learns them.
 
-The message heads (address, type tags, the name strings) are built once at
-construction; a frame only packs floats.
+The bundles are built once at construction, as templates (:class:`_FrameLayout`,
+one with the head bone and one without): every OSC element is 4-byte aligned,
+so each number of a frame (the timetag, the tracking status, ``T``, the
+bone's 7 floats, the S weights) is one or two big-endian u32 words at a fixed
+place, and a batch of frames is the templates copied with those words
+written, a few numpy operations for the whole batch. The split into bundles
+is :func:`facestream.protocol.osc_records._pack_bundles`' rule, applied once
+to the template's messages.
 
 Axes. VMC bone poses are Unity's: metres, left-handed, +x right, +y up, +z
 forward (the avatar's front). facestream's head coordinates are
@@ -53,6 +59,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import LocalProtocolError
+from .osc_records import _pack_bundles
 from .osc_wire import (
     _BUNDLE_OVERHEAD,
     _BUNDLE_TAG,
@@ -82,7 +89,6 @@ _APPLY = encode_osc_message("/VMC/Ext/Blend/Apply")
 # loaded 1, calibrated (3), normal mode (0); tracking 1 ok, 0 lost.
 _OK = {status: encode_osc_message("/VMC/Ext/OK", 1, 3, 0, status) for status in (0, 1)}
 _T_HEAD = osc_string("/VMC/Ext/T") + osc_string(",f")
-_F32 = struct.Struct(">f")
 _BONE_HEAD = osc_string("/VMC/Ext/Bone/Pos") + osc_string(",sfffffff") + osc_string("Head")
 # Head coordinates (mm, right-handed, +x subject's left) -> Unity (m, left-handed, +x right):
 # position (x, y, z) -> 0.001 (-x, y, z); quaternion (w, x, y, z) -> (x, -y, -z, w).
@@ -145,6 +151,9 @@ class VmcBlendEncoder:
         largest = max(len(_OK[1]), len(_BONE_HEAD) + 28, max(len(h) for h in self._heads) + 4)
         if self.max_datagram_bytes < _BUNDLE_OVERHEAD + 4 + largest + 4 + len(_APPLY):
             raise LocalProtocolError(f"max_datagram_bytes {max_datagram_bytes} is too small")
+        self._layouts = {
+            bone: _FrameLayout(self._heads, bone, self.max_datagram_bytes) for bone in (False, True)
+        }
 
     def encode_batch(
         self,
@@ -184,23 +193,35 @@ class VmcBlendEncoder:
         ok = np.ones(n, dtype=bool) if tracking is None else np.asarray(tracking, dtype=bool)
         if tags.shape != (n,) or ok.shape != (n,) or not np.all(np.isfinite(t)):
             raise LocalProtocolError("times_s, timetags_s and tracking need one entry a frame")
-        bones = self._head_bones(head_poses, head_valid, n)
-        out: list[list[bytes]] = []
-        for i in range(n):
-            raw = w[i].tobytes()
-            msgs = [_OK[int(ok[i])], _T_HEAD + _F32.pack(float(t[i]))]
-            if bones[i]:
-                msgs.append(bones[i])
-            msgs += [h + raw[4 * j : 4 * j + 4] for j, h in enumerate(self._heads)]
-            msgs.append(_APPLY)
-            out.append(self._bundles(unix_to_ntp(float(tags[i])), msgs))
+        bones, has_bone = self._head_bones(head_poses, head_valid, n)
+        words = np.empty((n, _W_WEIGHTS + len(self.names)), dtype=">u4")
+        for i in range(n):  # unix_to_ntp: Python ints, exact
+            ntp = unix_to_ntp(float(tags[i]))
+            words[i, _W_NTP] = ntp >> 32
+            words[i, _W_NTP + 1] = ntp & 0xFFFFFFFF
+        words[:, _W_OK] = ok
+        words[:, _W_T] = t.astype(">f4").view(">u4")
+        words[:, _W_BONE:_W_WEIGHTS] = bones.view(">u4")
+        words[:, _W_WEIGHTS:] = w.view(">u4")
+        if not has_bone.any():
+            return self._layouts[False].encode(words)
+        if has_bone.all():
+            return self._layouts[True].encode(words)
+        out: list[list[bytes]] = [[] for _ in range(n)]
+        for bone in (False, True):
+            rows = np.flatnonzero(has_bone == bone)
+            frames = self._layouts[bone].encode(words[rows])
+            for row, frame in zip(rows.tolist(), frames, strict=True):
+                out[row] = frame
         return out
 
     @staticmethod
-    def _head_bones(poses: ArrayLike | None, valid: ArrayLike | None, n: int) -> list[bytes]:
-        """Each frame's ``/VMC/Ext/Bone/Pos Head`` message, or b"" for none."""
+    def _head_bones(
+        poses: ArrayLike | None, valid: ArrayLike | None, n: int
+    ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+        """Each frame's head bone in Unity's axes (N, 7) big-endian float32, and which are sent."""
         if poses is None:
-            return [b""] * n
+            return np.zeros((n, 7), dtype=">f4"), np.zeros(n, dtype=bool)
         p = np.asarray(poses, dtype=np.float64)
         keep = np.ones(n, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
         if p.shape != (n, 7) or keep.shape != (n,):
@@ -210,22 +231,66 @@ class VmcBlendEncoder:
             )
         if not np.all(np.isfinite(p[keep])):
             raise LocalProtocolError("head_poses contain NaN or infinity")
-        unity = (p @ _POSE_TO_UNITY).astype(">f4")
-        return [_BONE_HEAD + unity[i].tobytes() if keep[i] else b"" for i in range(n)]
+        unity = np.where(keep[:, None], p, 0.0) @ _POSE_TO_UNITY
+        return unity.astype(">f4"), keep
 
-    def _bundles(self, timetag: int, msgs: list[bytes]) -> list[bytes]:
-        head = _BUNDLE_TAG + _pack_u64(timetag)
-        bundles: list[bytes] = []
-        parts: list[bytes] = [head]
-        size = len(head)
-        for m in msgs:
-            if size + 4 + len(m) > self.max_datagram_bytes:
-                bundles.append(b"".join(parts))
-                parts, size = [head], len(head)
-            parts += (_pack_u32(len(m)), m)
-            size += 4 + len(m)
-        bundles.append(b"".join(parts))
-        return bundles
+
+# Where a frame's numbers sit in its row of u32 words (encode_batch, _FrameLayout).
+_W_NTP, _W_OK, _W_T, _W_BONE, _W_WEIGHTS = 0, 2, 3, 4, 11
+_SENTINEL = 0xFE000000
+"""Placeholder words are ``_SENTINEL | index``: no ASCII byte, small int or
+bundle size of a template has 0xFE in its top byte, so each is found once."""
+
+
+class _FrameLayout:
+    """The bundles of a VMC frame as u32 templates, and where its numbers go in them.
+
+    The frame's messages are built with placeholder words (``_SENTINEL | i``
+    for word ``i`` of the frame's row) and packed by ``_pack_bundles``; the
+    placeholders are then found in the packed bundles, so the split and the
+    places come from the one packing rule.
+    """
+
+    def __init__(self, heads: list[bytes], bone: bool, max_bytes: int) -> None:
+        def word(i: int) -> bytes:
+            return _pack_u32(_SENTINEL | i)
+
+        ok_head = osc_string("/VMC/Ext/OK") + osc_string(",iiii") + struct.pack(">iii", 1, 3, 0)
+        msgs = [ok_head + word(_W_OK), _T_HEAD + word(_W_T)]
+        if bone:
+            msgs.append(_BONE_HEAD + b"".join(word(_W_BONE + j) for j in range(7)))
+        msgs += [h + word(_W_WEIGHTS + j) for j, h in enumerate(heads)]
+        msgs.append(_APPLY)
+        ntp = ((_SENTINEL | _W_NTP) << 32) | (_SENTINEL | (_W_NTP + 1))
+        self.templates: list[NDArray[np.uint32]] = []
+        self.places: list[tuple[NDArray[np.intp], NDArray[np.intp]]] = []  # (columns, words)
+        n_words = _W_WEIGHTS + len(heads)
+        found: list[int] = []
+        for bundle in _pack_bundles(ntp, msgs, max_bytes):
+            tmpl = np.frombuffer(bundle, dtype=">u4").copy()
+            cols = np.flatnonzero((tmpl & 0xFF000000) == _SENTINEL)
+            src = (tmpl[cols] & 0x00FFFFFF).astype(np.intp)
+            tmpl[cols] = 0
+            self.templates.append(tmpl)
+            self.places.append((cols, src))
+            found += src.tolist()
+        # The timetag is in every bundle, each other number once.
+        want = [j for j in range(n_words) if bone or not _W_BONE <= j < _W_WEIGHTS]
+        if sorted(set(found)) != want or len(found) != len(want) + len(self.templates) * 2 - 2:
+            raise AssertionError("VMC template placeholders are not where they belong")
+
+    def encode(self, words: NDArray[np.uint32]) -> list[list[bytes]]:
+        """The bundles of each frame whose numbers are the rows of ``words`` (N, W)."""
+        n = words.shape[0]
+        per_bundle: list[list[bytes]] = []
+        for tmpl, (cols, src) in zip(self.templates, self.places, strict=True):
+            out = np.empty((n, tmpl.shape[0]), dtype=">u4")
+            out[...] = tmpl
+            out[:, cols] = words[:, src]
+            data = out.tobytes()
+            size = 4 * tmpl.shape[0]
+            per_bundle.append([data[i : i + size] for i in range(0, n * size, size)])
+        return [list(frame) for frame in zip(*per_bundle, strict=True)]
 
 
 class BlendOscEncoder:

@@ -148,3 +148,72 @@ def test_frames_without_a_head_pose_send_no_bone() -> None:
     with pytest.raises(LocalProtocolError, match=r"head_poses must have shape \(2, 7\)"):
         enc.encode_batch([[0.1], [0.2]], times_s=[0.0, 0.1], timetags_s=[0.0, 0.1],
                          head_poses=poses[:, :3])
+
+
+def _python_osc_frame(names, weights, time_s, tracking, bone, max_bytes=1472) -> list[bytes]:
+    """One frame's bundles built by python-osc's own builders, split by the spec's rule.
+
+    The timetag is left at python-osc's "immediately"; the caller compares the rest.
+    """
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    def message(address: str, *args: tuple[str, object]) -> bytes:
+        builder = OscMessageBuilder(address)
+        for kind, value in args:
+            builder.add_arg(value, kind)
+        return builder.build().dgram
+
+    msgs = [message("/VMC/Ext/OK", ("i", 1), ("i", 3), ("i", 0), ("i", int(tracking))),
+            message("/VMC/Ext/T", ("f", time_s))]
+    if bone is not None:
+        msgs.append(message("/VMC/Ext/Bone/Pos", ("s", "Head"), *(("f", v) for v in bone)))
+    msgs += [message("/VMC/Ext/Blend/Val", ("s", n), ("f", w))
+             for n, w in zip(names, weights, strict=True)]
+    msgs.append(message("/VMC/Ext/Blend/Apply"))
+    groups: list[list[bytes]] = [[]]
+    used = 16
+    for m in msgs:  # filled in order up to max_bytes (docs/protocol.md section 7)
+        if used + 4 + len(m) > max_bytes:
+            groups.append([])
+            used = 16
+        groups[-1].append(m)
+        used += 4 + len(m)
+    out = []
+    for group in groups:
+        builder = OscBundleBuilder(IMMEDIATELY)
+        for m in group:
+            builder.add_content(OscMessage(m))
+        out.append(builder.build().dgram)
+    return out
+
+
+@pytest.mark.parametrize("max_bytes", [1472, 700, 400])
+def test_bundles_are_what_python_oscs_builders_make(max_bytes: int) -> None:
+    enc = VmcBlendEncoder(ARKIT_NAMES, max_datagram_bytes=max_bytes)
+    rng = np.random.default_rng(max_bytes)
+    n = 6
+    weights = rng.random((n, 52)).astype(np.float32).astype(np.float64)
+    times = np.arange(n) / 120.0 + 3.0
+    tracking = [True, False, True, True, False, True]
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    poses = np.concatenate([rng.normal(0, 40, (n, 3)), q], axis=1)
+    valid = np.array([True, True, False, True, False, True])
+    frames = enc.encode_batch(weights, times_s=times, timetags_s=1.7e9 + times,
+                              tracking=tracking, head_poses=poses, head_valid=valid)
+    for i, bundles in enumerate(frames):
+        p = poses[i]
+        bone = ([-p[0] * 1e-3, p[1] * 1e-3, p[2] * 1e-3, p[4], -p[5], -p[6], p[3]]
+                if valid[i] else None)
+        want = _python_osc_frame(ARKIT_NAMES, weights[i], times[i], tracking[i], bone, max_bytes)
+        assert len(bundles) == len(want) and all(len(b) <= max_bytes for b in bundles)
+        for got, expected in zip(bundles, want, strict=True):
+            assert got[:8] + got[16:] == expected[:8] + expected[16:], i
+            assert got[8:16] == _pack_ntp(1.7e9 + times[i])
+
+
+def _pack_ntp(unix_s: float) -> bytes:
+    from facestream.protocol.osc_wire import unix_to_ntp
+
+    return unix_to_ntp(unix_s).to_bytes(8, "big")
