@@ -61,9 +61,9 @@ def run(model, log: Path, osc_port: int, vmc_port: int, *, osc: bool, vmc: bool)
     server = StreamServer(cfg, model, out=io.StringIO())
 
     async def main():
-        t0 = time.perf_counter()
+        cpu0 = time.process_time()
         summary = await server.run(install_signals=False)
-        return summary, time.perf_counter() - t0
+        return summary, time.process_time() - cpu0
 
     return asyncio.run(main())
 
@@ -79,20 +79,24 @@ def run_part(model, log: Path, workdir: Path, seconds: float) -> dict[str, float
     osc_rx, vmc_rx = Receiver(), Receiver()
     try:
         print(f"latency at 120 Hz, {seconds:g} s of session a (p50 / p99 / max, ms)", flush=True)
-        p99 = {}
+        p99: dict[str, float] = {}
+        cpu_us: dict[str, float] = {}  # process CPU time per frame: robust to other load
         for label, osc, vmc in RUNS:
-            s, _ = run(model, short, osc_rx.port, vmc_rx.port, osc=osc, vmc=vmc)
+            s, cpu_s = run(model, short, osc_rx.port, vmc_rx.port, osc=osc, vmc=vmc)
             got_osc, got_vmc = osc_rx.take_count(), vmc_rx.take_count()
             p99[label.strip()] = s.latency_p99_ms
+            cpu_us[label.strip()] = cpu_s / max(s.frames_out, 1) * 1e6
             print(
                 f"   {label}: {s.latency_p50_ms:.3f} / {s.latency_p99_ms:.3f} / "
-                f"{s.latency_max_ms:.3f}; frames out {s.frames_out}, datagrams received: "
-                f"OSC {got_osc}, VMC {got_vmc}"
+                f"{s.latency_max_ms:.3f}; CPU {cpu_us[label.strip()]:.0f} us/frame; frames out "
+                f"{s.frames_out}, datagrams received: OSC {got_osc}, VMC {got_vmc}"
             )
         base, with_vmc, vmc_only = p99.values()
+        cpu_base, cpu_vmc, _ = cpu_us.values()
         print(
             f"   p99 with --vmc: {with_vmc:.3f} ms beside OSC ({with_vmc / base:.2f}x the "
-            f"baseline's {base:.3f} ms), {vmc_only:.3f} ms on VMC alone (target < 2 ms)"
+            f"baseline's {base:.3f} ms), {vmc_only:.3f} ms on VMC alone (target < 2 ms); "
+            f"--vmc adds {cpu_vmc - cpu_base:.0f} us of CPU a frame ({cpu_vmc / cpu_base:.2f}x)"
         )
     finally:
         osc_rx.close()
