@@ -102,6 +102,8 @@ def command_figures(session_a: Path, session_b: Path, budget_s: float = 5.0) -> 
                 str(session_a),
                 str(session_b),
                 "--quiet",
+                "--bootstrap",  # the baseline script has no bootstrap
+                "0",
                 "--methods",
                 ",".join((*HEURISTICS, "exhaustive")),
             ],
@@ -115,6 +117,8 @@ def command_figures(session_a: Path, session_b: Path, budget_s: float = 5.0) -> 
                 str(session_a),
                 str(session_b),
                 "--quiet",
+                "--bootstrap",
+                "0",
                 "--budget-s",
                 str(budget_s),
                 "--methods",
