@@ -13,9 +13,9 @@ in another process), each played in this run three ways:
 * ``--web`` with two WebSocket readers (aiohttp, another process) that read
   every message: the server's own cost, without a browser's drawing.
 
-The clients live in one process per kind, started once; for each run they
-are told the console's port and connect, and the server starts its source
-only once both are connected (the seconds a page needs to load three.js do
+The clients live in one process per kind, started once; in each run they
+are told the console's port once it listens and connect, and the server
+starts its source only once both are connected (the seconds a page needs to load three.js do
 not count). Throughput is the frames out over the time from that start to
 the end of the run. The throughput runs are interleaved rounds; their
 medians are compared.
@@ -38,7 +38,6 @@ import io
 import math
 import multiprocessing as mp
 import shutil
-import socket
 import statistics
 import sys
 import tempfile
@@ -72,13 +71,8 @@ def _websocket_clients(n: int, conn: Any) -> None:
         connected: list[int] = []
 
         async def reader(i: int, http: aiohttp.ClientSession) -> None:
-            while True:  # the server is starting in the parent
-                try:
-                    ws = await http.ws_connect(f"http://127.0.0.1:{port}/ws", max_msg_size=0)
-                    break
-                except aiohttp.ClientError:
-                    await asyncio.sleep(0.005)
-            async with ws:
+            url = f"http://127.0.0.1:{port}/ws"  # the console listens already
+            async with http.ws_connect(url, max_msg_size=0) as ws:
                 connected.append(i)
                 if len(connected) == n:
                     conn.send("connected")
@@ -102,7 +96,7 @@ def _websocket_clients(n: int, conn: Any) -> None:
 def _browser_clients(n: int, conn: Any) -> None:
     """Per run: open ``n`` Chromium pages on the console, say when all are connected, wait
     until told, send the frames each page showed."""
-    from playwright.sync_api import Error, sync_playwright
+    from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
@@ -110,15 +104,8 @@ def _browser_clients(n: int, conn: Any) -> None:
         conn.send("started")
         while (port := conn.recv()) is not None:
             deadline = time.monotonic() + CONNECT_TIMEOUT_S
-            for page in pages:
-                while True:  # the server is starting in the parent
-                    try:
-                        page.goto(f"http://127.0.0.1:{port}/", wait_until="commit")
-                        break
-                    except Error as exc:
-                        if "ERR_CONNECTION_REFUSED" not in str(exc) or time.monotonic() > deadline:
-                            raise
-                        time.sleep(0.02)
+            for page in pages:  # the console listens already
+                page.goto(f"http://127.0.0.1:{port}/", wait_until="commit")
             for page in pages:
                 page.wait_for_function(
                     "window.faceConsole && window.faceConsole.connected",
@@ -156,7 +143,7 @@ class Clients:
         return got
 
     def open(self, port: int) -> None:
-        """Tell the clients the console's port; they connect while the server starts."""
+        """Tell the clients the console's port (it listens); they connect."""
         self._conn.send(port)
 
     def connected(self) -> bool:
@@ -212,18 +199,13 @@ class _ConsoleFirst(StreamServer):
     async def start_sinks(self) -> None:
         await super().start_sinks()
         deadline = time.perf_counter() + CONNECT_TIMEOUT_S
-        if self.clients is not None:
+        if self.clients is not None and self.web is not None:
+            self.clients.open(self.web.port)
             while not self.clients.connected():
                 if time.perf_counter() > deadline:
                     raise RuntimeError(f"the {self.clients.kind} clients did not connect")
                 await asyncio.sleep(0.01)
         self.sources_started_s = time.perf_counter()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def run(
@@ -237,7 +219,6 @@ def run(
     repeat: int = 1,
 ) -> Run:
     """One server run; ``clients`` None is the baseline (no ``--web``)."""
-    web_port = _free_port()
     cfg = ServeConfig(
         model="bench",
         source=(f"replay://{log}?speed={speed}",),
@@ -246,12 +227,10 @@ def run(
         mesh=mesh,
         loop_replay=repeat,
         queue_size=4096,
-        web=f"127.0.0.1:{web_port}" if clients is not None else None,
+        web="127.0.0.1:0" if clients is not None else None,
     ).validate()
     server = _ConsoleFirst(cfg, model, out=io.StringIO())
-    if clients is not None:
-        server.clients = clients
-        clients.open(web_port)
+    server.clients = clients
     summary = asyncio.run(server.run(install_signals=False))
     seconds = time.perf_counter() - server.sources_started_s
     counts = clients.close_run() if clients is not None else None

@@ -56,6 +56,7 @@ from facestream.protocol.console_frames import (
 )
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.frame_flags import FLAG_HELD, wire_flags
+from facestream.protocol.sequence import SequenceEventKind
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import BatchResult
 from facestream.service.status import LatencyRecorder, ServerStats, SinkStatus
@@ -66,6 +67,10 @@ __all__ = ["HEALTH_NAMES", "WEB_DIR", "WebConsoleSink"]
 #: The health values every FRAME carries first; ``dropped:<sink>`` follow, one per sink.
 #: ``server_time_s`` is when they were read (seconds on the server's monotonic
 #: clock), so that a page computes rates from the counters without the network's jitter.
+#: The loss counters are ServerStats' (those of the status line): ``frames_missing``
+#: from the frame numbers, ``seq_<kind>`` per :class:`SequenceEventKind` of the
+#: frame counter (gap, repeat, wrap, out of order, reset), datagrams from senders
+#: not allowed and frames skipped by a processing error.
 HEALTH_NAMES = (
     "frames_in",
     "frames_out",
@@ -78,7 +83,11 @@ HEALTH_NAMES = (
     "latency_p50_us",
     "latency_p99_us",
     "server_time_s",
+    "rejected_senders",
+    "processing_errors",
+    *(f"seq_{kind.value}" for kind in SequenceEventKind),
 )
+_SEQ_KINDS = tuple(kind.value for kind in SequenceEventKind)
 _MAX_TEXT = 500  # characters of an annotation shown: a runaway one cannot swell every INFO
 WEB_DIR = Path(str(files("facestream.service") / "web"))
 _THREE = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
@@ -452,6 +461,9 @@ class WebConsoleSink:
             p50,
             p99,
             self._last_health_ns * 1e-9,
+            s.rejected_senders,
+            s.processing_errors,
+            *(s.sequence_events.get(kind, 0) for kind in _SEQ_KINDS),
             *(st.dropped for st in sinks),
         ]
         self._health = np.asarray(values, dtype=np.float64)

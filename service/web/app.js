@@ -111,7 +111,9 @@ function resize() {
 }
 
 // ------------------------------------------------------------------ state
-const state = { info: null, frames: 0, last: null, centre: null, connected: false, meshTriangles: 0 };
+const state = {
+  info: null, frames: 0, last: null, centre: null, connected: false, meshTriangles: 0, view: null,
+};
 window.faceConsole = state; // for the browser test and curious operators
 
 function applyInfo(info) {
@@ -128,6 +130,10 @@ function applyFrame(f) {
   const missing = (f.flags >> 8) & 0xff;
   $("frame-state").textContent = f.flags & 2 ? `held (${missing} unobserved)`
     : f.flags & 1 ? `filled ${missing}` : "measured";
+  // The head pose (frame_flags bits 2, 3): removed, lost, or no head markers in the stream.
+  const head = f.flags & 4 ? "valid" : f.flags & 8 ? "lost" : "n/a";
+  $("head-state").textContent = head;
+  $("head-state").dataset.state = head;
   const n = f.markers.length / 3;
   if (!state.centre && n) {
     const box = new THREE.Box3().setFromArray(f.markers);
@@ -229,6 +235,7 @@ function animate() {
   camera.position.set(distance * Math.sin(yaw) * Math.cos(pitch), distance * Math.sin(pitch),
     distance * Math.cos(yaw) * Math.cos(pitch));
   camera.lookAt(0, 0, 0);
+  state.view = { yaw, pitch, distance };
   headLight.position.copy(camera.position);
   renderer.render(scene, camera);
   drawPlot(state.info ? state.info.health_names : []);

@@ -6,7 +6,12 @@ const PLOT_SECONDS = 30;
 const SAMPLE_S = 0.25; // one plot sample per health refresh of the server
 const REGION_FULL_SCALE_MM = 10; // a region bar is full at 10 mm from rest
 const HEAD_RMS_WARN_MM = 1.0; // above this the head fit is suspect (a marker slipped or swapped)
-const PALETTE = ["#e44", "#f90", "#c6f", "#4cc", "#ccc", "#f6a", "#9c6", "#69f"];
+const PALETTE = ["#e44", "#f90", "#c6f", "#4cc", "#ccc", "#f6a", "#9c6", "#69f", "#fd5", "#a86",
+  "#6fc", "#f5f"];
+// The loss counters plotted as events per second (ServerStats', as on the status line);
+// a gap's frames are in frames_missing, and a wrap of the frame counter is no loss.
+const EVENTS = ["corrupt", "outages", "kernel_drops", "frames_missing", "rejected_senders",
+  "processing_errors", "seq_repeat", "seq_out_of_order", "seq_reset"];
 const $ = (id) => document.getElementById(id);
 
 function fillTable(table, rows) {
@@ -32,7 +37,8 @@ function baseName(path) {
 // The health values' names as the operator reads them.
 function healthLabel(name) {
   if (name.startsWith("dropped:")) return `dropped by ${name.slice(8)}`;
-  return name.replace("latency_", "latency ").replace(/_us$/, "").replace(/_/g, " ");
+  return name.replace("latency_", "latency ").replace(/^seq_/, "frame counter ")
+    .replace(/_us$/, "").replace(/_/g, " ");
 }
 
 // ------------------------------------------------------------------ context
@@ -125,11 +131,13 @@ export function showHealth(names, health) {
   while (history.length && now - history[0].t > PLOT_SECONDS + 1) history.shift();
 }
 
-// Three bands: frame rates (Hz), OSC latency (ms), events per second (drops per
-// sink, corrupt packets, source outages, kernel drops). Each band scales to
+// Three bands: frame rates (Hz), OSC latency (ms), events per second (the loss
+// counters: corrupt packets, source outages, kernel drops, frames missing, ...,
+// drops per sink). Each band scales to
 // its largest value in the window, written at its top left.
 function bands(names) {
-  const events = ["corrupt", "outages", "kernel_drops", ...names.filter((n) => n.startsWith("dropped:"))];
+  const events = [...EVENTS.filter((n) => names.includes(n)),
+    ...names.filter((n) => n.startsWith("dropped:"))];
   return [
     { unit: "frames/s", rate: true, floor: 1, series: [["frames_in", "#6c6"], ["frames_out", "#69f"]] },
     { unit: "ms", rate: false, scale: 1e-3, floor: 0.1,

@@ -126,6 +126,8 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
             page = await browser.new_page(viewport={"width": 960, "height": 720})
             errors: list[str] = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
+            requested: list[str] = []
+            page.on("request", lambda request: requested.append(request.url))
 
             # Without the token: the WebSocket is refused and the page asks for it.
             await page.goto(url)
@@ -166,6 +168,19 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
             else:
                 assert covered < 0.05, f"markers only, yet {covered:.1%} of the view is covered"
 
+            # Turned with the mouse: a drag across the view turns the camera about the face.
+            box = await view.bounding_box()
+            assert box is not None
+            before = await page.evaluate("window.faceConsole.view")
+            x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+            await page.mouse.move(x, y)
+            await page.mouse.down()
+            await page.mouse.move(x + 100, y + 30, steps=5)
+            await page.mouse.up()
+            await _wait(page, f"window.faceConsole.view.yaw > {before['yaw'] + 0.5}")
+            after = await page.evaluate("window.faceConsole.view")
+            assert after["pitch"] > before["pitch"] and after["distance"] == before["distance"]
+
             # The occluded marker is shown as occluded (filled from the others), the
             # others as measured: one condition, read at one instant (the replay
             # hides the marker in every other second).
@@ -180,7 +195,9 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
             }})()"""
             await _wait(page, one_occluded)
 
-            # Reconstruction quality: the head markers' fit RMS, one bar per region.
+            # Reconstruction quality: the head pose (frame flags), the head markers' fit
+            # RMS, one bar per region.
+            await _wait(page, "document.getElementById('head-state').textContent === 'valid'")
             await _wait(page, "document.getElementById('head-rms').textContent.endsWith(' mm')")
             await _wait(
                 page,
@@ -221,11 +238,25 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
                 )
             )
             assert float(health["frames_in"]) > 0 and health["latency_p99_us"].endswith(" ms")
-            assert set(health) >= {"corrupt", "outages", "kernel_drops", "frames_out"}
+            # The loss counters of the status line are all there (ServerStats').
+            assert set(health) >= {
+                "corrupt",
+                "outages",
+                "kernel_drops",
+                "frames_out",
+                "frames_missing",
+                "rejected_senders",
+                "processing_errors",
+                "seq_gap",
+                "seq_out_of_order",
+            }
+            assert float(health["frames_missing"]) == 0 and float(health["seq_gap"]) == 0
             legend = await page.eval_on_selector_all(
                 "#plot-legend span", "items => items.map(i => i.dataset.series)"
             )
-            assert {"frames_in", "latency_p99_us", "corrupt", "outages"} <= set(legend)
+            assert {"frames_in", "latency_p99_us", "corrupt", "outages", "frames_missing"} <= set(
+                legend
+            )
             assert any(name.startswith("dropped:osc") for name in legend), legend
             plot = _pixels(await page.locator("#health-plot").screenshot())
             assert plot.std() > 1.0, "the health plot is blank"
@@ -238,5 +269,8 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
                 await _wait(page, one_occluded)  # the picture shows a marker occluded
                 _save_small_png(await page.screenshot(type="png"), Path(target))
             assert not errors, errors
+            # Offline: everything the page loaded came from the server itself (no CDN).
+            foreign = [u for u in requested if not u.startswith(url)]
+            assert requested and not foreign, foreign
         finally:
             await browser.close()

@@ -7,12 +7,14 @@ import contextlib
 import dataclasses
 import math
 import socket
-from collections.abc import AsyncIterator
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
 
 import aiohttp
 import numpy as np
 import pytest
+import pytest_asyncio
 from facestream.protocol.console_frames import (
     FILLED,
     HELD,
@@ -23,6 +25,7 @@ from facestream.protocol.console_frames import (
     ConsoleMesh,
     decode_console_message,
 )
+from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet
 from facestream.service.config import ConfigError, ServeConfig, parse_web_address
 from facestream.service.web_console import HEALTH_NAMES
@@ -42,7 +45,7 @@ TIMEOUT_S = 30.0
 
 
 class Console:
-    """A running server with ``--web`` and an HTTP client session (made by :func:`console`)."""
+    """A running server with ``--web`` and an HTTP client session (made by :func:`web_console`)."""
 
     def __init__(self, srv: RunningServer, http: aiohttp.ClientSession) -> None:
         self.srv = srv
@@ -50,22 +53,49 @@ class Console:
         self.sink = srv.server.web
         assert self.sink is not None
         self.base = f"http://127.0.0.1:{self.sink.port}"
+        self._tx: asyncio.DatagramTransport | None = None
 
     def ws(self, query: str = "", **kwargs: Any) -> Any:
         """``async with console.ws() as ws``: a WebSocket client of ``/ws``."""
         return self.http.ws_connect(f"{self.base}/ws{query}", **kwargs)
 
+    async def send(self, *frames: MarkerFrame) -> None:
+        """Send marker frames to the server's UDP source, in order."""
+        if self._tx is None:
+            self._tx = await self.srv.udp_sender()
+        for frame in frames:
+            self._tx.sendto(encode_packet(frame))
 
-@contextlib.asynccontextmanager
-async def console(model: Any, **config: Any) -> AsyncIterator[Console]:
-    """The one set-up of these tests: the server on a UDP source with ``--web 127.0.0.1:0``."""
-    async with (
-        asyncio.timeout(TIMEOUT_S),
-        running_server(model, web="127.0.0.1:0", **config) as srv,
-        aiohttp.ClientSession() as http,
-    ):
-        await srv.wait_for_line(lambda line: "operator console at" in line)
-        yield Console(srv, http)
+
+OpenConsole = Callable[..., Awaitable[Console]]
+
+
+@pytest_asyncio.fixture
+async def web_console() -> AsyncIterator[OpenConsole]:
+    """The one set-up of these tests: ``c = await web_console(model, **config)``.
+
+    Starts the server on a UDP source with ``--web 127.0.0.1:0`` (and the
+    ``ServeConfig`` fields given), waits for the console to listen and opens
+    an HTTP client session; all of it is closed after the test. The test is
+    cancelled (and fails) after ``TIMEOUT_S`` seconds.
+    """
+    async with contextlib.AsyncExitStack() as stack:
+
+        async def open_console(model: Any, **config: Any) -> Console:
+            test = asyncio.current_task()
+            assert test is not None
+            watchdog = asyncio.get_running_loop().call_later(
+                TIMEOUT_S, test.cancel, f"the test ran past {TIMEOUT_S} s"
+            )
+            stack.callback(watchdog.cancel)
+            srv = await stack.enter_async_context(
+                running_server(model, web="127.0.0.1:0", **config)
+            )
+            http = await stack.enter_async_context(aiohttp.ClientSession())
+            await srv.wait_for_line(lambda line: "operator console at" in line)
+            return Console(srv, http)
+
+        yield open_console
 
 
 async def _next_message(ws: aiohttp.ClientWebSocketResponse) -> Any:
@@ -106,43 +136,117 @@ def test_web_address_and_token_rules() -> None:
 
 
 @pytest.mark.asyncio
-async def test_page_info_and_frames_arrive_and_decode(model) -> None:
-    async with console(model) as c:
-        async with c.http.get(f"{c.base}/") as page:
-            assert page.status == 200
-            assert "frame-count" in await page.text()
-        for script in ("app.js", "panel.js"):
-            async with c.http.get(f"{c.base}/{script}") as js:
-                assert js.status == 200 and js.content_type == "text/javascript"
-        async with c.http.get(f"{c.base}/app.js") as js:
-            assert "WebSocket" in await js.text()
-        async with c.ws() as ws:
-            info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
-            assert isinstance(info, ConsoleInfo)
-            assert info.health_names[: len(HEALTH_NAMES)] == HEALTH_NAMES
-            assert info.context["model_id"] == model.model_id
-            assert info.context["layout"] == model.layout.name
-            assert info.context["selected_indices"] == list(model.selected_indices)
-            assert info.context["sources"] == ["udp://127.0.0.1:0"]
-            assert info.context["annotation"] == "" and info.context["annotations"] == 0
-            tx = await c.srv.udp_sender()
-            for i in range(20):
-                tx.sendto(encode_packet(make_frame(model, i)))
-            # The newest frame wins: the last one sent always arrives.
-            frame = await _frame_numbered(ws, 19)
-            assert frame.markers_mm.shape == (model.layout.n_markers, 3)
-            assert frame.states.tolist() == [MEASURED] * len(model.selected_ids)
-            assert frame.vertices_mm.shape == (0, 3)
-            assert frame.health[0] >= 1  # frames_in
-            # The per-region map is the drivers' displacement from rest (OSC's /face/regions).
-            np.testing.assert_allclose(frame.regions_mm, disp_at(19, model.k), atol=1e-4)
-            assert math.isnan(frame.head_rms_mm)  # no head reference markers in the stream
+async def test_page_info_and_frames_arrive_and_decode(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.http.get(f"{c.base}/") as page:
+        assert page.status == 200
+        html = await page.text()
+        assert "frame-count" in html
+    for script in ("app.js", "panel.js"):
+        async with c.http.get(f"{c.base}/{script}") as js:
+            assert js.status == 200 and js.content_type == "text/javascript"
+            # Offline: the page loads nothing from elsewhere (three.js is served here too).
+            assert "http://" not in await js.text() and "https://" not in html
+    async with c.http.get(f"{c.base}/app.js") as js:
+        assert "WebSocket" in await js.text()
+    async with c.ws() as ws:
+        info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
+        assert isinstance(info, ConsoleInfo)
+        assert info.health_names[: len(HEALTH_NAMES)] == HEALTH_NAMES
+        assert info.context["model_id"] == model.model_id
+        assert info.context["layout"] == model.layout.name
+        assert info.context["selected_indices"] == list(model.selected_indices)
+        assert info.context["sources"] == ["udp://127.0.0.1:0"]
+        assert info.context["annotation"] == "" and info.context["annotations"] == 0
+        await c.send(*(make_frame(model, i) for i in range(20)))
+        # The newest frame wins: the last one sent always arrives.
+        frame = await _frame_numbered(ws, 19)
+        assert frame.markers_mm.shape == (model.layout.n_markers, 3)
+        assert frame.states.tolist() == [MEASURED] * len(model.selected_ids)
+        assert frame.vertices_mm.shape == (0, 3)
+        assert frame.health[0] >= 1  # frames_in
+        # The per-region map is the drivers' displacement from rest (OSC's /face/regions).
+        np.testing.assert_allclose(frame.regions_mm, disp_at(19, model.k), atol=1e-4)
+        assert math.isnan(frame.head_rms_mm)  # no head reference markers in the stream
 
 
 @pytest.mark.asyncio
-async def test_frames_carry_the_head_markers_fit_rms(model) -> None:
-    async with console(model) as c, c.ws() as ws:
-        tx = await c.srv.udp_sender()
+async def test_a_120_hz_stream_reaches_the_browser_at_60_hz_at_most(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
+        await _next_of(ws, ConsoleInfo)
+        n = 240  # two seconds at 120 Hz
+        t0 = time.perf_counter()
+        for i in range(n):
+            await c.send(make_frame(model, i))
+            await asyncio.sleep(max(0.0, t0 + (i + 1) / 120 - time.perf_counter()))
+        received = []
+        while not received or received[-1] != n - 1:
+            received.append((await _next_frame(ws)).frame_number)
+        seconds = time.perf_counter() - t0
+        # At most one frame per 1/60 s (the first may go at once), in order, the last one kept.
+        assert len(received) <= 60 * seconds + 2, (len(received), seconds)
+        assert len(received) >= 10, received  # and the console does show the stream
+        assert received == sorted(received)
+
+
+@pytest.mark.asyncio
+async def test_the_console_is_read_only(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
+        await c.send(make_frame(model, 0))
+        await _frame_numbered(ws, 0)
+        stats_before = dataclasses.asdict(c.srv.server.stats)
+        # Whatever a page sends is read and dropped: it changes nothing and ends nothing.
+        await ws.send_str('{"command": "stop"}')
+        await ws.send_bytes(b"\x00" * 64)
+        await c.send(make_frame(model, 1))
+        assert (await _frame_numbered(ws, 1)).frame_number == 1
+        assert not c.srv.server.stats.notes
+        after = dataclasses.asdict(c.srv.server.stats)
+        assert {k: v for k, v in after.items() if k not in _COUNTED} == {
+            k: v for k, v in stats_before.items() if k not in _COUNTED
+        }
+    # Nor is there any route that takes a command.
+    for method in ("POST", "PUT", "DELETE"):
+        async with c.http.request(method, f"{c.base}/ws") as response:
+            assert response.status == 405
+
+
+_COUNTED = {"packets_in", "bytes_in", "frames_in", "frames_out", "source_state"}
+
+
+@pytest.mark.asyncio
+async def test_the_loss_counters_and_head_state_reach_the_console(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
+        names = list((await _next_of(ws, ConsoleInfo)).health_names)
+        # Frames 0-2, then 7 (a gap: 4 missing), then 7 again (a repeat), head markers in.
+        frames = [make_frame(model, i, extra_ids=HEAD_IDS) for i in (0, 1, 2, 7, 7)]
+        await c.send(*frames)
+        frame = await _frame_numbered(ws, 7)
+        assert frame.flags & 4 and not frame.flags & 8  # HEAD_POSE: the head pose is valid
+        c.srv.server.stats.rejected_senders += 2  # as the UDP source counts them
+        c.srv.server.stats.processing_errors += 1
+        want = {
+            "frames_missing": 4,
+            "seq_gap": 1,
+            "seq_repeat": 1,
+            "rejected_senders": 2,
+            "processing_errors": 1,
+        }
+        while True:
+            got = await _next_of(ws, ConsoleFrame | ConsoleHealth)
+            values = {name: got.health[names.index(name)] for name in want}
+            if values == want:
+                break
+        assert {"seq_wrap", "seq_out_of_order", "seq_reset"} <= set(names)
+
+
+@pytest.mark.asyncio
+async def test_frames_carry_the_head_markers_fit_rms(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
         # The head reference markers at rest, one of them 3 mm off along x:
         # the rigid fit leaves a residual, the same in every frame.
         for i in range(3):
@@ -150,40 +254,42 @@ async def test_frames_carry_the_head_markers_fit_rms(model) -> None:
             positions = list(frame.positions_mm)
             x, y, z = positions[-1]
             positions[-1] = (x + 3.0, y, z)
-            tx.sendto(encode_packet(dataclasses.replace(frame, positions_mm=tuple(positions))))
+            await c.send(dataclasses.replace(frame, positions_mm=tuple(positions)))
         got = await _frame_numbered(ws, 2)
         assert 0.3 < got.head_rms_mm < 3.0, got.head_rms_mm
         assert got.flags & 4  # HEAD_POSE
 
 
 @pytest.mark.asyncio
-async def test_with_a_mesh_the_triangles_follow_the_info_and_frames_carry_vertices() -> None:
+async def test_with_a_mesh_the_triangles_follow_the_info_and_frames_carry_vertices(
+    web_console,
+) -> None:
     model = build_model(mesh_vertices=300)
-    async with console(model) as c, c.ws() as ws:
+    c = await web_console(model)
+    async with c.ws() as ws:
         info = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
         assert isinstance(info, ConsoleInfo) and info.context["has_mesh"] is True
         mesh = decode_console_message(await ws.receive_bytes(timeout=WAIT_S))
         assert isinstance(mesh, ConsoleMesh)
         assert model.mesh is not None
         assert mesh.faces.tolist() == model.mesh.faces.tolist()
-        tx = await c.srv.udp_sender()
-        tx.sendto(encode_packet(make_frame(model, 0)))
+        await c.send(make_frame(model, 0))
         frame = await _frame_numbered(ws, 0)
         assert frame.vertices_mm.shape == (300, 3)
 
 
 @pytest.mark.asyncio
-async def test_an_occluded_marker_is_sent_as_filled_and_too_few_as_held(model) -> None:
-    async with console(model) as c, c.ws() as ws:
-        tx = await c.srv.udp_sender()
-        tx.sendto(encode_packet(make_frame(model, 0, occlude=1)))
+async def test_an_occluded_marker_is_sent_as_filled_and_too_few_as_held(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
+        await c.send(make_frame(model, 0, occlude=1))
         frame = await _frame_numbered(ws, 0)
         want = [MEASURED] * len(model.selected_ids)
         want[1] = FILLED
         assert frame.states.tolist() == want
         assert (frame.flags >> 8) & 0xFF == 1
         # Three of the four selected markers gone: the last good frame is held.
-        tx.sendto(encode_packet(make_frame(model, 1, drop_ids=model.selected_ids[1:])))
+        await c.send(make_frame(model, 1, drop_ids=model.selected_ids[1:]))
         held = await _frame_numbered(ws, 1)
         assert held.states.tolist() == [HELD] * len(model.selected_ids)
         assert held.flags & 2  # HELD
@@ -191,8 +297,9 @@ async def test_an_occluded_marker_is_sent_as_filled_and_too_few_as_held(model) -
 
 
 @pytest.mark.asyncio
-async def test_without_frames_health_messages_go_on(model) -> None:
-    async with console(model) as c, c.ws() as ws:
+async def test_without_frames_health_messages_go_on(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
         info = await _next_of(ws, ConsoleInfo)
         # No frame arrives at all: the health values come alone, every 0.25 s.
         first = await _next_of(ws, ConsoleHealth)
@@ -207,8 +314,9 @@ async def test_without_frames_health_messages_go_on(model) -> None:
 
 
 @pytest.mark.asyncio
-async def test_a_new_annotation_resends_the_info_with_it(model) -> None:
-    async with console(model) as c, c.ws() as ws:
+async def test_a_new_annotation_resends_the_info_with_it(model, web_console) -> None:
+    c = await web_console(model)
+    async with c.ws() as ws:
         first = await _next_of(ws, ConsoleInfo)
         assert first.context["annotation"] == ""
         c.srv.server.stats.count_annotation("trial 7: /ba/", 1_234_000)
@@ -227,61 +335,60 @@ async def test_a_new_annotation_resends_the_info_with_it(model) -> None:
 
 
 @pytest.mark.asyncio
-async def test_two_clients_and_a_stalled_one_hold_up_nobody() -> None:
+async def test_two_clients_and_a_stalled_one_hold_up_nobody(web_console) -> None:
     # A big mesh (720 kB a message) fills a non-reading client's socket buffers in a few frames.
     model = build_model(mesh_vertices=60_000)
-    async with console(model) as c:
-        srv = c.srv
-        stalled = socket.socket()
-        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        stalled.connect(("127.0.0.1", c.sink.port))
-        stalled.sendall(
-            b"GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
-        )
-        try:
-            async with c.ws(max_msg_size=0) as a, c.ws(max_msg_size=0) as b:
-                while len(c.sink.clients) < 3:
-                    await asyncio.sleep(0.01)
-                tx = await srv.udp_sender()
-                n = 240
-                for i in range(n):
-                    tx.sendto(encode_packet(make_frame(model, i)))
-                    await asyncio.sleep(1 / 240)
-                    if i % 40 == 39:  # the readers keep up; the stalled one does not
-                        await _next_frame(a)
-                        await _next_frame(b)
-                await srv.wait_for_frames(n)
-                frame_a = await _frame_numbered(a, n - 1)
-                frame_b = await _frame_numbered(b, n - 1)
-                assert frame_a.vertices_mm.shape == (60_000, 3)
-                assert frame_b.frame_number == n - 1
-                slow = max(c.sink.clients, key=lambda client: client.dropped)
-                assert slow.dropped > 0
-                assert c.sink.status().dropped >= slow.dropped
-                # New annotations while it is stalled: its INFO not yet sent is
-                # replaced by the newest, so its control messages stay few.
-                for j in range(12):
-                    srv.server.stats.count_annotation(f"trial {j}", j)
-                    await asyncio.sleep(0.1)
-                await asyncio.sleep(0.3)  # one more tick reads the last one
-                pending = [decode_console_message(m) for m in slow.control]
-                infos = [m for m in pending if isinstance(m, ConsoleInfo)]
-                assert len(infos) == 1 and len(pending) <= 2, pending
-                assert infos[0].context["annotation"] == "trial 11"
-        finally:
-            stalled.close()
-        summary = await srv.stop()
+    c = await web_console(model)
+    srv = c.srv
+    stalled = socket.socket()
+    stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    stalled.connect(("127.0.0.1", c.sink.port))
+    stalled.sendall(
+        b"GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
+    try:
+        async with c.ws(max_msg_size=0) as a, c.ws(max_msg_size=0) as b:
+            while len(c.sink.clients) < 3:
+                await asyncio.sleep(0.01)
+            n = 240
+            for i in range(n):
+                await c.send(make_frame(model, i))
+                await asyncio.sleep(1 / 240)
+                if i % 40 == 39:  # the readers keep up; the stalled one does not
+                    await _next_frame(a)
+                    await _next_frame(b)
+            await srv.wait_for_frames(n)
+            frame_a = await _frame_numbered(a, n - 1)
+            frame_b = await _frame_numbered(b, n - 1)
+            assert frame_a.vertices_mm.shape == (60_000, 3)
+            assert frame_b.frame_number == n - 1
+            slow = max(c.sink.clients, key=lambda client: client.dropped)
+            assert slow.dropped > 0
+            assert c.sink.status().dropped >= slow.dropped
+            # New annotations while it is stalled: its INFO not yet sent is
+            # replaced by the newest, so its control messages stay few.
+            for j in range(12):
+                srv.server.stats.count_annotation(f"trial {j}", j)
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(0.3)  # one more tick reads the last one
+            pending = [decode_console_message(m) for m in slow.control]
+            infos = [m for m in pending if isinstance(m, ConsoleInfo)]
+            assert len(infos) == 1 and len(pending) <= 2, pending
+            assert infos[0].context["annotation"] == "trial 11"
+    finally:
+        stalled.close()
+    summary = await srv.stop()
     assert summary.sinks[f"osc 127.0.0.1:{srv.osc_ports[0]}"]["dropped"] == 0
 
 
 @pytest.mark.asyncio
-async def test_a_wrong_or_missing_token_is_refused_with_403(model) -> None:
-    async with console(model, web_token="s3cret") as c:
-        for query in ("", "?token=wrong"):
-            with pytest.raises(aiohttp.WSServerHandshakeError) as info:
-                await c.ws(query)
-            assert info.value.status == 403
-        async with c.ws("?token=s3cret") as ws:
-            assert isinstance(decode_console_message(await ws.receive_bytes()), ConsoleInfo)
-        assert c.sink.refused == 2
+async def test_a_wrong_or_missing_token_is_refused_with_403(model, web_console) -> None:
+    c = await web_console(model, web_token="s3cret")
+    for query in ("", "?token=wrong"):
+        with pytest.raises(aiohttp.WSServerHandshakeError) as info:
+            await c.ws(query)
+        assert info.value.status == 403
+    async with c.ws("?token=s3cret") as ws:
+        assert isinstance(decode_console_message(await ws.receive_bytes()), ConsoleInfo)
+    assert c.sink.refused == 2
