@@ -207,8 +207,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--quiet", action="store_const", const=True, help="no status lines")
     p.add_argument(
         "--web",
+        nargs="?",
+        const="127.0.0.1:8765",
         metavar="[HOST:]PORT",
-        help="serve the live operator console (a web page) on HOST:PORT (default host 127.0.0.1)",
+        help="serve the live operator console (a web page) on HOST:PORT (alone: 127.0.0.1:8765; "
+        "the host defaults to 127.0.0.1)",
     )
     p.add_argument(
         "--web-token",
