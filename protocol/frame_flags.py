@@ -34,6 +34,7 @@ __all__ = [
     "FLAG_HELD",
     "MISSING_SHIFT",
     "describe_flags",
+    "wire_flag",
     "wire_flags",
 ]
 
@@ -60,6 +61,17 @@ def wire_flags(flags: ArrayLike, n_missing: ArrayLike) -> NDArray[np.int64]:
     missing = np.minimum(np.maximum(np.asarray(n_missing, dtype=np.int64), 0), 255)
     out: NDArray[np.int64] = state | (missing << MISSING_SHIFT)
     return out
+
+
+def wire_flag(flags: int, n_missing: int) -> int:
+    """:func:`wire_flags` of one frame, in Python ints (the live path's form).
+
+    Examples
+    --------
+    >>> wire_flag(1 | 4 | 16, 300) == int(wire_flags([1 | 4 | 16], [300])[0])
+    True
+    """
+    return (flags & _STATE_BITS) | (min(max(n_missing, 0), 255) << MISSING_SHIFT)
 
 
 def describe_flags(flags: int) -> str:

@@ -27,7 +27,7 @@ from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FeatureExtractor
-from facestream.protocol.frame_flags import wire_flags
+from facestream.protocol.frame_flags import wire_flag, wire_flags
 from facestream.protocol.osc import OscFrameEncoder, OscOutputLayout
 from facestream.service.config import ServeError
 from facestream.service.queues import DropOldestQueue
@@ -118,6 +118,8 @@ class ModelOscEncoder:
     def encode_batch(self, batch: BatchResult) -> list[list[bytes]]:
         """The datagrams of every frame of a batch, in order."""
         n = batch.count
+        if n == 1:  # a live frame: encode() with Python scalars, no batch columns
+            return [self._encode_one(batch)]
         positions = batch.positions_mm[:n]
         flags = batch.flags[:n]
         return self.encoder.encode_batch(
@@ -129,6 +131,22 @@ class ModelOscEncoder:
             head_poses=batch.head_pose[:n] if self.send_head else None,
             head_valid=(flags & FLAG_HEAD_POSE) != 0 if self.send_head else None,
             regions_mm=batch.disp_selected_mm[:n] if self.send_regions else None,
+        )
+
+    def _encode_one(self, batch: BatchResult) -> list[bytes]:
+        """The datagrams of frame 0: what :meth:`encode_batch` gives for it, by the same rules."""
+        flags = int(batch.flags[0])
+        positions = batch.positions_mm[0]
+        return self.encoder.encode(
+            int(batch.frame_numbers[0]),
+            positions,
+            timetag=self.clock.capture_time_s(
+                int(batch.device_times_us[0]), self._wall_clock_s()
+            ),
+            flags=wire_flag(flags, int(batch.n_missing[0])),
+            features_mm=None if self.features is None else self.features.compute(positions),
+            head_pose=batch.head_pose[0] if self.send_head and flags & FLAG_HEAD_POSE else None,
+            regions_mm=batch.disp_selected_mm[0] if self.send_regions else None,
         )
 
 
