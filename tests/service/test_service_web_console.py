@@ -27,6 +27,7 @@ from facestream.protocol.console_frames import (
 )
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet
+from facestream.service.cli import build_parser
 from facestream.service.config import ConfigError, ServeConfig, parse_web_address
 from facestream.service.web_console import HEALTH_NAMES
 from service_helpers import (
@@ -124,6 +125,11 @@ async def _frame_numbered(ws: aiohttp.ClientWebSocketResponse, number: int) -> C
 
 
 def test_web_address_and_token_rules() -> None:
+    parser = build_parser()
+    serve = ["serve", "--model", "m.npz"]
+    assert parser.parse_args([*serve, "--web"]).web == "127.0.0.1:8765"  # --web alone
+    assert parser.parse_args([*serve, "--web", "9000"]).web == "9000"
+    assert parser.parse_args(serve).web is None
     assert parse_web_address("8765") == ("127.0.0.1", 8765)
     assert parse_web_address("0.0.0.0:80") == ("0.0.0.0", 80)
     with pytest.raises(ConfigError, match="outside"):
