@@ -77,8 +77,11 @@ _MAX_COUNT = 100_000  # more entries than any datagram (64 KiB) can hold
 _HEADER = struct.Struct("<HH")
 _I32 = struct.Struct("<i")
 _RIGID_BODY_SIZE = 4 + 12 + 16 + 4 + 2  # id, position, quaternion, mean error, params (3.0+)
-_SUFFIX_3 = struct.Struct("<iidqqq")  # timecode, sub, timestamp, 3 high-resolution stamps
-_SUFFIX_41_EXTRA = 8  # precision timestamp seconds and fraction (4.1+)
+_II = struct.Struct("<ii")
+# The frame suffix: timecode, sub, timestamp, 3 high-resolution stamps, (4.1+)
+# precision timestamp seconds and fraction, params.
+_SUFFIX_3 = struct.Struct("<iidqqqh")
+_SUFFIX_41 = struct.Struct("<iidqqq8xh")
 LABELED_MARKER_DTYPE = np.dtype(
     [("id", "<i4"), ("xyz", "<f4", (3,)), ("size", "<f4"), ("params", "<i2"),
      ("residual", "<f4")]
@@ -199,6 +202,16 @@ class _Reader:
             raise RemoteProtocolError(f"{self.what}: {name} count {n}", CorruptReason.FORMAT)
         return n
 
+    def section(self, name: str, sized: bool) -> tuple[int, int]:
+        """A frame section's count and, from 4.1 on, its byte size (-1 before), in one read."""
+        if not sized:
+            return self.count(name), -1
+        n, size = _II.unpack_from(self.data, self.take(8))
+        if not (0 <= n <= _MAX_COUNT and 0 <= size <= len(self.data)):
+            raise RemoteProtocolError(f"{self.what}: {name} count {n}, byte size {size}",
+                                      CorruptReason.FORMAT)
+        return n, size
+
     def text(self) -> str:
         end = self.data.find(b"\x00", self.offset)
         if end < 0:
@@ -207,10 +220,12 @@ class _Reader:
         self.offset = end + 1
         return raw.decode("utf-8", "replace")
 
-    def floats(self, n: int) -> NDArray[np.float64]:
+    def positions_mm(self, n: int) -> NDArray[np.float64]:
+        """``n`` positions of 3 f32 in metres, as mm (one float64 array)."""
         start = self.take(12 * n)
-        xyz = np.frombuffer(self.data, dtype="<f4", count=3 * n, offset=start).reshape(n, 3)
-        return xyz.astype(np.float64)
+        xyz = np.frombuffer(self.data, dtype="<f4", count=3 * n, offset=start).astype(np.float64)
+        xyz *= MM_PER_M
+        return xyz.reshape(n, 3)
 
 
 def decode_message(datagram: bytes) -> tuple[int, bytes]:
@@ -364,16 +379,11 @@ def encode_model_def(marker_sets: Sequence[MarkerSetDescription],
     return out
 
 
-def _skip_sized(r: _Reader, name: str) -> None:
-    r.count(name)
-    r.take(r.count(f"{name} byte"))
-
-
 def _skip_channels(r: _Reader, name: str, sized: bool) -> None:
     """Force plates and devices: id, channels, each channel's frames of f32."""
-    n = r.count(name)
+    n, size = r.section(name, sized)
     if sized:
-        r.take(r.count(f"{name} byte"))
+        r.take(size)
         return
     for _ in range(n):
         r.take(4)
@@ -395,43 +405,35 @@ def decode_frame(payload: bytes, version: tuple[int, int]) -> NatNetFrame:
     sized = _sized(version)
     r = _Reader(payload, "NAT_FRAMEOFDATA")
     frame_number = r.i32()
-    n_sets = r.count("marker set")
-    if sized:
-        r.count("marker set byte")
+    n_sets, _ = r.section("marker set", sized)
     sets = []
     for _ in range(n_sets):
         name = r.text()
-        sets.append((name, r.floats(r.count("marker")) * MM_PER_M))
-    n_legacy = r.count("legacy marker")
-    if sized:
-        r.count("legacy marker byte")
+        sets.append((name, r.positions_mm(r.count("marker"))))
+    n_legacy, _ = r.section("legacy marker", sized)
     r.take(12 * n_legacy)
     if sized:
-        _skip_sized(r, "rigid body")
-        _skip_sized(r, "skeleton")
-        _skip_sized(r, "asset")
+        for name in ("rigid body", "skeleton", "asset"):
+            r.take(r.section(name, sized)[1])
     else:
         r.take(_RIGID_BODY_SIZE * r.count("rigid body"))
         for _ in range(r.count("skeleton")):
             r.take(4)
             r.take(_RIGID_BODY_SIZE * r.count("skeleton rigid body"))
-    n_labeled = r.count("labeled marker")
-    if sized:
-        r.count("labeled marker byte")
+    n_labeled, _ = r.section("labeled marker", sized)
     start = r.take(LABELED_MARKER_DTYPE.itemsize * n_labeled)
     rec = np.frombuffer(payload, dtype=LABELED_MARKER_DTYPE, count=n_labeled, offset=start)
     occluded = (rec["params"] & OCCLUDED) != 0
-    labeled = rec["xyz"].astype(np.float64) * MM_PER_M
+    labeled = rec["xyz"].astype(np.float64)
+    labeled *= MM_PER_M
     labeled[occluded] = np.nan
     _skip_channels(r, "force plate", sized)
     _skip_channels(r, "device", sized)
-    at = r.take(_SUFFIX_3.size)
-    timestamp_s = float(_SUFFIX_3.unpack_from(payload, at)[2])
-    if sized:
-        r.take(_SUFFIX_41_EXTRA)
-    params = struct.unpack_from("<h", payload, r.take(2))[0]
-    return NatNetFrame(frame_number, timestamp_s, tuple(sets), rec["id"].astype(np.int32),
-                       labeled, occluded, bool(params & MODELS_CHANGED), bool(params & RECORDING))
+    suffix = _SUFFIX_41 if sized else _SUFFIX_3
+    _, _, timestamp_s, _, _, _, params = suffix.unpack_from(payload, r.take(suffix.size))
+    return NatNetFrame(frame_number, float(timestamp_s), tuple(sets),
+                       rec["id"].astype(np.int32), labeled, occluded,
+                       bool(params & MODELS_CHANGED), bool(params & RECORDING))
 
 
 def encode_frame(frame_number: int, timestamp_s: float,
@@ -460,8 +462,5 @@ def encode_frame(frame_number: int, timestamp_s: float,
     out = _I32.pack(frame_number) + section(len(marker_sets), sets_body) + section(0, b"")
     out += section(0, b"") + section(0, b"") + (section(0, b"") if sized else b"")
     out += section(len(labeled), rec.tobytes()) + section(0, b"") + section(0, b"")
-    out += _SUFFIX_3.pack(0, 0, timestamp_s, 0, 0, 0)
-    out += b"\x00" * _SUFFIX_41_EXTRA if sized else b""
-    out += struct.pack("<h", (MODELS_CHANGED if models_changed else 0)
-                       | (RECORDING if recording else 0))
-    return out
+    params = (MODELS_CHANGED if models_changed else 0) | (RECORDING if recording else 0)
+    return out + (_SUFFIX_41 if sized else _SUFFIX_3).pack(0, 0, timestamp_s, 0, 0, 0, params)
