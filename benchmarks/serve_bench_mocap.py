@@ -13,7 +13,8 @@ times, so that a busy machine slows all three alike.
 Two latencies per frame:
 
 * **wire** (the issue's "packet to datagram"): the emulator's clock just
-  before it hands the frame to the kernel -> the receiver's clock when the
+  after it handed the frame to the kernel (``sendto`` or the TCP write
+  returned; the emulators' own encoding left out) -> the receiver's clock when the
   frame's OSC bundle is read (``perf_counter_ns`` is the system-wide
   monotonic clock on Linux, so the two processes' stamps compare). It holds
   the transport (TCP or UDP over the loopback), the client library (``qtm-rt``
@@ -80,10 +81,9 @@ def _emulator(device: str, take: EmulatedTake, port: int, conn: Connection) -> N
         send_frame = em.send_frame
 
         def timed(number: int, timestamp_us: int, positions_mm: Any) -> bool:
-            t_ns = time.perf_counter_ns()
             ok = bool(send_frame(number, timestamp_us, positions_mm))
-            if ok:
-                sent[number] = t_ns
+            if ok:  # stamped once the kernel has the bytes: each device's encoding left out
+                sent[number] = time.perf_counter_ns()
             return ok
 
         em.send_frame = timed  # the player calls the device's attribute
@@ -229,8 +229,9 @@ def mocap_part(model: Any, seconds: float, rounds: int) -> dict[str, dict[str, f
         d50, d99 = v["wire_p50"] - base["wire_p50"], v["wire_p99"] - base["wire_p99"]
         s50 = v["server_p50"] - base["server_p50"]
         print(f"   {device} - udp: wire p50 {d50:+.3f} ms, p99 {d99:+.3f} ms; server p50 "
-              f"{s50:+.3f} ms  (target |p50 difference| <= {TARGET_MS} ms: "
-              f"{'met' if abs(d50) <= TARGET_MS else 'NOT met'} on the wire)")
+              f"{s50:+.3f} ms  (target: p50 at most {TARGET_MS} ms above udp's: "
+              f"{'met' if d50 <= TARGET_MS else 'NOT met'} on the wire, "
+              f"{'met' if s50 <= TARGET_MS else 'NOT met'} in the server)")
     return result
 
 

@@ -456,9 +456,11 @@ def encode_frame(frame_number: int, timestamp_s: float,
         metres = np.asarray(xyz, dtype="<f4").reshape(-1, 3) / np.float32(MM_PER_M)
         sets_body += name.encode() + b"\x00" + _I32.pack(metres.shape[0]) + metres.tobytes()
     rec = np.zeros(len(labeled), dtype=LABELED_MARKER_DTYPE)
-    for j, (mid, xyz_mm, occ) in enumerate(labeled):
-        rec[j] = (mid, np.asarray(xyz_mm, dtype=np.float64) / MM_PER_M, 0.01,
-                  OCCLUDED if occ else 0, 0.0)
+    if labeled:  # column by column: an emulator encodes a frame of 100 markers 120 times a second
+        rec["id"] = [mid for mid, _, _ in labeled]
+        rec["xyz"] = np.asarray([xyz for _, xyz, _ in labeled], dtype=np.float64) / MM_PER_M
+        rec["size"] = 0.01
+        rec["params"] = [OCCLUDED if occ else 0 for _, _, occ in labeled]
     out = _I32.pack(frame_number) + section(len(marker_sets), sets_body) + section(0, b"")
     out += section(0, b"") + section(0, b"") + (section(0, b"") if sized else b"")
     out += section(len(labeled), rec.tobytes()) + section(0, b"") + section(0, b"")

@@ -177,10 +177,12 @@ class NatNetEmulator:
         if self._transport is None or not self.clients:
             return False
         frame = positions_mm.astype(np.float64)
-        occluded = [bool(np.isnan(row).any()) for row in frame]
+        missing = np.isnan(frame).any(axis=1)
+        # An occluded labelled marker: the bit set, the position zeros.
+        positions = np.where(missing[:, None], 0.0, frame).tolist()
         labeled = [
-            (ASSET_ID << 16 | (j + 1), [0.0, 0.0, 0.0] if occ else xyz, occ)
-            for j, (xyz, occ) in enumerate(zip(frame.tolist(), occluded, strict=True))
+            (ASSET_ID << 16 | (j + 1), xyz, occ)
+            for j, (xyz, occ) in enumerate(zip(positions, missing.tolist(), strict=True))
         ]
         payload = encode_frame(
             number,
