@@ -34,10 +34,11 @@ function baseName(path) {
   return scheme + rest.slice(rest.lastIndexOf("/") + 1);
 }
 
-// The health values' names as the operator reads them.
+// The health values' names as the operator reads them ("seq": the frame counter's
+// events, as on the status line).
 function healthLabel(name) {
   if (name.startsWith("dropped:")) return `dropped by ${name.slice(8)}`;
-  return name.replace("latency_", "latency ").replace(/^seq_/, "frame counter ")
+  return name.replace("latency_", "latency ").replace(/^seq_/, "seq ")
     .replace(/_us$/, "").replace(/_/g, " ");
 }
 

@@ -266,8 +266,19 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
                 await page.set_viewport_size({"width": 1024, "height": 960})
                 await page.eval_on_selector("aside", "panel => { panel.scrollTop = 0; }")
                 await asyncio.sleep(0.5)  # a few frames drawn at the new size
-                await _wait(page, one_occluded)  # the picture shows a marker occluded
-                _save_small_png(await page.screenshot(type="png"), Path(target))
+                box = await page.locator("#markers").bounding_box()
+                assert box is not None
+                rows = slice(int(box["y"]), int(box["y"] + box["height"]))
+                cols = slice(int(box["x"]), int(box["x"] + box["width"]))
+                for _ in range(10):  # the picture shows a marker occluded: an orange bullet
+                    await _wait(page, one_occluded)
+                    png = await page.screenshot(type="png")
+                    orange = np.abs(_pixels(png)[rows, cols] - (255, 153, 0)).sum(axis=2) < 40
+                    if orange.sum() > 10:
+                        break
+                else:
+                    raise AssertionError("no screenshot showed the occluded marker")
+                _save_small_png(png, Path(target))
             assert not errors, errors
             # Offline: everything the page loaded came from the server itself (no CDN).
             foreign = [u for u in requested if not u.startswith(url)]
