@@ -16,10 +16,7 @@ from __future__ import annotations
 
 import importlib.util
 import random
-import subprocess
-import sys
 import timeit
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -37,6 +34,7 @@ from facestream.protocol.marker_packet import (
 from facestream.protocol.osc import OscFrameEncoder, OscOutputLayout, unix_to_ntp
 from facestream.protocol.replay_log import LogDecoder, LogHeader, encode_header, encode_record
 from facestream.protocol.stream import StreamDecoder
+from git_baseline import load_module
 from pythonosc.osc_bundle_builder import OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
@@ -52,23 +50,7 @@ def per_call_us(fn, number: int) -> float:
 
 def load_from_git(path: str, name: str, package: str | None = None) -> ModuleType | None:
     """The module at ``path`` as of :data:`BASELINE_COMMIT`, or None if git cannot give it."""
-    try:
-        source = subprocess.run(
-            ["git", "show", f"{BASELINE_COMMIT}:{path}"],
-            cwd=Path(__file__).resolve().parents[1],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    spec = importlib.util.spec_from_loader(name, loader=None)
-    assert spec is not None
-    module = importlib.util.module_from_spec(spec)
-    module.__package__ = package
-    sys.modules[name] = module
-    exec(compile(source, f"{BASELINE_COMMIT[:7]}:{path}", "exec"), module.__dict__)
-    return module
+    return load_module(BASELINE_COMMIT, path, name, package)
 
 
 def load_fastpath() -> ModuleType | None:

@@ -39,9 +39,10 @@ REST_MM = np.array([[-35.0, 55, 76.7], [0, 60, 83.8], [35, 55, 76.7], [0, 2, 102
 # baseline 1: the former single-frame solver, read from service/pipeline.py
 # at 0ea9d41 (git history; benchmarks/git_baseline.py), not copied here.
 
-_fast_rigid = load_functions("0ea9d41", "service/pipeline.py", ("_det3", "_fast_rigid"))[
-    "_fast_rigid"
-]
+_BASELINE_1 = load_functions("0ea9d41", "service/pipeline.py", ("_det3", "_fast_rigid"))
+if _BASELINE_1 is None:
+    sys.exit("rigid_bench: commit 0ea9d41 is not in this checkout (the baseline comes from git)")
+_fast_rigid = _BASELINE_1["_fast_rigid"]
 
 
 # --------------------------------------------------------------------------
