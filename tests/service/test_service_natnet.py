@@ -40,6 +40,44 @@ def test_natnet_url():
             parse_source_url(bad)
 
 
+def test_y_up_is_turned_into_z_up(model):
+    """Motive's default Y-up: (x, y, z) -> (x, -z, y), the Z-up frame of the layouts."""
+    from facestream.protocol.natnet import (
+        NAT_FRAMEOFDATA,
+        MarkerSetDescription,
+        ModelDef,
+        encode_frame,
+        encode_message,
+    )
+    from facestream.service.natnet_source import NatNetSource
+
+    layout = model.layout
+    labels = tuple(layout.names[layout.index_of_id(i)] for i in model.selected_ids)
+    runs: list = []
+
+    class Handler:
+        def on_runs(self, source, got, receive_ns):
+            runs.extend(got)
+
+        def on_source_state(self, source, state):
+            pass
+
+    xyz = np.array([[10.0, 20.0, 30.0], [-40.0, 50.0, 60.0], [70.0, -80.0, 90.0],
+                    [1.0, 2.0, 300.0]])
+    for up, want in (("z", xyz), ("y", xyz[:, [0, 2, 1]] * [1, -1, 1])):
+        runs.clear()
+        source = NatNetSource(f"natnet://127.0.0.1?up={up}", Handler(), layout,
+                              needed={"selected": model.selected_ids})
+        source.version = (4, 1)
+        source._on_model_def(ModelDef((MarkerSetDescription("Face", labels),)))
+        frame = encode_frame(1, 0.0, [("Face", xyz)], [], (4, 1))
+        source.on_datagram(encode_message(NAT_FRAMEOFDATA, frame), 0)
+        (run,) = runs
+        by_id = dict(zip(run.marker_ids, run.positions_mm[0], strict=True))
+        got = np.array([by_id[i] for i in model.selected_ids])
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
 @pytest.mark.asyncio
 @pytest.mark.parametrize("version", [(3, 1), (4, 1)])
 async def test_serve_natnet_osc_equals_reconstruction(model, version):

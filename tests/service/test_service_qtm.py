@@ -153,6 +153,12 @@ async def test_serve_qtm_osc_equals_reconstruction(model, tmp_path):
             if not isinstance(r, CorruptFrame)]
     assert sum(len(r.frame_numbers) for r in runs) == len(numbers)
     assert set(runs[0].marker_ids) == set(model.selected_ids)
+    # The QTM session, replayed later, gives the same output.
+    async with asyncio.timeout(TIMEOUT_S), running_server(
+        model, sources=(f"replay://{log}?speed=4",)
+    ) as again:
+        await again.wait_stopped()
+    assert check_osc(model, list(again.datagrams)) == numbers
 
 
 @pytest.mark.asyncio
