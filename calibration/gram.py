@@ -43,7 +43,7 @@ the sums are the same to the bit whatever the worker count.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -212,6 +212,28 @@ class MomentSum:
         self._mean += delta * (nb / total)
         self._count = total
 
+    def merge(self, other: MomentSum) -> None:
+        """Merge another running sum after this one's sentences (the same update)."""
+        if other.n_markers != self.n_markers:
+            raise CalibrationError(
+                f"cannot merge moments of {other.n_markers} markers into {self.n_markers}"
+            )
+        self._names.extend(other._names)
+        self._frames.extend(other._frames)
+        self._dropped += other._dropped
+        nb = other._count
+        if nb == 0:
+            return
+        na = self._count
+        total = na + nb
+        delta = other._mean - self._mean
+        self._scatter += other._scatter
+        if na:
+            w = na * nb / total
+            self._scatter += w * (delta[:, :, None] * delta[:, None, :])
+        self._mean += delta * (nb / total)
+        self._count = total
+
     @property
     def n_frames_used(self) -> int:
         return self._count
@@ -304,23 +326,25 @@ class SentenceLoad:
     moments : SentenceMoments
     head : Recording
         The recording with only its opening frames (what the rest pose reads:
-        the first ``quiet_ms``, or up to the end of ``frame_range``), and its
-        name, path, rate and load report.
+        the first ``quiet_ms``, or up to the end of ``frame_range``), or with
+        none when the file is not one the rest pose is taken from
+        (``rest_from``), and its name, path, rate and load report.
     """
 
     moments: SentenceMoments
     head: Recording
 
 
-_Job = tuple[str, Layout, dict[str, Any], int | None, float]
+_Job = tuple[str, Layout, dict[str, Any], int | None, float, bool]
 
 
 def _load_one(job: _Job) -> SentenceLoad | Exception:
     """Worker side: load one file and reduce it (errors come back as values)."""
-    path, layout, load_kwargs, rest_stop, quiet_ms = job
+    path, layout, load_kwargs, rest_stop, quiet_ms, want_head = job
     try:
         rec = load_recording(path, layout, **load_kwargs)
         keep = rest_stop if rest_stop is not None else max(1, round(quiet_ms * 1e-3 * rec.rate_hz))
+        keep = keep if want_head else 0
         head = replace(rec, positions_mm=np.array(rec.positions_mm[:keep]))
         return SentenceLoad(sentence_moments(rec.positions_mm, rec.name), head)
     except (RecordingError, CalibrationError) as exc:
@@ -336,6 +360,7 @@ def stream_sentences(
     quiet_ms: float = 250.0,
     max_workers: int | None = None,
     window: int | None = None,
+    rest_from: Collection[int] | None = None,
 ) -> Iterator[SentenceLoad]:
     """Load sentence files in worker processes and yield them reduced, in file order.
 
@@ -356,6 +381,10 @@ def stream_sentences(
     window : int, optional
         Files in flight at once (default 4 per worker). Memory: one file per
         worker, plus ``window`` results of 3 n² doubles and a few frames.
+    rest_from : collection of int, optional
+        Positions in ``paths`` of the files whose opening frames come back
+        (default: every file); the others come back with none, so that what
+        a caller keeps for the rest pose need not grow with the corpus.
 
     Yields
     ------
@@ -380,7 +409,11 @@ def stream_sentences(
     with C3DWorkerPool(max_workers=workers) as pool:
         for start in range(0, len(files), step):
             chunk = files[start : start + step]
-            jobs = [(os.path.abspath(p), layout, kw, stop, float(quiet_ms)) for p in chunk]
+            jobs = [
+                (os.path.abspath(p), layout, kw, stop, float(quiet_ms),
+                 rest_from is None or start + i in rest_from)
+                for i, p in enumerate(chunk)
+            ]
             sizes = [_size_mb(p) for p in chunk]
             for path, out in zip(
                 chunk, pool.map(_load_one, jobs, chunk, sizes_mb=sizes), strict=True

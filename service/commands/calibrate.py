@@ -87,6 +87,11 @@ def register(subparsers: Any) -> None:
     add_constraint_arguments(p)
     p.add_argument("--mesh", default="default", help="default | none | PATH to an OBJ/PLY mesh")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--stream", action="store_true",
+                   help="load the sentences one file at a time in worker processes and keep "
+                        "only A^T A (memory bounded by one file per worker, for corpora of "
+                        "any size); each file is aligned and gap-filled on its own "
+                        "(docs/calibration.md)")
     p.add_argument("--force", action="store_true",
                    help="overwrite an existing --out (and --json) file")
     add_loader_arguments(p)
@@ -101,24 +106,10 @@ def load_sentences(paths: Sequence[str], layout: Layout, **kw: Any) -> list[Any]
     """Load sentence recordings from files and/or folders, in a stable order."""
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import load_session
+    from facestream.service.commands.calibrate_stream import sentence_groups
 
-    missing = [p for p in paths if not Path(p).exists()]
-    if missing:
-        raise CommandError(f"no such file or folder: {', '.join(missing)}")
-    folders = [p for p in paths if Path(p).is_dir()]
-    if len(paths) == 1:
-        recs = list(load_session(paths[0], layout, **kw))
-    elif not folders:
-        recs = list(load_session([Path(p) for p in paths], layout, **kw))
-    else:
-        # Several folders (or a mix): each folder's sentences in its own sorted order.
-        recs = []
-        files = [Path(p) for p in paths if not Path(p).is_dir()]
-        for p in paths:
-            if Path(p).is_dir():
-                recs.extend(load_session(p, layout, **kw))
-        if files:
-            recs.extend(load_session(files, layout, **kw))
+    # Each folder is a session (its own loader decisions); loose files are one more.
+    recs = [r for group in sentence_groups(paths) for r in load_session(group, layout, **kw)]
     if not recs:
         raise CommandError(f"no sentence files found in {', '.join(paths)}")
     return recs
@@ -197,10 +188,22 @@ def run(args: argparse.Namespace) -> int:
     for opt, text in (("--train", args.train_range), ("--heldout", args.heldout_range)):
         if text is not None and not text.strip():
             raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
-    recs = load_sentences(args.train, layout, **opts.load_kwargs())
-    train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range, args.heldout_range)
-    rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
-    aligned = sum(1 for r in recs if r.report.head_markers)
+    if args.stream:
+        from facestream.service.commands.calibrate_stream import stream_training
+
+        st = stream_training(args.train, opts, args.train_range, args.heldout_range)
+        train: Any = st.train
+        heldout: Any = st.heldout
+        tr_nums, ho_nums, rest = st.train_numbers, st.heldout_numbers, st.rest_positions_mm
+        train_items, heldout_items = st.train_files, st.heldout_files
+        aligned, n_files = st.head_aligned_files, len(train_items) + len(heldout_items)
+    else:
+        recs = load_sentences(args.train, layout, **opts.load_kwargs())
+        train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range,
+                                                            args.heldout_range)
+        rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
+        train_items, heldout_items = train, heldout
+        aligned, n_files = sum(1 for r in recs if r.report.head_markers), len(recs)
     params: dict[str, Any] = {}
     if args.method == "srrqr":
         params["f"] = args.srrqr_f
@@ -238,8 +241,8 @@ def run(args: argparse.Namespace) -> int:
         "facestream_version": str(facestream.__version__),
         "train_sentences": list(tr_nums),
         "heldout_sentences": list(ho_nums),
-        "train_files": file_provenance(train),
-        "heldout_files": file_provenance(heldout),
+        "train_files": file_provenance(train_items),
+        "heldout_files": file_provenance(heldout_items),
         "method_params": {k: v for k, v in params.items() if k != "constraints"}
                          | ({"constraints": cons.as_dict(layout.ids)} if cons is not None else {}),
         "k_rule": str(rule),
@@ -250,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
             "label_map": args.label_map, "max_gap_ms": opts.max_gap_ms,
             "resample": opts.resample, "head_markers": list(heads),
             "head_alignment": opts.head_alignment,
-            "head_aligned_files": aligned, "files": len(recs),
+            "head_aligned_files": aligned, "files": n_files, "streamed": bool(args.stream),
         },
         "command": " ".join(["facestream", "calibrate", *sys.argv[2:]]) if sys.argv else "",
     }
@@ -295,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
         print("head alignment: off")
     else:
         print(f"head alignment on {','.join(heads)} ({opts.head_alignment}): "
-              f"{aligned} of {len(recs)} files aligned")
+              f"{aligned} of {n_files} files aligned")
     return 0
 
 

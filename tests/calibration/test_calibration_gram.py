@@ -153,3 +153,66 @@ def test_the_factor_names_the_first_non_finite_row() -> None:
     for algorithm in ("auto", "tsqr"):
         with pytest.raises(SelectionError, match="row 37"):
             triangular_factor(a, block_rows=8, algorithm=algorithm)
+
+
+# ------------------------------------------------------------------ the streamed session
+
+
+def test_a_streamed_session_equals_the_in_memory_path(session: list[Path]) -> None:
+    from facestream.calibration.gram_session import stream_session
+
+    recs = [load_recording(p, LAYOUT, **LOAD) for p in session]  # type: ignore[arg-type]
+    rest = estimate_rest_pose(recs[:6])
+    s = stream_session(session[:6], session[6:], LAYOUT, load_kwargs=LOAD, max_workers=2)
+    np.testing.assert_array_equal(s.rest_positions_mm, rest)
+    for got, part in ((s.train, recs[:6]), (s.heldout, recs[6:])):
+        dm = build_displacement_matrix(part, rest)
+        assert got is not None
+        assert _rel(got.gram_mm2, dm.matrix_mm.T @ dm.matrix_mm) <= 1e-9
+        assert got.sentence_names == dm.sentence_names
+        assert got.frames_per_sentence == dm.frames_per_sentence
+    assert [f.path for f in s.train_files] == session[:6]
+    assert s.rest_files == tuple(p.stem for p in session[:6])
+    assert s.realigned_files == 0
+
+
+def test_the_streamed_rest_pose_reads_a_bounded_sample_of_files(session: list[Path]) -> None:
+    from facestream.calibration.gram_session import rest_sample, stream_session
+
+    picks = rest_sample(len(session), 3)
+    assert picks == [0, 4, 7]  # spread evenly, first and last included
+    s = stream_session(session, [], LAYOUT, load_kwargs=LOAD, rest_files=3, max_workers=2)
+    recs = [load_recording(session[i], LAYOUT, **LOAD) for i in picks]  # type: ignore[arg-type]
+    np.testing.assert_array_equal(s.rest_positions_mm, estimate_rest_pose(recs))
+    assert s.rest_files == tuple(session[i].stem for i in picks)
+    assert s.heldout is None and s.train.n_frames_used > 0
+
+
+def test_heads_come_back_only_for_the_rest_files(session: list[Path]) -> None:
+    loads = list(stream_sentences(session[:4], LAYOUT, load_kwargs=LOAD, rest_from={1},
+                                  max_workers=2))
+    assert [s.head.n_frames for s in loads].count(0) == 3
+    assert loads[1].head.n_frames == 30  # the first 250 ms at 120 Hz
+
+
+def test_a_streamed_session_keeps_the_sessions_alignment_decision(tmp_path: Path) -> None:
+    # Recorded files move their heads (they need alignment), ideal files do not: the
+    # session's rule aligns every file once any needs it.
+    from facestream.calibration.gram_session import stream_session
+
+    write_sessions(tmp_path / "rec", seed=3, sessions=("a",), n_sentences=2, recorded=True)
+    write_sessions(tmp_path / "ideal", seed=3, sessions=("a",), n_sentences=2)
+    files = [*sentence_files(tmp_path / "rec" / "a"), *sentence_files(tmp_path / "ideal" / "a")]
+    kw = LOAD | {"head_marker_names": ["FH_R", "FH_C", "FH_L", "NBR"], "head_alignment": "auto"}
+    per_file = [load_recording(p, LAYOUT, **kw) for p in files]  # type: ignore[arg-type]
+    assert [bool(r.report.head_markers) for r in per_file] == [True, True, False, False]
+    s = stream_session(files, [], LAYOUT, load_kwargs=kw, max_workers=2)
+    assert s.realigned_files == 2
+    assert all(f.head_aligned for f in s.train_files)
+    always = kw | {"head_alignment": "always"}
+    recs = per_file[:2] + [load_recording(p, LAYOUT, **always) for p in files[2:]]  # type: ignore[arg-type]
+    rest = estimate_rest_pose(recs)
+    np.testing.assert_array_equal(s.rest_positions_mm, rest)
+    dm = build_displacement_matrix(recs, rest)
+    assert _rel(s.train.gram_mm2, dm.matrix_mm.T @ dm.matrix_mm) <= 1e-9
+    assert s.train.sentence_names == dm.sentence_names
