@@ -33,6 +33,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -150,12 +151,10 @@ class NatNetFrame:
         Motive's timestamp, seconds.
     marker_sets : tuple of (str, ndarray of shape (n, 3))
         Each marker set's name and positions, mm (float64).
-    labeled_ids : ndarray, shape (m,), int32
-        ``model_id << 16 | marker_id``.
-    labeled_mm : ndarray, shape (m, 3), float64
-        Labelled marker positions, mm; NaN where the marker is occluded.
-    occluded : ndarray, shape (m,), bool
-        Bit 0 of each labelled marker's params.
+    labeled : ndarray, shape (m,), ``LABELED_MARKER_DTYPE``
+        The labelled markers as on the wire (read-only; metres); the
+        properties below convert them on first use, so that a reader of the
+        marker sets does not pay for them.
     tracked_models_changed : bool
         Bit 1 of the suffix params: the model definition changed; ask for it again.
     recording : bool
@@ -165,11 +164,28 @@ class NatNetFrame:
     frame_number: int
     timestamp_s: float
     marker_sets: tuple[tuple[str, NDArray[np.float64]], ...]
-    labeled_ids: NDArray[np.int32] = field(repr=False)
-    labeled_mm: NDArray[np.float64] = field(repr=False)
-    occluded: NDArray[np.bool_] = field(repr=False)
+    labeled: NDArray[np.void] = field(repr=False)
     tracked_models_changed: bool = False
     recording: bool = False
+
+    @cached_property
+    def labeled_ids(self) -> NDArray[np.int32]:
+        """``model_id << 16 | marker_id``, shape (m,)."""
+        return self.labeled["id"].astype(np.int32)
+
+    @cached_property
+    def occluded(self) -> NDArray[np.bool_]:
+        """Bit 0 of each labelled marker's params, shape (m,)."""
+        flags: NDArray[np.bool_] = (self.labeled["params"] & OCCLUDED) != 0
+        return flags
+
+    @cached_property
+    def labeled_mm(self) -> NDArray[np.float64]:
+        """Labelled marker positions, mm, shape (m, 3); NaN where the marker is occluded."""
+        xyz = self.labeled["xyz"].astype(np.float64)
+        xyz *= MM_PER_M
+        xyz[self.occluded] = np.nan
+        return xyz
 
 
 class _Reader:
@@ -422,17 +438,12 @@ def decode_frame(payload: bytes, version: tuple[int, int]) -> NatNetFrame:
             r.take(_RIGID_BODY_SIZE * r.count("skeleton rigid body"))
     n_labeled, _ = r.section("labeled marker", sized)
     start = r.take(LABELED_MARKER_DTYPE.itemsize * n_labeled)
-    rec = np.frombuffer(payload, dtype=LABELED_MARKER_DTYPE, count=n_labeled, offset=start)
-    occluded = (rec["params"] & OCCLUDED) != 0
-    labeled = rec["xyz"].astype(np.float64)
-    labeled *= MM_PER_M
-    labeled[occluded] = np.nan
+    labeled = np.frombuffer(payload, dtype=LABELED_MARKER_DTYPE, count=n_labeled, offset=start)
     _skip_channels(r, "force plate", sized)
     _skip_channels(r, "device", sized)
     suffix = _SUFFIX_41 if sized else _SUFFIX_3
     _, _, timestamp_s, _, _, _, params = suffix.unpack_from(payload, r.take(suffix.size))
-    return NatNetFrame(frame_number, float(timestamp_s), tuple(sets),
-                       rec["id"].astype(np.int32), labeled, occluded,
+    return NatNetFrame(frame_number, float(timestamp_s), tuple(sets), labeled,
                        bool(params & MODELS_CHANGED), bool(params & RECORDING))
 
 

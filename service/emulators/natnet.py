@@ -177,7 +177,7 @@ class NatNetEmulator:
         if self._transport is None or not self.clients:
             return False
         frame = positions_mm.astype(np.float64)
-        missing = np.isnan(frame).any(axis=1)
+        missing = np.asarray(np.isnan(frame).any(axis=1), dtype=np.bool_)
         # An occluded labelled marker: the bit set, the position zeros.
         positions = np.where(missing[:, None], 0.0, frame).tolist()
         labeled = [
