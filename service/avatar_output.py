@@ -103,6 +103,26 @@ def load_rig_for_model(path: str | None, model: RegionModelFile) -> Rig:
     return rig
 
 
+def _angle_forms() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(16, 5) and (5,): R02, R10, R22, R11, -R12 of R(q) as ``vec(q q^T) @ forms + constants``."""
+    w, x, y, z = range(4)
+    forms = np.zeros((4, 4, 5))
+    # R02 = 2(xz + wy), R10 = 2(xy + wz), -R12 = 2(wx - yz): each product split over its
+    # two symmetric entries of q q^T.
+    for col, terms in ((0, ((x, z, 1), (w, y, 1))), (1, ((x, y, 1), (w, z, 1))),
+                       (4, ((w, x, 1), (y, z, -1)))):
+        for i, j, sign in terms:
+            forms[i, j, col] += sign
+            forms[j, i, col] += sign
+    # R22 = 1 - 2(x^2 + y^2), R11 = 1 - 2(x^2 + z^2).
+    forms[x, x, 2] = forms[y, y, 2] = -2.0
+    forms[x, x, 3] = forms[z, z, 3] = -2.0
+    return forms.reshape(16, 5), np.array([0.0, 0.0, 1.0, 1.0, 0.0])
+
+
+_ANGLE_FORMS, _ANGLE_CONSTANTS = _angle_forms()
+
+
 class HeadReference:
     """Head poses relative to the first frame that had one.
 
@@ -129,23 +149,30 @@ class HeadReference:
         R_z(roll) about the head's axes (x subject's left, y up, z forward).
         """
         n = len(poses)
-        pose_out = np.zeros((n, 7))
-        pose_out[:, 3] = 1.0
-        angles = np.zeros((n, 3))
         rows = np.flatnonzero(valid)
         if rows.size == 0:
-            return pose_out, angles
+            pose_out = np.zeros((n, 7))
+            pose_out[:, 3] = 1.0
+            return pose_out, np.zeros((n, 3))
         if self._left is None:
             self._set_reference(poses[rows[0]])
         assert self._left is not None
-        q = poses[rows, 3:] @ self._left
-        pose_out[rows, 3:] = q
-        pose_out[rows, :3] = (poses[rows, :3] - self._origin_mm) @ self._rotation
-        w, x, y, z = q.T
-        # The entries of R(q) that R = R_y(yaw) R_x(pitch) R_z(roll) pins down.
-        angles[rows, 0] = np.arctan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))
-        angles[rows, 1] = np.arcsin(np.clip(2.0 * (w * x - y * z), -1.0, 1.0))
-        angles[rows, 2] = np.arctan2(2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z))
+        if rows.size < n:  # the valid rows, mapped alone; the rest are identity, 0 angles
+            pose_out = np.zeros((n, 7))
+            pose_out[:, 3] = 1.0
+            angles = np.zeros((n, 3))
+            pose_out[rows], angles[rows] = self.relative(poses[rows], np.ones(rows.size, bool))
+            return pose_out, angles
+        pose_out = np.empty((n, 7))
+        q = np.matmul(poses[:, 3:], self._left, out=pose_out[:, 3:])
+        np.matmul(poses[:, :3] - self._origin_mm, self._rotation, out=pose_out[:, :3])
+        # The entries of R(q) that R = R_y(yaw) R_x(pitch) R_z(roll) pins down are
+        # quadratic forms of q: one product of the outer products q q^T with a
+        # constant (16, 5) matrix gives R02, R10, R22, R11 and -R12 of every row.
+        e = (q[:, :, None] * q[:, None, :]).reshape(n, 16) @ _ANGLE_FORMS + _ANGLE_CONSTANTS
+        angles = np.empty((n, 3))
+        np.arctan2(e[:, 0:2], e[:, 2:4], out=angles[:, 0::2])  # yaw, roll
+        np.arcsin(np.minimum(np.maximum(e[:, 4], -1.0), 1.0), out=angles[:, 1])  # pitch
         return pose_out, angles
 
     def _set_reference(self, pose: NDArray[np.float64]) -> None:
