@@ -216,7 +216,8 @@ async def test_emulate_command_streams_to_the_real_client():
             got: list = []
             await conn.stream_frames(
                 components=["3d"],
-                on_packet=lambda p: got.append((p.framenumber, np.array(p.get_3d_markers()[1]))),
+                on_packet=lambda p: got.append(
+                    (p.framenumber, np.array(p.get_3d_markers()[1]), p.timestamp)),
             )
             rc = await proc.wait()  # 327 frames at 4x, then one second
             stderr = (await proc.stderr.read()).decode()
@@ -225,8 +226,10 @@ async def test_emulate_command_streams_to_the_real_client():
             proc.kill()
             await proc.wait()
     assert rc == 0 and "end of take: 327 frames sent" in stderr
-    assert [n for n, _ in got] == list(range(1, 328))
-    assert all(np.all(np.isnan(xyz[column])) for _, xyz in got)
+    assert [n for n, _, _ in got] == list(range(1, 328))
+    assert all(np.all(np.isnan(xyz[column])) for _, xyz, _ in got)
+    assert [t for _, _, t in got] == [round((n - 1) * 1e6 / 120) for n, _, _ in got]
+    assert tuple(labels) == frames_of_session(synthetic_sentence_b()).labels
 
 
 @pytest.mark.asyncio
