@@ -9,11 +9,14 @@ Two figures, each beside its baseline in the same run:
    itself is timed three ways: numpy's ``A.T @ A`` on one buffer (numpy hands
    that to BLAS dsyrk, one triangle), ``scipy.linalg.blas.dsyrk``, and a
    dgemm on two buffers (both triangles).
-2. The streaming calibrate (:mod:`facestream.calibration.gram`) on a corpus
-   of synthetic sentence files generated in a temporary folder (default
-   1,000 files, about 350k frames): peak memory of the process (traced numpy
-   allocations and ru_maxrss) and of the worker processes, at a tenth of the
-   corpus and at all of it, beside the size A itself would have.
+2. The streaming calibrate (:mod:`facestream.calibration.gram_session`, what
+   ``calibrate --stream`` runs) on a corpus of synthetic sentence files
+   generated in a temporary folder (default 1,000 files, about 350k
+   frames): peak memory of the process (traced numpy allocations and
+   ru_maxrss) and of the worker processes, at a tenth of the corpus and at
+   all of it, beside the in-memory path on the tenth and the size A itself
+   would have; then ``facestream calibrate --stream`` itself on all files,
+   its own peak RSS and its workers'.
 
 Run: ``.venv/bin/python benchmarks/selection_bench_scale.py [--files N] [--rows R,R,R]``.
 Prints figures; no pass/fail. The corpus is deleted afterwards.
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -103,7 +107,7 @@ def _rss_mb(who: int) -> float:
     return resource.getrusage(who).ru_maxrss / 1024
 
 
-def _workers_peak_mb() -> float:
+def _workers_peak_mb(exclude: int = 0) -> float:
     """Largest VmHWM (peak RSS) among this process's descendants (the pool's workers).
 
     They are children of the forkserver, not of this process, so
@@ -127,38 +131,71 @@ def _workers_peak_mb() -> float:
         p, seen = parent.get(pid, 0), 0
         while p and p != me and seen < 64:
             p, seen = parent.get(p, 0), seen + 1
-        if p == me and pid != me:
+        if p == me and pid not in (me, exclude):
             best = max(best, hwm.get(pid, 0.0))
     return best
 
 
 def _stream_fit(files: Sequence[Path]) -> tuple[float, int, int, float, Any]:
-    """Streaming calibrate: stream, rest pose, fit.
+    """Streaming calibrate, as ``calibrate --stream`` runs it: stream_session, then fit.
 
     Returns seconds, traced peak bytes, frames, the workers' peak RSS (MB), the estimator.
     """
-    from facestream.calibration.gram import MomentSum, stream_sentences
+    import threading
+
+    from facestream.calibration.gram_session import stream_session
     from facestream.calibration.layout import default_layout
-    from facestream.calibration.recordings import estimate_rest_pose
     from facestream.calibration.regions import KinematicRegions
 
     layout = default_layout()
+    peak_workers = [0.0]
+    done = threading.Event()
+
+    def watch() -> None:  # the workers' peak RSS, sampled while they run
+        while not done.wait(0.5):
+            peak_workers[0] = max(peak_workers[0], _workers_peak_mb())
+
+    watcher = threading.Thread(target=watch, daemon=True)
     tracemalloc.start()
     t0 = time.perf_counter()
-    acc = MomentSum(layout.n_markers)
-    heads = []
-    workers_mb = 0.0
-    for i, s in enumerate(stream_sentences(files, layout, load_kwargs=LOAD)):
-        acc.add(s.moments)
-        heads.append(s.head)
-        if i % 50 == 0 or i == len(files) - 1:
-            workers_mb = max(workers_mb, _workers_peak_mb())
-    rest = estimate_rest_pose(heads)
-    est = KinematicRegions(k=10).fit(acc.gram(rest), rest_positions_mm=rest, marker_ids=layout.ids)
+    watcher.start()
+    s = stream_session(files, [], layout, load_kwargs=LOAD)
+    done.set()
+    watcher.join()
+    est = KinematicRegions(k=10).fit(
+        s.train, rest_positions_mm=s.rest_positions_mm, marker_ids=layout.ids
+    )
     elapsed = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    return elapsed, peak, acc.n_frames_used, workers_mb, est
+    return elapsed, peak, s.train.n_frames_used, peak_workers[0], est
+
+
+def _command_stream(folder: Path, n_files: int) -> tuple[float, float, float]:
+    """``facestream calibrate --stream`` on all files, a fresh process.
+
+    Returns seconds, its own peak RSS (MB, from wait4) and the largest peak RSS
+    among its descendants (MB: the forkserver and the workers, sampled from /proc).
+    """
+    exe = Path(sys.executable).with_name("facestream")
+    with tempfile.TemporaryDirectory(prefix="facestream_model_") as out:
+        cmd = [str(exe), "calibrate", str(folder), "--stream", "--train", f"1-{n_files}",
+               "--heldout", "none", "--k", "10", "--mesh", "none", "--quiet", "--gap-fill",
+               "spline", "--out", str(Path(out) / "m.npz")]
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+        workers = 0.0
+        while True:  # wait4, not poll(): its rusage is the command's own peak RSS
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            workers = max(workers, _workers_peak_mb(exclude=proc.pid))
+            time.sleep(0.5)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        elapsed = time.perf_counter() - t0
+    if proc.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
+    return elapsed, usage.ru_maxrss / 1024, workers
 
 
 def _in_memory_fit(files: Sequence[Path]) -> tuple[float, int, Any]:
@@ -228,8 +265,14 @@ def streaming_memory(n_files: int = 1000) -> None:
         print(
             f"  this process's peak RSS (ru_maxrss) {_rss_mb(resource.RUSAGE_SELF):.0f} MB, "
             "including the CPQR runs above; traced peak = numpy/Python allocations of the "
-            "calibrate: one window of results plus the rest-pose frames (first 250 ms of "
-            "each file, kept for the median)"
+            "calibrate: one window of results plus the opening frames of at most 64 files "
+            "(the rest pose's sample), whatever the corpus size"
+        )
+        t_cmd, own_mb, desc_mb = _command_stream(Path(tmp) / "corpus", len(files))
+        print(
+            f"  facestream calibrate --stream on all {len(files)} files (a fresh process): "
+            f"{t_cmd:.1f} s, its peak RSS {own_mb:.0f} MB (interpreter and imports included), "
+            f"largest worker peak RSS {desc_mb:.0f} MB; A would be {rows[-1][5]:.0f} MB"
         )
 
 
