@@ -304,6 +304,14 @@ class AvatarOutput:
         """The (N, S) weights of a batch; held and head-lost frames repeat the last weights."""
         n = batch.count
         untracked = (batch.flags[:n] & UNTRACKED_FLAGS) != 0
+        if not untracked.any():  # the usual batch: every frame solved, no row picking
+            out = self.rig.solve_displacements(
+                batch.positions_mm[:n] - self.rest_mm,
+                smoothing_mm2=self.smoothing_mm2,
+                previous=self._last_weights,
+            )
+            self._last_weights = out[-1].copy()
+            return out
         out = np.empty((n, self.rig.n_shapes))
         live = np.flatnonzero(~untracked)
         if len(live):
