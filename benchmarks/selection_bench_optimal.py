@@ -11,13 +11,14 @@ Printed by ``benchmarks/selection_bench.py`` (or run alone:
    upper bound where the σ_k search did not close).
 2. The wall time of ``facestream compare`` against the straightforward
    script ``benchmarks/compare_baseline.py`` doing the same selections, both
-   as fresh processes in the same run (target <= 1.2x): the heuristics
+   as fresh processes in the same run, interleaved (target <= 1.2x): the heuristics
    alone (compare also decides up front not to run the exhaustive search),
    and with the certified selector at a short budget.
 """
 
 from __future__ import annotations
 
+import statistics
 import subprocess
 import sys
 import time
@@ -89,7 +90,9 @@ def _wall(cmd: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def command_figures(session_a: Path, session_b: Path, budget_s: float = 5.0) -> None:
+def command_figures(
+    session_a: Path, session_b: Path, budget_s: float = 5.0, repeat: int = 3
+) -> None:
     exe = str(Path(sys.executable).with_name("facestream"))
     py = sys.executable
     base = str(Path(__file__).with_name("compare_baseline.py"))
@@ -135,16 +138,27 @@ def command_figures(session_a: Path, session_b: Path, budget_s: float = 5.0) -> 
                 ",".join((*HEURISTICS, "optimal")),
             ],
         ),
+        (
+            "heuristics, compare's default --bootstrap 200",
+            [exe, "compare", str(session_a), str(session_b), "--quiet", "--methods",
+             ",".join((*HEURISTICS, "exhaustive"))],
+            [py, base, str(session_a), str(session_b), "--methods", ",".join(HEURISTICS)],
+        ),
     ]
     print(
         "whole command: facestream compare against benchmarks/compare_baseline.py "
-        "(fresh processes, best of 2)"
+        f"(fresh processes, interleaved, median of {repeat})"
     )
     print(f"  {'':<44}{'compare s':>10}{'baseline s':>11}{'ratio':>8}")
     for label, cmd, ref in rows:
-        t_cmd = min(_wall(cmd) for _ in range(2))
-        t_ref = min(_wall(ref) for _ in range(2))
-        print(f"  {label:<44}{t_cmd:>10.2f}{t_ref:>11.2f}{t_cmd / t_ref:>7.2f}x   (target <= 1.2x)")
+        t_cmd: list[float] = []
+        t_ref: list[float] = []
+        for _ in range(repeat):  # interleaved: a change in the machine's load hits both
+            t_ref.append(_wall(ref))
+            t_cmd.append(_wall(cmd))
+        mc, mr = statistics.median(t_cmd), statistics.median(t_ref)
+        note = "(target <= 1.2x)" if "bootstrap" not in label else "(the baseline has no bootstrap)"
+        print(f"  {label:<44}{mc:>10.2f}{mr:>11.2f}{mc / mr:>7.2f}x   {note}")
 
 
 def main() -> int:
