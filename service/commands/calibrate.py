@@ -292,6 +292,8 @@ def run(args: argparse.Namespace) -> int:
         atomic_write_bytes(args.json_path,
                            (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
     print_summary(est, layout, model.model_id, out)
+    if args.method == "optimal":
+        print_certificate(est.selection_.details, layout)
     if rule.kind == "gap":
         note_gap(est.r_diag_, est.k_)
     if opts.head_alignment == "off":
@@ -313,6 +315,22 @@ def build_mesh(spec: str, layout: Layout, rest: Any, indices: Any, coefficients:
         return mesh_for_model(spec, layout, rest, list(indices), coefficients)
     except (ValueError, OSError) as exc:
         raise CommandError(f"--mesh {spec}: {exc}") from None
+
+
+def print_certificate(d: dict[str, Any], layout: Layout) -> None:
+    """The optimal method's certificate (or certified gap) and its n best subsets."""
+    what = "residual" if d["objective"] == "residual" else "sigma_k"
+    if d["certified"]:
+        state = "certified optimal"
+    else:
+        state = f"not certified: gap {100 * d['gap']:.2f} % ({d.get('reason', '')})"
+    print(f"optimal ({what}): best {d['optimum']:.2f} mm, bound {d['bound']:.2f} mm, {state}, "
+          f"{d['time_s']:.1f} s")
+    if len(d["nbest"]) > 1:
+        print(f"the {len(d['nbest'])} best subsets (layout ids, {what} mm):")
+        for x in d["nbest"]:
+            ids = " ".join(f"{layout.ids[i]:>3}" for i in sorted(x["indices"]))
+            print(f"  {ids}   {x['value']:.2f}")
 
 
 #: Below this |r_kk| / |r_k+1,k+1| the gap rule's answer is reported as weak.

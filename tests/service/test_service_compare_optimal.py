@@ -91,6 +91,10 @@ def test_calibrate_optimal_writes_its_certificate(sessions, tmp_path, capsys):
     assert sorted(d["nbest"][0]["indices"]) == sorted(
         default_layout().index_of_id(i) for i in rep["selected_ids"])
     assert rep["provenance"]["method_params"]["objective"] == "residual"
+    out = capsys.readouterr().out
+    assert "certified optimal" in out and "the 2 best subsets" in out
+    best_ids = " ".join(f"{i:>3}" for i in sorted(rep["selected_ids"]))
+    assert best_ids in out
 
 
 def test_calibrate_refuses_what_it_cannot_do(sessions, tmp_path, capsys):
