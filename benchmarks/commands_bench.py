@@ -9,7 +9,11 @@ imports included):
   SESSION`` (load, scipy's pivoted QR on A, least-squares coefficients,
   held-out RMS). Target: calibrate <= 1.2x the baseline. The two must select
   the same markers with the same held-out RMS; the bench says whether they do.
-* ``facestream calibrate --mesh none``, to show what the mesh costs.
+* ``facestream calibrate --mesh none``, to show what the mesh costs, and
+  ``facestream calibrate --stream`` (files reduced to AᵀA in worker processes).
+* ``facestream compare SESSION SESSION_b`` against ``benchmarks/compare_baseline.py``
+  (the same selections as a plain script), when the session's sibling ``b``
+  exists. Target: compare <= 1.2x the baseline.
 
 The runs are interleaved (baseline, command, baseline, ...) so that a change
 in the machine's load hits both; medians are printed, with the spread.
@@ -52,6 +56,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="whole commands beside their baselines")
     p.add_argument("session", nargs="?", default="data/synth/a", help="session folder")
     p.add_argument("--repeat", type=int, default=3, help="runs of each command")
+    p.add_argument("--no-compare", dest="compare", action="store_false",
+                   help="leave out facestream compare (timed beside compare_baseline.py)")
     args = p.parse_args(argv)
     session = Path(args.session)
     if not session.is_dir():
@@ -70,8 +76,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             str(tmp / "m.npz"),
             "--json",
             str(tmp / "c.json"),
+            "--force",  # every run after the first overwrites the model
         ]
         no_mesh = [*calibrate, "--mesh", "none"]
+        c_json = str(tmp / "c.json")
+        streamed = [str(tmp / "s.json") if x == c_json else x for x in calibrate] + ["--stream"]
         baseline = [
             sys.executable,
             str(HERE / "calibrate_baseline.py"),
@@ -85,11 +94,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         t_base: list[float] = []
         t_cal: list[float] = []
         t_nomesh: list[float] = []
+        t_stream: list[float] = []
         for _ in range(args.repeat):
             t_base.append(_wall(baseline))
             t_cal.append(_wall(calibrate))
             t_nomesh.append(_wall(no_mesh))
+            t_stream.append(_wall(streamed))
         rep = json.loads((tmp / "c.json").read_text())
+        srep = json.loads((tmp / "s.json").read_text())
         base = json.loads((tmp / "b.json").read_text())
     ref = statistics.median(t_base)
     print(f"whole commands, {args.repeat} runs each, interleaved, session {session}")
@@ -98,6 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(_line("calibrate_baseline.py (s)", t_base))
     print(_line("facestream calibrate --k 10 (s)", t_cal, ref, "target <= 1.2x"))
     print(_line("facestream calibrate --k 10 --mesh none (s)", t_nomesh, ref))
+    print(_line("facestream calibrate --k 10 --stream (s)", t_stream, ref, "target <= 1.2x"))
     same_sel = rep["selected_ids"] == base["selected_ids"]
     d_rms = abs(rep["heldout_rms_mm"] - base["heldout_rms_mm"])
     print(
@@ -105,6 +118,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{rep['heldout_rms_mm']:.6f} mm against {base['heldout_rms_mm']:.6f} mm "
         f"(difference {d_rms:.1e} mm)"
     )
+    print(
+        f"--stream: selected {srep['selected_ids']}, held-out RMS {srep['heldout_rms_mm']:.6f} mm "
+        "(each file aligned and gap-filled on its own)"
+    )
+    b = session.with_name("b")
+    if b.is_dir() and args.compare:
+        # compare beside benchmarks/compare_baseline.py, interleaved (selection_bench_optimal).
+        from selection_bench_optimal import command_figures
+
+        print()
+        command_figures(session, b, repeat=args.repeat)
     return 0
 
 
