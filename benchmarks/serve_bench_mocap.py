@@ -218,18 +218,22 @@ def mocap_part(model: Any, seconds: float, rounds: int) -> dict[str, dict[str, f
             "server_p50": statistics.median(p for p, _ in server[device]),
             "server_p99": statistics.median(p for _, p in server[device]),
         }
-    base = result["udp"]
     print("pooled over the rounds (server: median of the rounds), ms:")
     for device in SOURCES:
         v = result[device]
         print(f"   {device:6s}: wire p50 {v['wire_p50']:.3f}  p99 {v['wire_p99']:.3f}  max "
               f"{v['wire_max']:.3f};  server p50 {v['server_p50']:.3f}  p99 {v['server_p99']:.3f}")
+    # Paired by round (the three sources ran back to back): the median over the
+    # rounds of each round's p50 difference, robust to one disturbed round.
     for device in SOURCES[1:]:
-        v = result[device]
-        d50, d99 = v["wire_p50"] - base["wire_p50"], v["wire_p99"] - base["wire_p99"]
-        s50 = v["server_p50"] - base["server_p50"]
-        print(f"   {device} - udp: wire p50 {d50:+.3f} ms, p99 {d99:+.3f} ms; server p50 "
-              f"{s50:+.3f} ms  (target: p50 at most {TARGET_MS} ms above udp's: "
+        d50 = statistics.median(_pct(w, 50) - _pct(b, 50)
+                                for w, b in zip(wire[device], wire["udp"], strict=True))
+        s50 = statistics.median(p - b for (p, _), (b, _) in zip(server[device], server["udp"],
+                                                                 strict=True))
+        result[device]["wire_p50_minus_udp"] = d50
+        result[device]["server_p50_minus_udp"] = s50
+        print(f"   {device} - udp, median of the rounds' p50 differences: wire {d50:+.3f} ms, "
+              f"server {s50:+.3f} ms  (target: at most {TARGET_MS} ms above udp's: "
               f"{'met' if d50 <= TARGET_MS else 'NOT met'} on the wire, "
               f"{'met' if s50 <= TARGET_MS else 'NOT met'} in the server)")
     return result
