@@ -88,8 +88,9 @@ def run_part(model, log: Path, workdir: Path, seconds: float) -> dict[str, float
             cpu_us[label.strip()] = cpu_s / max(s.frames_out, 1) * 1e6
             print(
                 f"   {label}: {s.latency_p50_ms:.3f} / {s.latency_p99_ms:.3f} / "
-                f"{s.latency_max_ms:.3f}; CPU {cpu_us[label.strip()]:.0f} us/frame; frames out "
-                f"{s.frames_out}, datagrams received: OSC {got_osc}, VMC {got_vmc}"
+                f"{s.latency_max_ms:.3f}; CPU {cpu_us[label.strip()]:.0f} us/frame (with the "
+                f"replay's spin-wait); frames out {s.frames_out}, datagrams received: "
+                f"OSC {got_osc}, VMC {got_vmc}"
             )
         base, with_vmc, vmc_only = p99.values()
         cpu_base, cpu_vmc, _ = cpu_us.values()
