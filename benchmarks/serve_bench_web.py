@@ -15,9 +15,12 @@ in another process), each played in this run three ways:
 
 The clients live in one process per kind, started once; in each run they
 are told the console's port once it listens and connect, and the server
-starts its source only once both are connected (the seconds a page needs to load three.js do
-not count). Throughput is the frames out over the time from that start to
-the end of the run. The throughput runs are interleaved rounds; their
+starts its source only once both are connected (the seconds a page needs
+to load three.js do not count). Throughput is the frames out over the time from that start to
+the end of the run, by the wall clock (what the operator gets, the browsers'
+drawing included where they share the cores) and by the CPU time of the
+server's process (its own cost of ``--web``: steady on a machine that other
+work keeps busy). The throughput runs are interleaved rounds; their
 medians are compared.
 
 Targets (issue 16): OSC latency p99 with the console open < 2 ms;
@@ -179,6 +182,7 @@ def browser_missing() -> str | None:
 @dataclass(frozen=True)
 class Run:
     seconds: float  # from the sources' start (the clients connected) to the end
+    cpu_s: float  # CPU time of the server's process (all its threads) in that time
     p50_ms: float
     p99_ms: float
     max_ms: float
@@ -189,12 +193,18 @@ class Run:
     def rate(self) -> float:
         return self.frames_out / self.seconds
 
+    @property
+    def cpu_rate(self) -> float:
+        """Frames per CPU second of the server: its own cost, whatever else the cores run."""
+        return self.frames_out / self.cpu_s
+
 
 class _ConsoleFirst(StreamServer):
     """The server of these runs: its sources start once the console's clients are connected."""
 
     clients: Clients | None = None
     sources_started_s = math.nan
+    sources_started_cpu_s = math.nan
 
     async def start_sinks(self) -> None:
         await super().start_sinks()
@@ -206,6 +216,7 @@ class _ConsoleFirst(StreamServer):
                     raise RuntimeError(f"the {self.clients.kind} clients did not connect")
                 await asyncio.sleep(0.01)
         self.sources_started_s = time.perf_counter()
+        self.sources_started_cpu_s = time.process_time()
 
 
 def run(
@@ -233,9 +244,11 @@ def run(
     server.clients = clients
     summary = asyncio.run(server.run(install_signals=False))
     seconds = time.perf_counter() - server.sources_started_s
+    cpu_s = time.process_time() - server.sources_started_cpu_s
     counts = clients.close_run() if clients is not None else None
     return Run(
         seconds=seconds,
+        cpu_s=cpu_s,
         p50_ms=summary.latency_p50_ms,
         p99_ms=summary.latency_p99_ms,
         max_ms=summary.latency_max_ms,
@@ -313,16 +326,21 @@ def web_part(
                 )
                 rx.take_count(0.2)
                 out["throughput"].setdefault(labels[kind], []).append(r)
-        base_rate = statistics.median(r.rate for r in out["throughput"][labels[None]])
-        for label, runs in out["throughput"].items():
-            rates = [r.rate for r in runs]
-            change = 100 * (statistics.median(rates) / base_rate - 1)
-            shown = f"; per client {runs[-1].counts}" if runs[-1].counts else ""
-            print(
-                f"    {label:>28}: median {statistics.median(rates):7.0f}  best {max(rates):7.0f} "
-                f"frames/s ({change:+.1f} % of the baseline's median; target no worse than "
-                f"-10 %){shown}"
-            )
+        base_runs = out["throughput"][labels[None]]
+        for what, of in (("wall clock", "rate"), ("server's CPU time", "cpu_rate")):
+            base_rate = statistics.median(getattr(r, of) for r in base_runs)
+            print(f"    frames/s of {what}:")
+            for label, runs in out["throughput"].items():
+                rates = [getattr(r, of) for r in runs]
+                change = 100 * (statistics.median(rates) / base_rate - 1)
+                shown = (
+                    f"; per client {runs[-1].counts}" if runs[-1].counts and of == "rate" else ""
+                )
+                print(
+                    f"    {label:>28}: median {statistics.median(rates):7.0f}  best "
+                    f"{max(rates):7.0f} ({change:+.1f} % of the baseline's median; target no "
+                    f"worse than -10 %){shown}"
+                )
     finally:
         for clients in opened.values():
             clients.close()

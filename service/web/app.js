@@ -78,6 +78,7 @@ function applyMesh(faces) {
   surface.geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(faces), 1));
   surface.visible = true;
   meshPoints.visible = false;
+  dirty = true;
 }
 
 function setArray(points, name, length) {
@@ -89,8 +90,10 @@ function setArray(points, name, length) {
   return fresh;
 }
 
-// Turn the face with the mouse (drag), zoom with the wheel.
-let yaw = 0, pitch = 0, distance = 400, dragging = null;
+// Turn the face with the mouse (drag), zoom with the wheel. The view is drawn on
+// the display's frames, but only when something changed (a frame arrived, the
+// view turned, the window resized): an idle console costs its machine nothing.
+let yaw = 0, pitch = 0, distance = 400, dragging = null, dirty = true;
 canvas.addEventListener("pointerdown", (e) => { dragging = [e.clientX, e.clientY]; });
 window.addEventListener("pointerup", () => { dragging = null; });
 window.addEventListener("pointermove", (e) => {
@@ -98,8 +101,13 @@ window.addEventListener("pointermove", (e) => {
   yaw += (e.clientX - dragging[0]) * 0.01;
   pitch = Math.max(-1.5, Math.min(1.5, pitch + (e.clientY - dragging[1]) * 0.01));
   dragging = [e.clientX, e.clientY];
+  dirty = true;
 });
-canvas.addEventListener("wheel", (e) => { distance *= Math.exp(e.deltaY * 0.001); e.preventDefault(); });
+canvas.addEventListener("wheel", (e) => {
+  distance *= Math.exp(e.deltaY * 0.001);
+  dirty = true;
+  e.preventDefault();
+});
 
 function resize() {
   const w = canvas.clientWidth, h = canvas.clientHeight;
@@ -107,12 +115,14 @@ function resize() {
     renderer.setSize(w, h, false);
     camera.aspect = w / Math.max(h, 1);
     camera.updateProjectionMatrix();
+    dirty = true;
   }
 }
 
 // ------------------------------------------------------------------ state
 const state = {
   info: null, frames: 0, last: null, centre: null, connected: false, meshTriangles: 0, view: null,
+  renders: 0,
 };
 window.faceConsole = state; // for the browser test and curious operators
 
@@ -125,6 +135,7 @@ function applyFrame(f) {
   const c = (state.info && state.info.context) || {};
   state.frames += 1;
   state.last = f;
+  dirty = true;
   $("frame-count").textContent = String(state.frames);
   $("frame-number").textContent = String(f.frameNumber);
   const missing = (f.flags >> 8) & 0xff;
@@ -228,17 +239,27 @@ $("token-form").addEventListener("submit", (e) => {
   connect($("token").value);
 });
 
-function animate() {
+const PLOT_REDRAW_MS = 100; // the plot scrolls 1 px in 0.1 s; its samples come every 0.25 s
+let plotDrawn = -Infinity;
+
+function animate(now) {
   resize();
-  const centre = state.centre || new THREE.Vector3();
-  face.position.set(-centre.x, -centre.y, -centre.z);
-  camera.position.set(distance * Math.sin(yaw) * Math.cos(pitch), distance * Math.sin(pitch),
-    distance * Math.cos(yaw) * Math.cos(pitch));
-  camera.lookAt(0, 0, 0);
-  state.view = { yaw, pitch, distance };
-  headLight.position.copy(camera.position);
-  renderer.render(scene, camera);
-  drawPlot(state.info ? state.info.health_names : []);
+  if (dirty) {
+    dirty = false;
+    const centre = state.centre || new THREE.Vector3();
+    face.position.set(-centre.x, -centre.y, -centre.z);
+    camera.position.set(distance * Math.sin(yaw) * Math.cos(pitch), distance * Math.sin(pitch),
+      distance * Math.cos(yaw) * Math.cos(pitch));
+    camera.lookAt(0, 0, 0);
+    state.view = { yaw, pitch, distance };
+    headLight.position.copy(camera.position);
+    renderer.render(scene, camera);
+    state.renders += 1;
+  }
+  if (now - plotDrawn >= PLOT_REDRAW_MS) {
+    plotDrawn = now;
+    drawPlot(state.info ? state.info.health_names : []);
+  }
   requestAnimationFrame(animate);
 }
 

@@ -280,6 +280,9 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
                     raise AssertionError("no screenshot showed the occluded marker")
                 _save_small_png(png, Path(target))
             assert not errors, errors
+            # Drawn only when something changed: a frame arrived, the view turned or resized.
+            drawn = await page.evaluate("[window.faceConsole.renders, window.faceConsole.frames]")
+            assert 0 < drawn[0] <= drawn[1] + 20, drawn
             # Offline: everything the page loaded came from the server itself (no CDN).
             foreign = [u for u in requested if not u.startswith(url)]
             assert requested and not foreign, foreign
