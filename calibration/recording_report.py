@@ -4,17 +4,28 @@
 as read (rate, frames, units, gaps per file label, the label match) and
 :func:`facestream.calibration.recordings.load_recording` completes it with what
 loading did (resampling, samples filled, frames dropped, head alignment).
-``facestream inspect`` prints :meth:`LoadReport.format_text`.
+``facestream inspect`` prints :meth:`LoadReport.format_text`;
+``facestream clean`` writes :meth:`LoadReport.as_dict` into
+``clean_report.json``, and it, ``calibrate``, ``compare`` and
+``stream-log`` print :func:`summarize_session`.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from facestream.calibration.recording_labels import LabelMatch
 
-__all__ = ["LoadReport"]
+__all__ = ["LoadReport", "summarize_session"]
+
+
+def _num(x: float) -> float | None:
+    """JSON has no NaN: a missing figure is null."""
+    return float(x) if math.isfinite(x) else None
 
 
 @dataclass(frozen=True)
@@ -89,6 +100,53 @@ class LoadReport:
     fill_model_rank: int = 0
     fill_error_mm: float = float("nan")
 
+    def as_dict(self) -> dict[str, Any]:
+        """What loading did to the file, as JSON-safe data (NaN -> None).
+
+        Returns
+        -------
+        dict
+            ``file``, rates and frames, ``labels`` (layout name -> file
+            label), ``head_alignment`` (aligned, markers, rigid-fit RMS,
+            drift per marker, down-weighted markers, pose filter, note),
+            ``gaps`` (missing samples in the file, filled samples per marker
+            and by method, the gap model's rank and leave-out error),
+            ``dropped_frames`` and ``warnings``. The per-file part of
+            ``clean_report.json`` (``docs/loading.md``).
+        """
+        missing = sum(v[1] for v in self.gaps_per_marker.values())
+        return {
+            "file": None if self.path is None else str(self.path),
+            "format": self.format,
+            "source_rate_hz": self.source_rate_hz,
+            "rate_hz": self.rate_hz,
+            "resampled": self.resampled,
+            "resample_method": self.resample_method or None,
+            "source_frames": self.source_frames,
+            "n_frames": self.n_frames,
+            "units": self.units,
+            "labels": {name: label for name, label in self.match.matched},
+            "head_alignment": {
+                "aligned": bool(self.head_markers),
+                "head_markers": list(self.head_markers),
+                "rigid_fit_rms_mm": _num(self.head_alignment_rms_mm),
+                "drift_mm": {k: _num(v) for k, v in self.head_drift_mm.items()},
+                "downweighted": list(self.head_downweighted),
+                "pose_filter": self.head_pose_filter or None,
+                "note": self.head_alignment_note or None,
+            },
+            "gaps": {
+                "missing_samples_in_file": int(missing),
+                "filled_samples": int(sum(self.filled_frames_per_marker.values())),
+                "filled_per_marker": dict(self.filled_frames_per_marker),
+                "filled_by_method": dict(self.filled_by_method),
+                "model_rank": self.fill_model_rank or None,
+                "estimated_fill_error_mm": _num(self.fill_error_mm),
+            },
+            "dropped_frames": self.dropped_frames,
+            "warnings": list(self.warnings),
+        }
+
     def format_text(self, *, layout_name: str = "layout", n_layout: int | None = None) -> str:
         """A human-readable multi-line report."""
         m = self.match
@@ -159,3 +217,64 @@ class LoadReport:
         for w in self.warnings:
             lines.append(f"  warning: {w}")
         return "\n".join(lines)
+
+
+def summarize_session(reports: Sequence[LoadReport]) -> list[str]:
+    """A few lines on what loading did to a session: head alignment, gaps, dropped frames.
+
+    Parameters
+    ----------
+    reports : sequence of LoadReport
+        The session's files (``Recording.report``), in order.
+
+    Returns
+    -------
+    list of str
+        The head alignment (markers, pose filter, rigid-fit RMS median and
+        worst file; or why not), down-weighted head markers, the samples
+        filled by method with the gap model's leave-out error, and the
+        frames dropped. Printed by ``clean``, ``calibrate``, ``compare``
+        and ``stream-log``.
+    """
+    if not reports:
+        return []
+    n_frames = sum(r.n_frames for r in reports)
+    aligned = [r for r in reports if r.head_markers]
+    lines = []
+    if aligned:
+        rms = [
+            (r.head_alignment_rms_mm, r) for r in aligned if math.isfinite(r.head_alignment_rms_mm)
+        ]
+        worst = max(rms, key=lambda x: x[0]) if rms else None
+        med = sorted(x for x, _ in rms)[len(rms) // 2] if rms else float("nan")
+        where = f", worst {worst[0]:.2f} mm in {_name(worst[1])}" if worst else ""
+        lines.append(
+            f"head alignment on {','.join(aligned[0].head_markers)}: {len(aligned)} of "
+            f"{len(reports)} files; pose filter {aligned[0].head_pose_filter}; rigid-fit RMS "
+            f"median {med:.2f} mm{where}"
+        )
+        down = sorted({f"{m} ({_name(r)})" for r in aligned for m in r.head_downweighted})
+        if down:
+            lines.append(f"  down-weighted head markers: {', '.join(down[:8])}"
+                         + (" ..." if len(down) > 8 else ""))
+    elif reports[0].head_alignment_note:
+        lines.append(f"head alignment: none ({reports[0].head_alignment_note})")
+    by_method: dict[str, int] = {}
+    for r in reports:
+        for k, v in r.filled_by_method.items():
+            by_method[k] = by_method.get(k, 0) + v
+    dropped = sum(r.dropped_frames for r in reports)
+    gap = f"gaps: filled {sum(by_method.values())} samples"
+    if by_method:
+        gap += " (" + ", ".join(f"{k} {v}" for k, v in by_method.items()) + ")"
+    rank = reports[0].fill_model_rank
+    if rank:
+        gap += (f"; low-rank gap model rank {rank}, leave-out fill error "
+                f"{reports[0].fill_error_mm:.2f} mm RMS")
+    share = 100.0 * dropped / n_frames if n_frames else 0.0
+    lines.append(f"{gap}; dropped {dropped} of {n_frames} frames ({share:.1f} %)")
+    return lines
+
+
+def _name(r: LoadReport) -> str:
+    return "?" if r.path is None else r.path.name

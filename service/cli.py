@@ -37,6 +37,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "inspect",
         "print markers, rate, frames, gaps, units and layout match of marker files",
     ),
+    (
+        "clean",
+        "clean",
+        "write preprocessed sentence files (head coordinates, gaps filled) and clean_report.json",
+    ),
     ("calibrate", "calibrate", "fit the independent-region model from training sentences"),
     ("compare", "compare", "run every selector on two sessions and compare (the paper's Table 1)"),
     (
