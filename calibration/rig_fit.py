@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from facestream.calibration.regions import NotFittedError
-from facestream.calibration.rig import Rig
+from facestream.calibration.rig import UNSEEN_NAMES, Rig
 from numpy.typing import NDArray
 
 __all__ = ["Pose", "RigFit"]
@@ -144,6 +144,11 @@ class RigFit:
             for shape, w in pose.weights.items():
                 if shape not in names:
                     raise ValueError(f"pose {pose.name!r}: unknown shape {shape!r}")
+                if shape in UNSEEN_NAMES:  # their weights are always 0 (docs/rig.md)
+                    raise ValueError(
+                        f"pose {pose.name!r}: {shape} is a gaze or tongue shape, which face "
+                        "markers cannot see; a rig keeps its field at zero"
+                    )
                 weights[pose.start : pose.stop, names.index(shape)] = w
         for pose in poses:
             if not keep[pose.start : pose.stop].any():

@@ -28,7 +28,8 @@ the start of the take:
     shapes = { mouthSmileLeft = 1.0, mouthSmileRight = 1.0 }
 
 Shape names are ARKit's (case-sensitive). Shapes no pose names get zero
-fields and always solve to 0, like gaze and tongue.
+fields and always solve to 0, like gaze and tongue, which markers cannot
+see and which a pose may not name.
 """
 
 from __future__ import annotations

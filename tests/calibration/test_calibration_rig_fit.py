@@ -76,6 +76,8 @@ def test_bad_poses_and_fitted_attributes_before_fit() -> None:
                            Pose("b", 5, 15, {"cheekPuff": 1.0})])
     with pytest.raises(ValueError, match="unknown shape 'smile'"):
         _fit(truth, disp, [Pose("a", 0, 10, {"smile": 1.0})])
+    with pytest.raises(ValueError, match="pose 'look': eyeLookUpLeft is a gaze or tongue shape"):
+        _fit(truth, disp, [Pose("look", 0, 10, {"eyeLookUpLeft": 1.0})])
     with pytest.raises(ValueError, match="ends at 60, the take at 50"):
         _fit(truth, disp, [Pose("a", 40, 60, {"jawOpen": 1.0})])
 
