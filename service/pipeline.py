@@ -34,6 +34,7 @@ from typing import Protocol
 import numpy as np
 from facestream.calibration.kabsch import solve_rigid
 from facestream.calibration.model_file import RegionModelFile
+from facestream.calibration.pose_filter import OneEuroPoseFilter, rotations_of_quaternions
 from facestream.protocol.frames import MarkerFrame
 from facestream.service.occlusion import OcclusionFill
 from facestream.service.results import (
@@ -153,6 +154,12 @@ class FramePipeline:
     max_abs_mm : float
         Coordinates beyond ±this (mm; 10 m by default) are implausible and
         treated as unobserved, like NaN and ±inf.
+    head_filter : OneEuroPoseFilter, optional
+        Causal filter of the head pose (``serve --head-filter one-euro``):
+        each frame's fit is filtered (quaternion and the head markers'
+        centroid) before it maps the frame into head coordinates and is
+        sent. It lags by :meth:`OneEuroPoseFilter.latency_s` (80 ms for a
+        still head at 2 Hz); None (the default) uses each frame's own fit.
 
     Examples
     --------
@@ -173,8 +180,10 @@ class FramePipeline:
         fill_covariance: FloatArray | None = None,
         on_marker_set: Callable[[MarkerSetReport], None] | None = None,
         max_abs_mm: float = 10_000.0,
+        head_filter: OneEuroPoseFilter | None = None,
     ) -> None:
         layout = model.layout
+        self.head_filter = head_filter
         self.max_abs_mm = float(max_abs_mm)
         self.model = model
         self.stats = stats if stats is not None else ServerStats()
@@ -427,13 +436,15 @@ class FramePipeline:
         fits = solve_rigid(rest, head, usable)
         ok = fits.ok
         np.copyto(head_rms_mm, fits.rms_mm)
-        rot, trans = fits.rotation, fits.translation_mm
+        rot, trans, quat = fits.rotation, fits.translation_mm, fits.quaternion
+        if self.head_filter is not None:
+            rot, trans, quat = self._filtered_pose(mapping, rot, trans, quat, ok)
         if ok.all():
             sel -= trans[:, None, :]
             np.matmul(sel, rot, out=sel)  # row vectors: (x - t)ᵀ R
             flags |= FLAG_HEAD_POSE
             poses[:, :3] = trans
-            poses[:, 3:] = fits.quaternion
+            poses[:, 3:] = quat
             return int(ok.shape[0])
         flags[~ok] |= FLAG_HEAD_LOST
         rows = np.flatnonzero(ok)
@@ -443,8 +454,27 @@ class FramePipeline:
         sel[rows] = np.matmul(sel[rows] - trans[:, None, :], rot[rows])
         flags[rows] |= FLAG_HEAD_POSE
         poses[rows, :3] = trans
-        poses[rows, 3:] = fits.quaternion[rows]
+        poses[rows, 3:] = quat[rows]
         return int(rows.size)
+
+    def _filtered_pose(
+        self,
+        mapping: _Mapping,
+        rot: FloatArray,
+        trans: FloatArray,
+        quat: FloatArray,
+        ok: NDArray[np.bool_],
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The frames' poses through the causal head filter (opt-in; not on the default path)."""
+        assert self.head_filter is not None
+        # Filter the head markers' centroid, not the far head origin, whose
+        # translation would carry the rotation noise through the lever arm.
+        centre = mapping.head_rest.mean(axis=0)
+        point = np.einsum("fij,j->fi", rot, centre) + trans
+        quat_f, point_f = self.head_filter.filter(quat, point, ok)
+        rot_f = rotations_of_quaternions(quat_f)
+        trans_f = point_f - np.einsum("fij,j->fi", rot_f, centre)
+        return rot_f, trans_f, quat_f
 
     def channel_labels(self) -> list[str]:
         """Channel labels ``NAME_x, NAME_y, NAME_z`` for all markers in layout order."""
