@@ -44,6 +44,7 @@ from facestream.protocol.vmc import VMC_MARIONETTE_PORT
 __all__ = [
     "ConfigError",
     "OPTION_RANGES",
+    "HEAD_FILTERS",
     "OSC_FRAME_NUMBERS",
     "OSC_LAYOUTS",
     "OptionRange",
@@ -61,6 +62,8 @@ __all__ = [
 ]
 
 OSC_LAYOUTS = ("compact", "per-marker", "features")
+HEAD_FILTERS = ("none", "one-euro")
+"""``--head-filter``: each frame's own head fit, or a causal One-Euro filter of the pose."""
 OSC_FRAME_NUMBERS = FRAME_NUMBER_MODES
 """``--osc-frame-number``: ``int``, ``split`` (16-bit halves), ``string`` (protocol.md 3.2)."""
 
@@ -277,6 +280,10 @@ class ServeConfig:
         Also send the head pose to the ``vmc`` receivers (``/VMC/Ext/Bone/Pos Head``).
     rig_smoothing : float
         Temporal smoothing of the blendshape weights, mm^2 (0: none; docs/rig.md).
+    head_filter : str
+        ``"none"`` (each frame's own head fit) or ``"one-euro"`` (a causal
+        One-Euro filter of the head pose, 2 Hz at rest: about 80 ms of lag
+        for a still head, less as it moves; docs/loading.md).
 
     Every numeric field has a range, :data:`OPTION_RANGES`; :meth:`validate`
     checks them and the rest.
@@ -320,6 +327,7 @@ class ServeConfig:
     rig: str | None = None
     vmc_head: bool = False
     rig_smoothing: float = 0.0
+    head_filter: str = "none"
     config: str | None = field(default=None, compare=False)
 
     def validate(self) -> ServeConfig:
@@ -331,6 +339,10 @@ class ServeConfig:
         if self.osc_layout not in OSC_LAYOUTS:
             raise ConfigError(
                 f"osc_layout {self.osc_layout!r} is not one of {', '.join(OSC_LAYOUTS)}"
+            )
+        if self.head_filter not in HEAD_FILTERS:
+            raise ConfigError(
+                f"head_filter {self.head_filter!r} is not one of {', '.join(HEAD_FILTERS)}"
             )
         if self.osc_frame_number not in OSC_FRAME_NUMBERS:
             raise ConfigError(
