@@ -20,6 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 from facestream.service.config import (
+    HEAD_FILTERS,
     OPTION_RANGES,
     OSC_FRAME_NUMBERS,
     OSC_LAYOUTS,
@@ -186,6 +187,13 @@ def register(subparsers: Any) -> None:
         help="accept datagrams only from this sender address (repeatable)",
     )
     _add_ranged(p, "min_observed_fraction", "fraction of selected markers needed (default 0.5)")
+    p.add_argument(
+        "--head-filter",
+        choices=HEAD_FILTERS,
+        help="head pose from each frame's own fit (none, default) or through a causal "
+        "One-Euro filter (one-euro: 2 Hz at rest, about 80 ms lag for a still head, less "
+        "as it moves; removes the head markers' noise from every marker)",
+    )
     p.add_argument(
         "--no-mesh",
         dest="mesh",
