@@ -258,6 +258,8 @@ class AvatarOutput:
         self._last_weights = np.zeros(rig.n_shapes)
         self._first_device_us: int | None = None
         self.encode_errors = 0
+        self.untracked_frames = 0  # held or head lost: the last weights repeated
+        self.head_lost_frames = 0
         self.last_error = ""
 
     @classmethod
@@ -312,6 +314,8 @@ class AvatarOutput:
             )
             self._last_weights = out[-1].copy()
             return out
+        self.untracked_frames += int(untracked.sum())
+        self.head_lost_frames += int(np.count_nonzero(batch.flags[:n] & FLAG_HEAD_LOST))
         out = np.empty((n, self.rig.n_shapes))
         live = np.flatnonzero(~untracked)
         if len(live):
@@ -408,14 +412,27 @@ class AvatarOutput:
             t.close()
 
     def statuses(self) -> list[SinkStatus]:
+        """The receivers' counters; the first also says what the solve held or failed.
+
+        A stream whose head reference markers are all lost (or too few) holds
+        the avatar still, and the note says so, naming the head.
+        """
         out = [t.status() for t in self.targets]
-        if self.encode_errors and out:
+        notes = []
+        if self.untracked_frames:
+            notes.append(
+                f"weights held in {self.untracked_frames} frames untracked "
+                f"(head lost in {self.head_lost_frames})"
+            )
+        if self.encode_errors:
+            notes.append(f"solve/encode errors {self.encode_errors} ({self.last_error})")
+        if notes and out:
             first = out[0]
             out[0] = SinkStatus(
                 first.name,
                 first.sent,
                 first.dropped,
                 first.errors + self.encode_errors,
-                f"solve/encode errors {self.encode_errors} ({self.last_error})",
+                "; ".join([first.note, *notes] if first.note else notes),
             )
         return out

@@ -12,7 +12,8 @@ The receivers must see:
   tracking status 0; a head-lost frame's own markers, solved, would read the
   room as an expression;
 * the head bone in every frame with a pose (held frames too), none in a
-  head-lost frame, whose Live Link yaw, pitch and roll repeat the last pose's.
+  head-lost frame, whose Live Link yaw, pitch and roll repeat the last pose's;
+* the summary saying how many frames the avatar was held in, and why.
 """
 
 from __future__ import annotations
@@ -121,6 +122,9 @@ async def test_held_and_head_lost_frames_repeat_the_last_tracked_weights(tmp_pat
     finally:
         vmc_transport.close()
         ll_transport.close()
+    # The operator learns why the avatar held still (the summary's first avatar sink).
+    held_note = f"weights held in {len(untracked)} frames untracked (head lost in {len(HEAD_LOST)})"
+    assert held_note in srv.out.getvalue(), srv.out.getvalue()
 
     frames = _vmc_frames(vmc.datagrams)
     assert len(frames) == N_FRAMES
