@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import TextIO
 
 from facestream.calibration.model_file import ModelFileError, RegionModelFile, load_model
+from facestream.calibration.pose_filter import OneEuroPoseFilter
 from facestream.protocol.replay_log import LogHeader
 from facestream.service.annotations import (
     AnnotationHub,
@@ -115,6 +116,11 @@ class StreamServer:
             min_observed_fraction=config.min_observed_fraction,
             on_marker_set=self._on_marker_set,
             mesh_every_frame=config.mesh_every_frame,
+            head_filter=(
+                OneEuroPoseFilter(float(model.rate_hz))
+                if config.head_filter == "one-euro"
+                else None
+            ),
         )
         self.osc_targets: list[OscTargetSink] = []
         for i, text in enumerate(config.osc):
