@@ -217,6 +217,7 @@ def resample_cost(a: Path, b: Path, repeats: int = 20) -> str:
     recs = load_sentences([str(a)], opts.layout, **opts.load_kwargs())
     train, _, _, _ = split_recordings(recs, None, None)
     rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
+    sentence_grams(train[:1], rest)  # warm: the first call imports the Gram pass
     t0 = time.perf_counter()
     sg = sentence_grams(train, rest)
     once_ms = 1e3 * (time.perf_counter() - t0)
