@@ -93,6 +93,7 @@ def _missing_input_argv(command: str, tmp: Path) -> list[str]:
     return {
         "synth": ["synth", "--layout", gone, "--out", str(tmp / "synth")],
         "inspect": ["inspect", gone],
+        "clean": ["clean", gone, "--out", str(tmp / "clean")],
         "calibrate": ["calibrate", gone, "--out", str(tmp / "m.npz")],
         "compare": ["compare", gone, gone],
         "regions": ["regions", gone, "--out", str(tmp / "regions")],
