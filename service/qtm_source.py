@@ -16,8 +16,10 @@ which records it and takes it down the same path as every other source.
 
 Labels that change mid-session are never mixed: a marker count that differs
 from the label count, or an event after which QTM's settings may differ
-(capture or RT-from-file started, camera settings changed), stops the frames
-until the labels are read again; the change (renamed, added, removed
+(capture or RT-from-file started, camera settings changed), keeps the frames
+back until the labels are read again. If they did not change, the kept
+frames are delivered then (a capture's first frames are not lost); if they
+did, the kept frames are dropped, and the change (renamed, added, removed
 labels) and the frames held back are reported. On a disconnect or a failed
 connect the source retries with capped exponential backoff, forever.
 
@@ -56,6 +58,7 @@ _RELABEL_EVENTS = (
     QRTEvent.EventRTfromFileStarted,
     QRTEvent.EventCameraSettingsChanged,
 )
+_MAX_HELD = 600  # frames kept while the labels are read again (5 s at 120 Hz)
 _CAPTURE_EVENTS = (QRTEvent.EventCaptureStarted, QRTEvent.EventCaptureStopped)
 _EVENT_TEXT = {
     QRTEvent.EventConnected: "connected",
@@ -220,6 +223,8 @@ class QtmSource:
         self.relabels = 0
         self._stale = True
         self._relabel = asyncio.Event()
+        self._held: list[tuple[QRTPacket, int]] = []  # frames waiting for the labels
+        self._held_labels: tuple[str, ...] = ()
         self._last_frame = 0
         self._first_packet = True
         self._epoch = 0  # counter restarts seen: each starts a new frame sequence
@@ -257,6 +262,8 @@ class QtmSource:
             return False
         self._stale = True
         self._first_packet = True
+        self.frames_held_back += len(self._held)  # frames of the last connection: gone
+        self._held = []
         try:
             self.connects += 1
             if self.options.password:
@@ -301,11 +308,14 @@ class QtmSource:
             self.relabels += 1
             self._state(f"LABELS CHANGED after frame {self._last_frame}: "
                         f"{describe_label_change(old.labels, mapping.labels)}; "
-                        f"{self.frames_held_back} frame(s) held back so far")
+                        f"{self.frames_held_back + len(self._held)} frame(s) held back so far")
         if connected or old is None or old.labels != mapping.labels:
             self._state(mapping.report("QTM project", self.needed))
         self.mapping = mapping
-        self._stale = False
+        # An event during the read asks for another: the frames keep waiting for it.
+        self._stale = self._relabel.is_set()
+        if not self._stale:
+            self._release_held()
 
     def _on_event(self, event: QRTEvent) -> None:
         self._state(f"QTM event: {_EVENT_TEXT.get(event, event.name)}")
@@ -326,8 +336,36 @@ class QtmSource:
             self._stale = True
             self._relabel.set()
         if self._stale:
-            self.frames_held_back += 1
+            # Kept until the labels are read again: delivered if they did not change.
+            if not self._held:
+                self._held_labels = mapping.labels  # what the held frames were sent under
+            if len(self._held) < _MAX_HELD:
+                self._held.append((packet, receive_ns))
+            else:
+                self.frames_held_back += 1
             return
+        self._deliver(packet, position, count, receive_ns)
+
+    def _release_held(self) -> None:
+        """Deliver the frames that waited for the labels, or count them as held back.
+
+        They are delivered (late, in order, with their receive times) when the
+        labels they were sent under still hold and their marker count fits.
+        """
+        held, self._held = self._held, []
+        mapping = self.mapping
+        unchanged = mapping is not None and mapping.labels == self._held_labels
+        for packet, receive_ns in held:
+            position = packet.components.get(QRTComponentType.Component3d)
+            count = RT3DComponent.format.unpack_from(packet.data, position)[0]
+            if unchanged and mapping is not None and count == len(mapping.labels):
+                self._deliver(packet, position, count, receive_ns)
+            else:
+                self.frames_held_back += 1
+
+    def _deliver(self, packet: QRTPacket, position: int, count: int, receive_ns: int) -> None:
+        mapping = self.mapping
+        assert mapping is not None
         xyz = np.frombuffer(
             packet.data, dtype="<f4", count=3 * count, offset=position + RT3DComponent.format.size
         ).reshape(count, 3)

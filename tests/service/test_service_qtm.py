@@ -18,7 +18,12 @@ from facestream.service.emulators.player import Faults
 from facestream.service.emulators.qtm import QtmEmulator
 from facestream.service.emulators.session_frames import EmulatedTake, frames_of_session
 from facestream.service.logfile import read_replay
-from facestream.service.qtm_source import describe_label_change, labels_of_parameters, parse_qtm_url
+from facestream.service.qtm_source import (
+    QtmSource,
+    describe_label_change,
+    labels_of_parameters,
+    parse_qtm_url,
+)
 from facestream.service.sources import parse_source_url
 from service_helpers import (
     WAIT_S,
@@ -139,13 +144,14 @@ async def test_serve_qtm_osc_equals_reconstruction(model, tmp_path):
         _, port
     ), running_server(model, sources=(f"qtm://127.0.0.1:{port}",), record=str(log)) as srv:
         await srv.wait_for_line(lambda line: "4 matched to the layout" in line)
-        # The frames after "RT from file started" wait for the labels to be read again.
+        # The frames after "RT from file started" wait for the labels to be read again,
+        # then go out: none is lost.
         await srv.wait_for_line(lambda line: "RT from file stopped" in line)
-        datagrams = await srv.wait_for_frames(59)
+        datagrams = await srv.wait_for_frames(60)
         lacks = srv.out.matching(lambda line: "QTM PROJECT LACKS head" in line)
         await srv.stop()
     numbers = check_osc(model, datagrams)
-    assert numbers[0] <= 2 and numbers == list(range(numbers[0], 61))
+    assert numbers == list(range(1, 61))
     assert lacks and "FH_R (1)" in lacks[0]
     replay = read_replay(log)
     assert replay.kind == "udp"
@@ -241,3 +247,59 @@ async def test_serve_says_when_qtm_streams_metres(model):
         warning = await srv.wait_for_line(lambda line: "UNITS?" in line)
         await srv.wait_for_frames(5)  # and it keeps running
     assert "seems to stream metres" in warning[0]
+
+
+# ------------------------------------------------- frames held for the labels
+
+
+class _Parameters:
+    """A connection whose GetParameters 3D answers the given labels."""
+
+    def __init__(self, emulator: QtmEmulator) -> None:
+        self.emulator = emulator
+
+    async def get_parameters(self, _components):
+        return self.emulator.parameters_xml().encode()
+
+
+@pytest.mark.asyncio
+async def test_frames_held_for_the_labels_are_delivered_only_if_the_labels_held(model):
+    from qtm_rt.packet import QRTEvent, QRTPacket
+
+    take = take_of_model(model, 20)
+    em = QtmEmulator(take)
+    delivered: list[tuple[int, int]] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            delivered.extend((int(n), receive_ns) for r in runs for n in r.frame_numbers)
+
+        def on_source_state(self, source, state):
+            pass
+
+    source = QtmSource("qtm://127.0.0.1", Handler(), model.layout,
+                       needed={"selected": model.selected_ids})
+    conn = _Parameters(em)
+    await source._read_labels(conn, connected=True)
+
+    def packet(number: int) -> QRTPacket:
+        return QRTPacket(em.data_packet(number, 0, take.positions_mm[number - 1])[8:])
+
+    source._on_packet(packet(1))
+    source._on_event(QRTEvent.EventCaptureStarted)  # QTM's settings may have changed
+    for n in (2, 3, 4):
+        source._on_packet(packet(n))
+    assert [n for n, _ in delivered] == [1]  # held
+    await source._read_labels(conn)  # the same labels: the held frames go out, in order
+    source._on_packet(packet(5))
+    assert [n for n, _ in delivered] == [1, 2, 3, 4, 5] and source.frames_held_back == 0
+    times = [t for _, t in delivered]
+    assert times == sorted(times)  # each with its own receive time
+
+    source._on_event(QRTEvent.EventCameraSettingsChanged)
+    for n in (6, 7):
+        source._on_packet(packet(n))
+    em.rename(take.labels[0], "Subject:RENAMED")
+    await source._read_labels(conn)  # changed: the frames sent under the old labels are dropped
+    source._on_packet(packet(8))
+    assert [n for n, _ in delivered] == [1, 2, 3, 4, 5, 8] and source.frames_held_back == 2

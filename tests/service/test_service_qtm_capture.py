@@ -64,8 +64,9 @@ async def test_qtm_capture_started_and_stopped_bound_the_recording(model, tmp_pa
             await srv.stop()
     finally:
         await em.close()
-    # 0.5 s at 120 Hz is 60 frames; a few after the start wait for the labels to be read again.
-    recorded = check_log_is_the_capture(log, datagrams, at_least=30)
+    # 0.5 s at 120 Hz is 60 frames; those right after the start wait for the labels to be
+    # read again, and are recorded then (the labels did not change).
+    recorded = check_log_is_the_capture(log, datagrams, at_least=40)
     assert len(recorded) <= 70
     assert f"{len(recorded)} records in" in stopped[0]
 
