@@ -219,6 +219,7 @@ class QtmSource:
         )
         self.mapping: LabelMapping | None = None
         self.frames_held_back = 0
+        self.corrupt = 0
         self.connects = 0
         self.relabels = 0
         self._stale = True
@@ -331,7 +332,17 @@ class QtmSource:
         mapping = self.mapping
         if position is None or mapping is None:
             return
-        count = RT3DComponent.format.unpack_from(packet.data, position)[0]
+        head = position + RT3DComponent.format.size
+        count = RT3DComponent.format.unpack_from(packet.data, position)[0] if head <= len(
+            packet.data) else -1
+        if count < 0 or head + 12 * count > len(packet.data):
+            # More markers than the packet holds: say so, never raise into qtm-rt
+            # (an exception there would close the connection).
+            self.corrupt += 1
+            if self.corrupt == 1 or self.corrupt % 1000 == 0:
+                self._state(f"corrupt QTM packet ({self.corrupt} so far): frame "
+                            f"{packet.framenumber} says {count} markers, holds fewer")
+            return
         if count != len(mapping.labels) and not self._stale:
             self._stale = True
             self._relabel.set()

@@ -303,3 +303,26 @@ async def test_frames_held_for_the_labels_are_delivered_only_if_the_labels_held(
     await source._read_labels(conn)  # changed: the frames sent under the old labels are dropped
     source._on_packet(packet(8))
     assert [n for n, _ in delivered] == [1, 2, 3, 4, 5, 8] and source.frames_held_back == 2
+
+
+def test_a_packet_that_claims_more_markers_than_it_holds_is_counted_not_raised(model):
+    from qtm_rt.packet import QRTPacket
+
+    take = take_of_model(model, 2)
+    em = QtmEmulator(take)
+    states: list[str] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            raise AssertionError("a corrupt packet went through")
+
+        def on_source_state(self, source, state):
+            states.append(state)
+
+    source = QtmSource("qtm://127.0.0.1", Handler(), model.layout,
+                       needed={"selected": model.selected_ids})
+    asyncio.run(source._read_labels(_Parameters(em), connected=True))
+    body = em.data_packet(1, 0, take.positions_mm[0])[8:]
+    for cut in (12, 4, 1):
+        source._on_packet(QRTPacket(body[:-cut]))
+    assert source.corrupt == 3 and "corrupt QTM packet" in states[-1]
