@@ -261,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
         e["stability"] = st.as_dict() | {"best_residual_method": best_method}
     report: dict[str, Any] = {
         "k": k,
+        "layout": layout.name,
         "sessions": {n: {"path": p, "train_sentences": fac[n]["sentences"],
                          "heldout_sentences": fac[n]["heldout_sentences"],
                          "frames": fac[n]["frames"], "dropped_frames": fac[n]["dropped"],
@@ -393,7 +394,8 @@ def _ratios_to_optimal(ok: dict[str, dict[str, Any]]) -> None:
 def format_table(report: dict[str, Any]) -> str:
     """The terminal table: per method and session, then stability."""
     k = report["k"]
-    lines = [f"first {k} markers (layout ids, in selection order), sigma_k and residual (mm), "
+    lines = [f"first {k} markers (ids of layout {report.get('layout', '?')}, in selection order), "
+             "sigma_k and residual (mm), "
              "held-out RMS error (mm), selection time (ms), and the residual and sigma_k "
              "ratios to the certified best (res/opt, sig/opt)"]
     head = (f"{'method':<11}{'ses':<4}{'selected ids':<{4 * k + 2}}{'sigma_k':>9}{'residual':>10}"

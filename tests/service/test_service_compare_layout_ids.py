@@ -49,8 +49,8 @@ def test_a_custom_layout_gets_its_own_ids_and_no_paper_rows(sessions: Path, tmp_
     lay = _shifted_layout()
     csv.write_text(lay.to_csv_text())
     rep, out = _compare(sessions, tmp_path, capsys, "--layout", str(csv))
-    assert rep["paper"] is None
-    assert "paper" not in out
+    assert rep["paper"] is None and rep["layout"] == "shifted"
+    assert "paper" not in out and "ids of layout shifted" in out
     for m in ("cpqr", "fssr"):
         for ses in ("a", "b"):
             e = rep["methods"][m][ses]
