@@ -27,8 +27,8 @@ Offline: :func:`smooth_poses`
     magnitude ``1 / (1 + (f / fc)^8)``) on the quaternion components and the
     translation. Default cutoff :data:`DEFAULT_POSE_CUTOFF_HZ` = 2 Hz (see
     ``docs/loading.md``): head motion up to 1 Hz passes within 0.4 %, noise
-    above 2 Hz is removed; of the white pose noise of a 120 Hz recording about
-    an eighth of the power is left (RMS / 2.8). Frames without a pose
+    above 2 Hz is removed; of the white pose noise of a 120 Hz recording
+    about 1/30 of the power is left (RMS / 5.5). Frames without a pose
     (fewer than three head markers) are bridged by linear interpolation
     before filtering when they lie inside the file, and stay without a pose
     at its ends. Each end of the file is padded (two seconds) by the
