@@ -20,8 +20,11 @@ Figures (issue 10, "What it must show"):
   speech) against their true noise-free positions, RMS. Target < 0.6 mm.
 * **dropped** - frames still holding a NaN, share of all frames. Target < 2 %.
 * **CPQR** - whether CPQR (k = 10, sentences 1-30, rest from the quiet
-  opening) on the cleaned data selects the same markers as on the true head
-  coordinates. Target: 4 of 5 seeds (both sessions).
+  opening) on the cleaned data (moved by that one transform into the
+  truth's frame) selects the same markers as on the true head coordinates.
+  Target: 4 of 5 seeds (both sessions). Beside it, the selection's own
+  sensitivity: how often CPQR on the truth plus fresh white noise of
+  0.1 mm (the size of the alignment error) still equals the truth's.
 
 Run: ``.venv/bin/python benchmarks/recordings_report.py [--seeds 0 1 2 3 4]
 [--sentences 50]``. Prints a table; asserts nothing.
@@ -50,6 +53,8 @@ from facestream.calibration.synth import TRUTH_FILE, read_truth, write_sessions
 HEADS = ["FH_R", "FH_C", "FH_L", "NBR"]
 K = 10
 TRAIN = 30
+RENOISE_MM = 0.1
+RENOISE_DRAWS = 5
 
 
 def _truth(folder: Path) -> tuple[list[np.ndarray], list[Any], list[dict[str, Any]]]:
@@ -112,8 +117,17 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
                     fill_n += 1
     frames = sum(c.shape[0] for c in cleaned)
     dropped = sum(r.dropped_frames for r in recs)
-    sel_clean = _cpqr(cleaned[:TRAIN])
+    # Both in the truth's head frame: the rest pose is a per-coordinate
+    # median, which a rotation of the frame changes a little.
+    sel_clean = _cpqr(moved[:TRAIN])
     sel_true = _cpqr(truth[:TRAIN])
+    # The selection's own sensitivity: the truth with fresh white noise of
+    # RENOISE_MM added (the alignment's error is of that size).
+    rng = np.random.default_rng(0)
+    renoised = [
+        _cpqr([t + rng.normal(0.0, RENOISE_MM, t.shape) for t in truth[:TRAIN]]) == sel_true
+        for _ in range(RENOISE_DRAWS)
+    ]
     return {
         "align_mm": float(per_marker.mean()),
         "align_worst_mm": float(per_marker.max()),
@@ -123,6 +137,7 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
         "dropped_pct": 100.0 * dropped / frames,
         "same_cpqr": sel_clean == sel_true,
         "n_common": len(set(sel_clean) & set(sel_true)),
+        "renoised_same": int(sum(renoised)),
         "load_s": load_s,
         "warnings": sum(len(r.report.warnings) for r in recs),
     }
@@ -152,13 +167,14 @@ def main(argv: list[str] | None = None) -> int:
                         f"(worst {r['worst_marker']} {r['align_worst_mm']:.3f}), fill "
                         f"{r['fill_mm']:.3f} mm ({r['fill_samples']} samples), dropped "
                         f"{r['dropped_pct']:.2f} %, CPQR same as truth {r['same_cpqr']} "
-                        f"({r['n_common']}/{K}), load {r['load_s']:.1f} s, "
+                        f"({r['n_common']}/{K}; truth + {RENOISE_MM:g} mm noise: "
+                        f"{r['renoised_same']}/{RENOISE_DRAWS} same), load {r['load_s']:.1f} s, "
                         f"{r['warnings']} warnings",
                         flush=True,
                     )
     print("\n| variant | align RMS/marker mm (worst) | fill RMS mm | dropped % | "
-          "CPQR = truth (sessions) |")
-    print("|---|---|---|---|---|")
+          f"CPQR = truth (sessions) | truth + {RENOISE_MM:g} mm noise = truth (draws) |")
+    print("|---|---|---|---|---|---|")
     for name in variants:
         sel = [r for _, _, n, r in rows if n == name]
         print(
@@ -168,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
             f"(max {max(r['fill_mm'] for r in sel):.3f}) | "
             f"{np.mean([r['dropped_pct'] for r in sel]):.2f} "
             f"(max {max(r['dropped_pct'] for r in sel):.2f}) | "
-            f"{sum(r['same_cpqr'] for r in sel)} of {len(sel)} |"
+            f"{sum(r['same_cpqr'] for r in sel)} of {len(sel)} | "
+            f"{sum(r['renoised_same'] for r in sel)} of {RENOISE_DRAWS * len(sel)} |"
         )
     seeds_ok = {
         s for s in args.seeds
