@@ -47,6 +47,11 @@ SLEW_S_PER_FRAME = 1e-5
 """How far the offset may rise per frame, seconds (10 µs)."""
 REBASE_JUMP_S = 0.5
 """A ``seen`` offset this much above the estimate re-bases it, seconds."""
+ENVELOPE_TOL_S = 0.002
+"""DriftClock: envelope points this far above the fitted line (or 4 MADs) are left out, s."""
+LATE_CONFIRM_S = 2.0
+"""DriftClock: device time frames must stay this late before the fit is redone, seconds.
+Shorter runs of late frames are a stall on the way (their stamps keep the fit)."""
 MAX_DRIFT_PPM = 1000.0
 """Largest drift :class:`DriftClock` believes, ppm: crystals are within
 ±100 ppm; a steeper envelope (a replay faster or slower than real time) is
@@ -177,6 +182,9 @@ class DriftClock:
         "_block_dev_s",
         "_block_seen_s",
         "_fit",
+        "_last_dev_s",
+        "_last_host_s",
+        "_late_since_dev_s",
         "_min_seen_s",
         "_points",
         "block_s",
@@ -198,6 +206,7 @@ class DriftClock:
         self._points: deque[tuple[float, float]] = deque(maxlen=max(2, round(window_s / block_s)))
         self.offset_s = math.nan
         self.drift_ppm = 0.0
+        self._last_host_s = -math.inf  # stamps never go back, across re-bases too
         self._reset()
 
     def _reset(self) -> None:
@@ -208,6 +217,8 @@ class DriftClock:
         self._min_seen_s = math.inf
         self._fit: tuple[float, float, float] | None = None  # (ref_dev_s, offset_s, slope)
         self.drift_ppm = 0.0
+        self._last_dev_s = -math.inf
+        self._late_since_dev_s = math.nan  # first frame of the current run of late frames
 
     def _offset_at(self, dev_s: float) -> float:
         fit = self._fit
@@ -223,13 +234,32 @@ class DriftClock:
             return
         dev = np.fromiter((p[0] for p in pts), dtype=np.float64, count=len(pts))
         seen = np.fromiter((p[1] for p in pts), dtype=np.float64, count=len(pts))
-        ref = float(dev.mean())
-        x = dev - ref
-        slope = float(np.dot(x, seen - seen.mean()) / np.dot(x, x))
-        line = seen.mean() + slope * x
+        keep = np.ones(dev.shape[0], dtype=bool)
+        for _ in range(3):
+            ref = float(dev[keep].mean())
+            x = dev[keep] - ref
+            if x.shape[0] < 2 or not np.dot(x, x) > 0:
+                self._fit = None
+                return
+            y = seen[keep]
+            slope = float(np.dot(x, y - y.mean()) / np.dot(x, x))
+            mean = float(y.mean())
+            # Blocks whose least-delayed frame was still held up (a stall on
+            # the way) sit far above the others and would tilt the line for
+            # the whole window: fit again without them.
+            used = keep
+            resid = seen - (mean + slope * (dev - ref))
+            centre = float(np.median(resid))
+            spread = float(np.median(np.abs(resid - centre)))
+            again = resid <= centre + max(ENVELOPE_TOL_S, 4.0 * spread)
+            if np.array_equal(again, keep):
+                break
+            keep = again
+        line = mean + slope * (dev[used] - ref)
         # Down to the envelope: the line passes under every least-delayed
-        # frame, so a frame is never placed after it was received.
-        offset = float(seen.mean() - np.max(line - seen))
+        # frame it was fitted on, so a frame is never placed after it was
+        # received.
+        offset = mean - float(np.max(line - seen[used]))
         if abs(slope) * 1e6 > MAX_DRIFT_PPM:
             self._fit = None
             return
@@ -254,8 +284,25 @@ class DriftClock:
         dev_s = device_time_us * 1e-6
         seen = now_s - dev_s
         predicted = self._offset_at(dev_s)
-        if math.isfinite(predicted) and abs(seen - predicted) > REBASE_JUMP_S:
-            self._reset()  # the device clock jumped (a reset, another device)
+        late = False
+        if math.isfinite(predicted):
+            if dev_s < self._last_dev_s or seen < predicted - REBASE_JUMP_S:
+                self._reset()  # the device clock went back or leapt ahead: a reset, a new device
+            elif seen > predicted + REBASE_JUMP_S:
+                # Late: a stall on the way (the frames are stamped by the fit,
+                # which is what they were) unless it lasts; then the device
+                # clock itself has stopped or slowed, and the fit is redone.
+                if math.isnan(self._late_since_dev_s):
+                    self._late_since_dev_s = dev_s
+                if dev_s - self._late_since_dev_s >= LATE_CONFIRM_S:
+                    self._reset()
+                else:
+                    late = True
+            else:
+                self._late_since_dev_s = math.nan
+        self._last_dev_s = dev_s
+        if late:  # kept out of the envelope and the minimum
+            return self._stamp(dev_s + predicted, now_s)
         block = math.floor(dev_s / self.block_s)
         if block != self._block:
             if math.isfinite(self._block_seen_s):
@@ -270,8 +317,19 @@ class DriftClock:
             self._min_seen_s = seen
         offset = self._offset_at(dev_s)
         self.offset_s = offset
-        host = dev_s + offset
-        return now_s if host > now_s else host
+        return self._stamp(dev_s + offset, now_s)
+
+    def _stamp(self, host_s: float, now_s: float) -> float:
+        # Never after the frame was received, never before the last stamp
+        # (LSL consumers and XDF readers assume non-decreasing times): a
+        # first frame that arrived late is followed by stamps equal to it
+        # until the estimate catches up.
+        if host_s > now_s:
+            host_s = now_s
+        if host_s < self._last_host_s:
+            host_s = self._last_host_s
+        self._last_host_s = host_s
+        return host_s
 
     def host_times_s(
         self, device_times_us: ArrayLike | Sequence[int], now_s: float
