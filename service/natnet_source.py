@@ -230,6 +230,11 @@ class NatNetSource:
                 self._state(f"corrupt NatNet message ({self.corrupt} so far): {exc}")
         except RecordingError as exc:  # a label map that does not fit
             self._state(f"cannot match Motive's labels: {exc}")
+        except Exception as exc:  # a bug here must cost this datagram, never the endpoint
+            self.corrupt += 1
+            if self.corrupt == 1 or self.corrupt % 1000 == 0:
+                self._state(f"NatNet message not read ({self.corrupt} so far): "
+                            f"{type(exc).__name__}: {exc}")
 
     def _on_model_def(self, model: ModelDef) -> None:
         sets = [ms for ms in model.marker_sets if ms.name.lower() != "all"]

@@ -327,7 +327,15 @@ class QtmSource:
             self.on_capture(event == QRTEvent.EventCaptureStarted)
 
     def _on_packet(self, packet: QRTPacket) -> None:
-        receive_ns = time.perf_counter_ns()
+        try:
+            self._take_packet(packet, time.perf_counter_ns())
+        except Exception as exc:  # a bug here must cost this frame, never qtm-rt's connection
+            self.corrupt += 1
+            if self.corrupt == 1 or self.corrupt % 1000 == 0:
+                self._state(f"frame {packet.framenumber} not read ({self.corrupt} so far): "
+                            f"{type(exc).__name__}: {exc}")
+
+    def _take_packet(self, packet: QRTPacket, receive_ns: int) -> None:
         position = packet.components.get(QRTComponentType.Component3d)
         mapping = self.mapping
         if position is None or mapping is None:

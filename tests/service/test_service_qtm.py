@@ -326,3 +326,41 @@ def test_a_packet_that_claims_more_markers_than_it_holds_is_counted_not_raised(m
     for cut in (12, 4, 1):
         source._on_packet(QRTPacket(body[:-cut]))
     assert source.corrupt == 3 and "corrupt QTM packet" in states[-1]
+
+
+def test_a_bug_after_the_packet_costs_that_frame_not_the_connection(model):
+    """An exception in the source's own code is said and counted, never raised into the
+    transport callback (qtm-rt's connection, NatNet's endpoint would close)."""
+    from facestream.protocol.natnet import (
+        NAT_FRAMEOFDATA,
+        MarkerSetDescription,
+        ModelDef,
+        encode_frame,
+        encode_message,
+    )
+    from facestream.service.natnet_source import NatNetSource
+    from qtm_rt.packet import QRTPacket
+
+    take = take_of_model(model, 2)
+    states: list[str] = []
+
+    class Broken:
+        def on_runs(self, source, runs, receive_ns):
+            raise RuntimeError("a bug")
+
+        def on_source_state(self, source, state):
+            states.append(state)
+
+    em = QtmEmulator(take)
+    qtm = QtmSource("qtm://127.0.0.1", Broken(), model.layout,
+                    needed={"selected": model.selected_ids})
+    asyncio.run(qtm._read_labels(_Parameters(em), connected=True))
+    qtm._on_packet(QRTPacket(em.data_packet(1, 0, take.positions_mm[0])[8:]))
+    assert qtm.corrupt == 1 and "frame 1 not read (1 so far): RuntimeError: a bug" in states[-1]
+    natnet = NatNetSource("natnet://127.0.0.1", Broken(), model.layout,
+                          needed={"selected": model.selected_ids})
+    natnet.version = (4, 1)
+    natnet._on_model_def(ModelDef((MarkerSetDescription("Face", take.labels),)))
+    frame = encode_frame(1, 0.0, [("Face", take.positions_mm[0])], [], (4, 1))
+    natnet.on_datagram(encode_message(NAT_FRAMEOFDATA, frame), 0)
+    assert natnet.corrupt == 1 and "RuntimeError: a bug" in states[-1]
