@@ -65,6 +65,7 @@ __all__ = [
     "HeadAlignment",
     "align_head",
     "decide_session_alignment",
+    "describe_head_motion",
     "head_alignment_needed",
     "head_reference_shape",
     "marker_drift",
@@ -378,3 +379,46 @@ def head_alignment_needed(
     if offset > HEAD_OFFSET_THRESHOLD_MM:
         return True, f"{figures} (offset > {HEAD_OFFSET_THRESHOLD_MM:g} mm)"
     return False, f"not needed: {figures}"
+
+
+def describe_head_motion(
+    head_mm: NDArray[np.float64], layout_head_mm: NDArray[np.float64], names: Sequence[str]
+) -> tuple[str, float, tuple[str, ...]]:
+    """What ``inspect`` says about a file's head markers, before any alignment.
+
+    Parameters
+    ----------
+    head_mm : ndarray, shape (n_frames, m, 3)
+        The head-fixed markers as recorded, mm; NaN = missing.
+    layout_head_mm : ndarray, shape (m, 3)
+        Their layout rest positions.
+    names : sequence of str
+        Their names.
+
+    Returns
+    -------
+    text : str
+        How far they move and sit from the layout (:func:`head_alignment_needed`),
+        the median per-frame rigid-fit RMS onto their own shape, and each
+        marker's drift (:func:`marker_drift`).
+    rms_mm : float
+        That rigid-fit RMS (NaN without a fit).
+    warnings : tuple of str
+        The rigidity warning of :func:`align_head`, when it applies.
+    """
+    _, why = head_alignment_needed(head_mm, layout_head_mm)
+    ref = head_reference_shape([head_mm], layout_head_mm)
+    fits = _fit(ref, head_mm)
+    rms = float(np.nanmedian(fits.rms_mm[fits.ok])) if fits.ok.any() else float("nan")
+    drift = marker_drift(head_mm)
+    figures = ", ".join(f"{n} {d:.2f}" for n, d in zip(names, drift, strict=True)
+                        if np.isfinite(d))
+    moves = why.removeprefix("not needed: ").removeprefix("head markers ")
+    text = f"{moves}; rigid-fit RMS median {rms:.2f} mm"
+    if figures:
+        text += f"; drift of their distances, mm: {figures}"
+    warnings: tuple[str, ...] = ()
+    if rms > KABSCH_RMS_WARN_MM:
+        warnings = (f"head markers are not rigid: median rigid-fit RMS {rms:.2f} mm > "
+                    f"{KABSCH_RMS_WARN_MM:g} mm",)
+    return text, rms, warnings

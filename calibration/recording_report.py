@@ -72,6 +72,9 @@ class LoadReport:
     fill_error_mm : float
         The gap model's leave-out fill error against recorded samples, mm
         (NaN without a model).
+    head_motion_note : str
+        ``inspect``'s figures on the head markers as recorded: how far they
+        move and sit from the layout, their rigid-fit RMS and drift.
     """
 
     path: Path | None
@@ -99,6 +102,7 @@ class LoadReport:
     filled_by_method: dict[str, int] = field(default_factory=dict)
     fill_model_rank: int = 0
     fill_error_mm: float = float("nan")
+    head_motion_note: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         """What loading did to the file, as JSON-safe data (NaN -> None).
@@ -212,6 +216,8 @@ class LoadReport:
             )
             if self.head_downweighted:
                 lines.append(f"    down-weighted: {', '.join(self.head_downweighted)}")
+        if self.head_motion_note:
+            lines.append(f"  head markers {self.head_motion_note}")
         if self.head_alignment_note:
             lines.append(f"  head alignment: {self.head_alignment_note}")
         for w in self.warnings:

@@ -26,6 +26,7 @@ from facestream.calibration.recording_alignment import (
     HeadAlignment,
     align_head,
     decide_session_alignment,
+    describe_head_motion,
     head_alignment_needed,
     head_reference_shape,
 )
@@ -88,7 +89,11 @@ class Recording:
 
 
 def inspect_file(
-    path: str | Path, layout: Layout, *, label_map: Mapping[str, str] | None = None
+    path: str | Path,
+    layout: Layout,
+    *,
+    label_map: Mapping[str, str] | None = None,
+    head_marker_names: Sequence[str] = (),
 ) -> tuple[RawMarkers, LoadReport]:
     """Read a file and report its markers and their match to ``layout``, without refusing.
 
@@ -99,6 +104,10 @@ def inspect_file(
     layout : Layout
     label_map : mapping, optional
         Vendor label -> layout name.
+    head_marker_names : sequence of str
+        Head-fixed layout markers; when the file has three or more of them,
+        the report says how they move, how rigid they are and how far they
+        sit from the layout (``head_motion_note``; nothing is aligned).
 
     Returns
     -------
@@ -121,6 +130,15 @@ def inspect_file(
     warnings = list(raw.warnings)
     if units not in UNIT_SCALE_TO_MM:
         warnings.append(f"unknown units {raw.units!r} (expected mm, cm or m)")
+    col = {name: raw.labels.index(label) for name, label in match.matched}
+    heads = [h for h in head_marker_names if h in col]
+    motion, head_rms = "", float("nan")
+    if len(heads) >= 3 and np.isfinite(scale) and raw.n_frames:
+        head_mm = raw.positions[:, [col[h] for h in heads]] * scale
+        layout_head = layout.rest_positions_mm[[layout.index_of_name(h) for h in heads]]
+        text, head_rms, rigid = describe_head_motion(head_mm, layout_head, heads)
+        motion = f"{','.join(heads)}: {text}"
+        warnings.extend(rigid)
     return raw, LoadReport(
         path=raw.path,
         format=raw.format,
@@ -134,6 +152,8 @@ def inspect_file(
         match=match,
         gaps_per_marker=gap_stats(raw.positions, raw.labels),
         warnings=tuple(warnings),
+        head_alignment_rms_mm=head_rms,
+        head_motion_note=motion,
     )
 
 

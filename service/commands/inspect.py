@@ -3,7 +3,13 @@
 For each file (``.c3d`` or ``.trc``; a folder stands for its sentence files)
 it prints the markers, the rate, the frames, the gaps per marker, the units
 and which labels matched the layout (exactly, after dropping a vendor prefix
-such as ``Subject:``, case-insensitively, or through ``--label-map``). A file
+such as ``Subject:``, case-insensitively, or through ``--label-map``), and
+how the head markers (FH_R, FH_C, FH_L, NBR where the layout has them) move:
+how far, how far from the layout, their rigid-fit RMS and each one's drift
+against the others, with a warning when they are not rigid. With
+``--session`` each folder is also loaded as one session, the way
+``calibrate`` and ``clean`` load it, and the head alignment, the gap model
+with its leave-out fill error and the frames dropped are printed. A file
 that matches no layout marker is reported as such, with a hint. A file that
 cannot be read at all gets its error in the report and one line on stderr,
 and the exit code is 1; the other files are still reported.
@@ -31,6 +37,7 @@ from facestream.service.commands._conventions import (
     error_line,
     plain_text,
 )
+from facestream.service.commands._loader_options import DEFAULT_HEAD_MARKERS
 from facestream.service.logfile import LogFileError
 from facestream.service.recording_files import describe_log, read_log_contents
 
@@ -57,6 +64,12 @@ def register(subparsers: Any) -> None:
         help="CSV or JSON mapping vendor labels to layout names",
     )
     p.add_argument("--brief", action="store_true", help="one line per file")
+    p.add_argument(
+        "--session",
+        action="store_true",
+        help="also load each folder as one session with the default loader options (head "
+        "alignment, pose filter, gap model and its leave-out fill error, frames dropped)",
+    )
     p.set_defaults(func=run)
 
 
@@ -142,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
 
     layout = load_layout(args.layout)
     label_map = load_label_map(args.label_map) if args.label_map else None
+    heads = [h for h in DEFAULT_HEAD_MARKERS if h in layout.names]
     files = _expand(args.files)
     if not files:
         raise CommandError(f"no marker files found in {', '.join(args.files)}")
@@ -160,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
                 failures += 1
             continue
         try:
-            _, report = inspect_file(path, layout, label_map=label_map)
+            _, report = inspect_file(path, layout, label_map=label_map, head_marker_names=heads)
         except RecordingError as exc:
             # In the report, and on stderr for whoever only checks the exit code.
             print(f"{path}\n  error: {exc}")
@@ -179,4 +193,28 @@ def run(args: argparse.Namespace) -> int:
             print(report.format_text(layout_name=layout.name, n_layout=layout.n_markers))
     if len(files) > 1:
         print(f"{len(files)} files, {failures} unreadable")
+    if args.session:
+        failures += _sessions(args.files, layout, label_map, heads)
     return EXIT_BAD_INPUT if failures else EXIT_OK
+
+
+def _sessions(paths: list[str], layout: Any, label_map: Any, heads: list[str]) -> int:
+    """Load each folder as one session and print what loading did; the number that failed."""
+    # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.recording_report import summarize_session
+    from facestream.calibration.recordings import RecordingError, load_session
+
+    failed = 0
+    for folder in (Path(s) for s in paths if Path(s).is_dir()):
+        try:
+            recs = load_session(folder, layout, label_map=label_map, head_marker_names=heads,
+                                head_alignment="auto")
+        except RecordingError as exc:
+            print(f"session {folder}: error: {exc}")
+            print(error_line("inspect", exc), file=sys.stderr)
+            failed += 1
+            continue
+        print(f"session {folder} ({len(recs)} files, loaded as calibrate loads it):")
+        for line in summarize_session([r.report for r in recs]):
+            print(f"  {line}")
+    return failed

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from facestream.calibration.c3d_io import write_c3d
 from facestream.calibration.layout import default_layout
 from facestream.calibration.recording_alignment import KABSCH_RMS_WARN_MM, align_head
@@ -165,3 +166,29 @@ def test_six_head_markers_align_better_than_three(tmp_path: Path) -> None:
     assert _rms(smoothed.positions_mm[:, face], head[:, face]) < 0.5 * _rms(
         per_frame.positions_mm[:, face], head[:, face]
     )
+
+
+def test_inspect_reports_head_motion_rigidity_and_the_session(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from facestream.calibration.recordings import inspect_file
+    from facestream.service.cli import main as cli_main
+
+    lay = default_layout()
+    lab, _ = _sliding(seed=7, slide_mm=5.0)
+    write_c3d(tmp_path / "s1.c3d", lay.names, lab, RATE)
+    write_c3d(tmp_path / "s2.c3d", lay.names, _to_lab(_face(360, seed=8), seed=8), RATE)
+    _, rep = inspect_file(tmp_path / "s1.c3d", lay, head_marker_names=HEADS)
+    assert rep.head_motion_note.startswith("FH_R,FH_C,FH_L,NBR: move up to")
+    assert "(motion > 1 mm)" in rep.head_motion_note and "FH_L 3." in rep.head_motion_note
+    assert rep.head_alignment_rms_mm > KABSCH_RMS_WARN_MM
+    assert any("not rigid" in w for w in rep.warnings)
+    _, plain = inspect_file(tmp_path / "s1.c3d", lay)
+    assert plain.head_motion_note == "" and not plain.warnings
+    assert cli_main(["inspect", str(tmp_path), "--session"]) == 0
+    out = capsys.readouterr().out
+    assert "head markers FH_R,FH_C,FH_L,NBR: move up to" in out and "rigid-fit RMS median" in out
+    assert f"session {tmp_path} (2 files, loaded as calibrate loads it)" in out
+    assert "head alignment on FH_R,FH_C,FH_L,NBR: 2 of 2 files" in out
+    assert "down-weighted head markers: FH_L (s1.c3d)" in out
+    assert "dropped 0 of 1080 frames" in out
