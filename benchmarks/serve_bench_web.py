@@ -20,8 +20,8 @@ to load three.js do not count). Throughput is the frames out over the time from 
 the end of the run, by the wall clock (what the operator gets, the browsers'
 drawing included where they share the cores) and by the CPU time of the
 server's process (its own cost of ``--web``: steady on a machine that other
-work keeps busy). The throughput runs are interleaved rounds; their
-medians are compared.
+work keeps busy). The runs are interleaved rounds, every other one in the
+reverse order; their medians are compared.
 
 Targets (issue 16): OSC latency p99 with the console open < 2 ms;
 markers-only throughput reduced by no more than 10 %.
@@ -286,8 +286,8 @@ def web_part(
             flush=True,
         )
         lost: dict[str, int] = {}
-        for _ in range(rounds):
-            for kind in cases:
+        for i in range(rounds):
+            for kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
                 r = run(model, short, rx.port, speed=1.0, mesh=True, clients=opened.get(kind or ""))
                 out["latency"].setdefault(labels[kind], []).append(r)
                 lost[labels[kind]] = lost.get(labels[kind], 0) + r.frames_out - rx.take_count()
@@ -296,10 +296,12 @@ def web_part(
             p50 = statistics.median(r.p50_ms for r in runs)
             p99_of[label] = p99 = statistics.median(r.p99_ms for r in runs)
             every = ", ".join(f"{r.p99_ms:.3f}" for r in runs)
+            cpu = statistics.median(100 * r.cpu_s / r.seconds for r in runs)
             shown = f"; per client {runs[-1].counts}" if runs[-1].counts else ""
             print(
                 f"    {label:>28}: {p50:.3f} / {p99:.3f} / {max(r.max_ms for r in runs):.3f} "
-                f"(p99 of each round {every}); frames lost {lost[label]}{shown}"
+                f"(p99 of each round {every}); server CPU {cpu:.0f} % of a core; "
+                f"frames lost {lost[label]}{shown}"
             )
         base = p99_of[labels[None]]
         for kind in kinds:
@@ -313,8 +315,8 @@ def web_part(
             "rounds (frames/s) ...",
             flush=True,
         )
-        for _ in range(rounds):
-            for kind in cases:
+        for i in range(rounds):
+            for kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
                 r = run(
                     model,
                     log,
