@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.matrix import CalibrationError
-from facestream.calibration.selection import select
+from facestream.calibration.selection import SelectionError, select
 from numpy.typing import NDArray
 
 __all__ = [
@@ -375,7 +375,15 @@ def bootstrap_compare(
     for i in range(n_resamples):
         r_a = factor_streamed_gram(grams_a.resampled(counts_a[i]))
         r_b = factor_streamed_gram(grams_b.resampled(counts_b[i]))
-        runs = {m: (select(m, r_a, k, **kw[m]), select(m, r_b, k, **kw_b[m])) for m in ms}
+        try:
+            runs = {m: (select(m, r_a, k, **kw[m]), select(m, r_b, k, **kw_b[m])) for m in ms}
+        except SelectionError as exc:
+            raise CalibrationError(
+                f"bootstrap resample {i + 1} ({_drawn(grams_a, counts_a[i])} of session a; "
+                f"{_drawn(grams_b, counts_b[i])} of b): {exc}; the full data have just enough "
+                f"rank for k={k}: choose a smaller k, train on more sentences, or pass "
+                "--bootstrap 0"
+            ) from exc
         best_b = min(rb.residual_fro for _, rb in runs.values())
         for m, (ra, rb) in runs.items():
             st = compare_selections(list(ra.indices), list(rb.indices), r_a=r_a, r_b=r_b,
@@ -390,3 +398,11 @@ def bootstrap_compare(
         if progress is not None:
             progress(i + 1, n_resamples)
     return BootstrapComparison(draws, int(n_resamples), int(seed), float(level), int(k))
+
+
+def _drawn(grams: SentenceGrams, counts: IntArray) -> str:
+    """The sentences a resample drew, e.g. "3 distinct: s01 x2, s04, s05"."""
+    picked = [(grams.names[j], int(c)) for j, c in enumerate(counts) if c]
+    shown = ", ".join(f"{n} x{c}" if c > 1 else n for n, c in picked[:6])
+    more = ", ..." if len(picked) > 6 else ""
+    return f"{len(picked)} distinct sentences: {shown}{more}"

@@ -18,6 +18,7 @@ from facestream.calibration.bootstrap import (
     resample_counts,
     sentence_grams,
 )
+from facestream.calibration.gram import factor_streamed_gram
 from facestream.calibration.matrix import CalibrationError, build_displacement_matrix
 from facestream.calibration.selection import select
 from facestream.calibration.selection_factor import triangular_factor
@@ -162,3 +163,19 @@ def test_bad_requests_are_refused() -> None:
         bootstrap_compare(ga, other, ["cpqr"], 3, positions_mm=POS, n_resamples=5)
     with pytest.raises(CalibrationError, match="counts for 3 sentences"):
         ga.resampled(np.ones(3, dtype=np.int64))
+
+
+def test_a_resample_short_of_rank_k_is_named() -> None:
+    # Each sentence moves the markers along its own single mode (rank 3 in A: its x, y and z
+    # rows): the four together have rank 12, a resample that misses one 9 (most miss one).
+    rng = np.random.default_rng(50)
+    recs = []
+    for i in range(4):
+        mode = rng.normal(size=(N_MARKERS, 3))
+        w = rng.normal(size=(30, 1, 1))
+        recs.append(SimpleNamespace(name=f"s{i + 1:02d}", positions_mm=w * mode))
+    g = sentence_grams(recs, np.zeros((N_MARKERS, 3)))
+    assert len(select("cpqr", factor_streamed_gram(g.total()), 12).indices) == 12  # full data: ok
+    with pytest.raises(CalibrationError, match=r"bootstrap resample \d+ \(\d distinct sentences: "
+                                               r"s0.*--bootstrap 0"):
+        bootstrap_compare(g, g, ["cpqr"], 12, positions_mm=POS, n_resamples=20, seed=0)
