@@ -78,7 +78,11 @@ class XdfMocap:
     missing : tuple of str
         Layout names the stream lacks.
     annotations : list of (float, str)
-        ``(seconds from the first sample, text)`` of the Markers streams, in time order.
+        ``(seconds, text)`` of the Markers streams, in time order, on the
+        frames' timeline: the index of the frame stamped nearest the marker
+        (within half a period, the later one at a tie), divided by the rate
+        (frame i is written at i / rate), so that a gap in the stream leaves
+        each annotation on its frames.
     """
 
     name: str
@@ -182,7 +186,12 @@ def read_xdf_mocap(
 
     p = Path(path)
     try:
-        streams, _header = pyxdf.load_xdf(str(p))
+        # Dejittering fits a line per segment; by default a segment ends only
+        # at a gap over 1 s (or 500 samples), so a shorter drop bends the
+        # stamps on both sides. A gap over 50 ms starts a new segment here.
+        streams, _header = pyxdf.load_xdf(
+            str(p), jitter_break_threshold_seconds=0.05, jitter_break_threshold_samples=2
+        )
     except Exception as exc:  # pyxdf raises many kinds for a damaged file
         raise XdfInputError(f"{p}: not a readable XDF file ({type(exc).__name__}: {exc})") from None
     by_name = {_first(s["info"], "name"): s for s in streams}
@@ -222,20 +231,31 @@ def read_xdf_mocap(
     n_frames = int(stamps.shape[0])
     if data.ndim != 2 or data.shape[0] != n_frames:
         raise XdfInputError(f"{src}: samples of shape {data.shape} for {n_frames} time stamps")
+    n_described = len(_channels(info))
+    if n_described != data.shape[1]:
+        raise XdfInputError(
+            f"{src}: {n_described} channel descriptions for {data.shape[1]} channels of samples"
+        )
     positions = np.full((n_frames, layout.n_markers, 3), np.nan)
     for layout_name, marker in match.matched:
         col = layout.index_of_name(layout_name)
         for axis, (ch, scale) in markers[marker].items():
             positions[:, col, axis] = data[:, ch] * scale
     positions[~np.isfinite(positions)] = np.nan
-    t0 = float(stamps[0]) if n_frames else 0.0
+    # The replay log writes frame i at i / rate (the frames back to back):
+    # an annotation goes on that timeline at the frame nearest it (the later
+    # one at a tie), so a gap in the stream does not move it off its frames.
     annotations: list[tuple[float, str]] = []
     for s in streams:
         sname = _first(s["info"], "name")
         is_markers = _first(s["info"], "type").lower() == "markers"
         if (markers_stream is None and is_markers) or sname == markers_stream:
             for ts, sample in zip(s["time_stamps"], s["time_series"], strict=False):
-                annotations.append((float(ts) - t0, " ".join(str(v) for v in sample)))
+                # Half a period of tolerance: a marker sent with a frame's
+                # capture time lands on that frame despite the clock's rounding.
+                frame = int(np.searchsorted(stamps, float(ts) - 0.5 / rate, side="left"))
+                text = " ".join(str(v) for v in sample).replace("\x00", "")
+                annotations.append((frame / rate, text))
     if markers_stream is not None and markers_stream not in by_name:
         raise XdfInputError(f"{p}: no Markers stream {markers_stream!r} (streams: {summary})")
     annotations.sort(key=lambda a: a[0])
