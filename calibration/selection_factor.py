@@ -43,6 +43,7 @@ __all__ = [
     "RankDeficientError",
     "SelectionError",
     "factor_from_gram",
+    "inv_upper",
     "numerical_rank",
     "residual_fro",
     "residual_matrix",
@@ -146,7 +147,7 @@ def _cholqr(a: FloatArray, block_rows: int, algorithm: str) -> FloatArray | None
         return None
     # With cond(R1) <= 1e6 its explicit inverse is accurate enough, and a GEMM per
     # block is much faster than a triangular solve against a transposed block.
-    r1_inv = sla.solve_triangular(r1, np.eye(n), check_finite=False)
+    r1_inv = inv_upper(r1)
     gram2 = np.zeros((n, n))
     for start in range(0, m, block_rows):
         y = a[start : start + block_rows] @ r1_inv
@@ -279,6 +280,28 @@ def sigma_min(r: FloatArray, indices: Sequence[int]) -> float:
     if len(indices) == 0:
         return 0.0
     return float(np.linalg.svd(r[:, list(indices)], compute_uv=False)[-1])
+
+
+def inv_upper(t: FloatArray) -> FloatArray:
+    """The inverse of an upper-triangular matrix.
+
+    numpy's LU solve rather than ``scipy.linalg.solve_triangular``: on an upper
+    triangle partial pivoting never swaps rows, so this is plain back
+    substitution, while scipy's bundled OpenBLAS dtrsm took 11 ms for a 10 x 10
+    triangle on this 2-core machine with its cores busy (its threads contend)
+    against 8 µs for numpy's, and FSSR calls it once per swap pass.
+
+    Parameters
+    ----------
+    t : ndarray, shape (k, k)
+        Upper triangular (entries below the diagonal are ignored), nonsingular.
+
+    Returns
+    -------
+    ndarray, shape (k, k)
+    """
+    out: FloatArray = np.linalg.inv(np.triu(t))
+    return out
 
 
 def residual_fro(r: FloatArray, indices: Sequence[int]) -> float:

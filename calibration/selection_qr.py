@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 from facestream.calibration.selection_constraints import SelectionConstraints, pick_or_raise
-from facestream.calibration.selection_factor import FloatArray, SelectionError
+from facestream.calibration.selection_factor import FloatArray, SelectionError, inv_upper
 from numpy.typing import NDArray
 
 __all__ = ["constrained_pivots", "cpqr", "cpqr_order", "gks", "strong_rrqr"]
@@ -192,7 +192,7 @@ def strong_rrqr(
         if k == n:
             break
         r11, r12, r22 = t[:k, :k], t[:k, k:], t[k:, k:]
-        r11_inv = sla.solve_triangular(r11, np.eye(k))
+        r11_inv = inv_upper(r11)
         b = r11_inv @ r12  # (k, n-k)
         gamma = np.linalg.norm(r22, axis=0)  # (n-k,)
         inv_omega = np.linalg.norm(r11_inv, axis=1)  # 1/ω_i = ‖row i of R11⁻¹‖

@@ -15,11 +15,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 from facestream.calibration.selection_constraints import SelectionConstraints, pick_or_raise
 from facestream.calibration.selection_factor import (
     FloatArray,
     SelectionError,
+    inv_upper,
     numerical_rank,
     residual_matrix,
 )
@@ -108,13 +108,12 @@ def _swap_table(r: FloatArray, s: list[int], tol: float) -> tuple[FloatArray, fl
     column s[a] orthogonal to the rest, u = Rᵀq and c = ‖q‖².
     """
     n = r.shape[1]
-    k = len(s)
     q, t = np.linalg.qr(r[:, s])
     e = r - q @ (q.T @ r)
     g = e.T @ e
     f0 = float(np.trace(g))
     # Column a of Q T⁻ᵀ is (up to scale) the part of r_{s[a]} orthogonal to the others.
-    qa = q @ sla.solve_triangular(t, np.eye(k), trans="T")  # (n, k)
+    qa = q @ inv_upper(t).T  # (n, k)
     c = np.sum(qa * qa, axis=0)  # (k,)
     u = r.T @ qa  # (n, k)   u[:, a] = Rᵀ q_a
     gu = g @ u  # (n, k)
@@ -265,7 +264,7 @@ def backward_elimination(
     g = r.T @ r
     # H from a QR of the kept columns rather than inverting G: better conditioned.
     t = np.linalg.qr(r[:, s], mode="r")
-    t_inv = sla.solve_triangular(t, np.eye(len(s)))
+    t_inv = inv_upper(t)
     h = t_inv @ t_inv.T
     while len(s) > k:
         w = g[:, s] @ h  # (n, |S|)
