@@ -100,7 +100,7 @@ async def test_serve_natnet_survives_restart_rename_and_occlusion(model):
     layout = default_layout()
     occluded = layout.names[layout.index_of_id(model.selected_ids[0])]
     async with asyncio.timeout(TIMEOUT_S), motive(
-        take_of_model(model, 100000), loop=True, faults=Faults(occlude=occluded)
+        take_of_model(model, 1200), loop=True, faults=Faults(occlude=occluded)
     ) as (em, port), running_server(
         model, sources=(f"natnet://127.0.0.1:{port}",), reconnect_min_s=0.05,
         reconnect_max_s=0.2,

@@ -50,7 +50,7 @@ async def test_occluded_and_renamed_labelled_markers(model):
     layout = default_layout()
     occluded = layout.names[layout.index_of_id(model.selected_ids[0])]
     async with asyncio.timeout(TIMEOUT_S), motive(
-        take_of_model(model, 100000), version=(4, 1), loop=True, asset=True,
+        take_of_model(model, 1200), version=(4, 1), loop=True, asset=True,
         faults=Faults(occlude=occluded),
     ) as (em, port), running_server(model, sources=(f"natnet://127.0.0.1:{port}",)) as srv:
         await srv.wait_for_frames(10)

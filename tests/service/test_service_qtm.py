@@ -168,10 +168,29 @@ async def test_serve_qtm_osc_equals_reconstruction(model, tmp_path):
 
 
 @pytest.mark.asyncio
+@pytest.mark.parametrize(("password", "said"), [
+    ("secret", "in control of QTM"),
+    ("wrong", "could not take control"),
+])
+async def test_serve_asks_qtm_for_a_reduced_rate_and_control(model, password, said):
+    async with asyncio.timeout(TIMEOUT_S), emulator(
+        take_of_model(model, 600), loop=True, password="secret"
+    ) as (_, port), running_server(
+        model, sources=(f"qtm://127.0.0.1:{port}?frequency=60&password={password}",)
+    ) as srv:
+        await srv.wait_for_line(lambda line: said in line)
+        datagrams = await srv.wait_for_frames(20)
+        await srv.stop()
+    numbers = [osc_messages(d)["/face/frame"][0] for d in datagrams]
+    # 60 of QTM's 120 Hz: every second frame, streaming either way.
+    assert all(b - a == 2 for a, b in zip(numbers, numbers[1:], strict=False))
+
+
+@pytest.mark.asyncio
 async def test_serve_survives_restart_disconnect_and_rename(model):
     layout = default_layout()
     async with asyncio.timeout(TIMEOUT_S), emulator(
-        take_of_model(model, 100000), speed=1.0, loop=True
+        take_of_model(model, 1200), speed=1.0, loop=True
     ) as (em, port), running_server(
         model, sources=(f"qtm://127.0.0.1:{port}",), reconnect_min_s=0.05, reconnect_max_s=0.2
     ) as srv:
@@ -240,7 +259,7 @@ async def test_emulate_command_streams_to_the_real_client():
 
 @pytest.mark.asyncio
 async def test_serve_says_when_qtm_streams_metres(model):
-    take = take_of_model(model, 100000)
+    take = take_of_model(model, 1200)
     metres = EmulatedTake(take.labels, take.positions_mm / 1000, take.rate_hz)
     async with asyncio.timeout(TIMEOUT_S), emulator(metres, loop=True) as (_, port), \
             running_server(model, sources=(f"qtm://127.0.0.1:{port}",)) as srv:

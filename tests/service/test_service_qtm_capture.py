@@ -49,7 +49,7 @@ def check_log_is_the_capture(log, datagrams, *, at_least: int) -> list[int]:
 @pytest.mark.asyncio
 async def test_qtm_capture_started_and_stopped_bound_the_recording(model, tmp_path):
     log = tmp_path / "capture.log"
-    em = QtmEmulator(take_of_model(model, 100000), loop=True, capture_s=(0.5, 1.0))
+    em = QtmEmulator(take_of_model(model, 1200), loop=True, capture_s=(0.5, 1.0))
     port = await em.start()
     try:
         async with asyncio.timeout(TIMEOUT_S), running_server(
@@ -74,7 +74,7 @@ async def test_qtm_capture_started_and_stopped_bound_the_recording(model, tmp_pa
 @pytest.mark.asyncio
 async def test_a_server_that_connects_during_a_capture_records_at_once(model, tmp_path):
     log = tmp_path / "late.log"
-    em = QtmEmulator(take_of_model(model, 100000), loop=True, capture_s=(0.1, 60.0))
+    em = QtmEmulator(take_of_model(model, 1200), loop=True, capture_s=(0.1, 60.0))
     port = await em.start()
     first = await qtm_rt.connect("127.0.0.1", port=port)  # the lab's own client starts QTM
     try:
@@ -100,7 +100,7 @@ async def test_a_server_that_connects_during_a_capture_records_at_once(model, tm
 @pytest.mark.asyncio
 async def test_motive_recording_bit_bounds_the_recording(model, tmp_path):
     log = tmp_path / "motive.log"
-    em = NatNetEmulator(take_of_model(model, 100000), loop=True, capture_s=(0.5, 1.0))
+    em = NatNetEmulator(take_of_model(model, 1200), loop=True, capture_s=(0.5, 1.0))
     port = await em.start()
     try:
         async with asyncio.timeout(TIMEOUT_S), running_server(
