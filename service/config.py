@@ -556,16 +556,19 @@ def parse_host_port(text: str, *, what: str = "address", min_port: int = 0) -> t
 
 
 def parse_vmc_target(text: str) -> tuple[str, int]:
-    """``--vmc HOST[:PORT]``: the port defaults to 39539, where a VMC avatar app listens."""
+    """``--vmc HOST[:PORT]`` or ``PORT`` (on 127.0.0.1); the port defaults to 39539."""
     return _host_default_port(text, VMC_MARIONETTE_PORT, "--vmc")
 
 
 def parse_livelink_target(text: str) -> tuple[str, int]:
-    """``--livelink HOST[:PORT]``: the port defaults to 11111, Unreal's Live Link Face port."""
+    """``--livelink HOST[:PORT]`` or ``PORT`` (on 127.0.0.1); the port defaults to 11111."""
     return _host_default_port(text, LIVELINK_FACE_PORT, "--livelink")
 
 
 def _host_default_port(text: str, port: int, what: str) -> tuple[str, int]:
+    text = text.strip()
+    if text.isdigit():  # a bare port, as --web takes it: this machine
+        text = f"127.0.0.1:{text}"
     if text.count(":") > 1 and not text.startswith("["):
         text = f"[{text}]"  # a bare IPv6 address
     if text.endswith("]") or ":" not in text:

@@ -217,7 +217,7 @@ def register(subparsers: Any) -> None:
         "--web",
         nargs="?",
         const="127.0.0.1:8765",
-        metavar="[HOST:]PORT",
+        metavar="HOST[:PORT]",
         help="serve the live operator console (a web page) on HOST:PORT (alone: 127.0.0.1:8765; "
         "the host defaults to 127.0.0.1)",
     )
@@ -230,13 +230,15 @@ def register(subparsers: Any) -> None:
         "--vmc",
         action="append",
         metavar="HOST[:PORT]",
-        help="send ARKit blendshape weights over VMC to an avatar app (repeatable; port 39539)",
+        help="send ARKit blendshape weights over VMC to an avatar app: HOST, HOST:PORT or PORT "
+        "(127.0.0.1); repeatable; port 39539",
     )
     p.add_argument(
         "--livelink",
         action="append",
         metavar="HOST[:PORT]",
-        help="send Unreal Live Link Face packets of the ARKit weights (repeatable; port 11111)",
+        help="send Unreal Live Link Face packets of the ARKit weights: HOST, HOST:PORT or PORT "
+        "(127.0.0.1); repeatable; port 11111",
     )
     p.add_argument(
         "--blend",

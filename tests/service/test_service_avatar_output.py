@@ -76,6 +76,9 @@ def test_vmc_target_default_port_and_refusals() -> None:
     assert parse_vmc_target("localhost:39540") == ("localhost", 39540)
     assert parse_vmc_target("::1") == ("::1", 39539)
     assert parse_vmc_target("[::1]:9000") == ("::1", 9000)
+    # A bare port is this machine's, as for --web (it was taken for a host name).
+    assert parse_vmc_target("39540") == ("127.0.0.1", 39540)
+    assert parse_livelink_target(" 11112 ") == ("127.0.0.1", 11112)
     with pytest.raises(ConfigError, match=r"--vmc '127.0.0.1:0': port 0 is outside 1..65535"):
         ServeConfig(model="m", source=("udp://127.0.0.1:0",), vmc=("127.0.0.1:0",)).validate()
 
