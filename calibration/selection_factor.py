@@ -300,7 +300,7 @@ def inv_upper(t: FloatArray) -> FloatArray:
     -------
     ndarray, shape (k, k)
     """
-    out: FloatArray = np.linalg.inv(np.triu(t))
+    out: FloatArray = np.asarray(np.linalg.inv(np.triu(t)), dtype=np.float64)
     return out
 
 

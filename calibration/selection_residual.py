@@ -263,7 +263,7 @@ def backward_elimination(
                 removed.append(i)
     g = r.T @ r
     # H from a QR of the kept columns rather than inverting G: better conditioned.
-    t = np.linalg.qr(r[:, s], mode="r")
+    t: FloatArray = np.asarray(np.linalg.qr(r[:, s], mode="r"))
     t_inv = inv_upper(t)
     h = t_inv @ t_inv.T
     while len(s) > k:
