@@ -20,7 +20,7 @@ from typing import Any
 
 from facestream.calibration.recording_labels import LabelMatch
 
-__all__ = ["LoadReport", "summarize_session"]
+__all__ = ["LoadReport", "summarize_by_folder", "summarize_session"]
 
 
 def _num(x: float) -> float | None:
@@ -284,3 +284,13 @@ def summarize_session(reports: Sequence[LoadReport]) -> list[str]:
 
 def _name(r: LoadReport) -> str:
     return "?" if r.path is None else r.path.name
+
+
+def summarize_by_folder(reports: Sequence[LoadReport]) -> list[str]:
+    """:func:`summarize_session` per folder (a command given several sessions), in order."""
+    groups: dict[str, list[LoadReport]] = {}
+    for r in reports:
+        groups.setdefault("" if r.path is None else str(r.path.parent), []).append(r)
+    if len(groups) == 1:
+        return summarize_session(reports)
+    return [f"{folder}: {line}" for folder, g in groups.items() for line in summarize_session(g)]

@@ -32,6 +32,7 @@ from facestream.calibration.matrix import (
     split_sentences,
 )
 from facestream.calibration.model_file import RegionModelFile, save_model
+from facestream.calibration.recording_report import summarize_by_folder
 from facestream.calibration.selection import METHODS
 from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
 from facestream.service.commands._loader_options import (
@@ -197,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
         tr_nums, ho_nums, rest = st.train_numbers, st.heldout_numbers, st.rest_positions_mm
         train_items, heldout_items = st.train_files, st.heldout_files
         aligned, n_files = st.head_aligned_files, len(train_items) + len(heldout_items)
+        loading: list[str] = []
     else:
         recs = load_sentences(args.train, layout, **opts.load_kwargs())
         train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range,
@@ -204,6 +206,8 @@ def run(args: argparse.Namespace) -> int:
         rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
         train_items, heldout_items = train, heldout
         aligned, n_files = sum(1 for r in recs if r.report.head_markers), len(recs)
+        # What loading did (pose filter, rigid-fit RMS, gap model), as clean reports it.
+        loading = summarize_by_folder([r.report for r in recs])
     params: dict[str, Any] = {}
     if args.method == "srrqr":
         params["f"] = args.srrqr_f
@@ -254,6 +258,8 @@ def run(args: argparse.Namespace) -> int:
             "resample": opts.resample, "head_markers": list(heads),
             "head_alignment": opts.head_alignment,
             "head_aligned_files": aligned, "files": n_files, "streamed": bool(args.stream),
+            "pose_cutoff_hz": opts.pose_cutoff_hz, "gap_fill": opts.gap_fill,
+            "summary": loading,
         },
         "command": " ".join(["facestream", "calibrate", *sys.argv[2:]]) if sys.argv else "",
     }
@@ -301,6 +307,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"head alignment on {','.join(heads)} ({opts.head_alignment}): "
               f"{aligned} of {n_files} files aligned")
+    for line in loading:
+        print(f"loading: {line}")
     return 0
 
 

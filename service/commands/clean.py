@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.calibration.recording_report import summarize_session
 from facestream.service.commands._conventions import CommandError, plain_text
 from facestream.service.commands._loader_options import (
     LoaderOptions,
@@ -101,7 +102,6 @@ def _clean_session(
     """Load one session, write its cleaned files, return its part of the report."""
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.c3d_io import write_c3d, write_trc
-    from facestream.calibration.recording_report import summarize_session
     from facestream.calibration.recordings import load_session
 
     rate_hz, _ = native_rate_hz([files[0]])  # the session's own rate, not the model's
