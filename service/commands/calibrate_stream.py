@@ -74,6 +74,11 @@ def stream_training(
     from facestream.calibration.gram_session import stream_session
     from facestream.service.commands.calibrate import split_recordings
 
+    if opts.gap_fill == "model":
+        # Measured on session a (50 files): 164 s streamed against 10 s in memory,
+        # nearly all of it the per-file gap-model fits (about 3 s a file).
+        print("note: --stream fits a gap model per file (seconds each); --gap-fill spline "
+              "is much faster on large corpora")
     files = [f for g in sentence_groups(paths) for f in g]
     train, heldout, tr_nums, ho_nums = split_recordings(files, train_range, heldout_range)
     s = stream_session(
