@@ -67,6 +67,10 @@ from numpy.typing import NDArray
 __all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
 
 _SILENCE_S = 2.0  # no frame for this long: Motive is gone (or not streaming)
+# A frame number more than this below the last one, or back at the start of
+# the count, is Motive restarting; less is a datagram reordered on the way
+# (on a LAN by a few datagrams at most).
+REORDER_WINDOW_FRAMES = 16
 NAT_KEEPALIVE = 10
 
 
@@ -318,14 +322,26 @@ class NatNetSource:
             return
         else:
             xyz = np.concatenate([x for _, x in sets]) if sets else np.zeros((0, 3))
+            # The marker-set section has no occluded flag: Motive writes an
+            # occluded marker as (0, 0, 0), which is no face marker's place.
+            zero = ~xyz.any(axis=1)
+            if zero.any():
+                xyz = np.where(zero[:, None], np.nan, xyz)
         if self.options.up == "y":
             xyz = np.stack([xyz[:, 0], -xyz[:, 2], xyz[:, 1]], axis=1)
-        if frame.frame_number < self._last_frame:
+        number = frame.frame_number
+        if number < self._last_frame and (
+            number < self._last_frame - REORDER_WINDOW_FRAMES or number <= REORDER_WINDOW_FRAMES
+        ):
             # A restarted Motive: a new frame sequence, not thousands of late frames.
             self._epoch += 1
             self._state(f"Motive's frame counter restarted at {frame.frame_number} "
                         f"(was {self._last_frame})")
-        self._last_frame = frame.frame_number
+            self._last_frame = frame.frame_number
+        elif frame.frame_number > self._last_frame:
+            # A datagram a few frames late (reordered on the way) is passed on
+            # as it is: the ingest's sequence tracker counts it late.
+            self._last_frame = frame.frame_number
         if self._check_units:  # the first frame of each model definition
             self._check_units = False
             warning = unit_warning(xyz[mapping.columns])

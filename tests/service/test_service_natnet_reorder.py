@@ -1,0 +1,73 @@
+"""NatNetSource on what a lab network does: reordered datagrams; Motive's occluded zeros."""
+
+from __future__ import annotations
+
+import numpy as np
+from facestream.protocol.natnet import (
+    NAT_FRAMEOFDATA,
+    NAT_MODELDEF,
+    NAT_SERVERINFO,
+    MarkerSetDescription,
+    encode_frame,
+    encode_message,
+    encode_model_def,
+    encode_server_info,
+)
+from facestream.service.natnet_source import NatNetSource
+
+VERSION = (4, 1)
+
+
+class _Handler:
+    def __init__(self) -> None:
+        self.keys: list[str] = []
+        self.states: list[str] = []
+        self.runs: list[object] = []
+
+    def on_runs(self, key, runs, receive_ns) -> None:
+        self.keys.append(key)
+        self.runs.extend(runs)
+
+    def on_source_state(self, source, text) -> None:
+        self.states.append(text)
+
+
+def _source(layout) -> tuple[NatNetSource, _Handler]:
+    handler = _Handler()
+    src = NatNetSource("natnet://127.0.0.1", handler, layout, needed={})
+    info = encode_server_info("Motive", (3, 1, 0, 0), (4, 1, 0, 0))
+    src.on_datagram(encode_message(NAT_SERVERINFO, info), 0)
+    definition = encode_model_def([MarkerSetDescription("Face", tuple(layout.names))], VERSION)
+    src.on_datagram(encode_message(NAT_MODELDEF, definition), 0)
+    return src, handler
+
+
+def _frame(number: int, xyz: np.ndarray) -> bytes:
+    return encode_message(
+        NAT_FRAMEOFDATA, encode_frame(number, number / 120, [("Face", xyz)], [], VERSION)
+    )
+
+
+def test_a_reordered_datagram_is_a_late_frame_not_a_restart(model) -> None:
+    src, handler = _source(model.layout)
+    rest = np.asarray(model.layout.rest_positions_mm)
+    for number in (100, 101, 103, 102, 104, 105):  # 102 came after 103
+        src.on_datagram(_frame(number, rest), 0)
+    assert set(handler.keys) == {"natnet 127.0.0.1:1510"}
+    assert not [s for s in handler.states if "restarted" in s]
+    # A real restart (the counter back to the start) is still one.
+    src.on_datagram(_frame(1, rest), 0)
+    assert handler.keys[-1] == "natnet 127.0.0.1:1510 #1"
+    assert [s for s in handler.states if "restarted at 1 (was 105)" in s]
+
+
+def test_an_all_zero_marker_set_position_is_occluded(model) -> None:
+    src, handler = _source(model.layout)
+    xyz = np.array(model.layout.rest_positions_mm, dtype=np.float64)
+    xyz[0] = 0.0  # Motive's occluded marker in the marker-set section
+    src.on_datagram(_frame(1, xyz), 0)
+    (run,) = handler.runs
+    positions = run.positions_mm[0]
+    column = list(run.marker_ids).index(model.layout.ids[0])
+    assert np.isnan(positions[column]).all()
+    assert np.isfinite(np.delete(positions, column, axis=0)).all()
