@@ -1,43 +1,69 @@
 """Per-frame cost of the blendshape solve: the factored NNLS against scipy's nnls on 3n x S.
 
 Run: ``.venv/bin/python benchmarks/rig_bench.py``. Prints microseconds per frame of
-``Rig.solve_displacements`` (S = 52, 43 seen shapes), with and without temporal smoothing,
-and of the plain baseline, and the ratio.
+``Rig.solve_displacements`` (S = 52, 43 seen shapes) on random faces (30 % of the seen
+shapes active, never both of an antagonist pair, 0.2 mm noise): the default rig, whose
+solve keeps antagonist pairs apart (a second NNLS in the frames where both come out
+active), the same rig without antagonists, with temporal smoothing, and the plain
+baseline (scipy's nnls on the tall 171 x 52 matrix, antagonists not kept apart), and
+the ratios.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
+from facestream.calibration.rig import ARKIT_ANTAGONISTS, ARKIT_NAMES, UNSEEN_NAMES
 from facestream.calibration.rig_default import default_rig
 from scipy.optimize import nnls
 
 
+def random_faces(rng: np.random.Generator, n_frames: int) -> np.ndarray:
+    """Weights (N, 52): 30 % of the seen shapes active, no antagonist pair together."""
+    seen = [i for i, n in enumerate(ARKIT_NAMES) if n not in UNSEEN_NAMES]
+    w = np.zeros((n_frames, len(ARKIT_NAMES)))
+    w[:, seen] = rng.random((n_frames, len(seen))) * (rng.random((n_frames, len(seen))) < 0.3)
+    for a, b in ARKIT_ANTAGONISTS:
+        ia, ib = ARKIT_NAMES.index(a), ARKIT_NAMES.index(b)
+        w[(w[:, ia] > 0) & (w[:, ib] > 0), ib] = 0.0
+    return w
+
+
+def _per_frame_us(solve, disp: np.ndarray) -> float:
+    t0 = time.perf_counter()
+    for i in range(len(disp)):
+        solve(disp[i : i + 1])
+    return (time.perf_counter() - t0) / len(disp) * 1e6
+
+
 def main(n_frames: int = 2000) -> None:
     rig = default_rig()
+    plain = dataclasses.replace(rig, antagonists=())
     rng = np.random.default_rng(0)
-    w = rng.random((n_frames, rig.n_shapes)) * (rng.random((n_frames, rig.n_shapes)) < 0.3)
-    disp = rig.displacements(w) + rng.normal(0.0, 0.2, (n_frames, rig.n_markers, 3))
+    disp = rig.displacements(random_faces(rng, n_frames))
+    disp += rng.normal(0.0, 0.2, (n_frames, rig.n_markers, 3))
     basis = rig.displacements_mm.reshape(rig.n_shapes, -1).T
-    for _ in range(2):
-        t0 = time.perf_counter()
-        for i in range(n_frames):
-            rig.solve_displacements(disp[i : i + 1])
-        ours = (time.perf_counter() - t0) / n_frames * 1e6
-        t0 = time.perf_counter()
+
+    def smoothed(d: np.ndarray) -> None:
+        nonlocal last
+        last = rig.solve_displacements(d, smoothing_mm2=30.0, previous=last)[0]
+
+    last = None
+    for _ in range(2):  # the second round is reported: caches and factors warm
+        ours = _per_frame_us(rig.solve_displacements, disp)
+        no_pairs = _per_frame_us(plain.solve_displacements, disp)
         last = None
-        for i in range(n_frames):
-            last = rig.solve_displacements(disp[i : i + 1], smoothing_mm2=30.0, previous=last)[0]
-        smooth = (time.perf_counter() - t0) / n_frames * 1e6
-        t0 = time.perf_counter()
-        for i in range(n_frames):
-            np.clip(nnls(basis, disp[i].ravel())[0], 0.0, 1.0)
-        base = (time.perf_counter() - t0) / n_frames * 1e6
-    print(f"rig solve, one frame per call: {ours:.0f} us/frame")
+        smooth = _per_frame_us(smoothed, disp)
+        base = _per_frame_us(lambda d: np.clip(nnls(basis, d.ravel())[0], 0.0, 1.0), disp)
+    print(f"rig solve, one frame per call, antagonists kept apart: {ours:.0f} us/frame")
+    print(f"the same rig without antagonists: {no_pairs:.0f} us/frame")
     print(f"rig solve with smoothing (mu = 30 mm^2): {smooth:.0f} us/frame")
     print(f"baseline scipy nnls on the 171 x 52 matrix: {base:.0f} us/frame")
-    print(f"ratio baseline/ours: {base / ours:.2f}x")
+    print(
+        f"ratio baseline/ours: {base / ours:.2f}x (without antagonists {base / no_pairs:.2f}x)"
+    )
 
 
 if __name__ == "__main__":

@@ -13,6 +13,19 @@ small ridge ``lambda`` (``regularization_mm2``) picks the smaller of two
 explanations when antagonist shapes (``eyeBlinkLeft``/``eyeWideLeft``) could
 cancel, so they are not both driven.
 
+Antagonists. The ridge cannot stop two nearly opposite shapes from being
+driven together to fake a third motion neither means: on the synthetic
+talker's speech ``eyeWideLeft`` (lid up, a little brow) and
+``eyeBlinkLeft`` (lid down) cancel on the lid and leave a brow raise, and
+both sat between 0.3 and 1 while the eye did nothing. A rig lists its
+antagonist pairs (``antagonists``; :data:`ARKIT_ANTAGONISTS` for the ARKit
+names) and the solve keeps them apart: when both of a pair come out
+active, the lesser of the two (the smaller weight x ||field||, the smaller
+part of the fit) is dropped for that frame and the frame solved again,
+until no pair is: one extra NNLS in the frames that need it. (A co-activation penalty
+``w_a w_b`` in the objective was tried first: it makes ``G`` indefinite, as
+the rig's exactly opposite pairs leave only the ridge in some directions.)
+
 Optional temporal smoothing adds ``mu ||w - w_prev||^2`` (``smoothing_mm2``),
 pulling each frame toward the previous frame's weights: marker noise that
 flickers a weight from frame to frame is damped, and a held pose converges
@@ -53,6 +66,7 @@ from scipy.linalg import cholesky, solve_triangular
 from scipy.optimize import nnls
 
 __all__ = [
+    "ARKIT_ANTAGONISTS",
     "ARKIT_NAMES",
     "RIG_FORMAT_NAME",
     "RIG_FORMAT_VERSION",
@@ -93,6 +107,27 @@ UNSEEN_NAMES: frozenset[str] = frozenset(
 their weights always 0."""
 
 
+ARKIT_ANTAGONISTS: tuple[tuple[str, str], ...] = tuple(
+    (a.format(side), b.format(side))
+    for a, b in (
+        ("eyeBlink{}", "eyeWide{}"),
+        ("eyeSquint{}", "eyeWide{}"),
+        ("browDown{}", "browOuterUp{}"),
+        ("mouthSmile{}", "mouthFrown{}"),
+    )
+    for side in ("Left", "Right")
+) + (
+    ("browDownLeft", "browInnerUp"),
+    ("browDownRight", "browInnerUp"),
+    ("jawLeft", "jawRight"),
+    ("mouthLeft", "mouthRight"),
+    ("jawLeft", "mouthRight"),
+    ("jawRight", "mouthLeft"),
+)
+"""Pairs of ARKit shapes that pull the same markers opposite ways: a face
+does not hold both, and together they can fake a motion neither means."""
+
+
 class RigFileError(ValueError):
     """A rig file or rig is unreadable, of an unknown version or inconsistent.
     The message names the file."""
@@ -118,6 +153,8 @@ class Rig:
         Ridge ``lambda`` of the solve, mm^2 per unit weight^2 (>= 0).
     description : dict
         JSON-ready notes (how each shape was made, provenance).
+    antagonists : tuple of (str, str)
+        Pairs of shape names the solve never drives together (module docstring).
 
     Examples
     --------
@@ -136,10 +173,13 @@ class Rig:
     layout_name: str
     regularization_mm2: float = 0.01
     description: dict[str, Any] = field(default_factory=dict)
+    antagonists: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         _validate(self, "<rig>")
-        object.__setattr__(self, "_solver", _Solver(self.displacements_mm, self.regularization_mm2))
+        pairs = [(self.names.index(a), self.names.index(b)) for a, b in self.antagonists]
+        solver = _Solver(self.displacements_mm, self.regularization_mm2, pairs)
+        object.__setattr__(self, "_solver", solver)
 
     @property
     def n_shapes(self) -> int:
@@ -224,6 +264,7 @@ class Rig:
             "layout_name": self.layout_name,
             "regularization_mm2": float(self.regularization_mm2),
             "description": self.description,
+            "antagonists": [list(pair) for pair in self.antagonists],
         }
         buf = io.BytesIO()
         np.savez_compressed(
@@ -274,6 +315,8 @@ class Rig:
                 layout_name=str(meta["layout_name"]),
                 regularization_mm2=float(meta["regularization_mm2"]),
                 description=dict(meta.get("description") or {}),
+                # Optional: a file written before antagonists has none.
+                antagonists=tuple((str(a), str(b)) for a, b in meta.get("antagonists", [])),
             )
         except RigFileError as exc:
             raise RigFileError(f"{src}: {str(exc).removeprefix('<rig>: ')}") from None
@@ -307,6 +350,9 @@ def _validate(rig: Rig, source: str) -> None:
     lam = rig.regularization_mm2
     if not (math.isfinite(lam) and lam >= 0):
         raise RigFileError(f"{source}: regularization_mm2 must be >= 0, got {lam!r}")
+    for pair in rig.antagonists:
+        if len(pair) != 2 or pair[0] == pair[1] or not set(pair) <= set(rig.names):
+            raise RigFileError(f"{source}: antagonist pair {pair!r} must name two of the shapes")
 
 
 class _Factors:
@@ -333,12 +379,22 @@ class _Factors:
 class _Solver:
     """The factored NNLS of one rig (see the module docstring)."""
 
-    def __init__(self, displacements_mm: FloatArray, regularization_mm2: float) -> None:
+    def __init__(
+        self,
+        displacements_mm: FloatArray,
+        regularization_mm2: float,
+        antagonists: list[tuple[int, int]],
+    ) -> None:
         s = displacements_mm.shape[0]
         basis = displacements_mm.reshape(s, -1).T  # (3n, S)
         self.n_shapes = s
         self.seen = np.flatnonzero(np.any(basis != 0.0, axis=0))
         self._b = basis[:, self.seen]
+        col = {int(c): j for j, c in enumerate(self.seen)}
+        pairs = [(col[a], col[b]) for a, b in antagonists if a in col and b in col]
+        self._pair_a = np.array([a for a, _ in pairs], dtype=np.intp)  # seen columns
+        self._pair_b = np.array([b for _, b in pairs], dtype=np.intp)
+        self._norms = np.linalg.norm(self._b, axis=0)  # ||field|| of each seen shape, mm
         self._ridge_mm2 = regularization_mm2
         self._factors = {0.0: _Factors(self._b, regularization_mm2, 0.0)}
 
@@ -361,10 +417,31 @@ class _Solver:
         seen_out = np.empty((n, len(self.seen)))
         if smoothing_mm2 == 0.0:
             for t in range(n):
-                seen_out[t] = nnls(f.upper, rhs[t])[0]
+                seen_out[t] = self._nnls_apart(f.upper, rhs[t])
         else:  # each frame pulled toward the clipped weights of the one before
             last = np.zeros(len(self.seen)) if previous is None else previous[self.seen]
             for t in range(n):
-                last = seen_out[t] = np.minimum(nnls(f.upper, rhs[t] + f.pull @ last)[0], 1.0)
+                w = self._nnls_apart(f.upper, rhs[t] + f.pull @ last)
+                last = seen_out[t] = np.minimum(w, 1.0)
         out[:, self.seen] = np.minimum(seen_out, 1.0)
         return out
+
+    def _nnls_apart(self, upper: FloatArray, rhs: FloatArray) -> FloatArray:
+        """NNLS of ``upper w ~ rhs`` with no antagonist pair both active (module docstring)."""
+        w: FloatArray = np.asarray(nnls(upper, rhs)[0])
+        if not self._pair_a.size:
+            return w
+        keep = np.ones(w.shape[0], dtype=bool)
+        # Each round drops, for the frame, the lesser of every pair that is both
+        # active (the smaller weight x ||field||), so this ends within len(pairs)
+        # rounds; one round is the rule.
+        while True:
+            a, b = self._pair_a, self._pair_b
+            both = (w[a] > 0.0) & (w[b] > 0.0)
+            if not both.any():
+                return w
+            a_smaller = w[a] * self._norms[a] < w[b] * self._norms[b]
+            keep[np.where(a_smaller, a, b)[both]] = False
+            sub = nnls(upper[:, keep], rhs)[0]
+            w = np.zeros(w.shape[0])
+            w[keep] = sub

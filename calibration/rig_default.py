@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 from facestream.calibration.layout import Layout, default_layout
-from facestream.calibration.rig import ARKIT_NAMES, UNSEEN_NAMES, Rig
+from facestream.calibration.rig import ARKIT_ANTAGONISTS, ARKIT_NAMES, UNSEEN_NAMES, Rig
 from facestream.calibration.synth_anatomy import LIP_LINE_Y_MM, Talker, make_talker
 from numpy.typing import NDArray
 
@@ -190,4 +190,5 @@ def default_rig(layout: Layout | None = None, *, regularization_mm2: float = 0.0
             "source": "facestream default rig: synthetic talker seed 0 (docs/rig.md)",
             "unseen": sorted(UNSEEN_NAMES),
         },
+        antagonists=ARKIT_ANTAGONISTS,
     )

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from facestream.calibration.regions import NotFittedError
-from facestream.calibration.rig import UNSEEN_NAMES, Rig
+from facestream.calibration.rig import ARKIT_ANTAGONISTS, UNSEEN_NAMES, Rig
 from numpy.typing import NDArray
 
 __all__ = ["Pose", "RigFit"]
@@ -63,6 +63,9 @@ class RigFit:
     ----------
     regularization_mm2 : float
         Ridge of the fitted rig's solve (see :class:`~facestream.calibration.rig.Rig`).
+    antagonists : sequence of (str, str)
+        Pairs the fitted rig's solve keeps apart; those whose two shapes are
+        both among ``names`` are kept (default the ARKit pairs).
 
     Attributes
     ----------
@@ -85,8 +88,14 @@ class RigFit:
     True
     """
 
-    def __init__(self, *, regularization_mm2: float = 0.01) -> None:
+    def __init__(
+        self,
+        *,
+        regularization_mm2: float = 0.01,
+        antagonists: Sequence[tuple[str, str]] = ARKIT_ANTAGONISTS,
+    ) -> None:
         self.regularization_mm2 = regularization_mm2
+        self.antagonists = antagonists
 
     def fit(
         self,
@@ -166,6 +175,7 @@ class RigFit:
             layout_name=layout_name,
             regularization_mm2=self.regularization_mm2,
             description={"source": "RigFit", "poses": [p.name for p in poses]},
+            antagonists=tuple((a, b) for a, b in self.antagonists if a in names and b in names),
         )
         residual = flat - weights @ fields
         self.pose_residual_rms_mm_ = {

@@ -1,25 +1,26 @@
-"""The blendshape rig: recovery through the default rig, the file, the solve's contract."""
+"""The blendshape rig: recovery through the default rig, the file, the solve's contract,
+antagonists kept apart, and the synthetic talker's own speech read back."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from facestream.calibration.rig import ARKIT_NAMES, UNSEEN_NAMES, Rig, RigFileError
-from facestream.calibration.rig_default import default_rig
+from facestream.calibration.rig import (
+    ARKIT_ANTAGONISTS,
+    ARKIT_NAMES,
+    UNSEEN_NAMES,
+    Rig,
+    RigFileError,
+)
+from facestream.calibration.rig_default import JAW_OPEN_DEG, default_rig
 
 # Shapes that pull the same markers in opposite directions: a face does not
 # hold both, and their sum is not identifiable from markers.
-_ANTAGONISTS = (
-    ("eyeBlinkLeft", "eyeWideLeft"),
-    ("eyeBlinkRight", "eyeWideRight"),
-    ("jawLeft", "jawRight"),
-    ("mouthLeft", "mouthRight"),
-    ("jawLeft", "mouthRight"),
-    ("jawRight", "mouthLeft"),
-)
+_ANTAGONISTS = ARKIT_ANTAGONISTS
 
 
 @pytest.fixture(scope="module")
@@ -92,9 +93,16 @@ def test_rig_file_round_trip(rig: Rig, tmp_path: Path) -> None:
     assert back.names == rig.names and back.marker_names == rig.marker_names
     np.testing.assert_array_equal(back.displacements_mm, rig.displacements_mm)
     assert back.regularization_mm2 == rig.regularization_mm2
+    assert back.antagonists == rig.antagonists == ARKIT_ANTAGONISTS
     with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["metadata"][0]))
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data["metadata"][0]))
     assert meta["format"] == "facestream-blendshape-rig" and meta["format_version"] == 1
+    # A file written before the antagonists were kept in it reads with none.
+    del meta["antagonists"]
+    older = tmp_path / "older.npz"
+    np.savez(older, **{**data, "metadata": np.array([json.dumps(meta)])})
+    assert Rig.load(older).antagonists == ()
 
 
 def test_rig_file_of_unknown_version_or_wrong_shape_is_refused(rig: Rig, tmp_path: Path) -> None:
@@ -114,6 +122,51 @@ def test_rig_file_of_unknown_version_or_wrong_shape_is_refused(rig: Rig, tmp_pat
         Rig.load(short)
     with pytest.raises(RigFileError, match="no such rig file"):
         Rig.load(tmp_path / "absent.npz")
+
+
+def test_antagonists_are_never_driven_together(rig: Rig) -> None:
+    # Blink and wide together cancel on the lid and leave a brow raise: a motion
+    # neither means, which the plain NNLS reproduces with both of them.
+    w = np.zeros((1, 52))
+    w[0, ARKIT_NAMES.index("eyeBlinkLeft")] = 0.5
+    w[0, ARKIT_NAMES.index("eyeWideLeft")] = 0.8
+    rng = np.random.default_rng(7)
+    frames = rig.displacements(w) + rng.normal(0.0, 0.2, (50, rig.n_markers, 3))
+    plain = dataclasses.replace(rig, antagonists=())
+    pairs = [(ARKIT_NAMES.index(a), ARKIT_NAMES.index(b)) for a, b in ARKIT_ANTAGONISTS]
+    blink, wide = ARKIT_NAMES.index("eyeBlinkLeft"), ARKIT_NAMES.index("eyeWideLeft")
+    assert (plain.solve_displacements(frames)[:, [blink, wide]].min(axis=1) > 0.05).mean() > 0.8
+    apart = rig.solve_displacements(frames)
+    for a, b in pairs:
+        assert not np.any((apart[:, a] > 0) & (apart[:, b] > 0)), (ARKIT_NAMES[a], ARKIT_NAMES[b])
+    # Random faces: no pair both active, with or without smoothing.
+    many = rig.displacements(rng.random((200, 52)) * (rng.random((200, 52)) < 0.3))
+    for out in (rig.solve_displacements(many), rig.solve_displacements(many, smoothing_mm2=30.0)):
+        for a, b in pairs:
+            assert not np.any((out[:, a] > 0) & (out[:, b] > 0))
+    with pytest.raises(RigFileError, match="antagonist pair .* must name two of the shapes"):
+        dataclasses.replace(rig, antagonists=(("jawOpen", "jawShut"),))
+
+
+def test_the_talkers_own_speech_reads_as_its_jaw_and_its_blinks(rig: Rig) -> None:
+    """The talker the default rig is authored from, speaking: its true sources read back."""
+    from facestream.calibration.synth import SOURCE_NAMES, generate_session, make_talker
+
+    session = generate_session(make_talker(seed=0), "a", n_sentences=4)
+    positions = np.concatenate([s.positions_mm for s in session.sentences])
+    truth = np.concatenate([s.activations for s in session.sentences])
+    opening = np.concatenate([s.positions_mm[: int(s.rest_s * 120)] for s in session.sentences])
+    weights = rig.solve(positions, rest_mm=np.median(opening, axis=0))
+    jaw = truth[:, SOURCE_NAMES.index("jaw")] / JAW_OPEN_DEG
+    assert np.corrcoef(weights[:, ARKIT_NAMES.index("jawOpen")], jaw)[0, 1] > 0.95
+    for side in ("Left", "Right"):
+        blink = truth[:, SOURCE_NAMES.index(f"blink_{side.lower()}")]
+        assert (blink > 0.5).any()
+        # 0.95 and 0.96 here; 0.25 and 0.21 with the antagonists driven together.
+        assert np.corrcoef(weights[:, ARKIT_NAMES.index(f"eyeBlink{side}")], blink)[0, 1] > 0.9
+        eyes = [ARKIT_NAMES.index(f"eye{k}{side}") for k in ("Blink", "Wide", "Squint")]
+        # Between blinks the eye shapes stay low (p95 0.14 at most; 1.0 when driven together).
+        assert np.percentile(weights[blink < 0.01][:, eyes], 95, axis=0).max() < 0.25
 
 
 def test_dependent_shapes_without_regularization_are_refused(rig: Rig) -> None:
