@@ -23,6 +23,7 @@ backoff.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import math
 import socket
 import struct
@@ -54,7 +55,7 @@ from facestream.protocol.natnet import (
     decode_server_info,
     encode_message,
 )
-from facestream.service.config import ConfigError, parse_host_port
+from facestream.service.config import ConfigError, ServeError, parse_host_port
 from facestream.service.pipeline import ArrayRun
 from facestream.service.qtm_source import (
     LabelMapping,
@@ -66,6 +67,7 @@ from numpy.typing import NDArray
 
 __all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
 
+_MAX_HELD = 600  # frames kept until the first model definition (5 s at 120 Hz)
 _SILENCE_S = 2.0  # no frame for this long: Motive is gone (or not streaming)
 # A frame number more than this below the last one, or back at the start of
 # the count, is Motive restarting; less is a datagram reordered on the way
@@ -117,8 +119,26 @@ def parse_natnet_url(text: str) -> NatNetOptions:
         data_port = -1
     if not 0 <= data_port <= 65535:
         raise ConfigError(f"source {text!r}: data_port={query['data_port']!r}")
-    return NatNetOptions(server, port, query.get("local", "127.0.0.1"), mode, data_port,
-                         query.get("group", MULTICAST_GROUP), up, query.get("label_map", ""))
+    local = query.get("local", "127.0.0.1")
+    group = query.get("group", MULTICAST_GROUP)
+    try:
+        ipaddress.IPv4Address(local)
+    except ValueError:
+        raise ConfigError(
+            f"source {text!r}: local={local!r} is not an IPv4 address (this machine's "
+            "address on the network Motive streams to, e.g. 127.0.0.1)"
+        ) from None
+    try:
+        multicast = ipaddress.IPv4Address(group).is_multicast
+    except ValueError:
+        multicast = False
+    if not multicast:
+        raise ConfigError(
+            f"source {text!r}: group={group!r} is not an IPv4 multicast address "
+            f"(Motive's default is {MULTICAST_GROUP})"
+        )
+    return NatNetOptions(server, port, local, mode, data_port, group, up,
+                         query.get("label_map", ""))
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -159,6 +179,7 @@ class NatNetSource:
         # Labelled-marker mode: the model definition's ids, sorted, and their order.
         self._labeled_sorted: NDArray[np.int64] | None = None
         self._labeled_order: NDArray[np.intp] | None = None
+        self._before_model: list[tuple[bytes, int]] = []
         self._stale = False
         self._check_units = True
         self._epoch = 0
@@ -181,17 +202,31 @@ class NatNetSource:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         opts = self.options
-        self._command, _ = await loop.create_datagram_endpoint(
-            lambda: _Endpoint(self), local_addr=(opts.local, 0)
-        )
+        try:
+            self._command, _ = await loop.create_datagram_endpoint(
+                lambda: _Endpoint(self), local_addr=(opts.local, 0)
+            )
+        except OSError as exc:
+            raise ServeError(f"{self.name}: cannot open the command socket on {opts.local} "
+                             f"({exc.strerror or exc})") from None
         data: asyncio.DatagramTransport | None = None
         if opts.mode == "multicast":
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind(("", opts.data_port))
-            mreq = struct.pack("4s4s", socket.inet_aton(opts.group), socket.inet_aton(opts.local))
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
-            data, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), sock=sock)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind(("", opts.data_port))
+                mreq = struct.pack(
+                    "4s4s", socket.inet_aton(opts.group), socket.inet_aton(opts.local)
+                )
+                sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+                data, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), sock=sock)
+            except OSError as exc:
+                sock.close()
+                self._command.close()
+                raise ServeError(
+                    f"{self.name}: cannot join {opts.group} port {opts.data_port} on "
+                    f"{opts.local} ({exc.strerror or exc})"
+                ) from None
         try:
             delay = self.reconnect_min_s
             while True:
@@ -270,6 +305,10 @@ class NatNetSource:
         if not model.complete:
             text += "; some descriptions were not read (NatNet < 4.1 cannot skip them)"
         self._state(text)
+        # Frames that came before the first definition go out now if they fit it.
+        held, self._before_model = self._before_model, []
+        for payload, receive_ns in held:
+            self._on_frame(payload, receive_ns)
 
     def _needed_matched(self, mapping: LabelMapping) -> tuple[int, int]:
         """How many needed markers, then how many markers, a mapping matches."""
@@ -307,6 +346,12 @@ class NatNetSource:
             self._send(NAT_REQUEST_MODELDEF)
         if self._stale:
             self.frames_held_back += 1
+            return
+        if mapping is None:  # before the first model definition: kept for it
+            if len(self._before_model) < _MAX_HELD:
+                self._before_model.append((payload, receive_ns))
+            else:
+                self.frames_held_back += 1
             return
         sets = [(n, xyz) for n, xyz in frame.marker_sets if n.lower() != "all"]
         if mapping is not None and self._labeled_sorted is not None:

@@ -177,3 +177,42 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
     assert numbers[0] <= 5 and numbers == sorted(set(numbers)) and numbers[-1] <= 327
     assert len(numbers) > 300
     assert frames[1].timestamp_s == pytest.approx(1 / 120)
+
+
+def test_frames_before_the_first_model_definition_go_out_when_it_comes(model):
+    from facestream.protocol.natnet import (
+        NAT_FRAMEOFDATA,
+        NAT_MODELDEF,
+        MarkerSetDescription,
+        encode_frame,
+        encode_message,
+        encode_model_def,
+    )
+    from facestream.service.natnet_source import NatNetSource
+
+    take = take_of_model(model, 5)
+    numbers: list[int] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            numbers.extend(int(n) for r in runs for n in r.frame_numbers)
+
+        def on_source_state(self, source, state):
+            pass
+
+    source = NatNetSource("natnet://127.0.0.1", Handler(), model.layout,
+                          needed={"selected": model.selected_ids})
+    source.version = (4, 1)
+
+    def frame(n: int, sets=("Face",)) -> bytes:
+        payload = encode_frame(n, 0.0, [(s, take.positions_mm[n - 1]) for s in sets], [], (4, 1))
+        return encode_message(NAT_FRAMEOFDATA, payload)
+
+    source.on_datagram(frame(1), 0)
+    source.on_datagram(frame(2, sets=("Other",)), 0)  # does not fit the definition to come
+    source.on_datagram(frame(3), 0)
+    assert numbers == []
+    model_def = encode_model_def([MarkerSetDescription("Face", take.labels)], (4, 1))
+    source.on_datagram(encode_message(NAT_MODELDEF, model_def), 0)
+    source.on_datagram(frame(4), 0)
+    assert numbers == [1, 3, 4] and source.frames_held_back == 1
