@@ -10,21 +10,22 @@ frame's marker displacement ``d`` (n, 3) from the rig's rest pose::
 
 with ``B`` (3n x S) the shapes' stacked fields, then clipped to [0, 1]. The
 small ridge ``lambda`` (``regularization_mm2``) picks the smaller of two
-explanations when antagonist shapes (``eyeBlinkLeft``/``eyeWideLeft``) could
-cancel, so they are not both driven.
+explanations when exactly opposite shapes (``jawLeft``/``jawRight``) could
+cancel.
 
 Antagonists. The ridge cannot stop two nearly opposite shapes from being
 driven together to fake a third motion neither means: on the synthetic
 talker's speech ``eyeWideLeft`` (lid up, a little brow) and
-``eyeBlinkLeft`` (lid down) cancel on the lid and leave a brow raise, and
-both sat between 0.3 and 1 while the eye did nothing. A rig lists its
-antagonist pairs (``antagonists``; :data:`ARKIT_ANTAGONISTS` for the ARKit
-names) and the solve keeps them apart: when both of a pair come out
+``eyeBlinkLeft`` (lid down) cancelled on the lid and left a brow raise, and
+both sat at 1 in 5 % of the frames while the eye did nothing. A rig lists
+its antagonist pairs (``antagonists``; :data:`ARKIT_ANTAGONISTS` for the
+ARKit names) and the solve keeps them apart: when both of a pair come out
 active, the lesser of the two (the smaller weight x ||field||, the smaller
 part of the fit) is dropped for that frame and the frame solved again,
-until no pair is: one extra NNLS in the frames that need it. (A co-activation penalty
-``w_a w_b`` in the objective was tried first: it makes ``G`` indefinite, as
-the rig's exactly opposite pairs leave only the ridge in some directions.)
+until no pair is: one extra NNLS in the frames that need it. (A
+co-activation penalty ``w_a w_b`` in the objective was tried first: it
+makes ``G`` indefinite, as the exactly opposite pairs leave only the ridge
+in some directions.)
 
 Optional temporal smoothing adds ``mu ||w - w_prev||^2`` (``smoothing_mm2``),
 pulling each frame toward the previous frame's weights: marker noise that
