@@ -369,7 +369,7 @@ class NatNetSource:
             xyz = np.concatenate([x for _, x in sets]) if sets else np.zeros((0, 3))
             # The marker-set section has no occluded flag: Motive writes an
             # occluded marker as (0, 0, 0), which is no face marker's place.
-            zero = ~xyz.any(axis=1)
+            zero: NDArray[np.bool_] = np.asarray(~xyz.any(axis=1), dtype=bool)
             if zero.any():
                 xyz = np.where(zero[:, None], np.nan, xyz)
         if self.options.up == "y":

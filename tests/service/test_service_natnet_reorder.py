@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from facestream.protocol.natnet import (
     NAT_FRAMEOFDATA,
     NAT_MODELDEF,
@@ -13,7 +14,8 @@ from facestream.protocol.natnet import (
     encode_model_def,
     encode_server_info,
 )
-from facestream.service.natnet_source import NatNetSource
+from facestream.service.config import ConfigError
+from facestream.service.natnet_source import NatNetSource, parse_natnet_url
 
 VERSION = (4, 1)
 
@@ -71,3 +73,16 @@ def test_an_all_zero_marker_set_position_is_occluded(model) -> None:
     column = list(run.marker_ids).index(model.layout.ids[0])
     assert np.isnan(positions[column]).all()
     assert np.isfinite(np.delete(positions, column, axis=0)).all()
+
+
+@pytest.mark.parametrize(
+    ("query", "message"),
+    [
+        ("mode=multicast&group=lab-mocap", "group='lab-mocap' is not an IPv4 multicast"),
+        ("mode=multicast&group=10.0.0.1", "group='10.0.0.1' is not an IPv4 multicast"),
+        ("local=mocap-pc", "local='mocap-pc' is not an IPv4 address"),
+    ],
+)
+def test_a_group_or_local_that_is_no_address_is_a_config_error(query, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_natnet_url(f"natnet://127.0.0.1?{query}")
