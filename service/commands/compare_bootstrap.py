@@ -80,8 +80,8 @@ def format_bootstrap(boot: dict[str, Any], report: dict[str, Any]) -> str:
         cells = []
         for key, _, fmt in _COLUMNS:
             s = figs[key]
-            cells.append(f"{fmt.format(s['mean'])} ± {fmt.format(s['sd'])} "
-                         f"[{fmt.format(s['low'])}, {fmt.format(s['high'])}]")
+            cells.append(f"{fmt.format(s['mean'] + 0.0)} ± {fmt.format(s['sd'])} "
+                         f"[{fmt.format(s['low'] + 0.0)}, {fmt.format(s['high'] + 0.0)}]")
         lines.append(f"{m:<11}" + "".join(f"{c:<{width}}" for c in cells))
     ref = boot.get("reference")
     if ref and boot["contrasts"]:
@@ -94,10 +94,15 @@ def format_bootstrap(boot: dict[str, Any], report: dict[str, Any]) -> str:
             for key, title, fmt in _CONTRASTS:
                 c = con[key]
                 full = _full_difference(report, m, ref, key)
-                full_txt = "" if full is None else f"{fmt.format(full)} "
-                verdict = "within the noise" if c["within_noise"] else "OUTSIDE the noise"
-                parts.append(f"{title} {full_txt}(bootstrap {fmt.format(c['mean'])} "
-                             f"[{fmt.format(c['low'])}, {fmt.format(c['high'])}]) {verdict}")
+                full_txt = "" if full is None else f"{fmt.format(full + 0.0)} "
+                if c["low"] == c["high"] == 0.0:
+                    verdict = "identical on every resample"
+                else:
+                    verdict = "within the noise" if c["within_noise"] else "OUTSIDE the noise"
+                # + 0.0 turns a -0.0 into 0.0 for printing.
+                parts.append(f"{title} {full_txt}(bootstrap {fmt.format(c['mean'] + 0.0)} "
+                             f"[{fmt.format(c['low'] + 0.0)}, {fmt.format(c['high'] + 0.0)}]) "
+                             f"{verdict}")
             lines.append(f"  {m:<9}" + "; ".join(parts))
     return "\n".join(lines)
 

@@ -83,3 +83,24 @@ def test_bad_bootstrap_options_are_named(sessions: Path, tmp_path: Path, capsys,
                                          extra: tuple[str, ...], message: str) -> None:
     rc, _, err = _compare(sessions, tmp_path / "c.json", capsys, *extra)
     assert rc != 0 and message in err
+
+
+def test_the_table_says_within_outside_or_identical() -> None:
+    import numpy as np
+    from facestream.calibration.bootstrap import BOOTSTRAP_FIGURES, BootstrapComparison
+    from facestream.service.commands.compare_bootstrap import format_bootstrap
+
+    rng = np.random.default_rng(0)
+    base = {f: rng.normal(5.0, 1.0, size=50) for f in BOOTSTRAP_FIGURES}
+    draws = {
+        "cpqr": base,
+        "srrqr": {f: v.copy() for f, v in base.items()},  # the same selections every time
+        "fssr": {f: v + 10.0 for f, v in base.items()},  # far outside the noise
+        "gks": {f: v + rng.normal(0.0, 1.0, size=50) for f, v in base.items()},  # within it
+    }
+    boot = BootstrapComparison(draws, 50, 0, 0.95, 10).as_dict("cpqr")
+    text = format_bootstrap(boot, {"methods": {}})
+    lines = {ln.split()[0]: ln for ln in text.splitlines() if ln.startswith("  ")}
+    assert "identical on every resample" in lines["srrqr"]
+    assert lines["fssr"].count("OUTSIDE the noise") == 3
+    assert "OUTSIDE" not in lines["gks"] and "within the noise" in lines["gks"]
