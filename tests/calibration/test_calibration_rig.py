@@ -159,6 +159,22 @@ def test_the_talkers_own_speech_reads_as_its_jaw_and_its_blinks(rig: Rig) -> Non
     weights = rig.solve(positions, rest_mm=np.median(opening, axis=0))
     jaw = truth[:, SOURCE_NAMES.index("jaw")] / JAW_OPEN_DEG
     assert np.corrcoef(weights[:, ARKIT_NAMES.index("jawOpen")], jaw)[0, 1] > 0.95
+    # Each source and the shape authored from it (measured here: 0.90, 0.91 / 0.90,
+    # 0.94 / 0.82, 0.96, 0.73, 0.74, 0.58 / 0.86).
+    for source, shape, floor in (
+        ("lip_protrusion", "mouthFunnel", 0.8),
+        ("spread_left", "mouthStretchLeft", 0.8),
+        ("spread_right", "mouthStretchRight", 0.8),
+        ("cheek_left", "cheekSquintLeft", 0.7),
+        ("cheek_right", "cheekSquintRight", 0.7),
+        ("cheek_puff", "cheekPuff", 0.9),
+        ("lower_lip_depress", "mouthLowerDownLeft", 0.6),
+        ("mentalis", "mouthShrugLower", 0.6),
+        ("brow_left", "browOuterUpLeft", 0.45),
+        ("brow_right", "browOuterUpRight", 0.7),
+    ):
+        w, a = weights[:, ARKIT_NAMES.index(shape)], truth[:, SOURCE_NAMES.index(source)]
+        assert np.corrcoef(w, a)[0, 1] > floor, (source, shape, np.corrcoef(w, a)[0, 1])
     for side in ("Left", "Right"):
         blink = truth[:, SOURCE_NAMES.index(f"blink_{side.lower()}")]
         assert (blink > 0.5).any()
