@@ -9,15 +9,20 @@ Compares, in one run and on the same A (3T x 57, T ≈ 10,800 frames):
 3. Peak memory of each path: tracemalloc peak of Python/numpy allocations,
    and the process's ru_maxrss.
 4. With the session folder: the certified best 10 markers of session a
-   (or the certified gap at the 60 s budget), the heuristics' ratios to it,
-   and ``facestream compare`` against ``benchmarks/compare_baseline.py``
-   (see ``benchmarks/selection_bench_optimal.py``).
+   (or the certified gap at the 60 s budget) and the heuristics' ratios to
+   it; with ``--commands`` also ``facestream compare`` against
+   ``benchmarks/compare_baseline.py`` (both in
+   ``benchmarks/selection_bench_optimal.py``; ``benchmarks/commands_bench.py``
+   times compare with the other whole commands).
+5. CPQR against scipy at 50k, 1M and 3M rows, and the streaming calibrate's
+   peak memory on a generated 1,000-file corpus
+   (``benchmarks/selection_bench_scale.py``).
 
 The peer is PySensors, whose default QR path forms an m x m Q; on a
 32,400-row A that is 32,400² x 8 B ≈ 8.4 GB and runs out of memory. It is
 not installed here; the figure quoted is that arithmetic.
 
-Run: ``.venv/bin/python benchmarks/selection_bench.py [data/synth/a]``.
+Run: ``.venv/bin/python benchmarks/selection_bench.py [data/synth/a] [--commands]``.
 Without the session folder a synthetic A of the same size is used.
 Prints measured figures side by side, with ratios; no pass/fail.
 """
@@ -76,7 +81,8 @@ def peak_bytes(fn: Callable[[], Any]) -> int:
 
 
 def main() -> int:
-    folder = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("data/synth/a")
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    folder = Path(args[0]) if args else Path("data/synth/a")
     a, what = load_matrix(folder)
     m, n = a.shape
     k = 10
@@ -133,7 +139,8 @@ def main() -> int:
 
         print()
         optimal_figures(training_factor(folder))
-        if folder.with_name("b").is_dir():
+        if "--commands" in sys.argv and folder.with_name("b").is_dir():
+            # Also in benchmarks/commands_bench.py, with the other whole commands.
             print()
             command_figures(folder, folder.with_name("b"))
     # CPQR at 50k, 1M and 3M rows; the streaming calibrate's memory on 1,000 files.
