@@ -285,9 +285,14 @@ class NatNetSource:
             # The labelled markers of Motive's rigid bodies and assets, by id: used
             # when they name more of the model's markers than the marker sets do.
             ids = np.array([i for i, _ in model.labeled_names], dtype=np.int64)
-            labeled = LabelMapping([n for _, n in model.labeled_names], self.layout,
-                                   self.label_map, source=self.name)
-            if self._needed_matched(labeled) > self._needed_matched(mapping):
+            try:
+                labeled: LabelMapping | None = LabelMapping(
+                    [n for _, n in model.labeled_names], self.layout, self.label_map,
+                    source=self.name)
+            except RecordingError:  # a label map written for the marker sets: use those
+                labeled = None
+            if labeled is not None and (
+                    self._needed_matched(labeled) > self._needed_matched(mapping)):
                 mapping, what = labeled, "labelled markers"
                 self._labeled_order = np.argsort(ids, kind="stable")
                 self._labeled_sorted = ids[self._labeled_order]

@@ -15,6 +15,7 @@ import pytest
 from facestream.calibration.layout import default_layout
 from facestream.protocol.natnet import (
     NAT_FRAMEOFDATA,
+    NAT_MODELDEF,
     MarkerSetDescription,
     decode_model_def,
     encode_frame,
@@ -100,3 +101,26 @@ def test_labelled_markers_win_only_when_they_name_more_needed_markers(model):
     np.testing.assert_allclose(positions[ids[0]], xyz[0], rtol=1e-6)
     np.testing.assert_allclose(positions[ids[3]], xyz[3], rtol=1e-6)
     assert np.all(np.isnan(positions[ids[1]])) and np.all(np.isnan(positions[ids[2]]))
+
+
+def test_labelled_names_that_clash_leave_the_marker_sets_in_use(model):
+    """Two assets naming the same markers (A:LIP_UC, B:LIP_UC) cannot be told apart
+    without a label map: the marker sets are used, the definition is not refused."""
+    layout = model.layout
+    labels = tuple(layout.names[layout.index_of_id(i)] for i in model.selected_ids)
+    states: list[str] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            pass
+
+        def on_source_state(self, source, state):
+            states.append(state)
+
+    source = NatNetSource("natnet://127.0.0.1", Handler(), layout,
+                          needed={"selected": model.selected_ids})
+    source.version = (4, 1)
+    clash = encode_model_def([MarkerSetDescription("Face", labels)], (4, 1),
+                             [("A", 3, labels), ("B", 4, labels)])
+    source.on_datagram(encode_message(NAT_MODELDEF, clash), 0)
+    assert source.mapping is not None and "(from its marker sets)" in states[-1]
