@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from facestream.calibration.regions import NotFittedError
-from facestream.calibration.rig import ARKIT_NAMES, UNSEEN_NAMES
+from facestream.calibration.rig import ARKIT_ANTAGONISTS, ARKIT_NAMES, UNSEEN_NAMES
 from facestream.calibration.rig_default import default_rig
 from facestream.calibration.rig_fit import Pose, RigFit
 
@@ -52,6 +52,12 @@ def test_rom_take_recovers_the_rig_and_reports_pose_residuals() -> None:
     w[:, ARKIT_NAMES.index("browInnerUp")] = rng.random(200)
     d = truth.displacements(w) + rng.normal(0.0, NOISE_MM, (200, truth.n_markers, 3))
     assert float(np.abs(fit.rig_.solve_displacements(d) - w).mean()) < 0.05
+    # It keeps the ARKit antagonists apart, or the pairs it is given.
+    assert fit.rig_.antagonists == ARKIT_ANTAGONISTS
+    own = RigFit(antagonists=[("jawLeft", "jawRight"), ("jawOpen", "notAShape")]).fit(
+        disp, poses, names=truth.names, rest_positions_mm=truth.rest_positions_mm,
+        marker_names=truth.marker_names, layout_name=truth.layout_name)
+    assert own.rig_.antagonists == (("jawLeft", "jawRight"),)
 
 
 def test_a_pose_that_does_not_match_the_take_shows_in_its_residual() -> None:
