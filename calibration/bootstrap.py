@@ -64,6 +64,8 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 DEFAULT_RESAMPLES = 200
+#: Time allowed for one worker's chunk of resamples, s (a few resamples of the slowest method).
+WORKER_CHUNK_TIMEOUT_S = 3600.0
 #: Methods left out of the bootstrap: each run spends a search budget.
 NOT_BOOTSTRAPPED = ("exhaustive", "optimal")
 #: The figures drawn per resample and method (the keys of ``BootstrapComparison.draws``).
@@ -311,6 +313,7 @@ def bootstrap_compare(
     params: Mapping[str, Mapping[str, Any]] | None = None,
     params_b: Mapping[str, Mapping[str, Any]] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> BootstrapComparison:
     """Run the selectors on resamples of each session's sentences.
 
@@ -337,6 +340,10 @@ def bootstrap_compare(
         The same for session b, where it differs (constraints built from b's
         rest pose); default ``params``.
     progress : callable (done, total), optional
+    workers : int
+        Processes (default 1: this one). More run chunks of resamples in the
+        C3D reader's guarded worker pool; the draws are the same for any count
+        (every resample depends only on its own counts).
 
     Returns
     -------
@@ -348,10 +355,6 @@ def bootstrap_compare(
         No resamples, markers that differ between the sessions, or a budgeted
         method.
     """
-    # Lazy: scipy.stats and the loader cost ~0.8 s of imports; compare --help reads this module.
-    from facestream.calibration.gram import factor_streamed_gram
-    from facestream.calibration.stability import compare_selections
-
     ms = list(methods)
     bad = [m for m in ms if m in NOT_BOOTSTRAPPED]
     if bad:
@@ -369,34 +372,36 @@ def bootstrap_compare(
     rng = np.random.default_rng(seed)
     counts_a = resample_counts(grams_a.n_sentences, n_resamples, rng)
     counts_b = resample_counts(grams_b.n_sentences, n_resamples, rng)
-    draws = {m: {f: np.empty(n_resamples) for f in BOOTSTRAP_FIGURES} for m in ms}
     kw = {m: dict((params or {}).get(m, {})) for m in ms}
     kw_b = kw if params_b is None else {m: dict(params_b.get(m, {})) for m in ms}
-    for i in range(n_resamples):
-        r_a = factor_streamed_gram(grams_a.resampled(counts_a[i]))
-        r_b = factor_streamed_gram(grams_b.resampled(counts_b[i]))
-        try:
-            runs = {m: (select(m, r_a, k, **kw[m]), select(m, r_b, k, **kw_b[m])) for m in ms}
-        except SelectionError as exc:
-            raise CalibrationError(
-                f"bootstrap resample {i + 1} ({_drawn(grams_a, counts_a[i])} of session a; "
-                f"{_drawn(grams_b, counts_b[i])} of b): {exc}; the full data have just enough "
-                f"rank for k={k}: choose a smaller k, train on more sentences, or pass "
-                "--bootstrap 0"
-            ) from exc
-        best_b = min(rb.residual_fro for _, rb in runs.values())
-        for m, (ra, rb) in runs.items():
-            st = compare_selections(list(ra.indices), list(rb.indices), r_a=r_a, r_b=r_b,
-                                    positions_mm=positions_mm, best_residual_b=best_b)
-            d = draws[m]
-            d["overlap"][i] = st.overlap
-            d["mean_matched_distance_mm"][i] = st.mean_matched_distance_mm
-            d["transfer_regret"][i] = st.transfer_regret
-            d["transfer_regret_same_method"][i] = st.transfer_regret_same_method
-            d["sigma_k_a"][i], d["sigma_k_b"][i] = ra.sigma_k, rb.sigma_k
-            d["residual_a_mm"][i], d["residual_b_mm"][i] = ra.residual_fro, rb.residual_fro
-        if progress is not None:
-            progress(i + 1, n_resamples)
+    n_workers = max(1, int(workers))
+    # Chunks of resamples: one at a time in this process (progress per resample), a few per
+    # worker otherwise (each chunk carries both sessions' Grams, ~2 x 8 T n² bytes).
+    size = 1 if n_workers == 1 else max(1, -(-n_resamples // (4 * n_workers)))
+    jobs = [_Chunk(grams_a, grams_b, counts_a[i:i + size], counts_b[i:i + size], i, tuple(ms),
+                   k, kw, kw_b, np.asarray(positions_mm, dtype=np.float64))
+            for i in range(0, n_resamples, size)]
+    parts: list[dict[str, FloatArray]] = []
+    if n_workers == 1:
+        for job in jobs:
+            parts.append(_raise_error(_run_chunk(job)))
+            if progress is not None:
+                progress(min(job.first + size, n_resamples), n_resamples)
+    else:
+        from facestream.calibration.c3d_worker import C3DWorkerPool
+
+        # The reader's guarded pool runs any picklable function; a chunk's time is unknown.
+        with C3DWorkerPool(max_workers=n_workers, timeout_s=WORKER_CHUNK_TIMEOUT_S) as pool:
+            for w in range(0, len(jobs), n_workers):
+                window = jobs[w:w + n_workers]
+                names = [f"bootstrap resamples {j.first + 1}-{j.first + len(j.counts_a)}"
+                         for j in window]
+                for out in pool.map(_run_chunk, window, names):
+                    parts.append(_raise_error(out))
+                if progress is not None:
+                    progress(min(window[-1].first + size, n_resamples), n_resamples)
+    draws = {m: {f: np.concatenate([p[m][:, j] for p in parts])
+                 for j, f in enumerate(BOOTSTRAP_FIGURES)} for m in ms}
     return BootstrapComparison(draws, int(n_resamples), int(seed), float(level), int(k))
 
 
@@ -406,3 +411,61 @@ def _drawn(grams: SentenceGrams, counts: IntArray) -> str:
     shown = ", ".join(f"{n} x{c}" if c > 1 else n for n, c in picked[:6])
     more = ", ..." if len(picked) > 6 else ""
     return f"{len(picked)} distinct sentences: {shown}{more}"
+
+
+@dataclass(frozen=True, eq=False)
+class _Chunk:
+    """Consecutive resamples, everything a worker needs to run them."""
+
+    grams_a: SentenceGrams
+    grams_b: SentenceGrams
+    counts_a: IntArray
+    counts_b: IntArray
+    first: int
+    methods: tuple[str, ...]
+    k: int
+    kw: dict[str, dict[str, Any]]
+    kw_b: dict[str, dict[str, Any]]
+    positions_mm: FloatArray
+
+
+def _run_chunk(job: _Chunk) -> dict[str, FloatArray] | CalibrationError:
+    """The figures of a chunk's resamples, per method (c, len(BOOTSTRAP_FIGURES)).
+
+    A selector that fails comes back as a value (a worker's exception would reach the
+    caller as a reader's error).
+    """
+    # Lazy: scipy.stats and the loader cost ~0.8 s of imports; compare --help reads this module.
+    from facestream.calibration.gram import factor_streamed_gram
+    from facestream.calibration.stability import compare_selections
+
+    out = {m: np.empty((len(job.counts_a), len(BOOTSTRAP_FIGURES))) for m in job.methods}
+    for c, (ca, cb) in enumerate(zip(job.counts_a, job.counts_b, strict=True)):
+        r_a = factor_streamed_gram(job.grams_a.resampled(ca))
+        r_b = factor_streamed_gram(job.grams_b.resampled(cb))
+        try:
+            runs = {m: (select(m, r_a, job.k, **job.kw[m]), select(m, r_b, job.k, **job.kw_b[m]))
+                    for m in job.methods}
+        except SelectionError as exc:
+            return CalibrationError(
+                f"bootstrap resample {job.first + c + 1} ({_drawn(job.grams_a, ca)} of session "
+                f"a; {_drawn(job.grams_b, cb)} of b): {exc}; the full data have just enough "
+                f"rank for k={job.k}: choose a smaller k, train on more sentences, or pass "
+                "--bootstrap 0"
+            )
+        best_b = min(rb.residual_fro for _, rb in runs.values())
+        for m, (ra, rb) in runs.items():
+            st = compare_selections(list(ra.indices), list(rb.indices), r_a=r_a, r_b=r_b,
+                                    positions_mm=job.positions_mm, best_residual_b=best_b)
+            out[m][c] = (st.overlap, st.mean_matched_distance_mm, st.transfer_regret,
+                         st.transfer_regret_same_method, ra.sigma_k, rb.sigma_k,
+                         ra.residual_fro, rb.residual_fro)
+    return out
+
+
+def _raise_error(out: Any) -> dict[str, FloatArray]:
+    """A chunk's figures, or its error raised here (a worker's failure included)."""
+    if isinstance(out, Exception):
+        raise out if isinstance(out, CalibrationError) else CalibrationError(str(out))
+    figures: dict[str, FloatArray] = out
+    return figures

@@ -94,6 +94,7 @@ from facestream.service.commands.compare_bootstrap import (
     add_bootstrap_arguments,
     bootstrap_methods,
     format_bootstrap,
+    run_bootstrap,
 )
 
 # Lucero & Munhall, Table 1 and section 4 (S2a / S2b, first 30 sentences, k = 10).
@@ -278,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
         "bootstrap": None,
     }
     if boot_methods:
-        report["bootstrap"] = _bootstrap(args, boot_methods, k, fac, cons, layout, bar)
+        report["bootstrap"] = run_bootstrap(args, boot_methods, k, fac, cons, layout, bar)
     bar.close()
     print(format_table(report))
     if report["bootstrap"] is not None:
@@ -290,35 +291,6 @@ def run(args: argparse.Namespace) -> int:
     if args.plots:
         write_plots(Path(args.plots), report, fac, layout)
     return 0
-
-
-def _bootstrap(
-    args: argparse.Namespace, methods: list[str], k: int, fac: dict[str, dict[str, Any]],
-    cons: dict[str, Any], layout: Layout, bar: Any,
-) -> dict[str, Any]:
-    """The bootstrap over both sessions' training sentences, as JSON."""
-    # Lazy: scipy.stats (via stability) costs ~0.4 s of imports, which --help must not pay.
-    from facestream.calibration.bootstrap import bootstrap_compare
-
-    params = {ses: {m: ({"f": args.srrqr_f} if m == "srrqr" else {})
-                    | ({} if cons[ses] is None else {"constraints": cons[ses]})
-                    for m in methods} for ses in ("a", "b")}
-    bar.set_postfix_str("bootstrap")
-    boot = bootstrap_compare(
-        fac["a"]["grams"], fac["b"]["grams"], methods, k,
-        positions_mm=layout.rest_positions_mm, n_resamples=args.bootstrap,
-        seed=args.bootstrap_seed, level=args.bootstrap_level, params=params["a"],
-        params_b=params["b"], progress=lambda done, total: bar.update(1),
-    )
-    ref = "cpqr" if "cpqr" in methods else methods[0]
-    return boot.as_dict(reference=ref) | {
-        "definition": (
-            "each session's training sentences resampled with replacement (independently for a "
-            "and b, the same resamples for every method); per figure the mean, sd and "
-            "percentile interval over the resamples; contrasts are paired differences "
-            f"method - {ref}, within_noise when the interval holds 0; regret over the best "
-            "residual on b among the methods bootstrapped; rest pose and dropped frames fixed "
-            "at the full data's")}
 
 
 def is_face57(layout: Layout) -> bool:

@@ -8,9 +8,14 @@ per-sentence Grams, no file is read again) and formats its table.
 from __future__ import annotations
 
 import argparse
+import os
 from typing import Any
 
-from facestream.calibration.bootstrap import DEFAULT_RESAMPLES, NOT_BOOTSTRAPPED
+from facestream.calibration.bootstrap import (
+    DEFAULT_RESAMPLES,
+    NOT_BOOTSTRAPPED,
+    bootstrap_compare,
+)
 from facestream.calibration.selection import METHODS, SelectionError
 
 #: The figures of the terminal table: JSON key, column title, format.
@@ -26,7 +31,7 @@ _CONTRASTS = (("overlap", "overlap", "{:+.1f}"), ("transfer_regret", "regret", "
 
 
 def add_bootstrap_arguments(p: argparse.ArgumentParser) -> None:
-    """``--bootstrap N``, ``--bootstrap-seed``, ``--bootstrap-methods``, ``--bootstrap-level``."""
+    """``--bootstrap N`` and its ``-seed``, ``-methods``, ``-level`` and ``-workers``."""
     p.add_argument("--bootstrap", type=int, default=DEFAULT_RESAMPLES, metavar="N",
                    help=f"resamples of each session's training sentences for the spread of "
                         f"overlap, regret and sigma_k (default {DEFAULT_RESAMPLES}; 0: none)")
@@ -39,6 +44,9 @@ def add_bootstrap_arguments(p: argparse.ArgumentParser) -> None:
                         "budget per run)")
     p.add_argument("--bootstrap-level", type=float, default=0.95, metavar="P",
                    help="coverage of the percentile intervals (default 0.95)")
+    p.add_argument("--bootstrap-workers", type=int, default=0, metavar="N",
+                   help="processes for the resamples (default 0: one per core; 1: this "
+                        "process only); the figures are the same for any count")
 
 
 def bootstrap_methods(args: argparse.Namespace, methods: list[str]) -> list[str]:
@@ -49,6 +57,9 @@ def bootstrap_methods(args: argparse.Namespace, methods: list[str]) -> list[str]
         return []
     if args.bootstrap < 2:
         raise SelectionError("--bootstrap needs at least 2 resamples (or 0 for none)")
+    if args.bootstrap_workers < 0:
+        raise SelectionError(f"--bootstrap-workers {args.bootstrap_workers}: give 0 (one per "
+                             "core) or a count >= 1")
     if not 0.0 < args.bootstrap_level < 1.0:
         raise SelectionError(f"--bootstrap-level {args.bootstrap_level} is not in (0, 1)")
     if args.bootstrap_methods is None:
@@ -65,6 +76,42 @@ def bootstrap_methods(args: argparse.Namespace, methods: list[str]) -> list[str]
     if missing:
         raise SelectionError(f"--bootstrap-methods: {', '.join(missing)} not in --methods")
     return wanted
+
+
+def run_bootstrap(
+    args: argparse.Namespace, methods: list[str], k: int, fac: dict[str, dict[str, Any]],
+    cons: dict[str, Any], layout: Any, bar: Any,
+) -> dict[str, Any]:
+    """The bootstrap over both sessions' training sentences (compare's loaded factors), as JSON.
+
+    ``fac[ses]["grams"]`` are the sentences' Grams, ``cons[ses]`` the session's constraints
+    (or None); ``bar`` advances by one per resample.
+    """
+    params = {ses: {m: ({"f": args.srrqr_f} if m == "srrqr" else {})
+                    | ({} if cons[ses] is None else {"constraints": cons[ses]})
+                    for m in methods} for ses in ("a", "b")}
+    bar.set_postfix_str("bootstrap")
+    shown = [0]
+
+    def step(done: int, total: int) -> None:  # resamples done so far, reported per chunk
+        bar.update(done - shown[0])
+        shown[0] = done
+
+    boot = bootstrap_compare(
+        fac["a"]["grams"], fac["b"]["grams"], methods, k,
+        positions_mm=layout.rest_positions_mm, n_resamples=args.bootstrap,
+        seed=args.bootstrap_seed, level=args.bootstrap_level, params=params["a"],
+        params_b=params["b"], progress=step, workers=bootstrap_workers(args),
+    )
+    ref = "cpqr" if "cpqr" in methods else methods[0]
+    return boot.as_dict(reference=ref) | {
+        "definition": (
+            "each session's training sentences resampled with replacement (independently for a "
+            "and b, the same resamples for every method); per figure the mean, sd and "
+            "percentile interval over the resamples; contrasts are paired differences "
+            f"method - {ref}, within_noise when the interval holds 0; regret over the best "
+            "residual on b among the methods bootstrapped; rest pose and dropped frames fixed "
+            "at the full data's")}
 
 
 def format_bootstrap(boot: dict[str, Any], report: dict[str, Any]) -> str:
@@ -116,3 +163,8 @@ def _full_difference(report: dict[str, Any], m: str, ref: str, key: str) -> floa
         return float(em["stability"][key] - er["stability"][key])
     ses = key.rsplit("_", 1)[1]
     return float(em[ses]["sigma_k"] - er[ses]["sigma_k"])
+
+
+def bootstrap_workers(args: argparse.Namespace) -> int:
+    """``--bootstrap-workers``, 0 resolved to the number of cores."""
+    return int(args.bootstrap_workers) or (os.cpu_count() or 1)

@@ -179,3 +179,26 @@ def test_a_resample_short_of_rank_k_is_named() -> None:
     with pytest.raises(CalibrationError, match=r"bootstrap resample \d+ \(\d distinct sentences: "
                                                r"s0.*--bootstrap 0"):
         bootstrap_compare(g, g, ["cpqr"], 12, positions_mm=POS, n_resamples=20, seed=0)
+
+
+def test_workers_give_the_same_draws_as_one_process() -> None:
+    ga, gb = _grams(8, 60), _grams(8, 61)
+    seen: list[int] = []
+    one = bootstrap_compare(ga, gb, ["cpqr", "fssr"], 4, positions_mm=POS, n_resamples=13,
+                            seed=2)
+    two = bootstrap_compare(ga, gb, ["cpqr", "fssr"], 4, positions_mm=POS, n_resamples=13,
+                            seed=2, workers=2, progress=lambda done, total: seen.append(done))
+    for m in ("cpqr", "fssr"):
+        assert np.array_equal(one.draws[m]["overlap"], two.draws[m]["overlap"])
+        for f in BOOTSTRAP_FIGURES:
+            np.testing.assert_allclose(two.draws[m][f], one.draws[m][f], rtol=1e-12, atol=0)
+    assert seen[-1] == 13 and seen == sorted(seen)
+
+
+def test_a_worker_reports_a_short_resample_too() -> None:
+    rng = np.random.default_rng(50)
+    recs = [SimpleNamespace(name=f"s{i + 1:02d}", positions_mm=rng.normal(size=(30, 1, 1))
+                            * rng.normal(size=(N_MARKERS, 3))) for i in range(4)]
+    g = sentence_grams(recs, np.zeros((N_MARKERS, 3)))
+    with pytest.raises(CalibrationError, match=r"bootstrap resample \d+ \(\d distinct"):
+        bootstrap_compare(g, g, ["cpqr"], 12, positions_mm=POS, n_resamples=20, seed=0, workers=2)
