@@ -44,9 +44,10 @@ def add_bootstrap_arguments(p: argparse.ArgumentParser) -> None:
                         "budget per run)")
     p.add_argument("--bootstrap-level", type=float, default=0.95, metavar="P",
                    help="coverage of the percentile intervals (default 0.95)")
-    p.add_argument("--bootstrap-workers", type=int, default=0, metavar="N",
-                   help="processes for the resamples (default 0: one per core; 1: this "
-                        "process only); the figures are the same for any count")
+    p.add_argument("--bootstrap-workers", type=int, default=1, metavar="N",
+                   help="processes for the resamples (default 1: this process; 0: one per "
+                        "core); worth it only when the bootstrap takes much longer than "
+                        "starting the workers (seconds); the figures are the same for any count")
 
 
 def bootstrap_methods(args: argparse.Namespace, methods: list[str]) -> list[str]:
