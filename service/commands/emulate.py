@@ -62,6 +62,7 @@ from facestream.service.commands._conventions import (
     int_in_range,
     plain_text,
 )
+from facestream.service.console import OperatorConsole
 
 __all__ = ["register", "run"]
 
@@ -202,8 +203,12 @@ def run(args: argparse.Namespace) -> int:
     device = args.device
     port = DEFAULT_PORTS.get(device, 0) if args.port is None else args.port
 
+    # The emulator's messages come from loop callbacks: through the console's
+    # writer thread, so a stalled terminal never stalls the stream.
+    console = OperatorConsole(sys.stderr)
+
     def say(text: str) -> None:
-        print(f"facestream emulate {device}: {text}", file=sys.stderr, flush=True)
+        console.say(f"facestream emulate {device}: {text}")
 
     common = {"speed": args.speed, "loop": args.loop, "faults": faults, "say": say}
     emulator: QtmEmulator | NatNetEmulator | SerialEmulator | UdpEmulator
@@ -248,11 +253,18 @@ def run(args: argparse.Namespace) -> int:
         )
         try:
             await emulator.finished.wait()
-            await asyncio.sleep(1.0)  # let clients read the end of the take
+            if emulator.player.error is None:
+                await asyncio.sleep(1.0)  # let clients read the end of the take
         finally:
             if responder is not None:
                 responder.close()
             await emulator.close()
+        failure = emulator.player.error
+        if failure is not None:
+            raise CommandError(f"the take stopped: {type(failure).__name__}: {failure}")
 
-    asyncio.run(serve())
+    try:
+        asyncio.run(serve())
+    finally:
+        console.close()
     return 0

@@ -130,6 +130,7 @@ class TakePlayer:
         self.say = say
         self.frames_sent = 0
         self.finished = asyncio.Event()
+        self.error: BaseException | None = None  # what stopped the take, if it failed
         self._occlude = label_columns(list(take.labels), faults.occlude)
         self._reset = False
         self._task: asyncio.Task[None] | None = None
@@ -155,6 +156,18 @@ class TakePlayer:
         self._reset = True
 
     async def _play(self, device: Device) -> None:
+        # However the take ends, whoever waits on ``finished`` is woken: a
+        # failed send (the client's socket gone) must not leave it hanging.
+        try:
+            await self._play_take(device)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # reported to the waiter, who says it
+            self.error = exc
+        finally:
+            self.finished.set()
+
+    async def _play_take(self, device: Device) -> None:
         take = self.take
         faults = self.faults
         period_s = 1.0 / (take.rate_hz * self.speed)
@@ -203,4 +216,3 @@ class TakePlayer:
                 await device.disconnect()
         device.end_of_take()
         self.say(f"end of take: {self.frames_sent} frames sent")
-        self.finished.set()
