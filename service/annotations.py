@@ -331,20 +331,38 @@ class LslMarkerSource:
     def _read(self) -> None:
         import pylsl  # optional: only --lsl-markers needs liblsl
 
+        # A PsychoPy restarted between blocks, or its machine briefly gone:
+        # the stream is looked for again, for as long as the server runs.
+        while not self._stop.is_set():
+            info = self._resolve(pylsl)
+            if info is None:
+                return
+            try:
+                self._pull(pylsl, info)
+            except RuntimeError as exc:  # pylsl's LostError, TimeoutError
+                self.state = "lost; waiting for the stream again"
+                self.connected.clear()
+                self._post(
+                    self.say,
+                    f"{self.name}: lost the LSL stream ({type(exc).__name__}: {exc}); "
+                    "waiting for it again",
+                )
+                self._stop.wait(self.resolve_s)
+
+    def _resolve(self, pylsl: Any) -> Any:
         said = False
-        info = None
         while not self._stop.is_set():
             found = pylsl.resolve_byprop("name", self.stream_name, 1, self.resolve_s)
             if found:
-                info = found[0]
-                break
+                return found[0]
             if not said:
                 said = True
                 self.state = "waiting for the stream"
                 self._post(self.say, f"{self.name}: waiting for the LSL stream {self.stream_name}")
-        if info is None:
-            return
-        inlet = pylsl.StreamInlet(info, max_buflen=60)
+        return None
+
+    def _pull(self, pylsl: Any, info: Any) -> None:
+        inlet = pylsl.StreamInlet(info, max_buflen=60, recover=True)
         try:
             inlet.open_stream(5.0)
             self.state = "connected"
@@ -374,4 +392,5 @@ class LslMarkerSource:
                     self.received += 1
                     self._post(self.hub.annotate, text, receive_ns, self.name)
         finally:
-            inlet.close_stream()
+            with contextlib.suppress(Exception):
+                inlet.close_stream()
