@@ -291,7 +291,8 @@ def main() -> int:
     ap.add_argument(
         "--parts",
         default="latency,throughput,memory,vmc,web,mocap",
-        help="comma-separated subset of latency,throughput,memory,vmc,web,mocap (vmc: the rig "
+        help="comma-separated subset of latency,throughput,memory,vmc,web,mocap,head-filter "
+        "(head-filter: benchmarks/serve_bench_head_filter.py, not run by default; vmc: the rig "
         "solve and serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds "
         "or 20 s; web: OSC latency and throughput with --web and two console clients, "
         "benchmarks/serve_bench_web.py; mocap: qtm:// and natnet:// latency beside the v1 UDP "
@@ -450,6 +451,11 @@ def main() -> int:
 
             print("\n[6] --source qtm:// and natnet:// beside the v1 UDP source", flush=True)
             mocap_part(model, args.latency_seconds or 10.0, args.repeats)
+        if "head-filter" in parts:
+            from serve_bench_head_filter import head_filter_part
+
+            print("\n[7] serve --head-filter one-euro, per live frame", flush=True)
+            head_filter_part(repeats=args.repeats)
     finally:
         rx.close()
     return 0

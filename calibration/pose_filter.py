@@ -45,7 +45,12 @@ Online: :class:`OneEuroPoseFilter`
     hard; moving, it follows with little lag. Its latency is that of a
     first-order low-pass at the current cutoff: a steady ramp lags by
     ``1 / (2 pi fc)`` seconds, :meth:`OneEuroPoseFilter.latency_s` (80 ms at
-    the default 2 Hz when still; 13 ms at 12 Hz). The batch API takes
+    the default 2 Hz when still; 19 ms in a 3-degree nod at 0.4 Hz, whose
+    13 mm/s raise the cutoff to 8.5 Hz). Default ``beta`` 0.5 per mm/s: on
+    a simulated pose with 0.1 mm / 0.1 degree noise (a marker 100 mm below
+    the head markers' centroid, 0.55 mm RMS unfiltered) it left 0.19 mm for
+    a still head and 0.31 mm during that nod; beta 0.05 left 0.14 mm still
+    but 0.50 mm in the nod (the lag), beta 2 0.27 and 0.36. The batch API takes
     ``(N,)`` frames and keeps its state between calls, so a frame is a batch
     of one. This part needs numpy only.
 """
@@ -232,7 +237,7 @@ class OneEuroPoseFilter:
 
     rate_hz: float
     min_cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ
-    beta: float = 0.05
+    beta: float = 0.5
     derivative_cutoff_hz: float = 1.0
     lever_mm: float = 100.0
 
