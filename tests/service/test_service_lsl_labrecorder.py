@@ -1,0 +1,223 @@
+"""LabRecorder itself records ``serve --lsl``: its Python bindings (``labrecorder``,
+the recorder of App-LabRecorder with its own liblsl) write the XDF, pyxdf reads it.
+
+tests/service/test_service_lsl_xdf.py records through pylsl inlets and a
+small XDF writer; this is the same replay through the program labs use,
+with its clock-offset probing, its chunking and its footer. The checks are
+an analysis script's: the stream type ``MoCap``, the channel types and
+markers, one sample per frame sent (none lost at the end), a time-stamp
+jitter p99 < 1 ms at speed 1, and the frame-info stream's frame numbers.
+
+LabRecorder also expects a device to be "recoverable": a stream that
+comes back with the same source id after its program restarted is picked
+up again by the running recording. The second test restarts the server
+while inlets pull and finds both runs, in order, in each stream.
+
+Skipped where the ``labrecorder`` wheel is not installed (it is a dev
+dependency on Linux x86-64, Python 3.11 and 3.12).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from facestream.protocol.marker_packet import encode_packet
+from facestream.protocol.replay_log import LogHeader
+from facestream.service.config import ServeConfig
+from facestream.service.logfile import LogWriter
+from facestream.service.lsl_output import INFO_CHANNELS, use_local_lsl_config
+from facestream.service.server import StreamServer
+from service_helpers import LineRecorder, make_frame
+
+pylsl = pytest.importorskip("pylsl")
+pyxdf = pytest.importorskip("pyxdf")
+labrecorder = pytest.importorskip("labrecorder")
+
+pytestmark = pytest.mark.asyncio
+N_FRAMES = 300  # 2.5 s at 120 Hz
+PERIOD_US = 8333
+WAIT_S = 20.0
+
+
+def _write_log(path: Path, model: Any, first: int = 0) -> None:
+    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
+    with LogWriter(path, header) as log:
+        for i in range(first, first + N_FRAMES):
+            frame = make_frame(model, i)
+            log.append((i - first) * PERIOD_US,
+                       encode_packet(type(frame)(i, i * PERIOD_US, frame.marker_ids,
+                                                 frame.positions_mm)))
+
+
+def _server(model: Any, log: Path, name: str) -> StreamServer:
+    config = ServeConfig(model="in-memory", source=(f"replay://{log}?speed=1",), lsl=True,
+                         lsl_name=name, status_interval=0).validate()
+    server = StreamServer(config, model, out=LineRecorder())
+    assert server.lsl is not None  # pylsl imported: liblsl works
+    return server
+
+
+def _wait_for_consumers(server: StreamServer) -> None:
+    lsl = server.lsl
+    assert lsl is not None
+    for outlet in (lsl.outlet, lsl.info_outlet):
+        assert outlet.wait_for_consumers(WAIT_S), "LabRecorder did not connect"
+
+
+class Resolved:
+    """A resolved stream as LabRecorder's bindings read it: its XML, with the address.
+
+    The bindings take any object with ``as_xml()``. pylsl's resolved
+    StreamInfo leaves ``v4address`` out of its XML; LabRecorder's liblsl
+    (1.17.5) then looks the stream up again by uid, and with the
+    machine-only config of these tests that second lookup reaches only the
+    newest outlet of a process (of the two here, the frame-info stream): the
+    MoCap inlet never connects. LabRecorder's own window keeps the address it
+    resolved; so does this, with the address every stream here has.
+    """
+
+    def __init__(self, info: Any) -> None:
+        self.name = info.name()
+        self.source_id = info.source_id()
+        self._xml = info.as_xml().replace("<v4address />", "<v4address>127.0.0.1</v4address>")
+
+    def as_xml(self) -> str:
+        return self._xml
+
+
+def _resolve(names: list[str]) -> list[Resolved]:
+    infos = []
+    for name in names:
+        found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
+        assert found, f"LSL stream {name} not found"
+        infos.append(Resolved(found[0]))
+    return infos
+
+
+def _load(path: Path, name: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    # As an analysis script loads it, with the clock offsets LabRecorder
+    # measured applied; no dejittering, so that the stamps are as sent.
+    streams, _header = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
+    by_name = {s["info"]["name"][0]: s for s in streams}
+    assert set(by_name) == {name, f"{name}-frames"}, list(by_name)
+    return by_name[name], by_name[f"{name}-frames"]
+
+
+def _labels(stream: dict[str, Any]) -> list[str]:
+    return [c["label"][0] for c in stream["info"]["desc"][0]["channels"][0]["channel"]]
+
+
+@pytest.fixture
+def lsl_name() -> str:
+    use_local_lsl_config()  # this machine only, for LabRecorder's liblsl too
+    return f"facestream-labrecorder-{os.getpid()}-{time.monotonic_ns()}"
+
+
+async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
+    model, tmp_path: Path, lsl_name: str
+) -> None:
+    log = tmp_path / "replay.log"
+    _write_log(log, model)
+    server = _server(model, log, lsl_name)
+    infos = await asyncio.to_thread(_resolve, [lsl_name, f"{lsl_name}-frames"])
+    xdf = tmp_path / "session.xdf"
+    with labrecorder.Recording(str(xdf), infos):
+        await asyncio.to_thread(_wait_for_consumers, server)
+        summary = await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
+        await asyncio.sleep(0.5)  # LabRecorder writes what it pulled
+    assert summary.reason == "end of replay" and summary.frames_out == N_FRAMES
+
+    mocap, frames = _load(xdf, lsl_name)
+    info = mocap["info"]
+    assert info["type"] == ["MoCap"] and float(info["nominal_srate"][0]) == 120.0
+    desc = info["desc"][0]
+    channels = desc["channels"][0]["channel"]
+    n = model.layout.n_markers
+    assert len(channels) == 3 * n + 1
+    assert [c["type"][0] for c in channels[:-1]] == ["PositionX", "PositionY", "PositionZ"] * n
+    assert [c["marker"][0] for c in channels[:-1]] == [m for m in model.layout.names
+                                                       for _ in range(3)]
+    assert {c["unit"][0] for c in channels[:-1]} == {"millimeters"}
+    markers = desc["setup"][0]["markers"][0]["marker"]
+    assert [m["label"][0] for m in markers] == list(model.layout.names)
+    assert desc["model_id"] == [model.model_id]
+
+    # Every frame sent is in the file, the last one too, with its values.
+    data = np.asarray(mocap["time_series"])
+    assert data.shape == (N_FRAMES, 3 * n + 1)
+    first = make_frame(model, 0)
+    cols = [model.layout.index_of_id(i) for i in first.marker_ids]
+    xyz = data[0, :-1].reshape(n, 3)[cols]
+    np.testing.assert_allclose(xyz, first.positions_mm, atol=1e-3)
+    stamps = np.asarray(mocap["time_stamps"])
+    jitter_ms = np.abs(np.diff(stamps) - PERIOD_US * 1e-6) * 1e3
+    assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
+
+    fi = np.asarray(frames["time_series"])
+    labels = _labels(frames)
+    assert frames["info"]["type"] == ["FrameInfo"]
+    assert fi[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
+    np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
+
+
+class Puller(threading.Thread):
+    """A pylsl inlet per stream, pulling until stopped (as a recorder's thread does)."""
+
+    def __init__(self, infos: list[Any]) -> None:
+        super().__init__(name="lsl-puller", daemon=True)
+        # recover=True (pylsl's default): a lost stream is looked up again by source id.
+        self.inlets = [pylsl.StreamInlet(i, max_buflen=60, processing_flags=0) for i in infos]
+        for inlet in self.inlets:
+            inlet.open_stream(WAIT_S)
+        self.samples: list[list[Any]] = [[] for _ in infos]
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        quiet = 0
+        while quiet < 5 or not self.stop.is_set():
+            got = 0
+            for inlet, out in zip(self.inlets, self.samples, strict=True):
+                chunk, _stamps = inlet.pull_chunk(timeout=0.1)
+                out.extend(chunk)
+                got += len(chunk)
+            quiet = 0 if got else quiet + 1
+
+
+async def test_a_restarted_serve_is_picked_up_again_by_its_source_id(
+    model, tmp_path: Path, lsl_name: str
+) -> None:
+    # LabRecorder's "recoverable" device: the same source id after a restart.
+    # The second run goes on with the device's counter and clock, as a
+    # restarted facestream in front of a device that kept running does.
+    # (LabRecorder's liblsl 1.17.5 looks a lost stream up again the way that
+    # reaches only a process's newest outlet under the machine-only config, see
+    # Resolved; pylsl's inlets, liblsl 1.18, recover both streams.)
+    logs = [tmp_path / "one.log", tmp_path / "two.log"]
+    _write_log(logs[0], model)
+    _write_log(logs[1], model, first=2 * N_FRAMES)
+    server = _server(model, logs[0], lsl_name)
+    names = [lsl_name, f"{lsl_name}-frames"]
+    found = [pylsl.resolve_byprop("name", n, 1, WAIT_S)[0] for n in names]
+    assert [i.source_id() for i in found] == [f"facestream-{model.model_id}",
+                                              f"facestream-{model.model_id}-frames"]
+    puller = await asyncio.to_thread(Puller, found)
+    puller.start()
+    await asyncio.to_thread(_wait_for_consumers, server)
+    await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
+    again = _server(model, logs[1], lsl_name)  # same model, same name: same source ids
+    await asyncio.to_thread(_wait_for_consumers, again)  # the inlets recovered
+    await asyncio.wait_for(again.run(install_signals=False), WAIT_S)
+    puller.stop.set()
+    await asyncio.to_thread(puller.join, WAIT_S)
+    mocap, frames = (np.asarray(s) for s in puller.samples)
+    assert mocap.shape[0] == 2 * N_FRAMES
+    numbers = frames[:, INFO_CHANNELS.index("frame_number")]
+    assert numbers.tolist() == [*range(N_FRAMES), *range(2 * N_FRAMES, 3 * N_FRAMES)]
