@@ -16,12 +16,19 @@ in another process), each played in this run three ways:
 The clients live in one process per kind, started once; in each run they
 are told the console's port once it listens and connect, and the server
 starts its source only once both are connected (the seconds a page needs
-to load three.js do not count). Throughput is the frames out over the time from that start to
-the end of the run, by the wall clock (what the operator gets, the browsers'
-drawing included where they share the cores) and by the CPU time of the
-server's process (its own cost of ``--web``: steady on a machine that other
-work keeps busy). The runs are interleaved rounds, every other one in the
-reverse order; their medians are compared.
+to load three.js do not count). Throughput is the frames out over the time
+from that start to the end of the run, by the wall clock (what the operator
+gets, the browsers' drawing included where they share the cores) and by the
+CPU time of the server's process. The runs are interleaved rounds, every
+other one in the reverse order; their medians are compared.
+
+On a machine that other work keeps busy those ratios swing by tens of per
+cent from run to run, so each ``--web`` case also prints the console's own
+CPU time on the server's loop (its callbacks and the steps of its sends,
+timed with ``time.thread_time_ns``) as a share of the server's CPU time: the
+throughput the console takes from the server, whatever else the cores run;
+and the CPU time of one frame's encoding (the frame timer), which is how
+long a frame that arrives meanwhile waits.
 
 Targets (issue 16): OSC latency p99 with the console open < 2 ms;
 markers-only throughput reduced by no more than 10 %.
@@ -187,6 +194,9 @@ class Run:
     p99_ms: float
     max_ms: float
     frames_out: int
+    osc_sent: int  # datagrams the OSC sink sent (frames_out less its drops)
+    osc_dropped: int
+    console_ns: dict[str, list[int]]  # the console's CPU time on the loop, per call or step, ns
     counts: list[int] | None  # messages (websocket) or frames shown (browser) per client
 
     @property
@@ -194,17 +204,85 @@ class Run:
         return self.frames_out / self.seconds
 
     @property
+    def console_share(self) -> float:
+        """The console's CPU time on the loop over the server's process CPU time (0..1)."""
+        return sum(sum(v) for v in self.console_ns.values()) * 1e-9 / self.cpu_s
+
+    @property
     def cpu_rate(self) -> float:
         """Frames per CPU second of the server: its own cost, whatever else the cores run."""
         return self.frames_out / self.cpu_s
 
 
+def _timed(fn: Any, spent_ns: list[int]) -> Any:
+    """``fn`` (a callback of the loop), adding the CPU time of each call to ``spent_ns``."""
+
+    def timed(*args: Any) -> Any:
+        t0 = time.thread_time_ns()
+        try:
+            return fn(*args)
+        finally:
+            spent_ns.append(time.thread_time_ns() - t0)
+
+    return timed
+
+
+class _TimedSteps:
+    """Await ``awaitable``, adding the CPU time of each of its steps on the loop to ``spent_ns``
+    (the time it waits, suspended, is not the console's)."""
+
+    def __init__(self, awaitable: Any, spent_ns: list[int]) -> None:
+        self.steps = awaitable.__await__()
+        self.spent_ns = spent_ns
+
+    def __await__(self) -> Any:
+        value: Any = None
+        error: BaseException | None = None
+        while True:
+            t0 = time.thread_time_ns()
+            try:
+                yielded = self.steps.throw(error) if error is not None else self.steps.send(value)
+            except StopIteration as stop:
+                self.spent_ns.append(time.thread_time_ns() - t0)
+                return stop.value
+            except BaseException:
+                self.spent_ns.append(time.thread_time_ns() - t0)
+                raise
+            self.spent_ns.append(time.thread_time_ns() - t0)
+            try:
+                value, error = (yield yielded), None
+            except BaseException as exc:  # a cancellation, passed on to the send
+                value, error = None, exc
+
+
+def _timed_send(fn: Any, spent_ns: list[int]) -> Any:
+    """A client's ``send_bytes``, its steps on the loop timed."""
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        return _TimedSteps(fn(*args, **kwargs), spent_ns)
+
+    return timed
+
+
 class _ConsoleFirst(StreamServer):
-    """The server of these runs: its sources start once the console's clients are connected."""
+    """The server of these runs: its sources start once the console's clients are connected.
+
+    The console's loop callbacks (``offer_batch``, the frame timer, the health
+    timer) and its sends are timed (CPU time of the loop's thread): their sum
+    is the time the console held the server's loop.
+    """
 
     clients: Clients | None = None
     sources_started_s = math.nan
     sources_started_cpu_s = math.nan
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.console_ns: dict[str, list[int]] = {}
+        if self.web is not None:
+            for name in ("offer_batch", "_flush", "_tick"):
+                spent = self.console_ns[name] = []
+                setattr(self.web, name, _timed(getattr(self.web, name), spent))
 
     async def start_sinks(self) -> None:
         await super().start_sinks()
@@ -215,6 +293,9 @@ class _ConsoleFirst(StreamServer):
                 if time.perf_counter() > deadline:
                     raise RuntimeError(f"the {self.clients.kind} clients did not connect")
                 await asyncio.sleep(0.01)
+            spent = self.console_ns["send_bytes"] = []
+            for client in self.web.clients:
+                client.ws.send_bytes = _timed_send(client.ws.send_bytes, spent)  # type: ignore[method-assign]
         self.sources_started_s = time.perf_counter()
         self.sources_started_cpu_s = time.process_time()
 
@@ -244,6 +325,7 @@ def run(
     server.clients = clients
     summary = asyncio.run(server.run(install_signals=False))
     seconds = time.perf_counter() - server.sources_started_s
+    osc = summary.sinks[f"osc 127.0.0.1:{osc_port}"]
     cpu_s = time.process_time() - server.sources_started_cpu_s
     counts = clients.close_run() if clients is not None else None
     return Run(
@@ -253,11 +335,29 @@ def run(
         p99_ms=summary.latency_p99_ms,
         max_ms=summary.latency_max_ms,
         frames_out=summary.frames_out,
+        osc_sent=osc["sent"],
+        osc_dropped=osc["dropped"],
+        console_ns=server.console_ns,
         counts=counts,
     )
 
 
 # ------------------------------------------------------------ the part
+def _console_time(runs: list[Run]) -> str:
+    """The console's own time on the server's loop, over the runs of one case."""
+
+    def q(name: str, p: float) -> str:
+        vals = sorted(x for r in runs for x in r.console_ns.get(name, ()))
+        return f"{vals[min(len(vals) - 1, int(p * len(vals)))] / 1000:.0f}" if vals else "-"
+
+    share = statistics.median(100 * r.console_share for r in runs)
+    return (
+        f"the console's own CPU time {share:.1f} % of the server's; a frame's encoding "
+        f"(timer) p50 {q('_flush', 0.5)} / p99 {q('_flush', 0.99)} us, a send's step p50 "
+        f"{q('send_bytes', 0.5)} / p99 {q('send_bytes', 0.99)} us"
+    )
+
+
 def web_part(
     model: Any,
     log: Path,
@@ -308,13 +408,14 @@ def web_part(
             p99 = p99_of[labels[kind]]
             print(
                 f"    p99 with {labels[kind]}: {p99:.3f} ms (target < 2 ms), "
-                f"{p99 / base:.2f}x the baseline's"
+                f"{p99 / base:.2f}x the baseline's; {_console_time(out['latency'][labels[kind]])}"
             )
         print(
             f"\n[web 2] markers-only throughput at speed 0, {laps} laps, {rounds} interleaved "
             "rounds (frames/s) ...",
             flush=True,
         )
+        received: dict[str, int] = {}
         for i in range(rounds):
             for kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
                 r = run(
@@ -326,9 +427,17 @@ def web_part(
                     clients=opened.get(kind or ""),
                     repeat=laps,
                 )
-                rx.take_count(0.2)
+                received[labels[kind]] = received.get(labels[kind], 0) + rx.take_count(0.2)
                 out["throughput"].setdefault(labels[kind], []).append(r)
+        for kind in kinds:
+            print(f"    {labels[kind]:>28}: {_console_time(out['throughput'][labels[kind]])}")
         base_runs = out["throughput"][labels[None]]
+        for label, runs in out["throughput"].items():
+            print(
+                f"    {label:>28}: frames out {sum(r.frames_out for r in runs)}, OSC datagrams "
+                f"sent {sum(r.osc_sent for r in runs)} (dropped in the sink "
+                f"{sum(r.osc_dropped for r in runs)}), received {received[label]}"
+            )
         for what, of in (("wall clock", "rate"), ("server's CPU time", "cpu_rate")):
             base_rate = statistics.median(getattr(r, of) for r in base_runs)
             print(f"    frames/s of {what}:")
