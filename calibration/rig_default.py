@@ -2,8 +2,8 @@
 
 Every shape is built from the geometry and the motion sources of the
 synthetic talker (:mod:`facestream.calibration.synth_anatomy`, seed 0): its
-sources' full-activation displacements (the jaw turned 20 degrees about the
-condyle axis, each field source at activation 1), their spatial falloffs
+sources' full-activation displacements (the jaw's turn of 4 degrees about the
+condyle axis scaled to 20, each field source at activation 1), their spatial falloffs
 (``Source.weights``), the muscles' bony origins and the lip line. Where a
 source has no left/right split the shape takes it through a smooth side mask
 (the performer's left is +x, the layout's ``_L`` markers). ``docs/rig.md``
@@ -24,12 +24,24 @@ from facestream.calibration.rig import ARKIT_ANTAGONISTS, ARKIT_NAMES, UNSEEN_NA
 from facestream.calibration.synth_anatomy import LIP_LINE_Y_MM, Talker, make_talker
 from numpy.typing import NDArray
 
-__all__ = ["JAW_OPEN_DEG", "default_rig"]
+__all__ = ["JAW_LINEAR_DEG", "JAW_OPEN_DEG", "default_rig"]
 
 FloatArray = NDArray[np.float64]
 
 JAW_OPEN_DEG = 20.0
 """jawOpen = 1 is the jaw turned this far about the condyle axis."""
+JAW_LINEAR_DEG = 4.0
+"""The jaw's turn the jawOpen field is taken at, then scaled to JAW_OPEN_DEG.
+
+A rotation is not linear in its angle: the 20-degree chord points further
+back than the small turns of speech (the talker's jaw turns 0 to 8 degrees,
+p95 3.9), and a solve on it added jawForward to bring the chin forward again
+(mean 0.16 over ten of the talker's sentences). Taken at 4 degrees the field
+is right in the speech range (jawForward's mean 0.04, jawOpen's error
+against the true turn 0.006 instead of 0.015); a wide open jaw reads
+slightly off instead."""
+
+_JAW_SCALE = JAW_OPEN_DEG / JAW_LINEAR_DEG
 
 
 class _Parts:
@@ -116,11 +128,11 @@ _RECIPES: dict[str, Recipe] = {
     **_sided("eyeSquint", lambda p, s: 0.2 * p.full(_src("blink", s))
              + _v(p, p.bump((s * 40.0, -12.0, 88.0), 16.0), (0, 1, 0.2), 3.0)),
     # Jaw: the mandible's rotation, and its forward and sideways slides.
-    "jawOpen": lambda p: p.full("jaw", JAW_OPEN_DEG),
+    "jawOpen": lambda p: _JAW_SCALE * p.full("jaw", JAW_LINEAR_DEG),
     "jawForward": lambda p: _v(p, p.falloff("jaw"), (0, 0, 1), 4.0),
     **_sided("jaw", lambda p, s: _v(p, p.falloff("jaw"), (s, 0, 0), 5.0)),
     # Mouth, both sides.
-    "mouthClose": lambda p: -0.5 * p.full("jaw", JAW_OPEN_DEG) * p.lips[:, None],
+    "mouthClose": lambda p: -0.5 * _JAW_SCALE * p.full("jaw", JAW_LINEAR_DEG) * p.lips[:, None],
     "mouthFunnel": lambda p: p.full("lip_protrusion")
     + 0.4 * (p.full("upper_lip_raise") + p.full("lower_lip_depress")) * p.lips[:, None],
     "mouthPucker": lambda p: 0.8 * p.full("lip_protrusion")

@@ -159,6 +159,11 @@ def test_the_talkers_own_speech_reads_as_its_jaw_and_its_blinks(rig: Rig) -> Non
     weights = rig.solve(positions, rest_mm=np.median(opening, axis=0))
     jaw = truth[:, SOURCE_NAMES.index("jaw")] / JAW_OPEN_DEG
     assert np.corrcoef(weights[:, ARKIT_NAMES.index("jawOpen")], jaw)[0, 1] > 0.95
+    # The jaw's field is taken in the speech range (JAW_LINEAR_DEG): the turn reads
+    # back to 0.005 (0.015 from the 20-degree chord) with little jawForward (0.04,
+    # 0.16 from the chord) to bring the chin forward again.
+    assert np.abs(weights[:, ARKIT_NAMES.index("jawOpen")] - jaw).mean() < 0.01
+    assert weights[:, ARKIT_NAMES.index("jawForward")].mean() < 0.08
     # Each source and the shape authored from it (measured here: 0.90, 0.91 / 0.90,
     # 0.94 / 0.82, 0.96, 0.73, 0.74, 0.58 / 0.86).
     for source, shape, floor in (
