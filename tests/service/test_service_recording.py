@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime as dt
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -157,3 +158,48 @@ def test_inspect_lists_a_logs_annotations(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert "annotations (1): 0.033 s 'trial 12'" in proc.stdout
     assert "10 records, 10 frames" in proc.stdout and "corrupt packets" not in proc.stdout
+
+
+def test_a_recording_killed_mid_run_keeps_its_frames_and_the_next_run_takes_the_next_name(
+    tmp_path: Path,
+) -> None:
+    # serve killed (SIGKILL: no shutdown at all) while it records a 10 s replay
+    # at speed 1: what it had received is in run-001.log, and the same
+    # command line run again records run-002.log beside it.
+    model = build_model()
+    save_model(tmp_path / "model.npz", model)
+    payloads = _write_log(tmp_path / "long.log", model, range(1200))
+    pattern = str(tmp_path / "run-{counter}.log")
+    proc = subprocess.Popen(
+        [*FACESTREAM, "serve", "--model", str(tmp_path / "model.npz"), "--source",
+         f"replay://{tmp_path / 'long.log'}?speed=1", "--status-interval", "0",
+         "--record", pattern],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path,
+    )
+    first = tmp_path / "run-001.log"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if first.exists() and len(read_log(first).records) >= 120:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("serve recorded nothing")
+    finally:
+        proc.kill()
+        proc.wait(30)
+    assert proc.returncode == -9
+    killed = read_log(first)
+    n = len(killed.records)
+    assert 120 <= n < 1200 and killed.corrupt_records == 0
+    assert [r.payload for r in killed.records] == payloads[:n]  # every record it wrote, whole
+    shown = subprocess.run([*FACESTREAM, "inspect", str(first)], capture_output=True, text=True,
+                           timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    assert f"{n} records, {n} frames (frames 0..{n - 1})" in shown.stdout
+
+    (tmp_path / "in.log").write_bytes((tmp_path / "long.log").read_bytes())
+    again = _serve(tmp_path, "--record", pattern)
+    assert again.returncode == 0, again.stderr
+    assert [r.payload for r in read_log(tmp_path / "run-002.log").records] == payloads
+    assert len(read_log(first).records) == n  # the killed run's file is left as it was
