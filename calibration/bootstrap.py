@@ -44,12 +44,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from facestream.calibration.bootstrap_summary import BootstrapComparison, Spread
 from facestream.calibration.matrix import CalibrationError
 from facestream.calibration.selection import SelectionError, select
 from numpy.typing import NDArray
 
 __all__ = [
     "BOOTSTRAP_FIGURES",
+    "HELDOUT_FIGURES",
     "DEFAULT_RESAMPLES",
     "NOT_BOOTSTRAPPED",
     "BootstrapComparison",
@@ -79,6 +81,10 @@ BOOTSTRAP_FIGURES = (
     "residual_a_mm",
     "residual_b_mm",
 )
+#: Added when a session's held-out sentences are given: the held-out RMS reconstruction
+#: error (mm) of the model fitted on the resampled training sentences, on resampled held-out
+#: sentences.
+HELDOUT_FIGURES = ("heldout_rms_a_mm", "heldout_rms_b_mm")
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,105 +207,6 @@ def resample_counts(n_sentences: int, n_resamples: int, rng: np.random.Generator
     return out
 
 
-@dataclass(frozen=True)
-class Spread:
-    """One figure's bootstrap distribution, summarised.
-
-    Parameters
-    ----------
-    mean, sd : float
-        Mean and standard deviation over the resamples (sd: the standard
-        error of the figure).
-    low, median, high : float
-        Percentiles: ``low`` and ``high`` bound the central ``level``
-        interval.
-    level : float
-    n : int
-        Resamples.
-    """
-
-    mean: float
-    sd: float
-    low: float
-    median: float
-    high: float
-    level: float
-    n: int
-
-    @classmethod
-    def of(cls, values: FloatArray, level: float = 0.95) -> Spread:
-        v = np.asarray(values, dtype=np.float64)
-        if v.size == 0:
-            raise CalibrationError("no resamples to summarise")
-        tail = 0.5 * (1.0 - level)
-        lo, med, hi = np.quantile(v, [tail, 0.5, 1.0 - tail])
-        sd = float(v.std(ddof=1)) if v.size > 1 else 0.0
-        return cls(float(v.mean()), sd, float(lo), float(med), float(hi), float(level), v.size)
-
-    @property
-    def holds_zero(self) -> bool:
-        """The interval holds 0: as a difference, within the noise."""
-        return self.low <= 0.0 <= self.high
-
-    def as_dict(self) -> dict[str, float | int]:
-        return {"mean": self.mean, "sd": self.sd, "low": self.low, "median": self.median,
-                "high": self.high, "level": self.level, "n": self.n}
-
-
-@dataclass(frozen=True, eq=False)
-class BootstrapComparison:
-    """The figures of every method on every resample (see the module doc).
-
-    Parameters
-    ----------
-    draws : dict of str to dict of str to ndarray, shape (B,)
-        ``draws[method][figure]`` for each figure of :data:`BOOTSTRAP_FIGURES`.
-    n_resamples : int
-    seed : int
-    level : float
-        The intervals' coverage.
-    k : int
-    """
-
-    draws: dict[str, dict[str, FloatArray]]
-    n_resamples: int
-    seed: int
-    level: float
-    k: int
-
-    @property
-    def methods(self) -> tuple[str, ...]:
-        return tuple(self.draws)
-
-    def spread(self, method: str, figure: str) -> Spread:
-        """The distribution of one method's figure."""
-        return Spread.of(self.draws[method][figure], self.level)
-
-    def contrast(self, method: str, reference: str, figure: str) -> Spread:
-        """The paired difference ``method − reference`` on the same resamples."""
-        return Spread.of(self.draws[method][figure] - self.draws[reference][figure], self.level)
-
-    def as_dict(self, reference: str | None = None) -> dict[str, Any]:
-        """JSON-ready: per method and figure a :class:`Spread`; contrasts to ``reference``."""
-        ref = reference if reference in self.draws else None
-        out: dict[str, Any] = {
-            "n_resamples": self.n_resamples, "seed": self.seed, "level": self.level,
-            "methods": {m: {f: self.spread(m, f).as_dict() for f in BOOTSTRAP_FIGURES}
-                        for m in self.draws},
-            "reference": ref, "contrasts": {},
-        }
-        if ref is not None:
-            for m in self.draws:
-                if m == ref:
-                    continue
-                out["contrasts"][m] = {
-                    f: self.contrast(m, ref, f).as_dict()
-                    | {"within_noise": self.contrast(m, ref, f).holds_zero}
-                    for f in BOOTSTRAP_FIGURES
-                }
-        return out
-
-
 def bootstrap_compare(
     grams_a: SentenceGrams,
     grams_b: SentenceGrams,
@@ -314,6 +221,8 @@ def bootstrap_compare(
     params_b: Mapping[str, Mapping[str, Any]] | None = None,
     progress: Callable[[int, int], None] | None = None,
     workers: int = 1,
+    heldout_a: SentenceGrams | None = None,
+    heldout_b: SentenceGrams | None = None,
 ) -> BootstrapComparison:
     """Run the selectors on resamples of each session's sentences.
 
@@ -340,6 +249,9 @@ def bootstrap_compare(
         The same for session b, where it differs (constraints built from b's
         rest pose); default ``params``.
     progress : callable (done, total), optional
+    heldout_a, heldout_b : SentenceGrams, optional
+        Each session's held-out sentences (Grams about the training rest pose),
+        resampled on their own: adds :data:`HELDOUT_FIGURES`.
     workers : int
         Processes (default 1: this one). More run chunks of resamples in the
         C3D reader's guarded worker pool; the draws are the same for any count
@@ -372,6 +284,10 @@ def bootstrap_compare(
     rng = np.random.default_rng(seed)
     counts_a = resample_counts(grams_a.n_sentences, n_resamples, rng)
     counts_b = resample_counts(grams_b.n_sentences, n_resamples, rng)
+    # Drawn after the training counts, so that adding held-out sentences leaves those alone.
+    ho = {ses: (g, resample_counts(g.n_sentences, n_resamples, rng))
+          for ses, g in (("a", heldout_a), ("b", heldout_b)) if g is not None}
+    figures = BOOTSTRAP_FIGURES + tuple(f"heldout_rms_{ses}_mm" for ses in ho)
     kw = {m: dict((params or {}).get(m, {})) for m in ms}
     kw_b = kw if params_b is None else {m: dict(params_b.get(m, {})) for m in ms}
     n_workers = max(1, int(workers))
@@ -379,7 +295,8 @@ def bootstrap_compare(
     # worker otherwise (each chunk carries both sessions' Grams, ~2 x 8 T n² bytes).
     size = 1 if n_workers == 1 else max(1, -(-n_resamples // (4 * n_workers)))
     jobs = [_Chunk(grams_a, grams_b, counts_a[i:i + size], counts_b[i:i + size], i, tuple(ms),
-                   k, kw, kw_b, np.asarray(positions_mm, dtype=np.float64))
+                   k, kw, kw_b, np.asarray(positions_mm, dtype=np.float64),
+                   {ses: (g, c[i:i + size]) for ses, (g, c) in ho.items()})
             for i in range(0, n_resamples, size)]
     parts: list[dict[str, FloatArray]] = []
     if n_workers == 1:
@@ -401,7 +318,7 @@ def bootstrap_compare(
                 if progress is not None:
                     progress(min(window[-1].first + size, n_resamples), n_resamples)
     draws = {m: {f: np.concatenate([p[m][:, j] for p in parts])
-                 for j, f in enumerate(BOOTSTRAP_FIGURES)} for m in ms}
+                 for j, f in enumerate(figures)} for m in ms}
     return BootstrapComparison(draws, int(n_resamples), int(seed), float(level), int(k))
 
 
@@ -427,19 +344,22 @@ class _Chunk:
     kw: dict[str, dict[str, Any]]
     kw_b: dict[str, dict[str, Any]]
     positions_mm: FloatArray
+    heldout: dict[str, tuple[SentenceGrams, IntArray]]
 
 
 def _run_chunk(job: _Chunk) -> dict[str, FloatArray] | CalibrationError:
-    """The figures of a chunk's resamples, per method (c, len(BOOTSTRAP_FIGURES)).
+    """The figures of a chunk's resamples, per method (c, number of figures).
 
     A selector that fails comes back as a value (a worker's exception would reach the
     caller as a reader's error).
     """
     # Lazy: scipy.stats and the loader cost ~0.8 s of imports; compare --help reads this module.
     from facestream.calibration.gram import factor_streamed_gram
+    from facestream.calibration.regions_coefficients import fit_coefficients, rms_errors
     from facestream.calibration.stability import compare_selections
 
-    out = {m: np.empty((len(job.counts_a), len(BOOTSTRAP_FIGURES))) for m in job.methods}
+    n_fig = len(BOOTSTRAP_FIGURES) + len(job.heldout)
+    out = {m: np.empty((len(job.counts_a), n_fig)) for m in job.methods}
     for c, (ca, cb) in enumerate(zip(job.counts_a, job.counts_b, strict=True)):
         r_a = factor_streamed_gram(job.grams_a.resampled(ca))
         r_b = factor_streamed_gram(job.grams_b.resampled(cb))
@@ -457,9 +377,18 @@ def _run_chunk(job: _Chunk) -> dict[str, FloatArray] | CalibrationError:
         for m, (ra, rb) in runs.items():
             st = compare_selections(list(ra.indices), list(rb.indices), r_a=r_a, r_b=r_b,
                                     positions_mm=job.positions_mm, best_residual_b=best_b)
-            out[m][c] = (st.overlap, st.mean_matched_distance_mm, st.transfer_regret,
-                         st.transfer_regret_same_method, ra.sigma_k, rb.sigma_k,
-                         ra.residual_fro, rb.residual_fro)
+            out[m][c, :len(BOOTSTRAP_FIGURES)] = (
+                st.overlap, st.mean_matched_distance_mm, st.transfer_regret,
+                st.transfer_regret_same_method, ra.sigma_k, rb.sigma_k,
+                ra.residual_fro, rb.residual_fro)
+        for j, (ses, (g, counts)) in enumerate(job.heldout.items()):
+            r_ho = factor_streamed_gram(g.resampled(counts[c]))
+            frames = int(counts[c] @ g.n_frames)
+            r_tr = r_a if ses == "a" else r_b
+            for m, pair in runs.items():
+                sel = list(pair[0 if ses == "a" else 1].indices)
+                coef = fit_coefficients(r_tr, sel)
+                out[m][c, len(BOOTSTRAP_FIGURES) + j] = rms_errors(r_ho, frames, sel, coef)[0]
     return out
 
 

@@ -175,10 +175,12 @@ def _session_factor(
         # Each training sentence's own AᵀA: what the bootstrap resamples.
         "grams": sentence_grams(train, rest),
     }
+    out["heldout_grams"] = None
     if heldout:
         dh = build_displacement_matrix(heldout, rest)
         out["r_heldout"] = triangular_factor(dh.matrix_mm)
         out["heldout_frames"] = dh.n_frames_used
+        out["heldout_grams"] = sentence_grams(heldout, rest)
     return out
 
 

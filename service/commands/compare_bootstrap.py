@@ -24,10 +24,11 @@ _COLUMNS = (
     ("transfer_regret", "regret", "{:.3f}"),
     ("sigma_k_a", "sigma_k a", "{:.1f}"),
     ("sigma_k_b", "sigma_k b", "{:.1f}"),
+    ("heldout_rms_a_mm", "held-out a (mm)", "{:.3f}"),
 )
 #: The contrasts printed (each method minus the reference, paired).
 _CONTRASTS = (("overlap", "overlap", "{:+.1f}"), ("transfer_regret", "regret", "{:+.3f}"),
-              ("sigma_k_a", "sigma_k a", "{:+.1f}"))
+              ("sigma_k_a", "sigma_k a", "{:+.1f}"), ("heldout_rms_a_mm", "held-out a", "{:+.3f}"))
 
 
 def add_bootstrap_arguments(p: argparse.ArgumentParser) -> None:
@@ -103,6 +104,7 @@ def run_bootstrap(
         positions_mm=layout.rest_positions_mm, n_resamples=args.bootstrap,
         seed=args.bootstrap_seed, level=args.bootstrap_level, params=params["a"],
         params_b=params["b"], progress=step, workers=bootstrap_workers(args),
+        heldout_a=fac["a"]["heldout_grams"], heldout_b=fac["b"]["heldout_grams"],
     )
     ref = "cpqr" if "cpqr" in methods else methods[0]
     return boot.as_dict(reference=ref) | {
@@ -122,11 +124,13 @@ def format_bootstrap(boot: dict[str, Any], report: dict[str, Any]) -> str:
              f"training sentences (seed {boot['seed']}); mean ± sd [{level:g} % interval]; "
              "regret over the best residual on b among the methods bootstrapped"]
     width = 30
-    head = f"{'method':<11}" + "".join(f"{t:<{width}}" for _, t, _ in _COLUMNS)
+    first = next(iter(boot["methods"].values()))
+    cols = [c for c in _COLUMNS if c[0] in first]  # held-out: only with held-out sentences
+    head = f"{'method':<11}" + "".join(f"{t:<{width}}" for _, t, _ in cols)
     lines += [head, "-" * len(head)]
     for m, figs in boot["methods"].items():
         cells = []
-        for key, _, fmt in _COLUMNS:
+        for key, _, fmt in cols:
             s = figs[key]
             cells.append(f"{fmt.format(s['mean'] + 0.0)} ± {fmt.format(s['sd'])} "
                          f"[{fmt.format(s['low'] + 0.0)}, {fmt.format(s['high'] + 0.0)}]")
@@ -140,6 +144,8 @@ def format_bootstrap(boot: dict[str, Any], report: dict[str, Any]) -> str:
         for m, con in boot["contrasts"].items():
             parts = []
             for key, title, fmt in _CONTRASTS:
+                if key not in con:  # held-out figures: only with held-out sentences
+                    continue
                 c = con[key]
                 full = _full_difference(report, m, ref, key)
                 full_txt = "" if full is None else f"{fmt.format(full + 0.0)} "
@@ -162,6 +168,10 @@ def _full_difference(report: dict[str, Any], m: str, ref: str, key: str) -> floa
         return None
     if key in ("overlap", "transfer_regret"):
         return float(em["stability"][key] - er["stability"][key])
+    if key.startswith("heldout_rms_"):
+        ses = key.split("_")[2]
+        hm, hr = em[ses]["heldout_rms_mm"], er[ses]["heldout_rms_mm"]
+        return None if hm is None or hr is None else float(hm - hr)
     ses = key.rsplit("_", 1)[1]
     return float(em[ses]["sigma_k"] - er[ses]["sigma_k"])
 

@@ -202,3 +202,35 @@ def test_a_worker_reports_a_short_resample_too() -> None:
     g = sentence_grams(recs, np.zeros((N_MARKERS, 3)))
     with pytest.raises(CalibrationError, match=r"bootstrap resample \d+ \(\d distinct"):
         bootstrap_compare(g, g, ["cpqr"], 12, positions_mm=POS, n_resamples=20, seed=0, workers=2)
+
+
+def test_heldout_sentences_add_their_error_and_leave_the_rest_alone() -> None:
+    from facestream.calibration.bootstrap import HELDOUT_FIGURES
+    from facestream.calibration.regions_coefficients import fit_coefficients, rms_errors
+
+    rest = np.zeros((N_MARKERS, 3))
+    ga, gb = _grams(10, 70), _grams(10, 71)
+    ha, hb = sentence_grams(_session(6, 72), rest), sentence_grams(_session(6, 73), rest)
+    plain = bootstrap_compare(ga, gb, ["cpqr", "forward"], 4, positions_mm=POS,
+                              n_resamples=40, seed=1)
+    with_ho = bootstrap_compare(ga, gb, ["cpqr", "forward"], 4, positions_mm=POS,
+                                n_resamples=40, seed=1, heldout_a=ha, heldout_b=hb)
+    assert with_ho.figures == BOOTSTRAP_FIGURES + HELDOUT_FIGURES
+    assert plain.figures == BOOTSTRAP_FIGURES
+    for m in ("cpqr", "forward"):
+        for f in BOOTSTRAP_FIGURES:  # the training resamples are the same draws
+            assert np.array_equal(plain.draws[m][f], with_ho.draws[m][f]), (m, f)
+    # Centred on the full data's held-out error (train on all of a, test on all of a's held-out).
+    r_tr = factor_streamed_gram(ga.total())
+    sel = list(select("cpqr", r_tr, 4).indices)
+    full = rms_errors(factor_streamed_gram(ha.total()), int(ha.n_frames.sum()), sel,
+                      fit_coefficients(r_tr, sel))[0]
+    s = with_ho.spread("cpqr", "heldout_rms_a_mm")
+    assert s.low <= full <= s.high and s.sd > 0
+    assert "heldout_rms_b_mm" in with_ho.as_dict("cpqr")["contrasts"]["forward"]
+    # Identical held-out sentences and identical training sentences: no spread at all.
+    one = _session(1, 74)[0]
+    same = sentence_grams([one] * 5, rest)
+    flat = bootstrap_compare(same, same, ["cpqr"], 4, positions_mm=POS, n_resamples=10,
+                             seed=0, heldout_a=same)
+    assert flat.spread("cpqr", "heldout_rms_a_mm").sd == pytest.approx(0.0, abs=1e-12)

@@ -42,12 +42,17 @@ def test_compare_reports_each_figure_with_its_spread(sessions: Path, tmp_path: P
         assert 0 <= figs["overlap"]["low"] <= figs["overlap"]["high"] <= 6
         # Sentences differ, so sigma_k moves between resamples.
         assert figs["sigma_k_a"]["sd"] > 0
+        # Held-out 7-8: the model of each resample tested on resampled held-out sentences.
+        for ses in ("a", "b"):
+            ho = figs[f"heldout_rms_{ses}_mm"]
+            assert 0 < ho["low"] <= ho["high"] < 5.0
     for m in ("srrqr", "forward"):
         for f in ("overlap", "transfer_regret", "sigma_k_a"):
             c = boot["contrasts"][m][f]
             assert c["within_noise"] == (c["low"] <= 0 <= c["high"])
     assert "bootstrap over sentences: 30 resamples" in out
-    assert "differences to cpqr" in out
+    assert "differences to cpqr" in out and "held-out a (mm)" in out
+    assert "heldout_rms_a_mm" in boot["contrasts"]["forward"]
     assert ("within the noise" in out) or ("OUTSIDE the noise" in out)
     # Seeded: the same seed gives the same figures; another seed others.
     js2 = tmp_path / "c2.json"
@@ -69,6 +74,14 @@ def test_bootstrap_methods_and_none(sessions: Path, tmp_path: Path, capsys) -> N
     assert rc == 0, err
     boot = json.loads(js.read_text())["bootstrap"]
     assert list(boot["methods"]) == ["forward"] and boot["contrasts"] == {}
+    # Without held-out sentences there is no held-out figure.
+    rc = main(["compare", str(sessions / "a"), str(sessions / "b"), "--k", "6",
+               "--methods", "cpqr,forward", "--train", "1-6", "--heldout", "none",
+               "--bootstrap", "5", "--json", str(js), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    boot = json.loads(js.read_text())["bootstrap"]
+    assert "heldout_rms_a_mm" not in boot["methods"]["cpqr"]
+    assert "held-out a" not in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("extra, message", [
