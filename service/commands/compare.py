@@ -35,8 +35,8 @@ be chance. ``--bootstrap N`` (default 200) resamples each session's training
 sentences with replacement (seeded by ``--bootstrap-seed``) and reruns the
 selectors on every resample, from the sentences' own Grams (nothing is
 reloaded; see :mod:`facestream.calibration.bootstrap`). The table then gives
-each method's overlap, transfer regret and σ_k as mean ± sd with a 95 %
-interval, and each method's paired difference to CPQR (same resamples),
+each method's overlap, transfer regret, σ_k and held-out error as mean ± sd
+with a 95 % interval, and each method's paired difference to CPQR (same resamples),
 within the noise when its interval holds 0. Exhaustive and optimal searches
 are not bootstrapped (a budget per run); FSSR is the slow one (~0.1 s a run).
 
@@ -49,7 +49,8 @@ the paper's ids are face57 ids; another layout's results carry its own ids).
 ``bootstrap`` has ``n_resamples``, ``seed``, ``level``, ``methods.<name>.<figure>`` and
 ``contrasts.<name>.<figure>`` (each ``mean``, ``sd``, ``low``, ``median``, ``high``; contrasts
 add ``within_noise``) for the figures overlap, mean_matched_distance_mm, transfer_regret,
-transfer_regret_same_method, sigma_k_a/b and residual_a/b_mm; null with ``--bootstrap 0``.
+transfer_regret_same_method, sigma_k_a/b, residual_a/b_mm and, with held-out sentences,
+heldout_rms_a/b_mm; null with ``--bootstrap 0``.
 """
 
 from __future__ import annotations
