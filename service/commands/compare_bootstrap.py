@@ -34,8 +34,9 @@ _CONTRASTS = (("overlap", "overlap", "{:+.1f}"), ("transfer_regret", "regret", "
 def add_bootstrap_arguments(p: argparse.ArgumentParser) -> None:
     """``--bootstrap N`` and its ``-seed``, ``-methods``, ``-level`` and ``-workers``."""
     p.add_argument("--bootstrap", type=int, default=DEFAULT_RESAMPLES, metavar="N",
-                   help=f"resamples of each session's training sentences for the spread of "
-                        f"overlap, regret and sigma_k (default {DEFAULT_RESAMPLES}; 0: none)")
+                   help=f"resamples of each session's sentences for the spread of overlap, "
+                        f"regret, sigma_k and held-out error (default {DEFAULT_RESAMPLES}; "
+                        "0: none)")
     p.add_argument("--bootstrap-seed", type=int, default=0, metavar="SEED",
                    help="seed of the resampling (default 0; the same seed gives the same "
                         "resamples)")
