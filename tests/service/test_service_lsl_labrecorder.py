@@ -6,7 +6,8 @@ small XDF writer; this is the same replay through the program labs use,
 with its clock-offset probing, its chunking and its footer. The checks are
 an analysis script's: the stream type ``MoCap``, the channel types and
 markers, one sample per frame sent (none lost at the end), a time-stamp
-jitter p99 < 1 ms at speed 1, and the frame-info stream's frame numbers.
+jitter p99 < 1 ms at speed 1, and the frame-info stream's frame numbers;
+then LabRecorder's file goes back through ``stream-log`` to the same markers.
 
 LabRecorder also expects a device to be "recoverable": a stream that
 comes back with the same source id after its program restarted is picked
@@ -28,10 +29,12 @@ from typing import Any
 
 import numpy as np
 import pytest
-from facestream.protocol.marker_packet import encode_packet
+from facestream.calibration.model_file import save_model
+from facestream.protocol.marker_packet import decode_packet, encode_packet
 from facestream.protocol.replay_log import LogHeader
+from facestream.service.cli import main
 from facestream.service.config import ServeConfig
-from facestream.service.logfile import LogWriter
+from facestream.service.logfile import LogWriter, read_log
 from facestream.service.lsl_output import INFO_CHANNELS, use_local_lsl_config
 from facestream.service.server import StreamServer
 from service_helpers import LineRecorder, make_frame
@@ -166,6 +169,18 @@ async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
     assert frames["info"]["type"] == ["FrameInfo"]
     assert fi[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
     np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
+
+    # And the session LabRecorder wrote replays: stream-log's XDF input.
+    model_path = tmp_path / "model.npz"
+    save_model(model_path, model)
+    back = tmp_path / "back.log"
+    assert main(["stream-log", str(xdf), "--model", str(model_path), "--out", str(back),
+                 "--stream", lsl_name, "--framing", "udp", "--quiet"]) == 0
+    frames_back = [decode_packet(r.payload) for r in read_log(back).records]
+    assert len(frames_back) == N_FRAMES
+    cols = [model.layout.index_of_id(i) for i in frames_back[0].marker_ids]
+    xyz = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
+    np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
 
 
 class Puller(threading.Thread):
