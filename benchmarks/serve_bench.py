@@ -296,7 +296,9 @@ def main() -> int:
         "solve and serve --vmc latency, benchmarks/serve_bench_vmc.py, over --latency-seconds "
         "or 20 s; web: OSC latency and throughput with --web and two console clients, "
         "benchmarks/serve_bench_web.py; mocap: qtm:// and natnet:// latency beside the v1 UDP "
-        "source's, benchmarks/serve_bench_mocap.py)",
+        "source's, benchmarks/serve_bench_mocap.py; lsl: OSC latency with and without --lsl "
+        "and the LSL stamps' jitter at a recorder, benchmarks/serve_bench_lsl.py, not run by "
+        "default)",
     )
     ap.add_argument(
         "--repeats", type=int, default=3, help="interleaved rounds of the throughput runs"
@@ -451,6 +453,11 @@ def main() -> int:
 
             print("\n[6] --source qtm:// and natnet:// beside the v1 UDP source", flush=True)
             mocap_part(model, args.latency_seconds or 10.0, args.repeats)
+        if "lsl" in parts:
+            from serve_bench_lsl import lsl_part  # imports this module's helpers
+
+            print("\n[8] serve --lsl: latency beside --osc only; the stamps' jitter", flush=True)
+            lsl_part(model, log, workdir, args.latency_seconds or 20.0, args.repeats)
         if "head-filter" in parts:
             from serve_bench_head_filter import head_filter_part
 
