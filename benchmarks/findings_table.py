@@ -81,7 +81,8 @@ def findings_table(rep: dict[str, Any]) -> str:
         st = e["stability"]
         ov = f"{st['overlap']} of 10 {_iv(bm['overlap'], '{:.0f}')}"
         rg = f"{st['transfer_regret']:.3f} {_iv(bm['transfer_regret'], '{:.3f}')}"
-        ho = " / ".join("n/a" if e[s]["heldout_rms_mm"] is None else f"{e[s]['heldout_rms_mm']:.3f}"
+        ho = " / ".join("n/a" if e[s]["heldout_rms_mm"] is None
+                        else f"{e[s]['heldout_rms_mm']:.3f} ± {bm[f'heldout_rms_{s}_mm']['sd']:.3f}"
                         for s in ("a", "b"))
         lines.append(f"| facestream {m.upper()} | {ids} | {sig} | {res} | {ov} | {rg} | {ho} |")
         if m in paper:
@@ -98,6 +99,8 @@ def _contrast(rep: dict[str, Any], figure: str) -> tuple[float, dict[str, Any]]:
     e = rep["methods"]
     if figure in ("overlap", "transfer_regret"):
         full = e["fssr"]["stability"][figure] - e["cpqr"]["stability"][figure]
+    elif figure.startswith("heldout_rms_"):
+        full = _value(rep, "fssr", figure) - _value(rep, "cpqr", figure)
     else:
         key, ses = {"sigma_k_a": ("sigma_k", "a"), "sigma_k_b": ("sigma_k", "b"),
                     "residual_a_mm": ("residual_fro_mm", "a"),
@@ -120,6 +123,10 @@ CLAIMS = (
      "CPQR's is smaller"),
     ("sigma_k_a", "{:+.1f}", "σ₁₀ on a (mm)", "CPQR's is larger", "FSSR's is larger"),
     ("sigma_k_b", "{:+.1f}", "σ₁₀ on b (mm)", "CPQR's is larger", "FSSR's is larger"),
+    ("heldout_rms_a_mm", "{:+.3f}", "held-out RMS error on a (mm; sentences 31-50)",
+     "FSSR's is smaller", "CPQR's is smaller"),
+    ("heldout_rms_b_mm", "{:+.3f}", "held-out RMS error on b (mm)", "FSSR's is smaller",
+     "CPQR's is smaller"),
 )
 
 
@@ -127,6 +134,8 @@ def _value(rep: dict[str, Any], m: str, figure: str) -> float:
     e = rep["methods"][m]
     if figure in ("overlap", "transfer_regret"):
         return float(e["stability"][figure])
+    if figure.startswith("heldout_rms_"):
+        return float(e[figure.split("_")[2]]["heldout_rms_mm"])
     key, ses = {"sigma_k_a": ("sigma_k", "a"), "sigma_k_b": ("sigma_k", "b"),
                 "residual_a_mm": ("residual_fro_mm", "a"),
                 "residual_b_mm": ("residual_fro_mm", "b")}[figure]
@@ -137,6 +146,8 @@ def verdicts(rep: dict[str, Any]) -> list[str]:
     """One line per claim: both figures, the difference, its bootstrap interval, what holds."""
     out = []
     for figure, fmt, title, neg, pos in CLAIMS:
+        if figure not in rep["bootstrap"]["contrasts"]["fssr"]:
+            continue  # held-out figures: only with held-out sentences
         full, c = _contrast(rep, figure)
         if c["within_noise"]:
             state = "within the noise (the interval holds 0): neither is shown better"
