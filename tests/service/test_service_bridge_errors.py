@@ -41,6 +41,10 @@ WRONG_INPUTS = {
         _message(",iffff", ("i", 1), *_one_marker(id_fmt="f")),
         "the marker ids are floats ('f', as Pd and Max send numbers)",
     ),
+    "float-frame": (
+        _message(",fifff", ("f", 1.0), *_one_marker()),
+        "the frame number is a float ('f'): send it as int32 ('i')",
+    ),
     "int64-frame": (
         _message(",hifff", ("q", 1 << 33), *_one_marker()),
         "frame number 8589934592 (int64 'h') does not fit the u32 counter",
