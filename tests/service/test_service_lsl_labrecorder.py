@@ -49,14 +49,14 @@ PERIOD_US = 8333
 WAIT_S = 20.0
 
 
-def _write_log(path: Path, model: Any, first: int = 0) -> None:
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+def _write_log(path: Path, model: Any, first: int = 0, period_us: int = PERIOD_US) -> None:
+    header = LogHeader(layout_name=model.layout.name, rate_hz=1e6 / period_us, source="test",
                        framing="udp", start_unix_ns=1_700_000_000_000_000_000)
     with LogWriter(path, header) as log:
         for i in range(first, first + N_FRAMES):
             frame = make_frame(model, i)
-            log.append((i - first) * PERIOD_US,
-                       encode_packet(type(frame)(i, i * PERIOD_US, frame.marker_ids,
+            log.append((i - first) * period_us,
+                       encode_packet(type(frame)(i, i * period_us, frame.marker_ids,
                                                  frame.positions_mm)))
 
 
@@ -181,6 +181,34 @@ async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
     cols = [model.layout.index_of_id(i) for i in frames_back[0].marker_ids]
     xyz = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
     np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
+
+
+async def test_a_stream_at_another_rate_than_the_model_keeps_its_rate_in_the_stamps(
+    model, tmp_path: Path, lsl_name: str
+) -> None:
+    # A 100 Hz device served with a 120 Hz model: the outlet's nominal rate is
+    # the model's (fixed when the outlet is made, before any frame), the
+    # operator is told, and the stamps carry the device's 10 ms period, so
+    # the rate of the stamps is the device's.
+    log = tmp_path / "100hz.log"
+    _write_log(log, model, period_us=10_000)
+    server = _server(model, log, lsl_name)
+    infos = await asyncio.to_thread(_resolve, [lsl_name, f"{lsl_name}-frames"])
+    xdf = tmp_path / "100hz.xdf"
+    with labrecorder.Recording(str(xdf), infos):
+        await asyncio.to_thread(_wait_for_consumers, server)
+        summary = await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
+        await asyncio.sleep(0.5)
+    assert "stream rate (device times) 100.0 Hz; DIFFERS from the model's 120 Hz" in summary.text
+    mocap, _frames = _load(xdf, lsl_name)
+    assert float(mocap["info"]["nominal_srate"][0]) == 120.0
+    assert len(mocap["time_stamps"]) == N_FRAMES
+    # The stamps' rate once the clock fit has seen the least-delayed frames
+    # (the first frames of a busy start can step by a few ms; pyxdf's
+    # effective_srate over the whole file includes those steps).
+    stamps = np.asarray(mocap["time_stamps"])
+    assert np.median(np.diff(stamps)) == pytest.approx(0.01, abs=1e-6)
+    assert (N_FRAMES - 101) / (stamps[-1] - stamps[100]) == pytest.approx(100.0, rel=1e-4)
 
 
 class Puller(threading.Thread):
