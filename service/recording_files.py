@@ -164,6 +164,8 @@ class LogContents:
     corrupt_packets: int = 0
     duration_s: float = 0.0
     device_span_s: float = float("nan")
+    device_rate_hz: float = float("nan")
+    """The median frame interval's rate, from the device times (gaps do not move it)."""
     marker_ids: tuple[int, ...] = ()
     marker_set_changes: int = 0
     gaps: int = 0
@@ -247,6 +249,9 @@ def read_log_contents(path: str | Path) -> LogContents:
     if numbers:
         info.first_frame, info.last_frame = numbers[0], numbers[-1]
         info.device_span_s = (max(times) - min(times)) * 1e-6
+        steps = sorted(b - a for a, b in zip(times, times[1:], strict=False) if b > a)
+        if steps:
+            info.device_rate_hz = 1e6 / steps[len(steps) // 2]
     info.gaps, info.missing_frames = tracker.gaps, tracker.missing_frames
     info.repeats, info.resets, info.wraps = tracker.repeats, tracker.resets, tracker.wraps
     info.out_of_order = tracker.out_of_order
@@ -266,7 +271,7 @@ def describe_log(info: LogContents, *, marker_names: dict[int, str] | None = Non
     ]
     for key, value in sorted(h.extra.items()):
         lines.append(f"  {key}: {value}")
-    rate = info.frames / info.device_span_s if info.device_span_s > 0 else float("nan")
+    rate = info.device_rate_hz
     lines.append(
         f"  duration {info.duration_s:.2f} s; {info.records} records, {info.frames} frames"
         + (f" (frames {info.first_frame}..{info.last_frame})" if info.frames else "")

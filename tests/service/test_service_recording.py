@@ -114,6 +114,7 @@ def test_inspect_prints_a_logs_header_duration_frames_gaps_and_markers(tmp_path:
     assert "27 records, 27 frames (frames 0..29)" in out
     assert f"duration {29 * 8333 / 1e6:.2f} s" in out
     assert "1 gap(s), 3 frame(s) missing" in out
+    assert "120.0 frames/s by device time" in out  # the median interval's: the gap does not count
     names = [model.layout.names[model.layout.index_of_id(i)] for i in model.selected_ids]
     assert f"markers ({len(model.selected_ids)}): {names[0]} ({model.selected_ids[0]})" in out
 
