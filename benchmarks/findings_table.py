@@ -200,12 +200,16 @@ def seeds_table(rows: list[dict[str, Any]]) -> str:
     ov_noise = sum(_contrast(r["rep"], "overlap")[1]["within_noise"] for r in rows)
     rg_noise = sum(_contrast(r["rep"], "transfer_regret")[1]["within_noise"] for r in rows)
     n = len(rows)
+    diffs = [c - f for c, f in zip(ov["cpqr"], ov["fssr"], strict=True)]
+    sd = statistics.stdev(diffs) if n > 1 else 0.0
     lines.append("")
     lines.append(
         f"Over {n} seeds: CPQR kept {min(ov['cpqr'])}-{max(ov['cpqr'])} of its 10 markers "
         f"(mean {statistics.mean(ov['cpqr']):.1f}), FSSR {min(ov['fssr'])}-{max(ov['fssr'])} "
         f"(mean {statistics.mean(ov['fssr']):.1f}); the overlap difference was within the "
-        f"noise in {ov_noise} of {n}. CPQR's transfer regret was worse than FSSR's in {worse} of "
+        f"noise in {ov_noise} of {n}; per seed CPQR − FSSR "
+        f"{', '.join(f'{d:+d}' for d in diffs)} (mean {statistics.mean(diffs):+.1f}, sd "
+        f"{sd:.1f}). CPQR's transfer regret was worse than FSSR's in {worse} of "
         f"{n} (mean {statistics.mean(rg['cpqr']):.3f} against {statistics.mean(rg['fssr']):.3f}); "
         f"that difference was within the noise in {rg_noise} of {n}.")
     return "\n".join(lines)
