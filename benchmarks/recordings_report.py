@@ -23,8 +23,11 @@ Figures (issue 10, "What it must show"):
   opening) on the cleaned data (moved by that one transform into the
   truth's frame) selects the same markers as on the true head coordinates.
   Target: 4 of 5 seeds (both sessions). Beside it, the selection's own
-  sensitivity: how often CPQR on the truth plus fresh white noise of
-  0.1 mm (the size of the alignment error) still equals the truth's.
+  sensitivity: the same cleaned data with the truth's rest pose (the
+  median of the opening 250 ms: the rest pose alone, off by a few
+  hundredths of a mm, can change a pivot), and how often CPQR on the truth
+  plus fresh white noise of 0.1 mm (the size of the alignment error) still
+  equals the truth's.
 
 Run: ``.venv/bin/python benchmarks/recordings_report.py [--seeds 0 1 2 3 4]
 [--sentences 50]``. Prints a table; asserts nothing.
@@ -78,9 +81,15 @@ def _constant_transform(cleaned: list[np.ndarray], truth: list[np.ndarray], mask
     return fit.rotation[0], fit.translation_mm[0]
 
 
-def _cpqr(positions: list[np.ndarray]) -> tuple[int, ...]:
+def _rest(positions: list[np.ndarray]) -> np.ndarray:
+    """The rest pose as calibrate takes it: the median of each sentence's opening 250 ms."""
+    out: np.ndarray = np.nanmedian(np.concatenate([p[:30] for p in positions]), axis=0)
+    return out
+
+
+def _cpqr(positions: list[np.ndarray], rest: np.ndarray | None = None) -> tuple[int, ...]:
     recs = [SimpleNamespace(name=f"s{i}", positions_mm=p) for i, p in enumerate(positions)]
-    rest = np.nanmedian(np.concatenate([p[:30] for p in positions]), axis=0)
+    rest = _rest(positions) if rest is None else rest
     dm = build_displacement_matrix(recs, rest)
     return tuple(sorted(select_columns(dm.matrix_mm, K, "cpqr").indices))
 
@@ -121,6 +130,10 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     # median, which a rotation of the frame changes a little.
     sel_clean = _cpqr(moved[:TRAIN])
     sel_true = _cpqr(truth[:TRAIN])
+    # The same cleaned data with the truth's rest pose: how much of a
+    # difference is the rest pose alone (the opening frames' alignment error).
+    sel_true_rest = _cpqr(moved[:TRAIN], _rest(truth[:TRAIN]))
+    rest_diff = _rest(moved[:TRAIN]) - _rest(truth[:TRAIN])
     # The selection's own sensitivity: the truth with fresh white noise of
     # RENOISE_MM added (the alignment's error is of that size).
     rng = np.random.default_rng(0)
@@ -136,6 +149,8 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
         "fill_samples": fill_n,
         "dropped_pct": 100.0 * dropped / frames,
         "same_cpqr": sel_clean == sel_true,
+        "same_with_true_rest": sel_true_rest == sel_true,
+        "rest_diff_mm": float(np.sqrt(np.mean(np.sum(rest_diff**2, axis=1)))),
         "n_common": len(set(sel_clean) & set(sel_true)),
         "renoised_same": int(sum(renoised)),
         "load_s": load_s,
@@ -168,13 +183,16 @@ def main(argv: list[str] | None = None) -> int:
                         f"{r['fill_mm']:.3f} mm ({r['fill_samples']} samples), dropped "
                         f"{r['dropped_pct']:.2f} %, CPQR same as truth {r['same_cpqr']} "
                         f"({r['n_common']}/{K}; truth + {RENOISE_MM:g} mm noise: "
-                        f"{r['renoised_same']}/{RENOISE_DRAWS} same), load {r['load_s']:.1f} s, "
+                        f"{r['renoised_same']}/{RENOISE_DRAWS} same; with the truth's rest "
+                        f"{r['same_with_true_rest']}, rest off by {r['rest_diff_mm']:.3f} mm), "
+                        f"load {r['load_s']:.1f} s, "
                         f"{r['warnings']} warnings",
                         flush=True,
                     )
     print("\n| variant | align RMS/marker mm (worst) | fill RMS mm | dropped % | "
-          f"CPQR = truth (sessions) | truth + {RENOISE_MM:g} mm noise = truth (draws) |")
-    print("|---|---|---|---|---|---|")
+          f"CPQR = truth (sessions) | same, truth's rest pose | rest pose off by, mm | "
+          f"truth + {RENOISE_MM:g} mm noise = truth (draws) |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in variants:
         sel = [r for _, _, n, r in rows if n == name]
         print(
@@ -185,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.mean([r['dropped_pct'] for r in sel]):.2f} "
             f"(max {max(r['dropped_pct'] for r in sel):.2f}) | "
             f"{sum(r['same_cpqr'] for r in sel)} of {len(sel)} | "
+            f"{sum(r['same_with_true_rest'] for r in sel)} of {len(sel)} | "
+            f"{np.mean([r['rest_diff_mm'] for r in sel]):.3f} | "
             f"{sum(r['renoised_same'] for r in sel)} of {RENOISE_DRAWS * len(sel)} |"
         )
     seeds_ok = {
@@ -193,6 +213,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"\nCPQR on cleaned data = CPQR on the truth in both sessions: {len(seeds_ok)} of "
           f"{len(args.seeds)} seeds ({sorted(seeds_ok)})")
+    seeds_rest = {
+        s for s in args.seeds
+        if all(r["same_with_true_rest"] for sd, _, n, r in rows if sd == s and n == "this code")
+    }
+    print(f"the same with the truth's rest pose: {len(seeds_rest)} of {len(args.seeds)} seeds "
+          f"({sorted(seeds_rest)})")
     return 0
 
 
