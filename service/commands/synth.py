@@ -21,6 +21,7 @@ coordinates; --occlusions and --head-motion add its gaps and head motion).
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -74,7 +75,39 @@ def register(subparsers: Any) -> None:
         help="with --ideal: add rigid head motion (data in lab coordinates)",
     )
     p.add_argument("--layout", default=None, help="layout CSV (default: the 57-marker face)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into session folders that hold an earlier run's files (those files are "
+        "removed first, so no stale sentence is left beside the new manifest)",
+    )
     p.set_defaults(func=run)
+
+
+def _earlier_files(folder: Path) -> list[Path]:
+    """Files of an earlier run in a session folder: its manifest's sentences, truth, manifest.
+
+    Raises CommandError when the folder holds marker files no synth manifest names
+    (a lab's own recordings are never removed).
+    """
+    manifest = folder / "manifest.json"
+    named: list[Path] = []
+    if manifest.is_file():
+        try:
+            entries = json.loads(manifest.read_text(encoding="utf-8")).get("sentences", [])
+            named = [folder / str(e["file"]) for e in entries if isinstance(e, dict)]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CommandError(f"{manifest}: unreadable manifest ({exc})") from None
+        named += [manifest, folder / "truth.npz"]
+    markers = {p for p in folder.glob("*") if p.suffix.lower() in (".c3d", ".trc")}
+    foreign = sorted(markers - set(named))
+    if foreign:
+        raise CommandError(
+            f"{folder} holds marker files no synth manifest names ({foreign[0].name}"
+            f"{f' and {len(foreign) - 1} more' if len(foreign) > 1 else ''}): "
+            "give an empty or new folder"
+        )
+    return [p for p in named if p.exists()]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,6 +115,16 @@ def run(args: argparse.Namespace) -> int:
     from facestream.calibration.synth import write_sessions
 
     layout = load_layout(args.layout)
+    for name in args.sessions:
+        folder = Path(args.out) / name
+        earlier = _earlier_files(folder) if folder.is_dir() else []
+        if earlier and not args.force:
+            raise CommandError(
+                f"{folder} already holds a synth run ({len(earlier)} files; use --force to "
+                "replace it)"
+            )
+        for path in earlier:
+            path.unlink()
     t0 = time.perf_counter()
     try:
         written = write_sessions(
