@@ -10,23 +10,77 @@ intervals in a ring, and every few hundred frames takes their median (gaps,
 resets and late frames do not move a median). When the measured rate
 differs from the model's by more than 2 %, it says so once; the status line
 and the summary give the measured rate.
+
+What LSL announces is fixed when its outlet is made, before the first
+frame. :func:`announced_rate_hz` picks it: the model's rate, unless every
+source is a replay whose device times run at one other rate (measured on
+their first records), which is then the stream's real rate.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
+from facestream.service.config import ConfigError
+from facestream.service.recording_files import log_device_rate_hz
 from facestream.service.results import BatchResult
+from facestream.service.sources import parse_source_url
 from numpy.typing import NDArray
 
-__all__ = ["StreamRateMonitor"]
+__all__ = ["StreamRateMonitor", "announced_rate_hz"]
 
 _MAX_INTERVAL_US = 1_000_000
 """Intervals longer than a second are outages or resets, not the frame period."""
 _MIN_INTERVALS = 8
 """Fewer intervals than this at the end of a run give no measured rate."""
+
+
+def announced_rate_hz(
+    model_rate_hz: float, sources: Sequence[str], *, tolerance: float = 0.02
+) -> tuple[float, str | None]:
+    """The nominal rate for LSL, and what to tell the operator when it is not the model's.
+
+    Parameters
+    ----------
+    model_rate_hz : float
+        The model's rate, Hz.
+    sources : sequence of str
+        The ``--source`` URLs.
+    tolerance : float
+        Relative difference below which the model's rate is kept.
+
+    Returns
+    -------
+    rate_hz : float
+        The replays' device rate where every source is a replay, they agree
+        and their rate differs from the model's; the model's rate otherwise.
+    note : str or None
+        A line for the operator when the replays' rate is announced.
+    """
+    model_rate_hz = float(model_rate_hz)
+    rates: list[float] = []
+    for text in sources:
+        if not text.lower().startswith("replay://"):
+            return model_rate_hz, None  # a live source: its rate is known only once it runs
+        try:
+            rate = log_device_rate_hz(parse_source_url(text).target)
+        except ConfigError:  # the source reports a bad URL itself, later
+            return model_rate_hz, None
+        if rate is None:
+            return model_rate_hz, None
+        rates.append(rate)
+    if not rates:
+        return model_rate_hz, None
+    lo, hi = min(rates), max(rates)
+    if hi - lo > tolerance * lo or abs(lo - model_rate_hz) <= tolerance * model_rate_hz:
+        return model_rate_hz, None
+    rate_hz = round(lo, 3)
+    return rate_hz, (
+        f"LSL announces {rate_hz:g} Hz, the replayed log's device rate, not the model's "
+        f"{model_rate_hz:g} Hz"
+    )
 
 
 class StreamRateMonitor:
@@ -44,6 +98,8 @@ class StreamRateMonitor:
         Intervals kept for the median.
     check_every : int
         Intervals between two measurements.
+    announced_hz : float, optional
+        The rate LSL announces (:func:`announced_rate_hz`); the model's by default.
 
     Attributes
     ----------
@@ -61,8 +117,10 @@ class StreamRateMonitor:
         tolerance: float = 0.02,
         window: int = 512,
         check_every: int = 120,
+        announced_hz: float | None = None,
     ) -> None:
         self.model_rate_hz = float(model_rate_hz)
+        self.announced_hz = self.model_rate_hz if announced_hz is None else float(announced_hz)
         self.say = say
         self.tolerance = tolerance
         self.check_every = check_every
@@ -119,9 +177,9 @@ class StreamRateMonitor:
             self.mismatch_said = True
             self.say(
                 f"STREAM RATE {self.rate_hz:.1f} Hz (from the device times) differs from the "
-                f"model's {self.model_rate_hz:g} Hz: LSL announces {self.model_rate_hz:g} Hz "
-                "and a render is timed at it; calibrate on this system's data with "
-                "'facestream calibrate --rate native'"
+                f"model's {self.model_rate_hz:g} Hz: LSL announces {self.announced_hz:g} Hz "
+                f"and a render is timed at {self.model_rate_hz:g} Hz; calibrate on this "
+                "system's data with 'facestream calibrate --rate native'"
             )
 
     @property

@@ -31,13 +31,20 @@ from facestream.protocol.replay_log import LogHeader
 from facestream.protocol.sequence import FrameSequenceTracker
 from facestream.protocol.stream import StreamDecoder
 from facestream.service.config import ServeError
-from facestream.service.logfile import LogFileError, LogWriter, open_recording, read_log
+from facestream.service.logfile import (
+    LogFileError,
+    LogWriter,
+    iter_log,
+    open_recording,
+    read_log,
+)
 
 __all__ = [
     "LogContents",
     "create_recording",
     "describe_log",
     "expand_record_pattern",
+    "log_device_rate_hz",
     "read_log_contents",
     "replay_model_note",
 ]
@@ -256,6 +263,37 @@ def read_log_contents(path: str | Path) -> LogContents:
     info.repeats, info.resets, info.wraps = tracker.repeats, tracker.resets, tracker.wraps
     info.out_of_order = tracker.out_of_order
     return info
+
+
+def log_device_rate_hz(path: str | Path, *, max_records: int = 240) -> float | None:
+    """A log's rate from the device times of its first records (median interval), Hz.
+
+    None when the file cannot be read or holds fewer than 8 usable intervals.
+    Only the first ``max_records`` records are read (a 30-minute log is not
+    loaded for this).
+    """
+    header: LogHeader | None = None
+    payloads: list[bytes] = []
+    try:
+        for item in iter_log(path):
+            if isinstance(item, LogHeader):
+                header = item
+                continue
+            payloads.append(item.payload)
+            if len(payloads) >= max_records:
+                break
+    except LogFileError:
+        return None
+    if header is None:
+        return None
+    times: list[int] = []
+    for run in _runs(header.framing, payloads):
+        if run is not None:
+            times.extend(run[2])
+    steps = sorted(b - a for a, b in zip(times, times[1:], strict=False) if 0 < b - a <= 1_000_000)
+    if len(steps) < 8:
+        return None
+    return 1e6 / steps[len(steps) // 2]
 
 
 def describe_log(info: LogContents, *, marker_names: dict[int, str] | None = None) -> str:

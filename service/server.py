@@ -56,7 +56,7 @@ from facestream.service.logfile import LogFileError, read_replay
 from facestream.service.lsl_output import LslSink
 from facestream.service.osc_output import ModelOscEncoder, OscFanout, OscTargetSink
 from facestream.service.pipeline import FramePipeline
-from facestream.service.rate_check import StreamRateMonitor
+from facestream.service.rate_check import StreamRateMonitor, announced_rate_hz
 from facestream.service.recording_files import create_recording, replay_model_note
 from facestream.service.replay_source import ReplaySource
 from facestream.service.results import MarkerSetReport
@@ -157,12 +157,14 @@ class StreamServer:
                 on_message=self._say_threadsafe,
             )
             extra_sinks.append(self.renderer)
+        # LSL's nominal rate: the model's, or the replayed logs' device rate.
+        lsl_hz, lsl_note = announced_rate_hz(model.rate_hz, config.source if config.lsl else ())
         if config.lsl:
             try:
                 self.lsl = LslSink.for_model(
                     model,
                     self.pipeline.channel_labels(),
-                    float(model.rate_hz),
+                    lsl_hz,
                     name=config.lsl_name,
                     model_id=model.model_id,
                     queue_size=config.queue_size,
@@ -170,6 +172,8 @@ class StreamServer:
                 )
                 extra_sinks.append(self.lsl)
                 self.say(f"LSL outlet {config.lsl_name}: {self.lsl.config_note}")
+                if lsl_note:
+                    self.say(lsl_note)
             except Exception as exc:  # liblsl missing: run without it
                 self.say(
                     f"LSL outlet unavailable ({type(exc).__name__}: {exc}); running without it"
@@ -193,7 +197,7 @@ class StreamServer:
             if config.lsl_markers else None
         )
         # The stream's rate from its device times, against the model's (said once).
-        self.rate_monitor = StreamRateMonitor(float(model.rate_hz), say=self.say)
+        self.rate_monitor = StreamRateMonitor(model.rate_hz, say=self.say, announced_hz=lsl_hz)
         self.ingest.sinks.append(self.rate_monitor)
         self.avatar = AvatarOutput.from_config(config, model, latency=self.latency)
         if self.avatar is not None:

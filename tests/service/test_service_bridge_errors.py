@@ -152,3 +152,38 @@ async def test_serve_sends_the_frame_number_as_osc_frame_number_says(
         await srv.wait_for_frames(1)
     args = osc_messages(srv.datagrams[0])["/face/frame"]
     assert args[:-1] == expected  # then the flags
+
+
+def test_lsl_announces_a_replays_own_rate_only_where_every_source_is_a_replay_at_it(
+    tmp_path,
+) -> None:
+    from facestream.protocol.marker_packet import encode_packet
+    from facestream.protocol.replay_log import LogHeader
+    from facestream.service.logfile import LogWriter
+    from facestream.service.rate_check import announced_rate_hz
+    from service_helpers import make_frame
+
+    model = build_model()
+
+    def log(name: str, period_us: int) -> str:
+        # The header says 120 Hz, as a recording made with a 120 Hz model does;
+        # the device times are what count.
+        header = LogHeader(layout_name="face57", rate_hz=120.0, source="t", framing="udp",
+                           start_unix_ns=0)
+        with LogWriter(tmp_path / name, header) as w:
+            for i in range(50):
+                f = make_frame(model, i)
+                w.append(i * period_us, encode_packet(type(f)(i, i * period_us, f.marker_ids,
+                                                              f.positions_mm)))
+        return f"replay://{tmp_path / name}?speed=0"
+
+    at_100, at_120, at_200 = log("a.log", 10_000), log("b.log", 8333), log("c.log", 5000)
+    rate, note = announced_rate_hz(120.0, [at_100])
+    assert rate == 100.0
+    assert note == "LSL announces 100 Hz, the replayed log's device rate, not the model's 120 Hz"
+    assert announced_rate_hz(120.0, [at_100, at_100]) == (100.0, note)
+    assert announced_rate_hz(120.0, [at_120]) == (120.0, None)  # within 2 %: the model's
+    assert announced_rate_hz(120.0, [at_100, at_200]) == (120.0, None)  # they disagree
+    assert announced_rate_hz(120.0, [at_100, "udp://127.0.0.1:0"]) == (120.0, None)  # live
+    assert announced_rate_hz(120.0, [f"replay://{tmp_path / 'none.log'}"]) == (120.0, None)
+    assert announced_rate_hz(120.0, []) == (120.0, None)

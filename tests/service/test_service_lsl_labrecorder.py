@@ -183,13 +183,13 @@ async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
     np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
 
 
-async def test_a_stream_at_another_rate_than_the_model_keeps_its_rate_in_the_stamps(
+async def test_a_replay_at_another_rate_than_the_model_is_announced_at_its_own(
     model, tmp_path: Path, lsl_name: str
 ) -> None:
-    # A 100 Hz device served with a 120 Hz model: the outlet's nominal rate is
-    # the model's (fixed when the outlet is made, before any frame), the
-    # operator is told, and the stamps carry the device's 10 ms period, so
-    # the rate of the stamps is the device's.
+    # A 100 Hz log replayed with a 120 Hz model: the outlet's nominal rate
+    # (fixed when the outlet is made, before any frame) is the log's device
+    # rate, the operator is told, and the stamps carry the device's 10 ms
+    # period.
     log = tmp_path / "100hz.log"
     _write_log(log, model, period_us=10_000)
     server = _server(model, log, lsl_name)
@@ -201,7 +201,10 @@ async def test_a_stream_at_another_rate_than_the_model_keeps_its_rate_in_the_sta
         await asyncio.sleep(0.5)
     assert "stream rate (device times) 100.0 Hz; DIFFERS from the model's 120 Hz" in summary.text
     mocap, _frames = _load(xdf, lsl_name)
-    assert float(mocap["info"]["nominal_srate"][0]) == 120.0
+    said = server.out.getvalue()
+    assert "LSL announces 100 Hz, the replayed log's device rate, not the model's 120 Hz" in said
+    assert "LSL announces 100 Hz and a render is timed at 120 Hz" in said
+    assert float(mocap["info"]["nominal_srate"][0]) == 100.0
     assert len(mocap["time_stamps"]) == N_FRAMES
     # The stamps' rate once the clock fit has seen the least-delayed frames
     # (the first frames of a busy start can step by a few ms; pyxdf's
