@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from facestream.calibration.model_file import load_model
     from facestream.renderer.gltf_export import face_gltf, write_face_glb
     from facestream.renderer.region_view import model_mesh
-    from facestream.service.commands.render import _load_clips
+    from facestream.service.commands.render import load_clips
 
     out = Path(args.out)
     if out.suffix.lower() != ".glb":
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         raise ExportGltfError(f"--input {source}: a folder; export one sentence file or log")
     model = load_model(args.model)
     selected = np.asarray(model.selected_indices, dtype=np.intp)
-    clips, rate_hz = _load_clips(args, model, selected, False)
+    clips, rate_hz = load_clips(args, model, selected, False)
     disp_sel = clips[0][0]
     if len(disp_sel) == 0:
         raise ExportGltfError(f"{source}: no frames to export")

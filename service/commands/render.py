@@ -71,7 +71,15 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from facestream.calibration.recordings import Recording
 
-__all__ = ["RenderCommandError", "check_out_path", "label_panel", "register", "run"]
+__all__ = [
+    "RenderCommandError",
+    "check_out_path",
+    "clips_from_log",
+    "label_panel",
+    "load_clips",
+    "register",
+    "run",
+]
 
 DEFAULT_SENTENCES = "31-50"
 LOG_SUFFIXES = (".log",)
@@ -188,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     selected = np.asarray(model.layout.indices_of_ids(list(model.selected_ids)), dtype=np.intp)
     mesh = model_mesh(model)
     needs_truth = bool(args.side_by_side or args.heatmap)
-    clips, rate_hz = _load_clips(args, model, selected, needs_truth)
+    clips, rate_hz = load_clips(args, model, selected, needs_truth)
     step = max(1, int(round(rate_hz / args.fps)))
     n_frames = sum((len(sel) + step - 1) // step for sel, _ in clips)
     if n_frames == 0:
@@ -237,17 +245,21 @@ def run(args: argparse.Namespace) -> int:
 Clip = tuple[NDArray[np.float64], "NDArray[np.float64] | None"]
 
 
-def _load_clips(
+def load_clips(
     args: argparse.Namespace, model: Any, selected: NDArray[np.intp], needs_truth: bool
 ) -> tuple[list[Clip], float]:
-    """Per clip: selected displacements (T, k, 3) and all-marker ones (T, n, 3) or None."""
+    """Per clip: selected displacements (T, k, 3) and all-marker ones (T, n, 3) or None.
+
+    The input readers of ``render``, shared with ``export-gltf``: a session
+    folder, a sentence file or a replay log (``--annotation`` cuts a log).
+    """
     path = Path(args.input)
     if not path.exists():
         raise RenderCommandError(f"--input {path}: no such file or folder")
     if path.is_file() and path.suffix.lower() in LOG_SUFFIXES:
         if args.sentences:
             raise RenderCommandError("--sentences applies to a session folder, not a replay log")
-        return _clips_from_log(path, model, needs_truth, getattr(args, "annotation", None))
+        return clips_from_log(path, model, needs_truth, getattr(args, "annotation", None))
     if getattr(args, "annotation", None):
         raise RenderCommandError("--annotation applies to a replay log (annotations recorded)")
     recordings = _load_recordings(path, model, args.sentences, _load_kwargs(args, model))
@@ -353,7 +365,7 @@ def _log_frames(
     return header, frames()
 
 
-def _clips_from_log(
+def clips_from_log(
     path: Path, model: RegionModelFile, needs_truth: bool, annotation: str | None = None
 ) -> tuple[list[Clip], float]:
     span = None

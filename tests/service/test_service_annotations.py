@@ -161,7 +161,7 @@ async def test_lsl_markers_during_a_replay_reach_the_log_and_the_osc_output(
 
 
 def test_render_reads_only_the_span_of_an_annotation(model, tmp_path: Path) -> None:
-    from facestream.service.commands.render import _clips_from_log
+    from facestream.service.commands.render import clips_from_log
 
     path = tmp_path / "trials.log"
     with LogWriter(path, dataclasses.replace(HEADER, format_version=2)) as log:
@@ -169,15 +169,15 @@ def test_render_reads_only_the_span_of_an_annotation(model, tmp_path: Path) -> N
             if i in (10, 20):
                 log.append_annotation(i * 8333, f"trial {i // 10}")
             log.append(i * 8333, encode_packet(make_frame(model, i)))
-    whole, _ = _clips_from_log(path, model, False)
-    trial, _ = _clips_from_log(path, model, False, "trial 1")
-    last, _ = _clips_from_log(path, model, False, "trial 2")
+    whole, _ = clips_from_log(path, model, False)
+    trial, _ = clips_from_log(path, model, False, "trial 1")
+    last, _ = clips_from_log(path, model, False, "trial 2")
     assert whole[0][0].shape[0] == 30
     assert trial[0][0].shape[0] == 10  # frames 10..19
     assert last[0][0].shape[0] == 10  # frames 20..29: to the end
     np.testing.assert_array_equal(trial[0][0], whole[0][0][10:20])
     with pytest.raises(LogFileError, match="no annotation 'trial 7'"):
-        _clips_from_log(path, model, False, "trial 7")
+        clips_from_log(path, model, False, "trial 7")
 
 
 # ------------------------------------------------------- a replay's own annotations
