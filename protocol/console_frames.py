@@ -9,34 +9,37 @@ at a multiple of 8, float32 at a multiple of 4):
 offset  type    field
 ======  ======  ===============================================================
 0       4s      magic ``b"FSWC"``
-4       u8      version (2)
+4       u8      version (3)
 5       u8      message type: 1 FRAME, 2 INFO, 3 MESH, 4 HEALTH
 6       u16     h: health values (FRAME, HEALTH), 0 (INFO, MESH)
 8       i64     frame number (FRAME), 0 (INFO)
 16      i64     device time, µs (FRAME), 0 (INFO)
 24      u32     flags, :mod:`facestream.protocol.frame_flags` (FRAME); INFO:
-                the byte length of the JSON body
-28      u32     v: mesh vertices (0 without a mesh); MESH: f, triangles
+                the byte length of the JSON body; MESH: v, mesh vertices
+28      u32     0 (FRAME, INFO, HEALTH); MESH: f, triangles
 32      u16     n: markers
-34      u16     k: selected markers
+34      u16     k: selected markers (FRAME, MESH)
 36      f32     head markers' Kabsch RMS, mm (NaN: not known)
 ======  ======  ===============================================================
 
 A FRAME's body is ``health`` float64 (h,), ``markers`` float32 (n, 3) mm,
-``vertices`` float32 (v, 3) mm, ``regions`` float32 (k, 3) mm (each
-independent kinematic region's driver: the selected marker's displacement
-from rest, as OSC's ``/face/regions``), ``states`` u8 (k,): :data:`MEASURED`,
-:data:`FILLED` or :data:`HELD` per selected marker. An INFO's body is UTF-8
-JSON, sent when a client connects and whenever the health names or the
-context change: the context (model id, layout, recording, the current
-annotation, the source state) and the names of the health values. A MESH
-(sent once, after the INFO, when the mesh is on) is the triangles: ``faces``
-u32 (f, 3), vertex indices into every FRAME's ``vertices``. A HEALTH is the
+``regions`` float32 (k, 3) mm (each independent kinematic region's driver:
+the selected marker's displacement from rest, as OSC's ``/face/regions``),
+``states`` u8 (k,): :data:`MEASURED`, :data:`FILLED` or :data:`HELD` per
+selected marker. An INFO's body is UTF-8 JSON, sent when a client connects
+and whenever the health names or the context change: the context (model id,
+layout, recording, the current annotation, the source state) and the names
+of the health values. A MESH (sent once, after the INFO, when the mesh is
+on) is the model's dense mesh: ``faces`` u32 (f, 3) vertex indices,
+``rest`` float32 (v, 3) mm and ``weights`` float32 (v, k); a page blends
+each frame's vertices itself, ``rest + weights @ regions`` (the pipeline's
+own formula), so a FRAME stays small however dense the mesh. A HEALTH is the
 health values alone (float64 (h,)), for the times no frame arrives (an
 outage, a stalled source), so that the counters and the plot go on.
 
-Version 2 added the FRAME's ``regions`` and the HEALTH message; a version-1
-message is refused (``VERSION``).
+Version 2 added the FRAME's ``regions`` and the HEALTH message; version 3
+moved the mesh vertices from every FRAME to the blend weights in the MESH.
+Other versions are refused (``VERSION``).
 """
 
 from __future__ import annotations
@@ -75,7 +78,7 @@ __all__ = [
 ]
 
 CONSOLE_MAGIC = b"FSWC"
-CONSOLE_VERSION = 2
+CONSOLE_VERSION = 3
 MSG_FRAME = 1
 MSG_INFO = 2
 MSG_MESH = 3
@@ -109,7 +112,6 @@ class ConsoleFrame:
     health : ndarray, shape (h,), float64
         Values named by the last :class:`ConsoleInfo`'s ``health_names``.
     markers_mm : ndarray, shape (n, 3), float32
-    vertices_mm : ndarray, shape (v, 3), float32
     regions_mm : ndarray, shape (k, 3), float32
         The region drivers' displacements from rest, mm, selection order.
     states : ndarray, shape (k,), uint8
@@ -121,7 +123,6 @@ class ConsoleFrame:
     head_rms_mm: float
     health: NDArray[np.float64]
     markers_mm: NDArray[np.float32]
-    vertices_mm: NDArray[np.float32]
     regions_mm: NDArray[np.float32]
     states: NDArray[np.uint8]
 
@@ -143,9 +144,27 @@ class ConsoleInfo:
 
 @dataclass(frozen=True, eq=False)
 class ConsoleMesh:
-    """The mesh's triangles: ``faces`` (f, 3) uint32 vertex indices."""
+    """The dense mesh a page blends each frame's vertices from.
+
+    Attributes
+    ----------
+    faces : ndarray, shape (f, 3), uint32
+        Triangles, vertex indices.
+    rest_mm : ndarray, shape (v, 3), float32
+        Vertices at rest, mm.
+    weights : ndarray, shape (v, k), float32
+        A frame's vertices are ``rest_mm + weights @ regions_mm``.
+    """
 
     faces: NDArray[np.uint32]
+    rest_mm: NDArray[np.float32]
+    weights: NDArray[np.float32]
+
+    def vertices_mm(self, regions_mm: ArrayLike) -> NDArray[np.float32]:
+        """A frame's vertices (v, 3), mm, from its ``regions_mm`` (k, 3), as a page blends them."""
+        regions = np.asarray(regions_mm, dtype=np.float32)
+        out: NDArray[np.float32] = self.rest_mm + self.weights @ regions
+        return out
 
 
 def encode_console_frame(
@@ -155,7 +174,6 @@ def encode_console_frame(
     markers_mm: ArrayLike,
     states: ArrayLike,
     health: ArrayLike = (),
-    vertices_mm: ArrayLike | None = None,
     head_rms_mm: float = math.nan,
     regions_mm: ArrayLike | None = None,
 ) -> bytes:
@@ -172,8 +190,6 @@ def encode_console_frame(
         ``MEASURED``, ``FILLED`` or ``HELD`` per selected marker.
     health : array_like, shape (h,)
         Health values (float64).
-    vertices_mm : array_like, shape (v, 3), optional
-        Mesh vertices, mm.
     head_rms_mm : float
         NaN when not known.
     regions_mm : array_like, shape (k, 3), optional
@@ -185,11 +201,6 @@ def encode_console_frame(
         A count or field outside its range.
     """
     markers = np.ascontiguousarray(markers_mm, dtype="<f4").reshape(-1, 3)
-    verts = (
-        np.zeros((0, 3), dtype="<f4")
-        if vertices_mm is None
-        else np.ascontiguousarray(vertices_mm, dtype="<f4").reshape(-1, 3)
-    )
     st = np.asarray(states, dtype=np.int64).reshape(-1)
     if st.size and (st.min() < MEASURED or st.max() > HELD):
         raise LocalProtocolError("states must be MEASURED, FILLED or HELD")
@@ -204,8 +215,6 @@ def encode_console_frame(
             )
     if markers.shape[0] > _U16 or st.size > _U16 or values.size > _U16:
         raise LocalProtocolError("at most 65535 markers, selected markers and health values")
-    if verts.shape[0] > _U32 // 12:
-        raise LocalProtocolError(f"too many mesh vertices ({verts.shape[0]})")
     if not 0 <= flags <= _U32:
         raise LocalProtocolError(f"flags {flags} outside 0..2**32-1")
     header = _HEADER.pack(
@@ -216,7 +225,7 @@ def encode_console_frame(
         frame_number,
         device_time_us,
         flags,
-        verts.shape[0],
+        0,
         markers.shape[0],
         st.size,
         head_rms_mm,
@@ -224,7 +233,6 @@ def encode_console_frame(
     body = (
         values.tobytes(),
         markers.tobytes(),
-        verts.tobytes(),
         regions.tobytes(),
         st.astype(np.uint8).tobytes(),
     )
@@ -257,17 +265,37 @@ def encode_console_info(info: ConsoleInfo) -> bytes:
     return header + body
 
 
-def encode_console_mesh(faces: ArrayLike) -> bytes:
-    """The bytes of one MESH message: triangles (f, 3) of vertex indices (0..2**32-1)."""
+def encode_console_mesh(faces: ArrayLike, rest_mm: ArrayLike, weights: ArrayLike) -> bytes:
+    """The bytes of one MESH message.
+
+    Parameters
+    ----------
+    faces : array_like of int, shape (f, 3)
+        Triangles, vertex indices (0..v-1).
+    rest_mm : array_like, shape (v, 3)
+        Vertices at rest, mm (sent as float32).
+    weights : array_like, shape (v, k)
+        Blend weights: a frame's vertices are ``rest_mm + weights @ regions_mm``.
+
+    Raises
+    ------
+    LocalProtocolError
+        A count outside its range, an index outside the vertices, or shapes that disagree.
+    """
     tri = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if tri.size and (tri.min() < 0 or tri.max() > _U32):
-        raise LocalProtocolError("mesh vertex indices must be in 0..2**32-1")
-    if tri.shape[0] > _U32 // 12:
-        raise LocalProtocolError(f"too many triangles ({tri.shape[0]})")
+    rest = np.ascontiguousarray(rest_mm, dtype="<f4").reshape(-1, 3)
+    w = np.ascontiguousarray(weights, dtype="<f4")
+    v = rest.shape[0]
+    if w.ndim != 2 or w.shape[0] != v:
+        raise LocalProtocolError(f"weights have shape {w.shape}; the {v} vertices need ({v}, k)")
+    if tri.size and (tri.min() < 0 or tri.max() >= v):
+        raise LocalProtocolError(f"mesh vertex indices must be in 0..{v - 1}")
+    if w.shape[1] > _U16 or 12 * tri.shape[0] + 4 * v * (3 + w.shape[1]) > _U32:
+        raise LocalProtocolError(f"mesh too large ({tri.shape[0]} triangles, {v} vertices)")
     header = _HEADER.pack(
-        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_MESH, 0, 0, 0, 0, tri.shape[0], 0, 0, 0.0
+        CONSOLE_MAGIC, CONSOLE_VERSION, MSG_MESH, 0, 0, 0, v, tri.shape[0], 0, w.shape[1], 0.0
     )
-    return header + tri.astype("<u4").tobytes()
+    return header + tri.astype("<u4").tobytes() + rest.tobytes() + w.tobytes()
 
 
 def decode_console_message(
@@ -297,13 +325,7 @@ def decode_console_message(
     if kind == MSG_INFO:
         return _decode_info(data, flags)
     if kind == MSG_MESH:
-        if len(data) != CONSOLE_HEADER_SIZE + 12 * v:
-            raise RemoteProtocolError(
-                f"console MESH of {len(data)} bytes; its header gives {v} triangles",
-                CorruptReason.LENGTH,
-            )
-        tri = np.frombuffer(memoryview(data), dtype="<u4", count=3 * v, offset=CONSOLE_HEADER_SIZE)
-        return ConsoleMesh(tri.reshape(v, 3).astype(np.uint32))
+        return _decode_mesh(data, flags, v, k)
     if kind == MSG_HEALTH:
         if len(data) != CONSOLE_HEADER_SIZE + 8 * h:
             raise RemoteProtocolError(
@@ -314,11 +336,10 @@ def decode_console_message(
         return ConsoleHealth(values.astype(np.float64))
     if kind != MSG_FRAME:
         raise RemoteProtocolError(f"unknown console message type {kind}", CorruptReason.TYPE)
-    want = CONSOLE_HEADER_SIZE + 8 * h + 12 * n + 12 * v + 13 * k
+    want = CONSOLE_HEADER_SIZE + 8 * h + 12 * n + 13 * k
     if len(data) != want:
         raise RemoteProtocolError(
-            f"console FRAME of {len(data)} bytes; its counts (h={h}, n={n}, v={v}, k={k}) "
-            f"give {want}",
+            f"console FRAME of {len(data)} bytes; its counts (h={h}, n={n}, k={k}) give {want}",
             CorruptReason.LENGTH,
         )
     buf = memoryview(data)
@@ -327,8 +348,6 @@ def decode_console_message(
     pos += 8 * h
     markers = np.frombuffer(buf, dtype="<f4", count=3 * n, offset=pos).reshape(n, 3)
     pos += 12 * n
-    verts = np.frombuffer(buf, dtype="<f4", count=3 * v, offset=pos).reshape(v, 3)
-    pos += 12 * v
     regions = np.frombuffer(buf, dtype="<f4", count=3 * k, offset=pos).reshape(k, 3)
     pos += 12 * k
     states = np.frombuffer(buf, dtype=np.uint8, count=k, offset=pos)
@@ -343,10 +362,31 @@ def decode_console_message(
         float(rms),
         health,
         markers.astype(np.float32),
-        verts.astype(np.float32),
         regions.astype(np.float32),
         states.copy(),
     )
+
+
+def _decode_mesh(data: bytes, v: int, f: int, k: int) -> ConsoleMesh:
+    want = CONSOLE_HEADER_SIZE + 12 * f + 4 * v * (3 + k)
+    if len(data) != want:
+        raise RemoteProtocolError(
+            f"console MESH of {len(data)} bytes; its counts (v={v}, f={f}, k={k}) give {want}",
+            CorruptReason.LENGTH,
+        )
+    buf = memoryview(data)
+    pos = CONSOLE_HEADER_SIZE
+    tri = np.frombuffer(buf, dtype="<u4", count=3 * f, offset=pos).reshape(f, 3)
+    pos += 12 * f
+    rest = np.frombuffer(buf, dtype="<f4", count=3 * v, offset=pos).reshape(v, 3)
+    pos += 12 * v
+    weights = np.frombuffer(buf, dtype="<f4", count=v * k, offset=pos).reshape(v, k)
+    if f and int(tri.max()) >= v:
+        raise RemoteProtocolError(
+            f"console MESH vertex index {int(tri.max())} beyond its {v} vertices",
+            CorruptReason.FORMAT,
+        )
+    return ConsoleMesh(tri.astype(np.uint32), rest.astype(np.float32), weights.astype(np.float32))
 
 
 def _decode_info(data: bytes, body_len: int) -> ConsoleInfo:

@@ -4,10 +4,13 @@ The sink. :class:`WebConsoleSink` is one more ``offer_batch`` sink of
 :class:`facestream.service.ingest.Ingest`. With no browser connected it
 returns at once. Otherwise it remembers the batch, and a loop timer encodes
 its newest frame (:mod:`facestream.protocol.console_frames`: the markers,
-the mesh vertices, the per-region map ``disp_selected_mm`` that OSC's
-``/face/regions`` carries, the head RMS and the selected markers' states) at
-most ``max_rate_hz`` times a second, after the OSC datagrams of the tick have
-gone, into every client's one-message slot: the newest frame wins, and a
+the per-region map ``disp_selected_mm`` that OSC's ``/face/regions``
+carries, the head RMS and the selected markers' states) at most
+``max_rate_hz`` times a second, after the OSC datagrams of the tick have
+gone. No frame carries the mesh vertices: a page blends them from the
+region map with the weights of the MESH message it got once, as the
+pipeline does, so a frame stays small and cheap however dense the mesh. The
+frame goes into every client's one-message slot: the newest frame wins, and a
 message that replaces one not yet sent is counted as dropped. Each client
 has its own writer task, so a stalled browser (its TCP window full,
 ``send_bytes`` waiting) holds up nobody: neither the pipeline, which never
@@ -219,7 +222,9 @@ class WebConsoleSink:
         self._info = encode_console_info(ConsoleInfo(self._health_names, self.context))
         mesh = model.mesh
         self._mesh = (
-            encode_console_mesh(mesh.faces) if mesh is not None and pipeline.has_mesh else None
+            encode_console_mesh(mesh.faces, mesh.vertices_mm, mesh.weights)
+            if mesh is not None and pipeline.has_mesh
+            else None
         )
         self._runner: web.AppRunner | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -384,7 +389,6 @@ class WebConsoleSink:
                 batch.positions_mm[i],
                 self._states(batch, i, flags, n_missing),
                 self._health,
-                vertices_mm=batch.mesh_vertices_mm(i),
                 head_rms_mm=float(batch.head_rms_mm[i]),
                 regions_mm=batch.disp_selected_mm[i],
             )

@@ -4,7 +4,7 @@
 import * as THREE from "three";
 import { drawPlot, showFrame, showHealth, showInfo } from "./panel.js";
 
-const HEADER = 40, VERSION = 2, MSG_FRAME = 1, MSG_INFO = 2, MSG_MESH = 3, MSG_HEALTH = 4;
+const HEADER = 40, VERSION = 3, MSG_FRAME = 1, MSG_INFO = 2, MSG_MESH = 3, MSG_HEALTH = 4;
 const STATE_NAMES = ["measured", "filled", "held"];
 const STATE_COLORS = [[0.3, 0.8, 0.3], [1.0, 0.6, 0.0], [0.9, 0.2, 0.2]];
 const $ = (id) => document.getElementById(id);
@@ -20,19 +20,22 @@ function decode(buf) {
     return { type, ...JSON.parse(body) };
   }
   if (type === MSG_MESH) {
-    return { type, faces: new Uint32Array(buf, HEADER, 3 * dv.getUint32(28, true)) };
+    const v = dv.getUint32(24, true), f = dv.getUint32(28, true), k = dv.getUint16(34, true);
+    const faces = new Uint32Array(buf, HEADER, 3 * f);
+    const rest = new Float32Array(buf, HEADER + 12 * f, 3 * v);
+    const weights = new Float32Array(buf, HEADER + 12 * f + 12 * v, v * k);
+    return { type, faces, rest, weights, k };
   }
   if (type === MSG_HEALTH) return { type, health: new Float64Array(buf, HEADER, h) };
   if (type !== MSG_FRAME) return null;
-  const v = dv.getUint32(28, true), n = dv.getUint16(32, true), k = dv.getUint16(34, true);
+  const n = dv.getUint16(32, true), k = dv.getUint16(34, true);
   let pos = HEADER;
   const health = new Float64Array(buf, pos, h); pos += 8 * h;
   const markers = new Float32Array(buf, pos, 3 * n); pos += 12 * n;
-  const vertices = new Float32Array(buf, pos, 3 * v); pos += 12 * v;
   const regions = new Float32Array(buf, pos, 3 * k); pos += 12 * k;
   const states = new Uint8Array(buf, pos, k);
   return {
-    type, health, markers, vertices, regions, states,
+    type, health, markers, regions, states,
     frameNumber: Number(dv.getBigInt64(8, true)),
     flags: dv.getUint32(24, true),
     headRms: dv.getFloat32(36, true),
@@ -60,9 +63,8 @@ function pointCloud(size) {
 const markerPoints = pointCloud(9);
 markerPoints.material.depthTest = false; // the markers stay visible on the shaded mesh
 markerPoints.renderOrder = 1;
-const meshPoints = pointCloud(2);
 
-// The shaded mesh, once its triangles (MESH) have arrived; the points stand in until then.
+// The shaded mesh (MESH: triangles, rest vertices, blend weights), when the server has one.
 scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 1.6));
 const headLight = new THREE.DirectionalLight(0xffffff, 1.2);
 scene.add(headLight);
@@ -73,12 +75,33 @@ const surface = new THREE.Mesh(
 surface.visible = false;
 face.add(surface);
 
-function applyMesh(faces) {
-  state.meshTriangles = faces.length / 3;
-  surface.geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(faces), 1));
+function applyMesh(msg) {
+  state.mesh = msg;
+  state.meshTriangles = msg.faces.length / 3;
+  surface.geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(msg.faces), 1));
+  const spos = setArray(surface, "position", msg.rest.length);
+  spos.array.set(msg.rest);
+  spos.needsUpdate = true;
+  surface.geometry.computeVertexNormals();
+  surface.geometry.computeBoundingSphere();
   surface.visible = true;
-  meshPoints.visible = false;
   dirty = true;
+}
+
+// A frame's vertices, rest + weights @ regions: the pipeline's own blend, done here
+// so that no frame carries them.
+function blend(out, mesh, regions) {
+  const { rest, weights, k } = mesh;
+  const v = rest.length / 3;
+  for (let i = 0; i < v; i++) {
+    let x = rest[3 * i], y = rest[3 * i + 1], z = rest[3 * i + 2];
+    for (let j = 0, w = i * k; j < k; j++, w++) {
+      x += weights[w] * regions[3 * j];
+      y += weights[w] * regions[3 * j + 1];
+      z += weights[w] * regions[3 * j + 2];
+    }
+    out[3 * i] = x; out[3 * i + 1] = y; out[3 * i + 2] = z;
+  }
 }
 
 function setArray(points, name, length) {
@@ -121,7 +144,8 @@ function resize() {
 
 // ------------------------------------------------------------------ state
 const state = {
-  info: null, frames: 0, last: null, centre: null, connected: false, meshTriangles: 0, view: null,
+  info: null, frames: 0, last: null, centre: null, connected: false, mesh: null, meshTriangles: 0,
+  view: null,
   renders: 0,
 };
 window.faceConsole = state; // for the browser test and curious operators
@@ -173,21 +197,12 @@ function applyFrame(f) {
   }
   pos.needsUpdate = col.needsUpdate = true;
   markerPoints.geometry.computeBoundingSphere();
-  const v = f.vertices.length / 3;
-  if (v) {
-    const mpos = setArray(meshPoints, "position", 3 * v);
-    const mcol = setArray(meshPoints, "color", 3 * v);
-    mpos.array.set(f.vertices);
-    if (mcol.array[0] === 0) mcol.array.fill(0.75);
-    mpos.needsUpdate = mcol.needsUpdate = true;
-    meshPoints.geometry.computeBoundingSphere();
-    if (surface.visible) {
-      const spos = setArray(surface, "position", 3 * v);
-      spos.array.set(f.vertices);
-      spos.needsUpdate = true;
-      surface.geometry.computeVertexNormals();
-      surface.geometry.computeBoundingSphere();
-    }
+  if (state.mesh && state.mesh.k === f.states.length && f.regions.every(Number.isFinite)) {
+    const spos = surface.geometry.getAttribute("position");
+    blend(spos.array, state.mesh, f.regions);
+    spos.needsUpdate = true;
+    surface.geometry.computeVertexNormals();
+    surface.geometry.computeBoundingSphere();
   }
   $("max-disp").textContent = rest ? `${maxDisp.toFixed(1)} mm` : "-";
   showFrame(f, STATE_NAMES);
@@ -219,7 +234,7 @@ function connect(token) {
     const msg = decode(event.data);
     if (!msg) return;
     if (msg.type === MSG_INFO) applyInfo(msg);
-    else if (msg.type === MSG_MESH) applyMesh(msg.faces);
+    else if (msg.type === MSG_MESH) applyMesh(msg);
     else if (msg.type === MSG_HEALTH) applyHealth(msg.health);
     else applyFrame(msg);
   };

@@ -63,7 +63,7 @@ def test_the_spec_has_the_console_vectors() -> None:
 def test_spec_frame_vector_is_the_documented_layout() -> None:
     # Assembled field by field from the table, not by the encoder under test.
     vec = _vector("frame_two_markers")
-    header = struct.pack(_HEADER, b"FSWC", 2, 1, 2, 7, 1000, 257, 0, 2, 2, 0.25)
+    header = struct.pack(_HEADER, b"FSWC", 3, 1, 2, 7, 1000, 257, 0, 2, 2, 0.25)
     body = (
         struct.pack("<2d", 10, 0.5)
         + struct.pack("<6f", 1, 2, 3, 4, 5, 6)
@@ -71,7 +71,7 @@ def test_spec_frame_vector_is_the_documented_layout() -> None:
         + bytes([0, 1])
     )
     assert (header + body).hex() == vec["message"][0]
-    assert CONSOLE_VERSION == 2
+    assert CONSOLE_VERSION == 3
 
 
 def test_spec_health_vector() -> None:
@@ -79,7 +79,7 @@ def test_spec_health_vector() -> None:
     health = floats(vec["health"][0])
     data = bytes.fromhex(vec["message"][0])
     assert (
-        struct.pack(_HEADER, b"FSWC", 2, 4, 2, 0, 0, 0, 0, 0, 0, 0.0) + struct.pack("<2d", *health)
+        struct.pack(_HEADER, b"FSWC", 3, 4, 2, 0, 0, 0, 0, 0, 0, 0.0) + struct.pack("<2d", *health)
         == data
     )
     assert encode_console_health(health) == data
@@ -91,10 +91,11 @@ def test_spec_health_vector() -> None:
     assert info.value.reason is CorruptReason.LENGTH
 
 
-def test_a_version_1_message_is_refused() -> None:
+@pytest.mark.parametrize("version", [1, 2])
+def test_an_older_version_is_refused(version: int) -> None:
     data = bytearray(bytes.fromhex(_vector("frame_two_markers")["message"][0]))
-    data[4] = 1
-    with pytest.raises(RemoteProtocolError, match="version 1 is not 2") as info:
+    data[4] = version
+    with pytest.raises(RemoteProtocolError, match=f"version {version} is not 3") as info:
         decode_console_message(bytes(data))
     assert info.value.reason is CorruptReason.VERSION
 
@@ -102,13 +103,42 @@ def test_a_version_1_message_is_refused() -> None:
 def test_spec_mesh_vector() -> None:
     vec = _vector("mesh_two_triangles")
     faces = np.array([int(t) for t in vec["faces"][0].split()]).reshape(-1, 3)
-    assert encode_console_mesh(faces).hex() == vec["message"][0]
-    mesh = decode_console_message(bytes.fromhex(vec["message"][0]))
+    rest = np.array([floats(r) for r in vec["rest"]])
+    weights = np.array([floats(w) for w in vec["weights"]])
+    data = bytes.fromhex(vec["message"][0])
+    # Assembled field by field from the table: v at 24, f at 28, k at 34.
+    header = struct.pack(_HEADER, b"FSWC", 3, 3, 0, 0, 0, 4, 2, 0, 2, 0.0)
+    body = (
+        struct.pack("<6I", *faces.ravel())
+        + struct.pack("<12f", *rest.ravel())
+        + struct.pack("<8f", *weights.ravel())
+    )
+    assert header + body == data
+    assert encode_console_mesh(faces, rest, weights) == data
+    mesh = decode_console_message(data)
     assert isinstance(mesh, ConsoleMesh)
     np.testing.assert_array_equal(mesh.faces, faces)
+    np.testing.assert_array_equal(mesh.rest_mm, rest)
+    np.testing.assert_array_equal(mesh.weights, weights)
+    # A frame's vertices: rest + weights @ regions.
+    regions = [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]]
+    np.testing.assert_allclose(mesh.vertices_mm(regions), rest + weights @ np.array(regions))
     with pytest.raises(RemoteProtocolError) as info:
-        decode_console_message(bytes.fromhex(vec["message"][0])[:-1])
+        decode_console_message(data[:-1])
     assert info.value.reason is CorruptReason.LENGTH
+    bad = bytearray(data)
+    bad[40 + 4 * 5] = 4  # the last triangle's last index: beyond the 4 vertices
+    with pytest.raises(RemoteProtocolError, match="vertex index 4 beyond its 4") as info:
+        decode_console_message(bytes(bad))
+    assert info.value.reason is CorruptReason.FORMAT
+
+
+def test_the_mesh_encoder_rejects_what_a_page_could_not_blend() -> None:
+    rest = np.zeros((3, 3))
+    with pytest.raises(LocalProtocolError, match=r"weights have shape \(2, 1\)"):
+        encode_console_mesh([[0, 1, 2]], rest, np.zeros((2, 1)))
+    with pytest.raises(LocalProtocolError, match="indices must be in 0..2"):
+        encode_console_mesh([[0, 1, 3]], rest, np.zeros((3, 1)))
 
 
 def test_spec_frame_vector_encodes_and_decodes() -> None:
@@ -136,24 +166,21 @@ def test_spec_frame_vector_encodes_and_decodes() -> None:
     np.testing.assert_array_equal(frame.health, health)
     np.testing.assert_array_equal(frame.regions_mm, regions)
     assert frame.states.tolist() == states
-    assert frame.vertices_mm.shape == (0, 3)
 
 
-def test_round_trip_with_mesh_and_nan_rms() -> None:
+def test_round_trip_with_nan_rms() -> None:
     rng = np.random.default_rng(0)
     markers = rng.normal(size=(57, 3)) * 50
-    verts = rng.normal(size=(300, 3)) * 50
     data = encode_console_frame(
-        2**40, -5, 0xFFFFFFFF, markers, [MEASURED, FILLED, HELD], np.arange(12.0), vertices_mm=verts
+        2**40, -5, 0xFFFFFFFF, markers, [MEASURED, FILLED, HELD], np.arange(12.0)
     )
-    assert len(data) == CONSOLE_HEADER_SIZE + 8 * 12 + 12 * 57 + 12 * 300 + 13 * 3
+    assert len(data) == CONSOLE_HEADER_SIZE + 8 * 12 + 12 * 57 + 13 * 3
     frame = decode_console_message(data)
     assert isinstance(frame, ConsoleFrame)
     assert frame.frame_number == 2**40 and frame.flags == 0xFFFFFFFF
     assert math.isnan(frame.head_rms_mm)
     assert frame.regions_mm.shape == (3, 3) and np.isnan(frame.regions_mm).all()
     np.testing.assert_allclose(frame.markers_mm, markers, rtol=1e-6)
-    np.testing.assert_allclose(frame.vertices_mm, verts, rtol=1e-6)
     assert frame.states.tolist() == [0, 1, 2]
 
 
@@ -167,16 +194,17 @@ def test_info_round_trip() -> None:
     [
         (b"FSWC", CorruptReason.LENGTH),
         (b"XXXX" + bytes(36), CorruptReason.SYNC),
-        (b"FSWC\x03\x01" + bytes(34), CorruptReason.VERSION),
-        (b"FSWC\x02\x07" + bytes(34), CorruptReason.TYPE),
-        (b"FSWC\x02\x01" + bytes(34) + b"x", CorruptReason.LENGTH),
-        (b"FSWC\x02\x04\x01\x00" + bytes(32) + bytes(7), CorruptReason.LENGTH),
+        (b"FSWC\x04\x01" + bytes(34), CorruptReason.VERSION),
+        (b"FSWC\x03\x07" + bytes(34), CorruptReason.TYPE),
+        (b"FSWC\x03\x01" + bytes(34) + b"x", CorruptReason.LENGTH),
+        (b"FSWC\x03\x04\x01\x00" + bytes(32) + bytes(7), CorruptReason.LENGTH),
+        (b"FSWC\x03\x03" + bytes(18) + b"\x01" + bytes(15), CorruptReason.LENGTH),
         (
-            struct.pack(_HEADER, b"FSWC", 2, 2, 0, 0, 0, 2, 0, 0, 0, 0.0) + b"[]",
+            struct.pack(_HEADER, b"FSWC", 3, 2, 0, 0, 0, 2, 0, 0, 0, 0.0) + b"[]",
             CorruptReason.FORMAT,
         ),
         (
-            struct.pack(_HEADER, b"FSWC", 2, 1, 0, 0, 0, 0, 0, 0, 1, 0.0) + bytes(12) + b"\x03",
+            struct.pack(_HEADER, b"FSWC", 3, 1, 0, 0, 0, 0, 0, 0, 1, 0.0) + bytes(12) + b"\x03",
             CorruptReason.TYPE,
         ),
     ],

@@ -29,7 +29,9 @@ from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet
 from facestream.service.cli import build_parser
 from facestream.service.config import ConfigError, ServeConfig, parse_web_address
+from facestream.service.pipeline import FramePipeline
 from facestream.service.web_console import HEALTH_NAMES
+from pipeline_helpers import one
 from service_helpers import (
     HEAD_IDS,
     WAIT_S,
@@ -169,7 +171,6 @@ async def test_page_info_and_frames_arrive_and_decode(model, web_console) -> Non
         frame = await _frame_numbered(ws, 19)
         assert frame.markers_mm.shape == (model.layout.n_markers, 3)
         assert frame.states.tolist() == [MEASURED] * len(model.selected_ids)
-        assert frame.vertices_mm.shape == (0, 3)
         assert frame.health[0] >= 1  # frames_in
         # The per-region map is the drivers' displacement from rest (OSC's /face/regions).
         np.testing.assert_allclose(frame.regions_mm, disp_at(19, model.k), atol=1e-4)
@@ -267,7 +268,7 @@ async def test_frames_carry_the_head_markers_fit_rms(model, web_console) -> None
 
 
 @pytest.mark.asyncio
-async def test_with_a_mesh_the_triangles_follow_the_info_and_frames_carry_vertices(
+async def test_with_a_mesh_the_page_gets_it_once_and_blends_the_pipelines_vertices(
     web_console,
 ) -> None:
     model = build_model(mesh_vertices=300)
@@ -279,9 +280,20 @@ async def test_with_a_mesh_the_triangles_follow_the_info_and_frames_carry_vertic
         assert isinstance(mesh, ConsoleMesh)
         assert model.mesh is not None
         assert mesh.faces.tolist() == model.mesh.faces.tolist()
-        await c.send(make_frame(model, 0))
-        frame = await _frame_numbered(ws, 0)
-        assert frame.vertices_mm.shape == (300, 3)
+        np.testing.assert_allclose(mesh.rest_mm, model.mesh.vertices_mm, rtol=1e-6)
+        np.testing.assert_allclose(mesh.weights, model.mesh.weights, rtol=1e-6, atol=1e-7)
+        await c.send(make_frame(model, 5))
+        frame = await _frame_numbered(ws, 5)
+        # The page's blend of the frame's regions is the pipeline's own mesh of that frame.
+        want = one(FramePipeline(model), make_frame(model, 5)).mesh_vertices_mm
+        assert want is not None and want.shape == (300, 3)
+        np.testing.assert_allclose(mesh.vertices_mm(frame.regions_mm), want, atol=1e-3)
+        # And no frame carries the 300 vertices: 40 + 8h + 12n + 13k bytes.
+        await c.send(make_frame(model, 6))
+        while (data := await ws.receive_bytes(timeout=WAIT_S))[5] != 1:  # a FRAME
+            pass
+        h, n = len(decode_console_message(data).health), model.layout.n_markers
+        assert len(data) == 40 + 8 * h + 12 * n + 13 * model.k
 
 
 @pytest.mark.asyncio
@@ -342,8 +354,9 @@ async def test_a_new_annotation_resends_the_info_with_it(model, web_console) -> 
 
 @pytest.mark.asyncio
 async def test_two_clients_and_a_stalled_one_hold_up_nobody(web_console) -> None:
-    # A big mesh (720 kB a message) fills a non-reading client's socket buffers in a few frames.
-    model = build_model(mesh_vertices=60_000)
+    # A big mesh: its MESH message (8 MB) fills a non-reading client's socket buffers
+    # (at most 4 MB on Linux) at once, so its writer waits from the start.
+    model = build_model(mesh_vertices=250_000)
     c = await web_console(model)
     srv = c.srv
     stalled = socket.socket()
@@ -367,7 +380,7 @@ async def test_two_clients_and_a_stalled_one_hold_up_nobody(web_console) -> None
             await srv.wait_for_frames(n)
             frame_a = await _frame_numbered(a, n - 1)
             frame_b = await _frame_numbered(b, n - 1)
-            assert frame_a.vertices_mm.shape == (60_000, 3)
+            assert frame_a.regions_mm.shape == (model.k, 3)
             assert frame_b.frame_number == n - 1
             slow = max(c.sink.clients, key=lambda client: client.dropped)
             assert slow.dropped > 0
