@@ -121,3 +121,32 @@ def test_clean_refuses_to_overwrite_and_collisions(
     assert code == 1 and "would both be written" in capsys.readouterr().err
     assert cli_main(["clean", str(tmp_path / "nope"), "--out", str(out)]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_clean_writes_at_the_sessions_own_rate_with_its_labels(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from facestream.calibration.c3d_io import write_c3d
+
+    lay = default_layout()
+    rng = np.random.default_rng(0)
+    session = tmp_path / "vicon"
+    session.mkdir()
+    labels = [f"Subj:{n}" for n in lay.names]
+    for i in range(2):
+        pos = lay.rest_positions_mm[None] + rng.normal(0.0, 0.1, size=(150, lay.n_markers, 3))
+        pos[40:48, 20] = np.nan  # a gap inside
+        write_c3d(session / f"take{i + 1}.c3d", [*labels, "EXTRA"],
+                  np.concatenate([pos, np.zeros((150, 1, 3))], axis=1), 100.0)
+    out = tmp_path / "out"
+    assert cli_main(["clean", str(session), "--out", str(out), "--format", "trc"]) == 0
+    assert "100 Hz" in capsys.readouterr().out
+    back = read_trc(out / "vicon" / "take1.trc")
+    assert back.rate_hz == 100.0 and back.n_frames == 150
+    assert list(back.labels) == labels  # the file's own labels, the extra one left out
+    assert np.isfinite(back.positions).all()
+    report = json.loads((out / "clean_report.json").read_text())
+    ses = report["sessions"][0]
+    assert ses["rate_hz"] == 100.0 and not ses["head_alignment"]["aligned"]
+    assert ses["files"][0]["labels"]["JAW_R"] == "Subj:JAW_R"
+    assert ses["files"][0]["gaps"]["filled_samples"] == 8
