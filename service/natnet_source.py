@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 from facestream.calibration.c3d_io import RecordingError
 from facestream.calibration.layout import Layout
+from facestream.calibration.marker_units import unit_warning
 from facestream.calibration.recording_labels import load_label_map
 from facestream.protocol.errors import RemoteProtocolError
 from facestream.protocol.natnet import (
@@ -61,7 +62,6 @@ from facestream.service.qtm_source import (
     LabelMapping,
     RunHandler,
     describe_label_change,
-    unit_warning,
 )
 from numpy.typing import NDArray
 

@@ -42,6 +42,7 @@ import numpy as np
 import qtm_rt
 from facestream.calibration.c3d_io import RecordingError
 from facestream.calibration.layout import Layout
+from facestream.calibration.marker_units import unit_warning
 from facestream.calibration.recording_labels import load_label_map, match_labels
 from facestream.service.config import ConfigError, parse_host_port
 from facestream.service.pipeline import ArrayRun, MarkerRun
@@ -407,33 +408,6 @@ class QtmSource:
         )
         key = self.name if not self._epoch else f"{self.name} #{self._epoch}"
         self.handler.on_runs(key, (run,), receive_ns)
-
-
-FACE_SPAN_MM = (2.0, 5000.0)
-"""What a face's markers can span, mm: outside it the unit is wrong."""
-
-
-def unit_warning(xyz_mm: np.ndarray) -> str:
-    """A warning when a frame's markers span less or more than a face could: the wrong unit.
-
-    A face's markers span 100 to 300 mm; the same positions in metres read
-    as mm span 0.1 to 0.3, and mm read as metres (Motive set to mm) span
-    100 to 300 m. Under 2 mm or over 5 m across the finite markers means the
-    unit is wrong.
-    """
-    finite = xyz_mm[np.isfinite(xyz_mm).all(axis=1)]
-    if finite.shape[0] < 3:
-        return ""
-    span = float(np.max(finite.max(axis=0) - finite.min(axis=0)))
-    low, high = FACE_SPAN_MM
-    if span < low:
-        return (f"the markers span only {span:.3g} mm: the system seems to stream metres, "
-                "not mm (set its unit to mm); the reconstruction will be wrong")
-    if span > high:
-        return (f"the markers span {span:.3g} mm, more than a face could: the system seems "
-                "to stream mm where metres are expected (set its unit to metres); the "
-                "reconstruction will be wrong")
-    return ""
 
 
 def describe_label_change(old: Sequence[str], new: Sequence[str]) -> str:

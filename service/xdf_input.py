@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.layout import Layout
+from facestream.calibration.marker_units import unit_warning
 from facestream.calibration.recording_labels import match_labels
 from numpy.typing import NDArray
 
@@ -83,6 +84,9 @@ class XdfMocap:
         (within half a period, the later one at a tie), divided by the rate
         (frame i is written at i / rate), so that a gap in the stream leaves
         each annotation on its frames.
+    unit_note : str
+        Non-empty when channels without a unit were taken as metres (their
+        span as mm was less than a face's).
     """
 
     name: str
@@ -93,6 +97,7 @@ class XdfMocap:
     matched: tuple[tuple[str, str], ...]
     missing: tuple[str, ...]
     annotations: list[tuple[float, str]] = field(default_factory=list)
+    unit_note: str = ""
 
 
 def _first(d: Any, key: str, default: str = "") -> str:
@@ -242,6 +247,9 @@ def read_xdf_mocap(
         for axis, (ch, scale) in markers[marker].items():
             positions[:, col, axis] = data[:, ch] * scale
     positions[~np.isfinite(positions)] = np.nan
+    unit_note = _check_units(positions, _channels(info), src)
+    if unit_note:
+        positions *= 1000.0
     # The replay log writes frame i at i / rate (the frames back to back):
     # an annotation goes on that timeline at the frame nearest it (the later
     # one at a tie), so a gap in the stream does not move it off its frames.
@@ -259,4 +267,29 @@ def read_xdf_mocap(
     if markers_stream is not None and markers_stream not in by_name:
         raise XdfInputError(f"{p}: no Markers stream {markers_stream!r} (streams: {summary})")
     annotations.sort(key=lambda a: a[0])
-    return XdfMocap(name, p, rate, positions, stamps, match.matched, match.missing, annotations)
+    return XdfMocap(name, p, rate, positions, stamps, match.matched, match.missing, annotations,
+                    unit_note)
+
+
+def _check_units(
+    positions_mm: NDArray[np.float64], channels: list[Mapping[str, Any]], src: str
+) -> str:
+    """"" if the first complete frame spans a face in mm; a note if it was metres unlabelled.
+
+    Channels without a unit are read as mm (LSL's convention for MoCap
+    streams). When their first frame spans less than a face could in mm, they
+    were metres: the note says so and the caller scales them. A declared unit
+    that gives an impossible span is the file contradicting itself: an error.
+    """
+    for frame in positions_mm:
+        warning = unit_warning(frame)
+        if not warning and np.isfinite(frame).all(axis=1).sum() < 3:
+            continue  # too few markers in this frame to tell
+        if not warning:
+            return ""
+        declared = any(_first(ch, "unit", "").strip() for ch in channels)
+        if not declared and unit_warning(frame * 1000.0) == "":
+            return ("its channels carry no unit and read as mm its markers span less than a "
+                    "face could: they were taken as metres")
+        raise XdfInputError(f"{src}: {warning}")
+    return ""

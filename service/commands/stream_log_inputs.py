@@ -184,6 +184,6 @@ def _run_xdf(
         print(
             f"wrote {out}: {n} of {summary['frames']} frames of XDF stream {mocap.name!r} "
             f"({mocap.rate_hz:g} Hz){cut}, {k} annotation(s), {len(summary['marker_ids'])} "
-            f"markers{missing}"
+            f"markers{missing}" + (f"; {mocap.unit_note}" if mocap.unit_note else "")
         )
     return 0

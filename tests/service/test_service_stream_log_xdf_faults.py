@@ -88,3 +88,39 @@ def test_a_nul_in_a_marker_string_is_dropped_not_fatal(tmp_path: Path, model, mo
     assert main(["stream-log", str(xdf), "--model", str(model_path), "--out", str(out),
                  "--stream", "Qualisys"]) == 0
     assert [a.text for a in read_log(out).annotations] == ["trial1"]
+
+
+def _metre_frames(model, n: int = 10):
+    layout, ids, names = _names(model)
+    rest_m = layout.rest_positions_mm[[layout.index_of_id(i) for i in ids]] / 1000.0
+    samples = [[*rest_m.astype(np.float32).ravel().tolist(), 1.0] for _ in range(n)]
+    return names, samples, [5000 + i / RATE_HZ for i in range(n)]
+
+
+def test_metres_without_a_unit_are_taken_as_metres_and_said(
+    tmp_path: Path, model, model_path, capsys
+):
+    names, samples, stamps = _metre_frames(model)
+    xml = _mocap_xml(names, unit="meters").replace("<unit>meters</unit>", "")
+    xdf = tmp_path / "s.xdf"
+    write_xdf(xdf, [XdfStream(xml, "float32", stamps, samples)])
+    out = tmp_path / "o.log"
+    assert main(["stream-log", str(xdf), "--model", str(model_path), "--out", str(out),
+                 "--stream", "Qualisys", "--framing", "udp"]) == 0
+    assert "taken as metres" in capsys.readouterr().out
+    positions = decode_packet(read_log(out).records[0].payload).positions_mm
+    span_mm = float(np.max(np.ptp(positions, axis=0)))
+    assert 50.0 < span_mm < 300.0  # a face in mm, not 0.1 "mm"
+
+
+def test_a_declared_unit_the_values_contradict_is_a_named_error(
+    tmp_path: Path, model, model_path, capsys
+):
+    names, samples, stamps = _metre_frames(model)
+    xdf = tmp_path / "s.xdf"
+    write_xdf(xdf, [XdfStream(_mocap_xml(names, unit="millimeters"), "float32", stamps, samples)])
+    rc = main(["stream-log", str(xdf), "--model", str(model_path),
+               "--out", str(tmp_path / "o.log"), "--stream", "Qualisys"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "s.xdf" in err and "span only" in err
