@@ -24,6 +24,7 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
+from facestream.calibration.marker_units import unit_warning
 from facestream.protocol.batch import decode_datagrams
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import RemoteProtocolError
@@ -177,6 +178,8 @@ class Ingest:
                 stats.count_corrupt(item.reason.value, item.detail, source)
                 continue
             try:
+                if source not in self._trackers:  # a new stream: is it in mm?
+                    self._check_units(item, source)
                 self._process_run(item, times_ns[item.payload_index], source)
             except Exception as exc:
                 self._processing_error(exc)
@@ -288,6 +291,13 @@ class Ingest:
         finally:
             if fanout is not None and clock_state is not None:
                 fanout.encoder.clock.restore(clock_state)
+
+    def _check_units(self, run: MarkerRun, source: str) -> None:
+        # QTM and NatNet check their own first frames (on_runs); a v1 or OSC
+        # bridge sending metres would otherwise give garbage without a word.
+        warning = unit_warning(np.asarray(run.positions_mm[0], dtype=np.float64))
+        if warning:
+            self.say(f"{source}: UNITS? {warning}")
 
     def _processing_error(self, exc: Exception) -> None:
         self.stats.processing_errors += 1
