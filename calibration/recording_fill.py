@@ -122,7 +122,12 @@ class GapFillModel:
             observed ones are returned as predicted too, not as given).
         """
         out = np.empty_like(frames_mm)
-        patterns, inverse = np.unique(observed, axis=0, return_inverse=True)
+        if len(observed) and bool((observed == observed[0]).all()):
+            # One pattern, the usual case around a gap: np.unique over rows costs more
+            # than the solve.
+            patterns, inverse = observed[:1], np.zeros(len(observed), dtype=np.intp)
+        else:
+            patterns, inverse = np.unique(observed, axis=0, return_inverse=True)
         shrink = np.diag(self.noise_mm2 / self.variance_mm2)
         for k, pat in enumerate(patterns):
             rows = np.flatnonzero(inverse.ravel() == k)
