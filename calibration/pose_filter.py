@@ -253,6 +253,17 @@ class OneEuroPoseFilter:
         self._x: FloatArray | None = None  # (7,): q then t
         self._dx = np.zeros(7)
 
+    def snapshot(self) -> tuple[FloatArray | None, FloatArray]:
+        """The filter's state, for :meth:`restore` (the service's cache warming
+        runs a frame again and must leave the filter as it was)."""
+        return (None if self._x is None else self._x.copy(), self._dx.copy())
+
+    def restore(self, state: tuple[FloatArray | None, FloatArray]) -> None:
+        """Return to a :meth:`snapshot`."""
+        x, dx = state
+        self._x = None if x is None else x.copy()
+        self._dx = dx.copy()
+
     def _alpha(self, cutoff_hz: float) -> float:
         tau = 1.0 / (2.0 * math.pi * cutoff_hz)
         return 1.0 / (1.0 + tau * self.rate_hz)

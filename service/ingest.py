@@ -267,14 +267,16 @@ class Ingest:
         ~15 µs when warmed 1.5 ms before. The last payload is decoded again
         by a throwaway decoder, the pipeline's buffers are rewritten with the
         values they already hold (its counters go to a scratch record), and
-        the OSC clock is restored so that it never sees an old frame at a
-        later wall time.
+        the OSC clock and the head-pose filter are restored, so that neither
+        sees the last frame twice.
         """
         run = self._last_run
         if run is None or self._last_payload is None:
             return
         fanout = self.fanout
         clock_state = fanout.encoder.clock.snapshot() if fanout is not None else None
+        head_filter = self.pipeline.head_filter
+        filter_state = head_filter.snapshot() if head_filter is not None else None
         kind, payload = self._last_payload
         try:
             # The decoder's code too, on a throwaway decoder: the source's own
@@ -291,6 +293,8 @@ class Ingest:
         finally:
             if fanout is not None and clock_state is not None:
                 fanout.encoder.clock.restore(clock_state)
+            if head_filter is not None and filter_state is not None:
+                head_filter.restore(filter_state)  # it saw the last frame once, not twice
 
     def _check_units(self, run: MarkerRun, source: str) -> None:
         # QTM and NatNet check their own first frames (on_runs); a v1 or OSC

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet
 from facestream.service.ingest import Ingest
 from facestream.service.osc_output import ModelOscEncoder, OscFanout
@@ -52,3 +53,30 @@ def test_warm_sends_and_counts_nothing_and_keeps_the_values() -> None:
     ingest.on_data("udp", encode_packet(make_frame(model, 3)), 0, "test")
     np.testing.assert_allclose(sink.last_positions, expected_positions(model, 3), atol=1e-3)
     assert stats.frames_out == before[1] + 1
+
+
+def test_warm_leaves_the_head_pose_filter_as_it_was() -> None:
+    from facestream.calibration.pose_filter import OneEuroPoseFilter
+
+    model = build_model()  # with head markers, noisy: the filter has work to do
+
+    def outputs(warm: bool) -> np.ndarray:
+        stats = ServerStats()
+        sink = CountingSink()
+        pipeline = FramePipeline(model, stats=stats, head_filter=OneEuroPoseFilter(120.0))
+        ingest = Ingest(pipeline, stats, sinks=[sink], say=lambda _m: None)
+        out = []
+        rng = np.random.default_rng(0)
+        for i in range(20):
+            frame = make_frame(model, i, extra_ids=tuple(model.head_marker_ids))
+            pos = np.array(frame.positions_mm)
+            n_head = len(model.head_marker_ids)
+            pos[-n_head:] += rng.normal(0.0, 0.3, (n_head, 3))
+            frame = MarkerFrame(i, i * 8333, frame.marker_ids, tuple(map(tuple, pos)))
+            ingest.on_data("udp", encode_packet(frame), 0, "test")
+            out.append(np.array(sink.last_positions))
+            if warm:
+                ingest.warm()  # the replay warms before every deadline
+        return np.array(out)
+
+    np.testing.assert_array_equal(outputs(warm=True), outputs(warm=False))
