@@ -6,8 +6,8 @@ as read (rate, frames, units, gaps per file label, the label match) and
 loading did (resampling, samples filled, frames dropped, head alignment).
 ``facestream inspect`` prints :meth:`LoadReport.format_text`;
 ``facestream clean`` writes :meth:`LoadReport.as_dict` into
-``clean_report.json``, and it, ``calibrate``, ``compare`` and
-``stream-log`` print :func:`summarize_session`.
+``clean_report.json``, and it, ``calibrate`` and ``inspect --session``
+print :func:`summarize_session`.
 """
 
 from __future__ import annotations
@@ -21,6 +21,10 @@ from typing import Any
 from facestream.calibration.recording_labels import LabelMatch
 
 __all__ = ["LoadReport", "summarize_by_folder", "summarize_session"]
+
+
+#: Warnings :func:`summarize_session` shows; the others are counted.
+SHOWN_WARNINGS = 5
 
 
 def _num(x: float) -> float | None:
@@ -238,9 +242,9 @@ def summarize_session(reports: Sequence[LoadReport]) -> list[str]:
     list of str
         The head alignment (markers, pose filter, rigid-fit RMS median and
         worst file; or why not), down-weighted head markers, the samples
-        filled by method with the gap model's leave-out error, and the
-        frames dropped. Printed by ``clean``, ``calibrate``, ``compare``
-        and ``stream-log``.
+        filled by method with the gap model's leave-out error, the frames
+        dropped, and the files' warnings (the first few). Printed by
+        ``clean``, ``calibrate`` and ``inspect --session``.
     """
     if not reports:
         return []
@@ -279,6 +283,13 @@ def summarize_session(reports: Sequence[LoadReport]) -> list[str]:
                 f"{reports[0].fill_error_mm:.2f} mm RMS")
     share = 100.0 * dropped / n_frames if n_frames else 0.0
     lines.append(f"{gap}; dropped {dropped} of {n_frames} frames ({share:.1f} %)")
+    warned = [(r, w) for r in reports for w in r.warnings]
+    if warned:
+        n_files = len({id(r) for r, _ in warned})
+        lines.append(f"warnings: {len(warned)} in {n_files} file(s)")
+        lines.extend(f"  warning: {w}" for _, w in warned[:SHOWN_WARNINGS])
+        if len(warned) > SHOWN_WARNINGS:
+            lines.append(f"  ... and {len(warned) - SHOWN_WARNINGS} more (each file's report)")
     return lines
 
 

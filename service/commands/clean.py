@@ -119,9 +119,6 @@ def _clean_session(
     print(f"{session}: {len(recs)} file(s) -> {folder} ({fmt}, {rate_hz:g} Hz)")
     for line in lines:
         print(f"  {line}")
-    for rec in recs:
-        for w in rec.report.warnings:
-            print(f"  warning: {w}")
     frames = sum(r.n_frames for r in recs)
     dropped = sum(r.dropped_frames for r in recs)
     return {

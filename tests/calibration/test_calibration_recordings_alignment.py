@@ -192,3 +192,6 @@ def test_inspect_reports_head_motion_rigidity_and_the_session(
     assert "head alignment on FH_R,FH_C,FH_L,NBR: 2 of 2 files" in out
     assert "down-weighted head markers: FH_L (s1.c3d)" in out
     assert "dropped 0 of 1080 frames" in out
+    session_part = out[out.index(f"session {tmp_path}"):]
+    assert "warnings: 2 in 1 file(s)" in session_part
+    assert "warning: " in session_part and "s1.c3d: head markers are not rigid" in session_part
