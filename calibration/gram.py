@@ -50,9 +50,16 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from facestream.calibration.c3d_worker import C3DWorkerPool
 from facestream.calibration.layout import Layout
 from facestream.calibration.matrix import CalibrationError
-from facestream.calibration.recordings import Recording, RecordingError, load_recording
+from facestream.calibration.recordings import (
+    Recording,
+    RecordingError,
+    load_label_map,
+    load_recording,
+)
+from facestream.calibration.selection_factor import factor_from_gram
 from numpy.typing import NDArray
 
 __all__ = [
@@ -301,8 +308,6 @@ def factor_streamed_gram(gram: StreamedGram | FloatArray) -> FloatArray:
         A Gram that is not finite (non-finite data got past the frame check,
         or values too large to square).
     """
-    from facestream.calibration.selection_factor import factor_from_gram
-
     g = gram.gram_mm2 if isinstance(gram, StreamedGram) else np.asarray(gram, dtype=np.float64)
     if not np.all(np.isfinite(g)):
         raise CalibrationError("AᵀA is not finite: the data hold infinite or huge values")
@@ -396,9 +401,6 @@ def stream_sentences(
     RecordingError
         The first file, in order, that cannot be loaded (the message names it).
     """
-    from facestream.calibration.c3d_worker import C3DWorkerPool
-    from facestream.calibration.recordings import load_label_map
-
     kw = dict(load_kwargs or {})
     if isinstance(kw.get("label_map"), (str, Path)):
         kw["label_map"] = load_label_map(kw["label_map"])

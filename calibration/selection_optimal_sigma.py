@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from facestream.calibration.selection_constraints import SelectionConstraints
 from facestream.calibration.selection_factor import FloatArray, SelectionError
+from facestream.calibration.selection_qr import cpqr, gks, strong_rrqr
 
 __all__ = ["sigma_search", "estimate_tree"]
 
@@ -132,8 +133,6 @@ def sigma_search(
     r: FloatArray, k: int, budget_s: float, nbest: int, cons: SelectionConstraints
 ) -> tuple[list[int], dict[str, Any]]:
     """Branch and bound for the largest σ_min (see the module docstring)."""
-    from facestream.calibration.selection_qr import cpqr, gks, strong_rrqr
-
     t_start = time.perf_counter()
     n = r.shape[1]
     # The incumbent: the best σ_k of the independence heuristics (a few ms together).
