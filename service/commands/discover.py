@@ -50,7 +50,7 @@ def interface_address(text: str) -> str:
             f"--interface {text!r}: neither an IPv4 address nor an interface of this machine "
             f"(interfaces: {', '.join(names)})"
         )
-    import fcntl
+    import fcntl  # Linux only (SIOCGIFADDR): needed for --interface NAME alone
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         try:
@@ -92,6 +92,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Lazy: qtm_discovery imports qtm-rt, which --help must not pay.
     from facestream.service.qtm_discovery import DISCOVERY_PORT, discover
 
     port = DISCOVERY_PORT if args.port is None else args.port

@@ -245,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
     if args.input is None:
         args.input = args.source
     if Path(args.input).suffix.lower() in (".xdf", ".log"):
+        # Lazy: the XDF and log inputs (pyxdf) are paid only by those inputs.
         from facestream.service.commands.stream_log_inputs import run_from_file
 
         return run_from_file(args, StreamLogError)

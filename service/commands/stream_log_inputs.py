@@ -137,6 +137,8 @@ def run_from_file(args: argparse.Namespace, error: type[Exception]) -> int:
 def _run_xdf(
     args: argparse.Namespace, model: Any, inp: Path, out: Path, error: type[Exception]
 ) -> int:
+    # Lazy: stream_log imports this module (a cycle at import time), and
+    # xdf_input loads pyxdf, which a replay-log input must not pay.
     from facestream.calibration.recording_labels import load_label_map
     from facestream.service.commands.stream_log import build_stream_log
     from facestream.service.xdf_input import XdfInputError, read_xdf_mocap
