@@ -447,9 +447,13 @@ class WebConsoleSink:
     def _refresh_health(self) -> None:
         self._last_health_ns = time.perf_counter_ns()
         s = self.stats
+        # The 1-µs bins above the session's largest latency are all empty: the
+        # window's counts come from the few thousand below it, not all 100,001
+        # (a millisecond of the loop, four times a second, otherwise).
         hist = self.latency.session_values()
-        recent = hist - self._hist_before
-        self._hist_before = hist.copy()
+        top = min(int(self.latency.max_us) + 2, hist.shape[0])
+        recent = hist[:top] - self._hist_before[:top]
+        self._hist_before[:top] = hist[:top]
         p50, p99 = _hist_percentiles(recent)
         sinks = [st for st in self.sink_statuses() if st.name != self.name]
         names = HEALTH_NAMES + tuple(f"dropped:{st.name}" for st in sinks)

@@ -172,6 +172,9 @@ async def test_page_info_and_frames_arrive_and_decode(model, web_console) -> Non
         assert frame.markers_mm.shape == (model.layout.n_markers, 3)
         assert frame.states.tolist() == [MEASURED] * len(model.selected_ids)
         assert frame.health[0] >= 1  # frames_in
+        names = list(info.health_names)
+        p50, p99 = (frame.health[names.index(f"latency_{q}_us")] for q in ("p50", "p99"))
+        assert 0 < p50 <= p99 <= c.srv.server.latency.max_us + 1  # OSC's, of the last 0.25 s
         # The per-region map is the drivers' displacement from rest (OSC's /face/regions).
         np.testing.assert_allclose(frame.regions_mm, disp_at(19, model.k), atol=1e-4)
         assert math.isnan(frame.head_rms_mm)  # no head reference markers in the stream
