@@ -262,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
         raise StreamLogError(f"{out} already exists (use --force to overwrite)")
     model = load_model(model_path)
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
+    from facestream.calibration.recording_report import summarize_session
     from facestream.calibration.recordings import load_session
 
     opts = loader_options(args, model.layout, rate_hz=float(model.rate_hz))
@@ -291,4 +292,7 @@ def run(args: argparse.Namespace) -> int:
             f"{list(summary['marker_ids'])}, {args.framing} framing, "
             f"{summary['payload_bytes']} payload bytes"
         )
+        # What loading did (gaps filled, frames dropped), as calibrate and clean print it.
+        for line in summarize_session([r.report for r in recordings]):
+            print(f"loading: {line}")
     return 0
