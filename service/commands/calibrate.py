@@ -47,6 +47,7 @@ from facestream.service.commands._selection_options import (
     constraints_from_args,
     optimal_params,
 )
+from facestream.service.commands.calibrate_stream import sentence_groups, stream_training
 
 import facestream
 
@@ -107,7 +108,6 @@ def load_sentences(paths: Sequence[str], layout: Layout, **kw: Any) -> list[Any]
     """Load sentence recordings from files and/or folders, in a stable order."""
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import load_session
-    from facestream.service.commands.calibrate_stream import sentence_groups
 
     # Each folder is a session (its own loader decisions); loose files are one more.
     recs = [r for group in sentence_groups(paths) for r in load_session(group, layout, **kw)]
@@ -190,9 +190,8 @@ def run(args: argparse.Namespace) -> int:
         if text is not None and not text.strip():
             raise CommandError(f"{opt} is empty; give sentence numbers such as 1-30")
     if args.stream:
-        from facestream.service.commands.calibrate_stream import stream_training
-
-        st = stream_training(args.train, opts, args.train_range, args.heldout_range)
+        files = [f for group in sentence_groups(args.train) for f in group]
+        st = stream_training(*split_recordings(files, args.train_range, args.heldout_range), opts)
         train: Any = st.train
         heldout: Any = st.heldout
         tr_nums, ho_nums, rest = st.train_numbers, st.heldout_numbers, st.rest_positions_mm

@@ -65,22 +65,21 @@ class StreamedTraining:
 
 
 def stream_training(
-    paths: Sequence[str],
+    train: Sequence[Path],
+    heldout: Sequence[Path],
+    train_numbers: tuple[int, ...],
+    heldout_numbers: tuple[int, ...],
     opts: LoaderOptions,
-    train_range: str | None,
-    heldout_range: str | None,
 ) -> StreamedTraining:
-    """Split the command line's sentences, then stream the training and held-out files."""
+    """Stream the training and held-out files (split by sentence number) into Grams."""
+    # Lazy: gram_session imports recordings and scipy (~0.4 s), which --help must not pay.
     from facestream.calibration.gram_session import stream_session
-    from facestream.service.commands.calibrate import split_recordings
 
     if opts.gap_fill == "model":
         # Measured on session a (50 files): 164 s streamed against 10 s in memory,
         # nearly all of it the per-file gap-model fits (about 3 s a file).
         print("note: --stream fits a gap model per file (seconds each); --gap-fill spline "
               "is much faster on large corpora")
-    files = [f for g in sentence_groups(paths) for f in g]
-    train, heldout, tr_nums, ho_nums = split_recordings(files, train_range, heldout_range)
     s = stream_session(
         train, heldout, opts.layout, load_kwargs=opts.load_kwargs(),
         rest_frame_range=opts.rest_frame_range,
@@ -90,8 +89,8 @@ def stream_training(
         train=s.train,
         heldout=s.heldout,
         rest_positions_mm=s.rest_positions_mm,
-        train_numbers=tr_nums,
-        heldout_numbers=ho_nums,
+        train_numbers=tuple(train_numbers),
+        heldout_numbers=tuple(heldout_numbers),
         train_files=s.train_files,
         heldout_files=s.heldout_files,
         head_aligned_files=sum(1 for f in every if f.head_aligned),
