@@ -319,6 +319,17 @@ class DriftClock:
         self.offset_s = offset
         return self._stamp(dev_s + offset, now_s)
 
+    def estimate_s(self, device_time_us: int) -> float:
+        """The host time the current estimate gives ``device_time_us``; nothing is updated.
+
+        For frames that were held back while the estimate settled: mapped
+        afterwards, they get the offset learned from the frames after them
+        too (NaN before the first frame).
+        """
+        dev_s = device_time_us * 1e-6
+        offset = self._offset_at(dev_s)
+        return dev_s + offset if math.isfinite(offset) else math.nan
+
     def _stamp(self, host_s: float, now_s: float) -> float:
         # Never after the frame was received, never before the last stamp
         # (LSL consumers and XDF readers assume non-decreasing times): a

@@ -25,7 +25,12 @@ Time stamps. A sample's time stamp is its frame's *device* time mapped onto
 (an online offset and drift fit over the least-delayed frames), so the
 intervals between samples are the device's, not those of this process's
 event loop. The receive time fed to the fit is the transport callback's
-``perf_counter_ns``, moved onto ``local_clock()``.
+``perf_counter_ns``, moved onto ``local_clock()``. The frames of the first
+``settle_s`` (0.25 s) of device time are held back and stamped once the
+estimate has seen them all: the first frames of a run often arrive late
+(the loop is starting its tasks), and stamped at once they would sit
+late, then squeezed together until the estimate caught up (intervals of
+0.1 ms where the device's are 8.3 ms, seen here under load).
 
 End of stream. :meth:`LslSink.drain` pushes what the queue still holds and,
 when consumers are connected, waits a short, bounded linger so that liblsl
@@ -113,6 +118,9 @@ class LslSink:
     linger_s : float
         How long :meth:`drain` waits for connected consumers to receive the
         last samples, s.
+    settle_s : float
+        Device time held back at the start while the clock estimate settles, s
+        (0: none).
     """
 
     def __init__(
@@ -130,6 +138,7 @@ class LslSink:
         queue_size: int = 256,
         allow_remote: bool = False,
         linger_s: float = 0.25,
+        settle_s: float = 0.25,
     ) -> None:
         self._config_path: str | None = None
         if allow_remote:
@@ -176,6 +185,11 @@ class LslSink:
             self.info_outlet = pylsl.StreamOutlet(finfo)
         self.clock = DriftClock()
         self.queue: DropOldestQueue[_Item] = DropOldestQueue(queue_size)
+        self.settle_us = round(settle_s * 1e6)
+        # (device time, sample, info) held while the estimate settles; None after.
+        self._held: list[tuple[int, NDArray[np.float32], NDArray[np.float64] | None]] | None = (
+            [] if self.settle_us > 0 else None
+        )
         self.sent = 0
         self.errors = 0
         self.last_error = ""
@@ -302,9 +316,27 @@ class LslSink:
                 col += 4
             if self.selected_markers:
                 info[:, col:] = batch.unobserved[:n]
+        held = self._held
+        if held is None:
+            put = self.queue.put
+            for i in range(n):
+                put((times[i], samples[i], None if info is None else info[i]))
+            return
+        for i, dev_us in enumerate(batch.device_times_us[:n].tolist()):
+            held.append((dev_us, samples[i], None if info is None else info[i]))
+        span_us = held[-1][0] - held[0][0]
+        if not 0 <= span_us < self.settle_us or len(held) >= self.queue.maxlen:
+            self._release_held()
+
+    def _release_held(self) -> None:
+        """Stamp the held frames with the estimate that has seen them all, and queue them."""
+        held, self._held = self._held, None
+        estimate = self.clock.estimate_s
+        last = -float("inf")
         put = self.queue.put
-        for i in range(n):
-            put((times[i], samples[i], None if info is None else info[i]))
+        for dev_us, sample, info in held or ():
+            last = max(last, estimate(dev_us))  # non-decreasing, across a reset too
+            put((last, sample, info))
 
     def _push_queued(self) -> None:
         # One push_chunk per outlet for everything queued: pylsl's numpy path
@@ -343,6 +375,8 @@ class LslSink:
 
     async def drain(self) -> None:
         """Push what is queued; let connected consumers receive it (at most ``linger_s``)."""
+        if self._held:
+            self._release_held()
         self._push_queued()
         outlets = [o for o in (self.outlet, self.info_outlet) if o is not None]
         with contextlib.suppress(Exception):

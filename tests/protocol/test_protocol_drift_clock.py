@@ -101,3 +101,20 @@ def test_a_slope_no_clock_has_is_not_taken_for_drift() -> None:
     mapped = np.array([clock.host_time_s(d, r) for d, r in pairs])
     assert clock.drift_ppm == 0.0
     assert np.all(mapped <= recv_s)
+
+
+def test_estimate_maps_an_earlier_frame_with_what_was_learned_since_and_changes_nothing() -> None:
+    clock = DriftClock()
+    assert np.isnan(clock.estimate_s(0))
+    # The first frame arrived 25 ms late, the next ones 1 ms after capture.
+    first = clock.host_time_s(0, now_s=100.025)
+    assert first == pytest.approx(100.025)
+    for i in range(1, 10):
+        clock.host_time_s(i * 8333, now_s=100.001 + i * 8333e-6)
+    state = (clock.offset_s, clock.drift_ppm)
+    assert clock.estimate_s(0) == pytest.approx(100.001)  # not 100.025 any more
+    assert clock.estimate_s(4 * 8333) == pytest.approx(100.001 + 4 * 8333e-6)
+    assert (clock.offset_s, clock.drift_ppm) == state
+    assert clock.host_time_s(10 * 8333, now_s=100.001 + 10 * 8333e-6) == pytest.approx(
+        100.001 + 10 * 8333e-6
+    )

@@ -4,11 +4,13 @@ The sink has a scalar path for a batch of one frame (the live case) beside
 the array path; these tests drive both with the same frames and the same
 clocks (pinned, so that the stamps can be compared exactly) and compare
 what reaches the outlets, with fake outlets that keep what ``push_chunk``
-was given.
+was given. The start of a stream, held back while the clock estimate
+settles, is tested on its own (the other tests hold nothing back).
 """
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 import numpy as np
@@ -43,10 +45,11 @@ class FakeOutlet:
         return False
 
 
-def _sink(monkeypatch: pytest.MonkeyPatch, *, frame_info: bool = True) -> LslSink:
+def _sink(monkeypatch: pytest.MonkeyPatch, *, frame_info: bool = True,
+          settle_s: float = 0.0) -> LslSink:
     labels = [f"M{m}_{a}" for m in range(N_MARKERS) for a in "xyz"]
     sink = LslSink(labels, 200.0, name="facestream-sink-test", model_id="t",
-                   selected_markers=("M1", "M3"), frame_info=frame_info)
+                   selected_markers=("M1", "M3"), frame_info=frame_info, settle_s=settle_s)
     sink.outlet = FakeOutlet()
     if frame_info:
         sink.info_outlet = FakeOutlet()
@@ -147,3 +150,54 @@ def test_a_failing_outlet_counts_the_frames_and_keeps_the_reason(
     sink._push_queued()
     assert (sink.sent, sink.errors) == (0, 1)
     assert "RuntimeError: the outlet is gone" in sink.status().note
+
+
+def _late_start(n: int) -> np.ndarray:
+    # The first frames of a run arrive late (25, 16, 8 ms: the loop was
+    # starting its tasks), then with a little jitter.
+    delay_us = np.array([300, 700, 50, 900, 200, 10, 600, 400] * (n // 8 + 1))[:n]
+    delay_us[:3] = [25_000, 16_000, 8_000]
+    return (400_000_000_000 + (np.arange(n) * PERIOD_US + delay_us) * 1000).astype(np.int64)
+
+
+def _play(sink: LslSink, frames: BatchResult, recv: np.ndarray, n: int) -> None:
+    for i in range(n):
+        sink.offer_batch(_one(frames, i), recv[i : i + 1])
+        sink._push_queued()
+    asyncio.run(sink.drain())
+
+
+@pytest.mark.parametrize("n", [120, 20])  # past the settling time, and a stream shorter than it
+def test_a_late_start_is_stamped_at_the_devices_intervals(
+    monkeypatch: pytest.MonkeyPatch, n: int
+) -> None:
+    frames, recv = _frames(n, seed=2), _late_start(n)
+    sink = _sink(monkeypatch, settle_s=0.25)  # 50 frames at 200 Hz
+    _play(sink, frames, recv, n)
+    assert sink.sent == n and len(sink.outlet.stamps) == len(sink.info_outlet.stamps) == n
+    stamps = np.asarray(sink.outlet.stamps)
+    np.testing.assert_allclose(np.diff(stamps), PERIOD_US * 1e-6, atol=1e-6)
+    host_recv_s = 1000.0 - 400.0 + recv * 1e-9  # the pinned local_clock() - perf_counter
+    assert np.all(stamps <= host_recv_s + 1e-9)  # never after the frame was received
+    assert sink.info_outlet.stamps == sink.outlet.stamps
+    assert [r[0] for r in sink.info_outlet.rows] == list(range(7, 7 + n))
+
+    # Stamped at once instead, the first intervals are squeezed together.
+    eager = _sink(monkeypatch)
+    _play(eager, frames, recv, n)
+    squeezed = np.diff(np.asarray(eager.outlet.stamps))[:3]
+    assert np.all(squeezed < 0.5 * PERIOD_US * 1e-6), squeezed
+
+
+def test_a_batch_that_spans_the_settling_time_is_stamped_as_live_frames_are(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    n = 120
+    frames, recv = _frames(n, seed=3), _late_start(n)
+    live = _sink(monkeypatch, settle_s=0.25)
+    _play(live, frames, recv, n)
+    batched = _sink(monkeypatch, settle_s=0.25)
+    batched.offer_batch(frames, recv)
+    asyncio.run(batched.drain())
+    assert batched.outlet.stamps == live.outlet.stamps
+    np.testing.assert_array_equal(np.array(batched.outlet.rows), np.array(live.outlet.rows))
