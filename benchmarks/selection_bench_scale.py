@@ -174,8 +174,10 @@ def _stream_fit(files: Sequence[Path]) -> tuple[float, int, int, float, Any]:
 def _command_stream(folder: Path, n_files: int) -> tuple[float, float, float]:
     """``facestream calibrate --stream`` on all files, a fresh process.
 
-    Returns seconds, its own peak RSS (MB, from wait4) and the largest peak RSS
-    among its descendants (MB: the forkserver and the workers, sampled from /proc).
+    Returns seconds, its own peak RSS and the largest peak RSS among its
+    descendants (the forkserver and the workers), MB, both VmHWM sampled from
+    /proc while it runs (wait4's ru_maxrss would include the pages the child
+    shared with this large process before its exec).
     """
     exe = Path(sys.executable).with_name("facestream")
     with tempfile.TemporaryDirectory(prefix="facestream_model_") as out:
@@ -184,18 +186,26 @@ def _command_stream(folder: Path, n_files: int) -> tuple[float, float, float]:
                "spline", "--out", str(Path(out) / "m.npz")]
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
-        workers = 0.0
-        while True:  # wait4, not poll(): its rusage is the command's own peak RSS
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
+        workers = own = 0.0
+        while proc.poll() is None:
             workers = max(workers, _workers_peak_mb(exclude=proc.pid))
+            own = max(own, _hwm_mb(proc.pid))
             time.sleep(0.5)
-        proc.returncode = os.waitstatus_to_exitcode(status)
         elapsed = time.perf_counter() - t0
     if proc.returncode:
         raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
-    return elapsed, usage.ru_maxrss / 1024, workers
+    return elapsed, own, workers
+
+
+def _hwm_mb(pid: int) -> float:
+    """VmHWM (peak RSS since exec) of one live process, MB; 0 once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
 
 
 def _in_memory_fit(files: Sequence[Path]) -> tuple[float, int, Any]:
