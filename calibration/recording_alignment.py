@@ -201,8 +201,13 @@ def marker_drift(head_mm: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.full(m, np.nan)
     if m < 4:
         return out
-    dist = np.linalg.norm(head_mm[:, :, None, :] - head_mm[:, None, :, :], axis=3)  # (F, m, m)
-    spread = np.nanstd(np.where(np.isfinite(dist), dist, np.nan), axis=0)  # (m, m)
+    spread = np.full((m, m), np.nan)
+    for j in range(m):  # pair by pair: (F, 3) at a time, not (F, m, m, 3)
+        for k in range(j + 1, m):
+            dist = np.linalg.norm(head_mm[:, j] - head_mm[:, k], axis=1)
+            dist = dist[np.isfinite(dist)]
+            if dist.size > 1:
+                spread[j, k] = spread[k, j] = float(np.std(dist))
     for j in range(m):
         others = np.delete(spread[j], j)
         others = others[np.isfinite(others)]
