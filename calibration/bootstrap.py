@@ -24,7 +24,9 @@ session on its own, and reruns the selectors on every resample:
    session, and the stability figures of
    :func:`facestream.calibration.stability.compare_selections` (overlap,
    mean matched distance, the transfer regret over the best residual on b
-   *among the methods bootstrapped*, and the same-method regret).
+   *among the methods bootstrapped*, and the same-method regret); with a
+   session's held-out sentences (resampled on their own), the held-out RMS
+   error of the model fitted on the resampled training sentences.
 
 The summary of a figure is its bootstrap mean, standard deviation (the
 standard error of the full-data figure) and the percentile interval (95 %
@@ -264,8 +266,9 @@ def bootstrap_compare(
     Raises
     ------
     CalibrationError
-        No resamples, markers that differ between the sessions, or a budgeted
-        method.
+        No resamples, markers that differ between the sessions (or their
+        held-out sentences), a budgeted method, or a resample whose sentences
+        fall short of rank k (it is named).
     """
     ms = list(methods)
     bad = [m for m in ms if m in NOT_BOOTSTRAPPED]
@@ -281,6 +284,10 @@ def bootstrap_compare(
         )
     if not 0.0 < level < 1.0:
         raise CalibrationError(f"interval level {level} is not in (0, 1)")
+    for ses, g in (("a", heldout_a), ("b", heldout_b)):
+        if g is not None and g.n_markers != grams_a.n_markers:
+            raise CalibrationError(f"session {ses}'s held-out sentences have {g.n_markers} "
+                                   f"markers, its training sentences {grams_a.n_markers}")
     rng = np.random.default_rng(seed)
     counts_a = resample_counts(grams_a.n_sentences, n_resamples, rng)
     counts_b = resample_counts(grams_b.n_sentences, n_resamples, rng)

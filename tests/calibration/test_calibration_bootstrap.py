@@ -161,6 +161,8 @@ def test_bad_requests_are_refused() -> None:
     other = SentenceGrams(np.zeros((2, 5, 5)), np.zeros(2, dtype=np.int64), ("x", "y"))
     with pytest.raises(CalibrationError, match="session a has 16 markers, session b 5"):
         bootstrap_compare(ga, other, ["cpqr"], 3, positions_mm=POS, n_resamples=5)
+    with pytest.raises(CalibrationError, match="session b's held-out sentences have 5 markers"):
+        bootstrap_compare(ga, ga, ["cpqr"], 3, positions_mm=POS, n_resamples=5, heldout_b=other)
     with pytest.raises(CalibrationError, match="counts for 3 sentences"):
         ga.resampled(np.ones(3, dtype=np.int64))
 
