@@ -35,7 +35,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     (
         "inspect",
         "inspect",
-        "print markers, rate, frames, gaps, units and layout match of marker files",
+        "print what marker files (rate, frames, gaps, units, layout match), replay logs "
+        "(header, duration, frames, counter gaps, markers) and model files hold",
     ),
     (
         "clean",
