@@ -251,6 +251,13 @@ async def test_the_loss_counters_and_head_state_reach_the_console(model, web_con
             if values == want:
                 break
         assert {"seq_wrap", "seq_out_of_order", "seq_reset"} <= set(names)
+        # The head reference markers hidden: the head pose is lost (HEAD_LOST), as on OSC.
+        hidden = make_frame(model, 8, extra_ids=HEAD_IDS)
+        n_head = len(HEAD_IDS)
+        positions = hidden.positions_mm[:-n_head] + ((math.nan,) * 3,) * n_head
+        await c.send(dataclasses.replace(hidden, positions_mm=positions))
+        lost = await _frame_numbered(ws, 8)
+        assert lost.flags & 8 and not lost.flags & 4, lost.flags
 
 
 @pytest.mark.asyncio
