@@ -66,6 +66,7 @@ from facestream.service.commands._loader_options import (
 )
 from facestream.service.logfile import annotation_span, iter_log, read_log
 from facestream.service.pipeline import FramePipeline
+from facestream.service.results import FLAG_HEAD_LOST
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
@@ -380,7 +381,12 @@ def clips_from_log(
     rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
     for frame in frames:
         batch = pipe.process_frame(frame)  # a batch of one, valid until the next call
-        sel_rows.append(batch.disp_selected_mm[0].copy())
+        if batch.flags[0] & FLAG_HEAD_LOST:
+            # No head pose: its markers are in the lab's coordinates, not the
+            # head's. Hold the last frame, as serve's avatar outputs do.
+            sel_rows.append(sel_rows[-1] if sel_rows else np.zeros_like(batch.disp_selected_mm[0]))
+        else:
+            sel_rows.append(batch.disp_selected_mm[0].copy())
         if needs_truth:
             cols = [col_of.get(int(i)) for i in frame.marker_ids]
             present = {c for c in cols if c is not None}
