@@ -79,7 +79,7 @@ def test_an_all_zero_marker_set_position_is_occluded(model) -> None:
     ("query", "message"),
     [
         ("mode=multicast&group=lab-mocap", "group='lab-mocap' is not an IPv4 multicast"),
-        ("mode=multicast&group=10.0.0.1", "group='10.0.0.1' is not an IPv4 multicast"),
+        ("mode=multicast&group=127.0.0.2", "group='127.0.0.2' is not an IPv4 multicast"),
         ("local=mocap-pc", "local='mocap-pc' is not an IPv4 address"),
     ],
 )
