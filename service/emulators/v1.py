@@ -7,7 +7,8 @@ to a layout exactly like a C3D file's
 Each frame becomes one :func:`facestream.protocol.marker_packet.encode_packet`
 packet (NaN for a missing marker):
 
-* :class:`SerialEmulator`: ``cobs_encode(packet) + b"\\x00"`` written to the
+* :class:`SerialEmulator`: the packet framed for a serial line
+  (:func:`facestream.protocol.marker_packet.encode_serial`) written to the
   master side of a pseudo-terminal (``os.openpty``) in raw mode; a server
   reads the slave side, ``serial:///dev/pts/N``. A serial line keeps nothing
   for a listener that is not there: when the pty's buffer is full the
