@@ -239,6 +239,7 @@ def load_files(
     head_marker_names: Sequence[str] | None,
     head_alignment: str,
     pose_cutoff_hz: float,
+    robust_head: bool = True,
     gap_fill: str,
 ) -> list[Recording]:
     """The session path: read all, one alignment decision, one gap model, then finish each."""
@@ -264,7 +265,8 @@ def load_files(
             ref = head_reference_shape([r.positions_mm[:, head_idx] for r in reads], layout_ref)
             aligned = [
                 align_head(r.positions_mm, layout, head_idx, rate_hz=r.rate_hz,
-                           cutoff_hz=pose_cutoff_hz, reference_mm=ref, source=str(r.path))
+                           cutoff_hz=pose_cutoff_hz, reference_mm=ref, source=str(r.path),
+                           robust=robust_head)
                 for r in reads
             ]
     head_coords = [

@@ -123,6 +123,7 @@ def load_recording(
     head_alignment: str = "always",
     pose_cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ,
     gap_fill: str = "model",
+    robust_head: bool = True,
 ) -> Recording:
     """Load one sentence file into layout order, mm, model rate and head coordinates.
 
@@ -156,6 +157,9 @@ def load_recording(
     gap_fill : {"model", "spline"}
         Fill gaps longer than a few frames from the other markers (the
         session's low-rank structure) or by spline.
+    robust_head : bool
+        Down-weight a head marker whose distances to the others drift (it
+        slides on the skin); False weighs every head marker equally.
 
     Returns
     -------
@@ -179,6 +183,7 @@ def load_recording(
         head_alignment=head_alignment,
         pose_cutoff_hz=pose_cutoff_hz,
         gap_fill=gap_fill,
+        robust_head=robust_head,
     )
     return rec
 
@@ -252,6 +257,7 @@ def load_session(
         "head_alignment": "always",
         "pose_cutoff_hz": DEFAULT_POSE_CUTOFF_HZ,
         "gap_fill": "model",
+        "robust_head": True,
     }
     unknown = set(kw) - set(opts)
     if unknown:

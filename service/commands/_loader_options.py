@@ -87,6 +87,8 @@ class LoaderOptions:
         Cutoff of the zero-phase head-pose smoother, Hz (0: per frame).
     gap_fill : str
         ``"model"`` (low-rank fill beyond a few frames) or ``"spline"``.
+    robust_head : bool
+        Down-weight a sliding head marker (``--head-weighting robust``).
     """
 
     layout: Layout
@@ -99,6 +101,7 @@ class LoaderOptions:
     rate_hz: float | None = MODEL_RATE_HZ
     pose_cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ
     gap_fill: str = "model"
+    robust_head: bool = True
 
     def load_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``load_session`` / ``load_recording``."""
@@ -115,6 +118,7 @@ class LoaderOptions:
             kw["head_marker_names"] = list(self.head_marker_names)
             kw["head_alignment"] = self.head_alignment
             kw["pose_cutoff_hz"] = self.pose_cutoff_hz
+            kw["robust_head"] = self.robust_head
         return kw
 
     def rest_kwargs(self) -> dict[str, Any]:
@@ -174,6 +178,10 @@ def add_loader_arguments(
                        help="low-pass the head pose (zero phase) at this cutoff before "
                             f"aligning (default {DEFAULT_POSE_CUTOFF_HZ:g} Hz); 0 aligns each "
                             "frame on its own rigid fit")
+        g.add_argument("--head-weighting", choices=("robust", "equal"), default="robust",
+                       help="robust: a head marker whose distances to the others drift (it "
+                            "slides on the skin) is down-weighted and reported (default); "
+                            "equal: every head marker weighs the same")
 
 
 def add_rate_argument(parser: argparse.ArgumentParser) -> None:
@@ -359,4 +367,5 @@ def loader_options(
         rate_hz=rate_hz if rate_hz is not None else parse_rate(getattr(args, "rate", None)),
         pose_cutoff_hz=cutoff,
         gap_fill=str(getattr(args, "gap_fill", "model")),
+        robust_head=getattr(args, "head_weighting", "robust") == "robust",
     )

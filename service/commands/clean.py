@@ -175,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
             "head_markers": list(opts.head_marker_names),
             "head_alignment": opts.head_alignment,
             "pose_cutoff_hz": opts.pose_cutoff_hz,
+            "head_weighting": "robust" if opts.robust_head else "equal",
         },
         "sessions": sessions,
     }

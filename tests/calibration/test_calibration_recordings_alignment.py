@@ -126,6 +126,10 @@ def test_a_sliding_head_marker_is_down_weighted_and_warned_about(tmp_path: Path)
     assert max(rep.head_drift_mm, key=rep.head_drift_mm.__getitem__) == "FH_L"
     text = rep.format_text()
     assert "down-weighted: FH_L" in text and "not rigid" in text
+    # Equal weights on request: still warned about, nothing down-weighted.
+    equal = load_recording(tmp_path / "slide.c3d", lay, head_marker_names=HEADS,
+                           robust_head=False).report
+    assert equal.head_downweighted == () and any("not rigid" in w for w in equal.warnings)
     # Down-weighting it keeps the face where it belongs; equal weights do not.
     face = [i for i, nm in enumerate(lay.names) if nm not in HEADS]
     idx = [lay.index_of_name(h) for h in HEADS]
