@@ -206,18 +206,7 @@ class MomentSum:
         self._names.append(m.name)
         self._frames.append(m.n_frames_used)
         self._dropped += m.n_frames_dropped
-        nb = m.n_frames_used
-        if nb == 0:
-            return
-        na = self._count
-        total = na + nb
-        delta = m.mean_mm - self._mean
-        self._scatter += m.scatter_mm2
-        if na:
-            w = na * nb / total
-            self._scatter += w * (delta[:, :, None] * delta[:, None, :])
-        self._mean += delta * (nb / total)
-        self._count = total
+        self._combine(m.n_frames_used, m.mean_mm, m.scatter_mm2)
 
     def merge(self, other: MomentSum) -> None:
         """Merge another running sum after this one's sentences (the same update)."""
@@ -228,13 +217,17 @@ class MomentSum:
         self._names.extend(other._names)
         self._frames.extend(other._frames)
         self._dropped += other._dropped
-        nb = other._count
+        self._combine(other._count, other._mean, other._scatter)
+
+    def _combine(self, nb: int, mean_mm: FloatArray, scatter_mm2: FloatArray) -> None:
+        # Chan, Golub & LeVeque: the scatter of the union is both scatters plus
+        # the spread of the two means, weighted na nb / (na + nb).
         if nb == 0:
             return
         na = self._count
         total = na + nb
-        delta = other._mean - self._mean
-        self._scatter += other._scatter
+        delta = mean_mm - self._mean
+        self._scatter += scatter_mm2
         if na:
             w = na * nb / total
             self._scatter += w * (delta[:, :, None] * delta[:, None, :])
