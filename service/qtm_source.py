@@ -23,20 +23,30 @@ did, the kept frames are dropped, and the change (renamed, added, removed
 labels) and the frames held back are reported. On a disconnect or a failed
 connect the source retries with capped exponential backoff, forever.
 
-``udp=`` (UDP streaming) is refused: the asyncio ``qtm-rt`` client receives
-frames on its TCP connection only.
+``udp=PORT`` or ``udp=ADDR:PORT`` streams over UDP (``StreamFrames ... UDP:
+[ADDR:]PORT 3D``): a lost datagram is a missing frame instead of a TCP
+retransmission that delays every frame after it. ``qtm-rt``'s asyncio client
+has no UDP receiver, and QTM answers a successful UDP ``StreamFrames`` with
+nothing on TCP (only an error packet on failure), so ``stream_frames`` would
+leave a future in the client's FIFO of pending commands that the next
+command's answer would fill. The stream is therefore asked for on a second
+connection of its own that sends no other command after it (the first
+connection keeps events, ``GetState`` and ``GetParameters``, and their
+answers stay paired), and the datagrams arrive on our own asyncio endpoint
+(127.0.0.1 by default), are read with ``qtm_rt.packet`` and go down the same
+path as the TCP packets (:meth:`QtmSource._on_packet`). A datagram that is
+not a QTM data packet is counted and named, never raised.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import struct
 import time
-import urllib.parse
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import qtm_rt
@@ -44,21 +54,31 @@ from facestream.calibration.c3d_io import RecordingError
 from facestream.calibration.layout import Layout
 from facestream.calibration.marker_units import unit_warning
 from facestream.calibration.recording_labels import load_label_map, match_labels
-from facestream.service.config import ConfigError, parse_host_port
+from facestream.service.config import ConfigError
 from facestream.service.pipeline import ArrayRun, MarkerRun
-from qtm_rt.packet import QRTComponentType, QRTEvent, QRTPacket, RT3DComponent
+from facestream.service.qtm_options import QTM_PORT, QtmOptions, is_loopback, parse_qtm_url
+from qtm_rt.packet import (
+    QRTComponentType,
+    QRTEvent,
+    QRTPacket,
+    QRTPacketType,
+    RT3DComponent,
+    RTDataQRTPacket,
+    RTheader,
+)
 from qtm_rt.protocol import QRTCommandException
 
-__all__ = ["QTM_PORT", "QtmOptions", "QtmSource", "RunHandler", "parse_qtm_url"]
+__all__ = [
+    "QTM_PORT", "QtmOptions", "QtmSource", "RunHandler", "packet_of_datagram", "parse_qtm_url",
+]
 
-QTM_PORT = 22223
-"""QTM's little-endian RT port."""
 RT_VERSION = "1.25"
 _RELABEL_EVENTS = (
     QRTEvent.EventCaptureStarted,
     QRTEvent.EventRTfromFileStarted,
     QRTEvent.EventCameraSettingsChanged,
 )
+_UDP_ERROR_WAIT_S = 0.5  # QTM refuses a bad UDP StreamFrames at once; success has no answer
 _MAX_HELD = 600  # frames kept while the labels are read again (5 s at 120 Hz)
 _CAPTURE_EVENTS = (QRTEvent.EventCaptureStarted, QRTEvent.EventCaptureStopped)
 _EVENT_TEXT = {
@@ -81,70 +101,38 @@ class RunHandler(Protocol):
     def on_source_state(self, source: str, state: str) -> None: ...
 
 
-@dataclass(frozen=True)
-class QtmOptions:
-    """A parsed ``qtm://`` URL.
-
-    Parameters
-    ----------
-    host : str
-    port : int
-        The little-endian RT port.
-    frequency_hz : float
-        A reduced streaming rate (0 = every frame).
-    password : str
-        Take control with it ("" = stay a regular client).
-    label_map : str
-        A label-map file (CSV or JSON, as for the C3D loader; "" = none).
-    """
-
-    host: str
-    port: int = QTM_PORT
-    frequency_hz: float = 0.0
-    password: str = ""
-    label_map: str = ""
-
-    @property
-    def frames(self) -> str:
-        """The ``StreamFrames`` rate argument."""
-        return f"frequency:{self.frequency_hz:g}" if self.frequency_hz else "allframes"
-
-
-def parse_qtm_url(text: str) -> QtmOptions:
-    """Parse ``qtm://HOST[:PORT]?frequency=HZ&password=PW&label_map=PATH``.
+def packet_of_datagram(data: bytes) -> QRTPacket | None:
+    """A QTM UDP datagram as a data packet (None for *no more data*).
 
     Raises
     ------
-    ConfigError
-        A bad port, rate or unknown option, or ``udp=``.
+    ValueError
+        Not one whole QTM data packet (size, type or components wrong), named.
     """
-    rest = text.partition("://")[2]
-    body, _, query_text = rest.partition("?")
-    query = dict(urllib.parse.parse_qsl(query_text, keep_blank_values=True))
-    if not body:
-        body = "127.0.0.1"
-    if ":" not in body.rsplit("]", 1)[-1]:
-        body = f"{body}:{QTM_PORT}"
-    host, port = parse_host_port(body, what=f"source {text!r}")
-    if "udp" in query:
-        raise ConfigError(
-            f"source {text!r}: udp= is not supported (the asyncio qtm-rt client streams over TCP)"
-        )
-    unknown = sorted(set(query) - {"frequency", "password", "label_map"})
-    if unknown:
-        raise ConfigError(f"source {text!r}: unknown option(s) {', '.join(unknown)}")
-    frequency = 0.0
-    if "frequency" in query:
-        try:
-            frequency = float(query["frequency"])
-        except ValueError:
-            frequency = -1.0
-        if not 0 < frequency <= 10000:
-            raise ConfigError(
-                f"source {text!r}: frequency={query['frequency']!r} must be in (0, 10000] Hz"
-            )
-    return QtmOptions(host, port, frequency, query.get("password", ""),
-                      query.get("label_map", ""))
+    if len(data) < RTheader.size:
+        raise ValueError(f"{len(data)} bytes, fewer than a QTM packet header")
+    size, kind = RTheader.unpack_from(data)
+    if size != len(data):
+        raise ValueError(f"the header says {size} bytes, the datagram holds {len(data)}")
+    try:
+        packet_type = QRTPacketType(kind)
+    except ValueError:
+        raise ValueError(f"unknown QTM packet type {kind}") from None
+    if packet_type is QRTPacketType.PacketNoMoreData:
+        return None
+    if packet_type is not QRTPacketType.PacketData:
+        raise ValueError(f"a {packet_type.name} packet, not frame data")
+    body = data[RTheader.size:]
+    if len(body) < RTDataQRTPacket.size:
+        raise ValueError(f"{len(data)} bytes, fewer than a QTM data packet header")
+    components = RTDataQRTPacket.unpack_from(body)[2]
+    # (An unknown component type raises ValueError in QRTPacket, worded by qtm-rt.)
+    if components > len(QRTComponentType):  # garbage; qtm-rt would loop over all of them
+        raise ValueError(f"{components} components, QTM has {len(QRTComponentType)} kinds")
+    try:
+        return QRTPacket(body)
+    except struct.error:
+        raise ValueError("its components run past the end of the datagram") from None
 
 
 def labels_of_parameters(xml_text: bytes | str) -> list[str]:
@@ -198,6 +186,8 @@ class QtmSource:
     on_capture : callable, optional
         Told True when QTM's capture starts and False when it stops (and the
         state on every connect, from ``GetState``): ``--record-with-capture``.
+    allow_remote : bool
+        Let ``udp=ADDR:PORT`` bind a non-loopback address (``--allow-remote``).
     """
 
     kind = "qtm"
@@ -205,10 +195,17 @@ class QtmSource:
     def __init__(self, text: str, handler: RunHandler, layout: Layout, *,
                  needed: Mapping[str, Sequence[int]],
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0,
-                 on_capture: Callable[[bool], None] | None = None) -> None:
+                 on_capture: Callable[[bool], None] | None = None,
+                 allow_remote: bool = False) -> None:
         self.text = text
         self.on_capture = on_capture
         self.options = parse_qtm_url(text)
+        if (self.options.udp_address and not allow_remote
+                and not is_loopback(self.options.udp_address)):
+            raise ConfigError(
+                f"source {text}: receiving UDP on {self.options.udp_address} would accept "
+                "datagrams from the network; pass --allow-remote (allow_remote = true) to do that")
+        self.udp_address: tuple[str, int] | None = None  # where the datagrams arrive, once bound
         self.name = f"qtm {self.options.host}:{self.options.port}"
         self.handler = handler
         self.layout = layout
@@ -230,6 +227,8 @@ class QtmSource:
         self._last_frame = 0
         self._first_packet = True
         self._epoch = 0  # counter restarts seen: each starts a new frame sequence
+        self._udp_transport: asyncio.DatagramTransport | None = None
+        self._stream_conn: qtm_rt.QRTConnection | None = None
 
     def _state(self, text: str) -> None:
         self.handler.on_source_state(self.name, f"{self.name}: {text}")
@@ -279,12 +278,17 @@ class QtmSource:
                 state = await asyncio.wait_for(conn.get_state(), 5)
                 self.on_capture(state == QRTEvent.EventCaptureStarted)
             await self._read_labels(conn, connected=True)
-            with contextlib.suppress(asyncio.TimeoutError):
-                # qtm-rt waits for the first frame; QTM may not be measuring yet.
-                await conn.stream_frames(
-                    frames=self.options.frames, components=["3d"], on_packet=self._on_packet
-                )
-            self._state(f"streaming {len(self.mapping.ids) if self.mapping else 0} markers")
+            if self.options.udp_port is None:
+                with contextlib.suppress(asyncio.TimeoutError):
+                    # qtm-rt waits for the first frame; QTM may not be measuring yet.
+                    await conn.stream_frames(
+                        frames=self.options.frames, components=["3d"], on_packet=self._on_packet
+                    )
+                via = ""
+            else:
+                udp = await self._stream_udp(on_disconnect)
+                via = f" over UDP to {udp[0]}:{udp[1]}"
+            self._state(f"streaming {len(self.mapping.ids) if self.mapping else 0} markers{via}")
             while not lost.done():
                 relabel = loop.create_task(self._relabel.wait())
                 await asyncio.wait((lost, relabel), return_when=asyncio.FIRST_COMPLETED)
@@ -297,9 +301,63 @@ class QtmSource:
         finally:
             if conn.has_transport():
                 conn.disconnect()
+            self._close_udp()
         reason = lost.result() if lost.done() else None
         self._state(f"disconnected ({reason or 'connection closed'})")
         return True
+
+    async def _stream_udp(
+        self, on_disconnect: Callable[[Exception | None], None]
+    ) -> tuple[str, int]:
+        """Bind the datagram endpoint, then ask for UDP frames on a stream-only connection.
+
+        QTM answers a UDP ``StreamFrames`` on TCP only if it refuses it. The
+        stream connection sends nothing after it, so the answer qtm-rt waits
+        for and never gets can be paired with no later command's.
+        """
+        loop = asyncio.get_running_loop()
+        host = self.options.udp_address or "127.0.0.1"
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _QtmDatagrams(self), local_addr=(host, self.options.udp_port or 0))
+        except OSError as exc:
+            raise OSError(f"cannot receive UDP on {host}:{self.options.udp_port}: {exc}") from None
+        self._udp_transport = transport
+        bound = transport.get_extra_info("sockname")
+        self.udp_address = (str(bound[0]), int(bound[1]))
+        stream = await qtm_rt.connect(
+            self.options.host, port=self.options.port, version=RT_VERSION,
+            on_disconnect=on_disconnect, timeout=5,
+        )
+        if stream is None:
+            raise OSError("QTM refused the stream connection")
+        self._stream_conn = stream
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stream.stream_frames(
+                frames=self.options.udp_frames(self.udp_address[1]), components=["3d"]),
+                _UDP_ERROR_WAIT_S)
+        return self.udp_address
+
+    def _close_udp(self) -> None:
+        stream, self._stream_conn = self._stream_conn, None
+        if stream is not None and stream.has_transport():
+            stream.disconnect()  # QTM stops sending when the connection goes
+        transport, self._udp_transport = self._udp_transport, None
+        if transport is not None:
+            transport.close()
+
+    def on_datagram(self, data: bytes, sender: tuple[str, int]) -> None:
+        """A UDP datagram: QTM's frame goes the TCP packets' way, anything else is counted."""
+        try:
+            packet = packet_of_datagram(data)
+        except (ValueError, struct.error) as exc:
+            self.corrupt += 1
+            if self.corrupt == 1 or self.corrupt % 1000 == 0:
+                self._state(f"UDP datagram from {sender[0]}:{sender[1]} not read "
+                            f"({self.corrupt} so far): {exc}")
+            return
+        if packet is not None:
+            self._on_packet(packet)
 
     async def _read_labels(self, conn: qtm_rt.QRTConnection, *, connected: bool = False) -> None:
         self._relabel.clear()  # this read answers every relabel asked for so far
@@ -408,6 +466,19 @@ class QtmSource:
         )
         key = self.name if not self._epoch else f"{self.name} #{self._epoch}"
         self.handler.on_runs(key, (run,), receive_ns)
+
+
+class _QtmDatagrams(asyncio.DatagramProtocol):
+    """Hands each datagram to :meth:`QtmSource.on_datagram`."""
+
+    def __init__(self, source: QtmSource) -> None:
+        self.source = source
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        self.source.on_datagram(data, (str(addr[0]), int(addr[1])))
+
+    def error_received(self, exc: Exception) -> None:
+        self.source._state(f"UDP receive error: {exc}")
 
 
 def describe_label_change(old: Sequence[str], new: Sequence[str]) -> str:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 import signal
 import sys
@@ -271,7 +272,8 @@ class StreamServer:
             from facestream.service.qtm_source import QtmSource
 
             model = self.model
-            return (QtmSource if spec.kind == "qtm" else NatNetSource)(  # type: ignore[return-value]
+            qtm = functools.partial(QtmSource, allow_remote=cfg.allow_remote)  # udp=ADDR:PORT
+            return (qtm if spec.kind == "qtm" else NatNetSource)(  # type: ignore[return-value]
                 spec.text, self.ingest, model.layout,
                 needed={"selected": model.selected_ids, "head": model.head_marker_ids},
                 reconnect_min_s=cfg.reconnect_min_s, reconnect_max_s=cfg.reconnect_max_s,

@@ -8,8 +8,11 @@ streaming client needs it. Every packet is ``<II`` (size including this
 * commands (type 1, NUL-terminated, case-insensitive): ``Version n`` ->
   ``Version set to n``; ``QTMVersion``; ``ByteOrder``; ``GetState`` (an event
   packet with the current state); ``GetParameters 3D`` (an XML packet with
-  ``The_3D/Label/Name``); ``StreamFrames AllFrames|Frequency:n 3D`` (data
-  packets from then on); ``StreamFrames Stop``; ``TakeControl [password]``;
+  ``The_3D/Label/Name``); ``StreamFrames AllFrames|Frequency:n [UDP:[address:]port]
+  3D`` (data packets from then on: on the TCP connection, or, with ``UDP:``,
+  as datagrams to that port of the address given or else of the client's
+  address, with no answer on TCP, as QTM does); ``StreamFrames Stop``;
+  ``TakeControl [password]``;
   ``ReleaseControl``; anything else is an error packet;
 * a data packet (type 3): ``<qII`` timestamp (µs), frame number, component
   count = 1, then the 3D component ``<II`` (size, type 1), ``<Ihh`` (marker
@@ -81,6 +84,7 @@ class _Client(asyncio.Protocol):
         self.transport: asyncio.Transport | None = None
         self.streaming = False
         self.divisor = 1
+        self.udp_target: tuple[str, int] | None = None  # stream as datagrams there
         self._buffer = b""
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -110,6 +114,14 @@ class _Client(asyncio.Protocol):
         if self.transport is not None and not self.transport.is_closing():
             self.transport.write(packet)
 
+    def send_data(self, packet: bytes) -> None:
+        """A frame (or *no more data*): on TCP, or as a datagram when streaming over UDP."""
+        if self.udp_target is None:
+            self.send(packet)
+        elif self.server.udp is not None:
+            self.server.udp.sendto(packet, self.udp_target)
+            self.server.datagrams_sent += 1
+
     def close(self) -> None:
         if self.transport is not None:
             self.transport.close()
@@ -131,7 +143,8 @@ class _Client(asyncio.Protocol):
             self.send(_text(_TYPE_XML, server.parameters_xml()))
         elif verb == "streamframes" and args == ["stop"]:
             self.streaming = False
-        elif verb == "streamframes" and "3d" in args and self._rate(args):
+            self.udp_target = None
+        elif verb == "streamframes" and "3d" in args and self._rate(args) and self._udp(args):
             self.streaming = True
             server.start_playing()
         elif verb == "takecontrol":
@@ -144,6 +157,24 @@ class _Client(asyncio.Protocol):
             self.send(_text(_TYPE_COMMAND, "You are now a regular client"))
         else:
             self.send(_text(_TYPE_ERROR, "Parse error"))
+
+    def _udp(self, args: list[str]) -> bool:
+        """``udp:port`` or ``udp:address:port``: where the datagrams go (False: a bad one)."""
+        self.udp_target = None
+        for a in args:
+            if not a.startswith("udp:"):
+                continue
+            address, _, port_text = a[4:].rpartition(":")
+            if not address and self.transport is not None:
+                address = str(self.transport.get_extra_info("peername")[0])
+            try:
+                port = int(port_text)
+            except ValueError:
+                return False
+            if not 0 < port <= 65535 or not address:
+                return False
+            self.udp_target = (address, port)
+        return True
 
     def _rate(self, args: list[str]) -> bool:
         for a in args:
@@ -209,6 +240,8 @@ class QtmEmulator:
         self.restarts = 0
         self.finished = self.player.finished
         self._server: asyncio.Server | None = None
+        self.udp: asyncio.DatagramTransport | None = None  # sends the UDP clients' frames
+        self.datagrams_sent = 0
         self._capture: asyncio.Task[None] | None = None
         self.host = "127.0.0.1"
         self.port = 0
@@ -222,6 +255,9 @@ class QtmEmulator:
         """Listen; return the port (a free one when ``port`` is 0)."""
         loop = asyncio.get_running_loop()
         self._server = await loop.create_server(lambda: _Client(self), host, port)
+        if self.udp is None:
+            self.udp, _ = await loop.create_datagram_endpoint(
+                asyncio.DatagramProtocol, local_addr=(host, 0))
         self.host = host
         self.port = int(self._server.sockets[0].getsockname()[1])
         return self.port
@@ -231,6 +267,9 @@ class QtmEmulator:
             self._capture.cancel()
         await self.player.close()
         await self._stop_listening()
+        if self.udp is not None:
+            self.udp.close()
+            self.udp = None
 
     async def _stop_listening(self) -> None:
         for client in list(self.clients):
@@ -323,7 +362,7 @@ class QtmEmulator:
         self.state_event = QTM_EVENTS["rt_from_file_stopped"]
         for client in list(self.clients):
             if client.streaming:
-                client.send(_packet(_TYPE_NO_MORE_DATA, b""))
+                client.send_data(_packet(_TYPE_NO_MORE_DATA, b""))
         self.broadcast_event("rt_from_file_stopped")
 
     def send_frame(self, number: int, timestamp_us: int, positions_mm: NDArray[np.float32]) -> bool:
@@ -331,5 +370,5 @@ class QtmEmulator:
         for client in list(self.clients):
             if client.streaming and (number - 1) % client.divisor == 0:
                 packet = packet or self.data_packet(number, timestamp_us, positions_mm)
-                client.send(packet)
+                client.send_data(packet)
         return bool(packet)

@@ -1,0 +1,152 @@
+"""QTM over UDP: ``serve --source qtm://...?udp=`` against the emulator, garbage datagrams."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import struct
+
+import pytest
+from facestream.service.config import ConfigError
+from facestream.service.emulators.player import Faults
+from facestream.service.qtm_source import QtmSource, packet_of_datagram, parse_qtm_url
+from service_helpers import osc_messages, running_server
+from test_service_qtm import TIMEOUT_S, check_osc, emulator, take_of_model
+
+
+def test_udp_url_options():
+    opts = parse_qtm_url("qtm://127.0.0.1?udp=0")
+    assert (opts.udp_port, opts.udp_address, opts.udp_frames(40123)) == (
+        0, "", "allframes udp:40123")
+    opts = parse_qtm_url("qtm://10.0.0.9:22223?frequency=60&udp=10.0.0.2:5000")
+    assert (opts.udp_port, opts.udp_address, opts.udp_frames(5000)) == (
+        5000, "10.0.0.2", "frequency:60 udp:10.0.0.2:5000")
+    assert parse_qtm_url("qtm://127.0.0.1").udp_port is None  # TCP unless asked
+    for bad, words in [
+        ("qtm://127.0.0.1?udp=70000", "port must be 0..65535"),
+        ("qtm://127.0.0.1?udp=", "port must be 0..65535"),
+        ("qtm://127.0.0.1?udp=here:5000", "'here' is not an IP address"),
+        # A QTM elsewhere sends to this machine's address, never to its 127.0.0.1.
+        ("qtm://10.0.0.9?udp=5000", "give udp=ADDR:PORT"),
+    ]:
+        with pytest.raises(ConfigError, match=words):
+            parse_qtm_url(bad)
+
+
+def test_a_non_loopback_udp_address_needs_allow_remote(model):
+    args = ("qtm://10.0.0.9?udp=10.0.0.2:5000", None, model.layout)
+    with pytest.raises(ConfigError, match="--allow-remote"):
+        QtmSource(*args, needed={})
+    assert QtmSource(*args, needed={}, allow_remote=True).options.udp_port == 5000
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("query", ["?udp=0", "?udp=127.0.0.1:0"])
+async def test_serve_qtm_over_udp_equals_reconstruction(model, query):
+    """The same OSC output as over TCP (test_serve_qtm_osc_equals_reconstruction)."""
+    async with asyncio.timeout(TIMEOUT_S), emulator(take_of_model(model, 60), speed=2.0) as (
+        em, port
+    ), running_server(model, sources=(f"qtm://127.0.0.1:{port}{query}",)) as srv:
+        streaming = await srv.wait_for_line(lambda line: "over UDP to 127.0.0.1:" in line)
+        await srv.wait_for_line(lambda line: "RT from file stopped" in line)
+        datagrams = await srv.wait_for_frames(60)
+        source = srv.server.sources[0]
+        await srv.stop()
+    assert check_osc(model, datagrams) == list(range(1, 61))
+    # Every frame came as a datagram (and the "no more data" one), none on TCP.
+    assert em.datagrams_sent == 61 and source.corrupt == 0
+    assert f"127.0.0.1:{source.udp_address[1]}" in streaming[0]
+
+
+@pytest.mark.asyncio
+async def test_lost_datagrams_are_missing_frames_not_a_stall(model):
+    """A datagram lost on the way (every 10th, dropped by the emulator) is a gap in the
+    frame numbers that the status and summary count; the frames after it go out."""
+    async with asyncio.timeout(TIMEOUT_S), emulator(
+        take_of_model(model, 60), speed=2.0, faults=Faults(drop_every=10)
+    ) as (_, port), running_server(model, sources=(f"qtm://127.0.0.1:{port}?udp=0",)) as srv:
+        await srv.wait_for_line(lambda line: "RT from file stopped" in line)
+        datagrams = await srv.wait_for_frames(54)
+        summary = await srv.stop()
+    numbers = check_osc(model, datagrams)
+    assert numbers == [n for n in range(1, 61) if n % 10]
+    # Frames 10..50; the take's last frame, 60, leaves no later frame to show its loss.
+    assert "frames missing (from the frame numbers) 5" in summary.text
+    assert sum(summary.sequence_events.values()) == 5 and summary.corrupt == 0, \
+        summary.sequence_events
+
+
+@pytest.mark.asyncio
+async def test_udp_keeps_the_commands_paired_and_survives_garbage(model):
+    """After the unanswered UDP StreamFrames, a re-labelling still reads the right labels
+    (GetParameters answered in order); garbage on the UDP port is counted and named."""
+    async with asyncio.timeout(TIMEOUT_S), emulator(
+        take_of_model(model, 1200), loop=True
+    ) as (em, port), running_server(
+        model, sources=(f"qtm://127.0.0.1:{port}?udp=0&frequency=60",)
+    ) as srv:
+        await srv.wait_for_frames(10)
+        source = srv.server.sources[0]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            for junk in (b"junk", struct.pack("<II", 99, 3) + bytes(16),
+                         struct.pack("<II", 24, 1) + bytes(16)):
+                sock.sendto(junk, source.udp_address)
+            named = await srv.wait_for_line(lambda line: "UDP datagram from 127.0.0.1" in line)
+            for _ in range(5):
+                await asyncio.sleep(0.05)
+                if source.corrupt == 3:
+                    break
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)  # still streaming
+        layout = model.layout
+        old = layout.names[layout.index_of_id(model.selected_ids[1])]
+        em.rename(old, "Subject:RENAMED")
+        changed = await srv.wait_for_line(lambda line: "LABELS CHANGED" in line)
+        await srv.wait_for_line(lambda line: "LACKS selected" in line)
+        n = len(srv.datagrams)
+        await srv.wait_for_frames(n + 10)
+        await srv.stop()
+    assert source.corrupt == 3 and source.connects == 1
+    assert "not read (1 so far): 4 bytes, fewer than a QTM packet header" in named[0]
+    assert f"'{old}' -> 'Subject:RENAMED'" in changed[0]
+    numbers = [osc_messages(d)["/face/frame"][0] for d in srv.datagrams]
+    assert all(b - a == 2 for a, b in zip(numbers, numbers[1:], strict=False))  # 60 of 120 Hz
+
+
+def test_garbage_datagrams_are_named_never_raised(model):
+    from facestream.service.emulators.qtm import QtmEmulator
+
+    take = take_of_model(model, 1)
+    good = QtmEmulator(take).data_packet(1, 0, take.positions_mm[0])
+    assert packet_of_datagram(good).framenumber == 1
+    assert packet_of_datagram(struct.pack("<II", 8, 4)) is None  # no more data
+    cases = {
+        b"": "fewer than a QTM packet header",
+        good[:-4]: "the header says",
+        struct.pack("<II", 24, 77) + bytes(16): "unknown QTM packet type 77",
+        struct.pack("<II", 24, 2) + bytes(16): "PacketXML packet, not frame data",
+        # 2**32 - 1 components: refused before qtm-rt would walk them all.
+        struct.pack("<II", 24, 3) + struct.pack("<qII", 0, 1, 0xFFFFFFFF): "components",
+        struct.pack("<II", 32, 3) + struct.pack("<qII", 0, 1, 1) + struct.pack("<II", 8, 99):
+            "99",
+        struct.pack("<II", 24, 3) + struct.pack("<qII", 0, 1, 1): "past the end",
+    }
+    for data, words in cases.items():
+        with pytest.raises(ValueError, match=words):
+            packet_of_datagram(data)
+    states: list[str] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            raise AssertionError("garbage went through")
+
+        def on_source_state(self, source, state):
+            states.append(state)
+
+    source = QtmSource("qtm://127.0.0.1?udp=0", Handler(), model.layout, needed={})
+    for data in cases:
+        source.on_datagram(data, ("127.0.0.1", 4242))
+    assert source.corrupt == len(cases)
+    assert states == ["qtm 127.0.0.1:22223: UDP datagram from 127.0.0.1:4242 not read "
+                      "(1 so far): 0 bytes, fewer than a QTM packet header"]
