@@ -1,4 +1,4 @@
-"""Qualisys QTM as a source: ``--source qtm://HOST[:PORT]?frequency=&password=&label_map=``.
+"""Qualisys QTM as a source: ``--source qtm://HOST[:PORT]?frequency=&password=&label_map=&udp=``.
 
 The official ``qtm-rt`` client (asyncio) does the talking: it connects to the
 little-endian port (22223 by default) with RT protocol 1.25, reads the labels

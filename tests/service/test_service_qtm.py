@@ -75,7 +75,8 @@ def test_qtm_url_defaults_and_options():
     opts = parse_qtm_url("qtm://127.0.0.5:22300?frequency=60&password=pw")
     assert (opts.host, opts.port, opts.frames, opts.password) == (
         "127.0.0.5", 22300, "frequency:60", "pw")
-    for bad, words in [("qtm://h?udp=5000", "udp="), ("qtm://h?frequency=0", "frequency"),
+    for bad, words in [("qtm://h?udp=5000", "give udp=ADDR:PORT"),
+                       ("qtm://h?frequency=0", "frequency"),
                        ("qtm://h?speed=2", "unknown option")]:
         with pytest.raises(ConfigError, match=words):
             parse_source_url(bad)
@@ -187,12 +188,14 @@ async def test_serve_asks_qtm_for_a_reduced_rate_and_control(model, password, sa
 
 
 @pytest.mark.asyncio
-async def test_serve_survives_restart_disconnect_and_rename(model):
+@pytest.mark.parametrize("query", ["", "?udp=0"])  # over TCP; over UDP (test_service_qtm_udp)
+async def test_serve_survives_restart_disconnect_and_rename(model, query):
     layout = default_layout()
     async with asyncio.timeout(TIMEOUT_S), emulator(
         take_of_model(model, 1200), speed=1.0, loop=True
     ) as (em, port), running_server(
-        model, sources=(f"qtm://127.0.0.1:{port}",), reconnect_min_s=0.05, reconnect_max_s=0.2
+        model, sources=(f"qtm://127.0.0.1:{port}{query}",), reconnect_min_s=0.05,
+        reconnect_max_s=0.2,
     ) as srv:
         await srv.wait_for_frames(10)
         source = srv.server.sources[0]
@@ -215,6 +218,7 @@ async def test_serve_survives_restart_disconnect_and_rename(model):
         summary = await srv.stop()
     assert f"'{old}' -> 'Subject:RENAMED'" in changed[0]
     assert summary.frames_out > 30
+    assert (em.datagrams_sent > 30) == bool(query)  # the frames came the way asked for
     assert source.relabels == 1
     assert srv.out.matching(lambda line: "QTM frame counter restarted at" in line)
     assert summary.sequence_events.get("out_of_order", 0) == 0

@@ -150,3 +150,27 @@ def test_garbage_datagrams_are_named_never_raised(model):
     assert source.corrupt == len(cases)
     assert states == ["qtm 127.0.0.1:22223: UDP datagram from 127.0.0.1:4242 not read "
                       "(1 so far): 0 bytes, fewer than a QTM packet header"]
+
+
+@pytest.mark.asyncio
+async def test_why_the_udp_stream_has_a_connection_of_its_own():
+    """On one qtm-rt connection, the UDP StreamFrames that QTM never answers on TCP takes
+    the next command's answer: GetParameters after it times out. (If qtm-rt learns to
+    stream over UDP, this fails and the second connection can go.)"""
+    import qtm_rt
+    from facestream.service.emulators.session_frames import frames_of_session
+    from service_helpers import synthetic_sentence_b
+
+    take = frames_of_session(synthetic_sentence_b())
+    async with asyncio.timeout(TIMEOUT_S), emulator(take) as (_, port):
+        conn = await qtm_rt.connect("127.0.0.1", port=port, timeout=1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            with pytest.raises(TimeoutError):
+                await conn.stream_frames(frames=f"allframes udp:{sock.getsockname()[1]}",
+                                         components=["3d"])
+            sock.setblocking(False)  # a second of frames is waiting: never block the loop
+            assert packet_of_datagram(sock.recv(65536)) is not None  # the frames do come
+        with pytest.raises(TimeoutError):
+            await conn.get_parameters(["3d"])  # its XML answer went to the dead future
+        conn.disconnect()
