@@ -126,11 +126,10 @@ def packet_of_datagram(data: bytes) -> QRTPacket | None:
     if len(body) < RTDataQRTPacket.size:
         raise ValueError(f"{len(data)} bytes, fewer than a QTM data packet header")
     components = RTDataQRTPacket.unpack_from(body)[2]
-    # (An unknown component type raises ValueError in QRTPacket, worded by qtm-rt.)
     if components > len(QRTComponentType):  # garbage; qtm-rt would loop over all of them
         raise ValueError(f"{components} components, QTM has {len(QRTComponentType)} kinds")
     try:
-        return QRTPacket(body)
+        return QRTPacket(body)  # an unknown component type: ValueError, worded by qtm-rt
     except struct.error:
         raise ValueError("its components run past the end of the datagram") from None
 

@@ -174,3 +174,33 @@ async def test_why_the_udp_stream_has_a_connection_of_its_own():
         with pytest.raises(TimeoutError):
             await conn.get_parameters(["3d"])  # its XML answer went to the dead future
         conn.disconnect()
+
+
+@pytest.mark.asyncio
+async def test_a_refused_udp_stream_is_said_and_retried(model, monkeypatch):
+    """QTM's error answer to the UDP StreamFrames ends the session with its words; the
+    source connects again (and the UDP port is free again for it)."""
+    from facestream.service.qtm_options import QtmOptions
+
+    monkeypatch.setattr(QtmOptions, "udp_frames", lambda self, port: "allframes udp:nonsense")
+    states: list[str] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            raise AssertionError("QTM refused; nothing can stream")
+
+        def on_source_state(self, source, state):
+            states.append(state)
+
+    async with asyncio.timeout(TIMEOUT_S), emulator(take_of_model(model, 60)) as (_, port):
+        source = QtmSource(f"qtm://127.0.0.1:{port}?udp=0", Handler(), model.layout,
+                           needed={}, reconnect_min_s=0.05, reconnect_max_s=0.05)
+        task = asyncio.get_running_loop().create_task(source.run())
+        while source.connects < 2:
+            await asyncio.sleep(0.05)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+    ended = [s for s in states if "session ended" in s]
+    assert ended and "QRTCommandException: b'Parse error'" in ended[0]
+    assert not any("streaming" in s for s in states)
