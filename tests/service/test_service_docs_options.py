@@ -39,7 +39,9 @@ def _doc_table_options() -> set[str]:
 
 def test_every_serve_option_is_in_the_options_table() -> None:
     documented = _doc_table_options()
-    missing = sorted(a.option_strings[0] for a in _options() if a.option_strings[0] not in documented)
+    missing = sorted(
+        a.option_strings[0] for a in _options() if a.option_strings[0] not in documented
+    )
     assert missing == [], f"docs/service.md's options table lacks {missing}"
     unknown = sorted(documented - {a.option_strings[0] for a in _options()})
     assert unknown == [], f"docs/service.md's options table names options serve lacks: {unknown}"
