@@ -26,7 +26,8 @@ Time stamps. A sample's time stamp is its frame's *device* time mapped onto
 intervals between samples are the device's, not those of this process's
 event loop. The receive time fed to the fit is the transport callback's
 ``perf_counter_ns``, moved onto ``local_clock()``. The frames of the first
-``settle_s`` (0.25 s) of device time are held back and stamped once the
+``settle_s`` (0.25 s) of device time (at most that long on the host's
+clock, too) are held back and stamped once the
 estimate has seen them all: the first frames of a run often arrive late
 (the loop is starting its tasks), and stamped at once they would sit
 late, then squeezed together until the estimate caught up (intervals of
@@ -120,7 +121,7 @@ class LslSink:
         last samples, s.
     settle_s : float
         Device time held back at the start while the clock estimate settles, s
-        (0: none).
+        (0: none); released after that long on the event loop's clock, too.
     """
 
     def __init__(
@@ -322,6 +323,10 @@ class LslSink:
             for i in range(n):
                 put((times[i], samples[i], None if info is None else info[i]))
             return
+        if not held and n:
+            # A device that sends a few frames and pauses is not held up for longer.
+            with contextlib.suppress(RuntimeError):  # no loop: a test driving the sink
+                asyncio.get_running_loop().call_later(self.settle_us * 1e-6, self._release_held)
         for i, dev_us in enumerate(batch.device_times_us[:n].tolist()):
             held.append((dev_us, samples[i], None if info is None else info[i]))
         span_us = held[-1][0] - held[0][0]
@@ -330,7 +335,7 @@ class LslSink:
 
     def _release_held(self) -> None:
         """Stamp the held frames with the estimate that has seen them all, and queue them."""
-        held, self._held = self._held, None
+        held, self._held = self._held, None  # released once: a second call finds None
         estimate = self.clock.estimate_s
         last = -float("inf")
         put = self.queue.put

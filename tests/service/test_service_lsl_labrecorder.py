@@ -206,12 +206,12 @@ async def test_a_replay_at_another_rate_than_the_model_is_announced_at_its_own(
     assert "LSL announces 100 Hz and a render is timed at 120 Hz" in said
     assert float(mocap["info"]["nominal_srate"][0]) == 100.0
     assert len(mocap["time_stamps"]) == N_FRAMES
-    # The stamps' rate once the clock fit has seen the least-delayed frames
-    # (the first frames of a busy start can step by a few ms; pyxdf's
-    # effective_srate over the whole file includes those steps).
+    # The stamps' rate once the clock estimate has settled: the device's to
+    # 0.1 % (a 3 s run gives the drift fit a short line: 450 ppm were seen
+    # under load; a crystal's drift is below 100 ppm).
     stamps = np.asarray(mocap["time_stamps"])
     assert np.median(np.diff(stamps)) == pytest.approx(0.01, abs=1e-6)
-    assert (N_FRAMES - 101) / (stamps[-1] - stamps[100]) == pytest.approx(100.0, rel=1e-4)
+    assert (N_FRAMES - 101) / (stamps[-1] - stamps[100]) == pytest.approx(100.0, rel=1e-3)
 
 
 class Puller(threading.Thread):

@@ -11,6 +11,7 @@ settles, is tested on its own (the other tests hold nothing back).
 from __future__ import annotations
 
 import asyncio
+import time
 from typing import Any
 
 import numpy as np
@@ -201,3 +202,27 @@ def test_a_batch_that_spans_the_settling_time_is_stamped_as_live_frames_are(
     asyncio.run(batched.drain())
     assert batched.outlet.stamps == live.outlet.stamps
     np.testing.assert_array_equal(np.array(batched.outlet.rows), np.array(live.outlet.rows))
+
+
+def test_a_few_frames_and_a_pause_are_held_no_longer_than_the_settling_time(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    sink = _sink(monkeypatch, settle_s=0.25)
+    frames, recv = _frames(3, seed=4), _late_start(3)
+
+    async def main() -> tuple[int, int, float]:
+        task = asyncio.create_task(sink.run())
+        t0 = time.monotonic()
+        for i in range(3):  # then the device pauses
+            sink.offer_batch(_one(frames, i), recv[i : i + 1])
+        await asyncio.sleep(0.05)
+        early = sink.sent
+        while sink.sent < 3 and time.monotonic() - t0 < 5:
+            await asyncio.sleep(0.01)
+        task.cancel()
+        return early, sink.sent, time.monotonic() - t0
+
+    early, sent, waited_s = asyncio.run(main())
+    assert (early, sent) == (0, 3)
+    assert 0.2 <= waited_s < 1.0
+    np.testing.assert_allclose(np.diff(sink.outlet.stamps), PERIOD_US * 1e-6, atol=1e-6)
