@@ -217,7 +217,7 @@ def register(subparsers: Any) -> None:
         "--web",
         nargs="?",
         const="127.0.0.1:8765",
-        metavar="HOST[:PORT]",
+        metavar="[HOST:]PORT",  # the port is required, the host not (a bare host is refused)
         help="serve the live operator console (a web page) on HOST:PORT (alone: 127.0.0.1:8765; "
         "the host defaults to 127.0.0.1)",
     )
