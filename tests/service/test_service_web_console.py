@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import dataclasses
@@ -133,6 +134,12 @@ def test_web_address_and_token_rules() -> None:
     assert parser.parse_args([*serve, "--web", "9000"]).web == "9000"
     assert parser.parse_args(serve).web is None
     assert parse_web_address("8765") == ("127.0.0.1", 8765)
+    # The help names what is accepted: the port is required, a bare host is not enough.
+    with pytest.raises(ConfigError, match="is not HOST:PORT"):
+        parse_web_address("localhost")
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    (web,) = [a for a in sub.choices["serve"]._actions if "--web" in a.option_strings]
+    assert web.metavar == "[HOST:]PORT"
     assert parse_web_address("0.0.0.0:80") == ("0.0.0.0", 80)
     with pytest.raises(ConfigError, match="outside"):
         parse_web_address("70000")
