@@ -97,7 +97,8 @@ def _cpqr(positions: list[np.ndarray], rest: np.ndarray | None = None) -> tuple[
 def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     truth, truths, sentences = _truth(folder)
     t0 = time.perf_counter()
-    recs = load_session(folder, lay, head_marker_names=HEADS, head_alignment="auto", **load_kw)
+    load_kw = {"head_marker_names": HEADS} | load_kw
+    recs = load_session(folder, lay, head_alignment="auto", **load_kw)
     load_s = time.perf_counter() - t0
     cleaned = [r.positions_mm for r in recs]
     recorded = [~tr.gap_mask(lay.n_markers) for tr in truths]
@@ -162,12 +163,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--sentences", type=int, default=50)
+    ap.add_argument("--six-heads", action="store_true",
+                    help="add a variant aligned on the generator's six head-fixed markers "
+                         "(FH_R, FH_C, FH_L, TMP_R, TMP_L, NBR)")
     args = ap.parse_args(argv)
     lay = default_layout()
     variants = {
         "this code": {},
         "baseline": {"pose_cutoff_hz": 0.0, "gap_fill": "spline", "max_gap_ms": 100.0},
     }
+    if args.six_heads:
+        variants["six heads"] = {"head_marker_names": [*HEADS[:3], "TMP_R", "TMP_L", HEADS[3]]}
     rows = []
     with tempfile.TemporaryDirectory(prefix="fs-recordings-") as tmp:
         for seed in args.seeds:
@@ -207,18 +213,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.mean([r['rest_diff_mm'] for r in sel]):.3f} | "
             f"{sum(r['renoised_same'] for r in sel)} of {RENOISE_DRAWS * len(sel)} |"
         )
-    seeds_ok = {
-        s for s in args.seeds
-        if all(r["same_cpqr"] for sd, _, n, r in rows if sd == s and n == "this code")
-    }
-    print(f"\nCPQR on cleaned data = CPQR on the truth in both sessions: {len(seeds_ok)} of "
-          f"{len(args.seeds)} seeds ({sorted(seeds_ok)})")
-    seeds_rest = {
-        s for s in args.seeds
-        if all(r["same_with_true_rest"] for sd, _, n, r in rows if sd == s and n == "this code")
-    }
-    print(f"the same with the truth's rest pose: {len(seeds_rest)} of {len(args.seeds)} seeds "
-          f"({sorted(seeds_rest)})")
+    for name in variants:
+        for key, what in (("same_cpqr", "CPQR on cleaned data = CPQR on the truth"),
+                          ("same_with_true_rest", "the same with the truth's rest pose")):
+            ok = sorted(
+                s for s in args.seeds
+                if all(r[key] for sd, _, n, r in rows if sd == s and n == name)
+            )
+            print(f"{name}: {what} in both sessions: {len(ok)} of {len(args.seeds)} seeds {ok}")
     return 0
 
 
