@@ -412,6 +412,9 @@ IPv6 = disable
 [multicast]
 ResolveScope = machine
 ListenAddress = 127.0.0.1
+; liblsl reads KnownPeers from [lab]; under [multicast] it was ignored, and a
+; liblsl 1.17 resolver (LabRecorder's) then found only a process's newest outlet
+[lab]
 KnownPeers = {127.0.0.1}
 """
 

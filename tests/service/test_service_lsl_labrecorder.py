@@ -11,8 +11,8 @@ then LabRecorder's file goes back through ``stream-log`` to the same markers.
 
 LabRecorder also expects a device to be "recoverable": a stream that
 comes back with the same source id after its program restarted is picked
-up again by the running recording. The second test restarts the server
-while inlets pull and finds both runs, in order, in each stream.
+up again by the running recording. A test restarts the server during one
+LabRecorder recording and finds both runs, in order, in each XDF stream.
 
 Skipped where the ``labrecorder`` wheel is not installed (it is a dev
 dependency on Linux x86-64, Python 3.11 and 3.12).
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ from facestream.protocol.replay_log import LogHeader
 from facestream.service.cli import main
 from facestream.service.config import ServeConfig
 from facestream.service.logfile import LogWriter, read_log
-from facestream.service.lsl_output import INFO_CHANNELS, use_local_lsl_config
+from facestream.service.lsl_output import use_local_lsl_config
 from facestream.service.server import StreamServer
 from service_helpers import LineRecorder, make_frame
 
@@ -75,33 +74,15 @@ def _wait_for_consumers(server: StreamServer) -> None:
         assert outlet.wait_for_consumers(WAIT_S), "LabRecorder did not connect"
 
 
-class Resolved:
-    """A resolved stream as LabRecorder's bindings read it: its XML, with the address.
-
-    The bindings take any object with ``as_xml()``. pylsl's resolved
-    StreamInfo leaves ``v4address`` out of its XML; LabRecorder's liblsl
-    (1.17.5) then looks the stream up again by uid, and with the
-    machine-only config of these tests that second lookup reaches only the
-    newest outlet of a process (of the two here, the frame-info stream): the
-    MoCap inlet never connects. LabRecorder's own window keeps the address it
-    resolved; so does this, with the address every stream here has.
-    """
-
-    def __init__(self, info: Any) -> None:
-        self.name = info.name()
-        self.source_id = info.source_id()
-        self._xml = info.as_xml().replace("<v4address />", "<v4address>127.0.0.1</v4address>")
-
-    def as_xml(self) -> str:
-        return self._xml
-
-
-def _resolve(names: list[str]) -> list[Resolved]:
+def _resolve(names: list[str]) -> list[Any]:
+    # pylsl's StreamInfo XML carries no address: LabRecorder's liblsl (1.17.5)
+    # looks each stream up again by uid, which reaches every outlet of the
+    # server only with KnownPeers in the local config's [lab] section.
     infos = []
     for name in names:
         found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
         assert found, f"LSL stream {name} not found"
-        infos.append(Resolved(found[0]))
+        infos.append(found[0])
     return infos
 
 
@@ -214,56 +195,29 @@ async def test_a_replay_at_another_rate_than_the_model_is_announced_at_its_own(
     assert (N_FRAMES - 101) / (stamps[-1] - stamps[100]) == pytest.approx(100.0, rel=1e-3)
 
 
-class Puller(threading.Thread):
-    """A pylsl inlet per stream, pulling until stopped (as a recorder's thread does)."""
-
-    def __init__(self, infos: list[Any]) -> None:
-        super().__init__(name="lsl-puller", daemon=True)
-        # recover=True (pylsl's default): a lost stream is looked up again by source id.
-        self.inlets = [pylsl.StreamInlet(i, max_buflen=60, processing_flags=0) for i in infos]
-        for inlet in self.inlets:
-            inlet.open_stream(WAIT_S)
-        self.samples: list[list[Any]] = [[] for _ in infos]
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        quiet = 0
-        while quiet < 5 or not self.stop.is_set():
-            got = 0
-            for inlet, out in zip(self.inlets, self.samples, strict=True):
-                chunk, _stamps = inlet.pull_chunk(timeout=0.1)
-                out.extend(chunk)
-                got += len(chunk)
-            quiet = 0 if got else quiet + 1
-
-
-async def test_a_restarted_serve_is_picked_up_again_by_its_source_id(
+async def test_labrecorder_picks_a_restarted_serve_up_again_by_its_source_ids(
     model, tmp_path: Path, lsl_name: str
 ) -> None:
     # LabRecorder's "recoverable" device: the same source id after a restart.
     # The second run goes on with the device's counter and clock, as a
     # restarted facestream in front of a device that kept running does.
-    # (LabRecorder's liblsl 1.17.5 looks a lost stream up again the way that
-    # reaches only a process's newest outlet under the machine-only config, see
-    # Resolved; pylsl's inlets, liblsl 1.18, recover both streams.)
     logs = [tmp_path / "one.log", tmp_path / "two.log"]
     _write_log(logs[0], model)
     _write_log(logs[1], model, first=2 * N_FRAMES)
     server = _server(model, logs[0], lsl_name)
-    names = [lsl_name, f"{lsl_name}-frames"]
-    found = [pylsl.resolve_byprop("name", n, 1, WAIT_S)[0] for n in names]
-    assert [i.source_id() for i in found] == [f"facestream-{model.model_id}",
+    infos = await asyncio.to_thread(_resolve, [lsl_name, f"{lsl_name}-frames"])
+    assert [i.source_id() for i in infos] == [f"facestream-{model.model_id}",
                                               f"facestream-{model.model_id}-frames"]
-    puller = await asyncio.to_thread(Puller, found)
-    puller.start()
-    await asyncio.to_thread(_wait_for_consumers, server)
-    await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
-    again = _server(model, logs[1], lsl_name)  # same model, same name: same source ids
-    await asyncio.to_thread(_wait_for_consumers, again)  # the inlets recovered
-    await asyncio.wait_for(again.run(install_signals=False), WAIT_S)
-    puller.stop.set()
-    await asyncio.to_thread(puller.join, WAIT_S)
-    mocap, frames = (np.asarray(s) for s in puller.samples)
-    assert mocap.shape[0] == 2 * N_FRAMES
-    numbers = frames[:, INFO_CHANNELS.index("frame_number")]
+    xdf = tmp_path / "session.xdf"
+    with labrecorder.Recording(str(xdf), infos):
+        await asyncio.to_thread(_wait_for_consumers, server)
+        await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
+        again = _server(model, logs[1], lsl_name)  # same model, same name: same source ids
+        await asyncio.to_thread(_wait_for_consumers, again)  # LabRecorder recovered both
+        await asyncio.wait_for(again.run(install_signals=False), WAIT_S)
+        await asyncio.sleep(0.5)
+    mocap, frames = _load(xdf, lsl_name)
+    assert np.asarray(mocap["time_series"]).shape[0] == 2 * N_FRAMES
+    numbers = np.asarray(frames["time_series"])[:, _labels(frames).index("frame_number")]
     assert numbers.tolist() == [*range(N_FRAMES), *range(2 * N_FRAMES, 3 * N_FRAMES)]
+    assert np.all(np.diff(np.asarray(mocap["time_stamps"])) > 0)
