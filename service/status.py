@@ -128,20 +128,37 @@ class LatencyRecorder:
 
     def session_percentiles(self, qs: tuple[float, ...] = (50.0, 99.0)) -> list[float]:
         """Percentiles (µs, at the histogram's resolution, upper bin edge) over the whole run."""
-        if self.count == 0:
-            return [math.nan for _ in qs]
-        cum = np.cumsum(self.hist)
-        out = []
-        for q in qs:
-            rank = max(1, math.ceil(q / 100.0 * self.count))
-            b = int(np.searchsorted(cum, rank))
-            edge = (b + 1) * self._res
-            out.append(min(edge, self.max_us) if b < _HIST_MAX_US else self.max_us)
-        return out
+        return histogram_percentiles(self.hist, qs, resolution_us=self._res, max_us=self.max_us)
 
     def session_values(self) -> NDArray[np.int64]:
         """The histogram counts (bin i = [i, i+1) resolutions; the last bin is the overflow)."""
         return self.hist
+
+
+def histogram_percentiles(
+    hist: NDArray[np.int64],
+    qs: tuple[float, ...] = (50.0, 99.0),
+    *,
+    resolution_us: float = 1.0,
+    max_us: float = math.inf,
+) -> list[float]:
+    """Percentiles of a latency histogram (bin i = [i, i+1) resolutions), µs, upper bin edge.
+
+    ``hist`` may be the recorder's whole run or a window of it (the
+    difference of two snapshots, as the web console takes); NaN when empty.
+    An edge is capped at ``max_us``, the largest latency seen, and the last
+    bin (the overflow) reads as ``max_us``.
+    """
+    total = int(hist.sum())
+    if total == 0:
+        return [math.nan for _ in qs]
+    cum = np.cumsum(hist)
+    out = []
+    for q in qs:
+        b = int(np.searchsorted(cum, max(1, math.ceil(q / 100.0 * total))))
+        edge = (b + 1) * resolution_us
+        out.append(min(edge, max_us) if b < _HIST_MAX_US else max_us)
+    return out
 
 
 @dataclass

@@ -36,7 +36,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
-import math
 import time
 from collections.abc import Callable, Sequence
 from importlib.resources import files
@@ -62,7 +61,12 @@ from facestream.protocol.frame_flags import FLAG_HELD, wire_flags
 from facestream.protocol.sequence import SequenceEventKind
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import BatchResult
-from facestream.service.status import LatencyRecorder, ServerStats, SinkStatus
+from facestream.service.status import (
+    LatencyRecorder,
+    ServerStats,
+    SinkStatus,
+    histogram_percentiles,
+)
 from numpy.typing import NDArray
 
 __all__ = ["HEALTH_NAMES", "WEB_DIR", "WebConsoleSink"]
@@ -454,7 +458,7 @@ class WebConsoleSink:
         top = min(int(self.latency.max_us) + 2, hist.shape[0])
         recent = hist[:top] - self._hist_before[:top]
         self._hist_before[:top] = hist[:top]
-        p50, p99 = _hist_percentiles(recent)
+        p50, p99 = histogram_percentiles(recent, max_us=self.latency.max_us)
         sinks = [st for st in self.sink_statuses() if st.name != self.name]
         names = HEALTH_NAMES + tuple(f"dropped:{st.name}" for st in sinks)
         values = [
@@ -486,16 +490,3 @@ class WebConsoleSink:
         if self.refused:
             note += f", {self.refused} refused (token)"
         return SinkStatus(self.name, sent, dropped, self.errors, note)
-
-
-def _hist_percentiles(hist: NDArray[np.int64]) -> tuple[float, float]:
-    """p50 and p99 (µs, upper bin edge) of a 1-µs histogram; NaN when empty."""
-    total = int(hist.sum())
-    if total == 0:
-        return math.nan, math.nan
-    cum = np.cumsum(hist)
-    out = []
-    for q in (0.5, 0.99):
-        b = int(np.searchsorted(cum, max(1, math.ceil(q * total))))
-        out.append(float(b + 1))
-    return out[0], out[1]
