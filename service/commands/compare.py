@@ -70,6 +70,7 @@ from facestream.calibration.matrix import (
     build_displacement_matrix,
 )
 from facestream.calibration.plots import plot_region_map, plot_selection_map
+from facestream.calibration.recording_report import summarize_session
 from facestream.calibration.regions_coefficients import fit_coefficients, rms_errors
 from facestream.calibration.selection import (
     METHODS,
@@ -173,6 +174,8 @@ def _session_factor(
         "fro_mm": float(np.linalg.norm(dm.matrix_mm)), "heldout_sentences": list(ho_nums),
         "r_heldout": None, "heldout_frames": 0,
         "head_aligned_files": sum(1 for r in recs if r.report.head_markers),
+        # What loading did, as calibrate and clean print it.
+        "loading": summarize_session([r.report for r in recs]),
         # Each training sentence's own AᵀA: what the bootstrap resamples.
         "grams": sentence_grams(train, rest),
     }
@@ -270,7 +273,8 @@ def run(args: argparse.Namespace) -> int:
                          "heldout_sentences": fac[n]["heldout_sentences"],
                          "frames": fac[n]["frames"], "dropped_frames": fac[n]["dropped"],
                          "heldout_frames": fac[n]["heldout_frames"],
-                         "head_aligned_files": fac[n]["head_aligned_files"]}
+                         "head_aligned_files": fac[n]["head_aligned_files"],
+                         "loading": fac[n]["loading"]}
                      for n, p in sessions.items()},
         "transfer_regret_definition": (
             "residual on b of the selection made on a (refitted on b) / the smallest residual "
@@ -288,6 +292,9 @@ def run(args: argparse.Namespace) -> int:
     if report["bootstrap"] is not None:
         print()
         print(format_bootstrap(report["bootstrap"], report))
+    for n in sessions:
+        for line in fac[n]["loading"]:
+            print(f"loading {n}: {line}")
     if args.json_path:
         atomic_write_bytes(args.json_path,
                            (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
