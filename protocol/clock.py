@@ -286,8 +286,12 @@ class DriftClock:
         predicted = self._offset_at(dev_s)
         late = False
         if math.isfinite(predicted):
-            if dev_s < self._last_dev_s or seen < predicted - REBASE_JUMP_S:
+            if dev_s < self._last_dev_s - REBASE_JUMP_S or seen < predicted - REBASE_JUMP_S:
                 self._reset()  # the device clock went back or leapt ahead: a reset, a new device
+            elif dev_s < self._last_dev_s:
+                # A datagram reordered on the way (NatNet, QTM over UDP pass
+                # them on): stamped by the fit, which it leaves alone.
+                return self._stamp(dev_s + predicted, now_s)
             elif seen > predicted + REBASE_JUMP_S:
                 # Late: a stall on the way (the frames are stamped by the fit,
                 # which is what they were) unless it lasts; then the device

@@ -9,6 +9,7 @@ must not tilt the drift fit for the rest of the window.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from facestream.protocol.clock import DriftClock
 
 RATE_HZ = 120.0
@@ -63,3 +64,18 @@ def test_a_device_clock_that_stops_is_refitted_after_the_confirmation_time() -> 
         d = last + round(i * 1e6 / RATE_HZ)
         out.append(clock.host_time_s(d, now_s=13.0 + d * 1e-6 + 0.001) - (13.0 + d * 1e-6))
     assert abs(out[-1] - 0.001) < 0.2e-3
+
+
+def test_a_reordered_frame_keeps_the_fit() -> None:
+    clock = DriftClock()
+    for i in range(int(5 * RATE_HZ)):
+        dev_us = round(i * 1e6 / RATE_HZ)
+        clock.host_time_s(dev_us, now_s=10.0 + dev_us * 1e-6 + 0.001)
+    fit = clock._fit
+    assert fit is not None
+    # Frame n arrives after n + 1 (UDP reordering): one frame behind, not a device reset.
+    n = int(5 * RATE_HZ) + 1
+    late, early = round(n * 1e6 / RATE_HZ), round((n + 1) * 1e6 / RATE_HZ)
+    clock.host_time_s(early, now_s=10.0 + early * 1e-6 + 0.001)
+    clock.host_time_s(late, now_s=10.0 + early * 1e-6 + 0.0012)
+    assert clock._fit is not None and clock.drift_ppm == pytest.approx(0.0, abs=5.0)
