@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import asyncio
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -74,10 +76,35 @@ def _wait_for_consumers(server: StreamServer) -> None:
         assert outlet.wait_for_consumers(WAIT_S), "LabRecorder did not connect"
 
 
+_FIND = """
+import sys, pylsl
+missing = [n for n in sys.argv[1:] if not pylsl.resolve_byprop("name", n, 1, 10.0)]
+print(pylsl.library_info(), missing)
+sys.exit(1 if missing else 0)
+"""
+
+
+def _labrecorders_liblsl_finds(names: list[str]) -> None:
+    """LabRecorder's own liblsl (the wheel's copy) resolves every stream in ``names``.
+
+    Checked in another process first: a recording whose inlet can never
+    connect blocks when it is stopped, so a discovery fault would hang the
+    test instead of failing it.
+    """
+    libs = sorted((Path(labrecorder.__file__).parent / "labrecorder.libs").glob("liblsl*"))
+    if not libs:
+        pytest.skip("the labrecorder wheel's liblsl was not found")
+    env = os.environ | {"PYLSL_LIB": str(libs[0])}  # LSLAPICFG: the tests' local config
+    proc = subprocess.run([sys.executable, "-c", _FIND, *names], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, f"LabRecorder's liblsl does not find {names}: {proc.stdout}"
+
+
 def _resolve(names: list[str]) -> list[Any]:
     # pylsl's StreamInfo XML carries no address: LabRecorder's liblsl (1.17.5)
     # looks each stream up again by uid, which reaches every outlet of the
     # server only with KnownPeers in the local config's [lab] section.
+    _labrecorders_liblsl_finds(names)
     infos = []
     for name in names:
         found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
