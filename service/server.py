@@ -73,9 +73,8 @@ from facestream.service.status import (
     ServerStats,
     StatusSnapshot,
     format_status,
-    format_summary,
 )
-from facestream.service.summary import ServeSummary, summary_lines
+from facestream.service.summary import ServeSummary, serve_summary
 from facestream.service.web_console import WebConsoleSink
 
 __all__ = ["ServeSummary", "StreamServer", "build_server", "load_model_for_serving"]
@@ -209,7 +208,7 @@ class StreamServer:
             self.web = WebConsoleSink(
                 web_host, web_port, model=model, pipeline=self.pipeline, stats=self.stats,
                 latency=self.latency, token=config.web_token, recording=config.record,
-                sink_statuses=lambda: self._snapshot(math.nan, math.nan).sinks,
+                sink_statuses=lambda: self.snapshot_at(math.nan, math.nan).sinks,
                 sources=config.source,
             )
             self.ingest.sinks.append(self.web)
@@ -322,9 +321,10 @@ class StreamServer:
 
     def snapshot(self) -> StatusSnapshot:
         p50, p99, _ = self.latency.recent_percentiles()
-        return self._snapshot(p50, p99)
+        return self.snapshot_at(p50, p99)
 
-    def _snapshot(self, p50: float, p99: float, rate_hz: float = 0.0) -> StatusSnapshot:
+    def snapshot_at(self, p50: float, p99: float, rate_hz: float = 0.0) -> StatusSnapshot:
+        """The status with the given latency percentiles (µs) and input rate (Hz)."""
         sinks = []
         if self.recorder is not None:
             sinks.append(self.recorder.status())
@@ -378,7 +378,7 @@ class StreamServer:
                 if isinstance(source, UdpSource):
                     source.refresh_drops()
             self.console.flush_repeats()
-            self.console.write_line(format_status(self._snapshot(p50, p99, rate)))
+            self.console.write_line(format_status(self.snapshot_at(p50, p99, rate)))
 
     async def _stopper(self) -> None:
         await self._stop.wait()
@@ -530,50 +530,11 @@ class StreamServer:
             self.avatar.close()
         if self.web is not None:
             await self.web.close()
-        self.summary = self._make_summary()
+        self.summary = serve_summary(self)
         self.console.flush_repeats()  # on the loop, where say() runs
         self.console.write_line(self.summary.text)
         # Off the loop: a stalled stream may take the whole timeout.
         await asyncio.get_running_loop().run_in_executor(None, self.console.close)
-
-    def _make_summary(self) -> ServeSummary:
-        p50, p99 = self.latency.session_percentiles()
-        snap = self._snapshot(p50, p99)
-        extra, timing = summary_lines(
-            self.sources, self.stats, self.ingest.device_latency, self.console,
-            rate_monitor=self.rate_monitor,
-        )
-        text = format_summary(
-            snap,
-            reason=self._stop_reason or "stopped",
-            session_p50_us=p50,
-            session_p99_us=p99,
-            max_us=self.latency.max_us if self.latency.count else float("nan"),
-            corrupt_by_reason=dict(self.stats.corrupt_by_reason),
-            outages=self.stats.outages,
-            extra=extra,
-        )
-        return ServeSummary(
-            reason=self._stop_reason or "stopped",
-            elapsed_s=snap.elapsed_s,
-            frames_in=snap.frames_in,
-            frames_out=snap.frames_out,
-            corrupt=snap.corrupt,
-            sequence_events=dict(snap.sequence_events),
-            filled=snap.filled,
-            held=snap.held,
-            latency_p50_ms=p50 / 1000.0,
-            latency_p99_ms=p99 / 1000.0,
-            latency_max_ms=(self.latency.max_us / 1000.0) if self.latency.count else float("nan"),
-            sinks={
-                s.name: {"sent": s.sent, "dropped": s.dropped, "errors": s.errors}
-                for s in snap.sinks
-            },
-            replay_timing_error_ms=timing,
-            outages=self.stats.outages,
-            recording_failed=self.recorder is not None and self.recorder.failed,
-            text=text,
-        )
 
 
 def build_server(config: ServeConfig, *, out: TextIO | None = None) -> StreamServer:

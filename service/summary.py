@@ -4,14 +4,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from facestream.service.console import OperatorConsole
 from facestream.service.rate_check import StreamRateMonitor
 from facestream.service.replay_source import ReplaySource
 from facestream.service.sources import SerialSource, UdpSource
-from facestream.service.status import LatencyRecorder, ServerStats
+from facestream.service.status import LatencyRecorder, ServerStats, format_summary
 
-__all__ = ["ServeSummary", "summary_lines"]
+if TYPE_CHECKING:  # the server imports this module
+    from facestream.service.server import StreamServer
+
+__all__ = ["ServeSummary", "serve_summary", "summary_lines"]
 
 
 @dataclass
@@ -121,3 +125,44 @@ def summary_lines(
     if stats.rejected_senders:
         extra.append(f"datagrams from senders not allowed: {stats.rejected_senders}")
     return extra, timing
+
+
+def serve_summary(server: StreamServer) -> ServeSummary:
+    """The summary a server prints and returns when it stops."""
+    p50, p99 = server.latency.session_percentiles()
+    snap = server.snapshot_at(p50, p99)
+    extra, timing = summary_lines(
+        server.sources, server.stats, server.ingest.device_latency, server.console,
+        rate_monitor=server.rate_monitor,
+    )
+    text = format_summary(
+        snap,
+        reason=server._stop_reason or "stopped",
+        session_p50_us=p50,
+        session_p99_us=p99,
+        max_us=server.latency.max_us if server.latency.count else float("nan"),
+        corrupt_by_reason=dict(server.stats.corrupt_by_reason),
+        outages=server.stats.outages,
+        extra=extra,
+    )
+    return ServeSummary(
+        reason=server._stop_reason or "stopped",
+        elapsed_s=snap.elapsed_s,
+        frames_in=snap.frames_in,
+        frames_out=snap.frames_out,
+        corrupt=snap.corrupt,
+        sequence_events=dict(snap.sequence_events),
+        filled=snap.filled,
+        held=snap.held,
+        latency_p50_ms=p50 / 1000.0,
+        latency_p99_ms=p99 / 1000.0,
+        latency_max_ms=(server.latency.max_us / 1000.0) if server.latency.count else float("nan"),
+        sinks={
+            s.name: {"sent": s.sent, "dropped": s.dropped, "errors": s.errors}
+            for s in snap.sinks
+        },
+        replay_timing_error_ms=timing,
+        outages=server.stats.outages,
+        recording_failed=server.recorder is not None and server.recorder.failed,
+        text=text,
+    )
