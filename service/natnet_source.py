@@ -73,6 +73,7 @@ _SILENCE_S = 2.0  # no frame for this long: Motive is gone (or not streaming)
 # the count, is Motive restarting; less is a datagram reordered on the way
 # (on a LAN by a few datagrams at most).
 REORDER_WINDOW_FRAMES = 16
+_MODELDEF_RETRY_FRAMES = 60  # frames without a model definition between two requests
 NAT_KEEPALIVE = 10
 
 
@@ -184,6 +185,7 @@ class NatNetSource:
         self._check_units = True
         self._epoch = 0
         self.frames_held_back = 0
+        self._frames_waiting_models = 0  # frames since the last model-definition request
         self.corrupt = 0
         self.connects = 0
         self.relabels = 0
@@ -248,6 +250,13 @@ class NatNetSource:
             if data is not None:
                 data.close()
 
+    def _ask_again_for_models(self) -> None:
+        # The request and its answer are UDP datagrams: one lost answer must
+        # not hold the face back for the session. Ask again twice a second.
+        self._frames_waiting_models += 1
+        if self._frames_waiting_models % _MODELDEF_RETRY_FRAMES == 0:
+            self._send(NAT_REQUEST_MODELDEF)
+
     def on_datagram(self, datagram: bytes, receive_ns: int) -> None:
         try:
             message_id, payload = decode_message(datagram)
@@ -303,6 +312,7 @@ class NatNetSource:
                         f"{describe_label_change(old.labels, mapping.labels)}")
         self.mapping = mapping
         self._stale = False
+        self._frames_waiting_models = 0
         self._check_units = True
         self.set_sizes = tuple(len(ms.labels) for ms in sets)
         self._set_names = tuple(ms.name for ms in sets)
@@ -351,12 +361,14 @@ class NatNetSource:
             self._send(NAT_REQUEST_MODELDEF)
         if self._stale:
             self.frames_held_back += 1
+            self._ask_again_for_models()
             return
         if mapping is None:  # before the first model definition: kept for it
             if len(self._before_model) < _MAX_HELD:
                 self._before_model.append((payload, receive_ns))
             else:
                 self.frames_held_back += 1
+            self._ask_again_for_models()
             return
         sets = [(n, xyz) for n, xyz in frame.marker_sets if n.lower() != "all"]
         if mapping is not None and self._labeled_sorted is not None:

@@ -7,8 +7,10 @@ import pytest
 from facestream.protocol.natnet import (
     NAT_FRAMEOFDATA,
     NAT_MODELDEF,
+    NAT_REQUEST_MODELDEF,
     NAT_SERVERINFO,
     MarkerSetDescription,
+    decode_message,
     encode_frame,
     encode_message,
     encode_model_def,
@@ -86,3 +88,27 @@ def test_an_all_zero_marker_set_position_is_occluded(model) -> None:
 def test_a_group_or_local_that_is_no_address_is_a_config_error(query, message) -> None:
     with pytest.raises(ConfigError, match=message):
         parse_natnet_url(f"natnet://127.0.0.1?{query}")
+
+
+class _CommandSocket:
+    """The source's command socket: notes each request (the answers are 'lost')."""
+
+    def __init__(self) -> None:
+        self.sent: list[int] = []
+
+    def sendto(self, data: bytes, addr) -> None:
+        self.sent.append(decode_message(data)[0])
+
+    def close(self) -> None: ...
+
+
+def test_a_lost_model_definition_answer_is_asked_for_again(model) -> None:
+    src, handler = _source(model.layout)
+    command = _CommandSocket()
+    src._command = command  # type: ignore[assignment]
+    rest = np.asarray(model.layout.rest_positions_mm)
+    changed = encode_frame(2, 2 / 120, [("Face", rest)], [], VERSION, models_changed=True)
+    src.on_datagram(encode_message(NAT_FRAMEOFDATA, changed), 0)  # Motive: models changed
+    for number in range(3, 3 + 120 * 5):  # 5 s of frames; every answer lost
+        src.on_datagram(_frame(number, rest), 0)
+    assert command.sent.count(NAT_REQUEST_MODELDEF) >= 10  # twice a second, not once
