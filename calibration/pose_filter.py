@@ -66,11 +66,13 @@ from numpy.typing import NDArray
 __all__ = [
     "DEFAULT_POSE_CUTOFF_HZ",
     "EDGE_FIT_S",
+    "MAX_POSE_BRIDGE_S",
     "OFFLINE_ORDER",
     "OneEuroPoseFilter",
     "continuous_quaternions",
     "rotations_of_quaternions",
     "smooth_poses",
+    "true_runs",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -81,6 +83,10 @@ DEFAULT_POSE_CUTOFF_HZ = 2.0
 OFFLINE_ORDER = 4
 #: Span at each end of a file whose fitted line pads it before filtering, s.
 EDGE_FIT_S = 0.2
+#: Longest gap in the head pose bridged by a line, s; longer ones keep no pose
+#: (a line across seconds of head motion is a guess: 30 mm at the chin for a
+#: 3 s gap during an 8 degree nod).
+MAX_POSE_BRIDGE_S = 0.25
 
 
 def continuous_quaternions(
@@ -128,16 +134,33 @@ def rotations_of_quaternions(quaternion: FloatArray) -> FloatArray:
     return out
 
 
-def _bridge(values: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Interpolate invalid interior frames linearly; return the values and the covered mask."""
+def _bridge(
+    values: FloatArray, valid: NDArray[np.bool_], max_frames: int
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Interpolate runs of invalid frames between valid ones, up to ``max_frames`` long.
+
+    Returns the values and the covered mask: the valid frames and the
+    bridged ones. A longer gap stays uncovered (its poses are not known:
+    a straight line across seconds of head motion would be a guess).
+    """
     idx = np.flatnonzero(valid)
-    covered = np.zeros(len(values), dtype=bool)
-    covered[idx[0] : idx[-1] + 1] = True
+    covered = valid.copy()
     out = values.copy()
     frames = np.arange(len(values))
-    for c in range(values.shape[1]):
-        out[covered, c] = np.interp(frames[covered], idx, values[idx, c])
+    short = np.flatnonzero((np.diff(idx) > 1) & (np.diff(idx) - 1 <= max_frames))
+    for g in short:
+        a, b = idx[g], idx[g + 1]
+        covered[a + 1 : b] = True
+        w = (frames[a + 1 : b] - a) / (b - a)
+        out[a + 1 : b] = values[a] + w[:, None] * (values[b] - values[a])
     return out, covered
+
+
+def true_runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """``[start, stop)`` of each run of True."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(),
+                    strict=True))
 
 
 def _line_padded(x: FloatArray, fit_n: int, pad_n: int) -> FloatArray:
@@ -159,6 +182,7 @@ def smooth_poses(
     valid: NDArray[np.bool_],
     rate_hz: float,
     cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ,
+    max_bridge_s: float = MAX_POSE_BRIDGE_S,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """Zero-phase low-pass of a pose sequence (quaternion + translation).
 
@@ -175,6 +199,10 @@ def smooth_poses(
     cutoff_hz : float
         Butterworth cutoff, Hz; ``0`` or a cutoff at or above the Nyquist
         rate returns the poses unfiltered (gaps still bridged).
+    max_bridge_s : float
+        Longest run of frames without a pose that is bridged (linearly,
+        before filtering), s. Longer gaps keep no pose, and the stretches on
+        either side are filtered apart.
 
     Returns
     -------
@@ -183,7 +211,7 @@ def smooth_poses(
     translation_mm : ndarray, shape (N, 3)
         Smoothed translation; NaN where there is no pose.
     has_pose : ndarray of bool, shape (N,)
-        Frames with a pose: the valid ones and those bridged between them.
+        Frames with a pose: the valid ones and the short gaps bridged between them.
     """
     n = len(quaternion)
     ok = np.asarray(valid, dtype=bool)
@@ -192,20 +220,21 @@ def smooth_poses(
     if not ok.any():
         return q_out, t_out, ok.copy()
     q = continuous_quaternions(quaternion, ok)
-    both, covered = _bridge(np.concatenate([q, translation_mm], axis=1), ok)
-    seg = both[covered]
+    max_frames = int(round(max_bridge_s * rate_hz))
+    both, covered = _bridge(np.concatenate([q, translation_mm], axis=1), ok, max_frames)
     nyquist = 0.5 * rate_hz
-    if 0.0 < cutoff_hz < nyquist and len(seg) > 3 * (2 * OFFLINE_ORDER + 1):
-        from scipy.signal import butter, sosfiltfilt  # offline only: the service needs numpy
+    for start, stop in true_runs(covered):
+        seg = both[start:stop]
+        if 0.0 < cutoff_hz < nyquist and len(seg) > 3 * (2 * OFFLINE_ORDER + 1):
+            from scipy.signal import butter, sosfiltfilt  # offline only: the service: numpy
 
-        sos = butter(OFFLINE_ORDER, cutoff_hz / nyquist, output="sos")
-        fit_n = max(4, min(len(seg), int(round(EDGE_FIT_S * rate_hz))))
-        pad_n = int(round(2.0 * rate_hz))
-        padded = _line_padded(seg, fit_n, pad_n)
-        seg = sosfiltfilt(sos, padded, axis=0, padtype=None)[pad_n : pad_n + len(seg)]
-    qs = seg[:, :4] / np.linalg.norm(seg[:, :4], axis=1, keepdims=True)
-    q_out[covered] = qs
-    t_out[covered] = seg[:, 4:]
+            sos = butter(OFFLINE_ORDER, cutoff_hz / nyquist, output="sos")
+            fit_n = max(4, min(len(seg), int(round(EDGE_FIT_S * rate_hz))))
+            pad_n = int(round(2.0 * rate_hz))
+            padded = _line_padded(seg, fit_n, pad_n)
+            seg = sosfiltfilt(sos, padded, axis=0, padtype=None)[pad_n : pad_n + len(seg)]
+        q_out[start:stop] = seg[:, :4] / np.linalg.norm(seg[:, :4], axis=1, keepdims=True)
+        t_out[start:stop] = seg[:, 4:]
     return q_out, t_out, covered
 
 

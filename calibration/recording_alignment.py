@@ -49,9 +49,11 @@ from facestream.calibration.kabsch import RigidFits, solve_rigid
 from facestream.calibration.layout import Layout
 from facestream.calibration.pose_filter import (
     DEFAULT_POSE_CUTOFF_HZ,
+    MAX_POSE_BRIDGE_S,
     OFFLINE_ORDER,
     rotations_of_quaternions,
     smooth_poses,
+    true_runs,
 )
 from numpy.typing import NDArray
 
@@ -285,6 +287,13 @@ def align_head(
         warnings.append(
             f"{where}head markers are not rigid: median rigid-fit RMS {rms:.2f} mm > "
             f"{KABSCH_RMS_WARN_MM:g} mm (drift of their distances, mm: {figures or 'n/a'})"
+        )
+    lost = true_runs(~has_pose)
+    if lost:
+        spans = ", ".join(f"{a}-{b - 1}" for a, b in lost[:4]) + (" ..." if len(lost) > 4 else "")
+        warnings.append(
+            f"{where}{int(np.count_nonzero(~has_pose))} frames have no head pose (fewer than 3 "
+            f"head markers for more than {MAX_POSE_BRIDGE_S:g} s, frames {spans}): left out"
         )
     if down:
         warnings.append(
