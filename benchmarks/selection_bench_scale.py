@@ -72,7 +72,7 @@ def _one_size(m: int, w: int) -> str:
 
     a = _face_like(m)
     b = a.copy()  # a second buffer: A.T @ B cannot use syrk
-    rep = 3 if m <= 100_000 else 1
+    rep = 3 if m <= 100_000 else 2  # best of 2 at least: a shared machine's spikes
     t_scipy, piv = _best(lambda: sla.qr(a, mode="r", pivoting=True)[1], rep)
     t_proj, sel = _best(lambda: select("cpqr", triangular_factor(a), N_MARKERS).indices, rep)
     same = tuple(int(i) for i in piv) == tuple(sel)
