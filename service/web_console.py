@@ -28,7 +28,9 @@ The server. aiohttp serves ``GET /`` (the page, package data under
 (three.js from npm, installed by ``setup.sh`` under
 ``service/web/node_modules``) and ``GET /ws`` (the WebSocket). With a token,
 ``/ws`` needs ``?token=...`` and answers 403 otherwise; the page itself holds
-no data. The console is read-only: what a browser sends is read and ignored.
+no data. A WebSocket whose ``Origin`` is another site (any page the operator
+has open could try) gets 403 too. The console is read-only: what a browser
+sends is read and ignored.
 """
 
 from __future__ import annotations
@@ -301,6 +303,13 @@ class WebConsoleSink:
         return web.FileResponse(_THREE, headers={"Content-Type": "text/javascript"})
 
     async def _websocket(self, request: web.Request) -> web.StreamResponse:
+        # Browsers let any page open a WebSocket to 127.0.0.1: only the
+        # console's own page (its Origin is this server) may read the stream.
+        # Scripts send no Origin and are let in (the token still applies).
+        origin = request.headers.get("Origin")
+        if origin is not None and origin != f"{request.scheme}://{request.host}":
+            self.refused += 1
+            raise web.HTTPForbidden(text=f"the console's stream is not served to {origin}")
         if self.token is not None:
             given = request.query.get("token", "")
             if not hmac.compare_digest(given.encode(), self.token.encode()):
@@ -488,5 +497,5 @@ class WebConsoleSink:
         dropped = self._dropped_closed + sum(c.dropped for c in self.clients)
         note = f"{len(self.clients)} browser(s)"
         if self.refused:
-            note += f", {self.refused} refused (token)"
+            note += f", {self.refused} refused (token or origin)"
         return SinkStatus(self.name, sent, dropped, self.errors, note)

@@ -428,3 +428,18 @@ async def test_a_wrong_or_missing_token_is_refused_with_403(model, web_console) 
     async with c.ws("?token=s3cret") as ws:
         assert isinstance(decode_console_message(await ws.receive_bytes()), ConsoleInfo)
     assert c.sink.refused == 2
+
+
+@pytest.mark.asyncio
+async def test_another_sites_page_gets_no_stream(model, web_console) -> None:
+    # Any page the operator has open may try ws://127.0.0.1:PORT/ws: only the
+    # console's own page (and scripts, which send no Origin) are served.
+    c = await web_console(model)
+    with pytest.raises(aiohttp.WSServerHandshakeError) as info:
+        await c.ws(origin="https://evil.example")
+    assert info.value.status == 403
+    async with c.ws(origin=c.base) as ws:
+        assert isinstance(decode_console_message(await ws.receive_bytes()), ConsoleInfo)
+    async with c.ws() as ws:
+        assert isinstance(decode_console_message(await ws.receive_bytes()), ConsoleInfo)
+    assert c.sink.refused == 1
