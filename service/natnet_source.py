@@ -147,7 +147,12 @@ class _Endpoint(asyncio.DatagramProtocol):
         self.source = source
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.source.on_datagram(data, time.perf_counter_ns())
+        source = self.source
+        allowed = source.server_ips
+        if allowed is not None and addr[0] not in allowed:
+            source.on_foreign_datagram(addr)
+            return
+        source.on_datagram(data, time.perf_counter_ns())
 
 
 class NatNetSource:
@@ -187,6 +192,10 @@ class NatNetSource:
         self.frames_held_back = 0
         self._frames_waiting_models = 0  # frames since the last model-definition request
         self.corrupt = 0
+        # The Motive host's addresses (set by run()); datagrams from others on
+        # the port or the multicast group (another Motive in the lab) are not read.
+        self.server_ips: frozenset[str] | None = None
+        self.foreign_datagrams = 0
         self.connects = 0
         self.relabels = 0
         self._last_rx = 0.0
@@ -201,9 +210,22 @@ class NatNetSource:
             self._command.sendto(encode_message(message_id, payload),
                                  (self.options.server, self.options.command_port))
 
+    def on_foreign_datagram(self, addr: Any) -> None:
+        """A datagram from a host that is not the Motive server: counted, said now and then."""
+        self.foreign_datagrams += 1
+        if self.foreign_datagrams == 1 or self.foreign_datagrams % 1000 == 0:
+            self._state(f"datagram from {addr[0]}:{addr[1]} ignored, not from Motive at "
+                        f"{self.options.server} ({self.foreign_datagrams} so far)")
+
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         opts = self.options
+        try:
+            found = await loop.getaddrinfo(opts.server, None, family=socket.AF_INET)
+            self.server_ips = frozenset(str(info[4][0]) for info in found)
+        except OSError as exc:
+            raise ServeError(f"{self.name}: cannot resolve {opts.server} "
+                             f"({exc.strerror or exc})") from None
         try:
             self._command, _ = await loop.create_datagram_endpoint(
                 lambda: _Endpoint(self), local_addr=(opts.local, 0)

@@ -112,3 +112,21 @@ def test_a_lost_model_definition_answer_is_asked_for_again(model) -> None:
     for number in range(3, 3 + 120 * 5):  # 5 s of frames; every answer lost
         src.on_datagram(_frame(number, rest), 0)
     assert command.sent.count(NAT_REQUEST_MODELDEF) >= 10  # twice a second, not once
+
+
+def test_datagrams_from_another_host_are_not_read(model) -> None:
+    from facestream.service.natnet_source import _Endpoint
+
+    src, handler = _source(model.layout)
+    src.server_ips = frozenset({"127.0.0.1"})  # what run() resolves the server to
+    endpoint = _Endpoint(src)
+    rest = np.asarray(model.layout.rest_positions_mm)
+    endpoint.datagram_received(_frame(100, rest), ("127.0.0.1", 1511))
+    # A second Motive on the same multicast group: its take and its server info.
+    endpoint.datagram_received(_frame(5000, rest + 300.0), ("127.0.0.2", 1511))
+    info = encode_server_info("Motive", (2, 3, 0, 0), (3, 0, 0, 0))
+    endpoint.datagram_received(encode_message(NAT_SERVERINFO, info), ("127.0.0.2", 1511))
+    assert len(handler.runs) == 1
+    assert src.version == VERSION or src.version[:2] == (4, 1)
+    assert src.foreign_datagrams == 2
+    assert [s for s in handler.states if "ignored, not from Motive" in s]
