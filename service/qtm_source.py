@@ -217,6 +217,8 @@ class QtmSource:
         self.mapping: LabelMapping | None = None
         self.frames_held_back = 0
         self.corrupt = 0
+        self.server_ips: frozenset[str] | None = None  # QTM's addresses, resolved by run()
+        self.foreign_datagrams = 0
         self.connects = 0
         self.relabels = 0
         self._stale = True
@@ -234,6 +236,9 @@ class QtmSource:
 
     async def run(self) -> None:
         delay = self.reconnect_min_s
+        with contextlib.suppress(OSError):  # unresolvable: the connect says so, and retries
+            found = await asyncio.get_running_loop().getaddrinfo(self.options.host, None)
+            self.server_ips = frozenset(str(info[4][0]) for info in found)
         while True:
             try:
                 streamed = await self._session()
@@ -347,6 +352,13 @@ class QtmSource:
 
     def on_datagram(self, data: bytes, sender: tuple[str, int]) -> None:
         """A UDP datagram: QTM's frame goes the TCP packets' way, anything else is counted."""
+        allowed = self.server_ips
+        if allowed is not None and sender[0] not in allowed:
+            self.foreign_datagrams += 1  # another host on the port: never mixed in
+            if self.foreign_datagrams == 1 or self.foreign_datagrams % 1000 == 0:
+                self._state(f"UDP datagram from {sender[0]}:{sender[1]} ignored, not from QTM at "
+                            f"{self.options.host} ({self.foreign_datagrams} so far)")
+            return
         try:
             packet = packet_of_datagram(data)
         except (ValueError, struct.error) as exc:

@@ -204,3 +204,20 @@ async def test_a_refused_udp_stream_is_said_and_retried(model, monkeypatch):
     ended = [s for s in states if "session ended" in s]
     assert ended and "QRTCommandException: b'Parse error'" in ended[0]
     assert not any("streaming" in s for s in states)
+
+
+def test_datagrams_from_another_host_are_not_read(model):
+    states: list[str] = []
+
+    class Handler:
+        def on_runs(self, source, runs, receive_ns):
+            raise AssertionError("another host's datagram went through")
+
+        def on_source_state(self, source, state):
+            states.append(state)
+
+    source = QtmSource("qtm://127.0.0.1?udp=0", Handler(), model.layout, needed={})
+    source.server_ips = frozenset({"127.0.0.1"})  # what run() resolves the host to
+    source.on_datagram(b"anything", ("127.0.0.2", 4242))
+    assert source.foreign_datagrams == 1 and source.corrupt == 0
+    assert "ignored, not from QTM at 127.0.0.1" in states[0]
