@@ -70,6 +70,7 @@ __all__ = [
     "fit_rigid",
     "fit_rigid_frames",
     "quaternions_from_rotations",
+    "rotations_of_quaternions",
     "solve_rigid",
 ]
 
@@ -295,6 +296,26 @@ def quaternions_from_rotations(rotation: ArrayLike) -> FloatArray:
 
 # --------------------------------------------------------------------------
 # the boundary: validated single-frame and many-frame fits
+
+
+def rotations_of_quaternions(quaternion: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4) ``(w, x, y, z)``.
+
+    The inverse of :func:`quaternions_from_rotations` (either sign of q).
+    """
+    q = np.asarray(quaternion, dtype=np.float64)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((len(q), 3, 3))
+    out[:, 0, 0] = w * w + x * x - y * y - z * z
+    out[:, 0, 1] = 2 * (x * y - w * z)
+    out[:, 0, 2] = 2 * (x * z + w * y)
+    out[:, 1, 0] = 2 * (x * y + w * z)
+    out[:, 1, 1] = w * w - x * x + y * y - z * z
+    out[:, 1, 2] = 2 * (y * z - w * x)
+    out[:, 2, 0] = 2 * (x * z - w * y)
+    out[:, 2, 1] = 2 * (y * z + w * x)
+    out[:, 2, 2] = w * w - x * x - y * y + z * z
+    return out
 
 
 @dataclass(frozen=True, eq=False)

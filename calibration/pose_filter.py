@@ -70,7 +70,6 @@ __all__ = [
     "OFFLINE_ORDER",
     "OneEuroPoseFilter",
     "continuous_quaternions",
-    "rotations_of_quaternions",
     "smooth_poses",
     "true_runs",
 ]
@@ -115,23 +114,6 @@ def continuous_quaternions(
     sign = np.concatenate([[1.0], np.cumprod(np.where(dots < 0.0, -1.0, 1.0))])
     q[idx] *= sign[:, None]
     return q
-
-
-def rotations_of_quaternions(quaternion: FloatArray) -> FloatArray:
-    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4) ``(w, x, y, z)``."""
-    q = np.asarray(quaternion, dtype=np.float64)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    out = np.empty((len(q), 3, 3))
-    out[:, 0, 0] = w * w + x * x - y * y - z * z
-    out[:, 0, 1] = 2 * (x * y - w * z)
-    out[:, 0, 2] = 2 * (x * z + w * y)
-    out[:, 1, 0] = 2 * (x * y + w * z)
-    out[:, 1, 1] = w * w - x * x + y * y - z * z
-    out[:, 1, 2] = 2 * (y * z - w * x)
-    out[:, 2, 0] = 2 * (x * z - w * y)
-    out[:, 2, 1] = 2 * (y * z + w * x)
-    out[:, 2, 2] = w * w - x * x - y * y + z * z
-    return out
 
 
 def _bridge(

@@ -45,13 +45,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from facestream.calibration.kabsch import RigidFits, solve_rigid
+from facestream.calibration.kabsch import RigidFits, rotations_of_quaternions, solve_rigid
 from facestream.calibration.layout import Layout
 from facestream.calibration.pose_filter import (
     DEFAULT_POSE_CUTOFF_HZ,
     MAX_POSE_BRIDGE_S,
     OFFLINE_ORDER,
-    rotations_of_quaternions,
     smooth_poses,
     true_runs,
 )

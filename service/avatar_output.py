@@ -45,6 +45,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from facestream.calibration.kabsch import rotations_of_quaternions
 from facestream.calibration.model_file import RegionModelFile
 from facestream.calibration.rig import ARKIT_NAMES, Rig, RigFileError
 from facestream.protocol.clock import CaptureClock
@@ -180,14 +181,8 @@ class HeadReference:
         # Left multiplication by the conjugate (w, -x, -y, -z), a linear map of q.
         conj_left = np.array([[w, x, y, z], [-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
         self._left = conj_left.T
-        # R(q_ref), the usual unit-quaternion formula; rows v @ R = (R^T v)^T.
-        self._rotation = np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
+        # R(q_ref), the project's one quaternion rule; rows v @ R = (R^T v)^T.
+        self._rotation = rotations_of_quaternions(np.asarray(pose[None, 3:], dtype=np.float64))[0]
         self._origin_mm = np.array(pose[:3])
 
 

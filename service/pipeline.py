@@ -32,9 +32,9 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
-from facestream.calibration.kabsch import solve_rigid
+from facestream.calibration.kabsch import rotations_of_quaternions, solve_rigid
 from facestream.calibration.model_file import RegionModelFile
-from facestream.calibration.pose_filter import OneEuroPoseFilter, rotations_of_quaternions
+from facestream.calibration.pose_filter import OneEuroPoseFilter
 from facestream.protocol.frames import MarkerFrame
 from facestream.service.occlusion import OcclusionFill
 from facestream.service.results import (

@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from facestream.calibration.kabsch import rotations_of_quaternions
 from facestream.calibration.pose_filter import (
     DEFAULT_POSE_CUTOFF_HZ,
     OneEuroPoseFilter,
     continuous_quaternions,
-    rotations_of_quaternions,
     smooth_poses,
 )
 
