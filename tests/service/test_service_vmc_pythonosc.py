@@ -94,7 +94,7 @@ def test_readme_vmc_command_into_a_python_osc_server(tmp_path) -> None:
     assert frames[-1] == []  # nothing after the last Apply
     frames = frames[:-1]
     # Loopback UDP at 2x (python-osc reads a frame in about 2.5 ms): every frame arrives.
-    assert len(frames) == n_records == 1162
+    assert len(frames) == n_records == 1055
     values = np.empty((len(frames), 52))
     times = []
     for i, msgs in enumerate(frames):
