@@ -18,23 +18,23 @@ def test_udp_url_options():
     opts = parse_qtm_url("qtm://127.0.0.1?udp=0")
     assert (opts.udp_port, opts.udp_address, opts.udp_frames(40123)) == (
         0, "", "allframes udp:40123")
-    opts = parse_qtm_url("qtm://10.0.0.9:22223?frequency=60&udp=10.0.0.2:5000")
+    opts = parse_qtm_url("qtm://192.0.2.9:22223?frequency=60&udp=192.0.2.2:5000")
     assert (opts.udp_port, opts.udp_address, opts.udp_frames(5000)) == (
-        5000, "10.0.0.2", "frequency:60 udp:10.0.0.2:5000")
+        5000, "192.0.2.2", "frequency:60 udp:192.0.2.2:5000")
     assert parse_qtm_url("qtm://127.0.0.1").udp_port is None  # TCP unless asked
     for bad, words in [
         ("qtm://127.0.0.1?udp=70000", "port must be 0..65535"),
         ("qtm://127.0.0.1?udp=", "port must be 0..65535"),
         ("qtm://127.0.0.1?udp=here:5000", "'here' is not an IP address"),
         # A QTM elsewhere sends to this machine's address, never to its 127.0.0.1.
-        ("qtm://10.0.0.9?udp=5000", "give udp=ADDR:PORT"),
+        ("qtm://192.0.2.9?udp=5000", "give udp=ADDR:PORT"),
     ]:
         with pytest.raises(ConfigError, match=words):
             parse_qtm_url(bad)
 
 
 def test_a_non_loopback_udp_address_needs_allow_remote(model):
-    args = ("qtm://10.0.0.9?udp=10.0.0.2:5000", None, model.layout)
+    args = ("qtm://192.0.2.9?udp=192.0.2.2:5000", None, model.layout)
     with pytest.raises(ConfigError, match="--allow-remote"):
         QtmSource(*args, needed={})
     assert QtmSource(*args, needed={}, allow_remote=True).options.udp_port == 5000
