@@ -32,6 +32,9 @@ from facestream.service.status import LatencyRecorder
 
 __all__ = ["MAX_RECORD_GAP_S", "ReplaySchedule", "ReplaySource", "schedule_records"]
 
+#: Time left between the end of the warm-up run and the deadline.
+_WARM_MARGIN_S = 0.0002
+
 #: The longest gap between consecutive records that a replay waits for (record time).
 MAX_RECORD_GAP_S = 3600.0
 
@@ -218,6 +221,7 @@ class ReplaySource:
             errors = self.timing_error
             # Warm the caches just before each deadline (see Ingest.warm).
             warm = self.handler.warm
+            warm_s = 0.0005  # a running mean of how long warm() takes
             count = 0
             for lap in range(self.repeat):
                 lap_us = lap * (span_us + period_us)
@@ -226,7 +230,14 @@ class ReplaySource:
                     wait = target - clock()
                     if wait > spin_s:
                         await sleep(wait - spin_s)
+                        # Warm so that it ends just before the deadline: the
+                        # caches it fills go cold again within a millisecond.
+                        warm_at = target - warm_s - _WARM_MARGIN_S
+                        while clock() < warm_at:
+                            await sleep(0)
+                        started = clock()
                         warm()
+                        warm_s += (clock() - started - warm_s) * 0.1
                     while clock() < target:
                         await sleep(0)
                     now = clock()

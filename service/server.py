@@ -52,6 +52,7 @@ from facestream.service.blas import limit_blas_threads
 from facestream.service.capture_gate import CaptureGate
 from facestream.service.config import ServeConfig, ServeError, parse_host_port, parse_web_address
 from facestream.service.console import OperatorConsole
+from facestream.service.gc_freeze import frozen_heap
 from facestream.service.ingest import Ingest
 from facestream.service.logfile import LogFileError, read_replay
 from facestream.service.lsl_output import LslSink
@@ -186,15 +187,19 @@ class StreamServer:
         )
         # Experiment annotations (--lsl-markers, OSC /face/in/event): one hub for both.
         self.annotations = AnnotationHub(
-            self.stats, self.ingest.receive_time_us, targets=self.osc_targets,
-            prefix=config.osc_prefix, say=self.say,
+            self.stats,
+            self.ingest.receive_time_us,
+            targets=self.osc_targets,
+            prefix=config.osc_prefix,
+            say=self.say,
         )
         self.capture_gate = CaptureGate.from_config(
             config, (self.ingest, self.annotations), self.say
         )
         self.lsl_markers = (
             LslMarkerSource(config.lsl_markers, self.annotations, say=self.say)
-            if config.lsl_markers else None
+            if config.lsl_markers
+            else None
         )
         # The stream's rate from its device times, against the model's (said once).
         self.rate_monitor = StreamRateMonitor(model.rate_hz, say=self.say, announced_hz=lsl_hz)
@@ -206,8 +211,14 @@ class StreamServer:
         if config.web is not None:
             web_host, web_port = parse_web_address(config.web)
             self.web = WebConsoleSink(
-                web_host, web_port, model=model, pipeline=self.pipeline, stats=self.stats,
-                latency=self.latency, token=config.web_token, recording=config.record,
+                web_host,
+                web_port,
+                model=model,
+                pipeline=self.pipeline,
+                stats=self.stats,
+                latency=self.latency,
+                token=config.web_token,
+                recording=config.record,
                 sink_statuses=lambda: self.snapshot_at(math.nan, math.nan).sinks,
                 sources=config.source,
             )
@@ -273,9 +284,12 @@ class StreamServer:
             model = self.model
             qtm = functools.partial(QtmSource, allow_remote=cfg.allow_remote)  # udp=ADDR:PORT
             return (qtm if spec.kind == "qtm" else NatNetSource)(  # type: ignore[return-value]
-                spec.text, self.ingest, model.layout,
+                spec.text,
+                self.ingest,
+                model.layout,
                 needed={"selected": model.selected_ids, "head": model.head_marker_ids},
-                reconnect_min_s=cfg.reconnect_min_s, reconnect_max_s=cfg.reconnect_max_s,
+                reconnect_min_s=cfg.reconnect_min_s,
+                reconnect_max_s=cfg.reconnect_max_s,
                 on_capture=self.capture_gate.on_capture if self.capture_gate else None,
             )
         if cfg.speed is not None:
@@ -294,16 +308,15 @@ class StreamServer:
             handler = ReplayAnnotationTap(
                 self.ingest, self.annotations, [t for t, _p in replay.records], replay.annotations
             )
-        return ReplaySource(
-            spec, handler, replay.records, kind=replay.kind, repeat=cfg.loop_replay
-        )
+        return ReplaySource(spec, handler, replay.records, kind=replay.kind, repeat=cfg.loop_replay)
 
     def _annotation_sources(self) -> bool:
         return (
             self.lsl_markers is not None
             or any(s.kind == "osc" for s in self.specs)
-            or any(isinstance(getattr(s, "handler", None), ReplayAnnotationTap)
-                   for s in self.sources)
+            or any(
+                isinstance(getattr(s, "handler", None), ReplayAnnotationTap) for s in self.sources
+            )
         )
 
     def _recorded_kind(self) -> str:
@@ -469,22 +482,24 @@ class StreamServer:
                 + f"; OSC to {', '.join(self.config.osc) or 'nobody'}"
             )
             try:
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(self._stopper())
-                    for source in self.sources:
-                        tg.create_task(self._run_source(source))
-                    for t in self.osc_targets:
-                        tg.create_task(t.run())
-                    if self.avatar is not None:
-                        tg.create_task(self.avatar.run())
-                    if self.recorder is not None:
-                        tg.create_task(self.recorder.run())
-                    if self.lsl is not None:
-                        tg.create_task(self.lsl.run())
-                    if self.lsl_markers is not None:
-                        tg.create_task(self.lsl_markers.run())
-                    tg.create_task(self._status_printer())
-                    self.running.set()
+                # No full collection of the start-up heap mid-stream (service.gc_freeze).
+                with frozen_heap():
+                    async with asyncio.TaskGroup() as tg:
+                        tg.create_task(self._stopper())
+                        for source in self.sources:
+                            tg.create_task(self._run_source(source))
+                        for t in self.osc_targets:
+                            tg.create_task(t.run())
+                        if self.avatar is not None:
+                            tg.create_task(self.avatar.run())
+                        if self.recorder is not None:
+                            tg.create_task(self.recorder.run())
+                        if self.lsl is not None:
+                            tg.create_task(self.lsl.run())
+                        if self.lsl_markers is not None:
+                            tg.create_task(self.lsl_markers.run())
+                        tg.create_task(self._status_printer())
+                        self.running.set()
             except* _StopServer:
                 pass
         except* ServeError as eg:
