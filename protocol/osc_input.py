@@ -54,13 +54,23 @@ def _tag_problem(tags: str) -> str | None:
     """Why ``tags`` are not ``,i(ifff)*`` or ``,h(ifff)*``, in the sender's terms; None if they are.
 
     The common mistakes of bridges get their own words: doubles (``d``, which
-    some OSC libraries send for Python floats), floats where an int32 belongs
-    (Pd and Max send every number as a 32-bit float), an int64 (``h``) where
-    none is accepted.
+    some OSC libraries send for Python floats), named by the argument they
+    stand for (the frame number, a marker id or the coordinates); floats where
+    an int32 belongs (Pd and Max send every number as a 32-bit float); an int64
+    (``h``) where none is accepted.
     """
     body = tags[2:]
     if tags[:2] in (",i", ",h") and len(body) % 4 == 0 and body == "ifff" * (len(body) // 4):
         return None
+    # A double is named by the argument it stands for: the first is the frame
+    # number, then each marker's id comes before its three coordinates.
+    if tags[1:2] == "d":
+        return (
+            "the frame number is a double ('d'): send it as int32 ('i'), or as int64 ('h') "
+            "when it is 2**31 or more"
+        )
+    if any(body[j] == "d" for j in range(0, len(body), 4)):
+        return "the marker ids are doubles ('d'): send each id as int32 ('i')"
     if "d" in tags:
         return "doubles ('d') are not accepted: send the coordinates as float32 ('f')"
     if tags[1:2] == "f":

@@ -143,6 +143,16 @@ def test_an_int64_frame_number_that_fits_u32_is_accepted(number: int) -> None:
             r"doubles \('d'\) are not accepted: send the coordinates as float32 \('f'\)",
         ),
         (
+            _message(",diffdifff", ("d", 7.0), *_markers()),
+            CorruptReason.TYPE,
+            r"the frame number is a double \('d'\): send it as int32 \('i'\)",
+        ),
+        (
+            _message(",idfffdfff", ("i", 7), *_markers(id_fmt="d")),
+            CorruptReason.TYPE,
+            r"the marker ids are doubles \('d'\): send each id as int32 \('i'\)",
+        ),
+        (
             _message(",iffffffff", ("i", 7), *_markers(id_fmt="f")),
             CorruptReason.TYPE,
             r"the marker ids are floats \('f', as Pd and Max send numbers\): send each id as int32",
@@ -174,7 +184,17 @@ def test_an_int64_frame_number_that_fits_u32_is_accepted(number: int) -> None:
             r"marker ids must be int32 \('i'\), not int64 \('h'\)",
         ),
     ],
-    ids=["h-above-u32", "h-negative", "doubles", "float-ids", "float-frame", "address", "h-ids"],
+    ids=[
+        "h-above-u32",
+        "h-negative",
+        "doubles",
+        "double-frame",
+        "double-ids",
+        "float-ids",
+        "float-frame",
+        "address",
+        "h-ids",
+    ],
 )
 def test_each_wrong_type_gets_its_own_reason(
     datagram: bytes, reason: CorruptReason, match: str
@@ -182,3 +202,16 @@ def test_each_wrong_type_gets_its_own_reason(
     with pytest.raises(RemoteProtocolError, match=match) as info:
         decode_osc_input(datagram, receive_time_us=0)
     assert info.value.reason is reason
+
+
+def test_the_double_frame_number_vector_names_the_frame_number() -> None:
+    vec = OSCS["input-double-frame-number"]
+    datagram = bytes.fromhex(vec["datagram"])
+    # The vector is what python-osc sends for a float frame number and one marker.
+    msg = OscMessage(datagram)
+    assert msg.address == "/face/in/markers"
+    assert msg.params == [7.0, 36, 0.5, -56.25, 103.125]
+    with pytest.raises(RemoteProtocolError) as info:
+        decode_osc_input(datagram, receive_time_us=0)
+    assert str(info.value) == vec["error"]
+    assert info.value.reason is CorruptReason[vec["reason"]]
