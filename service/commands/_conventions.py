@@ -15,6 +15,11 @@ Help text
     reStructuredText for the API reference; :func:`plain_text` strips the
     markup so that ``--help`` shows plain text.
 
+Overwriting
+    A command never replaces an output that exists unless ``--force`` is
+    given: :func:`refuse_overwrite` is the one check and the one message,
+    ``PATH already exists (use --force to overwrite)``, exit code 1.
+
 Progress
     :func:`progress_bar` draws a tqdm bar only on an interactive stderr; a
     log file or a pipe gets none of its carriage-return updates.
@@ -26,7 +31,8 @@ import argparse
 import math
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Protocol
 
 from facestream.calibration.c3d_io import RecordingError
@@ -52,6 +58,7 @@ __all__ = [
     "float_above",
     "plain_text",
     "progress_bar",
+    "refuse_overwrite",
 ]
 
 EXIT_OK = 0
@@ -83,6 +90,42 @@ def error_line(command: str, exc: BaseException) -> str:
     """``facestream COMMAND: error: MESSAGE`` on one line."""
     message = " ".join(str(exc).split()) or type(exc).__name__
     return f"facestream {command}: error: {message}"
+
+
+def refuse_overwrite(
+    outputs: Iterable[str | Path | None],
+    *,
+    force: bool,
+    error: type[CommandError] = CommandError,
+) -> None:
+    """Refuse outputs that already exist, unless ``force`` (the ``--force`` of every command).
+
+    Parameters
+    ----------
+    outputs : iterable of str, Path or None
+        The files the command is about to write (``None``: an optional
+        output not asked for).
+    force : bool
+        ``--force``: existing outputs are overwritten.
+    error : type, optional
+        The command's own :class:`CommandError` subclass.
+
+    Raises
+    ------
+    CommandError
+        ``PATH already exists (use --force to overwrite)``, naming the first
+        three that exist, when any does and ``force`` is false.
+    """
+    if force:
+        return
+    taken = [Path(p) for p in outputs if p is not None and str(p) and Path(p).exists()]
+    if not taken:
+        return
+    shown = ", ".join(str(t) for t in taken[:3])
+    if len(taken) > 3:
+        shown += f" and {len(taken) - 3} more"
+    verb = "exists" if len(taken) == 1 else "exist"
+    raise error(f"{shown} already {verb} (use --force to overwrite)")
 
 
 # ``code``, :func:`name`, :class:`~pkg.mod.Name` (shown as Name), *emphasis*, **strong**.

@@ -27,8 +27,11 @@ pipeline on the model's head markers instead.
 
 Output: ``--out NAME.mp4`` is a video; a path without a suffix,
 or one ending in ``/``, is a folder of PNG frames; any other suffix is
-refused. Side by side, each panel is labelled ("model: k selected markers",
-"ground truth: all n"), drawn into the frame with Pillow.
+refused. An existing video, or a folder that holds an earlier render's
+frames, is refused unless ``--force`` is given (the earlier frames are then
+removed first, so none is left beyond the new last one). Side by side, each
+panel is labelled ("model: k selected markers", "ground truth: all n"), drawn
+into the frame with Pillow.
 
 Frames are decimated from the data rate to ``--fps`` (default 30). A model
 without a stored mesh gets the default surface built on the fly.
@@ -58,6 +61,7 @@ from facestream.service.commands._conventions import (
     int_in_range,
     plain_text,
     progress_bar,
+    refuse_overwrite,
 )
 from facestream.service.commands._loader_options import (
     MODEL_RATE_HZ,
@@ -103,6 +107,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", required=True,
                    help="anim.mp4, or a folder (no suffix, or a trailing /) "
                         "for PNG frames")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite an existing video, or replace the frames of an earlier "
+                        "render in the folder")
     p.add_argument("--side-by-side", action="store_true",
                    help="put the ground truth (all recorded markers) to the right")
     p.add_argument("--heatmap", action="store_true",
@@ -151,6 +158,14 @@ def check_out_path(text: str) -> str:
     )
 
 
+def _earlier_frames(text: str) -> list[Path]:
+    """The PNG frames an earlier render left in the ``--out`` folder (none for a video)."""
+    folder = Path(text)
+    if check_out_path(text) != "frames" or not folder.is_dir():
+        return []
+    return sorted(folder.glob("frame_*.png"))
+
+
 def label_panel(image: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
     """Draw ``text`` in the top-left corner of an RGB(A) frame (Pillow, not GL).
 
@@ -192,7 +207,11 @@ def run(args: argparse.Namespace) -> int:
     from facestream.renderer.region_view import model_mesh
     from facestream.renderer.video import open_writer
 
-    check_out_path(args.out)
+    kind = check_out_path(args.out)
+    earlier = _earlier_frames(args.out)
+    refuse_overwrite(
+        [args.out] if kind == "video" else earlier, force=args.force, error=RenderCommandError
+    )
     model = load_model(args.model)
     selected = np.asarray(model.layout.indices_of_ids(list(model.selected_ids)), dtype=np.intp)
     mesh = model_mesh(model)
@@ -203,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
     if n_frames == 0:
         raise RenderCommandError(f"{args.input}: no frames to render")
 
+    # Removed only now that the input is known good: a failed render keeps the earlier one.
+    for path in earlier:
+        path.unlink()
     size = (args.size, args.size)
     ctx = create_context()
     try:
