@@ -39,7 +39,8 @@ _WIRE_FLAGS = 0x7FFFFFFF
 
 The frame state (:mod:`facestream.protocol.frame_flags`: filled, held, head
 pose valid or lost, the unobserved count) is composed by the caller with
-:func:`facestream.protocol.frame_flags.wire_flags`; every encoder masks with
+:func:`facestream.protocol.frame_flags.wire_flags` (the service does it once
+per batch, for OSC, LSL and the web console alike); every encoder masks with
 this, so it is the one place that decides what goes on the wire.
 """
 _RECORDS_MIN_FRAMES = 8

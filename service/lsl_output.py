@@ -53,7 +53,6 @@ import numpy as np
 from facestream.protocol.clock import DriftClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FEATURE_NAMES, FeatureExtractor
-from facestream.protocol.frame_flags import wire_flags
 from facestream.service.queues import DropOldestQueue
 from facestream.service.results import BatchResult
 from facestream.service.status import SinkStatus
@@ -300,7 +299,7 @@ class LslSink:
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
         n = batch.count
         times = self.lsl_times_s(batch, receive_ns)
-        flags = wire_flags(batch.flags[:n], batch.n_missing[:n])
+        flags = batch.wire_flags()
         samples = np.empty((n, self.n_channels), dtype=np.float32)
         samples[:, :-1] = batch.positions_mm[:n].reshape(n, -1)
         samples[:, -1] = flags

@@ -27,7 +27,6 @@ from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import CaptureClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FeatureExtractor
-from facestream.protocol.frame_flags import wire_flag, wire_flags
 from facestream.protocol.osc import OscFrameEncoder, OscOutputLayout
 from facestream.service.config import ServeError
 from facestream.service.queues import DropOldestQueue
@@ -126,7 +125,7 @@ class ModelOscEncoder:
             batch.frame_numbers[:n],
             positions,
             timetags_s=self.clock.capture_times_s(batch.device_times_us[:n], self._wall_clock_s()),
-            flags=wire_flags(flags, batch.n_missing[:n]),
+            flags=batch.wire_flags(),
             features_mm=None if self.features is None else self.features.compute_many(positions),
             head_poses=batch.head_pose[:n] if self.send_head else None,
             head_valid=(flags & FLAG_HEAD_POSE) != 0 if self.send_head else None,
@@ -140,10 +139,8 @@ class ModelOscEncoder:
         return self.encoder.encode(
             int(batch.frame_numbers[0]),
             positions,
-            timetag=self.clock.capture_time_s(
-                int(batch.device_times_us[0]), self._wall_clock_s()
-            ),
-            flags=wire_flag(flags, int(batch.n_missing[0])),
+            timetag=self.clock.capture_time_s(int(batch.device_times_us[0]), self._wall_clock_s()),
+            flags=int(batch.wire_flags()[0]),
             features_mm=None if self.features is None else self.features.compute(positions),
             head_pose=batch.head_pose[0] if self.send_head and flags & FLAG_HEAD_POSE else None,
             regions_mm=batch.disp_selected_mm[0] if self.send_regions else None,

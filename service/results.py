@@ -8,6 +8,9 @@ that delivered each frame.
 The flags are per frame, the state bits of
 :mod:`facestream.protocol.frame_flags` that every output carries: FILLED,
 HELD, HEAD_POSE (the row of ``head_pose`` is valid) and HEAD_LOST.
+:meth:`BatchResult.wire_flags` composes them with the unobserved count into
+the int that OSC, LSL and the web console send, once per batch, for all of
+them.
 """
 
 from __future__ import annotations
@@ -16,7 +19,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from facestream.protocol.frame_flags import FLAG_FILLED, FLAG_HEAD_LOST, FLAG_HEAD_POSE, FLAG_HELD
+from facestream.protocol.frame_flags import (
+    FLAG_FILLED,
+    FLAG_HEAD_LOST,
+    FLAG_HEAD_POSE,
+    FLAG_HELD,
+    wire_flag,
+    wire_flags,
+)
 from numpy.typing import NDArray
 
 __all__ = [
@@ -81,7 +91,9 @@ class MarkerSetReport:
 class BatchResult:
     """The reconstruction of N consecutive frames (reused buffers, valid until the next batch).
 
-    Sinks that keep data beyond ``offer_batch`` copy it.
+    Sinks that keep data beyond ``offer_batch`` copy it. Whoever fills the
+    buffers sets ``count`` first (the pipeline does, at the start of every
+    ``process_batch``): that is what clears the cached :meth:`wire_flags`.
 
     Attributes
     ----------
@@ -115,7 +127,7 @@ class BatchResult:
     """
 
     __slots__ = (
-        "count",
+        "_count",
         "frame_numbers",
         "device_times_us",
         "flags",
@@ -127,6 +139,8 @@ class BatchResult:
         "unobserved",
         "mesh_t_mm",
         "_mesh_fn",
+        "_wire",
+        "_wire_count",
     )
 
     def __init__(
@@ -136,6 +150,8 @@ class BatchResult:
         k: int,
         mesh_fn: Callable[[FloatArray], FloatArray] | None = None,
     ) -> None:
+        self._wire = np.zeros(capacity, dtype=np.int64)
+        self._wire_count = -1  # frames of _wire that hold this batch's wire flags; -1: none
         self.count = 0
         self.frame_numbers = np.zeros(capacity, dtype=np.int64)
         self.device_times_us = np.zeros(capacity, dtype=np.int64)
@@ -149,6 +165,37 @@ class BatchResult:
         self.unobserved = np.zeros((capacity, k), dtype=bool)
         self.mesh_t_mm: FloatArray | None = None
         self._mesh_fn = mesh_fn
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @count.setter
+    def count(self, n: int) -> None:
+        # A new batch is being written: the wire flags are of the last one.
+        self._count = n
+        self._wire_count = -1
+
+    def wire_flags(self) -> NDArray[np.int64]:
+        """The flags int of each frame as every output sends it, computed once per batch.
+
+        :func:`facestream.protocol.frame_flags.wire_flags` of ``flags`` and
+        ``n_missing``, filled by the first sink that asks and shared by the
+        others (OSC, LSL, the web console) until ``count`` is set again.
+
+        Returns
+        -------
+        ndarray, shape (N,), int64
+            A view of a reused buffer, valid as the batch is.
+        """
+        n = self._count
+        if self._wire_count != n:
+            if n == 1:  # a live frame: Python ints cost less than five ufunc calls
+                self._wire[0] = wire_flag(int(self.flags[0]), int(self.n_missing[0]))
+            else:
+                self._wire[:n] = wire_flags(self.flags[:n], self.n_missing[:n])
+            self._wire_count = n
+        return self._wire[:n]
 
     @property
     def capacity(self) -> int:

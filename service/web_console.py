@@ -59,7 +59,7 @@ from facestream.protocol.console_frames import (
     encode_console_mesh,
 )
 from facestream.protocol.errors import LocalProtocolError
-from facestream.protocol.frame_flags import FLAG_HELD, wire_flags
+from facestream.protocol.frame_flags import FLAG_HELD
 from facestream.protocol.sequence import SequenceEventKind
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import BatchResult
@@ -398,7 +398,7 @@ class WebConsoleSink:
             message = encode_console_frame(
                 int(batch.frame_numbers[i]),
                 int(batch.device_times_us[i]),
-                int(wire_flags((flags,), (n_missing,))[0]),
+                int(batch.wire_flags()[i]),
                 batch.positions_mm[i],
                 self._states(batch, i, flags, n_missing),
                 self._health,
