@@ -27,8 +27,11 @@ TIMEOUT_S = 40
 
 def recorded_numbers(log) -> list[int]:
     replay = read_replay(log)
-    runs = [r for r in decode_datagrams([p for _, p in replay.records])
-            if not isinstance(r, CorruptFrame)]
+    runs = [
+        r
+        for r in decode_datagrams([p for _, p in replay.records])
+        if not isinstance(r, CorruptFrame)
+    ]
     return [int(n) for r in runs for n in r.frame_numbers]
 
 
@@ -46,29 +49,48 @@ def check_log_is_the_capture(log, datagrams, *, at_least: int) -> list[int]:
     return recorded
 
 
-@pytest.mark.asyncio
-async def test_qtm_capture_started_and_stopped_bound_the_recording(model, tmp_path):
-    log = tmp_path / "capture.log"
-    em = QtmEmulator(take_of_model(model, 1200), loop=True, capture_s=(0.5, 1.0))
+async def record_one_capture(model, em, scheme: str, log, lines: tuple[str, ...]):
+    """Serve from ``em`` with ``--record-with-capture`` until its capture has come and gone.
+
+    Waits for each of ``lines`` in turn (the server's own words about the
+    capture), then for 20 more frames at OSC. Returns the first line matching
+    each, and every datagram OSC received.
+    """
     port = await em.start()
     try:
-        async with asyncio.timeout(TIMEOUT_S), running_server(
-            model, sources=(f"qtm://127.0.0.1:{port}",), record=str(log),
-            record_with_capture=True,
-        ) as srv:
-            await srv.wait_for_line(lambda line: "waits for the capture to start" in line)
-            await srv.wait_for_line(lambda line: "capture 1 started: recording to" in line)
-            stopped = await srv.wait_for_line(lambda line: "capture 1 stopped" in line)
+        async with (
+            asyncio.timeout(TIMEOUT_S),
+            running_server(
+                model,
+                sources=(f"{scheme}://127.0.0.1:{port}",),
+                record=str(log),
+                record_with_capture=True,
+            ) as srv,
+        ):
+            said = [(await srv.wait_for_line(lambda line, w=w: w in line))[0] for w in lines]
             await srv.wait_for_frames(len(srv.datagrams) + 20)
             datagrams = list(srv.datagrams)
             await srv.stop()
     finally:
         await em.close()
+    return said, datagrams
+
+
+@pytest.mark.asyncio
+async def test_qtm_capture_started_and_stopped_bound_the_recording(model, tmp_path):
+    log = tmp_path / "capture.log"
+    em = QtmEmulator(take_of_model(model, 1200), loop=True, capture_s=(0.5, 1.0))
+    lines = (
+        "waits for the capture to start",
+        "capture 1 started: recording to",
+        "capture 1 stopped",
+    )
+    said, datagrams = await record_one_capture(model, em, "qtm", log, lines)
     # 0.5 s at 120 Hz is 60 frames; those right after the start wait for the labels to be
     # read again, and are recorded then (the labels did not change).
     recorded = check_log_is_the_capture(log, datagrams, at_least=40)
     assert len(recorded) <= 70
-    assert f"{len(recorded)} records in" in stopped[0]
+    assert f"{len(recorded)} records in" in said[2]
 
 
 @pytest.mark.asyncio
@@ -81,10 +103,15 @@ async def test_a_server_that_connects_during_a_capture_records_at_once(model, tm
         assert first is not None
         await first.stream_frames(components=["3d"], on_packet=lambda _: None)
         await asyncio.sleep(0.4)  # the capture runs when the server connects
-        async with asyncio.timeout(TIMEOUT_S), running_server(
-            model, sources=(f"qtm://127.0.0.1:{port}",), record=str(log),
-            record_with_capture=True,
-        ) as srv:
+        async with (
+            asyncio.timeout(TIMEOUT_S),
+            running_server(
+                model,
+                sources=(f"qtm://127.0.0.1:{port}",),
+                record=str(log),
+                record_with_capture=True,
+            ) as srv,
+        ):
             await srv.wait_for_line(lambda line: "capture 1 started" in line)
             await srv.wait_for_frames(30)
             datagrams = list(srv.datagrams)
@@ -101,22 +128,11 @@ async def test_a_server_that_connects_during_a_capture_records_at_once(model, tm
 async def test_motive_recording_bit_bounds_the_recording(model, tmp_path):
     log = tmp_path / "motive.log"
     em = NatNetEmulator(take_of_model(model, 1200), loop=True, capture_s=(0.5, 1.0))
-    port = await em.start()
-    try:
-        async with asyncio.timeout(TIMEOUT_S), running_server(
-            model, sources=(f"natnet://127.0.0.1:{port}",), record=str(log),
-            record_with_capture=True,
-        ) as srv:
-            started = await srv.wait_for_line(lambda line: "Motive started recording" in line)
-            await srv.wait_for_line(lambda line: "Motive stopped recording" in line)
-            await srv.wait_for_frames(len(srv.datagrams) + 20)
-            datagrams = list(srv.datagrams)
-            await srv.stop()
-    finally:
-        await em.close()
+    lines = ("Motive started recording", "Motive stopped recording")
+    said, datagrams = await record_one_capture(model, em, "natnet", log, lines)
     recorded = check_log_is_the_capture(log, datagrams, at_least=40)
     assert len(recorded) <= 70
-    assert f"at frame {recorded[0]}" in started[0]
+    assert f"at frame {recorded[0]}" in said[0]
 
 
 @pytest.mark.parametrize(
@@ -124,7 +140,8 @@ async def test_motive_recording_bit_bounds_the_recording(model, tmp_path):
     [("udp://127.0.0.1:0", "x.log"), ("qtm://127.0.0.1", None)],
 )
 def test_record_with_capture_needs_a_recording_and_a_capturing_source(model, source, record):
-    config = ServeConfig(model="in-memory", source=(source,), record=record,
-                         record_with_capture=True).validate()
+    config = ServeConfig(
+        model="in-memory", source=(source,), record=record, record_with_capture=True
+    ).validate()
     with pytest.raises(ConfigError, match="--record-with-capture"):
         StreamServer(config, model, out=io.StringIO())
