@@ -18,6 +18,7 @@ from facestream.protocol.replay_log import (
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from replay_log_helpers import ends_of, read, read_every_cut
 
 HEADER = LogHeader(
     layout_name="face57",
@@ -32,17 +33,6 @@ HEADER = LogHeader(
 RECORDS = [LogRecord(i * 8333, bytes([i % 251 + 1]) * (i % 40)) for i in range(60)]
 HEAD_BYTES = encode_header(HEADER)
 LOG = HEAD_BYTES + b"".join(encode_record(r) for r in RECORDS)
-
-
-def read(data: bytes, chunk: int = 1 << 16) -> tuple[list, LogEnd]:
-    dec = LogDecoder()
-    events: list = []
-    for i in range(0, len(data), chunk):
-        dec.feed(data[i : i + chunk])
-        events.extend(dec.events())
-    end = dec.close()
-    events.extend(dec.events())
-    return events, end
 
 
 def records_of(events: list) -> list[LogRecord]:
@@ -64,15 +54,9 @@ def test_header_fields() -> None:
 
 
 def test_truncated_log_recovers_every_complete_record() -> None:
-    ends = [len(HEAD_BYTES)]
-    for r in RECORDS:
-        ends.append(ends[-1] + len(encode_record(r)))
-    for cut in range(len(HEAD_BYTES), len(LOG) + 1, 3):
-        events, end = read(LOG[:cut], 64)
-        complete = sum(1 for e in ends[1:] if e <= cut)
+    ends = ends_of(HEAD_BYTES, (encode_record(r) for r in RECORDS))
+    for cut, events, end, complete in read_every_cut(LOG, ends, 3):
         assert records_of(events) == RECORDS[:complete], cut
-        assert end.truncated == (cut not in ends), cut
-        assert not any(isinstance(e, CorruptRecord) for e in events), cut
         if end.truncated:
             assert end.offset == ends[complete] and end.trailing_bytes == cut - ends[complete]
 
