@@ -96,7 +96,7 @@ def refuse_overwrite(
     outputs: Iterable[str | Path | None],
     *,
     force: bool,
-    error: type[CommandError] = CommandError,
+    error: type[Exception] = CommandError,
 ) -> None:
     """Refuse outputs that already exist, unless ``force`` (the ``--force`` of every command).
 
@@ -108,7 +108,7 @@ def refuse_overwrite(
     force : bool
         ``--force``: existing outputs are overwritten.
     error : type, optional
-        The command's own :class:`CommandError` subclass.
+        The command's own error type (a :class:`CommandError` subclass).
 
     Raises
     ------

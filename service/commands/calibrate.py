@@ -34,7 +34,12 @@ from facestream.calibration.matrix import (
 from facestream.calibration.model_file import RegionModelFile, save_model
 from facestream.calibration.recording_report import summarize_by_folder
 from facestream.calibration.selection import METHODS
-from facestream.service.commands._conventions import CommandError, plain_text, progress_bar
+from facestream.service.commands._conventions import (
+    CommandError,
+    plain_text,
+    progress_bar,
+    refuse_overwrite,
+)
 from facestream.service.commands._loader_options import (
     add_loader_arguments,
     add_rate_argument,
@@ -171,9 +176,7 @@ def run(args: argparse.Namespace) -> int:
     from facestream.calibration.recordings import estimate_rest_pose
     from facestream.calibration.regions import KinematicRegions, parse_k_rule
 
-    for target in (args.out, args.json_path):
-        if target and Path(target).exists() and not args.force:
-            raise CommandError(f"{target} already exists (use --force to overwrite)")
+    refuse_overwrite((args.out, args.json_path), force=args.force)
     opts = loader_options(args)
     rate_hz = opts.rate_hz
     if rate_hz is None:  # --rate native: the first training file's rate

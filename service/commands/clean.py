@@ -32,7 +32,7 @@ from typing import Any
 
 from facestream.calibration.atomic_file import atomic_write_bytes
 from facestream.calibration.recording_report import summarize_session
-from facestream.service.commands._conventions import CommandError, plain_text
+from facestream.service.commands._conventions import CommandError, plain_text, refuse_overwrite
 from facestream.service.commands._loader_options import (
     LoaderOptions,
     add_loader_arguments,
@@ -148,17 +148,11 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out} is a file, not a folder")
     plan = _targets(args.sessions, out, args.format)
-    if not args.force:
-        taken = [out / REPORT_NAME] if (out / REPORT_NAME).exists() else []
-        taken += [
-            folder / f"{f.stem}.{args.format}"
-            for _, files, folder in plan
-            for f in files
-            if (folder / f"{f.stem}.{args.format}").exists()
-        ]
-        if taken:
-            shown = ", ".join(str(t) for t in taken[:3]) + (" ..." if len(taken) > 3 else "")
-            raise CommandError(f"{shown} already exist(s) (use --force to overwrite)")
+    refuse_overwrite(
+        [out / REPORT_NAME]
+        + [folder / f"{f.stem}.{args.format}" for _, files, folder in plan for f in files],
+        force=args.force,
+    )
     opts = loader_options(args)
     sessions = [_clean_session(p, files, folder, opts, args.format) for p, files, folder in plan]
     report = {

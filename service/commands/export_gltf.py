@@ -20,6 +20,8 @@ second morph set follows: the rig's shapes (ARKit names) carried to the
 mesh (W x each shape's field on the selected markers), animated by the
 weights 'serve --vmc' would send for the same frames (with the same
 --rig-smoothing), in an animation "arkit".
+
+An existing --out file is refused unless --force is given.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from facestream.service.commands._conventions import CommandError, plain_text
+from facestream.service.commands._conventions import CommandError, plain_text, refuse_overwrite
 from facestream.service.commands._loader_options import add_loader_arguments
 from facestream.service.commands.serve import ranged
 from numpy.typing import NDArray
@@ -55,6 +57,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--model", required=True, help="model file from 'facestream calibrate'")
     p.add_argument("--input", required=True, help="SENTENCE.c3d | SENTENCE.trc | REPLAY.log")
     p.add_argument("--out", required=True, help="the .glb file to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.add_argument(
         "--rig",
         default=None,
@@ -88,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".glb":
         raise ExportGltfError(f"--out {args.out}: expected a .glb file")
+    refuse_overwrite([out], force=args.force, error=ExportGltfError)
     source = Path(args.input)
     if source.is_dir():
         raise ExportGltfError(f"--input {source}: a folder; export one sentence file or log")

@@ -30,6 +30,8 @@ the start of the take:
 Shape names are ARKit's (case-sensitive). Shapes no pose names get zero
 fields and always solve to 0, like gaze and tongue, which markers cannot
 see and which a pose may not name.
+
+An existing --out rig file is refused unless --force is given.
 """
 
 from __future__ import annotations
@@ -42,7 +44,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from facestream.service.commands._conventions import CommandError, float_above, plain_text
+from facestream.service.commands._conventions import (
+    CommandError,
+    float_above,
+    plain_text,
+    refuse_overwrite,
+)
 from facestream.service.commands._loader_options import add_loader_arguments, loader_options
 
 if TYPE_CHECKING:
@@ -72,6 +79,7 @@ def register(subparsers: Any) -> None:
     fit.add_argument("takes", nargs="+", metavar="ROM.c3d", help="range-of-motion takes")
     fit.add_argument("--poses", required=True, metavar="TOML", help="the posed spans (TOML)")
     fit.add_argument("--out", required=True, metavar="RIG.npz", help="the rig file to write")
+    fit.add_argument("--force", action="store_true", help="overwrite an existing --out rig file")
     fit.add_argument(
         "--regularization",
         type=float_above(0.0),
@@ -181,6 +189,7 @@ def run_fit(args: argparse.Namespace) -> int:
     for take in args.takes:
         if not Path(take).is_file():
             raise RigCommandError(f"{take}: no such take file")
+    refuse_overwrite([args.out], force=args.force, error=RigCommandError)
     names = [Path(t).name for t in args.takes]
     if len(set(names)) != len(names):
         raise RigCommandError("takes must have distinct file names (the poses file names them)")

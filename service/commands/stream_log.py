@@ -52,7 +52,7 @@ from facestream.calibration.model_file import load_model
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet, encode_serial
 from facestream.protocol.replay_log import LogHeader
-from facestream.service.commands._conventions import CommandError, plain_text
+from facestream.service.commands._conventions import CommandError, plain_text, refuse_overwrite
 from facestream.service.commands._loader_options import (
     DEFAULT_HEAD_MARKERS,
     add_loader_arguments,
@@ -258,8 +258,7 @@ def run(args: argparse.Namespace) -> int:
     if not inp.exists():
         raise StreamLogError(f"input {inp} not found")
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise StreamLogError(f"{out} already exists (use --force to overwrite)")
+    refuse_overwrite([out], force=args.force, error=StreamLogError)
     model = load_model(model_path)
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recording_report import summarize_session

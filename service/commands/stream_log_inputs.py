@@ -29,6 +29,7 @@ from typing import Any
 
 from facestream.calibration.model_file import load_model
 from facestream.protocol.replay_log import LogAnnotation
+from facestream.service.commands._conventions import refuse_overwrite
 from facestream.service.logfile import LogWriter, ReadLogResult, annotation_span, read_log
 
 __all__ = ["copy_log", "run_from_file"]
@@ -105,8 +106,7 @@ def run_from_file(args: argparse.Namespace, error: type[Exception]) -> int:
     out = Path(args.out)
     if not inp.is_file():
         raise error(f"input {inp} not found")
-    if out.exists() and not args.force:
-        raise error(f"{out} already exists (use --force to overwrite)")
+    refuse_overwrite([out], force=args.force, error=error)
     model_path = Path(args.model)
     if not model_path.is_file():
         raise error(f"model file {model_path} not found")

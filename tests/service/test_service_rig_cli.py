@@ -112,7 +112,8 @@ def test_one_take_needs_no_take_field_and_bad_poses_are_named(tmp_path, capsys) 
     ]
     for text, message in cases:
         poses.write_text(text)
-        assert main(argv) == 1, text
+        # --force: r.npz of the good fit above exists; the poses must be what is refused.
+        assert main([*argv, "--force"]) == 1, text
         err = capsys.readouterr().err
         assert err.startswith("facestream rig: error: ") and str(poses) in err, err
         assert re.search(message, err), err
