@@ -52,6 +52,7 @@ __all__ = [
     "running_server",
     "start_collector",
     "status_fields",
+    "write_log",
 ]
 
 SELECTED_IDS = (40, 36, 34, 38)  # LIP_LCN, LIP_UC, LIP_LC, LIP_RC
@@ -119,6 +120,26 @@ def make_frame(model: RegionModelFile, i: int, *, occlude: int | None = None,
 def expected_positions(model: RegionModelFile, i: int) -> np.ndarray:
     disp = disp_at(i, len(model.selected_ids))
     return model.rest_positions_mm + model.reconstruct(disp)
+
+
+def write_log(path: Path, model: RegionModelFile, frames: Sequence[MarkerFrame], *,
+              framing: str = "udp", period_us: int = 8333) -> None:
+    """Write ``frames`` as a replay log: one record every ``period_us``, in ``framing``'s packets.
+
+    The records' times start at 0; each packet keeps its frame's own number
+    and device time (the replay paces by the records, the server reads the
+    device times).
+    """
+    from facestream.protocol.marker_packet import encode_packet, encode_serial
+    from facestream.protocol.replay_log import LogHeader
+    from facestream.service.logfile import LogWriter
+
+    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
+                       framing=framing, start_unix_ns=1_700_000_000_000_000_000)
+    with LogWriter(path, header) as log:
+        for i, f in enumerate(frames):
+            payload = encode_packet(f) if framing == "udp" else encode_serial(f)
+            log.append(i * period_us, payload)
 
 
 class OscCollector(asyncio.DatagramProtocol):

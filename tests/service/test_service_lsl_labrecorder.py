@@ -30,43 +30,26 @@ from typing import Any
 
 import numpy as np
 import pytest
-from facestream.calibration.model_file import save_model
-from facestream.protocol.marker_packet import decode_packet, encode_packet
-from facestream.protocol.replay_log import LogHeader
-from facestream.service.cli import main
-from facestream.service.config import ServeConfig
-from facestream.service.logfile import LogWriter, read_log
 from facestream.service.lsl_output import use_local_lsl_config
 from facestream.service.server import StreamServer
-from service_helpers import LineRecorder, make_frame
+from lsl_xdf_helpers import (
+    N_FRAMES,
+    WAIT_S,
+    channel_labels,
+    check_mocap_info,
+    check_stream_log_replays,
+    load_streams,
+    lsl_replay_server,
+    stamp_jitter_ms,
+    write_replay_log,
+)
+from service_helpers import make_frame
 
 pylsl = pytest.importorskip("pylsl")
 pyxdf = pytest.importorskip("pyxdf")
 labrecorder = pytest.importorskip("labrecorder")
 
 pytestmark = pytest.mark.asyncio
-N_FRAMES = 300  # 2.5 s at 120 Hz
-PERIOD_US = 8333
-WAIT_S = 20.0
-
-
-def _write_log(path: Path, model: Any, first: int = 0, period_us: int = PERIOD_US) -> None:
-    header = LogHeader(layout_name=model.layout.name, rate_hz=1e6 / period_us, source="test",
-                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
-    with LogWriter(path, header) as log:
-        for i in range(first, first + N_FRAMES):
-            frame = make_frame(model, i)
-            log.append((i - first) * period_us,
-                       encode_packet(type(frame)(i, i * period_us, frame.marker_ids,
-                                                 frame.positions_mm)))
-
-
-def _server(model: Any, log: Path, name: str) -> StreamServer:
-    config = ServeConfig(model="in-memory", source=(f"replay://{log}?speed=1",), lsl=True,
-                         lsl_name=name, status_interval=0).validate()
-    server = StreamServer(config, model, out=LineRecorder())
-    assert server.lsl is not None  # pylsl imported: liblsl works
-    return server
 
 
 def _wait_for_consumers(server: StreamServer) -> None:
@@ -95,8 +78,9 @@ def _labrecorders_liblsl_finds(names: list[str]) -> None:
     if not libs:
         pytest.skip("the labrecorder wheel's liblsl was not found")
     env = os.environ | {"PYLSL_LIB": str(libs[0])}  # LSLAPICFG: the tests' local config
-    proc = subprocess.run([sys.executable, "-c", _FIND, *names], env=env, capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", _FIND, *names], env=env, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0, f"LabRecorder's liblsl does not find {names}: {proc.stdout}"
 
 
@@ -113,55 +97,40 @@ def _resolve(names: list[str]) -> list[Any]:
     return infos
 
 
-def _load(path: Path, name: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    # As an analysis script loads it, with the clock offsets LabRecorder
-    # measured applied; no dejittering, so that the stamps are as sent.
-    streams, _header = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
-    by_name = {s["info"]["name"][0]: s for s in streams}
-    assert set(by_name) == {name, f"{name}-frames"}, list(by_name)
-    return by_name[name], by_name[f"{name}-frames"]
-
-
-def _labels(stream: dict[str, Any]) -> list[str]:
-    return [c["label"][0] for c in stream["info"]["desc"][0]["channels"][0]["channel"]]
-
-
 @pytest.fixture
 def lsl_name() -> str:
     use_local_lsl_config()  # this machine only, for LabRecorder's liblsl too
     return f"facestream-labrecorder-{os.getpid()}-{time.monotonic_ns()}"
 
 
-async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
-    model, tmp_path: Path, lsl_name: str
-) -> None:
-    log = tmp_path / "replay.log"
-    _write_log(log, model)
-    server = _server(model, log, lsl_name)
-    infos = await asyncio.to_thread(_resolve, [lsl_name, f"{lsl_name}-frames"])
-    xdf = tmp_path / "session.xdf"
+async def _record_replay(model: Any, log: Path, xdf: Path, name: str) -> tuple[Any, Any]:
+    """LabRecorder records both streams of ``serve --lsl`` while it replays ``log`` to its end.
+
+    Returns the server (its operator lines) and its stop summary.
+    """
+    server = lsl_replay_server(model, log, name)
+    infos = await asyncio.to_thread(_resolve, [name, f"{name}-frames"])
     with labrecorder.Recording(str(xdf), infos):
         await asyncio.to_thread(_wait_for_consumers, server)
         summary = await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
         await asyncio.sleep(0.5)  # LabRecorder writes what it pulled
+    return server, summary
+
+
+async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
+    model, tmp_path: Path, lsl_name: str
+) -> None:
+    log = tmp_path / "replay.log"
+    write_replay_log(log, model)
+    xdf = tmp_path / "session.xdf"
+    _server, summary = await _record_replay(model, log, xdf, lsl_name)
     assert summary.reason == "end of replay" and summary.frames_out == N_FRAMES
 
-    mocap, frames = _load(xdf, lsl_name)
-    info = mocap["info"]
-    assert info["type"] == ["MoCap"] and float(info["nominal_srate"][0]) == 120.0
-    desc = info["desc"][0]
-    channels = desc["channels"][0]["channel"]
-    n = model.layout.n_markers
-    assert len(channels) == 3 * n + 1
-    assert [c["type"][0] for c in channels[:-1]] == ["PositionX", "PositionY", "PositionZ"] * n
-    assert [c["marker"][0] for c in channels[:-1]] == [m for m in model.layout.names
-                                                       for _ in range(3)]
-    assert {c["unit"][0] for c in channels[:-1]} == {"millimeters"}
-    markers = desc["setup"][0]["markers"][0]["marker"]
-    assert [m["label"][0] for m in markers] == list(model.layout.names)
-    assert desc["model_id"] == [model.model_id]
+    mocap, frames = load_streams(xdf, lsl_name)
+    check_mocap_info(mocap, model)
 
     # Every frame sent is in the file, the last one too, with its values.
+    n = model.layout.n_markers
     data = np.asarray(mocap["time_series"])
     assert data.shape == (N_FRAMES, 3 * n + 1)
     first = make_frame(model, 0)
@@ -169,26 +138,17 @@ async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
     xyz = data[0, :-1].reshape(n, 3)[cols]
     np.testing.assert_allclose(xyz, first.positions_mm, atol=1e-3)
     stamps = np.asarray(mocap["time_stamps"])
-    jitter_ms = np.abs(np.diff(stamps) - PERIOD_US * 1e-6) * 1e3
+    jitter_ms = stamp_jitter_ms(stamps)
     assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
 
     fi = np.asarray(frames["time_series"])
-    labels = _labels(frames)
+    labels = channel_labels(frames)
     assert frames["info"]["type"] == ["FrameInfo"]
     assert fi[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
     np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
 
     # And the session LabRecorder wrote replays: stream-log's XDF input.
-    model_path = tmp_path / "model.npz"
-    save_model(model_path, model)
-    back = tmp_path / "back.log"
-    assert main(["stream-log", str(xdf), "--model", str(model_path), "--out", str(back),
-                 "--stream", lsl_name, "--framing", "udp", "--quiet"]) == 0
-    frames_back = [decode_packet(r.payload) for r in read_log(back).records]
-    assert len(frames_back) == N_FRAMES
-    cols = [model.layout.index_of_id(i) for i in frames_back[0].marker_ids]
-    xyz = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
-    np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
+    check_stream_log_replays(xdf, model, lsl_name, data)
 
 
 async def test_a_replay_at_another_rate_than_the_model_is_announced_at_its_own(
@@ -199,16 +159,11 @@ async def test_a_replay_at_another_rate_than_the_model_is_announced_at_its_own(
     # rate, the operator is told, and the stamps carry the device's 10 ms
     # period.
     log = tmp_path / "100hz.log"
-    _write_log(log, model, period_us=10_000)
-    server = _server(model, log, lsl_name)
-    infos = await asyncio.to_thread(_resolve, [lsl_name, f"{lsl_name}-frames"])
+    write_replay_log(log, model, period_us=10_000)
     xdf = tmp_path / "100hz.xdf"
-    with labrecorder.Recording(str(xdf), infos):
-        await asyncio.to_thread(_wait_for_consumers, server)
-        summary = await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
-        await asyncio.sleep(0.5)
+    server, summary = await _record_replay(model, log, xdf, lsl_name)
     assert "stream rate (device times) 100.0 Hz; DIFFERS from the model's 120 Hz" in summary.text
-    mocap, _frames = _load(xdf, lsl_name)
+    mocap, _frames = load_streams(xdf, lsl_name)
     said = server.out.getvalue()
     assert "LSL announces 100 Hz, the replayed log's device rate, not the model's 120 Hz" in said
     assert "LSL announces 100 Hz and a render is timed at 120 Hz" in said
@@ -229,22 +184,25 @@ async def test_labrecorder_picks_a_restarted_serve_up_again_by_its_source_ids(
     # The second run goes on with the device's counter and clock, as a
     # restarted facestream in front of a device that kept running does.
     logs = [tmp_path / "one.log", tmp_path / "two.log"]
-    _write_log(logs[0], model)
-    _write_log(logs[1], model, first=2 * N_FRAMES)
-    server = _server(model, logs[0], lsl_name)
+    write_replay_log(logs[0], model)
+    write_replay_log(logs[1], model, first=2 * N_FRAMES)
+    server = lsl_replay_server(model, logs[0], lsl_name)
     infos = await asyncio.to_thread(_resolve, [lsl_name, f"{lsl_name}-frames"])
-    assert [i.source_id() for i in infos] == [f"facestream-{model.model_id}",
-                                              f"facestream-{model.model_id}-frames"]
+    assert [i.source_id() for i in infos] == [
+        f"facestream-{model.model_id}",
+        f"facestream-{model.model_id}-frames",
+    ]
     xdf = tmp_path / "session.xdf"
     with labrecorder.Recording(str(xdf), infos):
         await asyncio.to_thread(_wait_for_consumers, server)
         await asyncio.wait_for(server.run(install_signals=False), WAIT_S)
-        again = _server(model, logs[1], lsl_name)  # same model, same name: same source ids
+        # The same model and name: the same source ids.
+        again = lsl_replay_server(model, logs[1], lsl_name)
         await asyncio.to_thread(_wait_for_consumers, again)  # LabRecorder recovered both
         await asyncio.wait_for(again.run(install_signals=False), WAIT_S)
         await asyncio.sleep(0.5)
-    mocap, frames = _load(xdf, lsl_name)
+    mocap, frames = load_streams(xdf, lsl_name)
     assert np.asarray(mocap["time_series"]).shape[0] == 2 * N_FRAMES
-    numbers = np.asarray(frames["time_series"])[:, _labels(frames).index("frame_number")]
+    numbers = np.asarray(frames["time_series"])[:, channel_labels(frames).index("frame_number")]
     assert numbers.tolist() == [*range(N_FRAMES), *range(2 * N_FRAMES, 3 * N_FRAMES)]
     assert np.all(np.diff(np.asarray(mocap["time_stamps"])) > 0)

@@ -15,25 +15,27 @@ import asyncio
 import os
 import threading
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 from facestream.protocol.frame_flags import FLAG_HEAD_POSE
-from facestream.protocol.marker_packet import encode_packet
-from facestream.protocol.replay_log import LogHeader
-from facestream.service.config import ServeConfig
-from facestream.service.logfile import LogWriter
-from facestream.service.server import StreamServer
-from service_helpers import LineRecorder, make_frame
+from lsl_xdf_helpers import (
+    N_FRAMES,
+    WAIT_S,
+    channel_labels,
+    check_mocap_info,
+    check_stream_log_replays,
+    load_streams,
+    lsl_replay_server,
+    stamp_jitter_ms,
+    write_replay_log,
+)
 from xdf_writer import XdfStream, write_xdf
 
 pylsl = pytest.importorskip("pylsl")
 pyxdf = pytest.importorskip("pyxdf")
 
 pytestmark = pytest.mark.asyncio
-N_FRAMES = 300  # 2.5 s at 120 Hz
-WAIT_S = 20.0
 
 
 class Recorder(threading.Thread):
@@ -56,8 +58,11 @@ class Recorder(threading.Thread):
                 inlet = pylsl.StreamInlet(found[0], max_buflen=60, processing_flags=0)
                 inlet.open_stream(WAIT_S)
                 info = inlet.info(WAIT_S)
-                fmt = {pylsl.cf_float32: "float32", pylsl.cf_double64: "double64",
-                       pylsl.cf_string: "string"}[info.channel_format()]
+                fmt = {
+                    pylsl.cf_float32: "float32",
+                    pylsl.cf_double64: "double64",
+                    pylsl.cf_string: "string",
+                }[info.channel_format()]
                 inlets.append(inlet)
                 self.streams.append(XdfStream(info.as_xml(), fmt))
             self.ready.set()
@@ -77,23 +82,11 @@ class Recorder(threading.Thread):
             self.ready.set()
 
 
-def _write_log(path: Path, model: Any) -> None:
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
-                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
-    with LogWriter(path, header) as log:
-        for i in range(N_FRAMES):
-            log.append(i * 8333, encode_packet(make_frame(model, i)))
-
-
 async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: Path) -> None:
     log = tmp_path / "replay.log"
-    _write_log(log, model)
+    write_replay_log(log, model)
     name = f"facestream-xdf-{os.getpid()}"
-    config = ServeConfig(model="in-memory", source=(f"replay://{log}?speed=1",), lsl=True,
-                         lsl_name=name, status_interval=0).validate()
-    out = LineRecorder()
-    server = StreamServer(config, model, out=out)
-    assert server.lsl is not None, out.getvalue()  # pylsl imported: liblsl works
+    server = lsl_replay_server(model, log, name)
     recorder = Recorder([name, f"{name}-frames"])
     recorder.start()
     await asyncio.to_thread(recorder.ready.wait, WAIT_S)
@@ -106,42 +99,22 @@ async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: P
 
     path = tmp_path / "session.xdf"
     write_xdf(path, recorder.streams)
-    streams, _file_header = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
-    by_name = {s["info"]["name"][0]: s for s in streams}
-    mocap, frames = by_name[name], by_name[f"{name}-frames"]
-
-    info = mocap["info"]
-    assert info["type"] == ["MoCap"]
-    assert float(info["nominal_srate"][0]) == 120.0
-    desc = info["desc"][0]
-    channels = desc["channels"][0]["channel"]
-    n = model.layout.n_markers
-    assert len(channels) == 3 * n + 1
-    assert [c["type"][0] for c in channels[:3]] == ["PositionX", "PositionY", "PositionZ"]
-    assert {c["unit"][0] for c in channels[:-1]} == {"millimeters"}
-    assert [c["marker"][0] for c in channels[:-1]] == [m for m in model.layout.names
-                                                       for _ in range(3)]
-    assert channels[-1]["label"] == ["frame_flags"] and channels[-1]["type"] == ["Flags"]
-    markers = desc["setup"][0]["markers"][0]["marker"]
-    assert [m["label"][0] for m in markers] == list(model.layout.names)
-    assert [int(m["id"][0]) for m in markers] == list(model.layout.ids)
-    selected = {m["label"][0] for m in markers if m["selected"] == ["true"]}
-    names = dict(zip(model.layout.ids, model.layout.names, strict=True))
-    assert selected == {names[i] for i in model.selected_ids}
-    assert desc["model_id"] == [model.model_id] and desc["layout"] == [model.layout.name]
+    mocap, frames = load_streams(path, name)
+    check_mocap_info(mocap, model)
 
     # One sample per frame sent, none lost at the end; the values are the frames'.
+    n = model.layout.n_markers
     data = np.asarray(mocap["time_series"])
     assert data.shape == (N_FRAMES, 3 * n + 1)
     stamps = np.asarray(mocap["time_stamps"])
-    jitter_ms = np.abs(np.diff(stamps) - 8333e-6) * 1e3
+    jitter_ms = stamp_jitter_ms(stamps)
     assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
     # Stricter: the intervals are the device's (here exactly 8333 µs), not the
     # loop's; push-time stamps of the same replay were 0.1-0.3 ms off at p95.
     assert np.percentile(jitter_ms, 95) < 0.02, np.percentile(jitter_ms, 95)
 
     fi = np.asarray(frames["time_series"])
-    labels = [c["label"][0] for c in frames["info"]["desc"][0]["channels"][0]["channel"]]
+    labels = channel_labels(frames)
     assert frames["info"]["type"] == ["FrameInfo"]
     assert float(frames["info"]["nominal_srate"][0]) == 0.0  # irregular
     assert fi.shape == (N_FRAMES, len(labels))
@@ -154,18 +127,4 @@ async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: P
     np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
 
     # And back: the XDF replays as a log (stream-log's XDF input) with the same markers.
-    from facestream.calibration.model_file import save_model
-    from facestream.protocol.marker_packet import decode_packet
-    from facestream.service.cli import main
-    from facestream.service.logfile import read_log
-
-    model_path = tmp_path / "model.npz"
-    save_model(model_path, model)
-    back = tmp_path / "back.log"
-    assert main(["stream-log", str(path), "--model", str(model_path), "--out", str(back),
-                 "--stream", name, "--framing", "udp", "--quiet"]) == 0
-    frames_back = [decode_packet(r.payload) for r in read_log(back).records]
-    assert len(frames_back) == N_FRAMES
-    cols = [model.layout.index_of_id(i) for i in frames_back[0].marker_ids]
-    xyz = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
-    np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
+    check_stream_log_replays(path, model, name, data)

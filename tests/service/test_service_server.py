@@ -17,9 +17,8 @@ import numpy as np
 import pytest
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet, encode_serial
-from facestream.protocol.replay_log import LogHeader
 from facestream.service.config import ConfigError, ServeConfig
-from facestream.service.logfile import LogWriter, read_log
+from facestream.service.logfile import read_log
 from facestream.service.server import StreamServer
 from service_helpers import (
     WAIT_S,
@@ -29,6 +28,7 @@ from service_helpers import (
     osc_messages,
     running_server,
     start_collector,
+    write_log,
 )
 
 pytestmark = pytest.mark.asyncio
@@ -327,15 +327,6 @@ async def test_head_pose_is_forwarded(model):
 
 
 # -------------------------------------------------------------------------- replay
-
-
-def write_log(path, model, frames, *, framing="udp", period_us=8333):
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
-                       framing=framing, start_unix_ns=1_700_000_000_000_000_000)
-    with LogWriter(path, header) as log:
-        for i, f in enumerate(frames):
-            payload = encode_packet(f) if framing == "udp" else encode_serial(f)
-            log.append(i * period_us, payload)
 
 
 async def test_golden_replay_to_osc(model, tmp_path):

@@ -1,0 +1,109 @@
+"""What the XDF tests of ``serve --lsl`` share: the log, the server, an analysis script's checks.
+
+tests/service/test_service_lsl_xdf.py records through pylsl inlets and a small
+XDF writer, tests/service/test_service_lsl_labrecorder.py through LabRecorder
+itself; both replay the same log and read the file back as an analysis
+script does (pyxdf, then ``stream-log`` back to a replay log).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from facestream.calibration.model_file import save_model
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import decode_packet
+from facestream.service.cli import main
+from facestream.service.config import ServeConfig
+from facestream.service.logfile import read_log
+from facestream.service.server import StreamServer
+from service_helpers import LineRecorder, make_frame, write_log
+
+N_FRAMES = 300  # 2.5 s at 120 Hz
+PERIOD_US = 8333
+WAIT_S = 20.0
+
+
+def write_replay_log(path: Path, model: Any, first: int = 0, period_us: int = PERIOD_US) -> None:
+    """N_FRAMES frames of ``make_frame``, numbered from ``first``, every ``period_us``."""
+    frames = []
+    for i in range(first, first + N_FRAMES):
+        frame = make_frame(model, i)
+        frames.append(MarkerFrame(i, i * period_us, frame.marker_ids, frame.positions_mm))
+    write_log(path, model, frames, period_us=period_us)
+
+
+def lsl_replay_server(model: Any, log: Path, name: str) -> StreamServer:
+    """``serve --lsl --lsl-name NAME`` replaying ``log`` at speed 1 (not yet running)."""
+    config = ServeConfig(
+        model="in-memory",
+        source=(f"replay://{log}?speed=1",),
+        lsl=True,
+        lsl_name=name,
+        status_interval=0,
+    ).validate()
+    out = LineRecorder()
+    server = StreamServer(config, model, out=out)
+    assert server.lsl is not None, out.getvalue()  # pylsl imported: liblsl works
+    return server
+
+
+def load_streams(path: Path, name: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The MoCap and the frame-info stream of an XDF file that holds just these two."""
+    import pyxdf
+
+    # As an analysis script loads it, with the clock offsets the recorder
+    # measured applied; no dejittering, so that the stamps are as sent.
+    streams, _header = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
+    by_name = {s["info"]["name"][0]: s for s in streams}
+    assert set(by_name) == {name, f"{name}-frames"}, list(by_name)
+    return by_name[name], by_name[f"{name}-frames"]
+
+
+def channel_labels(stream: dict[str, Any]) -> list[str]:
+    return [c["label"][0] for c in stream["info"]["desc"][0]["channels"][0]["channel"]]
+
+
+def check_mocap_info(mocap: dict[str, Any], model: Any, rate_hz: float = 120.0) -> None:
+    """The MoCap stream's header as an analysis script reads it: types, units, markers, model."""
+    info = mocap["info"]
+    assert info["type"] == ["MoCap"] and float(info["nominal_srate"][0]) == rate_hz
+    desc = info["desc"][0]
+    channels = desc["channels"][0]["channel"]
+    n = model.layout.n_markers
+    assert len(channels) == 3 * n + 1
+    assert [c["type"][0] for c in channels[:-1]] == ["PositionX", "PositionY", "PositionZ"] * n
+    assert {c["unit"][0] for c in channels[:-1]} == {"millimeters"}
+    assert [c["marker"][0] for c in channels[:-1]] == [
+        m for m in model.layout.names for _ in range(3)
+    ]
+    assert channels[-1]["label"] == ["frame_flags"] and channels[-1]["type"] == ["Flags"]
+    markers = desc["setup"][0]["markers"][0]["marker"]
+    assert [m["label"][0] for m in markers] == list(model.layout.names)
+    assert [int(m["id"][0]) for m in markers] == list(model.layout.ids)
+    selected = {m["label"][0] for m in markers if m["selected"] == ["true"]}
+    names = dict(zip(model.layout.ids, model.layout.names, strict=True))
+    assert selected == {names[i] for i in model.selected_ids}
+    assert desc["model_id"] == [model.model_id] and desc["layout"] == [model.layout.name]
+
+
+def stamp_jitter_ms(stamps: np.ndarray, period_us: int = PERIOD_US) -> np.ndarray:
+    """How far each interval between time stamps is from the device's period, ms."""
+    return np.abs(np.diff(stamps) - period_us * 1e-6) * 1e3
+
+
+def check_stream_log_replays(xdf: Path, model: Any, name: str, data: np.ndarray) -> None:
+    """``stream-log`` turns the XDF back into a log of N_FRAMES frames with the MoCap ``data``."""
+    model_path = xdf.with_name("model.npz")
+    save_model(model_path, model)
+    back = xdf.with_name("back.log")
+    args = ["stream-log", str(xdf), "--model", str(model_path), "--out", str(back)]
+    assert main([*args, "--stream", name, "--framing", "udp", "--quiet"]) == 0
+    frames_back = [decode_packet(r.payload) for r in read_log(back).records]
+    assert len(frames_back) == N_FRAMES
+    n = model.layout.n_markers
+    cols = [model.layout.index_of_id(i) for i in frames_back[0].marker_ids]
+    xyz = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
+    np.testing.assert_allclose(np.array([f.positions_mm for f in frames_back]), xyz, atol=1e-4)
