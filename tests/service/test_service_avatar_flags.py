@@ -18,79 +18,56 @@ The receivers must see:
 
 from __future__ import annotations
 
-import asyncio
 import struct
 
 import numpy as np
 import pytest
+from avatar_helpers import LAB, LAB_ORIGIN_MM, serve_to_avatars, vmc_frames
 from facestream.calibration.rig_default import default_rig
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import decode_packet, encode_packet
-from facestream.protocol.replay_log import LogHeader
-from facestream.service.logfile import LogWriter
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import FLAG_FILLED, FLAG_HEAD_LOST, FLAG_HEAD_POSE, FLAG_HELD
 from pythonosc.osc_bundle import OscBundle
-from pythonosc.osc_message import OscMessage
 from scipy.spatial.transform import Rotation
-from service_helpers import (
-    HEAD_IDS,
-    SELECTED_IDS,
-    build_model,
-    make_frame,
-    running_server,
-    start_collector,
-)
+from service_helpers import HEAD_IDS, SELECTED_IDS, build_model, make_frame, write_log
 
 N_FRAMES = 20
 FILLED = (6, 7)
 HELD = (10, 11)
 HEAD_LOST = (14, 15)
-LAB = Rotation.from_euler("x", 90, degrees=True)
-LAB_ORIGIN_MM = np.array([150.0, 1550.0, 600.0])
 
 
 def _lab_frame(model, i: int) -> MarkerFrame:
     drop = SELECTED_IDS if i in HELD else ()
-    frame = make_frame(model, i, extra_ids=HEAD_IDS, drop_ids=drop,
-                       occlude=0 if i in FILLED else None)
+    frame = make_frame(
+        model, i, extra_ids=HEAD_IDS, drop_ids=drop, occlude=0 if i in FILLED else None
+    )
     s = i / N_FRAMES
     head = Rotation.from_euler("YXZ", [0.4 * s, -0.2 * s, 0.1 * s])
     pos = (LAB * head).apply(np.array(frame.positions_mm)) + LAB_ORIGIN_MM
     if i in HEAD_LOST:
         pos[-3:-1] = np.nan  # FH_R and FH_C hidden: two reference markers give no pose
-    return MarkerFrame(frame.frame_number, frame.device_time_us, frame.marker_ids,
-                       tuple(tuple(float(v) for v in p) for p in pos))
-
-
-def _vmc_frames(datagrams: list[bytes]) -> list[list[OscMessage]]:
-    assert all(len(d) <= 1500 for d in datagrams)
-    frames: list[list[OscMessage]] = [[]]
-    for d in datagrams:
-        for m in OscBundle(d):
-            frames[-1].append(m)
-            if m.address == "/VMC/Ext/Blend/Apply":
-                frames.append([])
-    assert frames[-1] == []
-    return frames[:-1]
+    return MarkerFrame(
+        frame.frame_number,
+        frame.device_time_us,
+        frame.marker_ids,
+        tuple(tuple(float(v) for v in p) for p in pos),
+    )
 
 
 @pytest.mark.asyncio
 async def test_held_and_head_lost_frames_repeat_the_last_tracked_weights(tmp_path) -> None:
     model = build_model()
-    packets = [encode_packet(_lab_frame(model, i)) for i in range(N_FRAMES)]
+    take = [_lab_frame(model, i) for i in range(N_FRAMES)]
     log = tmp_path / "take.log"
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
-                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
-    with LogWriter(log, header) as writer:
-        for i, p in enumerate(packets):
-            writer.append(i * 8333, p)
+    write_log(log, model, take)
 
     # What the server's pipeline makes of the frames, and the rig's solve of each.
     pipeline = FramePipeline(model)
     flags, positions = [], []
-    for p in packets:
-        batch = pipeline.process_frame(decode_packet(p))
+    for p in take:
+        batch = pipeline.process_frame(decode_packet(encode_packet(p)))
         flags.append(int(batch.flags[0]))
         positions.append(np.array(batch.positions_mm[0]))
     flags_arr = np.array(flags)
@@ -106,27 +83,12 @@ async def test_held_and_head_lost_frames_repeat_the_last_tracked_weights(tmp_pat
     # Solved in the room's coordinates, a head-lost frame would be a different face.
     assert np.abs(solved[list(HEAD_LOST)] - expected[list(HEAD_LOST)]).max() > 0.2
 
-    vmc_transport, vmc, vmc_port = await start_collector()
-    ll_transport, livelink, ll_port = await start_collector()
-    try:
-        async with (
-            asyncio.timeout(30),
-            running_server(model, sources=[f"replay://{log}?speed=4"],
-                           vmc=(f"127.0.0.1:{vmc_port}",), vmc_head=True,
-                           livelink=(f"127.0.0.1:{ll_port}",), blend=True) as srv,
-        ):
-            summary = await srv.wait_stopped()
-            await vmc.wait_for(2 * N_FRAMES, 10)
-            await livelink.wait_for(N_FRAMES, 10)
-            assert summary.reason == "end of replay"
-    finally:
-        vmc_transport.close()
-        ll_transport.close()
+    srv, vmc, livelink = await serve_to_avatars(model, log, N_FRAMES, vmc_head=True, blend=True)
     # The operator learns why the avatar held still (the summary's first avatar sink).
     held_note = f"weights held in {len(untracked)} frames untracked (head lost in {len(HEAD_LOST)})"
     assert held_note in srv.out.getvalue(), srv.out.getvalue()
 
-    frames = _vmc_frames(vmc.datagrams)
+    frames = vmc_frames(vmc)
     assert len(frames) == N_FRAMES
     for i, msgs in enumerate(frames):
         assert msgs[0].address == "/VMC/Ext/OK"
@@ -136,13 +98,16 @@ async def test_held_and_head_lost_frames_repeat_the_last_tracked_weights(tmp_pat
         vals = [m.params[1] for m in msgs if m.address == "/VMC/Ext/Blend/Val"]
         np.testing.assert_allclose(vals, expected[i], atol=1e-4, err_msg=f"frame {i}")
 
-    blend = [m.params for d in srv.datagrams for m in OscBundle(d)
-             if d.startswith(b"#bundle") and m.address == "/face/blend"]
+    blend = [
+        m.params
+        for d in srv.datagrams
+        for m in OscBundle(d)
+        if d.startswith(b"#bundle") and m.address == "/face/blend"
+    ]
     np.testing.assert_allclose(blend, expected, atol=1e-4)
 
-    angles = np.array([struct.unpack_from(">61f", p, len(p) - 244)[52:55]
-                       for p in livelink.datagrams])
-    weights = np.array([struct.unpack_from(">52f", p, len(p) - 244) for p in livelink.datagrams])
+    angles = np.array([struct.unpack_from(">61f", p, len(p) - 244)[52:55] for p in livelink])
+    weights = np.array([struct.unpack_from(">52f", p, len(p) - 244) for p in livelink])
     np.testing.assert_allclose(weights, expected, atol=1e-4)
     first, last = HEAD_LOST[0], HEAD_LOST[-1]
     np.testing.assert_array_equal(angles[first : last + 1], angles[[first - 1] * len(HEAD_LOST)])

@@ -8,24 +8,19 @@ axes) and as Live Link Face's yaw, pitch and roll.
 
 from __future__ import annotations
 
-import asyncio
 import struct
 
 import numpy as np
 import pytest
+from avatar_helpers import LAB, LAB_ORIGIN_MM, serve_to_avatars
 from facestream.protocol.frames import MarkerFrame
-from facestream.protocol.marker_packet import encode_packet
-from facestream.protocol.replay_log import LogHeader
 from facestream.service.avatar_output import HeadReference
 from facestream.service.config import ConfigError, ServeConfig
-from facestream.service.logfile import LogWriter
 from pythonosc.osc_bundle import OscBundle
 from scipy.spatial.transform import Rotation
-from service_helpers import HEAD_IDS, build_model, make_frame, running_server, start_collector
+from service_helpers import HEAD_IDS, build_model, make_frame, write_log
 
 N_FRAMES = 24
-LAB = Rotation.from_euler("x", 90, degrees=True)  # the lab's z is the head's y
-LAB_ORIGIN_MM = np.array([150.0, 1550.0, 600.0])
 
 
 def _head_motion(i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -41,8 +36,12 @@ def _lab_frame(model, i: int) -> MarkerFrame:
     head = Rotation.from_euler("YXZ", angles)
     pos = np.array(frame.positions_mm)
     lab = (LAB * head).apply(pos) + LAB.apply(move_mm) + LAB_ORIGIN_MM
-    return MarkerFrame(frame.frame_number, frame.device_time_us, frame.marker_ids,
-                       tuple(tuple(float(v) for v in p) for p in lab))
+    return MarkerFrame(
+        frame.frame_number,
+        frame.device_time_us,
+        frame.marker_ids,
+        tuple(tuple(float(v) for v in p) for p in lab),
+    )
 
 
 def test_head_reference_gives_the_heads_own_rotation_since_the_first_pose() -> None:
@@ -79,29 +78,9 @@ def test_vmc_head_needs_vmc() -> None:
 async def test_serve_sends_the_head_on_vmc_and_livelink(tmp_path) -> None:
     model = build_model()
     log = tmp_path / "take.log"
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
-                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
-    with LogWriter(log, header) as writer:
-        for i in range(N_FRAMES):
-            writer.append(i * 8333, encode_packet(_lab_frame(model, i)))
-    vmc_transport, vmc, vmc_port = await start_collector()
-    ll_transport, livelink, ll_port = await start_collector()
-    try:
-        async with (
-            asyncio.timeout(30),
-            running_server(model, sources=[f"replay://{log}?speed=4"],
-                           vmc=(f"127.0.0.1:{vmc_port}",), vmc_head=True,
-                           livelink=(f"127.0.0.1:{ll_port}",)) as srv,
-        ):
-            summary = await srv.wait_stopped()
-            await vmc.wait_for(2 * N_FRAMES, 10)
-            await livelink.wait_for(N_FRAMES, 10)
-            assert summary.reason == "end of replay"
-    finally:
-        vmc_transport.close()
-        ll_transport.close()
-    bones = [m.params for d in vmc.datagrams for m in OscBundle(d)
-             if m.address == "/VMC/Ext/Bone/Pos"]
+    write_log(log, model, [_lab_frame(model, i) for i in range(N_FRAMES)])
+    _srv, vmc, livelink = await serve_to_avatars(model, log, N_FRAMES, vmc_head=True)
+    bones = [m.params for d in vmc for m in OscBundle(d) if m.address == "/VMC/Ext/Bone/Pos"]
     assert len(bones) == N_FRAMES
     mirror = np.array([-1.0, 1.0, 1.0])
     for i, (name, *floats) in enumerate(bones):
@@ -113,7 +92,7 @@ async def test_serve_sends_the_head_on_vmc_and_livelink(tmp_path) -> None:
         got = Rotation.from_quat([qx, -qy, -qz, qw])
         assert (got.inv() * Rotation.from_euler("YXZ", angles)).magnitude() < 1e-4
     # Live Link: head yaw, pitch, roll after the 52 weights; the eyes stay 0.
-    for i, packet in enumerate(livelink.datagrams):
+    for i, packet in enumerate(livelink):
         values = struct.unpack_from(">61f", packet, len(packet) - 244)
         np.testing.assert_allclose(values[52:55], _head_motion(i)[0], atol=1e-4)
         assert not any(values[55:])

@@ -6,35 +6,18 @@ flags in service/commands/serve.py.
 
 from __future__ import annotations
 
-import asyncio
 import struct
 
 import numpy as np
 import pytest
+from avatar_helpers import serve_to_avatars, vmc_frames
 from facestream.calibration.rig import ARKIT_NAMES
 from facestream.calibration.rig_default import default_rig
-from facestream.protocol.marker_packet import encode_packet
-from facestream.protocol.replay_log import LogHeader
-from facestream.service.logfile import LogWriter
 from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_message import OscMessage
-from service_helpers import (
-    build_model,
-    expected_positions,
-    make_frame,
-    running_server,
-    start_collector,
-)
+from service_helpers import build_model, expected_positions, make_frame, write_log
 
 N_FRAMES = 30
-
-
-def _write_replay(path, model) -> None:
-    header = LogHeader(layout_name=model.layout.name, rate_hz=120.0, source="test",
-                       framing="udp", start_unix_ns=1_700_000_000_000_000_000)
-    with LogWriter(path, header) as log:
-        for i in range(N_FRAMES):
-            log.append(i * 8333, encode_packet(make_frame(model, i)))
 
 
 def _expected_weights(model) -> np.ndarray:
@@ -48,32 +31,9 @@ def _expected_weights(model) -> np.ndarray:
 async def test_serve_vmc_from_a_replay(tmp_path) -> None:
     model = build_model(head=())
     log = tmp_path / "take.log"
-    _write_replay(log, model)
-    vmc_transport, vmc, vmc_port = await start_collector()
-    ll_transport, livelink, ll_port = await start_collector()
-    try:
-        async with (
-            asyncio.timeout(30),
-            running_server(model, sources=[f"replay://{log}?speed=4"],
-                           vmc=(f"127.0.0.1:{vmc_port}",), livelink=(f"127.0.0.1:{ll_port}",),
-                           blend=True) as srv,
-        ):
-            summary = await srv.wait_stopped()
-            await vmc.wait_for(2 * N_FRAMES, 10)
-            await livelink.wait_for(N_FRAMES, 10)
-            assert summary.reason == "end of replay"
-    finally:
-        vmc_transport.close()
-        ll_transport.close()
-    assert all(len(d) <= 1500 for d in vmc.datagrams)
-    frames: list[list[OscMessage]] = [[]]
-    for d in vmc.datagrams:
-        for m in OscBundle(d):
-            frames[-1].append(m)
-            if m.address == "/VMC/Ext/Blend/Apply":
-                frames.append([])
-    assert frames[-1] == []
-    frames = frames[:-1]
+    write_log(log, model, [make_frame(model, i) for i in range(N_FRAMES)])
+    srv, vmc, livelink = await serve_to_avatars(model, log, N_FRAMES, blend=True)
+    frames = vmc_frames(vmc)
     assert len(frames) == N_FRAMES
     expected = _expected_weights(model)
     for i, msgs in enumerate(frames):
@@ -100,10 +60,9 @@ async def test_serve_vmc_from_a_replay(tmp_path) -> None:
     assert len(blend) == N_FRAMES
     np.testing.assert_allclose(blend, expected, atol=1e-4)
 
-
     # --livelink: one Live Link Face packet a frame (device id and subject "facestream":
     # 1 + 14 + 14 + 16 + 1 + 61 * 4 bytes); the 52 weights come before the 9 rotations.
-    assert [len(p) for p in livelink.datagrams] == [290] * N_FRAMES
+    assert [len(p) for p in livelink] == [290] * N_FRAMES
     np.testing.assert_allclose(
-        [struct.unpack_from(">52f", p, 290 - 244) for p in livelink.datagrams], expected, atol=1e-4
+        [struct.unpack_from(">52f", p, 290 - 244) for p in livelink], expected, atol=1e-4
     )
