@@ -15,7 +15,7 @@ import sys
 from collections.abc import AsyncIterator
 
 import pytest
-from service_helpers import running_server, synthetic_sentence_b
+from service_helpers import RunningServer, running_server, synthetic_sentence_b
 from test_service_emulate import stop
 
 TIMEOUT_S = 40
@@ -25,10 +25,20 @@ TIMEOUT_S = 40
 async def emulate(device: str, *options: str) -> AsyncIterator[int]:
     """``facestream emulate DEVICE`` on a free port, looping the synthetic sentence."""
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "facestream.service", "emulate", device,
-        "--session", str(synthetic_sentence_b()), "--port", "0", "--loop", *options,
+        sys.executable,
+        "-m",
+        "facestream.service",
+        "emulate",
+        device,
+        "--session",
+        str(synthetic_sentence_b()),
+        "--port",
+        "0",
+        "--loop",
+        *options,
         *(("--discovery-port", "-1") if device == "qtm" else ()),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.DEVNULL,
     )
     try:
         assert proc.stdout is not None
@@ -40,15 +50,29 @@ async def emulate(device: str, *options: str) -> AsyncIterator[int]:
         await stop(proc)
 
 
+@contextlib.asynccontextmanager
+async def serve_on_emulator(model, device: str, *options: str) -> AsyncIterator[RunningServer]:
+    """``serve`` on ``facestream emulate DEVICE OPTIONS`` (reconnects within 0.2 s), TIMEOUT_S."""
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        emulate(device, *options) as port,
+        running_server(
+            model,
+            sources=(f"{device}://127.0.0.1:{port}",),
+            reconnect_min_s=0.05,
+            reconnect_max_s=0.2,
+        ) as srv,
+    ):
+        yield srv
+
+
 async def frames_go_on(srv, more: int = 30) -> None:
     await srv.wait_for_frames(len(srv.datagrams) + more)
 
 
 @pytest.mark.asyncio
 async def test_qtm_restart_mid_stream(model):
-    async with asyncio.timeout(TIMEOUT_S), emulate("qtm", "--restart-after", "0.5") as port, \
-            running_server(model, sources=(f"qtm://127.0.0.1:{port}",),
-                           reconnect_min_s=0.05, reconnect_max_s=0.2) as srv:
+    async with serve_on_emulator(model, "qtm", "--restart-after", "0.5") as srv:
         await srv.wait_for_line(lambda line: "QTM event: QTM shutting down" in line)
         await srv.wait_for_line(lambda line: "disconnected" in line)
         restarted = await srv.wait_for_line(lambda line: "QTM frame counter restarted" in line)
@@ -60,9 +84,7 @@ async def test_qtm_restart_mid_stream(model):
 
 @pytest.mark.asyncio
 async def test_qtm_disconnect(model):
-    async with asyncio.timeout(TIMEOUT_S), emulate("qtm", "--disconnect-after", "0.5") as port, \
-            running_server(model, sources=(f"qtm://127.0.0.1:{port}",),
-                           reconnect_min_s=0.05, reconnect_max_s=0.2) as srv:
+    async with serve_on_emulator(model, "qtm", "--disconnect-after", "0.5") as srv:
         await srv.wait_for_line(lambda line: "disconnected" in line)
         await srv.wait_for_line(lambda line: "matched to the layout" in line, count=2)
         await frames_go_on(srv)
@@ -74,9 +96,7 @@ async def test_qtm_disconnect(model):
 
 @pytest.mark.asyncio
 async def test_natnet_restart_mid_stream(model):
-    async with asyncio.timeout(TIMEOUT_S), emulate("natnet", "--restart-after", "0.5") as port, \
-            running_server(model, sources=(f"natnet://127.0.0.1:{port}",),
-                           reconnect_min_s=0.05, reconnect_max_s=0.2) as srv:
+    async with serve_on_emulator(model, "natnet", "--restart-after", "0.5") as srv:
         await srv.wait_for_line(lambda line: "no answer from Motive" in line)
         await srv.wait_for_line(lambda line: "Motive's frame counter restarted" in line)
         await frames_go_on(srv)
@@ -86,10 +106,7 @@ async def test_natnet_restart_mid_stream(model):
 
 @pytest.mark.asyncio
 async def test_natnet_disconnect(model):
-    async with asyncio.timeout(TIMEOUT_S), emulate(
-        "natnet", "--disconnect-after", "0.5"
-    ) as port, running_server(model, sources=(f"natnet://127.0.0.1:{port}",),
-                              reconnect_min_s=0.05, reconnect_max_s=0.2) as srv:
+    async with serve_on_emulator(model, "natnet", "--disconnect-after", "0.5") as srv:
         await srv.wait_for_frames(10)
         await srv.wait_for_line(lambda line: "no answer from Motive" in line)
         await srv.wait_for_line(lambda line: "connected to Motive" in line, count=2)
@@ -99,13 +116,15 @@ async def test_natnet_disconnect(model):
 
 
 @pytest.mark.asyncio
-@pytest.mark.parametrize(("device", "words"), [
-    ("qtm", "seems to stream metres, not mm"),
-    ("natnet", "seems to stream mm where metres are expected"),
-])
+@pytest.mark.parametrize(
+    ("device", "words"),
+    [
+        ("qtm", "seems to stream metres, not mm"),
+        ("natnet", "seems to stream mm where metres are expected"),
+    ],
+)
 async def test_wrong_units_are_said_and_the_stream_goes_on(model, device, words):
-    async with asyncio.timeout(TIMEOUT_S), emulate(device, "--wrong-units") as port, \
-            running_server(model, sources=(f"{device}://127.0.0.1:{port}",)) as srv:
+    async with serve_on_emulator(model, device, "--wrong-units") as srv:
         warning = await srv.wait_for_line(lambda line: "UNITS?" in line)
         await frames_go_on(srv)
         await srv.stop()
