@@ -114,16 +114,10 @@ def test_annotation_fields_are_checked_by_the_caller() -> None:
 
 
 def test_the_spec_vectors() -> None:
-    header_v1 = LOGS["header"]
-    v2 = LogHeader(
-        layout_name=header_v1["layout_name"],
-        rate_hz=float(header_v1["rate_hz"]),
-        source=header_v1["source"],
-        framing=header_v1["framing"],
-        start_unix_ns=int(header_v1["start_unix_ns"]),
-        model_id=header_v1["model_id"],
-        format_version=2,
-    )
+    # The version 1 vector's header (its fields are checked in test_protocol_vectors), at 2.
+    v1 = decode_header(bytes.fromhex(LOGS["header"]["bytes"]))[0]
+    assert v1.format_version == 1
+    v2 = dataclasses.replace(v1, format_version=2)
     assert encode_header(v2).hex() == LOGS["header-v2"]["bytes"]
     vec = LOGS["annotation"]
     annotation = LogAnnotation(int(vec["time_us"]), vec["text"])

@@ -8,7 +8,9 @@ exactly the ones OSC sent while it ran.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
+from collections.abc import AsyncIterator
 
 import pytest
 import qtm_rt
@@ -19,7 +21,7 @@ from facestream.service.emulators.natnet import NatNetEmulator
 from facestream.service.emulators.qtm import QtmEmulator
 from facestream.service.logfile import read_replay
 from facestream.service.server import StreamServer
-from service_helpers import osc_messages, running_server
+from service_helpers import RunningServer, osc_messages, running_server
 from test_service_qtm import take_of_model
 
 TIMEOUT_S = 40
@@ -49,6 +51,16 @@ def check_log_is_the_capture(log, datagrams, *, at_least: int) -> list[int]:
     return recorded
 
 
+@contextlib.asynccontextmanager
+async def recording_with_capture(model, url: str, log) -> AsyncIterator[RunningServer]:
+    """``serve --source URL --record LOG --record-with-capture``, within TIMEOUT_S."""
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        running_server(model, sources=(url,), record=str(log), record_with_capture=True) as srv,
+    ):
+        yield srv
+
+
 async def record_one_capture(model, em, scheme: str, log, lines: tuple[str, ...]):
     """Serve from ``em`` with ``--record-with-capture`` until its capture has come and gone.
 
@@ -58,15 +70,7 @@ async def record_one_capture(model, em, scheme: str, log, lines: tuple[str, ...]
     """
     port = await em.start()
     try:
-        async with (
-            asyncio.timeout(TIMEOUT_S),
-            running_server(
-                model,
-                sources=(f"{scheme}://127.0.0.1:{port}",),
-                record=str(log),
-                record_with_capture=True,
-            ) as srv,
-        ):
+        async with recording_with_capture(model, f"{scheme}://127.0.0.1:{port}", log) as srv:
             said = [(await srv.wait_for_line(lambda line, w=w: w in line))[0] for w in lines]
             await srv.wait_for_frames(len(srv.datagrams) + 20)
             datagrams = list(srv.datagrams)
@@ -103,15 +107,7 @@ async def test_a_server_that_connects_during_a_capture_records_at_once(model, tm
         assert first is not None
         await first.stream_frames(components=["3d"], on_packet=lambda _: None)
         await asyncio.sleep(0.4)  # the capture runs when the server connects
-        async with (
-            asyncio.timeout(TIMEOUT_S),
-            running_server(
-                model,
-                sources=(f"qtm://127.0.0.1:{port}",),
-                record=str(log),
-                record_with_capture=True,
-            ) as srv,
-        ):
+        async with recording_with_capture(model, f"qtm://127.0.0.1:{port}", log) as srv:
             await srv.wait_for_line(lambda line: "capture 1 started" in line)
             await srv.wait_for_frames(30)
             datagrams = list(srv.datagrams)
