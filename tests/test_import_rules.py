@@ -19,15 +19,44 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
-IO = ("asyncio", "socket", "selectors", "serial", "serial_asyncio_fast", "threading",
-      "subprocess", "pythonosc", "pylsl", "moderngl")
+IO = (
+    "asyncio",
+    "socket",
+    "selectors",
+    "serial",
+    "serial_asyncio_fast",
+    "threading",
+    "subprocess",
+    "pythonosc",
+    "pylsl",
+    "moderngl",
+)
+# Installed import names are facestream.*: the bare folder names would load a
+# second copy from a checkout (or collide in a lab's environment), and no
+# package may reach into the test tree.
+EVERYWHERE = ("protocol", "calibration", "service", "renderer", "tests", "pytest", "hypothesis")
 RULES: dict[str, tuple[str, ...]] = {
-    "protocol": IO + ("facestream.calibration", "facestream.service", "facestream.renderer"),
-    "calibration": ("asyncio", "socket", "serial", "pythonosc", "pylsl", "moderngl",
-                    "facestream.service", "facestream.renderer"),
-    "renderer": ("asyncio", "socket", "serial", "pythonosc", "pylsl", "facestream.service"),
-    "service": (),
+    "protocol": EVERYWHERE
+    + IO
+    + ("facestream.calibration", "facestream.service", "facestream.renderer"),
+    "calibration": EVERYWHERE
+    + (
+        "asyncio",
+        "socket",
+        "serial",
+        "pythonosc",
+        "pylsl",
+        "moderngl",
+        "facestream.service",
+        "facestream.renderer",
+    ),
+    "renderer": EVERYWHERE
+    + ("asyncio", "socket", "serial", "pythonosc", "pylsl", "facestream.service"),
+    # service/ composes the other three; it owns the IO.
+    "service": EVERYWHERE,
 }
+# protocol/ is sans-IO and portable: the standard library and numpy only.
+PROTOCOL_MAY_IMPORT = frozenset(sys.stdlib_module_names) | {"numpy", "facestream"}
 
 
 def _imports(path: Path, package: str) -> set[str]:
@@ -57,6 +86,21 @@ def test_no_module_imports_what_its_package_must_not(package: str) -> None:
     assert found == {}
 
 
+def test_protocol_imports_only_the_standard_library_and_numpy() -> None:
+    found = {}
+    for path in sorted((REPO_ROOT / "protocol").rglob("*.py")):
+        names = _imports(path, "protocol")
+        bad = sorted(n for n in names if n.split(".")[0] not in PROTOCOL_MAY_IMPORT)
+        bad += sorted(
+            n
+            for n in names
+            if n.startswith("facestream.") and not n.startswith("facestream.protocol")
+        )
+        if bad:
+            found[str(path.relative_to(REPO_ROOT))] = bad
+    assert found == {}
+
+
 SCRIPT = """
 import importlib, json, pkgutil, sys
 import facestream.{package} as pkg
@@ -71,7 +115,10 @@ print(json.dumps(sorted(sys.modules)))
 def test_importing_every_module_loads_nothing_forbidden(package: str) -> None:
     out = subprocess.run(
         [sys.executable, "-c", SCRIPT.format(package=package)],
-        capture_output=True, text=True, check=True, cwd="/",
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd="/",
     ).stdout
     loaded = set(json.loads(out))
     assert f"facestream.{package}" in loaded
