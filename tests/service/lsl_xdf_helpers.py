@@ -1,13 +1,15 @@
 """What the XDF tests of ``serve --lsl`` share: the log, the server, an analysis script's checks.
 
-tests/service/test_service_lsl_xdf.py records through pylsl inlets and a small
-XDF writer, tests/service/test_service_lsl_labrecorder.py through LabRecorder
-itself; both replay the same log and read the file back as an analysis
-script does (pyxdf, then ``stream-log`` back to a replay log).
+tests/service/test_service_lsl_xdf.py records through pylsl inlets
+(:class:`Recorder`) and a small XDF writer,
+tests/service/test_service_lsl_labrecorder.py through LabRecorder itself;
+both replay the same log and read the file back as an analysis script does
+(pyxdf, then ``stream-log`` back to a replay log).
 """
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -20,10 +22,62 @@ from facestream.service.config import ServeConfig
 from facestream.service.logfile import read_log
 from facestream.service.server import StreamServer
 from service_helpers import LineRecorder, make_frame, write_log
+from xdf_writer import XdfStream
 
 N_FRAMES = 300  # 2.5 s at 120 Hz
 PERIOD_US = 8333
 WAIT_S = 20.0
+
+
+class Recorder(threading.Thread):
+    """What LabRecorder does for a list of stream names: resolve, open, pull until stopped.
+
+    ``streams`` holds each stream's full XML and every sample and stamp as
+    pulled (no post-processing), for :func:`xdf_writer.write_xdf`. A failure
+    in the thread is kept in ``error`` for the test to raise.
+    """
+
+    def __init__(self, names: list[str]) -> None:
+        super().__init__(name="xdf-recorder", daemon=True)
+        self.names = names
+        self.ready = threading.Event()
+        self.stop = threading.Event()
+        self.streams: list[XdfStream] = []
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        import pylsl
+
+        try:
+            inlets = []
+            for name in self.names:
+                found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
+                assert found, f"LSL stream {name} not found"
+                inlet = pylsl.StreamInlet(found[0], max_buflen=60, processing_flags=0)
+                inlet.open_stream(WAIT_S)
+                info = inlet.info(WAIT_S)
+                fmt = {
+                    pylsl.cf_float32: "float32",
+                    pylsl.cf_double64: "double64",
+                    pylsl.cf_string: "string",
+                }[info.channel_format()]
+                inlets.append(inlet)
+                self.streams.append(XdfStream(info.as_xml(), fmt))
+            self.ready.set()
+            quiet = 0
+            while quiet < 5 or not self.stop.is_set():
+                got = 0
+                for inlet, stream in zip(inlets, self.streams, strict=True):
+                    samples, stamps = inlet.pull_chunk(timeout=0.1)
+                    stream.samples.extend(samples)
+                    stream.time_stamps.extend(stamps)
+                    got += len(stamps)
+                quiet = 0 if got else quiet + 1
+            for inlet in inlets:
+                inlet.close_stream()
+        except BaseException as exc:  # reported by the test
+            self.error = exc
+            self.ready.set()
 
 
 def write_replay_log(path: Path, model: Any, first: int = 0, period_us: int = PERIOD_US) -> None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from facestream.protocol.frame_flags import FLAG_HEAD_POSE
 from lsl_xdf_helpers import (
     N_FRAMES,
     WAIT_S,
+    Recorder,
     channel_labels,
     check_mocap_info,
     check_stream_log_replays,
@@ -30,56 +30,12 @@ from lsl_xdf_helpers import (
     stamp_jitter_ms,
     write_replay_log,
 )
-from xdf_writer import XdfStream, write_xdf
+from xdf_writer import write_xdf
 
 pylsl = pytest.importorskip("pylsl")
 pyxdf = pytest.importorskip("pyxdf")
 
 pytestmark = pytest.mark.asyncio
-
-
-class Recorder(threading.Thread):
-    """What LabRecorder does for a list of stream names: resolve, open, pull until stopped."""
-
-    def __init__(self, names: list[str]) -> None:
-        super().__init__(name="xdf-recorder", daemon=True)
-        self.names = names
-        self.ready = threading.Event()
-        self.stop = threading.Event()
-        self.streams: list[XdfStream] = []
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        try:
-            inlets = []
-            for name in self.names:
-                found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
-                assert found, f"LSL stream {name} not found"
-                inlet = pylsl.StreamInlet(found[0], max_buflen=60, processing_flags=0)
-                inlet.open_stream(WAIT_S)
-                info = inlet.info(WAIT_S)
-                fmt = {
-                    pylsl.cf_float32: "float32",
-                    pylsl.cf_double64: "double64",
-                    pylsl.cf_string: "string",
-                }[info.channel_format()]
-                inlets.append(inlet)
-                self.streams.append(XdfStream(info.as_xml(), fmt))
-            self.ready.set()
-            quiet = 0
-            while quiet < 5 or not self.stop.is_set():
-                got = 0
-                for inlet, stream in zip(inlets, self.streams, strict=True):
-                    samples, stamps = inlet.pull_chunk(timeout=0.1)
-                    stream.samples.extend(samples)
-                    stream.time_stamps.extend(stamps)
-                    got += len(stamps)
-                quiet = 0 if got else quiet + 1
-            for inlet in inlets:
-                inlet.close_stream()
-        except BaseException as exc:  # reported by the test
-            self.error = exc
-            self.ready.set()
 
 
 async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: Path) -> None:
