@@ -61,8 +61,41 @@ def main(n_frames: int = 2000) -> None:
     print(f"the same rig without antagonists: {no_pairs:.0f} us/frame")
     print(f"rig solve with smoothing (mu = 30 mm^2): {smooth:.0f} us/frame")
     print(f"baseline scipy nnls on the 171 x 52 matrix: {base:.0f} us/frame")
+    print(f"ratio baseline/ours: {base / ours:.2f}x (without antagonists {base / no_pairs:.2f}x)")
+    speech(rig, basis)
+
+
+def speech(rig, basis: np.ndarray, n_sentences: int = 3) -> None:
+    """The talker's speech, frame by frame with the previous weights: p50 and p99 per frame."""
+    from facestream.calibration.synth import generate_session, make_talker
+
+    session = generate_session(make_talker(seed=0), "a", n_sentences=n_sentences)
+    positions = np.concatenate([s.positions_mm for s in session.sentences])
+    opening = np.concatenate([s.positions_mm[: int(s.rest_s * 120)] for s in session.sentences])
+    disp = positions - np.median(opening, axis=0)
+
+    def times_us(solve) -> np.ndarray:
+        out = np.empty(len(disp))
+        for i in range(len(disp)):
+            t0 = time.perf_counter()
+            solve(disp[i : i + 1])
+            out[i] = time.perf_counter() - t0
+        return out * 1e6
+
+    def streamed(d: np.ndarray) -> None:
+        nonlocal last
+        last = rig.solve_displacements(d, previous=last)[0]
+
+    for _ in range(2):  # the second round is reported
+        last = None
+        ours = times_us(streamed)
+        base = times_us(lambda d: np.clip(nnls(basis, d.ravel())[0], 0.0, 1.0))
+    p50, p99 = np.percentile(ours, [50, 99])
+    b50, b99 = np.percentile(base, [50, 99])
     print(
-        f"ratio baseline/ours: {base / ours:.2f}x (without antagonists {base / no_pairs:.2f}x)"
+        f"talker's speech ({len(disp)} frames), one frame per call after the one before, "
+        f"p50 / p99: rig solve (antagonists kept apart) {p50:.0f} / {p99:.0f} us, baseline "
+        f"scipy nnls {b50:.0f} / {b99:.0f} us; ratio {b50 / p50:.2f}x / {b99 / p99:.2f}x"
     )
 
 

@@ -39,13 +39,17 @@ vanishes). The pull is a lag: a step settles within a few frames when
 have 5 to 900 mm^2, jawOpen 13,500; ``mu`` = 10 to 50 mm^2 damps most).
 
 Cost. Only the shapes the markers can see enter the solve (the gaze and
-tongue shapes have zero fields and always come out 0). The normal equations
-are factored once: with ``G = B^T B + lambda I = L L^T``, the objective equals
-``||L^T w - L^{-1} B^T d||^2`` up to a constant, so a frame costs one
-(S x 3n) product and an NNLS on the small square system ``L^T`` (S x S)
-instead of on the tall 3n x S one. With smoothing, ``G`` gains ``mu I`` and
-the right side ``mu L^{-1} w_prev`` (one S x S product a frame); each
-smoothing value's factors are computed once and kept.
+tongue shapes have zero fields and always come out 0). The objective is
+``w^T G w - 2 c^T w`` with ``G = B^T B + lambda I`` (S x S, formed once) and
+``c = B^T vec(d)``, so a frame costs one (S x 3n) product and an NNLS on
+``G`` (:class:`facestream.calibration.nnls.GramNnls`), whatever ``3n``: a
+primal-dual active-set method that moves every wrong shape at once, about
+6 small solves a frame on the talker's speech with both antagonist rounds
+(the re-solve starts from the first's shapes), where scipy's ``nnls`` takes
+one step per active shape (about 24) in each. The optimum is unique, so
+the weights are scipy's to rounding. With smoothing, ``G`` gains ``mu I``
+and ``c`` gains ``mu w_prev``; each smoothing value's ``G`` is formed once
+and kept.
 
 The file is a NumPy ``.npz`` read with ``allow_pickle=False`` (numeric arrays
 plus a one-element str array ``metadata`` holding JSON), written atomically;
@@ -65,9 +69,8 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.atomic_file import atomic_write_bytes
+from facestream.calibration.nnls import GramNnls
 from numpy.typing import NDArray
-from scipy.linalg import cholesky, solve_triangular
-from scipy.optimize import nnls
 
 __all__ = [
     "ARKIT_ANTAGONISTS",
@@ -359,25 +362,15 @@ def _validate(rig: Rig, source: str) -> None:
             raise RigFileError(f"{source}: antagonist pair {pair!r} must name two of the shapes")
 
 
-class _Factors:
-    """``L^T``, ``L^-1 B^T`` and ``mu L^-1`` of ``G = B^T B + (lambda + mu) I = L L^T``."""
-
-    def __init__(self, b: FloatArray, ridge_mm2: float, smoothing_mm2: float) -> None:
-        gram = b.T @ b + (ridge_mm2 + smoothing_mm2) * np.eye(b.shape[1])
-        try:
-            lower = cholesky(gram, lower=True)
-            diag = np.abs(np.diag(lower))
-            # A pivot this small against the largest is a dependent shape.
-            if diag.min() <= 1e-7 * diag.max():
-                raise np.linalg.LinAlgError
-        except np.linalg.LinAlgError:
-            raise RigFileError(
-                "<rig>: the seen shapes are linearly dependent; set regularization_mm2 > 0"
-            ) from None
-        self.upper = np.ascontiguousarray(lower.T)  # L^T, (S', S')
-        self.project = np.ascontiguousarray(solve_triangular(lower, b.T, lower=True))  # L^-1 B^T
-        inv_lower = solve_triangular(lower, np.eye(b.shape[1]), lower=True)
-        self.pull = np.ascontiguousarray(smoothing_mm2 * inv_lower)  # mu L^-1
+def _factored(b: FloatArray, ridge_mm2: float, smoothing_mm2: float) -> GramNnls:
+    """The solve of ``G = B^T B + (lambda + mu) I`` (the module docstring's objective)."""
+    gram = b.T @ b + (ridge_mm2 + smoothing_mm2) * np.eye(b.shape[1])
+    try:
+        return GramNnls(gram)
+    except np.linalg.LinAlgError:
+        raise RigFileError(
+            "<rig>: the seen shapes are linearly dependent; set regularization_mm2 > 0"
+        ) from None
 
 
 class _Solver:
@@ -400,15 +393,15 @@ class _Solver:
         self._pair_b = np.array([b for _, b in pairs], dtype=np.intp)
         self._norms = np.linalg.norm(self._b, axis=0)  # ||field|| of each seen shape, mm
         self._ridge_mm2 = regularization_mm2
-        self._factors = {0.0: _Factors(self._b, regularization_mm2, 0.0)}
+        self._factors = {0.0: _factored(self._b, regularization_mm2, 0.0)}
 
-    def factors(self, smoothing_mm2: float) -> _Factors:
+    def factors(self, smoothing_mm2: float) -> GramNnls:
         mu = float(smoothing_mm2)
         found = self._factors.get(mu)
         if found is None:
             if not (math.isfinite(mu) and mu >= 0):
                 raise ValueError(f"smoothing_mm2 must be >= 0, got {smoothing_mm2!r}")
-            found = self._factors[mu] = _Factors(self._b, self._ridge_mm2, mu)
+            found = self._factors[mu] = _factored(self._b, self._ridge_mm2, mu)
         return found
 
     def solve(
@@ -417,30 +410,30 @@ class _Solver:
         f = self.factors(smoothing_mm2)
         n = disp_flat.shape[0]
         out = np.zeros((n, self.n_shapes))
-        rhs = disp_flat @ f.project.T  # (N, S')
+        rhs = disp_flat @ self._b  # B^T d of each frame, (N, S')
         seen_out = np.empty((n, len(self.seen)))
         if smoothing_mm2 == 0.0:
             for t in range(n):
-                seen_out[t] = self._nnls_apart(f.upper, rhs[t])
+                seen_out[t] = self._nnls_apart(f, rhs[t])
         else:  # each frame pulled toward the clipped weights of the one before
             last = np.zeros(len(self.seen)) if previous is None else previous[self.seen]
             for t in range(n):
-                w = self._nnls_apart(f.upper, rhs[t] + f.pull @ last)
+                w = self._nnls_apart(f, rhs[t] + smoothing_mm2 * last)
                 last = seen_out[t] = np.minimum(w, 1.0)
         out[:, self.seen] = np.minimum(seen_out, 1.0)
         return out
 
-    def _nnls_apart(self, upper: FloatArray, rhs: FloatArray) -> FloatArray:
-        """NNLS of ``upper w ~ rhs`` with no antagonist pair both active (module docstring)."""
-        w: FloatArray = np.asarray(nnls(upper, rhs)[0])
-        if not self._pair_a.size:
+    def _nnls_apart(self, f: GramNnls, c: FloatArray) -> FloatArray:
+        """NNLS of ``G w ~ c`` with no antagonist pair both active (module docstring)."""
+        allowed = np.ones(c.shape[0], dtype=bool)
+        a, b = self._pair_a, self._pair_b
+        w = f.solve(c, allowed)
+        if not a.size:
             return w
-        keep = np.ones(w.shape[0], dtype=bool)
         # Each round drops, for the frame, the lesser of every pair that is both
         # active (the smaller weight x ||field||), so this ends within len(pairs)
         # rounds; one round is the rule (8 frames of 3,000 on session a needed two).
         while True:
-            a, b = self._pair_a, self._pair_b
             both = (w[a] > 0.0) & (w[b] > 0.0)
             if not both.any():
                 return w
@@ -448,7 +441,5 @@ class _Solver:
             # Every pair with an active member keeps only that one (the larger if
             # both are), so the re-solve cannot start a new conflict in it.
             either = (w[a] > 0.0) | (w[b] > 0.0)
-            keep[np.where(a_smaller, a, b)[either]] = False
-            sub = nnls(upper[:, keep], rhs)[0]
-            w = np.zeros(w.shape[0])
-            w[keep] = sub
+            allowed[np.where(a_smaller, a, b)[either]] = False
+            w = f.solve(c, allowed, w > 0.0)  # from the last round's shapes
