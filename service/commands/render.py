@@ -269,7 +269,7 @@ Clip = tuple[NDArray[np.float64], "NDArray[np.float64] | None"]
 
 
 def load_clips(
-    args: argparse.Namespace, model: Any, selected: NDArray[np.intp], needs_truth: bool
+    args: argparse.Namespace, model: RegionModelFile, selected: NDArray[np.intp], needs_truth: bool
 ) -> tuple[list[Clip], float]:
     """Per clip: selected displacements (T, k, 3) and all-marker ones (T, n, 3) or None.
 
@@ -297,7 +297,7 @@ def load_clips(
     return clips, rates.pop()
 
 
-def _load_kwargs(args: argparse.Namespace, model: Any) -> dict[str, Any]:
+def _load_kwargs(args: argparse.Namespace, model: RegionModelFile) -> dict[str, Any]:
     """Loader keyword arguments; default head markers are the model's."""
     layout = model.layout
     heads = tuple(layout.names[i] for i in layout.indices_of_ids(list(model.head_marker_ids)))
@@ -307,7 +307,7 @@ def _load_kwargs(args: argparse.Namespace, model: Any) -> dict[str, Any]:
 
 
 def _load_recordings(
-    path: Path, model: Any, sentences: str | None, load_kw: dict[str, Any] | None = None
+    path: Path, model: RegionModelFile, sentences: str | None, load_kw: dict[str, Any] | None = None
 ) -> list[Recording]:
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
     from facestream.calibration.recordings import load_recording, load_session
@@ -430,7 +430,7 @@ def clips_from_log(
 
 
 def _head_correct(
-    pos: NDArray[np.float64], model: Any, rest: NDArray[np.float64]
+    pos: NDArray[np.float64], model: RegionModelFile, rest: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """Map a frame into head coordinates with the model's head reference markers."""
     head_ids = list(model.head_marker_ids or ())

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 from facestream.calibration.matrix import parse_sentence_range
-from facestream.calibration.model_file import load_model
+from facestream.calibration.model_file import RegionModelFile, load_model
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet, encode_serial
 from facestream.protocol.replay_log import LogHeader
@@ -80,16 +80,20 @@ def register(subparsers: Any) -> None:
     p.add_argument("--model", required=True, help="region model file (facestream calibrate)")
     given = p.add_mutually_exclusive_group(required=True)
     given.add_argument(
-        "source", nargs="?", metavar="INPUT",
+        "source",
+        nargs="?",
+        metavar="INPUT",
         help="recording.xdf (LabRecorder) or a replay log to cut; or give --input",
     )
     given.add_argument("--input", help="folder (or file) of sentence recordings, .xdf or .log")
     p.add_argument(
-        "--stream", metavar="NAME",
+        "--stream",
+        metavar="NAME",
         help="the XDF stream to convert (default: the file's only MoCap stream)",
     )
     p.add_argument(
-        "--annotation", metavar="TEXT",
+        "--annotation",
+        metavar="TEXT",
         help="keep only the span from the annotation TEXT to the next one (an .xdf's "
         "Markers streams, or a replay log's annotations), e.g. 'trial 12'",
     )
@@ -104,19 +108,21 @@ def register(subparsers: Any) -> None:
         "--sentences",
         default="all",
         help="sentence numbers to include, 1-based, in the order given (e.g. '31-50', "
-             "'1,3,5-7'); default all",
+        "'1,3,5-7'); default all",
     )
     p.add_argument("--first-frame", type=int, default=0, help="frame number of the first frame")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
     add_loader_arguments(
-        p, rest_frames=False, head_markers=False,
+        p,
+        rest_frames=False,
+        head_markers=False,
         layout_help="layout CSV; must match the model's layout (default: the model's)",
     )
     p.set_defaults(func=run)
 
 
-def streamed_ids(model: Any) -> tuple[int, ...]:
+def streamed_ids(model: RegionModelFile) -> tuple[int, ...]:
     """Selected ids, then the head marker ids not already selected."""
     ids = list(model.selected_ids)
     ids.extend(i for i in model.head_marker_ids if i not in ids)
@@ -124,7 +130,7 @@ def streamed_ids(model: Any) -> tuple[int, ...]:
 
 
 def build_stream_log(
-    model: Any,
+    model: RegionModelFile,
     recordings: list[Any],
     out: Path,
     *,
@@ -220,7 +226,7 @@ def build_stream_log(
     }
 
 
-def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
+def _warn_head_motion(model: RegionModelFile, recordings: list[Any]) -> None:
     """Warn when the data moves rigidly but the model streams no head markers."""
     if len(model.head_marker_ids) >= 3:
         return
@@ -232,12 +238,16 @@ def _warn_head_motion(model: Any, recordings: list[Any]) -> None:
     if len(cols) < 3:
         return
     for rec in recordings:
-        needed, why = head_alignment_needed(rec.positions_mm[:, cols],
-                                            layout.rest_positions_mm[cols])
+        needed, why = head_alignment_needed(
+            rec.positions_mm[:, cols], layout.rest_positions_mm[cols]
+        )
         if needed:
-            print(f"facestream stream-log: warning: {rec.path or rec.name}: {why}, but the "
-                  "model has no head markers, so the server cannot remove the head motion "
-                  "(calibrate without --head-markers none)", file=sys.stderr)
+            print(
+                f"facestream stream-log: warning: {rec.path or rec.name}: {why}, but the "
+                "model has no head markers, so the server cannot remove the head motion "
+                "(calibrate without --head-markers none)",
+                file=sys.stderr,
+            )
             return
 
 

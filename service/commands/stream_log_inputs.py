@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from facestream.calibration.model_file import load_model
+from facestream.calibration.model_file import RegionModelFile, load_model
 from facestream.protocol.replay_log import LogAnnotation
 from facestream.service.commands._conventions import refuse_overwrite
 from facestream.service.logfile import LogWriter, ReadLogResult, annotation_span, read_log
@@ -135,7 +135,7 @@ def run_from_file(args: argparse.Namespace, error: type[Exception]) -> int:
 
 
 def _run_xdf(
-    args: argparse.Namespace, model: Any, inp: Path, out: Path, error: type[Exception]
+    args: argparse.Namespace, model: RegionModelFile, inp: Path, out: Path, error: type[Exception]
 ) -> int:
     # Lazy: stream_log imports this module (a cycle at import time), and
     # xdf_input loads pyxdf, which a replay-log input must not pay.
