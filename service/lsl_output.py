@@ -50,6 +50,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import DriftClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FEATURE_NAMES, FeatureExtractor
@@ -195,7 +196,9 @@ class LslSink:
         self.last_error = ""
 
     @classmethod
-    def for_model(cls, model: Any, labels: Sequence[str], rate_hz: float, **kwargs: Any) -> LslSink:
+    def for_model(
+        cls, model: RegionModelFile, labels: Sequence[str], rate_hz: float, **kwargs: Any
+    ) -> LslSink:
         """An LSL sink described from a region model (layout, ids, selection, features)."""
         layout = model.layout
         try:
