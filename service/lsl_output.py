@@ -3,7 +3,7 @@
 What LabRecorder users and XDF readers (pyxdf, MoBILAB, EEGLAB's importer)
 expect, after the XDF MoCap meta-data conventions:
 
-* **``NAME``**, type ``MoCap``, at the model's rate, float32: for each
+* **``NAME``**, type ``MoCap``, at the stream's nominal rate, float32: for each
   marker in layout order three channels with ``label`` (``NAME_x``),
   ``marker`` (``NAME``), ``type`` ``PositionX|PositionY|PositionZ`` and
   ``unit`` ``millimeters``, then one ``frame_flags`` channel (type
@@ -33,6 +33,20 @@ estimate has seen them all: the first frames of a run often arrive late
 late, then squeezed together until the estimate caught up (intervals of
 0.1 ms where the device's are 8.3 ms, seen here under load).
 
+Nominal rate. LSL fixes a stream's nominal rate when its outlet is made,
+and an XDF analysis trusts it. A replay's rate is known before the first
+frame (``rate_hz``). A live source's is not (``rate_hz=None``): the outlets
+are made once a source says its rate (:meth:`LslSink.announce_rate`, QTM's
+frequency) or the first ``measure_s`` (0.5 s) of device times measure it
+(:func:`facestream.service.rate_check.device_rate_hz`, snapped to a common
+mocap rate within 1 %); the stream's rate could not be measured within
+``measure_wait_s`` of the first frame, the model's is announced. One line
+says which rate and why. Until then the frames are held, as while the clock
+settles, and after it until every outlet has a consumer (LabRecorder
+resolves a new stream and connects within a second) or ``consumer_wait_s``
+has passed: the held frames then go out with their own device-time stamps,
+so a recorder that was waiting for the stream loses none of them.
+
 End of stream. :meth:`LslSink.drain` pushes what the queue still holds and,
 when consumers are connected, waits a short, bounded linger so that liblsl
 sends the last samples before :meth:`LslSink.close` destroys the outlets.
@@ -43,9 +57,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import ModuleType
 from typing import Any
 
@@ -54,7 +67,9 @@ from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import DriftClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FEATURE_NAMES, FeatureExtractor
+from facestream.service.lsl_config import LOCAL_LSL_CONFIG, use_local_lsl_config
 from facestream.service.queues import DropOldestQueue
+from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
 from facestream.service.results import BatchResult
 from facestream.service.status import SinkStatus
 from numpy.typing import NDArray
@@ -77,6 +92,8 @@ INFO_CHANNELS = (
 
 _AXIS_TYPES = {"x": "PositionX", "y": "PositionY", "z": "PositionZ"}
 _Item = tuple[float, NDArray[np.float32], NDArray[np.float64] | None]
+_POLL_S = 0.01
+"""How often :meth:`LslSink.run` looks at the held frames' timers before their release."""
 
 
 def _marker_of(label: str) -> tuple[str, str]:
@@ -93,8 +110,9 @@ class LslSink:
     ----------
     labels : sequence of str
         Channel labels, ``NAME_x, NAME_y, NAME_z`` per marker, layout order.
-    rate_hz : float
-        Nominal rate of the MoCap stream, Hz.
+    rate_hz : float or None
+        Nominal rate of the MoCap stream, Hz; None for a live stream, whose
+        rate is said by its source (:meth:`announce_rate`) or measured.
     name : str
         Stream name; the frame-info stream is ``NAME-frames``; the source
         ids are ``facestream-<model_id>`` and ``facestream-<model_id>-frames``.
@@ -122,12 +140,30 @@ class LslSink:
     settle_s : float
         Device time held back at the start while the clock estimate settles, s
         (0: none); released after that long on the event loop's clock, too.
+    model_rate_hz : float, optional
+        The model's rate, Hz: announced where a live stream's rate cannot be
+        measured, and named in the line that says the rate.
+    measure_s : float
+        Device time whose intervals measure a live stream's rate, s.
+    measure_wait_s : float
+        Longest wait for a live stream's rate from the first frame, s (on
+        the event loop's clock); the model's rate after it.
+    consumer_wait_s : float
+        Longest hold of the first frames, after outlets made for a live
+        stream, for every outlet to get a consumer, s.
+    say : callable, optional
+        Writes an operator line (the rate announced for a live stream).
+
+    Attributes
+    ----------
+    nominal_rate_hz : float or None
+        The rate the outlets announce; None until they are made.
     """
 
     def __init__(
         self,
         labels: Sequence[str],
-        rate_hz: float,
+        rate_hz: float | None,
         *,
         name: str = "facestream",
         model_id: str = "",
@@ -140,6 +176,11 @@ class LslSink:
         allow_remote: bool = False,
         linger_s: float = 0.25,
         settle_s: float = 0.25,
+        model_rate_hz: float | None = None,
+        measure_s: float = 0.5,
+        measure_wait_s: float = 2.0,
+        consumer_wait_s: float = 2.0,
+        say: Callable[[str], None] | None = None,
     ) -> None:
         self._config_path: str | None = None
         if allow_remote:
@@ -155,16 +196,8 @@ class LslSink:
         self.linger_s = float(linger_s)
         labels = list(labels)
         self.n_channels = len(labels) + 1
-        info = pylsl.StreamInfo(
-            name,
-            "MoCap",
-            self.n_channels,
-            float(rate_hz),
-            pylsl.cf_float32,
-            f"facestream-{model_id}",
-        )
-        self._describe_mocap(info, labels, model_id, layout_name, marker_ids, selected_markers)
-        self.outlet = pylsl.StreamOutlet(info)
+        self._labels = labels
+        self._described = (model_id, layout_name, tuple(marker_ids))
         self.features = features
         self.selected_markers = tuple(selected_markers)
         self.info_channels: tuple[str, ...] = (
@@ -172,32 +205,36 @@ class LslSink:
             + (FEATURE_NAMES if features is not None else ())
             + tuple(f"unobserved_{m}" for m in self.selected_markers)
         )
+        self.frame_info = bool(frame_info)
+        self.outlet: Any = None
         self.info_outlet: Any = None
-        if frame_info:
-            finfo = pylsl.StreamInfo(
-                f"{name}-frames",
-                "FrameInfo",
-                len(self.info_channels),
-                pylsl.IRREGULAR_RATE,
-                pylsl.cf_double64,
-                f"facestream-{model_id}-frames",
-            )
-            self._describe_info(finfo, model_id, name)
-            self.info_outlet = pylsl.StreamOutlet(finfo)
+        self.nominal_rate_hz: float | None = None
+        self.model_rate_hz = None if model_rate_hz is None else float(model_rate_hz)
+        self.say = say
+        self.measure_us = round(measure_s * 1e6)
+        self.measure_wait_s = float(measure_wait_s)
+        self.consumer_wait_s = float(consumer_wait_s)
+        # When the outlets were made for a live stream (monotonic s); None: no consumer wait.
+        self._opened_at: float | None = None
+        if rate_hz is not None:
+            self._open_outlets(float(rate_hz))
         self.clock = DriftClock()
         self.queue: DropOldestQueue[_Item] = DropOldestQueue(queue_size)
         self.settle_us = round(settle_s * 1e6)
-        # (device time, sample, info) held while the estimate settles; None after.
+        self.settle_s = float(settle_s)
+        # (device time, sample, info) held while the estimate settles and, for a
+        # live stream, until its outlets are made and consumed; None after.
         self._held: list[tuple[int, NDArray[np.float32], NDArray[np.float64] | None]] | None = (
-            [] if self.settle_us > 0 else None
+            [] if self.settle_us > 0 or rate_hz is None else None
         )
+        self._held_since: float | None = None  # monotonic s of the first held frame
         self.sent = 0
         self.errors = 0
         self.last_error = ""
 
     @classmethod
     def for_model(
-        cls, model: RegionModelFile, labels: Sequence[str], rate_hz: float, **kwargs: Any
+        cls, model: RegionModelFile, labels: Sequence[str], rate_hz: float | None, **kwargs: Any
     ) -> LslSink:
         """An LSL sink described from a region model (layout, ids, selection, features)."""
         layout = model.layout
@@ -214,8 +251,103 @@ class LslSink:
             "marker_ids": layout.ids,
             "selected_markers": [names[i] for i in model.selected_ids],
             "features": features,
+            "model_rate_hz": float(model.rate_hz),
         }
         return cls(labels, rate_hz, **(described | kwargs))
+
+    def _open_outlets(self, rate_hz: float) -> None:
+        """Make the outlets, announcing ``rate_hz`` as the MoCap stream's nominal rate."""
+        pylsl = self._pylsl
+        model_id, layout_name, marker_ids = self._described
+        name = self.stream_name
+        info = pylsl.StreamInfo(
+            name, "MoCap", self.n_channels, rate_hz, pylsl.cf_float32, f"facestream-{model_id}"
+        )
+        self._describe_mocap(
+            info, self._labels, model_id, layout_name, marker_ids, self.selected_markers
+        )
+        self.outlet = pylsl.StreamOutlet(info)
+        if self.frame_info:
+            finfo = pylsl.StreamInfo(
+                f"{name}-frames",
+                "FrameInfo",
+                len(self.info_channels),
+                pylsl.IRREGULAR_RATE,
+                pylsl.cf_double64,
+                f"facestream-{model_id}-frames",
+            )
+            self._describe_info(finfo, model_id, name)
+            self.info_outlet = pylsl.StreamOutlet(finfo)
+        self.nominal_rate_hz = rate_hz
+
+    def announce_rate(self, rate_hz: float, origin: str) -> None:
+        """Make a live stream's outlets at the rate its source says (QTM's frequency).
+
+        Parameters
+        ----------
+        rate_hz : float
+            The rate the device streams at, Hz.
+        origin : str
+            Who says it, for the operator's line (``"QTM's frequency"``).
+
+        A rate that comes after the outlets were made changes nothing (LSL
+        cannot change a nominal rate); the line says so when it differs.
+        """
+        if self.nominal_rate_hz is not None:
+            if abs(rate_hz - self.nominal_rate_hz) > 1e-6 * rate_hz and self.say is not None:
+                self.say(
+                    f"LSL {self.stream_name}: {origin} is {rate_hz:g} Hz; the outlet was made "
+                    f"at {self.nominal_rate_hz:g} Hz and keeps it"
+                )
+            return
+        self._open_live(float(rate_hz), origin)
+
+    def _open_live(self, rate_hz: float, why: str) -> None:
+        self._open_outlets(rate_hz)
+        self._opened_at = time.monotonic()
+        if self.say is not None:
+            rate = self.model_rate_hz
+            model = "" if rate is None else f"; the model's is {rate:g} Hz"
+            self.say(f"LSL {self.stream_name}: nominal rate {rate_hz:g} Hz, {why}{model}")
+
+    def _measure_rate(self, *, final: bool) -> None:
+        """Open a live stream's outlets at the rate its held device times measure.
+
+        ``final``: the wait is over (``measure_wait_s``, or the stream ends):
+        the rate measured on what is held, else the model's.
+        """
+        held = self._held or []
+        span_us = held[-1][0] - held[0][0] if held else 0
+        if not final and span_us < self.measure_us:
+            return
+        measured = device_rate_hz([h[0] for h in held])
+        if measured == measured:
+            self._open_live(
+                nominal_rate_hz(measured),
+                f"measured from the stream's device times ({measured:.2f} Hz over "
+                f"{len(held)} frames)",
+            )
+        elif final:
+            fallback = self.model_rate_hz if self.model_rate_hz is not None else 0.0
+            self._open_live(
+                fallback,
+                f"the model's: {len(held)} frame(s) could not measure the stream's rate",
+            )
+
+    def _consumed(self) -> bool:
+        """A live stream's outlets have their consumers, or waited ``consumer_wait_s`` for them."""
+        opened = self._opened_at
+        if opened is None:
+            return True
+        outlets = [o for o in (self.outlet, self.info_outlet) if o is not None]
+        try:
+            ready = all(o.have_consumers() for o in outlets)
+        except Exception:  # a failing outlet: nothing to wait for
+            ready = True
+        if ready or time.monotonic() - opened >= self.consumer_wait_s:
+            self._opened_at = None
+            return True
+        return False
 
     def _describe_mocap(
         self,
@@ -307,7 +439,7 @@ class LslSink:
         samples[:, :-1] = batch.positions_mm[:n].reshape(n, -1)
         samples[:, -1] = flags
         info: NDArray[np.float64] | None = None
-        if self.info_outlet is not None:
+        if self.frame_info:
             info = np.empty((n, len(self.info_channels)))
             info[:, 0] = batch.frame_numbers[:n]
             info[:, 1] = batch.device_times_us[:n]
@@ -326,33 +458,57 @@ class LslSink:
                 put((times[i], samples[i], None if info is None else info[i]))
             return
         if not held and n:
-            # A device that sends a few frames and pauses is not held up for longer.
-            with contextlib.suppress(RuntimeError):  # no loop: a test driving the sink
-                asyncio.get_running_loop().call_later(self.settle_us * 1e-6, self._release_held)
+            self._held_since = time.monotonic()
         for i, dev_us in enumerate(batch.device_times_us[:n].tolist()):
             held.append((dev_us, samples[i], None if info is None else info[i]))
+        if self.outlet is None:
+            self._measure_rate(final=False)
         span_us = held[-1][0] - held[0][0]
         if not 0 <= span_us < self.settle_us or len(held) >= self.queue.maxlen:
             self._release_held()
 
+    def _poll_held(self) -> None:
+        """The held frames' timers, on this process's clock (frames may pause)."""
+        since = self._held_since
+        if self._held is None or since is None:
+            return
+        waited_s = time.monotonic() - since
+        if self.outlet is None and waited_s >= self.measure_wait_s:
+            self._measure_rate(final=True)
+        # A device that sends a few frames and pauses is not held up for longer.
+        if waited_s >= self.settle_s:
+            self._release_held()
+
     def _release_held(self) -> None:
-        """Stamp the held frames with the estimate that has seen them all, and queue them."""
+        """Stamp the held frames with the estimate that has seen them all, and push them.
+
+        Only once the outlets exist and (a live stream's) have their
+        consumers; until then the frames stay held and a later call releases
+        them. They go out in one chunk, not through the queue, which holds
+        fewer frames than a live stream's first second may bring.
+        """
+        if self._held is None or self.outlet is None or not self._consumed():
+            return
         held, self._held = self._held, None  # released once: a second call finds None
         estimate = self.clock.estimate_s
         last = -float("inf")
-        put = self.queue.put
-        for dev_us, sample, info in held or ():
+        items: list[_Item] = []
+        for dev_us, sample, info in held:
             last = max(last, estimate(dev_us))  # non-decreasing, across a reset too
-            put((last, sample, info))
+            items.append((last, sample, info))
+        self._push(items)
 
     def _push_queued(self) -> None:
-        # One push_chunk per outlet for everything queued: pylsl's numpy path
-        # hands liblsl one buffer (push_sample converts value by value, ~80 µs
-        # for 172 channels), with one time stamp per sample.
         queue = self.queue
-        if not queue:
+        if queue:
+            self._push([queue.popleft() for _ in range(len(queue))])
+
+    def _push(self, items: list[_Item]) -> None:
+        # One push_chunk per outlet: pylsl's numpy path hands liblsl one
+        # buffer (push_sample converts value by value, ~80 µs for 172
+        # channels), with one time stamp per sample.
+        if not items:
             return
-        items = [queue.popleft() for _ in range(len(queue))]
         stamps = [it[0] for it in items]
         one = len(items) == 1  # the live case: a view, no copy
         try:
@@ -375,14 +531,25 @@ class LslSink:
         self.sent += len(items)
 
     async def run(self) -> None:
+        while self._held is not None:  # the start: the held frames wait for their release
+            await asyncio.sleep(_POLL_S)
+            self._poll_held()
         queue = self.queue
         while True:
             await queue.wait()
             self._push_queued()
 
     async def drain(self) -> None:
-        """Push what is queued; let connected consumers receive it (at most ``linger_s``)."""
+        """Push what is held or queued; let connected consumers receive it (at most ``linger_s``).
+
+        A live stream that ends before its rate was measured gets its outlets
+        now, and its held frames wait up to ``consumer_wait_s`` for consumers.
+        """
         if self._held:
+            if self.outlet is None:
+                self._measure_rate(final=True)
+            while self._opened_at is not None and not self._consumed():
+                await asyncio.sleep(_POLL_S)
             self._release_held()
         self._push_queued()
         outlets = [o for o in (self.outlet, self.info_outlet) if o is not None]
@@ -391,8 +558,7 @@ class LslSink:
                 await asyncio.sleep(self.linger_s)
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            del self.outlet
+        self.outlet = None  # liblsl destroys an outlet with its last reference
         self.info_outlet = None
         if self._config_path is not None:
             # liblsl read the file at its first use; it is not needed again.
@@ -405,46 +571,3 @@ class LslSink:
     def status(self) -> SinkStatus:
         note = f"last error: {self.last_error}" if self.errors else ""
         return SinkStatus(self.name, self.sent, self.queue.dropped, self.errors, note)
-
-
-LOCAL_LSL_CONFIG = """\
-; written by facestream serve (no --allow-remote): keep LSL on this machine
-[ports]
-IPv6 = disable
-[multicast]
-ResolveScope = machine
-ListenAddress = 127.0.0.1
-; liblsl reads KnownPeers from [lab]; under [multicast] it was ignored, and a
-; liblsl 1.17 resolver (LabRecorder's) then found only a process's newest outlet
-[lab]
-KnownPeers = {127.0.0.1}
-"""
-
-
-def use_local_lsl_config() -> tuple[str, str | None]:
-    """Point liblsl at a configuration that keeps the stream on this machine.
-
-    liblsl reads its configuration once, from the file named by the
-    ``LSLAPICFG`` environment variable (or ``lsl_api.cfg`` files), at its
-    first use in the process. Without ``--allow-remote`` facestream writes
-    :data:`LOCAL_LSL_CONFIG` to a private file and names it there: stream
-    discovery is answered on 127.0.0.1 only (``ResolveScope = machine``,
-    ``ListenAddress``), IPv6 is off, and the only known peer is this machine.
-    liblsl 1.18 still binds its data ports (TCP and UDP, 16572 and up) on all
-    interfaces (docs/service.md says so and how to firewall them). A
-    ``LSLAPICFG`` the operator set is kept.
-
-    Returns
-    -------
-    note : str
-        What was done, for the status line.
-    path : str or None
-        The file written (the sink removes it when it closes), or None.
-    """
-    if os.environ.get("LSLAPICFG"):
-        return f"LSLAPICFG={os.environ['LSLAPICFG']} (kept)", None
-    fd, path = tempfile.mkstemp(prefix="facestream-lsl-", suffix=".cfg")
-    with os.fdopen(fd, "w") as f:
-        f.write(LOCAL_LSL_CONFIG)
-    os.environ["LSLAPICFG"] = path
-    return f"local-only LSL config {path}", path

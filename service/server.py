@@ -158,7 +158,8 @@ class StreamServer:
                 on_message=self._say_threadsafe,
             )
             extra_sinks.append(self.renderer)
-        # LSL's nominal rate: the model's, or the replayed logs' device rate.
+        # LSL's nominal rate: the replayed logs' device rate, or the model's; None
+        # for a live source, whose rate the sink measures (or QTM says) once it streams.
         lsl_hz, lsl_note = announced_rate_hz(model.rate_hz, config.source if config.lsl else ())
         if config.lsl:
             try:
@@ -170,6 +171,7 @@ class StreamServer:
                     model_id=model.model_id,
                     queue_size=config.queue_size,
                     allow_remote=config.allow_remote,
+                    say=self.say,
                 )
                 extra_sinks.append(self.lsl)
                 self.say(f"LSL outlet {config.lsl_name}: {self.lsl.config_note}")

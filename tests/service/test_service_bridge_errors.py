@@ -184,6 +184,7 @@ def test_lsl_announces_a_replays_own_rate_only_where_every_source_is_a_replay_at
     assert announced_rate_hz(120.0, [at_100, at_100]) == (100.0, note)
     assert announced_rate_hz(120.0, [at_120]) == (120.0, None)  # within 2 %: the model's
     assert announced_rate_hz(120.0, [at_100, at_200]) == (120.0, None)  # they disagree
-    assert announced_rate_hz(120.0, [at_100, "udp://127.0.0.1:0"]) == (120.0, None)  # live
+    # A live source: its rate is measured by the LSL sink once it streams.
+    assert announced_rate_hz(120.0, [at_100, "udp://127.0.0.1:0"]) == (None, None)
     assert announced_rate_hz(120.0, [f"replay://{tmp_path / 'none.log'}"]) == (120.0, None)
     assert announced_rate_hz(120.0, []) == (120.0, None)

@@ -1,0 +1,238 @@
+"""A live source's LSL outlet announces the rate the device streams at, not the model's.
+
+LSL fixes a stream's nominal rate when its outlet is made. For a live source
+(udp://, serial://, osc://, natnet://, qtm://) the LSL sink makes its outlets
+once the first half second of device times measure the rate
+(``rate_check.device_rate_hz``, snapped to a common mocap rate), holding the
+first frames and pushing them with their own stamps once a consumer is
+connected, so that none is lost. Here a v1-UDP stream at 200 Hz is served
+with a 120 Hz model and read by a pylsl inlet; the local-only LSL config of
+the sink (``LSLAPICFG``: ResolveScope machine, IPv6 off) keeps it on this
+machine.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import threading
+
+import numpy as np
+import pytest
+from facestream.protocol.frames import MarkerFrame
+from facestream.protocol.marker_packet import encode_packet
+from facestream.service.lsl_output import INFO_CHANNELS, LslSink
+from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
+from facestream.service.results import BatchResult
+from service_helpers import build_model, make_frame, running_server
+
+PERIOD_US = 5000  # 200 Hz
+N_FRAMES = 300  # 1.5 s: the outlets are made after the first 0.5 s
+WAIT_S = 20.0
+
+
+# ------------------------------------------------------------------ the measurement
+
+
+def test_device_times_measure_the_rate_and_it_snaps_only_near_a_common_rate() -> None:
+    times = np.arange(101) * PERIOD_US
+    assert device_rate_hz(times) == 200.0
+    # Lost frames, a late frame and a device reset do not move the median.
+    rough = np.delete(times, [10, 11, 40]).copy()
+    rough[20] += 3000
+    rough[60:] -= rough[60] - 7
+    assert device_rate_hz(rough) == 200.0
+    assert math.isnan(device_rate_hz(times[:8]))  # 7 intervals: too few
+    assert math.isnan(device_rate_hz([0, 0, 0, 0, 0, 0, 0, 0, 0, 0]))
+    assert nominal_rate_hz(1e6 / 5010) == 200.0  # 199.6 Hz: within 1 % of 200
+    assert nominal_rate_hz(1e6 / 8333) == 120.0
+    assert nominal_rate_hz(173.04) == 173.04  # no common rate near it: as measured
+    assert nominal_rate_hz(190.0) == 190.0  # 5 % from 200: not snapped
+
+
+# ------------------------------------------------------------------ the sink alone
+
+
+def _batch(first: int, n: int, period_us: int = PERIOD_US) -> BatchResult:
+    batch = BatchResult(n, 2, 1)
+    batch.count = n
+    batch.frame_numbers[:n] = np.arange(first, first + n)
+    batch.device_times_us[:n] = (np.arange(first, first + n) * period_us).astype(np.int64)
+    return batch
+
+
+def _sink(said: list[str], **waits_s: float) -> LslSink:
+    """A live stream's sink (no rate yet) for a 120 Hz model, with real pylsl outlets."""
+    pytest.importorskip("pylsl")
+    labels = [f"M{m}_{a}" for m in range(2) for a in "xyz"]
+    name = f"facestream-live-rate-{os.getpid()}-{len(said)}"
+    return LslSink(
+        labels,
+        None,
+        name=name,
+        model_rate_hz=120.0,
+        selected_markers=("M1",),
+        say=said.append,
+        **waits_s,  # type: ignore[arg-type]
+    )
+
+
+def test_the_sink_makes_its_outlets_once_the_rate_is_measured_and_loses_no_frame() -> None:
+    said: list[str] = []
+    sink = _sink(said, consumer_wait_s=0.0)
+    now = np.zeros(1, dtype=np.int64)
+    for i in range(100):  # 0.495 s of device time: not yet
+        sink.offer_batch(_batch(i, 1), now)
+    assert sink.outlet is None and sink.nominal_rate_hz is None and said == []
+    sink.offer_batch(_batch(100, 1), now)  # 0.5 s
+    assert sink.outlet.get_info().nominal_srate() == 200.0
+    assert sink.nominal_rate_hz == 200.0
+    assert said == [
+        f"LSL {sink.stream_name}: nominal rate 200 Hz, measured from the stream's device times "
+        "(200.00 Hz over 101 frames); the model's is 120 Hz"
+    ]
+    assert sink.info_outlet.get_info().nominal_srate() == 0.0  # the frame info: irregular
+    for i in range(101, 150):
+        sink.offer_batch(_batch(i, 1), now)
+    asyncio.run(sink.drain())
+    assert (sink.sent, sink.errors, sink.queue.dropped) == (150, 0, 0)
+    sink.close()
+
+
+def test_a_rate_the_source_says_comes_before_the_measurement() -> None:
+    said: list[str] = []
+    sink = _sink(said, consumer_wait_s=0.0)
+    sink.announce_rate(100.0, "QTM's frequency")
+    assert sink.outlet.get_info().nominal_srate() == 100.0
+    assert said[-1].endswith("nominal rate 100 Hz, QTM's frequency; the model's is 120 Hz")
+    for i in range(120):  # the device times say 200 Hz: the outlet keeps what QTM said
+        sink.offer_batch(_batch(i, 1), np.zeros(1, dtype=np.int64))
+    sink.announce_rate(200.0, "QTM's frequency")
+    assert said[-1] == (
+        f"LSL {sink.stream_name}: QTM's frequency is 200 Hz; the outlet was made at 100 Hz "
+        "and keeps it"
+    )
+    assert sink.outlet.get_info().nominal_srate() == 100.0
+    asyncio.run(sink.drain())
+    assert sink.sent == 120
+    sink.close()
+
+
+def test_a_stream_too_short_to_measure_gets_the_models_rate_and_its_frames() -> None:
+    said: list[str] = []
+    sink = _sink(said, consumer_wait_s=0.0, measure_wait_s=0.1)
+
+    async def main() -> None:
+        task = asyncio.create_task(sink.run())
+        for i in range(3):  # three frames, then the device pauses
+            sink.offer_batch(_batch(i, 1), np.zeros(1, dtype=np.int64))
+        for _ in range(500):
+            if sink.sent == 3:
+                break
+            await asyncio.sleep(0.01)
+        task.cancel()
+
+    asyncio.run(main())
+    assert sink.sent == 3
+    assert sink.outlet.get_info().nominal_srate() == 120.0
+    assert said[-1].endswith(
+        "nominal rate 120 Hz, the model's: 3 frame(s) could not measure the stream's rate; "
+        "the model's is 120 Hz"
+    )
+    sink.close()
+
+
+# ------------------------------------------------------------------ serve, end to end
+
+
+class Inlets(threading.Thread):
+    """A recorder: resolve both streams by name, open them, pull until stopped."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name="lsl-inlets", daemon=True)
+        self.names = [name, f"{name}-frames"]
+        self.stop = threading.Event()
+        self.rates: list[float] = []
+        self.samples: list[list[list[float]]] = [[], []]
+        self.stamps: list[list[float]] = [[], []]
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        import pylsl
+
+        try:
+            inlets = []
+            for name in self.names:
+                found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
+                assert found, f"LSL stream {name} not found"
+                inlet = pylsl.StreamInlet(found[0], max_buflen=60, processing_flags=0)
+                inlet.open_stream(WAIT_S)
+                self.rates.append(inlet.info(WAIT_S).nominal_srate())
+                inlets.append(inlet)
+            quiet = 0
+            while quiet < 5 or not self.stop.is_set():
+                got = 0
+                for j, inlet in enumerate(inlets):
+                    chunk, stamps = inlet.pull_chunk(timeout=0.1)
+                    self.samples[j].extend(chunk)
+                    self.stamps[j].extend(stamps)
+                    got += len(stamps)
+                quiet = 0 if got else quiet + 1
+            for inlet in inlets:
+                inlet.close_stream()
+        except BaseException as exc:  # reported by the test
+            self.error = exc
+
+
+@pytest.mark.asyncio
+async def test_a_200_hz_udp_stream_served_with_a_120_hz_model_announces_200_hz() -> None:
+    """Read at a pylsl inlet: nominal rate 200, and every frame sent (counted), in order."""
+    pytest.importorskip("pylsl")
+    model = build_model()
+    assert model.rate_hz == 120.0
+    name = f"facestream-live-{os.getpid()}"
+    async with (
+        asyncio.timeout(3 * WAIT_S),
+        running_server(model, lsl=True, lsl_name=name) as srv,
+    ):
+        lsl = srv.server.lsl
+        if lsl is None:
+            pytest.skip("liblsl is not usable here")
+        assert lsl.outlet is None  # a live source: no rate before it streams
+        # This machine may be slow to resolve and connect: the recorder is
+        # waited for as long as it takes here (the default is 2 s).
+        lsl.consumer_wait_s = WAIT_S
+        inlets = Inlets(name)
+        inlets.start()
+        tx = await srv.udp_sender()
+        for i in range(N_FRAMES):
+            frame = make_frame(model, i)
+            tx.sendto(
+                encode_packet(
+                    MarkerFrame(i, 1_000_000 + i * PERIOD_US, frame.marker_ids, frame.positions_mm)
+                )
+            )
+            if i % 10 == 9:
+                await asyncio.sleep(10 * PERIOD_US * 1e-6)  # at the device's pace
+        await srv.wait_for_frames(N_FRAMES)
+        deadline = asyncio.get_running_loop().time() + WAIT_S
+        while len(inlets.stamps[0]) < N_FRAMES and inlets.error is None:
+            assert asyncio.get_running_loop().time() < deadline, len(inlets.stamps[0])
+            await asyncio.sleep(0.05)
+        summary = await srv.stop()
+        inlets.stop.set()
+        await asyncio.to_thread(inlets.join, WAIT_S)
+    assert inlets.error is None, inlets.error
+    assert summary.frames_out == N_FRAMES
+    assert inlets.rates == [200.0, 0.0]  # MoCap at the device's rate; frame info irregular
+    said = srv.out.getvalue()
+    assert f"LSL {name}: nominal rate 200 Hz, measured from the stream's device times" in said
+    # Every frame reached the inlet, the first half second's too, in order.
+    assert len(inlets.stamps[0]) == len(inlets.stamps[1]) == N_FRAMES
+    numbers = [int(row[INFO_CHANNELS.index("frame_number")]) for row in inlets.samples[1]]
+    assert numbers == list(range(N_FRAMES))
+    # The held frames kept their own stamps: the device's 5 ms period throughout.
+    steps_ms = np.diff(np.asarray(inlets.stamps[0])) * 1e3
+    assert np.all(steps_ms > 0) and np.median(steps_ms) == pytest.approx(5.0, abs=0.01)
+    np.testing.assert_allclose(steps_ms[150:], 5.0, atol=0.05)  # once the fit has settled
