@@ -110,8 +110,11 @@ def _angle_forms() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     forms = np.zeros((4, 4, 5))
     # R02 = 2(xz + wy), R10 = 2(xy + wz), -R12 = 2(wx - yz): each product split over its
     # two symmetric entries of q q^T.
-    for col, terms in ((0, ((x, z, 1), (w, y, 1))), (1, ((x, y, 1), (w, z, 1))),
-                       (4, ((w, x, 1), (y, z, -1)))):
+    for col, terms in (
+        (0, ((x, z, 1), (w, y, 1))),
+        (1, ((x, y, 1), (w, z, 1))),
+        (4, ((w, x, 1), (y, z, -1))),
+    ):
         for i, j, sign in terms:
             forms[i, j, col] += sign
             forms[j, i, col] += sign
@@ -175,6 +178,14 @@ class HeadReference:
         np.arctan2(e[:, 0:2], e[:, 2:4], out=angles[:, 0::2])  # yaw, roll
         np.arcsin(np.minimum(np.maximum(e[:, 4], -1.0), 1.0), out=angles[:, 1])  # pitch
         return pose_out, angles
+
+    def snapshot(self) -> object:
+        """The reference (or its absence), opaque, for :meth:`restore`."""
+        return (self._left, self._rotation, self._origin_mm)
+
+    def restore(self, state: object) -> None:
+        """Go back to a :meth:`snapshot` (a warm-up run must not set the reference)."""
+        self._left, self._rotation, self._origin_mm = state  # type: ignore[misc]
 
     def _set_reference(self, pose: NDArray[np.float64]) -> None:
         w, x, y, z = pose[3:]
@@ -329,6 +340,69 @@ class AvatarOutput:
         return out
 
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
+        """Solve and encode the batch, and offer each receiver its datagrams."""
+        encoded = self._encode(batch)
+        if encoded is None:
+            return
+        vmc_lists, blend_lists, livelink_lists = encoded
+        for t in self.vmc_targets:
+            t.offer_batch(vmc_lists, receive_ns)
+        for t in self.blend_targets:
+            t.offer_batch(blend_lists, receive_ns)
+        for t in self.livelink_targets:
+            t.offer_batch(livelink_lists, receive_ns)
+
+    def warm_batch(self, batch: BatchResult) -> None:
+        """Do :meth:`offer_batch`'s work on ``batch`` again, sending and changing nothing.
+
+        :meth:`facestream.service.ingest.Ingest.warm` calls it a moment before
+        a replay's next frame is due, with the last frame's batch: after the
+        idle wait between 120 Hz frames the solve and the encoders run on
+        cold caches, two to three times slower (measured: rig solve 200 ->
+        490 us, head and VMC encoding 80 -> 250 us). The weights held for
+        the next frame, the head reference, the timetag clock, the names
+        repeat and the counters are put back as they were.
+        """
+        state = self._state()
+        try:
+            self._encode(batch)
+        finally:
+            self._restore(state)
+
+    def _state(self) -> tuple[object, ...]:
+        return (
+            self._last_weights,  # these arrays are replaced, never written in place
+            self._last_head_rad,
+            self._first_device_us,
+            self._names_due_s,
+            self.untracked_frames,
+            self.head_lost_frames,
+            self.encode_errors,
+            self.last_error,
+            self.clock.snapshot(),
+            self.head.snapshot(),
+        )
+
+    def _restore(self, state: tuple[object, ...]) -> None:
+        (
+            self._last_weights,
+            self._last_head_rad,
+            self._first_device_us,
+            self._names_due_s,
+            self.untracked_frames,
+            self.head_lost_frames,
+            self.encode_errors,
+            self.last_error,
+            clock,
+            head,
+        ) = state  # type: ignore[assignment]
+        self.clock.restore(clock)
+        self.head.restore(head)
+
+    def _encode(
+        self, batch: BatchResult
+    ) -> tuple[list[list[bytes]], list[list[bytes]], list[list[bytes]]] | None:
+        """The VMC, ``/face/blend`` and Live Link datagrams of each frame; None on an error."""
         n = batch.count
         try:
             weights = self.weights_of(batch)
@@ -373,13 +447,8 @@ class AvatarOutput:
         except Exception as exc:  # a solver or encoder bug must not stop the stream
             self.encode_errors += n
             self.last_error = f"{type(exc).__name__}: {exc}"
-            return
-        for t in self.vmc_targets:
-            t.offer_batch(vmc_lists, receive_ns)
-        for t in self.blend_targets:
-            t.offer_batch(blend_lists, receive_ns)
-        for t in self.livelink_targets:
-            t.offer_batch(livelink_lists, receive_ns)
+            return None
+        return vmc_lists, blend_lists, livelink_lists
 
     async def start(self) -> None:
         for t in self.targets:

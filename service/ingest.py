@@ -53,7 +53,12 @@ class IndexedRun(MarkerRun, Protocol):
 
 
 class BatchSink(Protocol):
-    """Anything that takes reconstructed batches (the renderer, LSL, a test's probe)."""
+    """Anything that takes reconstructed batches (the renderer, LSL, a test's probe).
+
+    A sink whose work runs cold after an idle wait may also have
+    ``warm_batch(batch)``: the same work, sending and changing nothing
+    (:meth:`Ingest.warm` calls it).
+    """
 
     def offer_batch(self, batch: BatchResult, receive_ns: TimesNs) -> None: ...
 
@@ -206,8 +211,10 @@ class Ingest:
                     for i in range(n):
                         packet = encode_packet(
                             MarkerFrame.from_arrays(
-                                int(run.frame_numbers[i]), int(run.device_times_us[i]),
-                                ids, run.positions_mm[i],
+                                int(run.frame_numbers[i]),
+                                int(run.device_times_us[i]),
+                                ids,
+                                run.positions_mm[i],
                             )
                         )
                         recorder.record(t_us, packet)
@@ -268,7 +275,9 @@ class Ingest:
         by a throwaway decoder, the pipeline's buffers are rewritten with the
         values they already hold (its counters go to a scratch record), and
         the OSC clock and the head-pose filter are restored, so that neither
-        sees the last frame twice.
+        sees the last frame twice. Sinks with a ``warm_batch`` (the avatar
+        output's rig solve and encoders) warm on the same batch and restore
+        their own state.
         """
         run = self._last_run
         if run is None or self._last_payload is None:
@@ -288,6 +297,10 @@ class Ingest:
             batch = self.pipeline.process_batch(run, ServerStats())
             if fanout is not None:
                 fanout.encoder.encode_batch(batch)
+            for sink in self.sinks:
+                warm_batch = getattr(sink, "warm_batch", None)
+                if warm_batch is not None:
+                    warm_batch(batch)
         except Exception:  # warming is best effort; the real frame reports errors
             pass
         finally:
