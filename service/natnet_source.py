@@ -38,7 +38,7 @@ from facestream.calibration.c3d_io import RecordingError
 from facestream.calibration.layout import Layout
 from facestream.calibration.marker_units import unit_warning
 from facestream.calibration.recording_labels import load_label_map
-from facestream.protocol.errors import RemoteProtocolError
+from facestream.protocol.errors import CorruptReason, RemoteProtocolError
 from facestream.protocol.natnet import (
     COMMAND_PORT,
     DATA_PORT,
@@ -61,8 +61,10 @@ from facestream.service.pipeline import ArrayRun
 from facestream.service.qtm_source import (
     LabelMapping,
     RunHandler,
+    SourceCounts,
     describe_label_change,
 )
+from facestream.service.status import ServerStats
 from numpy.typing import NDArray
 
 __all__ = ["NatNetOptions", "NatNetSource", "parse_natnet_url"]
@@ -155,7 +157,7 @@ class _Endpoint(asyncio.DatagramProtocol):
         source.on_datagram(data, time.perf_counter_ns())
 
 
-class NatNetSource:
+class NatNetSource(SourceCounts):
     """Stream Motive's marker sets into the ingest (parameters as :class:`QtmSource`).
 
     ``on_capture`` is told when the *recording* bit of Motive's frames changes.
@@ -166,8 +168,10 @@ class NatNetSource:
     def __init__(self, text: str, handler: RunHandler, layout: Layout, *,
                  needed: Mapping[str, Sequence[int]],
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0,
-                 on_capture: Callable[[bool], None] | None = None) -> None:
+                 on_capture: Callable[[bool], None] | None = None,
+                 stats: ServerStats | None = None) -> None:
         self.text = text
+        self.stats = stats if stats is not None else ServerStats()
         self.on_capture = on_capture
         self.recording: bool | None = None  # Motive's recording bit, once a frame said
         self.options = parse_natnet_url(text)
@@ -191,11 +195,9 @@ class NatNetSource:
         self._epoch = 0
         self.frames_held_back = 0
         self._frames_waiting_models = 0  # frames since the last model-definition request
-        self.corrupt = 0
         # The Motive host's addresses (set by run()); datagrams from others on
         # the port or the multicast group (another Motive in the lab) are not read.
         self.server_ips: frozenset[str] | None = None
-        self.foreign_datagrams = 0
         self.connects = 0
         self.relabels = 0
         self._last_rx = 0.0
@@ -212,7 +214,7 @@ class NatNetSource:
 
     def on_foreign_datagram(self, addr: Any) -> None:
         """A datagram from a host that is not the Motive server: counted, said now and then."""
-        self.foreign_datagrams += 1
+        self.stats.rejected_senders += 1
         if self.foreign_datagrams == 1 or self.foreign_datagrams % 1000 == 0:
             self._state(f"datagram from {addr[0]}:{addr[1]} ignored, not from Motive at "
                         f"{self.options.server} ({self.foreign_datagrams} so far)")
@@ -295,15 +297,16 @@ class NatNetSource:
             elif message_id == NAT_MODELDEF and self.version is not None:
                 self._on_model_def(decode_model_def(payload, self.version))
         except RemoteProtocolError as exc:
-            self.corrupt += 1
-            if self.corrupt == 1 or self.corrupt % 1000 == 0:
-                self._state(f"corrupt NatNet message ({self.corrupt} so far): {exc}")
+            n = self.count_corrupt(exc.reason, str(exc))
+            if n == 1 or n % 1000 == 0:
+                self._state(f"corrupt NatNet message ({n} so far): {exc}")
         except RecordingError as exc:  # a label map that does not fit
             self._state(f"cannot match Motive's labels: {exc}")
         except Exception as exc:  # a bug here must cost this datagram, never the endpoint
-            self.corrupt += 1
-            if self.corrupt == 1 or self.corrupt % 1000 == 0:
-                self._state(f"NatNet message not read ({self.corrupt} so far): "
+            what = f"NatNet message not read: {type(exc).__name__}: {exc}"
+            n = self.count_corrupt(CorruptReason.FORMAT, what)
+            if n == 1 or n % 1000 == 0:
+                self._state(f"NatNet message not read ({n} so far): "
                             f"{type(exc).__name__}: {exc}")
 
     def _on_model_def(self, model: ModelDef) -> None:

@@ -54,9 +54,11 @@ from facestream.calibration.c3d_io import RecordingError
 from facestream.calibration.layout import Layout
 from facestream.calibration.marker_units import unit_warning
 from facestream.calibration.recording_labels import load_label_map, match_labels
+from facestream.protocol.errors import CorruptReason
 from facestream.service.config import ConfigError
 from facestream.service.pipeline import ArrayRun, MarkerRun
 from facestream.service.qtm_options import QTM_PORT, QtmOptions, is_loopback, parse_qtm_url
+from facestream.service.status import ServerStats
 from qtm_rt.packet import (
     QRTComponentType,
     QRTEvent,
@@ -69,7 +71,8 @@ from qtm_rt.packet import (
 from qtm_rt.protocol import QRTCommandException
 
 __all__ = [
-    "QTM_PORT", "QtmOptions", "QtmSource", "RunHandler", "packet_of_datagram", "parse_qtm_url",
+    "QTM_PORT", "QtmOptions", "QtmSource", "RunHandler", "SourceCounts", "packet_of_datagram",
+    "parse_qtm_url",
 ]
 
 RT_VERSION = "1.25"
@@ -168,7 +171,35 @@ class LabelMapping:
         return text
 
 
-class QtmSource:
+class SourceCounts:
+    """A live source's counts, kept in the server's one :class:`ServerStats`.
+
+    Mixed into :class:`QtmSource` and the NatNet source, which set ``stats``
+    and ``name``: their corrupt packets reach the status line's and the stop
+    summary's ``corrupt`` (by source and reason), their datagrams from other
+    hosts its ``rejected_senders``.
+    """
+
+    stats: ServerStats
+    name: str
+
+    @property
+    def corrupt(self) -> int:
+        """Corrupt packets from this source so far (counted in the server's stats)."""
+        return sum(self.stats.corrupt_by_source.get(self.name, {}).values())
+
+    @property
+    def foreign_datagrams(self) -> int:
+        """Datagrams from other hosts, not read (the server's ``rejected_senders``)."""
+        return self.stats.rejected_senders
+
+    def count_corrupt(self, reason: CorruptReason, detail: str) -> int:
+        """Count a corrupt packet in the server's stats; return this source's count so far."""
+        self.stats.count_corrupt(reason.value, detail, self.name)
+        return self.corrupt
+
+
+class QtmSource(SourceCounts):
     """Stream labelled 3D markers from QTM into the ingest.
 
     Parameters
@@ -187,6 +218,10 @@ class QtmSource:
         state on every connect, from ``GetState``): ``--record-with-capture``.
     allow_remote : bool
         Let ``udp=ADDR:PORT`` bind a non-loopback address (``--allow-remote``).
+    stats : ServerStats, optional
+        The server's counters: corrupt packets and datagrams from other hosts
+        are counted there, so the status line and the stop summary see them
+        (default: a record of its own, for a source run alone).
     """
 
     kind = "qtm"
@@ -195,8 +230,9 @@ class QtmSource:
                  needed: Mapping[str, Sequence[int]],
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0,
                  on_capture: Callable[[bool], None] | None = None,
-                 allow_remote: bool = False) -> None:
+                 allow_remote: bool = False, stats: ServerStats | None = None) -> None:
         self.text = text
+        self.stats = stats if stats is not None else ServerStats()
         self.on_capture = on_capture
         self.options = parse_qtm_url(text)
         if (self.options.udp_address and not allow_remote
@@ -216,9 +252,7 @@ class QtmSource:
         )
         self.mapping: LabelMapping | None = None
         self.frames_held_back = 0
-        self.corrupt = 0
         self.server_ips: frozenset[str] | None = None  # QTM's addresses, resolved by run()
-        self.foreign_datagrams = 0
         self.connects = 0
         self.relabels = 0
         self._stale = True
@@ -354,7 +388,7 @@ class QtmSource:
         """A UDP datagram: QTM's frame goes the TCP packets' way, anything else is counted."""
         allowed = self.server_ips
         if allowed is not None and sender[0] not in allowed:
-            self.foreign_datagrams += 1  # another host on the port: never mixed in
+            self.stats.rejected_senders += 1  # another host on the port: never mixed in
             if self.foreign_datagrams == 1 or self.foreign_datagrams % 1000 == 0:
                 self._state(f"UDP datagram from {sender[0]}:{sender[1]} ignored, not from QTM at "
                             f"{self.options.host} ({self.foreign_datagrams} so far)")
@@ -362,10 +396,10 @@ class QtmSource:
         try:
             packet = packet_of_datagram(data)
         except (ValueError, struct.error) as exc:
-            self.corrupt += 1
-            if self.corrupt == 1 or self.corrupt % 1000 == 0:
+            n = self.count_corrupt(CorruptReason.FORMAT, f"UDP datagram not read: {exc}")
+            if n == 1 or n % 1000 == 0:
                 self._state(f"UDP datagram from {sender[0]}:{sender[1]} not read "
-                            f"({self.corrupt} so far): {exc}")
+                            f"({n} so far): {exc}")
             return
         if packet is not None:
             self._on_packet(packet)
@@ -400,9 +434,10 @@ class QtmSource:
         try:
             self._take_packet(packet, time.perf_counter_ns())
         except Exception as exc:  # a bug here must cost this frame, never qtm-rt's connection
-            self.corrupt += 1
-            if self.corrupt == 1 or self.corrupt % 1000 == 0:
-                self._state(f"frame {packet.framenumber} not read ({self.corrupt} so far): "
+            what = f"frame {packet.framenumber} not read: {type(exc).__name__}: {exc}"
+            n = self.count_corrupt(CorruptReason.FORMAT, what)
+            if n == 1 or n % 1000 == 0:
+                self._state(f"frame {packet.framenumber} not read ({n} so far): "
                             f"{type(exc).__name__}: {exc}")
 
     def _take_packet(self, packet: QRTPacket, receive_ns: int) -> None:
@@ -416,10 +451,10 @@ class QtmSource:
         if count < 0 or head + 12 * count > len(packet.data):
             # More markers than the packet holds: say so, never raise into qtm-rt
             # (an exception there would close the connection).
-            self.corrupt += 1
-            if self.corrupt == 1 or self.corrupt % 1000 == 0:
-                self._state(f"corrupt QTM packet ({self.corrupt} so far): frame "
-                            f"{packet.framenumber} says {count} markers, holds fewer")
+            what = f"frame {packet.framenumber} says {count} markers, holds fewer"
+            n = self.count_corrupt(CorruptReason.LENGTH, what)
+            if n == 1 or n % 1000 == 0:
+                self._state(f"corrupt QTM packet ({n} so far): {what}")
             return
         if count != len(mapping.labels) and not self._stale:
             self._stale = True

@@ -293,6 +293,7 @@ class StreamServer:
                 reconnect_min_s=cfg.reconnect_min_s,
                 reconnect_max_s=cfg.reconnect_max_s,
                 on_capture=self.capture_gate.on_capture if self.capture_gate else None,
+                stats=self.stats,
             )
         if cfg.speed is not None:
             spec = SourceSpec(spec.kind, spec.target, speed=cfg.speed, text=spec.text)
