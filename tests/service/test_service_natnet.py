@@ -13,7 +13,7 @@ from facestream.service.emulators.natnet import NatNetEmulator
 from facestream.service.emulators.player import Faults
 from facestream.service.natnet_source import parse_natnet_url
 from facestream.service.sources import parse_source_url
-from service_helpers import running_server, synthetic_sentence_b
+from service_helpers import osc_messages, running_server, synthetic_sentence_b
 from test_service_qtm import check_osc, take_of_model
 
 TIMEOUT_S = 30
@@ -34,7 +34,11 @@ def test_natnet_url():
     assert (spec.kind, spec.target, spec.port) == ("natnet", "127.0.0.2", 1510)
     opts = parse_natnet_url("natnet://127.0.0.2?local=127.0.0.5&mode=multicast&up=y")
     assert (opts.local, opts.mode, opts.up, opts.group) == (
-        "127.0.0.5", "multicast", "y", "239.255.42.99")
+        "127.0.0.5",
+        "multicast",
+        "y",
+        "239.255.42.99",
+    )
     for bad in ("natnet://h?mode=broadcast", "natnet://h?up=x", "natnet://h?speed=1"):
         with pytest.raises(ConfigError):
             parse_source_url(bad)
@@ -62,12 +66,17 @@ def test_y_up_is_turned_into_z_up(model):
         def on_source_state(self, source, state):
             pass
 
-    xyz = np.array([[10.0, 20.0, 30.0], [-40.0, 50.0, 60.0], [70.0, -80.0, 90.0],
-                    [1.0, 2.0, 300.0]])
+    xyz = np.array(
+        [[10.0, 20.0, 30.0], [-40.0, 50.0, 60.0], [70.0, -80.0, 90.0], [1.0, 2.0, 300.0]]
+    )
     for up, want in (("z", xyz), ("y", xyz[:, [0, 2, 1]] * [1, -1, 1])):
         runs.clear()
-        source = NatNetSource(f"natnet://127.0.0.1?up={up}", Handler(), layout,
-                              needed={"selected": model.selected_ids})
+        source = NatNetSource(
+            f"natnet://127.0.0.1?up={up}",
+            Handler(),
+            layout,
+            needed={"selected": model.selected_ids},
+        )
         source.version = (4, 1)
         source._on_model_def(ModelDef((MarkerSetDescription("Face", labels),)))
         frame = encode_frame(1, 0.0, [("Face", xyz)], [], (4, 1))
@@ -81,14 +90,17 @@ def test_y_up_is_turned_into_z_up(model):
 @pytest.mark.asyncio
 @pytest.mark.parametrize("version", [(3, 1), (4, 1)])
 async def test_serve_natnet_osc_equals_reconstruction(model, version):
-    async with asyncio.timeout(TIMEOUT_S), motive(
-        take_of_model(model, 60), version=version, speed=2.0
-    ) as (em, port), running_server(model, sources=(f"natnet://127.0.0.1:{port}",)) as srv:
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        motive(take_of_model(model, 60), version=version, speed=2.0) as (em, port),
+        running_server(model, sources=(f"natnet://127.0.0.1:{port}",)) as srv,
+    ):
         await srv.wait_for_line(lambda line: f"NatNet {version[0]}.{version[1]}" in line)
         await srv.wait_for_line(lambda line: "4 matched to the layout" in line)
+        first = (await srv.wait_for_frames(1))[0]
+        # Every frame from the first one out to the take's last, 60.
+        datagrams = list(await srv.wait_for_frames(61 - osc_messages(first)["/face/frame"][0]))
         await asyncio.wait_for(em.finished.wait(), TIMEOUT_S)
-        await asyncio.sleep(0.2)
-        datagrams = list(srv.datagrams)
         await srv.stop()
     numbers = check_osc(model, datagrams)
     # Frames sent before the model definition arrived are held back, never guessed.
@@ -99,12 +111,19 @@ async def test_serve_natnet_osc_equals_reconstruction(model, version):
 async def test_serve_natnet_survives_restart_rename_and_occlusion(model):
     layout = default_layout()
     occluded = layout.names[layout.index_of_id(model.selected_ids[0])]
-    async with asyncio.timeout(TIMEOUT_S), motive(
-        take_of_model(model, 1200), loop=True, faults=Faults(occlude=occluded)
-    ) as (em, port), running_server(
-        model, sources=(f"natnet://127.0.0.1:{port}",), reconnect_min_s=0.05,
-        reconnect_max_s=0.2,
-    ) as srv:
+    async with (
+        asyncio.timeout(TIMEOUT_S),
+        motive(take_of_model(model, 1200), loop=True, faults=Faults(occlude=occluded)) as (
+            em,
+            port,
+        ),
+        running_server(
+            model,
+            sources=(f"natnet://127.0.0.1:{port}",),
+            reconnect_min_s=0.05,
+            reconnect_max_s=0.2,
+        ) as srv,
+    ):
         await srv.wait_for_frames(10)
         source = srv.server.sources[0]
         await em.restart(down_s=2.5)
@@ -144,9 +163,21 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
     from service_helpers import OscCollector
 
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "facestream.service", "emulate", "natnet", "--session",
-        str(synthetic_sentence_b()), "--port", "0", "--speed", "4", "--natnet-version", "3.1",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        sys.executable,
+        "-m",
+        "facestream.service",
+        "emulate",
+        "natnet",
+        "--session",
+        str(synthetic_sentence_b()),
+        "--port",
+        "0",
+        "--speed",
+        "4",
+        "--natnet-version",
+        "3.1",
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
     )
     try:
         async with asyncio.timeout(TIMEOUT_S):
@@ -154,7 +185,8 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
             port = int(re.search(r"127\.0\.0\.1:(\d+)", line)[1])
             loop = asyncio.get_running_loop()
             transport, rx = await loop.create_datagram_endpoint(
-                OscCollector, remote_addr=("127.0.0.1", port))
+                OscCollector, remote_addr=("127.0.0.1", port)
+            )
             transport.sendto(encode_message(NAT_CONNECT, b""))
             await rx.wait_for(1)
             message_id, payload = decode_message(rx.datagrams[0])
@@ -200,8 +232,9 @@ def test_frames_before_the_first_model_definition_go_out_when_it_comes(model):
         def on_source_state(self, source, state):
             pass
 
-    source = NatNetSource("natnet://127.0.0.1", Handler(), model.layout,
-                          needed={"selected": model.selected_ids})
+    source = NatNetSource(
+        "natnet://127.0.0.1", Handler(), model.layout, needed={"selected": model.selected_ids}
+    )
     source.version = (4, 1)
 
     def frame(n: int, sets=("Face",)) -> bytes:

@@ -8,6 +8,7 @@ import socket
 import numpy as np
 import pytest
 from facestream.service.osc_output import OscTargetSink
+from test_service_server import wait_until
 
 
 def _receiver() -> socket.socket:
@@ -42,8 +43,7 @@ async def test_lost_transport_is_reopened_and_frames_flow_again() -> None:
         lost = sink.transport
         assert lost is not None
         lost.abort()  # what asyncio does on a fatal socket error: connection_lost
-        await asyncio.sleep(0.05)
-        assert sink.transport is None
+        await wait_until(lambda: sink.transport is None, timeout=3.0)
         sink.offer_batch([[b"after-1"]], now)  # queued: no transport
         sink.offer_batch([[b"after-2"]], now)
         assert await _read_all(rx, 2) == [b"after-1", b"after-2"]

@@ -42,6 +42,7 @@ from service_helpers import (
     make_frame,
     running_server,
 )
+from test_service_server import wait_until
 
 T = TypeVar("T")
 
@@ -407,7 +408,15 @@ async def test_two_clients_and_a_stalled_one_hold_up_nobody(web_console) -> None
             for j in range(12):
                 srv.server.stats.count_annotation(f"trial {j}", j)
                 await asyncio.sleep(0.1)
-            await asyncio.sleep(0.3)  # one more tick reads the last one
+
+            def infos_pending() -> list[ConsoleInfo]:
+                decoded = (decode_console_message(m) for m in slow.control)
+                return [m for m in decoded if isinstance(m, ConsoleInfo)]
+
+            # A later tick reads the last one.
+            await wait_until(
+                lambda: any(i.context.get("annotation") == "trial 11" for i in infos_pending())
+            )
             pending = [decode_console_message(m) for m in slow.control]
             infos = [m for m in pending if isinstance(m, ConsoleInfo)]
             assert len(infos) == 1 and len(pending) <= 2, pending
