@@ -26,14 +26,13 @@ from numpy.typing import NDArray
 
 from .errors import CorruptReason, RemoteProtocolError
 from .frames import CorruptFrame, FrameRun
-from .marker_packet import HEADER_SIZE, RECORD_SIZE, check_packet, packet_dtype
+from .marker_packet import CRC_RESIDUE, HEADER_SIZE, RECORD_SIZE, check_packet, packet_dtype
 
 __all__ = ["BatchEvent", "FrameRun", "decode_datagrams"]
 
 BatchEvent = FrameRun | CorruptFrame
 _Report = Callable[[CorruptReason, int, str], CorruptFrame]
 _crc32 = zlib.crc32
-_CRC_RESIDUE = 0x2144DF1C  # CRC-32 of any message followed by its own CRC
 # payload_index of short runs as read-only slices of one constant: slicing is
 # cheaper than building a small array (it matters for a live run of one).
 _INDEX = np.arange(4096, dtype=np.intp)
@@ -117,7 +116,7 @@ class _RunBuilder:
         start = 0  # the run being collected is packets[start:i]
         checked = False  # packets[start] went through check_packet
         for i, packet in enumerate(packets):
-            if len(packet) == size and packet.startswith(prefix) and _crc32(packet) == _CRC_RESIDUE:
+            if len(packet) == size and packet.startswith(prefix) and _crc32(packet) == CRC_RESIDUE:
                 continue
             if i > start:
                 self._emit(packets, index, skips, start, i, checked)

@@ -81,7 +81,8 @@ RECORD_DTYPE = np.dtype([("id", "<u2"), ("xyz", "<f4", (3,))])
 """One wire record as a numpy dtype: u16 marker id, then x, y, z as f32 (14 bytes)."""
 _NAN = math.nan
 _crc32 = zlib.crc32
-_CRC_RESIDUE = 0x2144DF1C
+CRC_RESIDUE = 0x2144DF1C
+"""CRC-32 of any packet followed by its own CRC: one ``zlib.crc32`` call checks a packet."""
 _trusted = MarkerFrame._trusted
 
 
@@ -237,7 +238,7 @@ def check_packet(data: bytes | bytearray | memoryview) -> tuple[int, int, int, t
         )
     # CRC-32 over a message followed by its own little-endian CRC always
     # gives the residue 0x2144DF1C; checking that avoids slicing the packet.
-    if _crc32(data) != _CRC_RESIDUE:
+    if _crc32(data) != CRC_RESIDUE:
         (crc,) = _CRC.unpack_from(data, end)
         computed = _crc32(memoryview(data)[:end])
         raise RemoteProtocolError(

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import LocalProtocolError
-from .osc_records import _column, _pack_bundles, _payload_bytes, _Records, _vector
+from .osc_records import _column, _payload_bytes, _Records, _vector, pack_bundles
 from .osc_wire import (
     _BUNDLE_OVERHEAD,
     DEFAULT_MAX_DATAGRAM_BYTES,
@@ -289,7 +289,7 @@ class OscFrameEncoder:
             msgs.extend(self._chunks(template, frame_number, values))
         if not lay.bundle:
             return msgs
-        return _pack_bundles(tt, msgs, lay.max_datagram_bytes)
+        return pack_bundles(tt, msgs, lay.max_datagram_bytes)
 
     def encode_batch(
         self,

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from .errors import LocalProtocolError
 from .osc_wire import _BUNDLE_OVERHEAD, _BUNDLE_TAG, _pack_u32, _pack_u64
 
-__all__: list[str] = []
+__all__ = ["pack_bundles"]
 
 
 def _payload_bytes(fields: list[tuple[str, np.dtype[np.generic]]]) -> int:
@@ -103,7 +103,32 @@ def _vector(values: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.
     return arr
 
 
-def _pack_bundles(timetag: int, msgs: list[bytes], max_bytes: int) -> list[bytes]:
+def pack_bundles(timetag: int, msgs: list[bytes], max_bytes: int) -> list[bytes]:
+    """Pack OSC messages into as few bundles of one timetag as fit ``max_bytes`` each.
+
+    Parameters
+    ----------
+    timetag : int
+        The bundles' OSC timetag (NTP 64-bit fixed point).
+    msgs : list of bytes
+        Encoded OSC messages, in order; none is split.
+    max_bytes : int
+        The largest datagram wanted. A bundle is closed before the message
+        that would take it past this size; a single message bigger than the
+        limit still gets a bundle of its own.
+
+    Returns
+    -------
+    list of bytes
+        The bundles, messages in their given order.
+
+    Examples
+    --------
+    >>> len(pack_bundles(1, [b"/a\\x00\\x00,\\x00\\x00\\x00"] * 3, 16 + 3 * 12))
+    1
+    >>> len(pack_bundles(1, [b"/a\\x00\\x00,\\x00\\x00\\x00"] * 3, 16 + 2 * 12))
+    2
+    """
     head = _BUNDLE_TAG + _pack_u64(timetag)
     size = _BUNDLE_OVERHEAD + sum(len(m) for m in msgs) + 4 * len(msgs)
     if size <= max_bytes:

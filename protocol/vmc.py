@@ -26,7 +26,7 @@ so each number of a frame (the timetag, the tracking status, ``T``, the
 bone's 7 floats, the S weights) is one or two big-endian u32 words at a fixed
 place, and a batch of frames is the templates copied with those words
 written, a few numpy operations for the whole batch. The split into bundles
-is :func:`facestream.protocol.osc_records._pack_bundles`' rule, applied once
+is :func:`facestream.protocol.osc_records.pack_bundles`' rule, applied once
 to the template's messages.
 
 Axes. VMC bone poses are Unity's: metres, left-handed, +x right, +y up, +z
@@ -59,7 +59,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import LocalProtocolError
-from .osc_records import _pack_bundles
+from .osc_records import pack_bundles
 from .osc_wire import (
     _BUNDLE_OVERHEAD,
     _BUNDLE_TAG,
@@ -246,7 +246,7 @@ class _FrameLayout:
     """The bundles of a VMC frame as u32 templates, and where its numbers go in them.
 
     The frame's messages are built with placeholder words (``_SENTINEL | i``
-    for word ``i`` of the frame's row) and packed by ``_pack_bundles``; the
+    for word ``i`` of the frame's row) and packed by ``pack_bundles``; the
     placeholders are then found in the packed bundles, so the split and the
     places come from the one packing rule.
     """
@@ -266,7 +266,7 @@ class _FrameLayout:
         self.places: list[tuple[NDArray[np.intp], NDArray[np.intp]]] = []  # (columns, words)
         n_words = _W_WEIGHTS + len(heads)
         found: list[int] = []
-        for bundle in _pack_bundles(ntp, msgs, max_bytes):
+        for bundle in pack_bundles(ntp, msgs, max_bytes):
             tmpl = np.frombuffer(bundle, dtype=">u4").copy()
             cols = np.flatnonzero((tmpl & 0xFF000000) == _SENTINEL)
             src = (tmpl[cols] & 0x00FFFFFF).astype(np.intp)
