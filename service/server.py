@@ -335,6 +335,11 @@ class StreamServer:
             self._stop_reason = reason
         self._stop.set()
 
+    @property
+    def stop_reason(self) -> str:
+        """Why the server stops: the first reason asked for (or its error); "" until then."""
+        return self._stop_reason
+
     def snapshot(self) -> StatusSnapshot:
         p50, p99, _ = self.latency.recent_percentiles()
         return self.snapshot_at(p50, p99)

@@ -132,12 +132,15 @@ def serve_summary(server: StreamServer) -> ServeSummary:
     p50, p99 = server.latency.session_percentiles()
     snap = server.snapshot_at(p50, p99)
     extra, timing = summary_lines(
-        server.sources, server.stats, server.ingest.device_latency, server.console,
+        server.sources,
+        server.stats,
+        server.ingest.device_latency,
+        server.console,
         rate_monitor=server.rate_monitor,
     )
     text = format_summary(
         snap,
-        reason=server._stop_reason or "stopped",
+        reason=server.stop_reason or "stopped",
         session_p50_us=p50,
         session_p99_us=p99,
         max_us=server.latency.max_us if server.latency.count else float("nan"),
@@ -146,7 +149,7 @@ def serve_summary(server: StreamServer) -> ServeSummary:
         extra=extra,
     )
     return ServeSummary(
-        reason=server._stop_reason or "stopped",
+        reason=server.stop_reason or "stopped",
         elapsed_s=snap.elapsed_s,
         frames_in=snap.frames_in,
         frames_out=snap.frames_out,
@@ -158,8 +161,7 @@ def serve_summary(server: StreamServer) -> ServeSummary:
         latency_p99_ms=p99 / 1000.0,
         latency_max_ms=(server.latency.max_us / 1000.0) if server.latency.count else float("nan"),
         sinks={
-            s.name: {"sent": s.sent, "dropped": s.dropped, "errors": s.errors}
-            for s in snap.sinks
+            s.name: {"sent": s.sent, "dropped": s.dropped, "errors": s.errors} for s in snap.sinks
         },
         replay_timing_error_ms=timing,
         outages=server.stats.outages,
