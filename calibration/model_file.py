@@ -147,9 +147,33 @@ class RegionModelFile:
         return tuple(self.layout.index_of_id(i) for i in self.selected_ids)
 
     def reconstruct(self, disp_selected_mm: FloatArray) -> FloatArray:
-        """All markers' displacements, shape (..., n, 3), from the selected
-        markers' displacements, shape (..., k, 3), mm."""
+        """All markers' displacements from the selected markers'.
+
+        Parameters
+        ----------
+        disp_selected_mm : array_like, shape (..., k, 3)
+            Displacements from rest of the ``k`` selected markers, in
+            ``selected_ids`` order, mm (head coordinates).
+
+        Returns
+        -------
+        ndarray, shape (..., n, 3)
+            Every layout marker's displacement from rest, layout order, mm.
+
+        Raises
+        ------
+        ValueError
+            The input is not (..., k, 3): a wrong marker count or not 3-D
+            (it would otherwise broadcast into a wrong answer or a bare
+            einsum error).
+        """
         d = np.asarray(disp_selected_mm, dtype=np.float64)
+        k = len(self.selected_ids)
+        if d.ndim < 2 or d.shape[-2:] != (k, 3):
+            raise ValueError(
+                f"selected displacements have shape {d.shape}; expected (..., {k}, 3): "
+                f"x, y, z in mm of the model's {k} selected markers, ids {list(self.selected_ids)}"
+            )
         return np.asarray(np.einsum("kn,...kc->...nc", self.coefficients, d))
 
 

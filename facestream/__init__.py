@@ -10,8 +10,9 @@ use a fitted model from its own Python script, without the server::
     import facestream
 
     model = facestream.load_model("out/model.npz")
-    disp_selected_mm = np.zeros((1, model.k, 3))     # one frame, k markers
-    all_markers_mm = model.reconstruct(disp_selected_mm)  # (1, 57, 3)
+    disp_selected_mm = np.zeros((1, model.k, 3))   # one frame: k markers' displacements
+    disp_all_mm = model.reconstruct(disp_selected_mm)  # (1, 57, 3): every marker's
+    positions_mm = model.rest_positions_mm + disp_all_mm
 
 It must never import the service or the renderer: importing ``facestream``
 costs numpy and the model file's reader only.
