@@ -2,8 +2,9 @@
 
 The official ``qtm-rt`` client (asyncio) does the talking: it connects to the
 little-endian port (22223 by default) with RT protocol 1.25, reads the labels
-with ``GetParameters 3D`` (``The_3D/Label/Name``) and streams the ``3d``
-component. The labels are matched to the model's layout exactly as the C3D
+and the capture frequency with ``GetParameters General 3D``
+(``The_3D/Label/Name``, ``General/Frequency``: the LSL outlet's nominal
+rate, ``on_rate``) and streams the ``3d`` component. The labels are matched to the model's layout exactly as the C3D
 loader matches a file's labels
 (:func:`facestream.calibration.recording_labels.match_labels`: label map,
 exact, ``Subject:`` prefix, case), and the operator is told which of the
@@ -42,6 +43,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import struct
 import time
 import xml.etree.ElementTree as ET
@@ -143,6 +145,16 @@ def labels_of_parameters(xml_text: bytes | str) -> list[str]:
     return [(e.text or "").strip() for e in root.findall("./The_3D/Label/Name")]
 
 
+def frequency_of_parameters(xml_text: bytes | str) -> float | None:
+    """QTM's capture frequency, Hz, from a ``GetParameters General`` answer (None: not there)."""
+    text = ET.fromstring(xml_text).findtext("./General/Frequency")
+    try:
+        hz = float(text) if text is not None else math.nan
+    except ValueError:
+        return None
+    return hz if 0 < hz < math.inf else None
+
+
 class LabelMapping:
     """Which stream columns hold which layout ids."""
 
@@ -222,6 +234,10 @@ class QtmSource(SourceCounts):
         The server's counters: corrupt packets and datagrams from other hosts
         are counted there, so the status line and the stop summary see them
         (default: a record of its own, for a source run alone).
+    on_rate : callable, optional
+        Told the rate QTM streams at, Hz, and where it comes from, on every
+        read of the parameters: ``General/Frequency`` (what ``AllFrames``
+        streams), divided as ``frequency=`` asks (the LSL sink's nominal rate).
     """
 
     kind = "qtm"
@@ -230,8 +246,10 @@ class QtmSource(SourceCounts):
                  needed: Mapping[str, Sequence[int]],
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 5.0,
                  on_capture: Callable[[bool], None] | None = None,
-                 allow_remote: bool = False, stats: ServerStats | None = None) -> None:
+                 allow_remote: bool = False, stats: ServerStats | None = None,
+                 on_rate: Callable[[float, str], None] | None = None) -> None:
         self.text = text
+        self.on_rate = on_rate
         self.stats = stats if stats is not None else ServerStats()
         self.on_capture = on_capture
         self.options = parse_qtm_url(text)
@@ -406,7 +424,9 @@ class QtmSource(SourceCounts):
 
     async def _read_labels(self, conn: qtm_rt.QRTConnection, *, connected: bool = False) -> None:
         self._relabel.clear()  # this read answers every relabel asked for so far
-        labels = labels_of_parameters(await conn.get_parameters(["3d"]))
+        xml = await conn.get_parameters(["general", "3d"])
+        labels = labels_of_parameters(xml)
+        self._say_rate(xml)
         old = self.mapping
         mapping = LabelMapping(labels, self.layout, self.label_map, source=self.name)
         if old is not None and old.labels != mapping.labels:
@@ -421,6 +441,18 @@ class QtmSource(SourceCounts):
         self._stale = self._relabel.is_set()
         if not self._stale:
             self._release_held()
+
+    def _say_rate(self, xml: bytes | str) -> None:
+        """Tell ``on_rate`` the rate QTM streams at: its frequency, divided as asked."""
+        capture_hz = frequency_of_parameters(xml)
+        if self.on_rate is None or capture_hz is None:
+            return
+        asked_hz = self.options.frequency_hz
+        if not asked_hz:
+            self.on_rate(capture_hz, "QTM's capture frequency")
+            return
+        divisor = max(1, round(capture_hz / asked_hz))  # QTM streams every divisor-th frame
+        self.on_rate(capture_hz / divisor, f"QTM's {capture_hz:g} Hz / {divisor} (frequency=)")
 
     def _on_event(self, event: QRTEvent) -> None:
         self._state(f"QTM event: {_EVENT_TEXT.get(event, event.name)}")

@@ -284,7 +284,11 @@ class StreamServer:
             from facestream.service.qtm_source import QtmSource
 
             model = self.model
-            qtm = functools.partial(QtmSource, allow_remote=cfg.allow_remote)  # udp=ADDR:PORT
+            qtm = functools.partial(  # udp=ADDR:PORT; QTM says its rate to the LSL outlet
+                QtmSource,
+                allow_remote=cfg.allow_remote,
+                on_rate=self.lsl.announce_rate if self.lsl else None,
+            )
             return (qtm if spec.kind == "qtm" else NatNetSource)(  # type: ignore[return-value]
                 spec.text,
                 self.ingest,

@@ -8,7 +8,8 @@ streaming client needs it. Every packet is ``<II`` (size including this
 * commands (type 1, NUL-terminated, case-insensitive): ``Version n`` ->
   ``Version set to n``; ``QTMVersion``; ``ByteOrder``; ``GetState`` (an event
   packet with the current state); ``GetParameters 3D`` (an XML packet with
-  ``The_3D/Label/Name``); ``StreamFrames AllFrames|Frequency:n [UDP:[address:]port]
+  ``The_3D/Label/Name``), ``GetParameters General`` (``General/Frequency``,
+  the take's rate), or both in one; ``StreamFrames AllFrames|Frequency:n [UDP:[address:]port]
   3D`` (data packets from then on: on the TCP connection, or, with ``UDP:``,
   as datagrams to that port of the address given or else of the client's
   address, with no answer on TCP, as QTM does); ``StreamFrames Stop``;
@@ -139,8 +140,9 @@ class _Client(asyncio.Protocol):
             self.send(_text(_TYPE_COMMAND, "Byte order is little endian"))
         elif verb == "getstate":
             self.send(_packet(_TYPE_EVENT, bytes([server.state_event])))
-        elif verb == "getparameters" and "3d" in args:
-            self.send(_text(_TYPE_XML, server.parameters_xml()))
+        elif verb == "getparameters" and ("3d" in args or "general" in args):
+            xml = server.parameters_xml(the_3d="3d" in args, general="general" in args)
+            self.send(_text(_TYPE_XML, xml))
         elif verb == "streamframes" and args == ["stop"]:
             self.streaming = False
             self.udp_target = None
@@ -306,15 +308,27 @@ class QtmEmulator:
         self.broadcast_event("camera_settings_changed")
 
     # ------------------------------------------------------------- content
-    def parameters_xml(self) -> str:
-        labels = "".join(
-            f"<Label><Name>{escape(lab)}</Name><RGBColor>16711680</RGBColor></Label>"
-            for lab in self.labels
-        )
+    def parameters_xml(self, *, the_3d: bool = True, general: bool = False) -> str:
+        """A ``GetParameters`` answer: the labels (``The_3D``), the frequency (``General``)."""
+        parts = []
+        if general:  # QTM's capture frequency: what AllFrames streams at
+            parts.append(
+                f"<General><Frequency>{self.rate_hz:g}</Frequency>"
+                "<Capture_Time>10</Capture_Time></General>"
+            )
+        if the_3d:
+            labels = "".join(
+                f"<Label><Name>{escape(lab)}</Name><RGBColor>16711680</RGBColor></Label>"
+                for lab in self.labels
+            )
+            parts.append(
+                "<The_3D><AxisUpwards>+Z</AxisUpwards>"
+                "<CalibrationTime>2026-01-01 00:00:00</CalibrationTime>"
+                f"<Labels>{len(self.labels)}</Labels>{labels}</The_3D>"
+            )
         return (
-            '<?xml version="1.0" encoding="UTF-8"?>\n<QTM_Parameters_Ver_1.25><The_3D>'
-            "<AxisUpwards>+Z</AxisUpwards><CalibrationTime>2026-01-01 00:00:00</CalibrationTime>"
-            f"<Labels>{len(self.labels)}</Labels>{labels}</The_3D></QTM_Parameters_Ver_1.25>"
+            '<?xml version="1.0" encoding="UTF-8"?>\n<QTM_Parameters_Ver_1.25>'
+            f"{''.join(parts)}</QTM_Parameters_Ver_1.25>"
         )
 
     def data_packet(self, frame_number: int, timestamp_us: int, positions_mm: np.ndarray) -> bytes:

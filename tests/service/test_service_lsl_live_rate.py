@@ -17,6 +17,8 @@ import asyncio
 import math
 import os
 import threading
+from collections.abc import Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -185,16 +187,13 @@ class Inlets(threading.Thread):
             self.error = exc
 
 
-@pytest.mark.asyncio
-async def test_a_200_hz_udp_stream_served_with_a_120_hz_model_announces_200_hz() -> None:
-    """Read at a pylsl inlet: nominal rate 200, and every frame sent (counted), in order."""
-    pytest.importorskip("pylsl")
-    model = build_model()
-    assert model.rate_hz == 120.0
-    name = f"facestream-live-{os.getpid()}"
+async def _serve_into_inlets(
+    model: Any, sources: list[str], name: str, play: Callable[[Any], Awaitable[None]]
+) -> tuple[Inlets, str]:
+    """Serve ``sources`` with ``--lsl``; ``play(srv)`` makes the device stream N_FRAMES."""
     async with (
         asyncio.timeout(3 * WAIT_S),
-        running_server(model, lsl=True, lsl_name=name) as srv,
+        running_server(model, sources=sources, lsl=True, lsl_name=name) as srv,
     ):
         lsl = srv.server.lsl
         if lsl is None:
@@ -205,16 +204,7 @@ async def test_a_200_hz_udp_stream_served_with_a_120_hz_model_announces_200_hz()
         lsl.consumer_wait_s = WAIT_S
         inlets = Inlets(name)
         inlets.start()
-        tx = await srv.udp_sender()
-        for i in range(N_FRAMES):
-            frame = make_frame(model, i)
-            tx.sendto(
-                encode_packet(
-                    MarkerFrame(i, 1_000_000 + i * PERIOD_US, frame.marker_ids, frame.positions_mm)
-                )
-            )
-            if i % 10 == 9:
-                await asyncio.sleep(10 * PERIOD_US * 1e-6)  # at the device's pace
+        await play(srv)
         await srv.wait_for_frames(N_FRAMES)
         deadline = asyncio.get_running_loop().time() + WAIT_S
         while len(inlets.stamps[0]) < N_FRAMES and inlets.error is None:
@@ -225,14 +215,96 @@ async def test_a_200_hz_udp_stream_served_with_a_120_hz_model_announces_200_hz()
         await asyncio.to_thread(inlets.join, WAIT_S)
     assert inlets.error is None, inlets.error
     assert summary.frames_out == N_FRAMES
+    return inlets, srv.out.getvalue()
+
+
+def _check_inlets(inlets: Inlets, said: str, line: str, first_number: int) -> None:
     assert inlets.rates == [200.0, 0.0]  # MoCap at the device's rate; frame info irregular
-    said = srv.out.getvalue()
-    assert f"LSL {name}: nominal rate 200 Hz, measured from the stream's device times" in said
+    assert line in said, said
     # Every frame reached the inlet, the first half second's too, in order.
     assert len(inlets.stamps[0]) == len(inlets.stamps[1]) == N_FRAMES
     numbers = [int(row[INFO_CHANNELS.index("frame_number")]) for row in inlets.samples[1]]
-    assert numbers == list(range(N_FRAMES))
+    assert numbers == list(range(first_number, first_number + N_FRAMES))
     # The held frames kept their own stamps: the device's 5 ms period throughout.
     steps_ms = np.diff(np.asarray(inlets.stamps[0])) * 1e3
     assert np.all(steps_ms > 0) and np.median(steps_ms) == pytest.approx(5.0, abs=0.01)
-    np.testing.assert_allclose(steps_ms[150:], 5.0, atol=0.05)  # once the fit has settled
+    # Issue 13's jitter criterion: the device's intervals, not the loop's (p99 < 1 ms).
+    assert np.percentile(np.abs(steps_ms - 5.0), 99) < 1.0
+
+
+@pytest.mark.asyncio
+async def test_a_200_hz_udp_stream_served_with_a_120_hz_model_announces_200_hz() -> None:
+    """Read at a pylsl inlet: nominal rate 200, and every frame sent (counted), in order."""
+    pytest.importorskip("pylsl")
+    model = build_model()
+    assert model.rate_hz == 120.0
+
+    async def play(srv: Any) -> None:
+        tx = await srv.udp_sender()
+        for i in range(N_FRAMES):
+            frame = make_frame(model, i)
+            tx.sendto(
+                encode_packet(
+                    MarkerFrame(i, 1_000_000 + i * PERIOD_US, frame.marker_ids, frame.positions_mm)
+                )
+            )
+            if i % 10 == 9:
+                await asyncio.sleep(10 * PERIOD_US * 1e-6)  # at the device's pace
+
+    name = f"facestream-live-udp-{os.getpid()}"
+    inlets, said = await _serve_into_inlets(model, ["udp://127.0.0.1:0"], name, play)
+    line = f"LSL {name}: nominal rate 200 Hz, measured from the stream's device times (200.00 Hz"
+    _check_inlets(inlets, said, line, first_number=0)
+
+
+@pytest.mark.asyncio
+async def test_a_200_hz_qtm_stream_served_with_a_120_hz_model_announces_200_hz() -> None:
+    """The same from the QTM emulator, whose parameters say its frequency before any frame."""
+    pytest.importorskip("pylsl")
+    from facestream.service.emulators.qtm import QtmEmulator
+    from facestream.service.emulators.session_frames import EmulatedTake
+
+    model = build_model()
+    layout = model.layout
+    labels = tuple(layout.names[layout.index_of_id(i)] for i in model.selected_ids)
+    positions = np.array(
+        [make_frame(model, i).positions_mm for i in range(N_FRAMES)], dtype=np.float32
+    )
+    em = QtmEmulator(EmulatedTake(labels, positions, 200.0))
+    port = await em.start()
+
+    async def play(srv: Any) -> None:  # the emulator plays once a client asks for frames
+        await srv.wait_for_line(lambda line: "matched to the layout" in line)
+
+    try:
+        name = f"facestream-live-qtm-{os.getpid()}"
+        inlets, said = await _serve_into_inlets(model, [f"qtm://127.0.0.1:{port}"], name, play)
+    finally:
+        await em.close()
+    line = f"LSL {name}: nominal rate 200 Hz, QTM's capture frequency; the model's is 120 Hz"
+    _check_inlets(inlets, said, line, first_number=1)  # QTM numbers its frames from 1
+
+
+def test_qtm_parameters_give_the_rate_it_streams_at() -> None:
+    from facestream.service.emulators.qtm import QtmEmulator
+    from facestream.service.emulators.session_frames import EmulatedTake
+    from facestream.service.qtm_source import QtmSource, frequency_of_parameters
+
+    em = QtmEmulator(EmulatedTake(("A",), np.zeros((3, 1, 3), dtype=np.float32), 200.0))
+    assert frequency_of_parameters(em.parameters_xml(general=True)) == 200.0
+    assert frequency_of_parameters(em.parameters_xml()) is None  # The_3D alone: no frequency
+    told: list[tuple[float, str]] = []
+    layout = build_model().layout
+    for query, expected in [
+        ("", (200.0, "QTM's capture frequency")),
+        ("?frequency=60", (200.0 / 3, "QTM's 200 Hz / 3 (frequency=)")),
+    ]:
+        source = QtmSource(
+            f"qtm://127.0.0.1:1{query}",
+            None,
+            layout,  # type: ignore[arg-type]
+            needed={},
+            on_rate=lambda hz, why: told.append((hz, why)),
+        )
+        source._say_rate(em.parameters_xml(general=True))
+        assert told.pop() == expected
