@@ -4,8 +4,9 @@ The official ``qtm-rt`` client (asyncio) does the talking: it connects to the
 little-endian port (22223 by default) with RT protocol 1.25, reads the labels
 and the capture frequency with ``GetParameters General 3D``
 (``The_3D/Label/Name``, ``General/Frequency``: the LSL outlet's nominal
-rate, ``on_rate``) and streams the ``3d`` component. The labels are matched to the model's layout exactly as the C3D
-loader matches a file's labels
+rate, ``on_rate``) and streams the ``3d`` component. The labels are
+matched to the model's layout exactly as the C3D loader matches a file's
+labels
 (:func:`facestream.calibration.recording_labels.match_labels`: label map,
 exact, ``Subject:`` prefix, case), and the operator is told which of the
 model's selected and head markers the QTM project lacks.
