@@ -39,13 +39,14 @@ frame (``rate_hz``). A live source's is not (``rate_hz=None``): the outlets
 are made once a source says its rate (:meth:`LslSink.announce_rate`, QTM's
 frequency) or the first ``measure_s`` (0.5 s) of device times measure it
 (:func:`facestream.service.rate_check.device_rate_hz`, snapped to a common
-mocap rate within 1 %); the stream's rate could not be measured within
+mocap rate within 1 %); where the rate cannot be measured within
 ``measure_wait_s`` of the first frame, the model's is announced. One line
 says which rate and why. Until then the frames are held, as while the clock
-settles, and after it until every outlet has a consumer (LabRecorder
-resolves a new stream and connects within a second) or ``consumer_wait_s``
-has passed: the held frames then go out with their own device-time stamps,
-so a recorder that was waiting for the stream loses none of them.
+settles, and after it until every outlet has a consumer or
+``consumer_wait_s`` has passed (a recorder can connect only once the stream
+exists, and liblsl gives a consumer only what is pushed after it connects):
+the held frames then go out with their own device-time stamps, so a
+recorder that was waiting for the stream loses none of them.
 
 End of stream. :meth:`LslSink.drain` pushes what the queue still holds and,
 when consumers are connected, waits a short, bounded linger so that liblsl
