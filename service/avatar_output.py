@@ -18,7 +18,9 @@ stalled stream.
   :data:`NAMES_EVERY_S` seconds after, for receivers that join late.
 
 Frames the face is not tracked in are not solved: they repeat the last
-weights, and VMC's ``/VMC/Ext/OK`` reports tracking status 0 for them. They
+weights (:func:`facestream.service.results.hold_untracked`, the rule
+``render`` holds its displacements by), and VMC's ``/VMC/Ext/OK`` reports
+tracking status 0 for them. They
 are the held frames (flags bit 1: too few selected markers were seen, the
 pipeline repeats the last good frame) and the head-lost ones (bit 3: the
 stream carries head reference markers but this frame's gave no pose, so its
@@ -60,13 +62,18 @@ from facestream.service.config import (
     parse_vmc_target,
 )
 from facestream.service.osc_output import OscTargetSink
-from facestream.service.results import FLAG_HEAD_LOST, FLAG_HEAD_POSE, FLAG_HELD, BatchResult
+from facestream.service.results import (
+    FLAG_HEAD_LOST,
+    FLAG_HEAD_POSE,
+    UNTRACKED_FLAGS,
+    BatchResult,
+    hold_untracked,
+)
 from facestream.service.status import LatencyRecorder, SinkStatus
 from numpy.typing import NDArray
 
 __all__ = [
     "NAMES_EVERY_S",
-    "UNTRACKED_FLAGS",
     "AvatarOutput",
     "HeadReference",
     "load_rig_for_model",
@@ -74,9 +81,6 @@ __all__ = [
 
 NAMES_EVERY_S = 3.0
 """Seconds between repeats of ``/face/blend/names``."""
-
-UNTRACKED_FLAGS = FLAG_HELD | FLAG_HEAD_LOST
-"""Flags of a frame whose markers give no weights (module docstring)."""
 
 
 def load_rig_for_model(path: str | None, model: RegionModelFile) -> Rig:
@@ -322,21 +326,16 @@ class AvatarOutput:
             return out
         self.untracked_frames += int(untracked.sum())
         self.head_lost_frames += int(np.count_nonzero(batch.flags[:n] & FLAG_HEAD_LOST))
-        out = np.empty((n, self.rig.n_shapes))
+        solved = np.zeros((n, self.rig.n_shapes))
         live = np.flatnonzero(~untracked)
         if len(live):
-            out[live] = self.rig.solve_displacements(
+            solved[live] = self.rig.solve_displacements(
                 batch.positions_mm[live] - self.rest_mm,
                 smoothing_mm2=self.smoothing_mm2,
                 previous=self._last_weights,
             )
-        last = self._last_weights
-        for i in range(n):
-            if untracked[i]:
-                out[i] = last
-            else:
-                last = out[i]
-        self._last_weights = np.array(last)
+        out = hold_untracked(solved, batch.flags[:n], self._last_weights)
+        self._last_weights = out[-1].copy()
         return out
 
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:

@@ -34,12 +34,56 @@ __all__ = [
     "FLAG_HEAD_LOST",
     "FLAG_HEAD_POSE",
     "FLAG_HELD",
+    "UNTRACKED_FLAGS",
     "BatchResult",
     "MarkerSetReport",
+    "hold_untracked",
 ]
 
 
 FloatArray = NDArray[np.float64]
+
+UNTRACKED_FLAGS = FLAG_HELD | FLAG_HEAD_LOST
+"""Flags of a frame that says nothing new about the face: held (too few
+selected markers seen; the pipeline repeats its last good frame) or head
+lost (no pose, so its markers are still in the stream's coordinates, and
+what is read from them as the face would be the head's place in the room)."""
+
+
+def hold_untracked(values: FloatArray, flags: NDArray[np.int64], last: FloatArray) -> FloatArray:
+    """Each untracked frame's row replaced by the last tracked frame's: the one hold rule.
+
+    The avatar outputs hold their weights and ``render`` (from a log) its
+    displacements with it, so a held or head-lost frame shows the face as it
+    was last seen.
+
+    Parameters
+    ----------
+    values : ndarray, shape (N, ...)
+        One row per frame; the untracked frames' rows are not read.
+    flags : ndarray of int, shape (N,)
+        The frames' state bits (``FLAG_*``).
+    last : ndarray, shape (...)
+        The last tracked row before the first frame (zeros when none was).
+
+    Returns
+    -------
+    ndarray, shape (N, ...)
+        A new array; its last row is the next call's ``last``.
+
+    Examples
+    --------
+    >>> hold_untracked(np.array([[1.0], [9.0], [3.0]]), np.array([0, FLAG_HELD, 0]), np.zeros(1))
+    array([[1.],
+           [1.],
+           [3.]])
+    """
+    n = len(values)
+    src = np.where((np.asarray(flags[:n]) & UNTRACKED_FLAGS) == 0, np.arange(n), -1)
+    np.maximum.accumulate(src, out=src)  # the last tracked frame at or before each
+    rows = np.concatenate([np.asarray(last, dtype=values.dtype)[None], values])
+    out: FloatArray = rows[src + 1]
+    return out
 
 
 @dataclass(frozen=True)

@@ -70,7 +70,7 @@ from facestream.service.commands._loader_options import (
 )
 from facestream.service.logfile import annotation_span, iter_log, read_log
 from facestream.service.pipeline import FramePipeline
-from facestream.service.results import FLAG_HEAD_LOST
+from facestream.service.results import hold_untracked
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
@@ -399,16 +399,13 @@ def clips_from_log(
     layout = model.layout
     col_of = {int(i): j for j, i in enumerate(layout.ids)}
     sel_rows: list[NDArray[np.float64]] = []
+    sel_flags: list[int] = []
     all_rows: list[NDArray[np.float64]] = []
     rest = np.asarray(model.rest_positions_mm, dtype=np.float64)
     for frame in frames:
         batch = pipe.process_frame(frame)  # a batch of one, valid until the next call
-        if batch.flags[0] & FLAG_HEAD_LOST:
-            # No head pose: its markers are in the lab's coordinates, not the
-            # head's. Hold the last frame, as serve's avatar outputs do.
-            sel_rows.append(sel_rows[-1] if sel_rows else np.zeros_like(batch.disp_selected_mm[0]))
-        else:
-            sel_rows.append(batch.disp_selected_mm[0].copy())
+        sel_rows.append(batch.disp_selected_mm[0].copy())
+        sel_flags.append(int(batch.flags[0]))
         if needs_truth:
             cols = [col_of.get(int(i)) for i in frame.marker_ids]
             present = {c for c in cols if c is not None}
@@ -426,7 +423,12 @@ def clips_from_log(
     if not sel_rows:
         raise RenderCommandError(f"{path}: the log holds no decodable marker frames")
     disp_all = _hold_gaps(np.stack(all_rows)) if needs_truth else None
-    return [(np.stack(sel_rows), disp_all)], float(header.rate_hz)
+    # A head-lost frame's markers are in the lab's coordinates, not the head's;
+    # it and a held frame show the last tracked face, as serve's avatar outputs do.
+    sel = hold_untracked(
+        np.stack(sel_rows), np.array(sel_flags, dtype=np.int64), np.zeros_like(sel_rows[0])
+    )
+    return [(sel, disp_all)], float(header.rate_hz)
 
 
 def _head_correct(
