@@ -12,8 +12,14 @@ the same solution in Python floats:
   polynomial ``λ⁴ + c2 λ² + c1 λ + c0`` (``K`` is traceless), started at the
   upper bound ``(|a|² + |b|²) / 2``, from where it converges monotonically
   (Theobald 2005);
-* the second eigenvalue ``λ2`` by Newton's method on the deflated cubic,
-  started at ``λ1``;
+* whether the second eigenvalue ``λ2`` lies below ``μ = λ1 (1 - g) / (1 + g)``,
+  ``g`` = :data:`WIDE_GAP`, which is the gap test below, without computing
+  ``λ2``: the deflated cubic ``q`` (roots ``λ2 ≥ λ3 ≥ λ4``, all real, ``K``
+  being symmetric) has no root above ``μ`` exactly when ``q(μ)``, ``q'(μ)``
+  and ``q''(μ)`` are all positive (Budan-Fourier: for a polynomial with real
+  roots, the sign changes of its derivatives at ``μ`` count the roots above
+  ``μ``). Three polynomial values, where Newton's method from ``λ1`` took a
+  dozen steps;
 * the eigenvector (the quaternion) as the largest column of ``adj(K - λ1 I)``.
 
 It decides a frame only when the eigen-gap is wide. Near a double root,
@@ -28,12 +34,16 @@ therefore stays one rule, decided by ``eigh`` wherever it is anywhere near:
 real head markers (forehead, temples and nose bridge: a gap of 0.3 to 1)
 never get there, and near-collinear sets always do.
 
-Numpy-free on purpose: its callers pass and receive Python floats.
+Python floats on purpose: its callers pass and receive them. The rotation of
+the quaternion is :func:`facestream.calibration.horn_maps.rotation_of`, the
+formula the stacks use too, evaluated here on floats.
 """
 
 from __future__ import annotations
 
 import math
+
+from facestream.calibration.horn_maps import rotation_of
 
 __all__ = ["WIDE_GAP", "solve_one"]
 
@@ -41,6 +51,7 @@ WIDE_GAP = 0.05
 """Relative eigen-gaps at or above this are solved here; below it, by ``eigh``."""
 
 _NEWTON_STEPS = 60
+_GAP_FACTOR = (1.0 - WIDE_GAP) / (1.0 + WIDE_GAP)
 
 
 def _det3(
@@ -116,8 +127,9 @@ def solve_one(source: list[Point], target: list[Point]) -> Solution | None:
     k11, k12, k13 = xx - yy - zz, xy + yx, zx + xz
     k22, k23 = -xx + yy - zz, yz + zy
     k33 = -xx - yy + zz
-    c2 = -2.0 * (xx * xx + xy * xy + xz * xz + yx * yx + yy * yy + yz * yz
-                 + zx * zx + zy * zy + zz * zz)
+    c2 = -2.0 * (
+        xx * xx + xy * xy + xz * xz + yx * yx + yy * yy + yz * yz + zx * zx + zy * zy + zz * zz
+    )
     c1 = -8.0 * _det3(xx, xy, xz, yx, yy, yz, zx, zy, zz)
     # det K from the 2 x 2 minors of rows (0, 1) and rows (2, 3).
     s0 = k00 * k11 - k01 * k01
@@ -145,21 +157,19 @@ def solve_one(source: list[Point], target: list[Point]) -> Solution | None:
         lam -= step
         if abs(step) <= 1e-14 * top:
             break
-    # Deflated cubic λ³ + b2 λ² + b1 λ + b0 = P(λ) / (λ - λ1); Newton from λ1.
+    # Deflated cubic q(μ) = μ³ + λ1 μ² + b1 μ + b0 = P(μ) / (μ - λ1) (the
+    # roots sum to zero). The gap (λ1 - λ2) / (λ1 + λ2) is at least WIDE_GAP
+    # iff λ2 <= mu, iff q has no root above mu: q, q', q'' > 0 there. (λ2 >=
+    # -λ1 / 3, so λ1 + λ2 > 0 whenever λ1 > 0.)
     b1 = c2 + lam * lam
     b0 = c1 + lam * b1
-    mu = lam
-    for _ in range(_NEWTON_STEPS):
-        q = ((mu + lam) * mu + b1) * mu + b0
-        dq = (3.0 * mu + 2.0 * lam) * mu + b1
-        if dq <= 0.0:
-            break
-        step = q / dq
-        mu -= step
-        if abs(step) <= 1e-14 * top:
-            break
-    total = lam + mu
-    if not (total > 0.0 and (lam - mu) >= WIDE_GAP * total):
+    mu = lam * _GAP_FACTOR
+    if not (
+        lam > 0.0
+        and 3.0 * mu + lam > 0.0  # q''/2
+        and (3.0 * mu + 2.0 * lam) * mu + b1 > 0.0  # q'
+        and ((mu + lam) * mu + b1) * mu + b0 > 0.0  # q
+    ):
         return None  # narrow (or not finite): eigh decides
     # q ∝ a column of adj(K - λ1 I); the largest diagonal cofactor picks it.
     a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
@@ -199,10 +209,7 @@ def solve_one(source: list[Point], target: list[Point]) -> Solution | None:
     qx /= norm
     qy /= norm
     qz /= norm
-    ww, xx2, yy2, zz2 = qw * qw, qx * qx, qy * qy, qz * qz
-    r00, r01, r02 = ww + xx2 - yy2 - zz2, 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
-    r10, r11, r12 = 2.0 * (qx * qy + qw * qz), ww - xx2 + yy2 - zz2, 2.0 * (qy * qz - qw * qx)
-    r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), ww - xx2 - yy2 + zz2
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_of(qw, qx, qy, qz)
     tx = sbx - (r00 * sax + r01 * say + r02 * saz)
     ty = sby - (r10 * sax + r11 * say + r12 * saz)
     tz = sbz - (r20 * sax + r21 * say + r22 * saz)
