@@ -109,16 +109,17 @@ class GramNnls:
             The weights guessed positive; default those of ``G^-1 c``. Any
             guess gives the same answer, a good one in fewer solves.
         """
-        if guess is None:
-            guess = self._inverse @ c > 0.0
-        free = guess & allowed
+        free = (self._inverse @ c > 0.0) if guess is None else guess.copy()
+        free &= allowed
+        gram = self.gram
+        entry = c + self._neg_tol  # G x below this: a multiplier below -tol
         x = np.zeros(self.n)
         for _ in range(PDAS_ITERATIONS):  # step 1
             if not self._optimum_on(free, c, x):
                 return self._cold(c, allowed)
             # In: the others whose multiplier G x - c is negative; out: the free
             # ones not positive (x is 0 off the free set).
-            enter = self.gram @ x - c < self._neg_tol
+            enter = gram @ x < entry
             enter &= allowed
             enter &= ~free
             new = x > 0.0

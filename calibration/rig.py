@@ -391,7 +391,8 @@ class _Solver:
         pairs = [(col[a], col[b]) for a, b in antagonists if a in col and b in col]
         self._pair_a = np.array([a for a, _ in pairs], dtype=np.intp)  # seen columns
         self._pair_b = np.array([b for _, b in pairs], dtype=np.intp)
-        self._norms = np.linalg.norm(self._b, axis=0)  # ||field|| of each seen shape, mm
+        norms = np.linalg.norm(self._b, axis=0)  # ||field|| of each seen shape, mm
+        self._norms_a, self._norms_b = norms[self._pair_a], norms[self._pair_b]
         self._ridge_mm2 = regularization_mm2
         self._factors = {0.0: _factored(self._b, regularization_mm2, 0.0)}
 
@@ -434,12 +435,13 @@ class _Solver:
         # active (the smaller weight x ||field||), so this ends within len(pairs)
         # rounds; one round is the rule (8 frames of 3,000 on session a needed two).
         while True:
-            both = (w[a] > 0.0) & (w[b] > 0.0)
-            if not both.any():
+            wa, wb = w[a], w[b]
+            on_a, on_b = wa > 0.0, wb > 0.0
+            if not (on_a & on_b).any():
                 return w
-            a_smaller = w[a] * self._norms[a] < w[b] * self._norms[b]
+            a_smaller = wa * self._norms_a < wb * self._norms_b
             # Every pair with an active member keeps only that one (the larger if
             # both are), so the re-solve cannot start a new conflict in it.
-            either = (w[a] > 0.0) | (w[b] > 0.0)
-            allowed[np.where(a_smaller, a, b)[either]] = False
+            on_a |= on_b
+            allowed[np.where(a_smaller, a, b)[on_a]] = False
             w = f.solve(c, allowed, w > 0.0)  # from the last round's shapes
