@@ -11,16 +11,25 @@ a run of one). For each run it
 2. treats every non-finite (NaN, ±inf) or implausible coordinate (beyond
    ``max_abs_mm``, 10 m) as an unobserved marker, head markers included;
 3. removes rigid head motion when the frames carry the model's head
-   reference markers: one stacked rigid fit
-   (:func:`facestream.calibration.kabsch.solve_rigid`) of their rest
-   positions onto the observed reference markers is the head pose forwarded
-   to sinks, and its inverse maps each frame into head coordinates;
+   reference markers (:mod:`facestream.service.head_motion`): one stacked
+   rigid fit of their rest positions onto the observed reference markers is
+   the head pose forwarded to sinks, and its inverse maps each frame into
+   head coordinates;
 4. fills occluded or absent selected markers by least squares
    (:mod:`facestream.service.occlusion`); when too few remain it holds the
    last good frame;
 5. reconstructs every marker as ``rest + Cᵀ·disp_selected`` with one GEMM for
    the whole run (a live frame is a run of one), and, when asked, every mesh
    vertex as ``rest_mesh + W·disp_selected``.
+
+Most runs need none of steps 2 to 4: every selected marker is there and
+plausible, and the stream carries no head markers. For such a marker set the
+run's displacements are gathered and one dot product proves every
+coordinate finite and within the bound (:meth:`FramePipeline._plain_bound_sq`);
+the run is then reconstructed at once. Anything else (a NaN, an implausible
+value, a displacement too large for the dot product to clear, an absent
+marker, head markers) takes the general path, steps 2 to 5 in full, which
+ends in the same GEMM.
 
 The result buffers (:class:`facestream.service.results.BatchResult`) are
 reused from run to run; sinks that keep data must copy it.
@@ -32,10 +41,10 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
-from facestream.calibration.kabsch import rotations_of_quaternions, solve_rigid
 from facestream.calibration.model_file import RegionModelFile
 from facestream.calibration.pose_filter import OneEuroPoseFilter
 from facestream.protocol.frames import MarkerFrame
+from facestream.service.head_motion import remove_head_motion
 from facestream.service.occlusion import OcclusionFill
 from facestream.service.results import (
     FLAG_FILLED,
@@ -52,7 +61,10 @@ __all__ = ["ArrayRun", "FramePipeline", "MarkerRun", "run_of_frame"]
 
 FloatArray = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
-
+# A run's views (FramePipeline._views_of).
+_RunViews = tuple[
+    FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray
+]
 
 
 class MarkerRun(Protocol):
@@ -90,7 +102,8 @@ class ArrayRun:
         self.device_times_us = device_times_us
         self.positions_mm = positions_mm
         self.payload_index = (
-            np.zeros(frame_numbers.shape[0], dtype=np.intp) if payload_index is None
+            np.zeros(frame_numbers.shape[0], dtype=np.intp)
+            if payload_index is None
             else payload_index
         )
 
@@ -109,7 +122,7 @@ def run_of_frame(frame: MarkerFrame, payload_index: int = 0) -> ArrayRun:
 class _Mapping:
     """Where each selected and head marker sits in frames with one marker set."""
 
-    __slots__ = ("ids", "sel_rows", "head_rows", "head_rest", "n_absent", "report")
+    __slots__ = ("ids", "sel_rows", "head_rows", "head_rest", "n_absent", "report", "plain")
 
     def __init__(
         self,
@@ -126,6 +139,9 @@ class _Mapping:
         self.head_rest = head_rest
         self.n_absent = n_absent
         self.report = report
+        # Every selected marker present and no head marker: a run of this
+        # marker set may take the plain path (process_batch).
+        self.plain = n_absent == 0 and head_rows.size == 0
 
 
 class FramePipeline:
@@ -196,6 +212,7 @@ class FramePipeline:
         rest = np.ascontiguousarray(model.rest_positions_mm, dtype=np.float64)
         self.rest_all_mm = rest
         self.rest_sel_mm = np.ascontiguousarray(rest[list(model.selected_indices)])
+        self._rest_sel_flat = self.rest_sel_mm.reshape(-1)
         self._rest_by_id = {mid: rest[j] for j, mid in enumerate(self.layout_ids)}
         self._ct = np.ascontiguousarray(np.asarray(model.coefficients, dtype=np.float64).T)
         # positions (N, 3n) = [disp (N, 3k) | 1] @ [kron(Cᵀ, I3)ᵀ; rest (1, 3n)]:
@@ -204,6 +221,8 @@ class FramePipeline:
         self._recon = np.ascontiguousarray(
             np.vstack((np.kron(self._ct, np.eye(3)).T, rest.reshape(1, -1)))
         )
+        self._plain_sq = self._plain_bound_sq()
+        self._bound_sq = (0.999 * self.max_abs_mm) ** 2  # 0.1 %: room for the sum's rounding
         mesh = model.mesh
         self.has_mesh = mesh is not None and compute_mesh
         self.mesh_every_frame = bool(mesh_every_frame) and self.has_mesh
@@ -232,6 +251,11 @@ class FramePipeline:
         self._last_disp = np.zeros((self.k, 3))  # the last good frame, for held frames
         self.has_good_frame = False
         self.last_report: MarkerSetReport | None = None
+        self._views: dict[int, _RunViews] = {}
+        # Frames [:_dirty] of the result's flags, head_rms_mm, n_missing and
+        # unobserved may hold other values than a plain frame's (0, NaN, 0,
+        # False): the plain path resets those, and only when there are any.
+        self._dirty = 0
         self._batch = self._allocate(64)
 
     @property
@@ -256,12 +280,59 @@ class FramePipeline:
         self._disp_aug[:, k3] = 1.0
         batch.disp_selected_mm = self._disp_aug[:, :k3].reshape(capacity, self.k, 3)
         assert np.shares_memory(batch.disp_selected_mm, self._disp_aug)
+        self._views = {}
+        self._dirty = 0  # a new BatchResult holds a plain frame's values
+        self._capacity = capacity
         if self.mesh_every_frame:
             lhs = np.zeros((capacity, 3, self.k + 3))
             lhs[:, 0, self.k] = lhs[:, 1, self.k + 1] = lhs[:, 2, self.k + 2] = 1.0
             self._mesh_lhs = lhs
             self._mesh_t = np.empty((capacity * 3, self.n_vertices))
         return batch
+
+    def _plain_bound_sq(self) -> float:
+        """The plain path's test: a run's Σ disp² at most this, or the general path.
+
+        If the sum of squares of a run's displacements is at most
+        ``((max_abs_mm - R) / 2)²``, R the largest |rest coordinate| of the
+        selected markers, every displacement is within
+        ``(max_abs_mm - R) / 2`` and so every coordinate within
+        ``max_abs_mm`` (the factor 2 is a margin for the sum's rounding).
+        The sum is finite only if every coordinate is: a NaN makes it NaN,
+        ±inf makes it inf, and a comparison with NaN is False. Passing it
+        proves the general path would find nothing to mask; failing it
+        proves nothing (a long replay far from rest): such a run is simply
+        checked in full.
+        """
+        margin = 0.5 * (self.max_abs_mm - float(np.abs(self.rest_sel_mm).max(initial=0.0)))
+        return margin * margin if margin > 0.0 else -1.0
+
+    def _views_of(self, count: int) -> _RunViews:
+        """The buffers' views for a run of ``count`` frames (cached: slicing costs).
+
+        ``sel`` (N, k, 3) for the gather; ``sel_flat`` and ``disp_flat``
+        (N, 3k), 1-D for one frame (a 1-D ufunc call costs half a
+        broadcasting one); ``disp_aug`` [disp | 1] (N, 3k + 1) and
+        ``aug_flat``, the same flattened, for the test; ``positions``
+        (N, 3n); ``last`` the run's last displacements (k, 3).
+        """
+        if len(self._views) >= 64:
+            self._views.clear()
+        b, k3 = self._batch, 3 * self.k
+        sel = self._sel[:count]
+        disp_aug = self._disp_aug[:count]
+        shape = (k3,) if count == 1 else (count, k3)
+        views = (
+            sel,
+            sel.reshape(shape),
+            disp_aug[:, :k3].reshape(shape),
+            disp_aug,
+            disp_aug.reshape(-1),
+            b.positions_mm[:count].reshape(count, -1),
+            b.disp_selected_mm[count - 1],
+        )
+        self._views[count] = views
+        return views
 
     def _mapping_for(self, frame_number: int, ids: tuple[int, ...]) -> _Mapping:
         mapping = self._mappings.get(ids)
@@ -285,7 +356,10 @@ class FramePipeline:
             self._mapping = mapping
             r = mapping.report
             report = MarkerSetReport(
-                frame_number, r.marker_ids, r.missing_selected, r.head_markers_present,
+                frame_number,
+                r.marker_ids,
+                r.missing_selected,
+                r.head_markers_present,
                 r.ignored_ids,
             )
             self.last_report = report
@@ -311,44 +385,106 @@ class FramePipeline:
         BatchResult
             Reused buffers, valid until the next call.
         """
-        stats = self.stats if stats is None else stats
-        count = int(run.frame_numbers.shape[0])
+        frame_numbers = run.frame_numbers
+        count = len(frame_numbers)
         mapping = self._mapping
         ids = run.marker_ids
         if mapping is None or (ids is not mapping.ids and ids != mapping.ids):
-            mapping = self._mapping_for(int(run.frame_numbers[0]), ids)
+            mapping = self._mapping_for(int(frame_numbers[0]), ids)
         b = self._batch
-        if count > b.capacity:
-            b = self._batch = self._allocate(max(count, 2 * b.capacity))
+        if count > self._capacity:
+            b = self._batch = self._allocate(max(count, 2 * self._capacity))
         b.count = count
-        b.frame_numbers[:count] = run.frame_numbers
-        b.device_times_us[:count] = run.device_times_us
+        if count == 1:  # a live frame: scalar copies cost less than slice assignments
+            b.frame_numbers[0] = frame_numbers[0]
+            b.device_times_us[0] = run.device_times_us[0]
+        else:
+            b.frame_numbers[:count] = frame_numbers
+            b.device_times_us[:count] = run.device_times_us
+        views = self._views.get(count) or self._views_of(count)
         inp = run.positions_mm
+        if inp.shape[1] < len(ids):  # else every gather may "clip": no row is out of range
+            raise ValueError(
+                f"frame {int(frame_numbers[0])}: a run of {len(ids)} marker ids carries "
+                f"positions of {inp.shape[1]} markers"
+            )
+        plain = False
+        if mapping.plain:
+            sel, sel_flat, disp_flat, disp_aug, aug_flat, positions, last = views
+            inp.take(mapping.sel_rows, 1, sel, "clip")
+            np.subtract(sel_flat, self._rest_sel_flat, disp_flat)
+            # [disp | 1]'s sum of squares is Σ disp² + count (_plain_bound_sq).
+            # vdot, not dot: it raises no overflow warning on corrupt values.
+            if np.vdot(aug_flat, aug_flat) <= self._plain_sq + count:
+                if self._dirty:
+                    self._reset_rows()
+                self._last_disp[...] = last
+                self.has_good_frame = True
+                disp_aug.dot(self._recon, positions)
+                plain = True
+        if not plain:
+            stats = self.stats if stats is None else stats
+            self._process_general(inp, mapping, count, b, stats, views)
+        if self.mesh_every_frame:
+            self._compute_mesh(b, count)
+        else:
+            b.mesh_t_mm = None
+        return b
+
+    def _reset_rows(self) -> None:
+        """Give frames [:_dirty] a plain frame's flags, RMS, counts and mask."""
+        d, b = self._dirty, self._batch
+        b.flags[:d] = 0
+        b.head_rms_mm[:d] = np.nan
+        b.n_missing[:d] = 0
+        b.unobserved[:d] = False
+        self._dirty = 0
+
+    def _process_general(
+        self,
+        inp: FloatArray,
+        mapping: _Mapping,
+        count: int,
+        b: BatchResult,
+        stats: ServerStats,
+        views: _RunViews,
+    ) -> None:
+        """Steps 2 to 5 in full: mask, remove head motion, fill or hold, reconstruct."""
+        sel, sel_flat, disp_flat, disp_aug, _aug_flat, positions, _last = views
+        disp = b.disp_selected_mm[:count]
+        self._dirty = max(self._dirty, count)
         bound = self.max_abs_mm
         # One test for the common case: max propagates NaN, so every value
-        # is finite and plausible iff the run's largest |x| is within bound.
+        # is finite and plausible iff the run's largest |x| is within bound
+        # (tried first, in one call: Σ x² within bound², which suffices).
         # Otherwise NaN, ±inf and the implausible (a 5 km value next to an
         # occluded marker too) all become unobserved.
-        finite = bool(np.abs(inp).max() <= bound)
+        finite = bool(np.vdot(inp, inp) <= self._bound_sq or np.abs(inp).max() <= bound)
         if not finite:
             inp = np.where(np.abs(inp) <= bound, inp, np.nan)
         if mapping.n_absent:  # absent selected markers read an all-NaN row
             inp = np.concatenate((inp, np.full((count, 1, 3), np.nan)), axis=1)
             finite = False
-        sel = self._sel[:count]
-        inp.take(mapping.sel_rows, axis=1, out=sel)
+        inp.take(mapping.sel_rows, 1, sel, "clip")
         flags = b.flags[:count]
         flags[:] = 0
         if mapping.head_rows.size >= 3:
-            stats.head_frames += self._remove_head_motion(
-                inp, mapping, sel, flags, b.head_pose[:count], b.head_rms_mm[:count], finite
+            stats.head_frames += remove_head_motion(
+                inp,
+                mapping.head_rows,
+                mapping.head_rest,
+                sel,
+                flags,
+                b.head_pose[:count],
+                b.head_rms_mm[:count],
+                finite,
+                self.head_filter,
             )
         else:
             b.head_rms_mm[:count] = np.nan
             if mapping.head_rows.size:  # some reference markers, too few for a pose
                 flags |= FLAG_HEAD_LOST
-        disp = b.disp_selected_mm[:count]
-        np.subtract(sel, self.rest_sel_mm, out=disp)
+        np.subtract(sel_flat, self._rest_sel_flat, disp_flat)
         n_missing = b.n_missing[:count]
         if finite or np.isfinite(disp.sum()):
             n_missing[:] = 0
@@ -357,17 +493,16 @@ class FramePipeline:
             self.has_good_frame = True
         else:
             self._fill_occluded(disp, flags, n_missing, stats)
-        np.dot(self._disp_aug[:count], self._recon, out=b.positions_mm[:count].reshape(count, -1))
-        if self.mesh_every_frame:
-            k3 = count * 3
-            lhs = self._mesh_lhs[:count]
-            lhs[:, :, : self.k] = disp.transpose(0, 2, 1)
-            mesh = self._mesh_t[:k3]
-            np.dot(lhs.reshape(k3, self.k + 3), self._w_aug, out=mesh)
-            b.mesh_t_mm = mesh.reshape(count, 3, -1)
-        else:
-            b.mesh_t_mm = None
-        return b
+        disp_aug.dot(self._recon, positions)
+
+    def _compute_mesh(self, b: BatchResult, count: int) -> None:
+        """The whole run's mesh (``mesh_every_frame``): one GEMM."""
+        k3 = count * 3
+        lhs = self._mesh_lhs[:count]
+        lhs[:, :, : self.k] = b.disp_selected_mm[:count].transpose(0, 2, 1)
+        mesh = self._mesh_t[:k3]
+        np.dot(lhs.reshape(k3, self.k + 3), self._w_aug, out=mesh)
+        b.mesh_t_mm = mesh.reshape(count, 3, -1)
 
     def process_frame(self, frame: MarkerFrame, stats: ServerStats | None = None) -> BatchResult:
         """:meth:`process_batch` of one decoded frame (a run of one)."""
@@ -404,77 +539,6 @@ class FramePipeline:
             last[...] = disp[i]
             good = True
         self.has_good_frame = good
-
-    def _remove_head_motion(
-        self,
-        inp: FloatArray,
-        mapping: _Mapping,
-        sel: FloatArray,
-        flags: NDArray[np.int64],
-        poses: FloatArray,
-        head_rms_mm: FloatArray,
-        finite: bool,
-    ) -> int:
-        """Map each frame's selected markers into head coordinates; write the head poses.
-
-        Frames with fewer than 3 usable reference markers, or degenerate ones
-        (collinear), keep stream coordinates and get no pose. ``finite``
-        says the whole run is finite (nothing to mask). Returns the number
-        of frames that got one.
-        """
-        head = inp.take(mapping.head_rows, axis=1)  # (N, h, 3)
-        usable: NDArray[np.bool_] | None = None  # every reference marker observed
-        if not (finite or np.isfinite(head.sum())):
-            usable = np.asarray(np.isfinite(head).all(axis=2), dtype=bool)  # (N, h)
-        # Fitted rest -> stream, the fit is the head pose itself (position and
-        # quaternion as sent); its inverse maps the selected markers into head
-        # coordinates, x_head = Rᵀ(x - t). The RMS and the degeneracy rule are
-        # the same in either direction.
-        rest = mapping.head_rest[None]
-        if head.shape[0] > 1:
-            rest = np.broadcast_to(rest, head.shape)
-        fits = solve_rigid(rest, head, usable)
-        ok = fits.ok
-        np.copyto(head_rms_mm, fits.rms_mm)
-        rot, trans, quat = fits.rotation, fits.translation_mm, fits.quaternion
-        if self.head_filter is not None:
-            rot, trans, quat = self._filtered_pose(mapping, rot, trans, quat, ok)
-        if ok.all():
-            sel -= trans[:, None, :]
-            np.matmul(sel, rot, out=sel)  # row vectors: (x - t)ᵀ R
-            flags |= FLAG_HEAD_POSE
-            poses[:, :3] = trans
-            poses[:, 3:] = quat
-            return int(ok.shape[0])
-        flags[~ok] |= FLAG_HEAD_LOST
-        rows = np.flatnonzero(ok)
-        if rows.size == 0:
-            return 0
-        trans = trans[rows]
-        sel[rows] = np.matmul(sel[rows] - trans[:, None, :], rot[rows])
-        flags[rows] |= FLAG_HEAD_POSE
-        poses[rows, :3] = trans
-        poses[rows, 3:] = quat[rows]
-        return int(rows.size)
-
-    def _filtered_pose(
-        self,
-        mapping: _Mapping,
-        rot: FloatArray,
-        trans: FloatArray,
-        quat: FloatArray,
-        ok: NDArray[np.bool_],
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """The frames' poses through the causal head filter (opt-in; not on the default path)."""
-        assert self.head_filter is not None
-        # Filter the head markers' centroid, not the far head origin, whose
-        # translation would carry the rotation noise through the lever arm.
-        centre = mapping.head_rest.mean(axis=0)
-        point = np.einsum("fij,j->fi", rot, centre) + trans
-        quat_f, point_f = self.head_filter.filter(quat, point, ok)
-        rot_f = rotations_of_quaternions(quat_f)
-        trans_f = point_f - np.einsum("fij,j->fi", rot_f, centre)
-        return rot_f, trans_f, quat_f
 
     def channel_labels(self) -> list[str]:
         """Channel labels ``NAME_x, NAME_y, NAME_z`` for all markers in layout order."""
