@@ -81,10 +81,15 @@ def remove_head_motion(
     rot, trans, quat = fits.rotation, fits.translation_mm, fits.quaternion
     if head_filter is not None:
         rot, trans, quat = _filtered_pose(head_filter, head_rest_mm, rot, trans, quat, ok)
-    if ok[0] if ok.shape[0] == 1 else ok.all():  # a live frame: no reduction call
-        np.subtract(sel, trans[:, None, :], sel)
-        np.matmul(sel, rot, out=sel)  # row vectors: (x - t)ᵀ R
-        flags |= FLAG_HEAD_POSE
+    one = ok.shape[0] == 1  # a live frame: scalar ops where numpy has them
+    if ok[0] if one else ok.all():
+        # Row vectors: (x - t)ᵀ R, into sel from a temporary (an in-place
+        # matmul copies its overlapping input first).
+        np.matmul(sel - trans[:, None, :], rot, out=sel)
+        if one:
+            flags[0] |= FLAG_HEAD_POSE
+        else:
+            flags |= FLAG_HEAD_POSE
         poses[:, :3] = trans
         poses[:, 3:] = quat
         return int(ok.shape[0])

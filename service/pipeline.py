@@ -255,7 +255,9 @@ class FramePipeline:
         # Frames [:_dirty] of the result's flags, head_rms_mm, n_missing and
         # unobserved may hold other values than a plain frame's (0, NaN, 0,
         # False): the plain path resets those, and only when there are any.
-        self._dirty = 0
+        # Frames [:_filled] likewise for n_missing and unobserved alone (a
+        # fill wrote them), which a general run without gaps resets.
+        self._dirty = self._filled = 0
         self._batch = self._allocate(64)
 
     @property
@@ -281,7 +283,7 @@ class FramePipeline:
         batch.disp_selected_mm = self._disp_aug[:, :k3].reshape(capacity, self.k, 3)
         assert np.shares_memory(batch.disp_selected_mm, self._disp_aug)
         self._views = {}
-        self._dirty = 0  # a new BatchResult holds a plain frame's values
+        self._dirty = self._filled = 0  # a new BatchResult holds a plain frame's values
         self._capacity = capacity
         if self.mesh_every_frame:
             lhs = np.zeros((capacity, 3, self.k + 3))
@@ -438,7 +440,7 @@ class FramePipeline:
         b.head_rms_mm[:d] = np.nan
         b.n_missing[:d] = 0
         b.unobserved[:d] = False
-        self._dirty = 0
+        self._dirty = self._filled = 0
 
     def _process_general(
         self,
@@ -467,7 +469,10 @@ class FramePipeline:
             finite = False
         inp.take(mapping.sel_rows, 1, sel, "clip")
         flags = b.flags[:count]
-        flags[:] = 0
+        if count == 1:
+            flags[0] = 0
+        else:
+            flags[:] = 0
         if mapping.head_rows.size >= 3:
             stats.head_frames += remove_head_motion(
                 inp,
@@ -487,12 +492,15 @@ class FramePipeline:
         np.subtract(sel_flat, self._rest_sel_flat, disp_flat)
         n_missing = b.n_missing[:count]
         if finite or np.isfinite(disp.sum()):
-            n_missing[:] = 0
-            b.unobserved[:count] = False
+            if self._filled:
+                b.n_missing[: self._filled] = 0
+                b.unobserved[: self._filled] = False
+                self._filled = 0
             self._last_disp[...] = disp[count - 1]
             self.has_good_frame = True
         else:
             self._fill_occluded(disp, flags, n_missing, stats)
+            self._filled = max(self._filled, count)
         disp_aug.dot(self._recon, positions)
 
     def _compute_mesh(self, b: BatchResult, count: int) -> None:

@@ -109,3 +109,16 @@ def test_a_held_frame_repeats_the_last_plain_frame_bit_for_bit() -> None:
     held = pipe.process_frame(make_frame(model, 2, drop_ids=(40, 36)))
     np.testing.assert_array_equal(held.positions_mm[0], want[0])
     np.testing.assert_array_equal(held.disp_selected_mm[0], want[1])
+
+
+def test_a_clean_head_frame_after_a_filled_one_reports_nothing_missing() -> None:
+    # Head markers: both frames take the general path; the second must not
+    # inherit the first one's gap count or mask.
+    model = build_model(head=(1, 2, 3, 12))
+    pipe = FramePipeline(model)
+    b = pipe.process_frame(make_frame(model, 2, occlude=1, extra_ids=(1, 2, 3, 12)))
+    assert b.flags[0] & FLAG_FILLED and b.n_missing[0] == 1 and b.unobserved[0, 1]
+    b = pipe.process_frame(make_frame(model, 3, extra_ids=(1, 2, 3, 12)))
+    assert b.flags[0] == FLAG_HEAD_POSE
+    assert b.n_missing[0] == 0 and not b.unobserved[0].any()
+    np.testing.assert_allclose(b.positions_mm[0], expected_positions(model, 3), atol=1e-6)
