@@ -10,6 +10,7 @@ formulas on basis vectors, keeps each formula written once.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 __all__ = ["KEY_MAP", "OUTER_MAP", "OUTER_OFFSET", "ROTATION_T_MAP", "key_matrix", "rotation_of"]
 
 FloatArray = NDArray[np.float64]
+T = TypeVar("T", float, FloatArray)
 
 
 def key_matrix(s: FloatArray) -> FloatArray:
@@ -32,16 +34,30 @@ def key_matrix(s: FloatArray) -> FloatArray:
     )
 
 
-def rotation_of(q: FloatArray) -> FloatArray:
-    """The rotation of a unit quaternion ``(w, x, y, z)``: a quadratic form in q."""
-    w, x, y, z = q
-    return np.array(
-        [
-            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
-        ]
-    )
+def rotation_of(w: T, x: T, y: T, z: T) -> tuple[T, T, T, T, T, T, T, T, T]:
+    """The rotation of a unit quaternion ``(w, x, y, z)``, row-major: a quadratic form in q.
+
+    The one place the formula is written. Python floats give floats (the
+    scalar solver, :mod:`facestream.calibration.rigid_qcp`, pays one call);
+    arrays of shape (N,) give arrays (the stacks of
+    :func:`facestream.calibration.kabsch.rotations_of_quaternions`).
+
+    Returns
+    -------
+    tuple of 9
+        ``r00, r01, r02, r10, r11, r12, r20, r21, r22``.
+
+    Examples
+    --------
+    >>> rotation_of(0.0, 0.0, 0.0, 1.0)  # a half turn about z
+    (-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0)
+    """
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    return (
+        ww + xx - yy - zz, 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z), ww - xx + yy - zz, 2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), ww - xx - yy + zz,
+    )  # fmt: skip
 
 
 def _outer_of_rotation(r: FloatArray) -> FloatArray:
@@ -67,12 +83,15 @@ def _affine_map(f: Callable[[FloatArray], FloatArray]) -> tuple[FloatArray, Floa
 def _quadratic_map(f: Callable[[FloatArray], FloatArray]) -> FloatArray:
     """``B`` with ``f(q).ravel() == np.outer(q, q).ravel() @ B`` for a quadratic form f."""
     e = np.eye(4)
-    rows = [0.5 * (f(e[a] + e[b]) - f(e[a]) - f(e[b])) if a != b else f(e[a])
-            for a in range(4) for b in range(4)]
+    rows = [
+        0.5 * (f(e[a] + e[b]) - f(e[a]) - f(e[b])) if a != b else f(e[a])
+        for a in range(4)
+        for b in range(4)
+    ]
     return np.array([r.ravel() for r in rows])
 
 
 # H (flattened, 9) -> K (16); q ⊗ q (16) -> R^T (9); R (9) -> 4 q q^T (16).
 KEY_MAP, _ = _affine_map(key_matrix)
-ROTATION_T_MAP = _quadratic_map(lambda q: rotation_of(q).T)
+ROTATION_T_MAP = _quadratic_map(lambda q: np.array(rotation_of(*q)).reshape(3, 3).T)
 OUTER_MAP, OUTER_OFFSET = _affine_map(_outer_of_rotation)

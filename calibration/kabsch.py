@@ -58,7 +58,13 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from facestream.calibration.horn_maps import KEY_MAP, OUTER_MAP, OUTER_OFFSET, ROTATION_T_MAP
+from facestream.calibration.horn_maps import (
+    KEY_MAP,
+    OUTER_MAP,
+    OUTER_OFFSET,
+    ROTATION_T_MAP,
+    rotation_of,
+)
 from facestream.calibration.rigid_qcp import solve_one
 from numpy.typing import ArrayLike, NDArray
 
@@ -190,8 +196,11 @@ def solve_rigid(
         if one is not None:
             rot9, trans3, rms1, quat4 = one
             return RigidFits(
-                np.array(rot9).reshape(1, 3, 3), np.array((trans3,)), np.array((rms1,)),
-                _OK_ONE, np.array((quat4,)),
+                np.array(rot9).reshape(1, 3, 3),
+                np.array((trans3,)),
+                np.array((rms1,)),
+                _OK_ONE,
+                np.array((quat4,)),
             )
     enough: NDArray[np.bool_] | None = None if m >= 3 else np.zeros(src.shape[0], dtype=bool)
     # One (N or 1, m + 1, m) "projector" weights and centres: its first m
@@ -304,17 +313,8 @@ def rotations_of_quaternions(quaternion: NDArray[np.float64]) -> NDArray[np.floa
     The inverse of :func:`quaternions_from_rotations` (either sign of q).
     """
     q = np.asarray(quaternion, dtype=np.float64)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    out = np.empty((len(q), 3, 3))
-    out[:, 0, 0] = w * w + x * x - y * y - z * z
-    out[:, 0, 1] = 2 * (x * y - w * z)
-    out[:, 0, 2] = 2 * (x * z + w * y)
-    out[:, 1, 0] = 2 * (x * y + w * z)
-    out[:, 1, 1] = w * w - x * x + y * y - z * z
-    out[:, 1, 2] = 2 * (y * z - w * x)
-    out[:, 2, 0] = 2 * (x * z - w * y)
-    out[:, 2, 1] = 2 * (y * z + w * x)
-    out[:, 2, 2] = w * w - x * x - y * y + z * z
+    entries = rotation_of(q[:, 0], q[:, 1], q[:, 2], q[:, 3])  # nine (N,) arrays
+    out: FloatArray = np.stack(entries, axis=-1).reshape(len(q), 3, 3)
     return out
 
 
@@ -484,9 +484,7 @@ def fit_rigid_frames(
         raise KabschError(f"source must be (n_frames, m, 3); got {src.shape}")
     dst = np.asarray(target_mm, dtype=np.float64)
     if dst.shape not in ((src.shape[1], 3), src.shape):
-        raise KabschError(
-            f"target must be ({src.shape[1]}, 3) or {src.shape}; got {dst.shape}"
-        )
+        raise KabschError(f"target must be ({src.shape[1]}, 3) or {src.shape}; got {dst.shape}")
     w = None if weights is None else np.asarray(weights, dtype=np.float64)
     if w is not None and (w.shape != (src.shape[1],) or np.any(w < 0)):
         raise KabschError("weights must be non-negative and one per point")
