@@ -32,3 +32,16 @@ def test_every_package_folder_is_listed_for_the_wheel() -> None:
             found.add(".".join(("facestream", name, *rel.parts)))
     assert found - listed == set(), "add these to [tool.setuptools] packages"
     assert listed - found == set(), "listed packages with no folder"
+
+
+MAX_LINES = 600  # the project's hard limit (issue 9); aim for ~500
+
+
+def test_no_source_file_is_over_the_line_limit() -> None:
+    lines = {
+        str(path.relative_to(REPO_ROOT)): len(path.read_text(encoding="utf-8").splitlines())
+        for name in PACKAGES
+        for path in sorted((REPO_ROOT / name).rglob("*.py"))
+    }
+    assert len(lines) > 100  # the walk found the packages
+    assert {path: n for path, n in lines.items() if n > MAX_LINES} == {}, "split these files"
