@@ -393,6 +393,12 @@ class FramePipeline:
         ids = run.marker_ids
         if mapping is None or (ids is not mapping.ids and ids != mapping.ids):
             mapping = self._mapping_for(int(frame_numbers[0]), ids)
+        inp = run.positions_mm
+        if inp.shape[1] < len(ids):  # else every gather may "clip": no row is out of range
+            raise ValueError(
+                f"frame {int(frame_numbers[0])}: a run of {len(ids)} marker ids carries "
+                f"positions of {inp.shape[1]} markers"
+            )
         b = self._batch
         if count > self._capacity:
             b = self._batch = self._allocate(max(count, 2 * self._capacity))
@@ -404,12 +410,6 @@ class FramePipeline:
             b.frame_numbers[:count] = frame_numbers
             b.device_times_us[:count] = run.device_times_us
         views = self._views.get(count) or self._views_of(count)
-        inp = run.positions_mm
-        if inp.shape[1] < len(ids):  # else every gather may "clip": no row is out of range
-            raise ValueError(
-                f"frame {int(frame_numbers[0])}: a run of {len(ids)} marker ids carries "
-                f"positions of {inp.shape[1]} markers"
-            )
         plain = False
         if mapping.plain:
             sel, sel_flat, disp_flat, disp_aug, aug_flat, positions, last = views

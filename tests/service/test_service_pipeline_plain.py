@@ -122,3 +122,14 @@ def test_a_clean_head_frame_after_a_filled_one_reports_nothing_missing() -> None
     assert b.flags[0] == FLAG_HEAD_POSE
     assert b.n_missing[0] == 0 and not b.unobserved[0].any()
     np.testing.assert_allclose(b.positions_mm[0], expected_positions(model, 3), atol=1e-6)
+
+
+def test_a_run_with_fewer_positions_than_marker_ids_is_refused_naming_the_frame() -> None:
+    model = build_model(head=())
+    frames = [make_frame(model, 7)]
+    run = _run(frames)
+    short = ArrayRun(
+        run.marker_ids, run.frame_numbers, run.device_times_us, run.positions_mm[:, :3]
+    )
+    with pytest.raises(ValueError, match=r"frame 7: a run of 4 marker ids carries positions of 3"):
+        FramePipeline(model).process_batch(short)
