@@ -193,7 +193,6 @@ class NatNetSource(SourceCounts):
         self._stale = False
         self._check_units = True
         self._epoch = 0
-        self.frames_held_back = 0
         self._frames_waiting_models = 0  # frames since the last model-definition request
         # The Motive host's addresses (set by run()); datagrams from others on
         # the port or the multicast group (another Motive in the lab) are not read.
@@ -385,14 +384,14 @@ class NatNetSource(SourceCounts):
                         "back until the model definition is read again")
             self._send(NAT_REQUEST_MODELDEF)
         if self._stale:
-            self.frames_held_back += 1
+            self.stats.frames_held_back += 1
             self._ask_again_for_models()
             return
         if mapping is None:  # before the first model definition: kept for it
             if len(self._before_model) < _MAX_HELD:
                 self._before_model.append((payload, receive_ns))
             else:
-                self.frames_held_back += 1
+                self.stats.frames_held_back += 1
             self._ask_again_for_models()
             return
         sets = [(n, xyz) for n, xyz in frame.marker_sets if n.lower() != "all"]
@@ -401,7 +400,7 @@ class NatNetSource(SourceCounts):
         elif mapping is None or tuple(len(x) for _, x in sets) != self.set_sizes or tuple(
             n for n, _ in sets
         ) != self._set_names:
-            self.frames_held_back += 1
+            self.stats.frames_held_back += 1
             if mapping is not None and self.frames_held_back % 60 == 1:
                 self._state(f"marker sets differ from the model definition; frames held back "
                             f"({self.frames_held_back}); asking Motive again")

@@ -190,7 +190,8 @@ class SourceCounts:
     Mixed into :class:`QtmSource` and the NatNet source, which set ``stats``
     and ``name``: their corrupt packets reach the status line's and the stop
     summary's ``corrupt`` (by source and reason), their datagrams from other
-    hosts its ``rejected_senders``.
+    hosts its ``rejected_senders``, the frames they hold back its
+    ``frames_held_back``.
     """
 
     stats: ServerStats
@@ -205,6 +206,11 @@ class SourceCounts:
     def foreign_datagrams(self) -> int:
         """Datagrams from other hosts, not read (the server's ``rejected_senders``)."""
         return self.stats.rejected_senders
+
+    @property
+    def frames_held_back(self) -> int:
+        """Frames read but never sent on (labels unknown or changed): the server's count."""
+        return self.stats.frames_held_back
 
     def count_corrupt(self, reason: CorruptReason, detail: str) -> int:
         """Count a corrupt packet in the server's stats; return this source's count so far."""
@@ -270,7 +276,6 @@ class QtmSource(SourceCounts):
             load_label_map(self.options.label_map) if self.options.label_map else {}
         )
         self.mapping: LabelMapping | None = None
-        self.frames_held_back = 0
         self.server_ips: frozenset[str] | None = None  # QTM's addresses, resolved by run()
         self.connects = 0
         self.relabels = 0
@@ -320,7 +325,7 @@ class QtmSource(SourceCounts):
             return False
         self._stale = True
         self._first_packet = True
-        self.frames_held_back += len(self._held)  # frames of the last connection: gone
+        self.stats.frames_held_back += len(self._held)  # frames of the last connection: gone
         self._held = []
         try:
             self.connects += 1
@@ -499,7 +504,7 @@ class QtmSource(SourceCounts):
             if len(self._held) < _MAX_HELD:
                 self._held.append((packet, receive_ns))
             else:
-                self.frames_held_back += 1
+                self.stats.frames_held_back += 1
             return
         self._deliver(packet, position, count, receive_ns)
 
@@ -518,7 +523,7 @@ class QtmSource(SourceCounts):
             if unchanged and mapping is not None and count == len(mapping.labels):
                 self._deliver(packet, position, count, receive_ns)
             else:
-                self.frames_held_back += 1
+                self.stats.frames_held_back += 1
 
     def _deliver(self, packet: QRTPacket, position: int, count: int, receive_ns: int) -> None:
         mapping = self.mapping

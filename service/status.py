@@ -177,6 +177,9 @@ class ServerStats:
     rejected_senders: int = 0
     kernel_drops: int = 0
     frames_missing: int = 0
+    # Frames a live source (QTM, NatNet) read but never sent on: their labels or
+    # model definition were not (yet) known, or had changed.
+    frames_held_back: int = 0
     processing_errors: int = 0
     filled: int = 0
     held: int = 0

@@ -124,6 +124,11 @@ def summary_lines(
         extra.append(f"processing errors {stats.processing_errors}")
     if stats.rejected_senders:
         extra.append(f"datagrams from senders not allowed: {stats.rejected_senders}")
+    if stats.frames_held_back:
+        extra.append(
+            f"frames held back by the source (labels or model definition not known): "
+            f"{stats.frames_held_back}"
+        )
     return extra, timing
 
 
