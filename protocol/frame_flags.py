@@ -71,7 +71,12 @@ def wire_flag(flags: int, n_missing: int) -> int:
     >>> wire_flag(1 | 4 | 16, 300) == int(wire_flags([1 | 4 | 16], [300])[0])
     True
     """
-    return (flags & _STATE_BITS) | (min(max(n_missing, 0), 255) << MISSING_SHIFT)
+    # Comparisons, not min(max()): two builtin calls cost more than the rest.
+    if n_missing > 255:
+        n_missing = 255
+    elif n_missing < 0:
+        n_missing = 0
+    return (flags & _STATE_BITS) | (n_missing << MISSING_SHIFT)
 
 
 def describe_flags(flags: int) -> str:

@@ -140,7 +140,7 @@ class ModelOscEncoder:
             int(batch.frame_numbers[0]),
             positions,
             timetag=self.clock.capture_time_s(int(batch.device_times_us[0]), self._wall_clock_s()),
-            flags=int(batch.wire_flags()[0]),
+            flags=batch.wire_flag(0),
             features_mm=None if self.features is None else self.features.compute(positions),
             head_pose=batch.head_pose[0] if self.send_head and flags & FLAG_HEAD_POSE else None,
             regions_mm=batch.disp_selected_mm[0] if self.send_regions else None,

@@ -185,6 +185,7 @@ class BatchResult:
         "_mesh_fn",
         "_wire",
         "_wire_count",
+        "_wire_last",
     )
 
     def __init__(
@@ -196,6 +197,7 @@ class BatchResult:
     ) -> None:
         self._wire = np.zeros(capacity, dtype=np.int64)
         self._wire_count = -1  # frames of _wire that hold this batch's wire flags; -1: none
+        self._wire_last = 0  # the last frame's, as a Python int
         self.count = 0
         self.frame_numbers = np.zeros(capacity, dtype=np.int64)
         self.device_times_us = np.zeros(capacity, dtype=np.int64)
@@ -234,12 +236,29 @@ class BatchResult:
         """
         n = self._count
         if self._wire_count != n:
-            if n == 1:  # a live frame: Python ints cost less than five ufunc calls
-                self._wire[0] = wire_flag(int(self.flags[0]), int(self.n_missing[0]))
-            else:
-                self._wire[:n] = wire_flags(self.flags[:n], self.n_missing[:n])
-            self._wire_count = n
+            self._fill_wire(n)
         return self._wire[:n]
+
+    def wire_flag(self, i: int) -> int:
+        """``wire_flags()[i]`` as a Python int, for a sink that sends one frame.
+
+        The last frame's (a live frame's, the web console's) comes from the
+        same computation without touching an array.
+        """
+        n = self._count
+        if self._wire_count != n:
+            self._fill_wire(n)
+        return self._wire_last if i == n - 1 else int(self._wire[i])
+
+    def _fill_wire(self, n: int) -> None:
+        if n == 1:  # a live frame: Python ints cost less than five ufunc calls
+            last = wire_flag(self.flags.item(0), self.n_missing.item(0))
+            self._wire[0] = last
+        else:
+            self._wire[:n] = wire_flags(self.flags[:n], self.n_missing[:n])
+            last = self._wire.item(n - 1) if n else 0
+        self._wire_last = last
+        self._wire_count = n
 
     @property
     def capacity(self) -> int:

@@ -398,7 +398,7 @@ class WebConsoleSink:
             message = encode_console_frame(
                 int(batch.frame_numbers[i]),
                 int(batch.device_times_us[i]),
-                int(batch.wire_flags()[i]),
+                batch.wire_flag(i),
                 batch.positions_mm[i],
                 self._states(batch, i, flags, n_missing),
                 self._health,

@@ -46,6 +46,7 @@ def test_the_next_batch_of_as_many_frames_gets_its_own_wire_flags(count: int) ->
     assert again is first  # the same buffers, the same count: only count's setter clears it
     want = wire_flags(again.flags[:count], again.n_missing[:count]).tolist()
     assert again.wire_flags().tolist() == want
+    assert [again.wire_flag(i) for i in range(count)] == want
     assert all(f & FLAG_HELD and f >> 8 == model.k for f in want)
 
 
@@ -54,11 +55,14 @@ def test_a_batch_of_one_gives_what_the_scalar_rule_gives() -> None:
     for flags, n_missing in [(0, 0), (1 | 4, 3), (2 | 8 | 16, 300), (4, -1)]:
         batch.count = 1
         batch.flags[0], batch.n_missing[0] = flags, n_missing
+        assert batch.wire_flag(0) == wire_flag(flags, n_missing)
         assert batch.wire_flags().tolist() == [wire_flag(flags, n_missing)]
     batch.count = 3
     batch.flags[:3] = [1, 2, 4]
     batch.n_missing[:3] = [1, 256, 0]
-    assert batch.wire_flags().tolist() == wire_flags([1, 2, 4], [1, 256, 0]).tolist()
+    want = wire_flags([1, 2, 4], [1, 256, 0]).tolist()
+    assert [batch.wire_flag(i) for i in range(3)] == want
+    assert batch.wire_flags().tolist() == want
 
 
 class _Client:
