@@ -101,6 +101,7 @@ class Ingest:
         self._serial: dict[str, StreamDecoder] = {}
         self._trackers: dict[str, FrameSequenceTracker] = {}
         self._last_run: MarkerRun | None = None
+        self._last_batch: BatchResult | None = None  # the pipeline's buffers: the last run's
         self._last_payload: tuple[str, bytes] | None = None
         self._t0_ns = time.perf_counter_ns()
         self._last_error = ""
@@ -235,7 +236,7 @@ class Ingest:
             seq = observe(frame_number)
             if seq is not None:
                 self._sequence_event(seq)
-        batch = self.pipeline.process_batch(run)
+        batch = self._last_batch = self.pipeline.process_batch(run)
         if self.fanout is not None:
             self.fanout.offer_batch(batch, receive_ns)
         for sink in self.sinks:
@@ -276,12 +277,21 @@ class Ingest:
         values they already hold (its counters go to a scratch record), and
         the OSC clock and the head-pose filter are restored, so that neither
         sees the last frame twice. Sinks with a ``warm_batch`` (the avatar
-        output's rig solve and encoders) warm on the same batch and restore
-        their own state.
+        output's rig solve and encoders) warm on the last batch and restore
+        their own state. They go first: the frame runs them last, and what
+        it runs first (decoder, pipeline, OSC) is then the freshest in the
+        caches when it comes.
         """
         run = self._last_run
-        if run is None or self._last_payload is None:
+        if run is None or self._last_payload is None or self._last_batch is None:
             return
+        try:
+            for sink in self.sinks:
+                warm_batch = getattr(sink, "warm_batch", None)
+                if warm_batch is not None:
+                    warm_batch(self._last_batch)
+        except Exception:  # warming is best effort; the real frame reports errors
+            pass
         fanout = self.fanout
         clock_state = fanout.encoder.clock.snapshot() if fanout is not None else None
         head_filter = self.pipeline.head_filter
@@ -297,10 +307,6 @@ class Ingest:
             batch = self.pipeline.process_batch(run, ServerStats())
             if fanout is not None:
                 fanout.encoder.encode_batch(batch)
-            for sink in self.sinks:
-                warm_batch = getattr(sink, "warm_batch", None)
-                if warm_batch is not None:
-                    warm_batch(batch)
         except Exception:  # warming is best effort; the real frame reports errors
             pass
         finally:
