@@ -12,7 +12,9 @@ demand, into receivers in other processes), played three times in this run:
   packet handed to the server -> last VMC bundle of the frame passed to
   ``sendto``.
 
-Target (issue 14): latency p99 with ``--vmc`` < 2 ms.
+Target (issue 14): latency p99 with ``--vmc`` < 2 ms. Each line ends with
+the machine's 1-minute load average before and after its run: on a shared
+machine the p99 is mostly the neighbours' timeslices (compare the baseline).
 
 Usage::
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import os
 import sys
 import tempfile
 import time
@@ -82,7 +85,9 @@ def run_part(model, log: Path, workdir: Path, seconds: float) -> dict[str, float
         p99: dict[str, float] = {}
         cpu_us: dict[str, float] = {}  # process CPU time per frame: robust to other load
         for label, osc, vmc in RUNS:
+            load_before = os.getloadavg()[0]
             s, cpu_s = run(model, short, osc_rx.port, vmc_rx.port, osc=osc, vmc=vmc)
+            load = f"load {load_before:.2f} -> {os.getloadavg()[0]:.2f}"  # 1-min, both ends
             got_osc, got_vmc = osc_rx.take_count(), vmc_rx.take_count()
             p99[label.strip()] = s.latency_p99_ms
             cpu_us[label.strip()] = cpu_s / max(s.frames_out, 1) * 1e6
@@ -90,7 +95,7 @@ def run_part(model, log: Path, workdir: Path, seconds: float) -> dict[str, float
                 f"   {label}: {s.latency_p50_ms:.3f} / {s.latency_p99_ms:.3f} / "
                 f"{s.latency_max_ms:.3f}; CPU {cpu_us[label.strip()]:.0f} us/frame (with the "
                 f"replay's spin-wait); frames out {s.frames_out}, datagrams received: "
-                f"OSC {got_osc}, VMC {got_vmc}"
+                f"OSC {got_osc}, VMC {got_vmc}; {load}"
             )
         base, with_vmc, vmc_only = p99.values()
         cpu_base, cpu_vmc, _ = cpu_us.values()
