@@ -49,6 +49,20 @@ async def stop(proc) -> None:
             await proc.wait()
 
 
+async def start_emulate(
+    device: str, *args: str, stderr: int = asyncio.subprocess.PIPE
+) -> asyncio.subprocess.Process:
+    """``facestream emulate DEVICE --session <sentence b> ARGS`` as a lab starts it.
+
+    Its first stdout line says where it listens or writes.
+    """
+    return await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "facestream.service", "emulate", device,
+        "--session", str(synthetic_sentence_b()), *args,
+        stdout=asyncio.subprocess.PIPE, stderr=stderr,
+    )
+
+
 async def run_command(*argv: str) -> tuple[int, str, str]:
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", *argv,
@@ -136,11 +150,7 @@ async def test_serve_serial_from_the_pty_emulator_survives_a_disconnect(model, t
 
 @pytest.mark.asyncio
 async def test_emulate_serial_command_prints_the_pty_and_writes_cobs_frames(tmp_path):
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "facestream.service", "emulate", "serial",
-        "--session", str(synthetic_sentence_b()), "--speed", "2",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-    )
+    proc = await start_emulate("serial", "--speed", "2")
     fd = -1
     try:
         async with asyncio.timeout(TIMEOUT_S):
@@ -195,11 +205,7 @@ async def test_discovery_answers_with_the_emulators_rt_port(model):
 
 @pytest.mark.asyncio
 async def test_discover_command_lists_the_emulated_qtm_and_nobody_else():
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "facestream.service", "emulate", "qtm",
-        "--session", str(synthetic_sentence_b()), "--port", "0", "--discovery-port", "0",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-    )
+    proc = await start_emulate("qtm", "--port", "0", "--discovery-port", "0")
     try:
         async with asyncio.timeout(TIMEOUT_S):
             line = (await proc.stdout.readline()).decode()

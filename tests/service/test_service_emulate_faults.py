@@ -11,12 +11,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import re
-import sys
 from collections.abc import AsyncIterator
 
 import pytest
-from service_helpers import RunningServer, running_server, synthetic_sentence_b
-from test_service_emulate import stop
+from service_helpers import RunningServer, running_server
+from test_service_emulate import start_emulate, stop
 
 TIMEOUT_S = 40
 
@@ -24,20 +23,13 @@ TIMEOUT_S = 40
 @contextlib.asynccontextmanager
 async def emulate(device: str, *options: str) -> AsyncIterator[int]:
     """``facestream emulate DEVICE`` on a free port, looping the synthetic sentence."""
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "facestream.service",
-        "emulate",
+    proc = await start_emulate(
         device,
-        "--session",
-        str(synthetic_sentence_b()),
         "--port",
         "0",
         "--loop",
         *options,
         *(("--discovery-port", "-1") if device == "qtm" else ()),
-        stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.DEVNULL,
     )
     try:

@@ -13,7 +13,7 @@ from facestream.service.emulators.natnet import NatNetEmulator
 from facestream.service.emulators.player import Faults
 from facestream.service.natnet_source import parse_natnet_url
 from facestream.service.sources import parse_source_url
-from service_helpers import osc_messages, running_server, synthetic_sentence_b
+from service_helpers import osc_messages, running_server
 from test_service_qtm import check_osc, take_of_model
 
 TIMEOUT_S = 30
@@ -146,7 +146,6 @@ async def test_serve_natnet_survives_restart_rename_and_occlusion(model):
 @pytest.mark.asyncio
 async def test_emulate_natnet_command_answers_a_natnet_client():
     import re
-    import sys
 
     from facestream.protocol.natnet import (
         NAT_CONNECT,
@@ -161,24 +160,9 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
         encode_message,
     )
     from service_helpers import OscCollector
+    from test_service_emulate import start_emulate
 
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "facestream.service",
-        "emulate",
-        "natnet",
-        "--session",
-        str(synthetic_sentence_b()),
-        "--port",
-        "0",
-        "--speed",
-        "4",
-        "--natnet-version",
-        "3.1",
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-    )
+    proc = await start_emulate("natnet", "--port", "0", "--speed", "4", "--natnet-version", "3.1")
     try:
         async with asyncio.timeout(TIMEOUT_S):
             line = (await proc.stdout.readline()).decode()
