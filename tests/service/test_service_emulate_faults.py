@@ -18,6 +18,8 @@ from service_helpers import RunningServer, running_server
 from test_service_emulate import start_emulate, stop
 
 TIMEOUT_S = 40
+FAST_RECONNECT = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.2}
+"""The server tries again within 0.2 s of losing the device."""
 
 
 @contextlib.asynccontextmanager
@@ -48,12 +50,7 @@ async def serve_on_emulator(model, device: str, *options: str) -> AsyncIterator[
     async with (
         asyncio.timeout(TIMEOUT_S),
         emulate(device, *options) as port,
-        running_server(
-            model,
-            sources=(f"{device}://127.0.0.1:{port}",),
-            reconnect_min_s=0.05,
-            reconnect_max_s=0.2,
-        ) as srv,
+        running_server(model, sources=(f"{device}://127.0.0.1:{port}",), **FAST_RECONNECT) as srv,
     ):
         yield srv
 
