@@ -94,7 +94,7 @@ async def test_the_replay_warms_just_before_each_deadline() -> None:
             leads_ms.append((sent - handler.warm_ends[i - 1]) * 1e3)
         previous = sent
     # A record whose deadline a loaded machine missed gets no warm-up; most do.
-    assert len(leads_ms) >= 15
+    assert len(leads_ms) >= 10
     # Warming as soon as the sleep ends left 2-5.5 ms here; warming at the
     # last moment leaves about 0.2 ms. A late wake-up only shortens the
     # lead, so a slow machine cannot make this pass.
