@@ -236,13 +236,15 @@ class Ingest:
             seq = observe(frame_number)
             if seq is not None:
                 self._sequence_event(seq)
-        batch = self._last_batch = self.pipeline.process_batch(run)
+        batch = self.pipeline.process_batch(run)
+        # Kept together, before any sink can raise: warm() re-runs this run
+        # and hands this batch to the sinks' warm_batch.
+        self._last_run, self._last_batch = run, batch
         if self.fanout is not None:
             self.fanout.offer_batch(batch, receive_ns)
         for sink in self.sinks:
             sink.offer_batch(batch, receive_ns)
         stats.frames_out += n
-        self._last_run = run
         now_ns = time.perf_counter_ns()
         if n == 1:  # a live frame: the scalar forms of the same two steps
             capture = self.device_clock.capture_time_s(int(run.device_times_us[0]), now_ns * 1e-9)

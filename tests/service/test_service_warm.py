@@ -80,3 +80,44 @@ def test_warm_leaves_the_head_pose_filter_as_it_was() -> None:
         return np.array(out)
 
     np.testing.assert_array_equal(outputs(warm=True), outputs(warm=False))
+
+
+class RaisesOnFrame:
+    """A sink with a bug that shows on one frame."""
+
+    def __init__(self, frame_number: int) -> None:
+        self.frame_number = frame_number
+
+    def offer_batch(self, batch, receive_ns) -> None:
+        if int(batch.frame_numbers[batch.count - 1]) == self.frame_number:
+            raise RuntimeError("sink bug")
+
+
+def test_warm_after_a_sink_error_reruns_the_run_that_failed() -> None:
+    # The run and its batch are kept together: a sink that raised must not
+    # leave warm() re-running the previous run, which would take the
+    # pipeline's last good frame back one frame (what a held frame repeats).
+    model = build_model(head=())
+
+    def held_output(warm: bool) -> np.ndarray:
+        stats = ServerStats()
+        sink = CountingSink()
+        ingest = Ingest(
+            FramePipeline(model, stats=stats),
+            stats,
+            sinks=[RaisesOnFrame(2), sink],
+            say=lambda _m: None,
+        )
+        for i in range(3):
+            ingest.on_data("udp", encode_packet(make_frame(model, i)), 0, "test")
+        assert stats.processing_errors == 1
+        if warm:
+            ingest.warm()
+        ids = tuple(model.selected_ids)
+        hidden = MarkerFrame(3, 3 * 8333, ids, tuple((np.nan, np.nan, np.nan) for _ in ids))
+        ingest.on_data("udp", encode_packet(hidden), 0, "test")
+        assert stats.held == 1
+        return np.array(sink.last_positions)
+
+    np.testing.assert_allclose(held_output(warm=False), expected_positions(model, 2), atol=1e-3)
+    np.testing.assert_array_equal(held_output(warm=True), held_output(warm=False))
