@@ -28,6 +28,14 @@ Figures (issue 10, "What it must show"):
   hundredths of a mm, can change a pivot), and how often CPQR on the truth
   plus fresh white noise of 0.1 mm (the size of the alignment error) still
   equals the truth's.
+* **margin** - how near-tied the truth's own CPQR is: at each of its K
+  pivot steps, the relative gap ``(|R_ii| - n2) / |R_ii|`` between the
+  chosen column's projected norm and the runner-up's ``n2`` (the largest
+  ``||R[i:, j]||``, j > i, of the pivoted factor); the smallest over the
+  steps, with the two markers. Where the cleaned selection differs, the
+  step at which the truth's pivot lost to its runner-up and that step's gap
+  (every difference on seeds 0-4 is such a swap, at gaps of 0.2-1.1 %: a
+  rest pose a hundredth of a mm off is enough to flip it).
 
 Run: ``.venv/bin/python benchmarks/recordings_report.py [--seeds 0 1 2 3 4]
 [--sentences 50]``. Prints a table; asserts nothing.
@@ -45,6 +53,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import scipy.linalg as sla
 from facestream.calibration.c3d_io import read_c3d
 from facestream.calibration.kabsch import solve_rigid
 from facestream.calibration.layout import default_layout
@@ -94,6 +103,25 @@ def _cpqr(positions: list[np.ndarray], rest: np.ndarray | None = None) -> tuple[
     return tuple(sorted(select_columns(dm.matrix_mm, K, "cpqr").indices))
 
 
+def _pivot_steps(positions: list[np.ndarray], names: list[str]) -> list[tuple[float, str, str]]:
+    """Per CPQR step (the first K): the relative gap to the runner-up, the pivot, the runner-up.
+
+    From dgeqp3's pivoted factor of A: after i steps, column j's projected
+    norm is ``||R[i:, j]||`` (the norms the pivoting compares), so the gap
+    at step i is ``(|R_ii| - max_{j > i} ||R[i:, j]||) / |R_ii|``.
+    """
+    recs = [SimpleNamespace(name=f"s{i}", positions_mm=p) for i, p in enumerate(positions)]
+    a = build_displacement_matrix(recs, _rest(positions)).matrix_mm
+    r, piv = sla.qr(a, mode="r", pivoting=True, check_finite=False)
+    out = []
+    for i in range(K):
+        later = np.linalg.norm(r[i:, i + 1 :], axis=0)
+        j = int(np.argmax(later))
+        gap = float((abs(r[i, i]) - later[j]) / abs(r[i, i]))
+        out.append((gap, names[int(piv[i])], names[int(piv[i + 1 + j])]))
+    return out
+
+
 def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     truth, truths, sentences = _truth(folder)
     t0 = time.perf_counter()
@@ -114,8 +142,10 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     per_marker = np.sqrt(sq / np.maximum(cnt, 1))
     fill_sq, fill_n = 0.0, 0
     for mv, tr, s in zip(moved, truths, sentences, strict=True):
-        lut = {(int(f), int(m)): i for i, (f, m) in enumerate(
-            zip(tr.gap_frames, tr.gap_markers, strict=True))}
+        lut = {
+            (int(f), int(m)): i
+            for i, (f, m) in enumerate(zip(tr.gap_frames, tr.gap_markers, strict=True))
+        }
         for g in s["gaps"]:
             if not 5 <= g["n_frames"] <= 40:
                 continue
@@ -137,6 +167,18 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     rest_diff = _rest(moved[:TRAIN]) - _rest(truth[:TRAIN])
     # The selection's own sensitivity: the truth with fresh white noise of
     # RENOISE_MM added (the alignment's error is of that size).
+    steps = _pivot_steps(truth[:TRAIN], list(lay.names))
+    i_min = int(np.argmin([g for g, _, _ in steps]))
+    margin = (steps[i_min][0], i_min, steps[i_min][1], steps[i_min][2])
+    # Where the cleaned selection differs: the truth's gap at the step whose
+    # pivot it lost to the marker it took instead.
+    lost = {lay.names[i] for i in set(sel_true) - set(sel_clean)}
+    took = {lay.names[i] for i in set(sel_clean) - set(sel_true)}
+    swaps = [
+        f"step {i + 1} {p} over {q} by {100 * g:.2f} %"
+        for i, (g, p, q) in enumerate(steps)
+        if p in lost and q in took
+    ]
     rng = np.random.default_rng(0)
     renoised = [
         _cpqr([t + rng.normal(0.0, RENOISE_MM, t.shape) for t in truth[:TRAIN]]) == sel_true
@@ -153,6 +195,11 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
         "same_with_true_rest": sel_true_rest == sel_true,
         "rest_diff_mm": float(np.sqrt(np.mean(np.sum(rest_diff**2, axis=1)))),
         "n_common": len(set(sel_clean) & set(sel_true)),
+        "differ": (
+            f"+{','.join(sorted(took))} -{','.join(sorted(lost))} "
+            f"({'; '.join(swaps) or 'not a swap of a pivot with its runner-up'})"
+        ),
+        "margin": margin,
         "renoised_same": int(sum(renoised)),
         "load_s": load_s,
         "warnings": sum(len(r.report.warnings) for r in recs),
@@ -163,9 +210,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--sentences", type=int, default=50)
-    ap.add_argument("--six-heads", action="store_true",
-                    help="add a variant aligned on the generator's six head-fixed markers "
-                         "(FH_R, FH_C, FH_L, TMP_R, TMP_L, NBR)")
+    ap.add_argument(
+        "--six-heads",
+        action="store_true",
+        help="add a variant aligned on the generator's six head-fixed markers "
+        "(FH_R, FH_C, FH_L, TMP_R, TMP_L, NBR)",
+    )
     args = ap.parse_args(argv)
     lay = default_layout()
     variants = {
@@ -190,14 +240,19 @@ def main(argv: list[str] | None = None) -> int:
                         f"{r['dropped_pct']:.2f} %, CPQR same as truth {r['same_cpqr']} "
                         f"({r['n_common']}/{K}; truth + {RENOISE_MM:g} mm noise: "
                         f"{r['renoised_same']}/{RENOISE_DRAWS} same; with the truth's rest "
-                        f"{r['same_with_true_rest']}, rest off by {r['rest_diff_mm']:.3f} mm), "
+                        f"{r['same_with_true_rest']}, rest off by {r['rest_diff_mm']:.3f} mm"
+                        f"{'' if r['same_cpqr'] else '; differs ' + r['differ']}; truth's "
+                        f"smallest pivot gap {r['margin'][0]:.4f} at step {r['margin'][1] + 1}, "
+                        f"{r['margin'][2]} over {r['margin'][3]}), "
                         f"load {r['load_s']:.1f} s, "
                         f"{r['warnings']} warnings",
                         flush=True,
                     )
-    print("\n| variant | align RMS/marker mm (worst) | fill RMS mm | dropped % | "
-          f"CPQR = truth (sessions) | same, truth's rest pose | rest pose off by, mm | "
-          f"truth + {RENOISE_MM:g} mm noise = truth (draws) |")
+    print(
+        "\n| variant | align RMS/marker mm (worst) | fill RMS mm | dropped % | "
+        f"CPQR = truth (sessions) | same, truth's rest pose | rest pose off by, mm | "
+        f"truth + {RENOISE_MM:g} mm noise = truth (draws) |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for name in variants:
         sel = [r for _, _, n, r in rows if n == name]
@@ -213,11 +268,34 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.mean([r['rest_diff_mm'] for r in sel]):.3f} | "
             f"{sum(r['renoised_same'] for r in sel)} of {RENOISE_DRAWS * len(sel)} |"
         )
+    print("\nPer seed (this code; both sessions; CPQR = truth needs both):\n")
+    print(
+        "| seed | align RMS/marker mm | fill RMS mm | dropped % | CPQR = truth | "
+        "rest off by mm | truth's smallest pivot gap |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for s in args.seeds:
+        sel = [r for sd, _, n, r in rows if sd == s and n == "this code"]
+
+        def both(fmt: str, key: str, sel: list[dict[str, Any]] = sel) -> str:
+            return " / ".join(format(r[key], fmt) for r in sel)
+
+        same = " / ".join("yes" if r["same_cpqr"] else "no" for r in sel)
+        gaps = " / ".join(f"{100 * r['margin'][0]:.2f} %" for r in sel)
+        print(
+            f"| {s} | {both('.3f', 'align_mm')} | {both('.3f', 'fill_mm')} | "
+            f"{both('.2f', 'dropped_pct')} | "
+            f"{'yes' if all(r['same_cpqr'] for r in sel) else 'no'} ({same}) | "
+            f"{both('.3f', 'rest_diff_mm')} | {gaps} |"
+        )
     for name in variants:
-        for key, what in (("same_cpqr", "CPQR on cleaned data = CPQR on the truth"),
-                          ("same_with_true_rest", "the same with the truth's rest pose")):
+        for key, what in (
+            ("same_cpqr", "CPQR on cleaned data = CPQR on the truth"),
+            ("same_with_true_rest", "the same with the truth's rest pose"),
+        ):
             ok = sorted(
-                s for s in args.seeds
+                s
+                for s in args.seeds
                 if all(r[key] for sd, _, n, r in rows if sd == s and n == name)
             )
             print(f"{name}: {what} in both sessions: {len(ok)} of {len(args.seeds)} seeds {ok}")
