@@ -232,6 +232,9 @@ class LslSink:
         self.sent = 0
         self.errors = 0
         self.last_error = ""
+        # Outlets that could not be made mid-stream turn the sink off for the run.
+        self.disabled = False
+        self.held_dropped = 0  # frames held when that happened
 
     @classmethod
     def for_model(
@@ -259,14 +262,12 @@ class LslSink:
     def _open_outlets(self, rate_hz: float) -> None:
         """Make the outlets, announcing ``rate_hz`` as the MoCap stream's nominal rate."""
         pylsl = self._pylsl
-        model_id, layout_name, marker_ids = self._described
+        model_id = self._described[0]
         name = self.stream_name
         info = pylsl.StreamInfo(
             name, "MoCap", self.n_channels, rate_hz, pylsl.cf_float32, f"facestream-{model_id}"
         )
-        self._describe_mocap(
-            info, self._labels, model_id, layout_name, marker_ids, self.selected_markers
-        )
+        self._describe_mocap(info)
         self.outlet = pylsl.StreamOutlet(info)
         if self.frame_info:
             finfo = pylsl.StreamInfo(
@@ -294,6 +295,8 @@ class LslSink:
         A rate that comes after the outlets were made changes nothing (LSL
         cannot change a nominal rate); the line says so when it differs.
         """
+        if self.disabled:
+            return
         if self.nominal_rate_hz is not None:
             if abs(rate_hz - self.nominal_rate_hz) > 1e-6 * rate_hz and self.say is not None:
                 self.say(
@@ -304,12 +307,29 @@ class LslSink:
         self._open_live(float(rate_hz), origin)
 
     def _open_live(self, rate_hz: float, why: str) -> None:
-        self._open_outlets(rate_hz)
+        try:
+            self._open_outlets(rate_hz)
+        except Exception as exc:  # mid-stream: must cost LSL alone, never the stream or server
+            self._disable(exc)
+            return
         self._opened_at = time.monotonic()
         if self.say is not None:
             rate = self.model_rate_hz
             model = "" if rate is None else f"; the model's is {rate:g} Hz"
             self.say(f"LSL {self.stream_name}: nominal rate {rate_hz:g} Hz, {why}{model}")
+
+    def _disable(self, exc: Exception) -> None:
+        """Run without LSL: the error counted and said once, the held frames dropped."""
+        self.disabled = True
+        self.errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        self.held_dropped += len(self._held or ())
+        self._held = self._held_since = self._opened_at = None
+        self.outlet = self.info_outlet = None  # a half-made pair: the MoCap outlet alone
+        if self.say is not None:
+            self.say(
+                f"LSL outlet {self.stream_name} unavailable ({self.last_error}); running without it"
+            )
 
     def _measure_rate(self, *, final: bool) -> None:
         """Open a live stream's outlets at the rate its held device times measure.
@@ -350,15 +370,9 @@ class LslSink:
             return True
         return False
 
-    def _describe_mocap(
-        self,
-        info: Any,
-        labels: list[str],
-        model_id: str,
-        layout_name: str,
-        marker_ids: Sequence[int],
-        selected: Sequence[str],
-    ) -> None:
+    def _describe_mocap(self, info: Any) -> None:
+        model_id, layout_name, marker_ids = self._described
+        labels, selected = self._labels, self.selected_markers
         desc = info.desc()
         channels = desc.append_child("channels")
         markers: list[str] = []
@@ -433,6 +447,8 @@ class LslSink:
         return [host(d, base_s + r * 1e-9) for d, r in zip(dev, recv, strict=True)]
 
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
+        if self.disabled:
+            return
         n = batch.count
         times = self.lsl_times_s(batch, receive_ns)
         flags = batch.wire_flags()
@@ -463,7 +479,7 @@ class LslSink:
         for i, dev_us in enumerate(batch.device_times_us[:n].tolist()):
             held.append((dev_us, samples[i], None if info is None else info[i]))
         if self.outlet is None:
-            self._measure_rate(final=False)
+            self._measure_rate(final=False)  # disabled: _release_held finds nothing
         span_us = held[-1][0] - held[0][0]
         if not 0 <= span_us < self.settle_us or len(held) >= self.queue.maxlen:
             self._release_held()
@@ -571,4 +587,5 @@ class LslSink:
 
     def status(self) -> SinkStatus:
         note = f"last error: {self.last_error}" if self.errors else ""
-        return SinkStatus(self.name, self.sent, self.queue.dropped, self.errors, note)
+        dropped = self.queue.dropped + self.held_dropped
+        return SinkStatus(self.name, self.sent, dropped, self.errors, note)
