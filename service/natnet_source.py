@@ -213,10 +213,10 @@ class NatNetSource(SourceCounts):
 
     def on_foreign_datagram(self, addr: Any) -> None:
         """A datagram from a host that is not the Motive server: counted, said now and then."""
-        self.stats.rejected_senders += 1
-        if self.foreign_datagrams == 1 or self.foreign_datagrams % 1000 == 0:
+        n = self.count_foreign()
+        if n == 1 or n % 1000 == 0:
             self._state(f"datagram from {addr[0]}:{addr[1]} ignored, not from Motive at "
-                        f"{self.options.server} ({self.foreign_datagrams} so far)")
+                        f"{self.options.server} ({n} so far)")
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -384,14 +384,14 @@ class NatNetSource(SourceCounts):
                         "back until the model definition is read again")
             self._send(NAT_REQUEST_MODELDEF)
         if self._stale:
-            self.stats.frames_held_back += 1
+            self.count_held_back()
             self._ask_again_for_models()
             return
         if mapping is None:  # before the first model definition: kept for it
             if len(self._before_model) < _MAX_HELD:
                 self._before_model.append((payload, receive_ns))
             else:
-                self.stats.frames_held_back += 1
+                self.count_held_back()
             self._ask_again_for_models()
             return
         sets = [(n, xyz) for n, xyz in frame.marker_sets if n.lower() != "all"]
@@ -400,10 +400,10 @@ class NatNetSource(SourceCounts):
         elif mapping is None or tuple(len(x) for _, x in sets) != self.set_sizes or tuple(
             n for n, _ in sets
         ) != self._set_names:
-            self.stats.frames_held_back += 1
-            if mapping is not None and self.frames_held_back % 60 == 1:
+            n = self.count_held_back()
+            if mapping is not None and n % 60 == 1:
                 self._state(f"marker sets differ from the model definition; frames held back "
-                            f"({self.frames_held_back}); asking Motive again")
+                            f"({n}); asking Motive again")
                 self._send(NAT_REQUEST_MODELDEF)
             return
         else:

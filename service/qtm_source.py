@@ -191,11 +191,14 @@ class SourceCounts:
     and ``name``: their corrupt packets reach the status line's and the stop
     summary's ``corrupt`` (by source and reason), their datagrams from other
     hosts its ``rejected_senders``, the frames they hold back its
-    ``frames_held_back``.
+    ``frames_held_back``. Those two totals are the server's (other sources
+    add to them); each source also keeps its own, which decide its messages.
     """
 
     stats: ServerStats
     name: str
+    _foreign = 0  # this source's counts (ints: a class default is never shared state)
+    _held_back = 0
 
     @property
     def corrupt(self) -> int:
@@ -204,13 +207,25 @@ class SourceCounts:
 
     @property
     def foreign_datagrams(self) -> int:
-        """Datagrams from other hosts, not read (the server's ``rejected_senders``)."""
-        return self.stats.rejected_senders
+        """Datagrams from other hosts this source did not read (in ``rejected_senders`` too)."""
+        return self._foreign
 
     @property
     def frames_held_back(self) -> int:
-        """Frames read but never sent on (labels unknown or changed): the server's count."""
-        return self.stats.frames_held_back
+        """Frames this source read but never sent on (labels unknown or changed)."""
+        return self._held_back
+
+    def count_foreign(self) -> int:
+        """Count a datagram from another host, here and in the server's stats; this source's."""
+        self.stats.rejected_senders += 1
+        self._foreign += 1
+        return self._foreign
+
+    def count_held_back(self, n: int = 1) -> int:
+        """Count ``n`` frames held back, here and in the server's stats; this source's so far."""
+        self.stats.frames_held_back += n
+        self._held_back += n
+        return self._held_back
 
     def count_corrupt(self, reason: CorruptReason, detail: str) -> int:
         """Count a corrupt packet in the server's stats; return this source's count so far."""
@@ -325,7 +340,7 @@ class QtmSource(SourceCounts):
             return False
         self._stale = True
         self._first_packet = True
-        self.stats.frames_held_back += len(self._held)  # frames of the last connection: gone
+        self.count_held_back(len(self._held))  # frames of the last connection: gone
         self._held = []
         try:
             self.connects += 1
@@ -412,10 +427,10 @@ class QtmSource(SourceCounts):
         """A UDP datagram: QTM's frame goes the TCP packets' way, anything else is counted."""
         allowed = self.server_ips
         if allowed is not None and sender[0] not in allowed:
-            self.stats.rejected_senders += 1  # another host on the port: never mixed in
-            if self.foreign_datagrams == 1 or self.foreign_datagrams % 1000 == 0:
+            n = self.count_foreign()  # another host on the port: never mixed in
+            if n == 1 or n % 1000 == 0:
                 self._state(f"UDP datagram from {sender[0]}:{sender[1]} ignored, not from QTM at "
-                            f"{self.options.host} ({self.foreign_datagrams} so far)")
+                            f"{self.options.host} ({n} so far)")
             return
         try:
             packet = packet_of_datagram(data)
@@ -504,7 +519,7 @@ class QtmSource(SourceCounts):
             if len(self._held) < _MAX_HELD:
                 self._held.append((packet, receive_ns))
             else:
-                self.stats.frames_held_back += 1
+                self.count_held_back()
             return
         self._deliver(packet, position, count, receive_ns)
 
@@ -523,7 +538,7 @@ class QtmSource(SourceCounts):
             if unchanged and mapping is not None and count == len(mapping.labels):
                 self._deliver(packet, position, count, receive_ns)
             else:
-                self.stats.frames_held_back += 1
+                self.count_held_back()
 
     def _deliver(self, packet: QRTPacket, position: int, count: int, receive_ns: int) -> None:
         mapping = self.mapping

@@ -105,3 +105,61 @@ def test_frames_held_back_are_the_servers_and_the_summarys(model):
     assert numbers == [1, 3] and stats.frames_held_back == source.frames_held_back == 1
     extra, _ = summary_lines([source], stats, LatencyRecorder(), OperatorConsole(io.StringIO()))
     assert "frames held back by the source (labels or model definition not known): 1" in extra
+
+
+# ------------------------------------------------------- this source's counts
+
+
+def test_another_sources_rejections_do_not_silence_natnets_first_line(model):
+    """The server's rejected_senders is every source's; NatNet says its own first one."""
+    from facestream.service.natnet_source import _Endpoint
+    from facestream.service.qtm_source import QtmSource
+    from facestream.service.status import ServerStats
+    from test_service_natnet_reorder import _frame, _Handler, _source
+
+    src, handler = _source(model.layout)
+    stats = src.stats
+    assert isinstance(stats, ServerStats)
+    stats.rejected_senders += 1  # a udp:// source rejected a sender first (sources.py)
+    src.server_ips = frozenset({"127.0.0.1"})
+    endpoint = _Endpoint(src)
+    rest = model.layout.rest_positions_mm
+    for _ in range(5):
+        endpoint.datagram_received(_frame(1, rest), ("127.0.0.2", 1511))
+    ignored = [s for s in handler.states if "ignored, not from Motive" in s]
+    assert len(ignored) == 1 and ignored[0].endswith("(1 so far)")
+    assert (src.foreign_datagrams, stats.rejected_senders) == (5, 6)
+    # QTM on the same server stats: its own first line, its own count.
+    qtm_handler = _Handler()
+    qtm = QtmSource("qtm://127.0.0.1?udp=0", qtm_handler, model.layout, needed={}, stats=stats)
+    qtm.server_ips = frozenset({"127.0.0.1"})
+    qtm.on_datagram(b"anything", ("127.0.0.2", 4242))
+    assert [s for s in qtm_handler.states if "ignored, not from QTM" in s][0].endswith("(1 so far)")
+    assert (qtm.foreign_datagrams, src.foreign_datagrams, stats.rejected_senders) == (1, 5, 7)
+
+
+def test_natnets_ask_again_cadence_counts_its_own_held_frames(model):
+    """Frames QTM held back (the same server stats) do not move NatNet's re-request."""
+    from facestream.protocol.natnet import (
+        NAT_FRAMEOFDATA,
+        NAT_REQUEST_MODELDEF,
+        encode_frame,
+        encode_message,
+    )
+    from test_service_natnet_reorder import VERSION, _CommandSocket, _source
+
+    src, handler = _source(model.layout)
+    command = _CommandSocket()
+    src._command = command  # type: ignore[assignment]
+    src.stats.frames_held_back += 7  # QTM's, say
+    rest = model.layout.rest_positions_mm
+    for number in range(1, 62):  # a marker set the definition does not have
+        payload = encode_frame(number, number / 120, [("Other", rest)], [], VERSION)
+        src.on_datagram(encode_message(NAT_FRAMEOFDATA, payload), 0)
+    differ = [s for s in handler.states if "marker sets differ" in s]
+    assert [s.split("frames held back ")[1] for s in differ] == [
+        "(1); asking Motive again",
+        "(61); asking Motive again",
+    ]
+    assert command.sent.count(NAT_REQUEST_MODELDEF) == 2  # at its own 1st and 61st
+    assert (src.frames_held_back, src.stats.frames_held_back) == (61, 68)
