@@ -272,6 +272,9 @@ class NatNetSource(SourceCounts):
             self._command.close()
             if data is not None:
                 data.close()
+            # Stopped: frames still waiting for a model definition never go out.
+            self.count_held_back(len(self._before_model))
+            self._before_model = []
 
     def _ask_again_for_models(self) -> None:
         # The request and its answer are UDP datagrams: one lost answer must

@@ -379,6 +379,9 @@ class QtmSource(SourceCounts):
             if conn.has_transport():
                 conn.disconnect()
             self._close_udp()
+            # Disconnected or stopped: frames still waiting for the labels never go out.
+            self.count_held_back(len(self._held))
+            self._held = []
         reason = lost.result() if lost.done() else None
         self._state(f"disconnected ({reason or 'connection closed'})")
         return True

@@ -163,3 +163,102 @@ def test_natnets_ask_again_cadence_counts_its_own_held_frames(model):
     ]
     assert command.sent.count(NAT_REQUEST_MODELDEF) == 2  # at its own 1st and 61st
     assert (src.frames_held_back, src.stats.frames_held_back) == (61, 68)
+
+
+# ------------------------------------------------------- frames held at the stop
+
+
+@pytest.mark.asyncio
+async def test_qtm_frames_held_when_the_source_stops_are_counted(model, monkeypatch):
+    """Frames waiting for labels that never come (the server stops first) are held back."""
+    import io
+
+    import qtm_rt
+    from facestream.service.console import OperatorConsole
+    from facestream.service.qtm_source import QtmSource
+    from facestream.service.status import LatencyRecorder, ServerStats
+    from facestream.service.summary import summary_lines
+    from qtm_rt.packet import QRTEvent, QRTPacket
+    from test_service_natnet_reorder import _Handler
+    from test_service_qtm import QtmEmulator, _Parameters
+
+    take = take_of_model(model, 5)
+    em = QtmEmulator(take)
+    never = asyncio.Event()
+
+    class Connection(_Parameters):
+        """QTM answers the first GetParameters; the relabel's read waits (until the stop)."""
+
+        reads = 0
+
+        async def get_parameters(self, components):
+            self.reads += 1
+            if self.reads > 1:
+                await never.wait()
+            return await super().get_parameters(components)
+
+        async def stream_frames(self, frames, components, on_packet):
+            self.on_packet = on_packet
+
+        def has_transport(self):
+            return False
+
+    conn = Connection(em)
+
+    async def connect(*_args, **_kwargs):
+        return conn
+
+    monkeypatch.setattr(qtm_rt, "connect", connect)
+    stats = ServerStats()
+    handler = _Handler()
+    source = QtmSource("qtm://127.0.0.1", handler, model.layout, needed={}, stats=stats)
+    task = asyncio.create_task(source.run())
+    async with asyncio.timeout(TIMEOUT_S):
+        while not any("streaming" in s for s in handler.states):
+            await asyncio.sleep(0.01)
+
+    def packet(number: int) -> QRTPacket:
+        return QRTPacket(em.data_packet(number, 0, take.positions_mm[number - 1])[8:])
+
+    conn.on_packet(packet(1))
+    source._on_event(QRTEvent.EventCaptureStarted)  # the labels are read again: frames wait
+    for n in (2, 3, 4):
+        conn.on_packet(packet(n))
+    await asyncio.sleep(0.05)
+    assert conn.reads == 2 and len(handler.runs) == 1
+    task.cancel()  # the server stops
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert source.frames_held_back == stats.frames_held_back == 3
+    extra, _ = summary_lines([source], stats, LatencyRecorder(), OperatorConsole(io.StringIO()))
+    assert "frames held back by the source (labels or model definition not known): 3" in extra
+
+
+@pytest.mark.asyncio
+async def test_natnet_frames_held_for_the_first_model_definition_are_counted_at_the_stop(model):
+    from facestream.protocol.natnet import NAT_SERVERINFO, encode_message, encode_server_info
+    from facestream.service.natnet_source import NatNetSource
+    from facestream.service.status import ServerStats
+    from test_service_natnet_reorder import _frame, _Handler
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as motive:  # hears, never answers
+        motive.bind(("127.0.0.1", 0))
+        stats = ServerStats()
+        src = NatNetSource(
+            f"natnet://127.0.0.1:{motive.getsockname()[1]}",
+            _Handler(),
+            model.layout,
+            needed={},
+            stats=stats,
+        )
+        info = encode_server_info("Motive", (3, 1, 0, 0), (4, 1, 0, 0))
+        src.on_datagram(encode_message(NAT_SERVERINFO, info), 0)
+        for number in range(1, 6):  # before any model definition: kept for it
+            src.on_datagram(_frame(number, model.layout.rest_positions_mm), 0)
+        assert src.frames_held_back == 0
+        task = asyncio.create_task(src.run())
+        await asyncio.sleep(0.05)
+        task.cancel()  # the server stops before Motive sent its model definition
+        with pytest.raises(asyncio.CancelledError):
+            await task
+    assert src.frames_held_back == stats.frames_held_back == 5
