@@ -46,7 +46,9 @@ settles, and after it until every outlet has a consumer or
 ``consumer_wait_s`` has passed (a recorder can connect only once the stream
 exists, and liblsl gives a consumer only what is pushed after it connects):
 the held frames then go out with their own device-time stamps, so a
-recorder that was waiting for the stream loses none of them.
+recorder that was waiting for the stream loses none of them. Outlets that
+liblsl cannot make then turn the sink off: one line, one error, the held
+frames dropped; the stream and the server go on.
 
 End of stream. :meth:`LslSink.drain` pushes what the queue still holds and,
 when consumers are connected, waits a short, bounded linger so that liblsl
