@@ -39,14 +39,24 @@ async def device(emulator, *start_args):
 
 
 async def stop(proc) -> None:
-    """Ctrl-C, as an operator stops it: a killed command would orphan its C3D reader process."""
+    """Ctrl-C, as an operator's terminal sends it: to the command's whole process group.
+
+    The command runs in its own group (``start_new_session``), so its C3D
+    reader processes get the signal too. A reader left behind would keep the
+    command's stdout and stderr open, and asyncio's ``wait()`` waits for them
+    as well as for the process: the whole suite hung on one such reader
+    (fresh clone, 05:10 UTC). If Ctrl-C does not end them in 10 s, the group
+    is killed; every wait is bounded.
+    """
     if proc.returncode is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            await asyncio.wait_for(proc.wait(), 10)
-        except TimeoutError:
-            proc.kill()
-            await proc.wait()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGINT)
+    try:
+        await asyncio.wait_for(proc.wait(), 10)
+    except TimeoutError:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        await asyncio.wait_for(proc.wait(), 10)
 
 
 async def start_emulate(
@@ -59,14 +69,14 @@ async def start_emulate(
     return await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", "emulate", device,
         "--session", str(synthetic_sentence_b()), *args,
-        stdout=asyncio.subprocess.PIPE, stderr=stderr,
+        stdout=asyncio.subprocess.PIPE, stderr=stderr, start_new_session=True,
     )
 
 
 async def run_command(*argv: str) -> tuple[int, str, str]:
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "facestream.service", *argv,
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, start_new_session=True,
     )
     try:
         async with asyncio.timeout(TIMEOUT_S):

@@ -160,7 +160,7 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
         encode_message,
     )
     from service_helpers import OscCollector
-    from test_service_emulate import start_emulate
+    from test_service_emulate import start_emulate, stop
 
     proc = await start_emulate("natnet", "--port", "0", "--speed", "4", "--natnet-version", "3.1")
     try:
@@ -180,9 +180,7 @@ async def test_emulate_natnet_command_answers_a_natnet_client():
             rc = await proc.wait()
             transport.close()
     finally:
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
+        await stop(proc)  # bounded, and the whole process group (see stop)
     assert rc == 0
     messages = [decode_message(d) for d in rx.datagrams[1:]]
     model = [decode_model_def(p, (3, 1)) for m, p in messages if m == NAT_MODELDEF]
