@@ -356,6 +356,10 @@ class C3DWorkerPool:
             return MarkerFileError(f"{source}: ezc3d took more than {limit_s:g} s reading it")
         except BrokenProcessPool:
             worker = ex.context.started[-1] if ex.context.started else None
+            # The pool's management thread reaps the dead worker; reading its
+            # exit status beside it races for the one status the forkserver
+            # sends, and the loser reads EOF ("status 255"). So after it.
+            ex.pool.shutdown(wait=True)
             if worker is not None:
                 worker.join(1.0)
             code = worker.exitcode if worker is not None else None
