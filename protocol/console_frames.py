@@ -40,6 +40,11 @@ outage, a stalled source), so that the counters and the plot go on.
 Version 2 added the FRAME's ``regions`` and the HEALTH message; version 3
 moved the mesh vertices from every FRAME to the blend weights in the MESH.
 Other versions are refused (``VERSION``).
+
+The server encodes its frames with one :class:`ConsoleFrameEncoder`: a
+preallocated message of the stream's shape whose arrays are filled in place,
+the health values only when they change. :func:`encode_console_frame` is the
+same encoder used once.
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ __all__ = [
     "MSG_INFO",
     "MSG_MESH",
     "ConsoleFrame",
+    "ConsoleFrameEncoder",
     "ConsoleHealth",
     "ConsoleInfo",
     "ConsoleMesh",
@@ -91,6 +97,8 @@ HELD = 2
 """The frame repeats the last good frame (too few were observed)."""
 
 _HEADER = struct.Struct("<4sBBHqqIIHHf")
+_FRAME_FIELDS = struct.Struct("<qqI")  # frame number, device time, flags: offsets 8 to 27
+_RMS = struct.Struct("<f")  # head RMS at offset 36
 CONSOLE_HEADER_SIZE = _HEADER.size  # 40
 _MAX_INFO_BYTES = 1 << 20
 _U16 = 0xFFFF
@@ -167,6 +175,119 @@ class ConsoleMesh:
         return out
 
 
+class ConsoleFrameEncoder:
+    """FRAME messages of one shape (n markers, k selected, h health values), into one buffer.
+
+    The server sends the newest frame up to 60 times a second; each frame is
+    encoded in a loop callback that waits for nothing, but a frame arriving
+    meanwhile waits for it. Encoding into a preallocated message, with one
+    casting copy per array into its typed view and the health values written
+    only when they change (:meth:`set_health`, four times a second), costs
+    a handful of calls instead of the three dozen of building each array,
+    its bytes and their join. Bytes are those of :func:`encode_console_frame`,
+    which is this class used once.
+
+    Parameters
+    ----------
+    n_markers, k, n_health : int
+        Markers, selected markers and health values of every frame (0..65535).
+
+    Raises
+    ------
+    LocalProtocolError
+        A count outside its range.
+    """
+
+    __slots__ = ("n", "k", "h", "_buf", "_health", "_markers", "_regions", "_states")
+
+    def __init__(self, n_markers: int, k: int, n_health: int) -> None:
+        if not (0 <= n_markers <= _U16 and 0 <= k <= _U16 and 0 <= n_health <= _U16):
+            raise LocalProtocolError("at most 65535 markers, selected markers and health values")
+        self.n, self.k, self.h = n_markers, k, n_health
+        pos = CONSOLE_HEADER_SIZE
+        self._buf = buf = bytearray(pos + 8 * n_health + 12 * n_markers + 13 * k)
+        header = (CONSOLE_MAGIC, CONSOLE_VERSION, MSG_FRAME, n_health, 0, 0, 0, 0, n_markers, k)
+        _HEADER.pack_into(buf, 0, *header, math.nan)
+        # Views of the message, in the body's order (each aligned: 40 is a multiple of 8).
+        self._health = np.frombuffer(buf, "<f8", n_health, pos)
+        pos += 8 * n_health
+        self._markers = np.frombuffer(buf, "<f4", 3 * n_markers, pos).reshape(n_markers, 3)
+        pos += 12 * n_markers
+        self._regions = np.frombuffer(buf, "<f4", 3 * k, pos).reshape(k, 3)
+        self._regions[...] = np.nan
+        self._states = np.frombuffer(buf, np.uint8, k, pos + 12 * k)
+
+    def set_health(self, health: ArrayLike) -> None:
+        """Health values (h,) of the frames encoded from now on (float64)."""
+        values = np.asarray(health, dtype=np.float64)
+        if values.shape != (self.h,):
+            raise LocalProtocolError(f"{values.size} health values; this encoder sends {self.h}")
+        self._health[...] = values
+
+    def encode(
+        self,
+        frame_number: int,
+        device_time_us: int,
+        flags: int,
+        markers_mm: ArrayLike,
+        states: ArrayLike,
+        head_rms_mm: float = math.nan,
+        regions_mm: ArrayLike | None = None,
+    ) -> bytes:
+        """The bytes of one FRAME message, with the health values last set.
+
+        Parameters
+        ----------
+        frame_number, device_time_us : int
+        flags : int
+            Wire flags (0..2**32-1).
+        markers_mm : array_like, shape (n, 3)
+            Marker positions, mm (sent as float32).
+        states : array_like, shape (k,)
+            ``MEASURED``, ``FILLED`` or ``HELD`` per selected marker; a boolean
+            array reads True as ``FILLED`` and False as ``MEASURED`` (a
+            pipeline's mask of unobserved markers, copied with no check).
+        head_rms_mm : float
+            NaN when not known.
+        regions_mm : array_like, shape (k, 3), optional
+            The region drivers' displacements from rest, mm (NaN when not given).
+
+        Raises
+        ------
+        LocalProtocolError
+            A field outside its range or an array of another shape.
+        """
+        markers = np.asarray(markers_mm)
+        if markers.shape != self._markers.shape:
+            raise LocalProtocolError(
+                f"markers_mm has shape {markers.shape}; this encoder sends ({self.n}, 3)"
+            )
+        st = np.asarray(states)
+        if st.shape != (self.k,):
+            raise LocalProtocolError(f"{st.size} states; this encoder sends {self.k}")
+        if st.dtype != np.bool_ and self.k and (st.min() < MEASURED or st.max() > HELD):
+            raise LocalProtocolError("states must be MEASURED, FILLED or HELD")
+        if regions_mm is None:
+            regions: Any = np.nan
+        else:
+            regions = np.asarray(regions_mm)
+            if regions.shape != (self.k, 3):
+                raise LocalProtocolError(
+                    f"regions_mm has shape {regions.shape}; the {self.k} states need ({self.k}, 3)"
+                )
+        if not 0 <= flags <= _U32:
+            raise LocalProtocolError(f"flags {flags} outside 0..2**32-1")
+        try:
+            _FRAME_FIELDS.pack_into(self._buf, 8, frame_number, device_time_us, flags)
+            _RMS.pack_into(self._buf, 36, head_rms_mm)
+        except struct.error as exc:
+            raise LocalProtocolError(f"frame number or device time out of range: {exc}") from None
+        np.copyto(self._markers, markers, casting="unsafe")
+        np.copyto(self._regions, regions, casting="unsafe")
+        np.copyto(self._states, st, casting="unsafe")
+        return bytes(self._buf)
+
+
 def encode_console_frame(
     frame_number: int,
     device_time_us: int,
@@ -177,7 +298,7 @@ def encode_console_frame(
     head_rms_mm: float = math.nan,
     regions_mm: ArrayLike | None = None,
 ) -> bytes:
-    """The bytes of one FRAME message.
+    """The bytes of one FRAME message (a :class:`ConsoleFrameEncoder` used once).
 
     Parameters
     ----------
@@ -200,43 +321,12 @@ def encode_console_frame(
     LocalProtocolError
         A count or field outside its range.
     """
-    markers = np.ascontiguousarray(markers_mm, dtype="<f4").reshape(-1, 3)
-    st = np.asarray(states, dtype=np.int64).reshape(-1)
-    if st.size and (st.min() < MEASURED or st.max() > HELD):
-        raise LocalProtocolError("states must be MEASURED, FILLED or HELD")
-    values = np.ascontiguousarray(health, dtype="<f8").reshape(-1)
-    if regions_mm is None:
-        regions = np.full((st.size, 3), np.nan, dtype="<f4")
-    else:
-        regions = np.ascontiguousarray(regions_mm, dtype="<f4")
-        if regions.shape != (st.size, 3):
-            raise LocalProtocolError(
-                f"regions_mm has shape {regions.shape}; the {st.size} states need ({st.size}, 3)"
-            )
-    if markers.shape[0] > _U16 or st.size > _U16 or values.size > _U16:
-        raise LocalProtocolError("at most 65535 markers, selected markers and health values")
-    if not 0 <= flags <= _U32:
-        raise LocalProtocolError(f"flags {flags} outside 0..2**32-1")
-    header = _HEADER.pack(
-        CONSOLE_MAGIC,
-        CONSOLE_VERSION,
-        MSG_FRAME,
-        values.size,
-        frame_number,
-        device_time_us,
-        flags,
-        0,
-        markers.shape[0],
-        st.size,
-        head_rms_mm,
-    )
-    body = (
-        values.tobytes(),
-        markers.tobytes(),
-        regions.tobytes(),
-        st.astype(np.uint8).tobytes(),
-    )
-    return header + b"".join(body)
+    markers = np.asarray(markers_mm, dtype=np.float64).reshape(-1, 3)
+    st = np.asarray(states).reshape(-1)
+    values = np.asarray(health, dtype=np.float64).reshape(-1)
+    encoder = ConsoleFrameEncoder(markers.shape[0], st.size, values.size)
+    encoder.set_health(values)
+    return encoder.encode(frame_number, device_time_us, flags, markers, st, head_rms_mm, regions_mm)
 
 
 def encode_console_health(health: ArrayLike) -> bytes:

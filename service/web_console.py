@@ -7,7 +7,8 @@ its newest frame (:mod:`facestream.protocol.console_frames`: the markers,
 the per-region map ``disp_selected_mm`` that OSC's ``/face/regions``
 carries, the head RMS and the selected markers' states) at most
 ``max_rate_hz`` times a second, after the OSC datagrams of the tick have
-gone. No frame carries the mesh vertices: a page blends them from the
+gone, into one preallocated message (a frame arriving meanwhile waits for
+it, so it is a handful of calls). No frame carries the mesh vertices: a page blends them from the
 region map with the weights of the MESH message it got once, as the
 pipeline does, so a frame stays small and cheap however dense the mesh. The
 frame goes into every client's one-message slot: the newest frame wins, and a
@@ -48,12 +49,10 @@ import numpy as np
 from aiohttp import WSMsgType, web
 from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.console_frames import (
-    FILLED,
     HELD,
-    MEASURED,
     MSG_INFO,
+    ConsoleFrameEncoder,
     ConsoleInfo,
-    encode_console_frame,
     encode_console_health,
     encode_console_info,
     encode_console_mesh,
@@ -203,8 +202,14 @@ class WebConsoleSink:
         self._health_gap_ns = int(health_interval_s * 1e9)
         self._last_health_ns = -(1 << 62)
         self._frame_since_tick = False
-        self._health = np.zeros(len(HEALTH_NAMES))
         self._health_names: tuple[str, ...] = HEALTH_NAMES
+        self._health = np.zeros(len(HEALTH_NAMES))
+        # One message buffer for every frame (the health values written into it
+        # when they change), made anew when the health names change.
+        self._encoder = ConsoleFrameEncoder(pipeline.n, pipeline.k, len(HEALTH_NAMES))
+        # A held frame's states, and those of a frame with every selected marker observed.
+        self._all_held = np.full(pipeline.k, HELD, dtype=np.uint8)
+        self._all_observed = np.zeros(pipeline.k, dtype=bool)
         self._hist_before = np.zeros_like(latency.session_values())
         layout = model.layout
         head = [layout.index_of_id(i) for i in model.head_marker_ids if i in set(layout.ids)]
@@ -392,33 +397,29 @@ class WebConsoleSink:
         self._last_send_ns = now
         self._frame_since_tick = True
         i = batch.count - 1
-        flags = int(batch.flags[i])
-        n_missing = int(batch.n_missing[i])
+        # The selected markers' states: all held, or filled where unobserved
+        # (a boolean mask: the encoder reads True as FILLED, False as MEASURED).
+        if batch.flags.item(i) & FLAG_HELD:
+            states: NDArray[Any] = self._all_held
+        elif batch.n_missing.item(i):
+            states = batch.unobserved[i]
+        else:
+            states = self._all_observed
         try:
-            message = encode_console_frame(
-                int(batch.frame_numbers[i]),
-                int(batch.device_times_us[i]),
+            message = self._encoder.encode(
+                batch.frame_numbers.item(i),
+                batch.device_times_us.item(i),
                 batch.wire_flag(i),
                 batch.positions_mm[i],
-                self._states(batch, i, flags, n_missing),
-                self._health,
-                head_rms_mm=float(batch.head_rms_mm[i]),
-                regions_mm=batch.disp_selected_mm[i],
+                states,
+                batch.head_rms_mm.item(i),
+                batch.disp_selected_mm[i],
             )
         except LocalProtocolError:
             self.errors += 1
             return
         for client in self.clients:
             client.put(message)
-
-    def _states(self, batch: BatchResult, i: int, flags: int, n_missing: int) -> NDArray[np.uint8]:
-        k = self.pipeline.k
-        if flags & FLAG_HELD:
-            return np.full(k, HELD, dtype=np.uint8)
-        states = np.full(k, MEASURED, dtype=np.uint8)
-        if n_missing:
-            states[batch.unobserved[i]] = FILLED
-        return states
 
     def _tick(self) -> None:
         """Every ``health_interval_s``: health values, context, and HEALTH during an outage."""
@@ -490,7 +491,9 @@ class WebConsoleSink:
         self._health = np.asarray(values, dtype=np.float64)
         if names != self._health_names:
             self._health_names = names
+            self._encoder = ConsoleFrameEncoder(self._encoder.n, self._encoder.k, len(names))
             self._send_info()
+        self._encoder.set_health(self._health)
 
     def status(self) -> SinkStatus:
         sent = self._sent_closed + sum(c.sent for c in self.clients)

@@ -16,6 +16,7 @@ from facestream.protocol.console_frames import (
     HELD,
     MEASURED,
     ConsoleFrame,
+    ConsoleFrameEncoder,
     ConsoleHealth,
     ConsoleInfo,
     ConsoleMesh,
@@ -238,3 +239,48 @@ def test_decoder_raises_only_remote_errors_after_a_valid_header(tail: bytes) -> 
     for kind in (b"\x01", b"\x02", b"\x03", b"\x04"):
         with contextlib.suppress(RemoteProtocolError):
             decode_console_message(header[:5] + kind + header[6:] + tail)
+
+
+def test_an_encoder_reused_for_many_frames_gives_each_frame_its_own_bytes() -> None:
+    # The server encodes every frame into one buffer: each message must be the
+    # one-off encoder's bytes of that frame, unchanged by the frames after it.
+    rng = np.random.default_rng(1)
+    encoder = ConsoleFrameEncoder(57, 4, 3)
+    sent = []
+    for i in range(5):
+        health = rng.normal(size=3)
+        if i % 2 == 0:  # the health values change less often than the frames
+            encoder.set_health(health)
+            last_health = health
+        markers = rng.normal(size=(57, 3)) * 40
+        regions = rng.normal(size=(4, 3))
+        states = np.array([MEASURED, FILLED, HELD, MEASURED]) if i != 3 else [HELD] * 4
+        rms = float(rng.uniform()) if i != 1 else math.nan
+        args = (1000 + i, 8333 * i, 256 * i + 1, markers, states)
+        message = encoder.encode(*args, rms, regions)
+        sent.append((message, args, rms, regions, last_health))
+    for message, args, rms, regions, health in sent:
+        assert message == encode_console_frame(*args, health, rms, regions)
+
+
+def test_a_boolean_mask_encodes_as_filled_where_true() -> None:
+    encoder = ConsoleFrameEncoder(1, 3, 0)
+    data = encoder.encode(1, 2, 3, [[1.0, 2.0, 3.0]], np.array([False, True, True]))
+    frame = decode_console_message(data)
+    assert isinstance(frame, ConsoleFrame)
+    assert frame.states.tolist() == [MEASURED, FILLED, FILLED]
+    assert np.isnan(frame.regions_mm).all()  # no regions given: NaN, as the one-off encoder
+
+
+def test_the_encoder_refuses_another_shape_than_its_own() -> None:
+    encoder = ConsoleFrameEncoder(2, 1, 2)
+    with pytest.raises(LocalProtocolError, match=r"markers_mm has shape \(3,\); this encoder"):
+        encoder.encode(0, 0, 0, [1.0, 2.0, 3.0], [0])  # would broadcast into (2, 3)
+    with pytest.raises(LocalProtocolError, match="2 states; this encoder sends 1"):
+        encoder.encode(0, 0, 0, np.zeros((2, 3)), [0, 0])
+    with pytest.raises(LocalProtocolError, match="3 health values; this encoder sends 2"):
+        encoder.set_health([1.0, 2.0, 3.0])
+    with pytest.raises(LocalProtocolError, match="frame number or device time out of range"):
+        encoder.encode(2**63, 0, 0, np.zeros((2, 3)), [0])
+    with pytest.raises(LocalProtocolError, match="at most 65535"):
+        ConsoleFrameEncoder(65536, 1, 0)
