@@ -1,16 +1,23 @@
 """The LSL configuration that keeps ``serve --lsl`` on this machine (no ``--allow-remote``).
 
 liblsl reads one configuration per process at its first use; the LSL sink
-and the Markers-stream source (``--lsl-markers``) both call
-:func:`use_local_lsl_config` before that.
+calls :func:`use_local_lsl_config` before that (a test or benchmark that
+makes its own outlets or inlets calls it too). The file is needed only until
+liblsl has read it (and by child processes that inherit ``LSLAPICFG``):
+:func:`release_local_lsl_config` removes it, and whatever is not released
+by then is removed when the process exits (``atexit``: a normal exit, an
+uncaught exception, ``sys.exit``). A process killed by a signal it does not
+handle (SIGKILL) runs no exit code and leaves its file behind.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import os
 import tempfile
 
-__all__ = ["LOCAL_LSL_CONFIG", "use_local_lsl_config"]
+__all__ = ["LOCAL_LSL_CONFIG", "release_local_lsl_config", "use_local_lsl_config"]
 
 LOCAL_LSL_CONFIG = """\
 ; written by facestream serve (no --allow-remote): keep LSL on this machine
@@ -44,12 +51,43 @@ def use_local_lsl_config() -> tuple[str, str | None]:
     note : str
         What was done, for the status line.
     path : str or None
-        The file written (the sink removes it when it closes), or None.
+        The file written, or None. Pass it to :func:`release_local_lsl_config`
+        once liblsl has read it (the sink does when it closes); at the latest
+        it is removed when the process exits.
     """
     if os.environ.get("LSLAPICFG"):
         return f"LSLAPICFG={os.environ['LSLAPICFG']} (kept)", None
     fd, path = tempfile.mkstemp(prefix="facestream-lsl-", suffix=".cfg")
+    _written[path] = os.getpid()  # before the write: a failed write is removed at exit too
     with os.fdopen(fd, "w") as f:
         f.write(LOCAL_LSL_CONFIG)
     os.environ["LSLAPICFG"] = path
     return f"local-only LSL config {path}", path
+
+
+def release_local_lsl_config(path: str | None) -> None:
+    """Remove a file :func:`use_local_lsl_config` wrote, and ``LSLAPICFG`` if it names it.
+
+    liblsl read the file at its first use in the process and does not read
+    it again. None (nothing was written) and a path released before are
+    no-ops.
+    """
+    if path is None:
+        return
+    _written.pop(path, None)
+    with contextlib.suppress(OSError):
+        os.unlink(path)
+    if os.environ.get("LSLAPICFG") == path:
+        del os.environ["LSLAPICFG"]
+
+
+_written: dict[str, int] = {}
+"""Files written and not yet released, with the writer's pid: removed at its exit."""
+
+
+@atexit.register
+def _release_at_exit() -> None:
+    # A forked child that exits through atexit must not take its parent's file.
+    for path, pid in list(_written.items()):
+        if pid == os.getpid():
+            release_local_lsl_config(path)

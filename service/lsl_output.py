@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import os
 import time
 from collections.abc import Callable, Sequence
 from types import ModuleType
@@ -70,7 +69,11 @@ from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import DriftClock
 from facestream.protocol.errors import LocalProtocolError
 from facestream.protocol.features import FEATURE_NAMES, FeatureExtractor
-from facestream.service.lsl_config import LOCAL_LSL_CONFIG, use_local_lsl_config
+from facestream.service.lsl_config import (
+    LOCAL_LSL_CONFIG,
+    release_local_lsl_config,
+    use_local_lsl_config,
+)
 from facestream.service.queues import DropOldestQueue
 from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
 from facestream.service.results import BatchResult
@@ -185,15 +188,6 @@ class LslSink:
         consumer_wait_s: float = 2.0,
         say: Callable[[str], None] | None = None,
     ) -> None:
-        self._config_path: str | None = None
-        if allow_remote:
-            self.config_note = "lab LSL config"
-        else:
-            self.config_note, self._config_path = use_local_lsl_config()
-        import pylsl  # optional: only a server with --lsl needs liblsl
-
-        self._pylsl: ModuleType = pylsl
-        self._local_clock = pylsl.local_clock
         self.name = f"lsl {name}"
         self.stream_name = name
         self.linger_s = float(linger_s)
@@ -219,8 +213,6 @@ class LslSink:
         self.consumer_wait_s = float(consumer_wait_s)
         # When the outlets were made for a live stream (monotonic s); None: no consumer wait.
         self._opened_at: float | None = None
-        if rate_hz is not None:
-            self._open_outlets(float(rate_hz))
         self.clock = DriftClock()
         self.queue: DropOldestQueue[_Item] = DropOldestQueue(queue_size)
         self.settle_us = round(settle_s * 1e6)
@@ -237,6 +229,22 @@ class LslSink:
         # Outlets that could not be made mid-stream turn the sink off for the run.
         self.disabled = False
         self.held_dropped = 0  # frames held when that happened
+        # Last: the configuration file, which every exit from here on removes.
+        self._config_path: str | None = None
+        if allow_remote:
+            self.config_note = "lab LSL config"
+        else:
+            self.config_note, self._config_path = use_local_lsl_config()
+        try:
+            import pylsl  # optional: only a server with --lsl needs liblsl
+
+            self._pylsl: ModuleType = pylsl
+            self._local_clock = pylsl.local_clock
+            if rate_hz is not None:
+                self._open_outlets(float(rate_hz))
+        except BaseException:  # liblsl missing or failing: no sink, no file left
+            release_local_lsl_config(self._config_path)
+            raise
 
     @classmethod
     def for_model(
@@ -579,13 +587,9 @@ class LslSink:
     def close(self) -> None:
         self.outlet = None  # liblsl destroys an outlet with its last reference
         self.info_outlet = None
-        if self._config_path is not None:
-            # liblsl read the file at its first use; it is not needed again.
-            with contextlib.suppress(OSError):
-                os.unlink(self._config_path)
-            if os.environ.get("LSLAPICFG") == self._config_path:
-                del os.environ["LSLAPICFG"]
-            self._config_path = None
+        # liblsl read the file at its first use; it is not needed again.
+        release_local_lsl_config(self._config_path)
+        self._config_path = None
 
     def status(self) -> SinkStatus:
         note = f"last error: {self.last_error}" if self.errors else ""

@@ -548,8 +548,10 @@ class StreamServer:
         if self.renderer is not None:
             await asyncio.get_running_loop().run_in_executor(None, self.renderer.close)
         if self.lsl is not None:
-            await self.lsl.drain()  # the last samples reach connected consumers
-            self.lsl.close()
+            try:
+                await self.lsl.drain()  # the last samples reach connected consumers
+            finally:
+                self.lsl.close()  # its outlets and config file, even if drain was cut short
         await asyncio.sleep(0)
         for t in self.osc_targets:
             t.close()

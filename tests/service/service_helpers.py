@@ -23,9 +23,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import io
+import os
 import re
+import shutil
 import socket
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
@@ -466,20 +468,46 @@ def osc_messages(datagram: bytes) -> dict[str, list]:
     return out
 
 
+@contextlib.contextmanager
+def local_lsl_config() -> Iterator[None]:
+    """liblsl kept on this machine inside the block (``LSLAPICFG``), its file removed after.
+
+    For a test that makes its own outlets or inlets, or starts a recorder
+    that inherits the variable; the server's sink keeps a config set here.
+    """
+    from facestream.service.lsl_config import release_local_lsl_config, use_local_lsl_config
+
+    _note, path = use_local_lsl_config()
+    try:
+        yield
+    finally:
+        release_local_lsl_config(path)
+
+
 _SYNTH_SENTENCE: list[Path] = []
+
+
+def _remove_in_process(folder: Path, pid: int) -> None:
+    """Remove ``folder`` at exit, in the process that made it (not in a forked child)."""
+    if os.getpid() == pid:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def synthetic_sentence_b() -> Path:
     """One sentence (s01.c3d) of the synthetic talker's session b, written once per run.
 
     Built here, not read from data/synth: the test command's set-up
-    (``setup.sh --no-data``) does not generate the default data.
+    (``setup.sh --no-data``) does not generate the default data. Its folder
+    is removed when the process exits (the emulate tests' child processes
+    read it while the tests run).
     """
     if not _SYNTH_SENTENCE:
+        import atexit
         import tempfile
 
         from facestream.calibration.synth import write_sessions
 
         out = Path(tempfile.mkdtemp(prefix="facestream-synth-"))
+        atexit.register(_remove_in_process, out, os.getpid())
         _SYNTH_SENTENCE.append(write_sessions(out, n_sentences=1, sessions=("b",))["b"][0])
     return _SYNTH_SENTENCE[0]

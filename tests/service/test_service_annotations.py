@@ -14,7 +14,7 @@ from facestream.protocol.osc_input import encode_osc_input
 from facestream.protocol.replay_log import LogAnnotation, LogHeader
 from facestream.service.logfile import LogFileError, LogWriter, annotation_span, read_log
 from pythonosc.osc_message_builder import OscMessageBuilder
-from service_helpers import make_frame, osc_messages, running_server
+from service_helpers import local_lsl_config, make_frame, osc_messages, running_server
 
 TIMEOUT_S = 30
 HEADER = LogHeader(layout_name="face57", rate_hz=120.0, source="test", framing="udp",
@@ -110,15 +110,13 @@ async def test_a_bad_osc_event_is_counted_with_its_reason(model) -> None:
 @pytest.fixture
 def lsl_markers_outlet():
     pylsl = pytest.importorskip("pylsl")
-    from facestream.service.lsl_output import use_local_lsl_config
-
-    use_local_lsl_config()  # this machine only (kept if the operator set LSLAPICFG)
-    name = f"facestream-markers-{os.getpid()}"
-    info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, pylsl.cf_string,
-                            f"{name}-src")
-    outlet = pylsl.StreamOutlet(info)
-    yield name, outlet, pylsl
-    del outlet
+    with local_lsl_config():  # this machine only (kept if the operator set LSLAPICFG)
+        name = f"facestream-markers-{os.getpid()}"
+        info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, pylsl.cf_string,
+                                f"{name}-src")
+        outlet = pylsl.StreamOutlet(info)
+        yield name, outlet, pylsl
+        del outlet
 
 
 @pytest.mark.asyncio

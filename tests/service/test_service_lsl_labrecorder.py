@@ -25,12 +25,12 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from facestream.service.lsl_output import use_local_lsl_config
 from facestream.service.server import StreamServer
 from lsl_xdf_helpers import (
     N_FRAMES,
@@ -43,7 +43,7 @@ from lsl_xdf_helpers import (
     stamp_jitter_ms,
     write_replay_log,
 )
-from service_helpers import make_frame
+from service_helpers import local_lsl_config, make_frame
 
 pylsl = pytest.importorskip("pylsl")
 pyxdf = pytest.importorskip("pyxdf")
@@ -98,9 +98,9 @@ def _resolve(names: list[str]) -> list[Any]:
 
 
 @pytest.fixture
-def lsl_name() -> str:
-    use_local_lsl_config()  # this machine only, for LabRecorder's liblsl too
-    return f"facestream-labrecorder-{os.getpid()}-{time.monotonic_ns()}"
+def lsl_name() -> Iterator[str]:
+    with local_lsl_config():  # this machine only, for LabRecorder's liblsl too
+        yield f"facestream-labrecorder-{os.getpid()}-{time.monotonic_ns()}"
 
 
 async def _record_replay(model: Any, log: Path, xdf: Path, name: str) -> tuple[Any, Any]:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import os
+from collections.abc import Iterator
 
 import pytest
 from facestream.service.annotations import LslMarkerSource
+from service_helpers import local_lsl_config
 
 
 class _Hub:
@@ -15,6 +17,12 @@ class _Hub:
 
     def annotate(self, text: str, receive_ns: int, source: str) -> None:
         self.texts.append(text)
+
+
+@pytest.fixture
+def local_lsl() -> Iterator[None]:
+    with local_lsl_config():  # this machine only
+        yield
 
 
 async def _until(predicate, timeout_s: float) -> bool:
@@ -27,11 +35,8 @@ async def _until(predicate, timeout_s: float) -> bool:
 
 
 @pytest.mark.asyncio
-async def test_a_new_outlet_of_the_same_name_is_found_again() -> None:
+async def test_a_new_outlet_of_the_same_name_is_found_again(local_lsl: None) -> None:
     pylsl = pytest.importorskip("pylsl")
-    from facestream.service.lsl_output import use_local_lsl_config
-
-    use_local_lsl_config()  # this machine only
     name = f"facestream-markers-rc-{os.getpid()}"
 
     def outlet(source_id: str):
