@@ -23,7 +23,8 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-from facestream.service.lsl_output import LslSink, use_local_lsl_config
+from facestream.service.lsl_config import use_local_lsl_config
+from facestream.service.lsl_output import LslSink
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE_COMMIT = "f90e894"

@@ -36,9 +36,10 @@ from facestream.protocol.natnet import (  # noqa: E402
 )
 from facestream.service.emulators.qtm import QtmEmulator  # noqa: E402
 from facestream.service.ingest import Ingest  # noqa: E402
+from facestream.service.labelled_sources import LabelMapping  # noqa: E402
 from facestream.service.natnet_source import NatNetSource  # noqa: E402
 from facestream.service.pipeline import FramePipeline  # noqa: E402
-from facestream.service.qtm_source import LabelMapping, QtmSource  # noqa: E402
+from facestream.service.qtm_source import QtmSource  # noqa: E402
 from facestream.service.status import ServerStats  # noqa: E402
 from qtm_rt.packet import QRTPacket  # noqa: E402
 from service_helpers import build_model, make_frame  # noqa: E402

@@ -45,7 +45,7 @@ from serve_bench import REPO, Receiver, prepare, truncate_log  # noqa: E402
 sys.path.insert(0, str(REPO))
 from facestream.calibration.model_file import load_model  # noqa: E402
 from facestream.service.config import ServeConfig  # noqa: E402
-from facestream.service.lsl_output import use_local_lsl_config  # noqa: E402
+from facestream.service.lsl_config import use_local_lsl_config  # noqa: E402
 from facestream.service.server import StreamServer  # noqa: E402
 
 PERIOD_S = 1 / 120

@@ -1,24 +1,9 @@
 """LSL output (``serve --lsl``): the markers as an XDF MoCap stream, and a frame-info stream.
 
-What LabRecorder users and XDF readers (pyxdf, MoBILAB, EEGLAB's importer)
-expect, after the XDF MoCap meta-data conventions:
-
-* **``NAME``**, type ``MoCap``, at the stream's nominal rate, float32: for each
-  marker in layout order three channels with ``label`` (``NAME_x``),
-  ``marker`` (``NAME``), ``type`` ``PositionX|PositionY|PositionZ`` and
-  ``unit`` ``millimeters``, then one ``frame_flags`` channel (type
-  ``Flags``: measured / filled / held and the head-pose state, the bits of
-  ``docs/protocol.md`` section 3.1; exact in float32). The description also
-  holds ``model_id``, ``layout`` and ``setup/markers``: one ``marker`` per
-  layout marker with its ``label``, ``id`` and whether the model selected it.
-* **``NAME-frames``**, type ``FrameInfo``, irregular rate, float64 (exact
-  for every integer below 2**53): ``frame_number``, ``device_time_us``,
-  ``frame_flags``, the head pose (``head_x|y|z`` mm, ``head_qw|qx|qy|qz``,
-  valid where the flags say so), the four features of
-  ``docs/protocol.md`` section 3.3 (when the layout has their markers) and
-  one ``unobserved_NAME`` channel (0 or 1) per selected marker: which
-  markers of a filled or held frame were not measured. Each of its samples
-  carries the time stamp of the MoCap sample of the same frame.
+The streams' channels and meta-data (the XDF MoCap conventions that
+LabRecorder users and XDF readers expect) are described in
+:mod:`facestream.service.lsl_metadata`; this module makes the outlets and
+pushes the samples.
 
 Time stamps. A sample's time stamp is its frame's *device* time mapped onto
 ``pylsl.local_clock()`` by :class:`facestream.protocol.clock.DriftClock`
@@ -68,11 +53,12 @@ import numpy as np
 from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.clock import DriftClock
 from facestream.protocol.errors import LocalProtocolError
-from facestream.protocol.features import FEATURE_NAMES, FeatureExtractor
-from facestream.service.lsl_config import (
-    LOCAL_LSL_CONFIG,
-    release_local_lsl_config,
-    use_local_lsl_config,
+from facestream.protocol.features import FeatureExtractor
+from facestream.service.lsl_config import release_local_lsl_config, use_local_lsl_config
+from facestream.service.lsl_metadata import (
+    describe_frame_info,
+    describe_mocap,
+    frame_info_channels,
 )
 from facestream.service.queues import DropOldestQueue
 from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
@@ -80,33 +66,11 @@ from facestream.service.results import BatchResult
 from facestream.service.status import SinkStatus
 from numpy.typing import NDArray
 
-__all__ = ["INFO_CHANNELS", "LOCAL_LSL_CONFIG", "LslSink", "use_local_lsl_config"]
+__all__ = ["LslSink"]
 
-INFO_CHANNELS = (
-    "frame_number",
-    "device_time_us",
-    "frame_flags",
-    "head_x",
-    "head_y",
-    "head_z",
-    "head_qw",
-    "head_qx",
-    "head_qy",
-    "head_qz",
-)
-"""The frame-info stream's first channels; the features and the per-marker flags follow."""
-
-_AXIS_TYPES = {"x": "PositionX", "y": "PositionY", "z": "PositionZ"}
 _Item = tuple[float, NDArray[np.float32], NDArray[np.float64] | None]
 _POLL_S = 0.01
 """How often :meth:`LslSink.run` looks at the held frames' timers before their release."""
-
-
-def _marker_of(label: str) -> tuple[str, str]:
-    """``("FH_R", "PositionX")`` for ``"FH_R_x"``; a label without an axis keeps its name."""
-    name, _, axis = label.rpartition("_")
-    kind = _AXIS_TYPES.get(axis.lower())
-    return (name, kind) if name and kind else (label, "Position")
 
 
 class LslSink:
@@ -197,10 +161,8 @@ class LslSink:
         self._described = (model_id, layout_name, tuple(marker_ids))
         self.features = features
         self.selected_markers = tuple(selected_markers)
-        self.info_channels: tuple[str, ...] = (
-            INFO_CHANNELS
-            + (FEATURE_NAMES if features is not None else ())
-            + tuple(f"unobserved_{m}" for m in self.selected_markers)
+        self.info_channels = frame_info_channels(
+            features=features is not None, selected_markers=self.selected_markers
         )
         self.frame_info = bool(frame_info)
         self.outlet: Any = None
@@ -277,7 +239,14 @@ class LslSink:
         info = pylsl.StreamInfo(
             name, "MoCap", self.n_channels, rate_hz, pylsl.cf_float32, f"facestream-{model_id}"
         )
-        self._describe_mocap(info)
+        describe_mocap(
+            info,
+            self._labels,
+            model_id=model_id,
+            layout_name=self._described[1],
+            marker_ids=self._described[2],
+            selected_markers=self.selected_markers,
+        )
         self.outlet = pylsl.StreamOutlet(info)
         if self.frame_info:
             finfo = pylsl.StreamInfo(
@@ -288,7 +257,7 @@ class LslSink:
                 pylsl.cf_double64,
                 f"facestream-{model_id}-frames",
             )
-            self._describe_info(finfo, model_id, name)
+            describe_frame_info(finfo, self.info_channels, model_id=model_id, mocap_name=name)
             self.info_outlet = pylsl.StreamOutlet(finfo)
         self.nominal_rate_hz = rate_hz
 
@@ -379,67 +348,6 @@ class LslSink:
             self._opened_at = None
             return True
         return False
-
-    def _describe_mocap(self, info: Any) -> None:
-        model_id, layout_name, marker_ids = self._described
-        labels, selected = self._labels, self.selected_markers
-        desc = info.desc()
-        channels = desc.append_child("channels")
-        markers: list[str] = []
-        for label in labels:
-            marker, kind = _marker_of(label)
-            if not markers or markers[-1] != marker:
-                markers.append(marker)
-            ch = channels.append_child("channel")
-            ch.append_child_value("label", label)
-            ch.append_child_value("marker", marker)
-            ch.append_child_value("type", kind)
-            ch.append_child_value("unit", "millimeters")
-        ch = channels.append_child("channel")
-        ch.append_child_value("label", "frame_flags")
-        ch.append_child_value("type", "Flags")
-        ch.append_child_value("unit", "bits (docs/protocol.md 3.1)")
-        desc.append_child_value("model_id", model_id)
-        desc.append_child_value("layout", layout_name)
-        desc.append_child_value("coordinates", "head (x left, y up, z forward), millimeters")
-        acq = desc.append_child("acquisition")
-        acq.append_child_value("manufacturer", "facestream")
-        acq.append_child_value("model", "facestream serve")
-        setup = desc.append_child("setup")
-        setup.append_child_value("name", layout_name)
-        m_el = setup.append_child("markers")
-        chosen = set(selected)
-        ids = list(marker_ids)
-        for i, marker in enumerate(markers):
-            el = m_el.append_child("marker")
-            el.append_child_value("label", marker)
-            if i < len(ids):
-                el.append_child_value("id", str(ids[i]))
-            el.append_child_value("selected", "true" if marker in chosen else "false")
-        sel = desc.append_child("selected_markers")
-        for marker in selected:
-            sel.append_child_value("marker", marker)
-
-    def _describe_info(self, info: Any, model_id: str, mocap_name: str) -> None:
-        desc = info.desc()
-        desc.append_child_value("model_id", model_id)
-        desc.append_child_value("mocap_stream", mocap_name)
-        units = {
-            "frame_number": "count",
-            "device_time_us": "microseconds",
-            "frame_flags": "bits (docs/protocol.md 3.1)",
-        }
-        channels = desc.append_child("channels")
-        for label in self.info_channels:
-            ch = channels.append_child("channel")
-            ch.append_child_value("label", label)
-            if label.startswith("head_q"):
-                unit = "normalized"
-            elif label.startswith("unobserved_"):
-                unit = "boolean"
-            else:
-                unit = units.get(label, "millimeters")
-            ch.append_child_value("unit", unit)
 
     # ------------------------------------------------------------ the path
 

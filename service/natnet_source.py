@@ -57,13 +57,13 @@ from facestream.protocol.natnet import (
     encode_message,
 )
 from facestream.service.config import ConfigError, ServeError, parse_host_port
-from facestream.service.pipeline import ArrayRun
-from facestream.service.qtm_source import (
+from facestream.service.labelled_sources import (
     LabelMapping,
     RunHandler,
     SourceCounts,
     describe_label_change,
 )
+from facestream.service.pipeline import ArrayRun
 from facestream.service.status import ServerStats
 from numpy.typing import NDArray
 

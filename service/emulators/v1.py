@@ -2,7 +2,7 @@
 
 A v1 device streams layout ids, not labels, so the take's labels are matched
 to a layout exactly like a C3D file's
-(:class:`facestream.service.qtm_source.LabelMapping`: label map, exact,
+(:class:`facestream.service.labelled_sources.LabelMapping`: label map, exact,
 ``Subject:`` prefix, case); labels that match nothing are left out (and said).
 Each frame becomes one :func:`facestream.protocol.marker_packet.encode_packet`
 packet (NaN for a missing marker):
@@ -41,7 +41,7 @@ from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet, encode_serial
 from facestream.service.emulators.player import NO_FAULTS, Faults, TakePlayer
 from facestream.service.emulators.session_frames import EmulatedTake
-from facestream.service.qtm_source import LabelMapping
+from facestream.service.labelled_sources import LabelMapping
 from numpy.typing import NDArray
 
 __all__ = ["SerialEmulator", "UdpEmulator"]

@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 from facestream.protocol.frames import MarkerFrame
 from facestream.protocol.marker_packet import encode_packet
-from facestream.service.lsl_output import INFO_CHANNELS, LslSink
+from facestream.service.lsl_metadata import INFO_CHANNELS
+from facestream.service.lsl_output import LslSink
 from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
 from facestream.service.results import BatchResult
 from service_helpers import build_model, make_frame, running_server

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 from facestream.service import lsl_output
-from facestream.service.lsl_output import INFO_CHANNELS, LslSink
+from facestream.service.lsl_metadata import INFO_CHANNELS
+from facestream.service.lsl_output import LslSink
 from facestream.service.results import BatchResult
 
 pytest.importorskip("pylsl")

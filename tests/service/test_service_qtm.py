@@ -17,13 +17,9 @@ from facestream.service.config import ConfigError
 from facestream.service.emulators.player import Faults
 from facestream.service.emulators.qtm import QtmEmulator
 from facestream.service.emulators.session_frames import EmulatedTake, frames_of_session
+from facestream.service.labelled_sources import describe_label_change
 from facestream.service.logfile import read_replay
-from facestream.service.qtm_source import (
-    QtmSource,
-    describe_label_change,
-    labels_of_parameters,
-    parse_qtm_url,
-)
+from facestream.service.qtm_source import QtmSource, labels_of_parameters, parse_qtm_url
 from facestream.service.sources import parse_source_url
 from service_helpers import (
     WAIT_S,
