@@ -69,6 +69,7 @@ from facestream.service.results import (
     BatchResult,
     hold_untracked,
 )
+from facestream.service.sinks import BatchSink
 from facestream.service.status import LatencyRecorder, SinkStatus
 from numpy.typing import NDArray
 
@@ -201,7 +202,7 @@ class HeadReference:
         self._origin_mm = np.array(pose[:3])
 
 
-class AvatarOutput:
+class AvatarOutput(BatchSink):
     """Blendshape weights of every frame to VMC and ``/face/blend`` receivers.
 
     Parameters

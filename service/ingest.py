@@ -36,11 +36,11 @@ from facestream.protocol.stream import CorruptFrame, StreamDecoder
 from facestream.service.osc_output import OscFanout
 from facestream.service.pipeline import ArrayRun, FramePipeline, MarkerRun, run_of_frame
 from facestream.service.results import BatchResult
-from facestream.service.sinks import RecorderSink
+from facestream.service.sinks import BatchSink, RecorderSink
 from facestream.service.status import LatencyRecorder, ServerStats
 from numpy.typing import NDArray
 
-__all__ = ["BatchSink", "Ingest"]
+__all__ = ["Ingest"]
 
 TimesNs = NDArray[np.int64]
 
@@ -50,17 +50,6 @@ class IndexedRun(MarkerRun, Protocol):
 
     @property
     def payload_index(self) -> NDArray[np.intp]: ...
-
-
-class BatchSink(Protocol):
-    """Anything that takes reconstructed batches (the renderer, LSL, a test's probe).
-
-    A sink whose work runs cold after an idle wait may also have
-    ``warm_batch(batch)``: the same work, sending and changing nothing
-    (:meth:`Ingest.warm` calls it).
-    """
-
-    def offer_batch(self, batch: BatchResult, receive_ns: TimesNs) -> None: ...
 
 
 class Ingest:
@@ -77,7 +66,7 @@ class Ingest:
     fanout : OscFanout, optional
         The OSC receivers.
     sinks : sequence of BatchSink
-        The other sinks.
+        The other sinks (more with :meth:`add_sink`).
     say : callable
         Writes an operator message (never blocks).
     """
@@ -96,7 +85,12 @@ class Ingest:
         self.stats = stats
         self.recorder = recorder
         self.fanout = fanout
-        self.sinks = list(sinks)
+        self.sinks: tuple[BatchSink, ...] = ()
+        # The warm_batch of each sink that has its own (not the protocol's
+        # no-op), looked up once here and not at every replay deadline.
+        self._warm_batches: tuple[Callable[[BatchResult], None], ...] = ()
+        for sink in sinks:
+            self.add_sink(sink)
         self.say = say
         self._serial: dict[str, StreamDecoder] = {}
         self._trackers: dict[str, FrameSequenceTracker] = {}
@@ -111,6 +105,13 @@ class Ingest:
         # receive -> send latency cannot see.
         self.device_clock = CaptureClock()
         self.device_latency = LatencyRecorder(resolution_us=100)  # spans 10 s
+
+    def add_sink(self, sink: BatchSink) -> None:
+        """Offer every batch to ``sink`` too, after the sinks before it."""
+        self.sinks += (sink,)
+        own = getattr(type(sink), "warm_batch", BatchSink.warm_batch)
+        if own is not BatchSink.warm_batch:
+            self._warm_batches += (sink.warm_batch,)
 
     def restart_clock(self) -> None:
         """Count receive times from now (the recorder's header is stamped now)."""
@@ -278,9 +279,9 @@ class Ingest:
         by a throwaway decoder, the pipeline's buffers are rewritten with the
         values they already hold (its counters go to a scratch record), and
         the OSC clock and the head-pose filter are restored, so that neither
-        sees the last frame twice. Sinks with a ``warm_batch`` (the avatar
-        output's rig solve and encoders) warm on the last batch and restore
-        their own state. They go first: the frame runs them last, and what
+        sees the last frame twice. Sinks with a ``warm_batch`` of their own
+        (the avatar output's rig solve and encoders) warm on the last batch
+        and restore their own state. They go first: the frame runs them last, and what
         it runs first (decoder, pipeline, OSC) is then the freshest in the
         caches when it comes.
         """
@@ -288,10 +289,8 @@ class Ingest:
         if run is None or self._last_payload is None or self._last_batch is None:
             return
         try:
-            for sink in self.sinks:
-                warm_batch = getattr(sink, "warm_batch", None)
-                if warm_batch is not None:
-                    warm_batch(self._last_batch)
+            for warm_batch in self._warm_batches:
+                warm_batch(self._last_batch)
         except Exception:  # warming is best effort; the real frame reports errors
             pass
         fanout = self.fanout

@@ -63,6 +63,7 @@ from facestream.service.lsl_metadata import (
 from facestream.service.queues import DropOldestQueue
 from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
 from facestream.service.results import BatchResult
+from facestream.service.sinks import BatchSink
 from facestream.service.status import SinkStatus
 from numpy.typing import NDArray
 
@@ -73,7 +74,7 @@ _POLL_S = 0.01
 """How often :meth:`LslSink.run` looks at the held frames' timers before their release."""
 
 
-class LslSink:
+class LslSink(BatchSink):
     """Publish the markers as an XDF MoCap stream and the frame state as a frame-info stream.
 
     Parameters

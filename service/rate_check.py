@@ -31,6 +31,7 @@ import numpy as np
 from facestream.service.config import ConfigError
 from facestream.service.recording_files import log_device_rate_hz
 from facestream.service.results import BatchResult
+from facestream.service.sinks import BatchSink
 from facestream.service.sources import parse_source_url
 from numpy.typing import NDArray
 
@@ -164,7 +165,7 @@ def announced_rate_hz(
     )
 
 
-class StreamRateMonitor:
+class StreamRateMonitor(BatchSink):
     """Measure the frame rate from device times; report a mismatch with the model's rate.
 
     Parameters

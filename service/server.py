@@ -205,10 +205,10 @@ class StreamServer:
         )
         # The stream's rate from its device times, against the model's (said once).
         self.rate_monitor = StreamRateMonitor(model.rate_hz, say=self.say, announced_hz=lsl_hz)
-        self.ingest.sinks.append(self.rate_monitor)
+        self.ingest.add_sink(self.rate_monitor)
         self.avatar = AvatarOutput.from_config(config, model, latency=self.latency)
         if self.avatar is not None:
-            self.ingest.sinks.append(self.avatar)
+            self.ingest.add_sink(self.avatar)
         self.web: WebConsoleSink | None = None
         if config.web is not None:
             web_host, web_port = parse_web_address(config.web)
@@ -224,7 +224,7 @@ class StreamServer:
                 sink_statuses=lambda: self.snapshot_at(math.nan, math.nan).sinks,
                 sources=config.source,
             )
-            self.ingest.sinks.append(self.web)
+            self.ingest.add_sink(self.web)
         for spec in self.specs:
             self.sources.append(self._make_source(spec))
         self._record_kind = self._recorded_kind()

@@ -2,9 +2,11 @@
 
 Rules every sink follows
 ------------------------
-* **One interface.** ``offer_batch(batch, receive_ns)`` with a
-  :class:`facestream.service.results.BatchResult` of N >= 1 frames; it is
-  synchronous, O(N), and never awaits or blocks.
+* **One interface** (:class:`BatchSink`). ``offer_batch(batch, receive_ns)``
+  with a :class:`facestream.service.results.BatchResult` of N >= 1 frames; it
+  is synchronous, O(N), and never awaits or blocks. ``warm_batch(batch)``
+  runs that work again before a replay deadline, sending and changing
+  nothing; a sink with nothing to warm inherits the protocol's no-op.
 * **Its own bounded queue** (:class:`facestream.service.queues.DropOldestQueue`):
   when a sink cannot keep up, the oldest frames are dropped and counted.
 * **Copies, not views.** The pipeline reuses its buffers; a sink that keeps
@@ -45,10 +47,34 @@ from facestream.service.status import SinkStatus
 from numpy.typing import NDArray
 
 __all__ = [
+    "BatchSink",
     "RecordWriter",
     "RecorderSink",
     "RendererSink",
 ]
+
+
+class BatchSink(Protocol):
+    """Anything that takes reconstructed batches (the renderer, LSL, the avatar output).
+
+    The project's sinks subclass it, so that they inherit the no-op
+    :meth:`warm_batch`; a test's probe with ``offer_batch`` alone is taken
+    too (:class:`facestream.service.ingest.Ingest` warms only sinks that
+    define their own).
+    """
+
+    def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
+        """Take the batch's N frames (``receive_ns``: their receive times, shape (N,) or ())."""
+        ...
+
+    def warm_batch(self, batch: BatchResult) -> None:
+        """Do ``offer_batch``'s work on ``batch`` again, sending, counting and keeping nothing.
+
+        :meth:`facestream.service.ingest.Ingest.warm` calls it a moment before
+        a replay deadline, so that the frame then runs on warm caches. The
+        default has nothing to warm.
+        """
+        return None  # a body: the default, not an abstract member
 
 
 class RecordWriter(Protocol):
@@ -166,7 +192,7 @@ class RecorderSink:
 # ---------------------------------------------------------------------- renderer
 
 
-class RendererSink:
+class RendererSink(BatchSink):
     """Render the dense mesh in one dedicated thread; the latest frame wins.
 
     Parameters
@@ -235,7 +261,6 @@ class RendererSink:
                 self._spare = np.empty_like(buf)
             self._slot = buf
             self._cond.notify()
-
 
     def _run(self) -> None:
         # The renderer is optional (moderngl and an EGL driver): imported only

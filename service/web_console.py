@@ -62,6 +62,7 @@ from facestream.protocol.frame_flags import FLAG_HELD
 from facestream.protocol.sequence import SequenceEventKind
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import BatchResult
+from facestream.service.sinks import BatchSink
 from facestream.service.status import (
     LatencyRecorder,
     ServerStats,
@@ -136,7 +137,7 @@ class _Client:
         self.wake.set()
 
 
-class WebConsoleSink:
+class WebConsoleSink(BatchSink):
     """Serve the console page and stream the newest frames to every browser.
 
     Parameters

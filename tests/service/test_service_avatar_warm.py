@@ -18,6 +18,7 @@ from facestream.service.avatar_output import AvatarOutput
 from facestream.service.ingest import Ingest
 from facestream.service.pipeline import FramePipeline
 from facestream.service.results import FLAG_HEAD_LOST, FLAG_HELD
+from facestream.service.sinks import BatchSink
 from facestream.service.status import ServerStats, SinkStatus
 from scipy.spatial.transform import Rotation
 from service_helpers import HEAD_IDS, SELECTED_IDS, build_model, make_frame
@@ -118,3 +119,30 @@ def test_ingest_warm_hands_the_last_batch_to_the_sinks_that_warm() -> None:
     ingest.warm()
     assert len(sink.warmed) == 1
     np.testing.assert_array_equal(sink.warmed[0], last.positions_mm[:1])
+
+
+class QuietSink(BatchSink):
+    """A project sink with nothing to warm: it inherits the protocol's no-op."""
+
+    def __init__(self) -> None:
+        self.offered = 0
+
+    def offer_batch(self, batch, receive_ns) -> None:
+        self.offered += batch.count
+
+
+def test_a_sink_added_later_is_warmed_beside_one_that_has_nothing_to_warm() -> None:
+    # The server adds the avatar output after the Ingest is made (add_sink);
+    # the warm list is resolved then, not looked up at every deadline.
+    model = build_model(head=())
+    first, later, quiet = WarmedSink(), WarmedSink(), QuietSink()
+    stats = ServerStats()
+    ingest = Ingest(
+        FramePipeline(model, stats=stats), stats, sinks=[first, quiet], say=lambda _m: None
+    )
+    ingest.add_sink(later)
+    assert ingest.sinks == (first, quiet, later)
+    ingest.on_data("udp", encode_packet(make_frame(model, 0)), 0, "test")
+    ingest.warm()
+    assert quiet.offered == 1
+    assert [len(s.warmed) for s in (first, later)] == [1, 1]
