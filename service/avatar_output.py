@@ -369,33 +369,27 @@ class AvatarOutput(BatchSink):
         finally:
             self._restore(state)
 
-    def _state(self) -> tuple[object, ...]:
-        return (
-            self._last_weights,  # these arrays are replaced, never written in place
-            self._last_head_rad,
-            self._first_device_us,
-            self._names_due_s,
-            self.untracked_frames,
-            self.head_lost_frames,
-            self.encode_errors,
-            self.last_error,
-            self.clock.snapshot(),
-            self.head.snapshot(),
-        )
+    _CARRIED = (
+        "_last_weights",  # these arrays are replaced, never written in place
+        "_last_head_rad",
+        "_first_device_us",
+        "_names_due_s",
+        "untracked_frames",
+        "head_lost_frames",
+        "encode_errors",
+        "last_error",
+    )
+    """What a frame changes besides the clock and the head reference: one list
+    for :meth:`_state` and :meth:`_restore`, so neither side can miss one."""
 
-    def _restore(self, state: tuple[object, ...]) -> None:
-        (
-            self._last_weights,
-            self._last_head_rad,
-            self._first_device_us,
-            self._names_due_s,
-            self.untracked_frames,
-            self.head_lost_frames,
-            self.encode_errors,
-            self.last_error,
-            clock,
-            head,
-        ) = state  # type: ignore[assignment]
+    def _state(self) -> tuple[tuple[object, ...], object, object]:
+        values = tuple(getattr(self, name) for name in self._CARRIED)
+        return values, self.clock.snapshot(), self.head.snapshot()
+
+    def _restore(self, state: tuple[tuple[object, ...], object, object]) -> None:
+        values, clock, head = state
+        for name, value in zip(self._CARRIED, values, strict=True):
+            setattr(self, name, value)
         self.clock.restore(clock)
         self.head.restore(head)
 

@@ -95,6 +95,63 @@ def test_a_stream_warmed_before_every_frame_sends_the_bytes_of_one_never_warmed(
     assert warmed.untracked_frames == plain.untracked_frames == len(HEAD_LOST + HELD)
 
 
+def _attributes(obj: object) -> dict[str, object]:
+    """Every attribute of ``obj``, of its clock and of its head reference (arrays copied)."""
+    out: dict[str, object] = {}
+    for prefix, o in (("", obj), ("clock.", obj.clock), ("head.", obj.head)):  # type: ignore[attr-defined]
+        slots = [n for cls in type(o).__mro__ for n in getattr(cls, "__slots__", ())]
+        names = [*getattr(o, "__dict__", {}), *slots]
+        assert names, type(o)
+        for name in names:
+            value = getattr(o, name)
+            out[prefix + name] = np.array(value) if isinstance(value, np.ndarray) else value
+    return out
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(a, b, equal_nan=True)  # type: ignore[arg-type]
+    return a is b or a == b
+
+
+def test_warm_batch_puts_back_every_attribute_it_changes_even_on_an_error() -> None:
+    # Not only what the bytes show: any attribute _encode changes (a field added
+    # later too) must be restored, the error counters of a failed warm-up
+    # included. Each warm-up runs on another frame's batch (the first before any
+    # frame), so that what it would set differs from what is there.
+    model = build_model()
+    pipeline, others = FramePipeline(model), FramePipeline(model)
+    now_s = [0.0]
+    out, _rx = _output(model, now_s)
+
+    def other_batch(i: int) -> object:  # made when used: a pipeline reuses its buffers
+        return others.process_frame(decode_packet(encode_packet(_frame(model, i))))
+
+    def failing_solve(_batch: object) -> None:
+        raise RuntimeError("solver bug")
+
+    def warm_changes(batch: object, *, failing: bool) -> list[str]:
+        if failing:
+            out.weights_of = failing_solve  # type: ignore[assignment,method-assign]
+        before = _attributes(out)
+        out.warm_batch(batch)  # type: ignore[arg-type]
+        after = _attributes(out)
+        if failing:
+            del out.weights_of
+        changed = [k for k in before if k in after and not _same(before[k], after[k])]
+        return changed + sorted(set(after) ^ set(before))
+
+    assert warm_changes(other_batch(3), failing=False) == []  # before the first frame
+    for i in range(N_FRAMES):
+        now_s[0] = i * 1.0
+        batch = pipeline.process_frame(decode_packet(encode_packet(_frame(model, i))))
+        out.offer_batch(batch, np.zeros(1, dtype=np.int64))
+        now_s[0] += 5.0  # the names repeat would be due again
+        other = other_batch((i + 7) % N_FRAMES)  # held or head lost where frame i is not
+        assert warm_changes(other, failing=i % 4 == 3) == [], f"frame {i}"
+    assert out.encode_errors == 0 and out.untracked_frames == len(HEAD_LOST + HELD)
+
+
 class WarmedSink:
     def __init__(self) -> None:
         self.warmed: list[np.ndarray] = []
