@@ -18,7 +18,8 @@ measured in the same run, interleaved round by round:
   the pipeline's own GEMM is this one with the rest pose folded in);
 * **before**: ``process_batch`` of the pipeline as of :data:`BASELINE_COMMIT`
   (with that commit's rigid fit), read from git history
-  (benchmarks/git_baseline.py), on the same runs.
+  (benchmarks/git_baseline.py), on the same runs; ``--before REV`` compares
+  with another commit's (the one before a change, to measure the change).
 
 Two workloads. **Markers only**: the stream carries just the k selected
 markers, all observed, no head markers, no mesh (the issue's "markers-only
@@ -67,8 +68,8 @@ SIZES = (1, 8, 64, 512)
 HEAD_IDS = (1, 2, 3, 12)  # FH_R, FH_C, FH_L, NBR, as serve_bench_head_filter.py
 
 
-def load_before() -> ModuleType | None:
-    """The pipeline as of :data:`BASELINE_COMMIT`, with that commit's rigid fit, or None.
+def load_before(rev: str = BASELINE_COMMIT) -> ModuleType | None:
+    """The pipeline as of ``rev``, with that commit's rigid fit, or None.
 
     The old pipeline's ``solve_rigid`` must be the old one (and that one's
     scalar fit the old ``rigid_qcp``), so both are read from git too and
@@ -79,10 +80,10 @@ def load_before() -> ModuleType | None:
     try:
         for name in names:
             path = f"calibration/{name.rsplit('.', 1)[1]}.py"
-            if load_module(BASELINE_COMMIT, path, name, "facestream.calibration") is None:
+            if load_module(rev, path, name, "facestream.calibration") is None:
                 return None
         return load_module(
-            BASELINE_COMMIT,
+            rev,
             "service/pipeline.py",
             "facestream.service._pipeline_before",
             "facestream.service",
@@ -202,7 +203,7 @@ def markers(
         )
     print(
         "  ratio: process_batch / product (the target: 2x), 'before' the same for the\n"
-        f"  pipeline as of {BASELINE_COMMIT[:7]}"
+        f"  pipeline as of {args.before[:7]}"
         f"{'' if before is not None else ' (not in this checkout)'}, /matmul against np.matmul"
     )
 
@@ -241,8 +242,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--rounds", type=int, default=15, help="interleaved rounds per repeat")
     parser.add_argument("--no-mesh", action="store_true", help="skip the dense-mesh figures")
+    parser.add_argument(
+        "--before",
+        default=BASELINE_COMMIT,
+        metavar="REV",
+        help=f"the commit whose pipeline is the 'before' column (default {BASELINE_COMMIT[:7]})",
+    )
     args = parser.parse_args(argv)
-    before = load_before()
+    before = load_before(args.before)
     model = build_model(head=HEAD_IDS)
     print(f"head markers {HEAD_IDS} (FH_R, FH_C, FH_L, NBR: a real set; the three forehead")
     print("markers alone are nearly collinear, and their fit is always eigh's)\n")

@@ -24,12 +24,16 @@ a run of one). For each run it
 
 Most runs need none of steps 2 to 4: every selected marker is there and
 plausible, and the stream carries no head markers. For such a marker set the
-run's displacements are gathered and one dot product proves every
-coordinate finite and within the bound (:meth:`FramePipeline._plain_bound_sq`);
-the run is then reconstructed at once. Anything else (a NaN, an implausible
-value, a displacement too large for the dot product to clear, an absent
-marker, head markers) takes the general path, steps 2 to 5 in full, which
-ends in the same GEMM.
+run's selected positions are gathered (or, when the stream is the selected
+markers in selection order, read as they are) and one dot product proves
+every coordinate finite and within the bound: for a live frame Σ x² of its
+coordinates ≤ (0.999·max_abs_mm)², for a longer run or a frame far from the
+origin Σ disp² of its displacements (:meth:`FramePipeline._plain_bound_sq`).
+The run is then its displacements from rest (one subtraction) and the GEMM,
+the general path's operations on the same values, so the same bits. Anything
+else (a NaN, an implausible value, values too large together for the sum to
+clear, an absent marker, head markers) takes the general path, steps 2 to 5
+in full, which ends in the same GEMM.
 
 The result buffers (:class:`facestream.service.results.BatchResult`) are
 reused from run to run; sinks that keep data must copy it.
@@ -38,7 +42,6 @@ reused from run to run; sinks that keep data must copy it.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol
 
 import numpy as np
 from facestream.calibration.model_file import RegionModelFile
@@ -54,75 +57,42 @@ from facestream.service.results import (
     BatchResult,
     MarkerSetReport,
 )
+from facestream.service.runs import ArrayRun, MarkerRun, run_of_frame
 from facestream.service.status import ServerStats
 from numpy.typing import NDArray
 
+# The run types live in runs.py; the pipeline, which takes them, names them too.
 __all__ = ["ArrayRun", "FramePipeline", "MarkerRun", "run_of_frame"]
 
 FloatArray = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
 # A run's views (FramePipeline._views_of).
-_RunViews = tuple[
-    FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray
-]
+_RunViews = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
 
 
-class MarkerRun(Protocol):
-    """N consecutive frames with one marker set (``facestream.protocol.FrameRun`` is one)."""
+# np.vdot without its __array_function__ dispatch (NEP 18's _implementation):
+# the same C function, 0.2-0.3 µs less per call (a live frame's whole
+# test is 0.3 µs then). It only gets ndarrays: a run's positions, our buffers.
+_vdot = getattr(np.vdot, "_implementation", np.vdot)
 
-    @property
-    def marker_ids(self) -> tuple[int, ...]: ...
-    @property
-    def frame_numbers(self) -> NDArray[np.int64]: ...
-    @property
-    def device_times_us(self) -> NDArray[np.uint64] | NDArray[np.int64]: ...
-    @property
-    def positions_mm(self) -> FloatArray: ...
-
-
-class ArrayRun:
-    """A run held in plain arrays (OSC input, the render command, tests).
-
-    ``payload_index`` (N,) names, as in ``protocol.FrameRun``, the input
-    payload that delivered each frame (default: all the first).
-    """
-
-    __slots__ = ("marker_ids", "frame_numbers", "device_times_us", "positions_mm", "payload_index")
-
-    def __init__(
-        self,
-        marker_ids: tuple[int, ...],
-        frame_numbers: NDArray[np.int64],
-        device_times_us: NDArray[np.int64],
-        positions_mm: FloatArray,
-        payload_index: NDArray[np.intp] | None = None,
-    ) -> None:
-        self.marker_ids = marker_ids
-        self.frame_numbers = frame_numbers
-        self.device_times_us = device_times_us
-        self.positions_mm = positions_mm
-        self.payload_index = (
-            np.zeros(frame_numbers.shape[0], dtype=np.intp)
-            if payload_index is None
-            else payload_index
-        )
-
-
-def run_of_frame(frame: MarkerFrame, payload_index: int = 0) -> ArrayRun:
-    """One decoded frame as a run of length 1 (delivered by payload ``payload_index``)."""
-    return ArrayRun(
-        frame.marker_ids,
-        np.array([frame.frame_number], dtype=np.int64),
-        np.array([frame.device_time_us], dtype=np.int64),
-        frame.positions_array()[None],
-        np.array([payload_index], dtype=np.intp),
-    )
+# How a run of a marker set is reconstructed (_Mapping.route): a bit set,
+# so that _DIRECT & _GATHER is _GATHER.
+_GENERAL, _GATHER, _DIRECT = 0, 1, 3
 
 
 class _Mapping:
     """Where each selected and head marker sits in frames with one marker set."""
 
-    __slots__ = ("ids", "sel_rows", "head_rows", "head_rest", "n_absent", "report", "plain")
+    __slots__ = (
+        "ids",
+        "sel_rows",
+        "head_rows",
+        "head_rest",
+        "n_absent",
+        "report",
+        "route",
+        "n_ids",
+    )
 
     def __init__(
         self,
@@ -132,6 +102,7 @@ class _Mapping:
         head_rest: FloatArray,
         n_absent: int,
         report: MarkerSetReport,
+        plain_path: bool,
     ) -> None:
         self.ids = ids
         self.sel_rows = sel_rows
@@ -140,8 +111,14 @@ class _Mapping:
         self.n_absent = n_absent
         self.report = report
         # Every selected marker present and no head marker: a run of this
-        # marker set may take the plain path (process_batch).
-        self.plain = n_absent == 0 and head_rows.size == 0
+        # marker set may take the plain path (process_batch), _GATHER. If
+        # the stream is the selected markers alone, in selection order, its
+        # positions are the selected positions as they are, _DIRECT.
+        self.route = _GENERAL
+        if plain_path and n_absent == 0 and head_rows.size == 0:
+            direct = np.array_equal(sel_rows, np.arange(len(ids)))
+            self.route = _DIRECT if direct else _GATHER
+        self.n_ids = len(ids)
 
 
 class FramePipeline:
@@ -176,6 +153,10 @@ class FramePipeline:
         centroid) before it maps the frame into head coordinates and is
         sent. It lags by :meth:`OneEuroPoseFilter.latency_s` (80 ms for a
         still head at 2 Hz); None (the default) uses each frame's own fit.
+    plain_path : bool
+        Let runs that need no masking, filling or head removal take the
+        plain path (the default). False sends every run through steps 2 to
+        5 in full: the same results, slower; tests compare the two.
 
     Examples
     --------
@@ -197,8 +178,10 @@ class FramePipeline:
         on_marker_set: Callable[[MarkerSetReport], None] | None = None,
         max_abs_mm: float = 10_000.0,
         head_filter: OneEuroPoseFilter | None = None,
+        plain_path: bool = True,
     ) -> None:
         layout = model.layout
+        self.plain_path = bool(plain_path)
         self.head_filter = head_filter
         self.max_abs_mm = float(max_abs_mm)
         self.model = model
@@ -212,7 +195,6 @@ class FramePipeline:
         rest = np.ascontiguousarray(model.rest_positions_mm, dtype=np.float64)
         self.rest_all_mm = rest
         self.rest_sel_mm = np.ascontiguousarray(rest[list(model.selected_indices)])
-        self._rest_sel_flat = self.rest_sel_mm.reshape(-1)
         self._rest_by_id = {mid: rest[j] for j, mid in enumerate(self.layout_ids)}
         self._ct = np.ascontiguousarray(np.asarray(model.coefficients, dtype=np.float64).T)
         # positions (N, 3n) = [disp (N, 3k) | 1] @ [kron(Cᵀ, I3)ᵀ; rest (1, 3n)]:
@@ -221,8 +203,11 @@ class FramePipeline:
         self._recon = np.ascontiguousarray(
             np.vstack((np.kron(self._ct, np.eye(3)).T, rest.reshape(1, -1)))
         )
+        # Σ x² within this proves every x finite and within max_abs_mm: NaN
+        # makes the sum NaN, ±inf or overflow inf, and neither compares true
+        # (0.1 %: room for the sum's rounding).
+        self._bound_sq = (0.999 * self.max_abs_mm) ** 2
         self._plain_sq = self._plain_bound_sq()
-        self._bound_sq = (0.999 * self.max_abs_mm) ** 2  # 0.1 %: room for the sum's rounding
         mesh = model.mesh
         self.has_mesh = mesh is not None and compute_mesh
         self.mesh_every_frame = bool(mesh_every_frame) and self.has_mesh
@@ -249,7 +234,10 @@ class FramePipeline:
         self._mapping: _Mapping | None = None
         self._mappings: dict[tuple[int, ...], _Mapping] = {}
         self._last_disp = np.zeros((self.k, 3))  # the last good frame, for held frames
-        self.has_good_frame = False
+        # Or, when >= 0, the row of the result buffers that holds it: a run
+        # that needs none of steps 2 to 4 writes nothing else (_last_good).
+        self._last_row = -1
+        self._good = False  # has_good_frame, unless _last_row says so
         self.last_report: MarkerSetReport | None = None
         self._views: dict[int, _RunViews] = {}
         # Frames [:_dirty] of the result's flags, head_rms_mm, n_missing and
@@ -258,7 +246,12 @@ class FramePipeline:
         # Frames [:_filled] likewise for n_missing and unobserved alone (a
         # fill wrote them), which a general run without gaps resets.
         self._dirty = self._filled = 0
-        self._batch = self._allocate(64)
+        self._allocate(64)
+
+    @property
+    def has_good_frame(self) -> bool:
+        """Whether a frame was reconstructed yet (held frames repeat the last one)."""
+        return self._last_row >= 0 or self._good
 
     @property
     def last_batch(self) -> BatchResult:
@@ -273,6 +266,8 @@ class FramePipeline:
         return out
 
     def _allocate(self, capacity: int) -> BatchResult:
+        if self._last_row >= 0:  # the last good frame is in the buffers about to go
+            self._last_good()
         batch = BatchResult(capacity, self.n, self.k, self._mesh_of if self.has_mesh else None)
         self._sel = np.empty((capacity, self.k, 3))
         # The displacements live in the left factor of the reconstruction
@@ -284,7 +279,11 @@ class FramePipeline:
         assert np.shares_memory(batch.disp_selected_mm, self._disp_aug)
         self._views = {}
         self._dirty = self._filled = 0  # a new BatchResult holds a plain frame's values
+        # The count of the last run if it was plain: rows [:count] hold a
+        # plain frame's values and the batch's count is set; -1 if not.
+        self._plain_count = -1
         self._capacity = capacity
+        self._batch = batch
         if self.mesh_every_frame:
             lhs = np.zeros((capacity, 3, self.k + 3))
             lhs[:, 0, self.k] = lhs[:, 1, self.k + 1] = lhs[:, 2, self.k + 2] = 1.0
@@ -293,18 +292,17 @@ class FramePipeline:
         return batch
 
     def _plain_bound_sq(self) -> float:
-        """The plain path's test: a run's Σ disp² at most this, or the general path.
+        """The plain path's test of a run: its Σ disp² at most this, or the general path.
 
         If the sum of squares of a run's displacements is at most
         ``((max_abs_mm - R) / 2)²``, R the largest |rest coordinate| of the
         selected markers, every displacement is within
         ``(max_abs_mm - R) / 2`` and so every coordinate within
         ``max_abs_mm`` (the factor 2 is a margin for the sum's rounding).
-        The sum is finite only if every coordinate is: a NaN makes it NaN,
-        ±inf makes it inf, and a comparison with NaN is False. Passing it
-        proves the general path would find nothing to mask; failing it
-        proves nothing (a long replay far from rest): such a run is simply
-        checked in full.
+        Like ``_bound_sq`` of the coordinates, it is finite only if every
+        value is. Passing it proves the general path would find nothing to
+        mask; failing it proves nothing (a long replay far from rest): such
+        a run is simply checked in full.
         """
         margin = 0.5 * (self.max_abs_mm - float(np.abs(self.rest_sel_mm).max(initial=0.0)))
         return margin * margin if margin > 0.0 else -1.0
@@ -312,26 +310,24 @@ class FramePipeline:
     def _views_of(self, count: int) -> _RunViews:
         """The buffers' views for a run of ``count`` frames (cached: slicing costs).
 
-        ``sel`` (N, k, 3) for the gather; ``sel_flat`` and ``disp_flat``
-        (N, 3k), 1-D for one frame (a 1-D ufunc call costs half a
-        broadcasting one); ``disp_aug`` [disp | 1] (N, 3k + 1) and
-        ``aug_flat``, the same flattened, for the test; ``positions``
-        (N, 3n); ``last`` the run's last displacements (k, 3).
+        ``sel`` (N, k, 3) for the gather; ``disp`` (N, k, 3) the
+        displacements in the left factor and ``rest`` what is subtracted to
+        get them: (1, k, 3) for one frame, as the operands (a ufunc call of
+        equal shapes costs half a broadcasting one), else (k, 3);
+        ``disp_aug`` [disp | 1] (N, 3k + 1) and ``aug_flat``, the same
+        flattened, for the run's test; ``positions`` (N, 3n).
         """
         if len(self._views) >= 64:
             self._views.clear()
-        b, k3 = self._batch, 3 * self.k
-        sel = self._sel[:count]
+        b = self._batch
         disp_aug = self._disp_aug[:count]
-        shape = (k3,) if count == 1 else (count, k3)
         views = (
-            sel,
-            sel.reshape(shape),
-            disp_aug[:, :k3].reshape(shape),
+            self._sel[:count],
+            b.disp_selected_mm[:count],
+            self.rest_sel_mm[None] if count == 1 else self.rest_sel_mm,
             disp_aug,
             disp_aug.reshape(-1),
             b.positions_mm[:count].reshape(count, -1),
-            b.disp_selected_mm[count - 1],
         )
         self._views[count] = views
         return views
@@ -350,7 +346,9 @@ class FramePipeline:
             used = set(self.selected_ids) | set(self.head_ids)
             ignored = tuple(i for i in ids if i not in used)
             report = MarkerSetReport(frame_number, ids, missing, len(head_present), ignored)
-            mapping = _Mapping(ids, sel_rows, head_rows, head_rest, len(missing), report)
+            mapping = _Mapping(
+                ids, sel_rows, head_rows, head_rest, len(missing), report, self.plain_path
+            )
             if len(self._mappings) >= 64:  # a stream cycling marker sets: keep the cache small
                 self._mappings.clear()
             self._mappings[ids] = mapping
@@ -394,53 +392,82 @@ class FramePipeline:
         if mapping is None or (ids is not mapping.ids and ids != mapping.ids):
             mapping = self._mapping_for(int(frame_numbers[0]), ids)
         inp = run.positions_mm
-        if inp.shape[1] < len(ids):  # else every gather may "clip": no row is out of range
-            raise ValueError(
-                f"frame {int(frame_numbers[0])}: a run of {len(ids)} marker ids carries "
-                f"positions of {inp.shape[1]} markers"
-            )
+        count = len(frame_numbers)
+        route = mapping.route
+        if inp.shape[1] != mapping.n_ids:
+            if inp.shape[1] < mapping.n_ids:  # else a gather may "clip": no row is out of range
+                raise ValueError(
+                    f"frame {int(frame_numbers[0])}: a run of {len(ids)} marker ids carries "
+                    f"positions of {inp.shape[1]} markers"
+                )
+            route &= _GATHER  # positions of more markers than ids: gather the selected ones
         b = self._batch
-        if count > self._capacity:
-            b = self._batch = self._allocate(max(count, 2 * self._capacity))
-        b.count = count
         if count == 1:  # a live frame: scalar copies cost less than slice assignments
-            b.frame_numbers[0] = frame_numbers[0]
-            b.device_times_us[0] = run.device_times_us[0]
+            b.frame_numbers[0] = frame_numbers.item(0)
+            b.device_times_us[0] = run.device_times_us.item(0)
         else:
+            if count > self._capacity:
+                b = self._allocate(max(count, 2 * self._capacity))
             b.frame_numbers[:count] = frame_numbers
             b.device_times_us[:count] = run.device_times_us
         views = self._views.get(count) or self._views_of(count)
-        plain = False
-        if mapping.plain:
-            sel, sel_flat, disp_flat, disp_aug, aug_flat, positions, last = views
-            inp.take(mapping.sel_rows, 1, sel, "clip")
-            np.subtract(sel_flat, self._rest_sel_flat, disp_flat)
-            # [disp | 1]'s sum of squares is Σ disp² + count (_plain_bound_sq).
-            # vdot, not dot: it raises no overflow warning on corrupt values.
-            if np.vdot(aug_flat, aug_flat) <= self._plain_sq + count:
-                if self._dirty:
-                    self._reset_rows()
-                self._last_disp[...] = last
-                self.has_good_frame = True
-                disp_aug.dot(self._recon, positions)
+        if route:
+            sel, disp, rest, disp_aug, aug_flat, positions = views
+            if route == _DIRECT:
+                sel = inp
+            else:
+                inp.take(mapping.sel_rows, 1, sel, "clip")
+            # A live frame is tested before any result is written, so that
+            # one that fails leaves the last good frame where _last_row says.
+            # A run (Σ x² adds its frames up) or a frame far from the origin
+            # is tested on its displacements, which overwrite that row. vdot,
+            # not dot: it raises no overflow warning on corrupt values.
+            if count == 1 and _vdot(sel, sel) <= self._bound_sq:
                 plain = True
-        if not plain:
-            stats = self.stats if stats is None else stats
-            self._process_general(inp, mapping, count, b, stats, views)
+                np.subtract(sel, rest, disp)
+            else:
+                if self._last_row >= 0:
+                    self._last_good()
+                np.subtract(sel, rest, disp)
+                # [disp | 1]'s sum of squares is Σ disp² + count.
+                plain = bool(_vdot(aug_flat, aug_flat) <= self._plain_sq + count)
+            if plain:
+                if count != self._plain_count:
+                    self._start_plain_rows(count)
+                self._last_row = count - 1
+                disp_aug.dot(self._recon, positions)
+                if self.mesh_every_frame:
+                    self._compute_mesh(b, count)
+                return b
+        self._plain_count = -1
+        b.count = count  # flags and counts are rewritten: new wire flags
+        stats = self.stats if stats is None else stats
+        self._process_general(inp, mapping, count, b, stats, views)
         if self.mesh_every_frame:
             self._compute_mesh(b, count)
-        else:
-            b.mesh_t_mm = None
         return b
 
-    def _reset_rows(self) -> None:
-        """Give frames [:_dirty] a plain frame's flags, RMS, counts and mask."""
+    def _start_plain_rows(self, count: int) -> None:
+        """Frames [:count] get a plain frame's flags, RMS, counts and mask.
+
+        Only frames [:_dirty] may hold other values. Setting the batch's
+        count clears its cached wire flags; a plain run of as many frames
+        as the plain run before it needs neither (its wire flags are all 0).
+        """
         d, b = self._dirty, self._batch
-        b.flags[:d] = 0
-        b.head_rms_mm[:d] = np.nan
-        b.n_missing[:d] = 0
-        b.unobserved[:d] = False
-        self._dirty = self._filled = 0
+        if d:
+            b.flags[:d] = 0
+            b.head_rms_mm[:d] = np.nan
+            b.n_missing[:d] = 0
+            b.unobserved[:d] = False
+            self._dirty = self._filled = 0
+        self._plain_count = b.count = count
+
+    def _last_good(self) -> None:
+        """Copy the last good frame's displacements out of the result buffers."""
+        self._last_disp[...] = self._batch.disp_selected_mm[self._last_row]
+        self._last_row = -1
+        self._good = True
 
     def _process_general(
         self,
@@ -452,7 +479,9 @@ class FramePipeline:
         views: _RunViews,
     ) -> None:
         """Steps 2 to 5 in full: mask, remove head motion, fill or hold, reconstruct."""
-        sel, sel_flat, disp_flat, disp_aug, _aug_flat, positions, _last = views
+        sel, disp_view, rest, disp_aug, _aug_flat, positions = views
+        if self._last_row >= 0:  # before this run's displacements overwrite it
+            self._last_good()
         disp = b.disp_selected_mm[:count]
         self._dirty = max(self._dirty, count)
         bound = self.max_abs_mm
@@ -489,15 +518,14 @@ class FramePipeline:
             b.head_rms_mm[:count] = np.nan
             if mapping.head_rows.size:  # some reference markers, too few for a pose
                 flags |= FLAG_HEAD_LOST
-        np.subtract(sel_flat, self._rest_sel_flat, disp_flat)
+        np.subtract(sel, rest, disp_view)
         n_missing = b.n_missing[:count]
         if finite or np.isfinite(disp.sum()):
             if self._filled:
                 b.n_missing[: self._filled] = 0
                 b.unobserved[: self._filled] = False
                 self._filled = 0
-            self._last_disp[...] = disp[count - 1]
-            self.has_good_frame = True
+            self._last_row = count - 1
         else:
             self._fill_occluded(disp, flags, n_missing, stats)
             self._filled = max(self._filled, count)
@@ -528,7 +556,7 @@ class FramePipeline:
         self._batch.unobserved[: disp.shape[0]] = hidden
         n_missing[:] = hidden.sum(axis=1)
         last = self._last_disp
-        good = self.has_good_frame
+        good = self._good
         bad: list[bool] = np.any(hidden, axis=1).tolist()
         for i in range(disp.shape[0]):
             if bad[i]:
@@ -546,7 +574,7 @@ class FramePipeline:
                 stats.filled += 1
             last[...] = disp[i]
             good = True
-        self.has_good_frame = good
+        self._good = good
 
     def channel_labels(self) -> list[str]:
         """Channel labels ``NAME_x, NAME_y, NAME_z`` for all markers in layout order."""

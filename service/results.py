@@ -136,8 +136,11 @@ class BatchResult:
     """The reconstruction of N consecutive frames (reused buffers, valid until the next batch).
 
     Sinks that keep data beyond ``offer_batch`` copy it. Whoever fills the
-    buffers sets ``count`` first (the pipeline does, at the start of every
-    ``process_batch``): that is what clears the cached :meth:`wire_flags`.
+    buffers sets ``count`` whenever ``flags`` or ``n_missing`` may change:
+    that is what clears the cached :meth:`wire_flags`. The pipeline sets it
+    for every run but one kind: a plain run (every flag and count 0) of as
+    many frames as the plain run before it, whose wire flags, all 0, the
+    cache already holds (setting it costs a live frame 0.1 µs).
 
     Attributes
     ----------
@@ -227,7 +230,8 @@ class BatchResult:
 
         :func:`facestream.protocol.frame_flags.wire_flags` of ``flags`` and
         ``n_missing``, filled by the first sink that asks and shared by the
-        others (OSC, LSL, the web console) until ``count`` is set again.
+        others (OSC, LSL, the web console), and by the next batches, until
+        ``count`` is set again.
 
         Returns
         -------
