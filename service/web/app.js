@@ -43,9 +43,29 @@ function decode(buf) {
 }
 
 // ------------------------------------------------------------------ the view
+// Without a GPU the browser draws WebGL on the CPU (SwiftShader, llvmpipe), about
+// 10-25 ms a frame however small the scene, on the cores the server may share.
+// There the view is drawn without multisampling, at one pixel per CSS pixel, with
+// diffuse shading and at most SOFTWARE_FPS times a second (`?fps=N` overrides);
+// with a GPU as before: antialiased, at the display's resolution and rate.
+const SOFTWARE_FPS = 30;
+const query = new URLSearchParams(window.location.search);
+
+function softwareRenderer() {
+  const gl = document.createElement("canvas").getContext("webgl2");
+  if (!gl) return false;
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  const lose = gl.getExtension("WEBGL_lose_context");
+  if (lose) lose.loseContext(); // the probe's context is not kept
+  return /swiftshader|llvmpipe|softpipe|software|basic render/i.test(name);
+}
+const SOFTWARE = softwareRenderer();
+const MAX_FPS = Number(query.get("fps")) || (SOFTWARE ? SOFTWARE_FPS : Infinity);
+
 const canvas = $("view");
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
-renderer.setPixelRatio(window.devicePixelRatio || 1);
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: !SOFTWARE });
+renderer.setPixelRatio(SOFTWARE ? 1 : window.devicePixelRatio || 1);
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x15181c);
 const camera = new THREE.PerspectiveCamera(35, 1, 1, 10000);
@@ -57,6 +77,7 @@ function pointCloud(size) {
   // Sizes in pixels: a marker stays visible however far the view is zoomed out.
   const material = new THREE.PointsMaterial({ size, vertexColors: true, sizeAttenuation: false });
   const points = new THREE.Points(geometry, material);
+  points.frustumCulled = false; // the face is always in view: no bounding sphere per frame
   face.add(points);
   return points;
 }
@@ -68,11 +89,14 @@ markerPoints.renderOrder = 1;
 scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 1.6));
 const headLight = new THREE.DirectionalLight(0xffffff, 1.2);
 scene.add(headLight);
+const skin = { color: 0xc8b4a0, side: THREE.DoubleSide };
 const surface = new THREE.Mesh(
   new THREE.BufferGeometry(),
-  new THREE.MeshStandardMaterial({ color: 0xc8b4a0, roughness: 0.8, side: THREE.DoubleSide }),
+  SOFTWARE ? new THREE.MeshLambertMaterial(skin) // half the CPU time of a frame's shading
+    : new THREE.MeshStandardMaterial({ ...skin, roughness: 0.8 }),
 );
 surface.visible = false;
+surface.frustumCulled = false;
 face.add(surface);
 
 function applyMesh(msg) {
@@ -83,9 +107,8 @@ function applyMesh(msg) {
   spos.array.set(msg.rest);
   spos.needsUpdate = true;
   surface.geometry.computeVertexNormals();
-  surface.geometry.computeBoundingSphere();
   surface.visible = true;
-  dirty = true;
+  redraw();
 }
 
 // A frame's vertices, rest + weights @ regions: the pipeline's own blend, done here
@@ -116,7 +139,10 @@ function setArray(points, name, length) {
 // Turn the face with the mouse (drag), zoom with the wheel. The view is drawn on
 // the display's frames, but only when something changed (a frame arrived, the
 // view turned, the window resized): an idle console costs its machine nothing.
-let yaw = 0, pitch = 0, distance = 400, dragging = null, dirty = true;
+// A FRAME that arrives waits in `pending` for the next display frame, and a newer
+// one replaces it: the blend, the normals and the panel are computed once per
+// frame drawn, not per message (on a busy or GPU-less machine the two differ).
+let yaw = 0, pitch = 0, distance = 400, dragging = null, dirty = true, pending = null;
 canvas.addEventListener("pointerdown", (e) => { dragging = [e.clientX, e.clientY]; });
 window.addEventListener("pointerup", () => { dragging = null; });
 window.addEventListener("pointermove", (e) => {
@@ -124,29 +150,31 @@ window.addEventListener("pointermove", (e) => {
   yaw += (e.clientX - dragging[0]) * 0.01;
   pitch = Math.max(-1.5, Math.min(1.5, pitch + (e.clientY - dragging[1]) * 0.01));
   dragging = [e.clientX, e.clientY];
-  dirty = true;
+  redraw();
 });
 canvas.addEventListener("wheel", (e) => {
   distance *= Math.exp(e.deltaY * 0.001);
-  dirty = true;
+  redraw();
   e.preventDefault();
 });
 
+let drawnSize = "";
 function resize() {
   const w = canvas.clientWidth, h = canvas.clientHeight;
-  if (canvas.width !== w || canvas.height !== h) {
+  if (drawnSize !== `${w}x${h}`) { // CSS pixels: the canvas's own size is in device pixels
+    drawnSize = `${w}x${h}`;
     renderer.setSize(w, h, false);
     camera.aspect = w / Math.max(h, 1);
     camera.updateProjectionMatrix();
     dirty = true;
   }
 }
+new ResizeObserver(() => redraw()).observe(canvas);
 
 // ------------------------------------------------------------------ state
 const state = {
-  info: null, frames: 0, last: null, centre: null, connected: false, mesh: null, meshTriangles: 0,
-  view: null,
-  renders: 0,
+  info: null, frames: 0, received: 0, last: null, centre: null, connected: false, mesh: null,
+  meshTriangles: 0, view: null, renders: 0, software: SOFTWARE, maxFps: MAX_FPS,
 };
 window.faceConsole = state; // for the browser test and curious operators
 
@@ -157,9 +185,8 @@ function applyInfo(info) {
 
 function applyFrame(f) {
   const c = (state.info && state.info.context) || {};
-  state.frames += 1;
+  state.frames += 1; // frames shown; state.received counts the messages
   state.last = f;
-  dirty = true;
   $("frame-count").textContent = String(state.frames);
   $("frame-number").textContent = String(f.frameNumber);
   const missing = (f.flags >> 8) & 0xff;
@@ -196,13 +223,11 @@ function applyFrame(f) {
     col.array.set(STATE_COLORS[f.states[j]] || [1, 1, 1], 3 * selected[j]);
   }
   pos.needsUpdate = col.needsUpdate = true;
-  markerPoints.geometry.computeBoundingSphere();
   if (state.mesh && state.mesh.k === f.states.length && f.regions.every(Number.isFinite)) {
     const spos = surface.geometry.getAttribute("position");
     blend(spos.array, state.mesh, f.regions);
     spos.needsUpdate = true;
     surface.geometry.computeVertexNormals();
-    surface.geometry.computeBoundingSphere();
   }
   $("max-disp").textContent = rest ? `${maxDisp.toFixed(1)} mm` : "-";
   showFrame(f, STATE_NAMES);
@@ -236,7 +261,11 @@ function connect(token) {
     if (msg.type === MSG_INFO) applyInfo(msg);
     else if (msg.type === MSG_MESH) applyMesh(msg);
     else if (msg.type === MSG_HEALTH) applyHealth(msg.health);
-    else applyFrame(msg);
+    else {
+      state.received += 1;
+      pending = msg;
+      redraw();
+    }
   };
   ws.onclose = () => {
     state.connected = false;
@@ -254,11 +283,26 @@ $("token-form").addEventListener("submit", (e) => {
   connect($("token").value);
 });
 
-const PLOT_REDRAW_MS = 100; // the plot scrolls 1 px in 0.1 s; its samples come every 0.25 s
-let plotDrawn = -Infinity;
+// Drawn on demand: a display frame is asked for only when something changed, and
+// not sooner than 1 / MAX_FPS after the last one drawn.
+let requested = false, lastDrawn = -Infinity;
+function redraw() {
+  dirty = true;
+  if (requested) return;
+  requested = true;
+  const wait = lastDrawn + 1000 / MAX_FPS - performance.now();
+  if (wait > 2) setTimeout(() => requestAnimationFrame(animate), wait - 2);
+  else requestAnimationFrame(animate);
+}
 
 function animate(now) {
+  requested = false;
+  lastDrawn = now;
   resize();
+  if (pending) {
+    applyFrame(pending);
+    pending = null;
+  }
   if (dirty) {
     dirty = false;
     const centre = state.centre || new THREE.Vector3();
@@ -271,12 +315,12 @@ function animate(now) {
     renderer.render(scene, camera);
     state.renders += 1;
   }
-  if (now - plotDrawn >= PLOT_REDRAW_MS) {
-    plotDrawn = now;
-    drawPlot(state.info ? state.info.health_names : []);
-  }
-  requestAnimationFrame(animate);
 }
 
-connect(new URLSearchParams(window.location.search).get("token"));
-requestAnimationFrame(animate);
+// The plot's samples come every 0.25 s; it is redrawn as often, and scrolls on
+// between them (2.5 px a step), with or without frames.
+const PLOT_REDRAW_MS = 250;
+setInterval(() => drawPlot(state.info ? state.info.health_names : []), PLOT_REDRAW_MS);
+
+connect(query.get("token"));
+redraw();

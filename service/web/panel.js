@@ -108,6 +108,7 @@ export function showFrame(f, states) {
 
 // ------------------------------------------------------------------ health
 const history = [];
+let shownNames = null; // the names the health cells were last written for
 
 function formatValue(name, value) {
   if (!Number.isFinite(value)) return "-";
@@ -115,19 +116,23 @@ function formatValue(name, value) {
 }
 
 export function showHealth(names, health) {
-  names.forEach((name, i) => {
-    const cell = document.querySelector(`#health td[data-key="${CSS.escape(name)}"]`);
-    if (cell && i < health.length) cell.textContent = formatValue(name, health[i]);
-  });
   const now = performance.now() / 1000;
   const last = history[history.length - 1];
   const values = {};
   names.forEach((name, i) => { values[name] = health[i]; });
-  // One sample per refresh of the server's values; rates use the server's clock
-  // (read with the counters, so no network jitter), ours when it is not given.
+  // One sample per refresh of the server's values (every frame repeats them until
+  // the next): the cells and the plot change only then. Rates use the server's
+  // clock (read with the counters, so no network jitter), ours when it is not given.
   const serverT = values.server_time_s;
-  if (Number.isFinite(serverT) ? last && last.rateT === serverT
-    : last && now - last.t < SAMPLE_S * 0.9) return;
+  const fresh = Number.isFinite(serverT) ? !last || last.rateT !== serverT
+    : !last || now - last.t >= SAMPLE_S * 0.9;
+  if (!fresh && names === shownNames) return;
+  shownNames = names; // a new INFO's table gets its values at once
+  names.forEach((name, i) => {
+    const cell = document.querySelector(`#health td[data-key="${CSS.escape(name)}"]`);
+    if (cell && i < health.length) cell.textContent = formatValue(name, health[i]);
+  });
+  if (!fresh) return;
   history.push({ t: now, rateT: Number.isFinite(serverT) ? serverT : now, values });
   while (history.length && now - history[0].t > PLOT_SECONDS + 1) history.shift();
 }

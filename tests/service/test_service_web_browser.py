@@ -6,7 +6,7 @@ It skips, saying why, where chromium, playwright or the npm-installed
 three.js is missing.
 
 It runs twice: with the 57 markers only, and with the shaded default mesh
-(the triangles of the MESH message, the vertices of every FRAME). Set
+(the MESH message's triangles and blend weights, each FRAME's regions). Set
 ``FACESTREAM_CONSOLE_SCREENSHOT=docs/console.png`` to save the page with the
 mesh as the README's screenshot.
 """
@@ -283,6 +283,21 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
             # Drawn only when something changed: a frame arrived, the view turned or resized.
             drawn = await page.evaluate("[window.faceConsole.renders, window.faceConsole.frames]")
             assert 0 < drawn[0] <= drawn[1] + 20, drawn
+            # SwiftShader draws on the CPU: the page knows it, and draws at most 30 times a
+            # second although 60 frames a second arrive (each is 10-25 ms of a core here).
+            assert await page.evaluate(
+                "[window.faceConsole.software, window.faceConsole.maxFps]"
+            ) == [
+                True,
+                30,
+            ]
+            count = "[window.faceConsole.renders, window.faceConsole.received, performance.now()]"
+            r0, m0, t0 = await page.evaluate(count)
+            await asyncio.sleep(2.0)
+            r1, m1, t1 = await page.evaluate(count)
+            seconds = (t1 - t0) / 1000
+            assert m1 - m0 > 0 and r1 - r0 > 0
+            assert (r1 - r0) / seconds <= 30 * 1.1, (r1 - r0, m1 - m0, seconds)
             # Offline: everything the page loaded came from the server itself (no CDN).
             foreign = [u for u in requested if not u.startswith(url)]
             assert requested and not foreign, foreign
