@@ -74,6 +74,7 @@ _RunViews = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, Fl
 # the same C function, 0.2-0.3 µs less per call (a live frame's whole
 # test is 0.3 µs then). It only gets ndarrays: a run's positions, our buffers.
 _vdot = getattr(np.vdot, "_implementation", np.vdot)
+_subtract = np.subtract
 
 # How a run of a marker set is reconstructed (_Mapping.route): a bit set,
 # so that _DIRECT & _GATHER is _GATHER.
@@ -284,6 +285,7 @@ class FramePipeline:
         self._plain_count = -1
         self._capacity = capacity
         self._batch = batch
+        self._live = self._views_of(1)  # a live frame's, looked up for every frame
         if self.mesh_every_frame:
             lhs = np.zeros((capacity, 3, self.k + 3))
             lhs[:, 0, self.k] = lhs[:, 1, self.k + 1] = lhs[:, 2, self.k + 2] = 1.0
@@ -405,12 +407,13 @@ class FramePipeline:
         if count == 1:  # a live frame: scalar copies cost less than slice assignments
             b.frame_numbers[0] = frame_numbers.item(0)
             b.device_times_us[0] = run.device_times_us.item(0)
+            views = self._live
         else:
             if count > self._capacity:
                 b = self._allocate(max(count, 2 * self._capacity))
             b.frame_numbers[:count] = frame_numbers
             b.device_times_us[:count] = run.device_times_us
-        views = self._views.get(count) or self._views_of(count)
+            views = self._views.get(count) or self._views_of(count)
         if route:
             sel, disp, rest, disp_aug, aug_flat, positions = views
             if route == _DIRECT:
@@ -424,7 +427,7 @@ class FramePipeline:
             # not dot: it raises no overflow warning on corrupt values.
             if count == 1 and _vdot(sel, sel) <= self._bound_sq:
                 plain = True
-                np.subtract(sel, rest, disp)
+                _subtract(sel, rest, disp)
             else:
                 if self._last_row >= 0:
                     self._last_good()
