@@ -89,6 +89,11 @@ class Receiver:
         self._proc.start()
         self.port = self._conn.recv()
 
+    @property
+    def pid(self) -> int | None:
+        """The receiver's process id (serve_bench_web pins it to a CPU)."""
+        return self._proc.pid
+
     def take_count(self, settle_s: float = 0.5) -> int:
         time.sleep(settle_s)
         self._conn.send("count")
