@@ -41,6 +41,8 @@ one step for each positive weight (about 24), each a new QR solve.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cholesky, solve_triangular
@@ -108,7 +110,19 @@ class GramNnls:
         guess : ndarray of bool, shape (S,), optional
             The weights guessed positive; default those of ``G^-1 c``. Any
             guess gives the same answer, a good one in fewer solves.
+
+        Raises
+        ------
+        ValueError
+            ``c`` holds a NaN or an infinity, named by index. Without the
+            check such a ``c`` gave weights silently (all 0 for a NaN), where
+            scipy's ``nnls`` raised.
         """
+        # One dot product (~0.5 us, a fraction of a percent of a solve) proves
+        # every entry finite: a NaN or an infinity in c makes c . c non-finite.
+        # Only then are the entries looked at (c . c also overflows for |c| > 1e154).
+        if not math.isfinite(c.dot(c)) and not np.isfinite(c).all():
+            raise ValueError(_not_finite(c))
         free = (self._inverse @ c > 0.0) if guess is None else guess.copy()
         free &= allowed
         gram = self.gram
@@ -181,3 +195,11 @@ class GramNnls:
         w = np.zeros(self.n)
         w[allowed] = nnls(self._upper[:, allowed], rhs)[0]
         return w
+
+
+def _not_finite(c: FloatArray) -> str:
+    """Which entries of ``c`` are not finite, for the error."""
+    bad = np.flatnonzero(~np.isfinite(c))
+    shown = ", ".join(f"c[{i}] = {c[i]}" for i in bad[:5])
+    more = f" and {bad.size - 5} more" if bad.size > 5 else ""
+    return f"GramNnls.solve: c is not finite: {shown}{more} (of {c.size} entries)"

@@ -80,3 +80,36 @@ def test_a_gram_with_a_dependent_column_is_refused() -> None:
     b = np.column_stack([b, b[:, 0] - b[:, 1]])
     with pytest.raises(np.linalg.LinAlgError, match="dependent columns|not positive definite"):
         GramNnls(b.T @ b)
+
+
+@pytest.mark.parametrize(
+    ("bad", "named"),
+    [
+        ({3: np.nan}, r"c\[3\] = nan"),
+        ({0: np.inf, 19: -np.inf}, r"c\[0\] = inf, c\[19\] = -inf"),
+        ({i: np.nan for i in range(7)}, r"c\[4\] = nan and 2 more \(of 20 entries\)"),
+    ],
+)
+@pytest.mark.parametrize("with_guess", [False, True])
+def test_a_c_that_is_not_finite_is_refused_with_its_entries_named(
+    bad: dict[int, float], named: str, with_guess: bool
+) -> None:
+    # Without the check a NaN gave all-zero weights silently (scipy's nnls raised).
+    b, d = _problem(np.random.default_rng(7))
+    c = b.T @ d
+    for i, value in bad.items():
+        c[i] = value
+    solver = GramNnls(b.T @ b)
+    guess = np.ones(20, bool) if with_guess else None
+    with pytest.raises(ValueError, match=named):
+        solver.solve(c, np.ones(20, bool), guess)
+
+
+def test_a_finite_c_whose_squares_overflow_is_still_solved() -> None:
+    # The check's dot product overflows beyond |c| ~ 1e154; such a c is finite.
+    b, d = _problem(np.random.default_rng(8))
+    solver = GramNnls(b.T @ b)
+    expected = solver.solve(b.T @ d, np.ones(20, bool))
+    with np.errstate(over="ignore"):
+        got = solver.solve(1e160 * (b.T @ d), np.ones(20, bool))
+    np.testing.assert_allclose(got, 1e160 * expected, rtol=1e-9, atol=1e-9 * 1e160)
