@@ -4,14 +4,15 @@ tests/service/test_service_lsl_xdf.py records through pylsl inlets
 (:class:`Recorder`) and a small XDF writer,
 tests/service/test_service_lsl_labrecorder.py through LabRecorder itself;
 both replay the same log and read the file back as an analysis script does
-(pyxdf, then ``stream-log`` back to a replay log).
+(pyxdf, then ``stream-log`` back to a replay log): the checks both must pass
+are :func:`check_recorded_session`.
 """
 
 from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from facestream.calibration.model_file import save_model
@@ -33,8 +34,9 @@ class Recorder(threading.Thread):
     """What LabRecorder does for a list of stream names: resolve, open, pull until stopped.
 
     ``streams`` holds each stream's full XML and every sample and stamp as
-    pulled (no post-processing), for :func:`xdf_writer.write_xdf`. A failure
-    in the thread is kept in ``error`` for the test to raise.
+    pulled (no post-processing), for :func:`xdf_writer.write_xdf`; ``rates``
+    each stream's nominal rate as its inlet read it. A failure in the thread
+    is kept in ``error`` for the test to raise.
     """
 
     def __init__(self, names: list[str]) -> None:
@@ -43,7 +45,12 @@ class Recorder(threading.Thread):
         self.ready = threading.Event()
         self.stop = threading.Event()
         self.streams: list[XdfStream] = []
+        self.rates: list[float] = []
         self.error: BaseException | None = None
+
+    def pulled(self, j: int = 0) -> int:
+        """Samples of stream ``j`` pulled so far (0 before its inlet is open)."""
+        return len(self.streams[j].time_stamps) if j < len(self.streams) else 0
 
     def run(self) -> None:
         import pylsl
@@ -62,6 +69,7 @@ class Recorder(threading.Thread):
                     pylsl.cf_string: "string",
                 }[info.channel_format()]
                 inlets.append(inlet)
+                self.rates.append(info.nominal_srate())
                 self.streams.append(XdfStream(info.as_xml(), fmt))
             self.ready.set()
             quiet = 0
@@ -146,6 +154,50 @@ def check_mocap_info(mocap: dict[str, Any], model: Any, rate_hz: float = 120.0) 
 def stamp_jitter_ms(stamps: np.ndarray, period_us: int = PERIOD_US) -> np.ndarray:
     """How far each interval between time stamps is from the device's period, ms."""
     return np.abs(np.diff(stamps) - period_us * 1e-6) * 1e3
+
+
+class RecordedSession(NamedTuple):
+    """The two streams of a recorded replay, as :func:`check_recorded_session` read them."""
+
+    mocap: dict[str, Any]
+    frames: dict[str, Any]
+    data: np.ndarray  # (N_FRAMES, 3 n + 1): the MoCap samples
+    stamps: np.ndarray  # (N_FRAMES,): their time stamps, s
+    info: np.ndarray  # (N_FRAMES, channels): the frame-info samples
+    labels: list[str]  # the frame-info channels
+
+
+def check_recorded_session(path: Path, model: Any, name: str) -> RecordedSession:
+    """What every recording of a replay of :func:`write_replay_log` must show.
+
+    Both streams and only they, the MoCap header (:func:`check_mocap_info`),
+    one sample per frame sent with the frames' measured values, stamps at the
+    device's intervals (p99 jitter < 1 ms), an irregular frame-info stream
+    with every frame number in order and the MoCap sample's stamps, and a
+    file that ``stream-log`` replays (:func:`check_stream_log_replays`).
+    """
+    mocap, frames = load_streams(path, name)
+    check_mocap_info(mocap, model)
+    n = model.layout.n_markers
+    data = np.asarray(mocap["time_series"])
+    assert data.shape == (N_FRAMES, 3 * n + 1)
+    first = make_frame(model, 0)
+    cols = [model.layout.index_of_id(i) for i in first.marker_ids]
+    measured = data[:, :-1].reshape(N_FRAMES, n, 3)[:, cols]
+    sent = np.array([make_frame(model, i).positions_mm for i in range(N_FRAMES)])
+    np.testing.assert_allclose(measured, sent, atol=1e-3)  # float32 of mm
+    stamps = np.asarray(mocap["time_stamps"])
+    jitter_ms = stamp_jitter_ms(stamps)
+    assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
+    info = np.asarray(frames["time_series"])
+    labels = channel_labels(frames)
+    assert frames["info"]["type"] == ["FrameInfo"]
+    assert float(frames["info"]["nominal_srate"][0]) == 0.0  # irregular
+    assert info.shape == (N_FRAMES, len(labels))
+    assert info[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
+    np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
+    check_stream_log_replays(path, model, name, data)
+    return RecordedSession(mocap, frames, data, stamps, info, labels)
 
 
 def check_stream_log_replays(xdf: Path, model: Any, name: str, data: np.ndarray) -> None:

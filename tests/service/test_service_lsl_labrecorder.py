@@ -36,14 +36,12 @@ from lsl_xdf_helpers import (
     N_FRAMES,
     WAIT_S,
     channel_labels,
-    check_mocap_info,
-    check_stream_log_replays,
+    check_recorded_session,
     load_streams,
     lsl_replay_server,
-    stamp_jitter_ms,
     write_replay_log,
 )
-from service_helpers import local_lsl_config, make_frame
+from service_helpers import local_lsl_config
 
 pylsl = pytest.importorskip("pylsl")
 pyxdf = pytest.importorskip("pyxdf")
@@ -126,29 +124,7 @@ async def test_labrecorder_records_a_replay_that_reads_back_as_mocap(
     _server, summary = await _record_replay(model, log, xdf, lsl_name)
     assert summary.reason == "end of replay" and summary.frames_out == N_FRAMES
 
-    mocap, frames = load_streams(xdf, lsl_name)
-    check_mocap_info(mocap, model)
-
-    # Every frame sent is in the file, the last one too, with its values.
-    n = model.layout.n_markers
-    data = np.asarray(mocap["time_series"])
-    assert data.shape == (N_FRAMES, 3 * n + 1)
-    first = make_frame(model, 0)
-    cols = [model.layout.index_of_id(i) for i in first.marker_ids]
-    xyz = data[0, :-1].reshape(n, 3)[cols]
-    np.testing.assert_allclose(xyz, first.positions_mm, atol=1e-3)
-    stamps = np.asarray(mocap["time_stamps"])
-    jitter_ms = stamp_jitter_ms(stamps)
-    assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
-
-    fi = np.asarray(frames["time_series"])
-    labels = channel_labels(frames)
-    assert frames["info"]["type"] == ["FrameInfo"]
-    assert fi[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
-    np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
-
-    # And the session LabRecorder wrote replays: stream-log's XDF input.
-    check_stream_log_replays(xdf, model, lsl_name, data)
+    check_recorded_session(xdf, model, lsl_name)
 
 
 async def test_a_replay_at_another_rate_than_the_model_is_announced_at_its_own(

@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import math
 import os
-import threading
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -28,6 +27,7 @@ from facestream.service.lsl_metadata import INFO_CHANNELS
 from facestream.service.lsl_output import LslSink
 from facestream.service.rate_check import device_rate_hz, nominal_rate_hz
 from facestream.service.results import BatchResult
+from lsl_xdf_helpers import Recorder
 from service_helpers import build_model, make_frame, running_server
 
 PERIOD_US = 5000  # 200 Hz
@@ -149,48 +149,9 @@ def test_a_stream_too_short_to_measure_gets_the_models_rate_and_its_frames() -> 
 # ------------------------------------------------------------------ serve, end to end
 
 
-class Inlets(threading.Thread):
-    """A recorder: resolve both streams by name, open them, pull until stopped."""
-
-    def __init__(self, name: str) -> None:
-        super().__init__(name="lsl-inlets", daemon=True)
-        self.names = [name, f"{name}-frames"]
-        self.stop = threading.Event()
-        self.rates: list[float] = []
-        self.samples: list[list[list[float]]] = [[], []]
-        self.stamps: list[list[float]] = [[], []]
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        import pylsl
-
-        try:
-            inlets = []
-            for name in self.names:
-                found = pylsl.resolve_byprop("name", name, 1, WAIT_S)
-                assert found, f"LSL stream {name} not found"
-                inlet = pylsl.StreamInlet(found[0], max_buflen=60, processing_flags=0)
-                inlet.open_stream(WAIT_S)
-                self.rates.append(inlet.info(WAIT_S).nominal_srate())
-                inlets.append(inlet)
-            quiet = 0
-            while quiet < 5 or not self.stop.is_set():
-                got = 0
-                for j, inlet in enumerate(inlets):
-                    chunk, stamps = inlet.pull_chunk(timeout=0.1)
-                    self.samples[j].extend(chunk)
-                    self.stamps[j].extend(stamps)
-                    got += len(stamps)
-                quiet = 0 if got else quiet + 1
-            for inlet in inlets:
-                inlet.close_stream()
-        except BaseException as exc:  # reported by the test
-            self.error = exc
-
-
 async def _serve_into_inlets(
     model: Any, sources: list[str], name: str, play: Callable[[Any], Awaitable[None]]
-) -> tuple[Inlets, str]:
+) -> tuple[Recorder, str]:
     """Serve ``sources`` with ``--lsl``; ``play(srv)`` makes the device stream N_FRAMES."""
     async with (
         asyncio.timeout(3 * WAIT_S),
@@ -203,13 +164,13 @@ async def _serve_into_inlets(
         # This machine may be slow to resolve and connect: the recorder is
         # waited for as long as it takes here (the default is 2 s).
         lsl.consumer_wait_s = WAIT_S
-        inlets = Inlets(name)
+        inlets = Recorder([name, f"{name}-frames"])
         inlets.start()
         await play(srv)
         await srv.wait_for_frames(N_FRAMES)
         deadline = asyncio.get_running_loop().time() + WAIT_S
-        while len(inlets.stamps[0]) < N_FRAMES and inlets.error is None:
-            assert asyncio.get_running_loop().time() < deadline, len(inlets.stamps[0])
+        while inlets.pulled(0) < N_FRAMES and inlets.error is None:
+            assert asyncio.get_running_loop().time() < deadline, inlets.pulled(0)
             await asyncio.sleep(0.05)
         summary = await srv.stop()
         inlets.stop.set()
@@ -219,15 +180,16 @@ async def _serve_into_inlets(
     return inlets, srv.out.getvalue()
 
 
-def _check_inlets(inlets: Inlets, said: str, line: str, first_number: int) -> None:
+def _check_inlets(inlets: Recorder, said: str, line: str, first_number: int) -> None:
     assert inlets.rates == [200.0, 0.0]  # MoCap at the device's rate; frame info irregular
     assert line in said, said
     # Every frame reached the inlet, the first half second's too, in order.
-    assert len(inlets.stamps[0]) == len(inlets.stamps[1]) == N_FRAMES
-    numbers = [int(row[INFO_CHANNELS.index("frame_number")]) for row in inlets.samples[1]]
+    mocap, frames = inlets.streams
+    assert len(mocap.time_stamps) == len(frames.time_stamps) == N_FRAMES
+    numbers = [int(row[INFO_CHANNELS.index("frame_number")]) for row in frames.samples]
     assert numbers == list(range(first_number, first_number + N_FRAMES))
     # The held frames kept their own stamps: the device's 5 ms period throughout.
-    steps_ms = np.diff(np.asarray(inlets.stamps[0])) * 1e3
+    steps_ms = np.diff(np.asarray(mocap.time_stamps)) * 1e3
     assert np.all(steps_ms > 0) and np.median(steps_ms) == pytest.approx(5.0, abs=0.01)
     # Issue 13's jitter criterion: the device's intervals, not the loop's (p99 < 1 ms).
     assert np.percentile(np.abs(steps_ms - 5.0), 99) < 1.0

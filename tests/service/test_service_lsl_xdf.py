@@ -22,10 +22,7 @@ from lsl_xdf_helpers import (
     N_FRAMES,
     WAIT_S,
     Recorder,
-    channel_labels,
-    check_mocap_info,
-    check_stream_log_replays,
-    load_streams,
+    check_recorded_session,
     lsl_replay_server,
     stamp_jitter_ms,
     write_replay_log,
@@ -55,32 +52,16 @@ async def test_a_replay_recorded_into_xdf_reads_back_as_mocap(model, tmp_path: P
 
     path = tmp_path / "session.xdf"
     write_xdf(path, recorder.streams)
-    mocap, frames = load_streams(path, name)
-    check_mocap_info(mocap, model)
-
-    # One sample per frame sent, none lost at the end; the values are the frames'.
-    n = model.layout.n_markers
-    data = np.asarray(mocap["time_series"])
-    assert data.shape == (N_FRAMES, 3 * n + 1)
-    stamps = np.asarray(mocap["time_stamps"])
-    jitter_ms = stamp_jitter_ms(stamps)
-    assert np.percentile(jitter_ms, 99) < 1.0, np.percentile(jitter_ms, 99)
-    # Stricter: the intervals are the device's (here exactly 8333 µs), not the
-    # loop's; push-time stamps of the same replay were 0.1-0.3 ms off at p95.
+    session = check_recorded_session(path, model, name)
+    # Stricter than any recorder must be: the intervals are the device's (here
+    # exactly 8333 µs), not the loop's; push-time stamps of the same replay
+    # were 0.1-0.3 ms off at p95.
+    jitter_ms = stamp_jitter_ms(session.stamps)
     assert np.percentile(jitter_ms, 95) < 0.02, np.percentile(jitter_ms, 95)
 
-    fi = np.asarray(frames["time_series"])
-    labels = channel_labels(frames)
-    assert frames["info"]["type"] == ["FrameInfo"]
-    assert float(frames["info"]["nominal_srate"][0]) == 0.0  # irregular
-    assert fi.shape == (N_FRAMES, len(labels))
-    assert fi[:, labels.index("frame_number")].tolist() == list(range(N_FRAMES))
+    fi, labels = session.info, session.labels
     assert fi[:, labels.index("device_time_us")].tolist() == [i * 8333 for i in range(N_FRAMES)]
-    np.testing.assert_array_equal(fi[:, labels.index("frame_flags")], data[:, -1])
+    np.testing.assert_array_equal(fi[:, labels.index("frame_flags")], session.data[:, -1])
     # No head markers in these frames: no pose, its flag clear, the identity kept.
     assert not np.any(fi[:, labels.index("frame_flags")].astype(int) & FLAG_HEAD_POSE)
     assert "lip_aperture" in labels and "unobserved_LIP_LCN" in labels
-    np.testing.assert_array_equal(np.asarray(frames["time_stamps"]), stamps)
-
-    # And back: the XDF replays as a log (stream-log's XDF input) with the same markers.
-    check_stream_log_replays(path, model, name, data)
