@@ -6,12 +6,20 @@ synthetic talker through the whole :class:`StreamServer` into an OSC receiver
 in another process), each played in this run three ways:
 
 * baseline: no ``--web``;
-* ``--web`` with two headless Chromium pages open on the console (Debian's
-  ``chromium`` driven by pip's playwright, as the browser test does: the
-  page draws with three.js on the CPU, SwiftShader, so on a small machine the
-  browser's drawing competes with the server for the cores);
+* ``--web`` with two headless Chromium pages open on the console (the page
+  draws with three.js on the CPU, SwiftShader, on a machine without a GPU);
 * ``--web`` with two WebSocket readers (aiohttp, another process) that read
-  every message: the server's own cost, without a browser's drawing.
+  every message: the server's own cost, without a browser's drawing;
+
+and each of them twice (``benchmarks/serve_bench_web_clients.py``):
+
+* shared: every process may run on every core, as a browser on the server's
+  own small machine without a GPU would;
+* pinned: the server and the OSC receiver on CPU 0, the clients' processes
+  (Chromium's all) on CPU 1, the baseline pinned the same way: the
+  console's cost to the pipeline when the browser's drawing is not on the
+  server's core (a lab's console runs on the experimenter's laptop or draws
+  on a GPU).
 
 The clients live in one process per kind, started once; in each run they
 are told the console's port once it listens and connect, and the server
@@ -19,16 +27,16 @@ starts its source only once both are connected (the seconds a page needs
 to load three.js do not count). Throughput is the frames out over the time
 from that start to the end of the run, by the wall clock (what the operator
 gets, the browsers' drawing included where they share the cores) and by the
-CPU time of the server's process. The runs are interleaved rounds, every
-other one in the reverse order; their medians are compared.
+CPU time of the server's process. All runs of a figure are interleaved
+rounds, every other one in the reverse order; their medians are compared,
+each with the baseline of its own placement.
 
-On a machine that other work keeps busy those ratios swing by tens of per
-cent from run to run, so each ``--web`` case also prints the console's own
-CPU time on the server's loop (its callbacks and the steps of its sends,
-timed with ``time.thread_time_ns``) as a share of the server's CPU time: the
-throughput the console takes from the server, whatever else the cores run;
-and the CPU time of one frame's encoding (the frame timer), which is how
-long a frame that arrives meanwhile waits.
+Each ``--web`` case also prints the console's own CPU time on the server's
+loop (its callbacks and the steps of its sends, timed with
+``time.thread_time_ns``) as a share of the server's CPU time, the CPU time
+of one frame's encoding (the frame timer: how long a frame that arrives
+meanwhile waits), and the clients' CPU time (Chromium's processes, or the
+readers') as a share of one core.
 
 Targets (issue 16): OSC latency p99 with the console open < 2 ms;
 markers-only throughput reduced by no more than 10 %.
@@ -36,18 +44,16 @@ markers-only throughput reduced by no more than 10 %.
 Usage::
 
     .venv/bin/python benchmarks/serve_bench_web.py [--seconds 20] [--laps 8] [--rounds 3]
-        [--clients browser,websocket] [--workdir DIR]
+        [--clients browser,websocket] [--placements shared,pinned] [--workdir DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import io
 import math
-import multiprocessing as mp
-import shutil
+import os
 import statistics
 import sys
 import tempfile
@@ -58,6 +64,13 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from serve_bench import REPO, Receiver, prepare, truncate_log  # noqa: E402
+from serve_bench_web_clients import (  # noqa: E402
+    CONNECT_TIMEOUT_S,
+    Clients,
+    browser_missing,
+    pin_tree,
+    tree_cpu_s,
+)
 
 sys.path.insert(0, str(REPO))
 from facestream.calibration.model_file import load_model  # noqa: E402
@@ -65,124 +78,34 @@ from facestream.service.config import ServeConfig  # noqa: E402
 from facestream.service.server import StreamServer  # noqa: E402
 from facestream.service.web_console import WEB_DIR  # noqa: E402
 
-N_CLIENTS = 2
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-CONNECT_TIMEOUT_S = 60.0  # a page loads three.js and connects in a few seconds on a busy machine
+ALL_CPUS = frozenset(os.sched_getaffinity(0))  # before any run pins this process
+PLACEMENTS = {
+    "shared": "shared cores (every process on every core)",
+    "pinned": "pinned (server + OSC receiver on CPU 0, the clients' processes on CPU 1)",
+}
 
 
-# ------------------------------------------------------------ the clients (child processes)
-def _websocket_clients(n: int, conn: Any) -> None:
-    """Per run: connect ``n`` readers to the port received, say so, read until told, send counts."""
-    import aiohttp
+class Placement:
+    """Where a run's processes may run: ``shared`` (every core) or ``pinned``."""
 
-    async def session(port: int) -> list[int]:
-        counts = [0] * n
-        connected: list[int] = []
+    def __init__(self, mode: str, rx: Receiver, clients: dict[str, Clients]) -> None:
+        self.mode = mode
+        self.rx = rx
+        self.clients = clients
+        cpus = sorted(ALL_CPUS)
+        if mode == "pinned":
+            self.server_cpus, self.client_cpus = {cpus[0]}, {cpus[1]}
+        else:
+            self.server_cpus = self.client_cpus = set(cpus)
 
-        async def reader(i: int, http: aiohttp.ClientSession) -> None:
-            url = f"http://127.0.0.1:{port}/ws"  # the console listens already
-            async with http.ws_connect(url, max_msg_size=0) as ws:
-                connected.append(i)
-                if len(connected) == n:
-                    conn.send("connected")
-                async for msg in ws:
-                    if msg.type is not aiohttp.WSMsgType.BINARY:
-                        break
-                    counts[i] += 1
-
-        async with aiohttp.ClientSession() as http:
-            tasks = [asyncio.create_task(reader(i, http)) for i in range(n)]
-            await asyncio.get_running_loop().run_in_executor(None, conn.recv)  # "close"
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-        return counts
-
-    while (port := conn.recv()) is not None:
-        conn.send(asyncio.run(session(port)))
-
-
-def _browser_clients(n: int, conn: Any) -> None:
-    """Per run: open ``n`` Chromium pages on the console, say when all are connected, wait
-    until told, send the frames each page showed."""
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        pages = [browser.new_page(viewport={"width": 960, "height": 720}) for _ in range(n)]
-        conn.send("started")
-        while (port := conn.recv()) is not None:
-            deadline = time.monotonic() + CONNECT_TIMEOUT_S
-            for page in pages:  # the console listens already
-                page.goto(f"http://127.0.0.1:{port}/", wait_until="commit")
-            for page in pages:
-                page.wait_for_function(
-                    "window.faceConsole && window.faceConsole.connected",
-                    timeout=max(1.0, deadline - time.monotonic()) * 1000,
-                )
-            conn.send("connected")
-            conn.recv()  # "close": the run is over
-            counts = [int(page.evaluate("window.faceConsole.frames")) for page in pages]
-            for page in pages:
-                page.goto("about:blank")
-            conn.send(counts)
-        browser.close()
-
-
-class Clients:
-    """Two console clients of one kind (``browser`` or ``websocket``) in another process."""
-
-    def __init__(self, kind: str, n: int = N_CLIENTS) -> None:
-        self.kind = kind
-        self.n = n
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        target = _browser_clients if kind == "browser" else _websocket_clients
-        self._proc = ctx.Process(target=target, args=(n, child), daemon=True)
-        self._proc.start()
-        if kind == "browser":
-            self._expect("started", CONNECT_TIMEOUT_S)
-
-    def _expect(self, what: str, timeout_s: float) -> Any:
-        if not self._conn.poll(timeout_s):
-            raise RuntimeError(f"the {self.kind} clients sent nothing in {timeout_s:g} s")
-        got = self._conn.recv()
-        if what and got != what:
-            raise RuntimeError(f"the {self.kind} clients sent {got!r}, not {what!r}")
-        return got
-
-    def open(self, port: int) -> None:
-        """Tell the clients the console's port (it listens); they connect."""
-        self._conn.send(port)
-
-    def connected(self) -> bool:
-        """Whether all have connected (said so); never blocks."""
-        return bool(self._conn.poll()) and self._expect("connected", 0) == "connected"
-
-    def close_run(self) -> list[int]:
-        self._conn.send("close")
-        counts: list[int] = self._expect("", CONNECT_TIMEOUT_S)
-        return counts
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):  # the process may have ended (its error is printed)
-            self._conn.send(None)
-        self._proc.join(30)
-
-
-def browser_missing() -> str | None:
-    """Why real browsers cannot be used here, or None."""
-    three = WEB_DIR / "node_modules" / "three" / "build" / "three.module.js"
-    if not Path(CHROMIUM).is_file():
-        return "Debian's chromium is not installed"
-    if not three.is_file():
-        return "three.js is not installed (npm ci in service/web)"
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return "pip's playwright is not installed"
-    return None
+    def apply(self) -> None:
+        """Pin (or free) the server's threads, the receiver and every client process."""
+        for tid in os.listdir("/proc/self/task"):  # this process's threads, not its children
+            os.sched_setaffinity(int(tid), self.server_cpus)
+        if self.rx.pid is not None:
+            pin_tree(self.rx.pid, self.server_cpus)
+        for clients in self.clients.values():
+            pin_tree(clients.pid, self.client_cpus)
 
 
 # ------------------------------------------------------------ one run
@@ -190,6 +113,7 @@ def browser_missing() -> str | None:
 class Run:
     seconds: float  # from the sources' start (the clients connected) to the end
     cpu_s: float  # CPU time of the server's process (all its threads) in that time
+    clients_cpu_s: float  # CPU time of the clients' processes in that time (NaN: baseline)
     p50_ms: float
     p99_ms: float
     max_ms: float
@@ -212,6 +136,11 @@ class Run:
     def cpu_rate(self) -> float:
         """Frames per CPU second of the server: its own cost, whatever else the cores run."""
         return self.frames_out / self.cpu_s
+
+    @property
+    def clients_core_share(self) -> float:
+        """The clients' CPU time over the run's wall time (1 = one core)."""
+        return self.clients_cpu_s / self.seconds
 
 
 def _timed(fn: Any, spent_ns: list[int]) -> Any:
@@ -273,8 +202,10 @@ class _ConsoleFirst(StreamServer):
     """
 
     clients: Clients | None = None
+    placement: Placement | None = None
     sources_started_s = math.nan
     sources_started_cpu_s = math.nan
+    clients_cpu_s = math.nan
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -293,11 +224,14 @@ class _ConsoleFirst(StreamServer):
                 if time.perf_counter() > deadline:
                     raise RuntimeError(f"the {self.clients.kind} clients did not connect")
                 await asyncio.sleep(0.01)
+            if self.placement is not None:  # the pages' processes, started by now
+                self.placement.apply()
             spent = self.console_ns["send_bytes"] = []
             for client in self.web.clients:
                 client.ws.send_bytes = _timed_send(client.ws.send_bytes, spent)  # type: ignore[method-assign]
         self.sources_started_s = time.perf_counter()
         self.sources_started_cpu_s = time.process_time()
+        self.clients_cpu_s = tree_cpu_s(self.clients.pid) if self.clients else math.nan
 
 
 def run(
@@ -308,6 +242,7 @@ def run(
     speed: float,
     mesh: bool,
     clients: Clients | None,
+    placement: Placement,
     repeat: int = 1,
 ) -> Run:
     """One server run; ``clients`` None is the baseline (no ``--web``)."""
@@ -321,16 +256,20 @@ def run(
         queue_size=4096,
         web="127.0.0.1:0" if clients is not None else None,
     ).validate()
+    placement.apply()
     server = _ConsoleFirst(cfg, model, out=io.StringIO())
     server.clients = clients
+    server.placement = placement
     summary = asyncio.run(server.run(install_signals=False))
     seconds = time.perf_counter() - server.sources_started_s
     osc = summary.sinks[f"osc 127.0.0.1:{osc_port}"]
     cpu_s = time.process_time() - server.sources_started_cpu_s
+    clients_cpu_s = tree_cpu_s(clients.pid) - server.clients_cpu_s if clients else math.nan
     counts = clients.close_run() if clients is not None else None
     return Run(
         seconds=seconds,
         cpu_s=cpu_s,
+        clients_cpu_s=clients_cpu_s,
         p50_ms=summary.latency_p50_ms,
         p99_ms=summary.latency_p99_ms,
         max_ms=summary.latency_max_ms,
@@ -344,18 +283,25 @@ def run(
 
 # ------------------------------------------------------------ the part
 def _console_time(runs: list[Run]) -> str:
-    """The console's own time on the server's loop, over the runs of one case."""
+    """The console's own time on the server's loop, and the clients' CPU, over one case's runs."""
 
     def q(name: str, p: float) -> str:
         vals = sorted(x for r in runs for x in r.console_ns.get(name, ()))
         return f"{vals[min(len(vals) - 1, int(p * len(vals)))] / 1000:.0f}" if vals else "-"
 
     share = statistics.median(100 * r.console_share for r in runs)
+    clients = statistics.median(100 * r.clients_core_share for r in runs)
     return (
         f"the console's own CPU time {share:.1f} % of the server's; a frame's encoding "
         f"(timer) p50 {q('_flush', 0.5)} / p99 {q('_flush', 0.99)} us, a send's step p50 "
-        f"{q('send_bytes', 0.5)} / p99 {q('send_bytes', 0.99)} us"
+        f"{q('send_bytes', 0.5)} / p99 {q('send_bytes', 0.99)} us; the clients' CPU "
+        f"{clients:.0f} % of a core"
     )
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f}"
 
 
 def web_part(
@@ -368,56 +314,77 @@ def web_part(
     laps: int = 8,
     rounds: int = 3,
     kinds: tuple[str, ...] = ("browser", "websocket"),
-) -> dict[str, dict[str, list[Run]]]:
-    """Print the figures; return the runs (``{"latency"|"throughput": {label: [Run]}}``)."""
-    why = browser_missing()
+    placements: tuple[str, ...] = ("shared", "pinned"),
+) -> dict[str, dict[tuple[str, str], list[Run]]]:
+    """Print the figures; return the runs: ``{figure: {(placement, label): runs}}``."""
+    why = browser_missing(WEB_DIR)
     if "browser" in kinds and why is not None:
         print(f"    (no browser clients: {why}; WebSocket readers only)")
         kinds = tuple(k for k in kinds if k != "browser")
-    cases: list[str | None] = [None, *kinds]
+    if "pinned" in placements and len(ALL_CPUS) < 2:
+        print(f"    (no pinned runs: this process may use only CPUs {sorted(ALL_CPUS)})")
+        placements = tuple(p for p in placements if p != "pinned")
     labels = {None: "baseline, no --web", **{k: f"--web, 2 {k} clients" for k in kinds}}
+    cases = [(mode, kind) for mode in placements for kind in (None, *kinds)]
     short = truncate_log(log, workdir / "web_short.log", seconds)
     opened = {k: Clients(k) for k in kinds}
-    out: dict[str, dict[str, list[Run]]] = {"latency": {}, "throughput": {}}
+    where = {mode: Placement(mode, rx, opened) for mode in placements}
+    out: dict[str, dict[tuple[str, str], list[Run]]] = {"latency": {}, "throughput": {}}
     try:
         print(
             f"\n[web 1] OSC latency at 120 Hz, {seconds:g} s of session a, mesh on demand, "
-            f"{rounds} interleaved rounds (median of the rounds' p50 / p99, largest max, ms) ...",
+            f"{rounds} interleaved rounds of {len(cases)} runs (median of the rounds' p50 / "
+            f"p99, largest max, ms); {_load()} ...",
             flush=True,
         )
-        lost: dict[str, int] = {}
+        lost: dict[tuple[str, str], int] = {}
         for i in range(rounds):
-            for kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
-                r = run(model, short, rx.port, speed=1.0, mesh=True, clients=opened.get(kind or ""))
-                out["latency"].setdefault(labels[kind], []).append(r)
-                lost[labels[kind]] = lost.get(labels[kind], 0) + r.frames_out - rx.take_count()
+            for mode, kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
+                r = run(
+                    model,
+                    short,
+                    rx.port,
+                    speed=1.0,
+                    mesh=True,
+                    clients=opened.get(kind or ""),
+                    placement=where[mode],
+                )
+                key = (mode, labels[kind])
+                out["latency"].setdefault(key, []).append(r)
+                lost[key] = lost.get(key, 0) + r.frames_out - rx.take_count()
         p99_of = {}
-        for label, runs in out["latency"].items():
-            p50 = statistics.median(r.p50_ms for r in runs)
-            p99_of[label] = p99 = statistics.median(r.p99_ms for r in runs)
-            every = ", ".join(f"{r.p99_ms:.3f}" for r in runs)
-            cpu = statistics.median(100 * r.cpu_s / r.seconds for r in runs)
-            shown = f"; per client {runs[-1].counts}" if runs[-1].counts else ""
-            print(
-                f"    {label:>28}: {p50:.3f} / {p99:.3f} / {max(r.max_ms for r in runs):.3f} "
-                f"(p99 of each round {every}); server CPU {cpu:.0f} % of a core; "
-                f"frames lost {lost[label]}{shown}"
-            )
-        base = p99_of[labels[None]]
-        for kind in kinds:
-            p99 = p99_of[labels[kind]]
-            print(
-                f"    p99 with {labels[kind]}: {p99:.3f} ms (target < 2 ms), "
-                f"{p99 / base:.2f}x the baseline's; {_console_time(out['latency'][labels[kind]])}"
-            )
+        for mode in placements:
+            print(f"    {PLACEMENTS[mode]}:")
+            for kind in (None, *kinds):
+                key = (mode, labels[kind])
+                runs = out["latency"][key]
+                p50 = statistics.median(r.p50_ms for r in runs)
+                p99_of[key] = p99 = statistics.median(r.p99_ms for r in runs)
+                every = ", ".join(f"{r.p99_ms:.3f}" for r in runs)
+                cpu = statistics.median(100 * r.cpu_s / r.seconds for r in runs)
+                shown = f"; per client {runs[-1].counts}" if runs[-1].counts else ""
+                print(
+                    f"    {labels[kind]:>30}: {p50:.3f} / {p99:.3f} / "
+                    f"{max(r.max_ms for r in runs):.3f} (p99 of each round {every}); server CPU "
+                    f"{cpu:.0f} % of a core; frames lost {lost[key]}{shown}"
+                )
+        for mode in placements:
+            base = p99_of[(mode, labels[None])]
+            for kind in kinds:
+                key = (mode, labels[kind])
+                print(
+                    f"    {mode}, p99 with {labels[kind]}: {p99_of[key]:.3f} ms (target < 2 ms), "
+                    f"{p99_of[key] / base:.2f}x its baseline's; "
+                    f"{_console_time(out['latency'][key])}"
+                )
         print(
             f"\n[web 2] markers-only throughput at speed 0, {laps} laps, {rounds} interleaved "
-            "rounds (frames/s) ...",
+            f"rounds of {len(cases)} runs (frames/s); {_load()} ...",
             flush=True,
         )
-        received: dict[str, int] = {}
+        received: dict[tuple[str, str], int] = {}
         for i in range(rounds):
-            for kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
+            for mode, kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
                 r = run(
                     model,
                     log,
@@ -425,34 +392,44 @@ def web_part(
                     speed=0,
                     mesh=False,
                     clients=opened.get(kind or ""),
+                    placement=where[mode],
                     repeat=laps,
                 )
-                received[labels[kind]] = received.get(labels[kind], 0) + rx.take_count(0.2)
-                out["throughput"].setdefault(labels[kind], []).append(r)
-        for kind in kinds:
-            print(f"    {labels[kind]:>28}: {_console_time(out['throughput'][labels[kind]])}")
-        base_runs = out["throughput"][labels[None]]
-        for label, runs in out["throughput"].items():
+                key = (mode, labels[kind])
+                received[key] = received.get(key, 0) + rx.take_count(0.2)
+                out["throughput"].setdefault(key, []).append(r)
+        for (mode, label), runs in out["throughput"].items():
+            console = f"; {_console_time(runs)}" if runs[0].counts is not None else ""
             print(
-                f"    {label:>28}: frames out {sum(r.frames_out for r in runs)}, OSC datagrams "
-                f"sent {sum(r.osc_sent for r in runs)} (dropped in the sink "
-                f"{sum(r.osc_dropped for r in runs)}), received {received[label]}"
+                f"    {mode}, {label}: frames out {sum(r.frames_out for r in runs)}, OSC "
+                f"datagrams sent {sum(r.osc_sent for r in runs)} (dropped in the sink "
+                f"{sum(r.osc_dropped for r in runs)}), received {received[(mode, label)]}{console}"
             )
-        for what, of in (("wall clock", "rate"), ("server's CPU time", "cpu_rate")):
-            base_rate = statistics.median(getattr(r, of) for r in base_runs)
-            print(f"    frames/s of {what}:")
-            for label, runs in out["throughput"].items():
-                rates = [getattr(r, of) for r in runs]
-                change = 100 * (statistics.median(rates) / base_rate - 1)
-                shown = (
-                    f"; per client {runs[-1].counts}" if runs[-1].counts and of == "rate" else ""
+        for mode in placements:
+            print(f"    {PLACEMENTS[mode]}:")
+            for what, of in (("wall clock", "rate"), ("server's CPU time", "cpu_rate")):
+                base_rate = statistics.median(
+                    getattr(r, of) for r in out["throughput"][(mode, labels[None])]
                 )
-                print(
-                    f"    {label:>28}: median {statistics.median(rates):7.0f}  best "
-                    f"{max(rates):7.0f} ({change:+.1f} % of the baseline's median; target no "
-                    f"worse than -10 %){shown}"
-                )
+                print(f"      frames/s of {what}:")
+                for kind in (None, *kinds):
+                    runs = out["throughput"][(mode, labels[kind])]
+                    rates = [getattr(r, of) for r in runs]
+                    change = 100 * (statistics.median(rates) / base_rate - 1)
+                    shown = (
+                        f"; per client {runs[-1].counts}"
+                        if runs[-1].counts and of == "rate"
+                        else ""
+                    )
+                    print(
+                        f"    {labels[kind]:>30}: median {statistics.median(rates):7.0f}  best "
+                        f"{max(rates):7.0f} ({change:+.1f} % of its baseline's median; target no "
+                        f"worse than -10 %){shown}"
+                    )
+        print(f"    ({_load()})")
     finally:
+        for tid in os.listdir("/proc/self/task"):  # free this process again
+            os.sched_setaffinity(int(tid), ALL_CPUS)
         for clients in opened.values():
             clients.close()
     return out
@@ -467,6 +444,12 @@ def main() -> int:
         "--clients",
         default="browser,websocket",
         help="comma-separated kinds of console clients: browser (headless Chromium), websocket",
+    )
+    ap.add_argument(
+        "--placements",
+        default="shared,pinned",
+        help="comma-separated: shared (every process on every core), pinned (server and OSC "
+        "receiver on CPU 0, the clients on CPU 1)",
     )
     ap.add_argument("--workdir", type=Path, default=None, help="where the model and log are kept")
     args = ap.parse_args()
@@ -488,6 +471,7 @@ def main() -> int:
             laps=args.laps,
             rounds=args.rounds,
             kinds=tuple(k for k in args.clients.split(",") if k),
+            placements=tuple(p for p in args.placements.split(",") if p),
         )
     finally:
         rx.close()
