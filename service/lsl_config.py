@@ -6,8 +6,9 @@ makes its own outlets or inlets calls it too). The file is needed only until
 liblsl has read it (and by child processes that inherit ``LSLAPICFG``):
 :func:`release_local_lsl_config` removes it, and whatever is not released
 by then is removed when the process exits (``atexit``: a normal exit, an
-uncaught exception, ``sys.exit``). A process killed by a signal it does not
-handle (SIGKILL) runs no exit code and leaves its file behind.
+uncaught exception, ``sys.exit``; ``serve`` stops on SIGINT and SIGTERM and
+closes its sink). A process killed by a signal it does not handle (SIGKILL,
+or SIGTERM outside ``serve``) runs no exit code and leaves its file behind.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ ListenAddress = 127.0.0.1
 [lab]
 KnownPeers = {127.0.0.1}
 """
+
+_written: dict[str, int] = {}
+"""Files written and not yet released, with the writer's pid: removed at its exit."""
 
 
 def use_local_lsl_config() -> tuple[str, str | None]:
@@ -79,10 +83,6 @@ def release_local_lsl_config(path: str | None) -> None:
         os.unlink(path)
     if os.environ.get("LSLAPICFG") == path:
         del os.environ["LSLAPICFG"]
-
-
-_written: dict[str, int] = {}
-"""Files written and not yet released, with the writer's pid: removed at its exit."""
 
 
 @atexit.register
