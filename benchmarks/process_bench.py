@@ -34,7 +34,7 @@ rounds (the machine is shared: read the ratios, not the absolute figures).
 Then the dense mesh (``mesh_every_frame``) at 10k and 40k vertices: frames/s
 unbatched (N = 1) and batched (N = 64), beside the mesh GEMM alone.
 
-Run: ``.venv/bin/python benchmarks/process_bench.py [--repeats 5] [--rounds 15]
+Run: ``.venv/bin/python benchmarks/process_bench.py [--repeats 5] [--rounds 60]
 [--no-mesh]``. Needs no data files (a random model on the face57 layout).
 """
 
@@ -160,6 +160,8 @@ def _size(
         d1, out = disp3[0], out3[0]
         cases["dot"] = lambda: np.dot(ct, d1, out=out)
         cases["method"] = lambda: ct.dot(d1, out)
+        if not head:  # the three numpy calls a live plain frame cannot do without
+            cases["calls"] = _plain_calls(pipe, ct, run.positions_mm)
     else:
         disp_t = np.ascontiguousarray(disp.transpose(1, 0, 2).reshape(k, -1))
         out_t = np.empty((n, n_frames * 3))
@@ -169,11 +171,37 @@ def _size(
         cases["dot"] = lambda: np.dot(ct, disp_t, out=out_t)
         cases["method"] = lambda: ct.dot(disp_t, out_t)
         cases["kron"] = lambda: flat.dot(kron_t, out_flat)
-    number = max(20, 2000 // n_frames)
+    # Short rounds, many of them: on a shared machine a context switch
+    # inflates a round, and the minimum over rounds leaves those out.
+    number = max(5, 300 // n_frames)
     got = median_us(cases, number, args.rounds, args.repeats)
     per = {key: v / n_frames for key, v in got.items()}
     per["product"] = min(per.pop("dot"), per.pop("method"))
     return per
+
+
+def _plain_calls(
+    pipe: FramePipeline, ct: np.ndarray, positions_mm: np.ndarray
+) -> Callable[[], object]:
+    """The plain path's numpy calls for one frame, alone: its floor.
+
+    The test (vdot without dispatch), the displacements from rest and the
+    GEMM with the rest pose folded in, on buffers of the same shapes.
+    """
+    vdot = getattr(np.vdot, "_implementation", np.vdot)
+    n, k = ct.shape
+    rest_sel = pipe.rest_sel_mm[None]
+    recon = np.vstack((np.kron(ct, np.eye(3)).T, pipe.rest_all_mm.reshape(1, -1)))
+    aug = np.ones((1, 3 * k + 1))
+    disp = aug[:, : 3 * k].reshape(1, k, 3)
+    out = np.empty((1, 3 * n))
+
+    def calls() -> object:
+        vdot(positions_mm, positions_mm)
+        np.subtract(positions_mm, rest_sel, disp)
+        return aug.dot(recon, out)
+
+    return calls
 
 
 def markers(
@@ -201,6 +229,12 @@ def markers(
             f"{per['matmul']:>8.3f} {kron} {per['after'] / per['product']:>6.2f}x "
             f"{old / per['product']:>6.2f}x {per['after'] / per['matmul']:>7.2f}x"
         )
+        if "calls" in per:
+            calls = per["calls"]
+            print(
+                f"{'':>5} of it the plain path's three numpy calls alone (test, subtraction,"
+                f" GEMM): {calls:.3f} ({calls / per['product']:.2f}x product)"
+            )
     print(
         "  ratio: process_batch / product (the target: 2x), 'before' the same for the\n"
         f"  pipeline as of {args.before[:7]}"
@@ -240,7 +274,7 @@ def mesh(vertices: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
-    parser.add_argument("--rounds", type=int, default=15, help="interleaved rounds per repeat")
+    parser.add_argument("--rounds", type=int, default=60, help="interleaved rounds per repeat")
     parser.add_argument("--no-mesh", action="store_true", help="skip the dense-mesh figures")
     parser.add_argument(
         "--before",
