@@ -19,15 +19,16 @@ Figures (issue 10, "What it must show"):
 * **fill** - error of the filled samples of the 5-40 frame gaps (all in
   speech) against their true noise-free positions, RMS. Target < 0.6 mm.
 * **dropped** - frames still holding a NaN, share of all frames. Target < 2 %.
-* **CPQR** - whether CPQR (k = 10, sentences 1-30, rest from the quiet
-  opening) on the cleaned data (moved by that one transform into the
-  truth's frame) selects the same markers as on the true head coordinates.
+* **CPQR** - whether CPQR (k = 10, sentences 1-30, rest pose by
+  ``estimate_rest_pose``, the same estimator on the cleaned data and on the
+  truth) on the cleaned data (moved by that one transform into the truth's
+  frame) selects the same markers as on the true head coordinates.
   Target: 4 of 5 seeds (both sessions). Beside it, the selection's own
-  sensitivity: the same cleaned data with the truth's rest pose (the
-  median of the opening 250 ms: the rest pose alone, off by a few
-  hundredths of a mm, can change a pivot), and how often CPQR on the truth
-  plus fresh white noise of 0.1 mm (the size of the alignment error) still
-  equals the truth's.
+  sensitivity: the same cleaned data with the truth's rest pose (the rest
+  pose alone, off by a few hundredths of a mm, can change a pivot), and how
+  often CPQR on the truth plus fresh white noise of 0.1 mm (the size of the
+  alignment error) still equals the truth's. The variant "plain rest" is
+  the default loading with the plain-median rest pose (``register=False``).
 * **margin** - how near-tied the truth's own CPQR is: at each of its K
   pivot steps, the relative gap ``(|R_ii| - n2) / |R_ii|`` between the
   chosen column's projected norm and the runner-up's ``n2`` (the largest
@@ -48,6 +49,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -58,7 +60,7 @@ from facestream.calibration.c3d_io import read_c3d
 from facestream.calibration.kabsch import solve_rigid
 from facestream.calibration.layout import default_layout
 from facestream.calibration.matrix import build_displacement_matrix
-from facestream.calibration.recordings import load_session
+from facestream.calibration.recordings import estimate_rest_pose, load_session
 from facestream.calibration.selection import select_columns
 from facestream.calibration.synth import TRUTH_FILE, read_truth, write_sessions
 
@@ -90,20 +92,26 @@ def _constant_transform(cleaned: list[np.ndarray], truth: list[np.ndarray], mask
     return fit.rotation[0], fit.translation_mm[0]
 
 
-def _rest(positions: list[np.ndarray]) -> np.ndarray:
-    """The rest pose as calibrate takes it: the median of each sentence's opening 250 ms."""
-    out: np.ndarray = np.nanmedian(np.concatenate([p[:30] for p in positions]), axis=0)
-    return out
+def _rest(positions: list[np.ndarray], like: list[Any], register: bool) -> np.ndarray:
+    """The rest pose as calibrate takes it (``estimate_rest_pose``: the opening 250 ms).
+
+    ``like`` are the loaded recordings the positions stand in for (their
+    rate and head-alignment report), so the truth and the cleaned data get
+    the same estimator.
+    """
+    recs = [replace(r, positions_mm=p) for r, p in zip(like, positions, strict=True)]
+    return np.asarray(estimate_rest_pose(recs, register=register), dtype=np.float64)
 
 
-def _cpqr(positions: list[np.ndarray], rest: np.ndarray | None = None) -> tuple[int, ...]:
+def _cpqr(positions: list[np.ndarray], rest: np.ndarray) -> tuple[int, ...]:
     recs = [SimpleNamespace(name=f"s{i}", positions_mm=p) for i, p in enumerate(positions)]
-    rest = _rest(positions) if rest is None else rest
     dm = build_displacement_matrix(recs, rest)
     return tuple(sorted(select_columns(dm.matrix_mm, K, "cpqr").indices))
 
 
-def _pivot_steps(positions: list[np.ndarray], names: list[str]) -> list[tuple[float, str, str]]:
+def _pivot_steps(
+    positions: list[np.ndarray], rest: np.ndarray, names: list[str]
+) -> list[tuple[float, str, str]]:
     """Per CPQR step (the first K): the relative gap to the runner-up, the pivot, the runner-up.
 
     From dgeqp3's pivoted factor of A: after i steps, column j's projected
@@ -111,7 +119,7 @@ def _pivot_steps(positions: list[np.ndarray], names: list[str]) -> list[tuple[fl
     at step i is ``(|R_ii| - max_{j > i} ||R[i:, j]||) / |R_ii|``.
     """
     recs = [SimpleNamespace(name=f"s{i}", positions_mm=p) for i, p in enumerate(positions)]
-    a = build_displacement_matrix(recs, _rest(positions)).matrix_mm
+    a = build_displacement_matrix(recs, rest).matrix_mm
     r, piv = sla.qr(a, mode="r", pivoting=True, check_finite=False)
     out = []
     for i in range(K):
@@ -122,7 +130,7 @@ def _pivot_steps(positions: list[np.ndarray], names: list[str]) -> list[tuple[fl
     return out
 
 
-def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
+def _measure(folder: Path, lay: Any, register: bool = True, **load_kw: Any) -> dict[str, Any]:
     truth, truths, sentences = _truth(folder)
     t0 = time.perf_counter()
     load_kw = {"head_marker_names": HEADS} | load_kw
@@ -159,15 +167,18 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     dropped = sum(r.dropped_frames for r in recs)
     # Both in the truth's head frame: the rest pose is a per-coordinate
     # median, which a rotation of the frame changes a little.
-    sel_clean = _cpqr(moved[:TRAIN])
-    sel_true = _cpqr(truth[:TRAIN])
+    train = recs[:TRAIN]
+    rest_clean = _rest(moved[:TRAIN], train, register)
+    rest_true = _rest(truth[:TRAIN], train, register)
+    sel_clean = _cpqr(moved[:TRAIN], rest_clean)
+    sel_true = _cpqr(truth[:TRAIN], rest_true)
     # The same cleaned data with the truth's rest pose: how much of a
     # difference is the rest pose alone (the opening frames' alignment error).
-    sel_true_rest = _cpqr(moved[:TRAIN], _rest(truth[:TRAIN]))
-    rest_diff = _rest(moved[:TRAIN]) - _rest(truth[:TRAIN])
+    sel_true_rest = _cpqr(moved[:TRAIN], rest_true)
+    rest_diff = rest_clean - rest_true
     # The selection's own sensitivity: the truth with fresh white noise of
     # RENOISE_MM added (the alignment's error is of that size).
-    steps = _pivot_steps(truth[:TRAIN], list(lay.names))
+    steps = _pivot_steps(truth[:TRAIN], rest_true, list(lay.names))
     i_min = int(np.argmin([g for g, _, _ in steps]))
     margin = (steps[i_min][0], i_min, steps[i_min][1], steps[i_min][2])
     # Where the cleaned selection differs: the truth's gap at the step whose
@@ -181,8 +192,11 @@ def _measure(folder: Path, lay: Any, **load_kw: Any) -> dict[str, Any]:
     ]
     rng = np.random.default_rng(0)
     renoised = [
-        _cpqr([t + rng.normal(0.0, RENOISE_MM, t.shape) for t in truth[:TRAIN]]) == sel_true
-        for _ in range(RENOISE_DRAWS)
+        _cpqr(noisy, _rest(noisy, train, register)) == sel_true
+        for noisy in (
+            [t + rng.normal(0.0, RENOISE_MM, t.shape) for t in truth[:TRAIN]]
+            for _ in range(RENOISE_DRAWS)
+        )
     ]
     return {
         "align_mm": float(per_marker.mean()),
@@ -220,7 +234,13 @@ def main(argv: list[str] | None = None) -> int:
     lay = default_layout()
     variants = {
         "this code": {},
-        "baseline": {"pose_cutoff_hz": 0.0, "gap_fill": "spline", "max_gap_ms": 100.0},
+        "plain rest": {"register": False},
+        "baseline": {
+            "pose_cutoff_hz": 0.0,
+            "gap_fill": "spline",
+            "max_gap_ms": 100.0,
+            "register": False,
+        },
     }
     if args.six_heads:
         variants["six heads"] = {"head_marker_names": [*HEADS[:3], "TMP_R", "TMP_L", HEADS[3]]}

@@ -59,6 +59,7 @@ from facestream.calibration.recordings import (
     load_label_map,
     load_recording,
 )
+from facestream.calibration.rest_pose import complete_frame_means
 from facestream.calibration.selection_factor import factor_from_gram
 from numpy.typing import NDArray
 
@@ -125,15 +126,13 @@ def sentence_moments(positions_mm: FloatArray, name: str = "") -> SentenceMoment
             f"sentence {name!r}: positions have shape {pos.shape}, expected (n_frames, n, 3)"
         )
     complete = np.all(np.isfinite(pos), axis=(1, 2))
-    used = int(np.count_nonzero(complete))
+    used, mean = complete_frame_means(pos)
     n = pos.shape[1]
-    mean = np.zeros((3, n))
     scatter = np.zeros((3, n, n))
     if used:
         kept = pos[complete]
         for c in range(3):
             x = np.ascontiguousarray(kept[:, :, c])
-            mean[c] = x.mean(axis=0)
             x -= mean[c]
             scatter[c] = x.T @ x  # same buffer: numpy calls dsyrk
     return SentenceMoments(name, used, int(pos.shape[0] - used), mean, scatter)

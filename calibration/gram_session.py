@@ -42,6 +42,7 @@ from facestream.calibration.gram import MomentSum, StreamedGram, stream_sentence
 from facestream.calibration.layout import Layout
 from facestream.calibration.matrix import CalibrationError
 from facestream.calibration.recordings import Recording, estimate_rest_pose
+from facestream.calibration.rest_pose import session_frame_mean_mm
 from numpy.typing import NDArray
 
 __all__ = ["REST_FILES", "StreamedFile", "StreamedSession", "rest_sample", "stream_session"]
@@ -61,6 +62,10 @@ class StreamedFile:
     n_frames_used, n_frames_dropped : int
     head_aligned : bool
         Moved into head coordinates by the loader.
+    head_means_mm : tuple of (str, (float, float, float))
+        Each head marker's mean over the file's complete frames (empty when
+        not aligned): what places the rest pose (``frame_mean_mm`` of
+        :func:`~facestream.calibration.recordings.estimate_rest_pose`).
     """
 
     name: str
@@ -68,6 +73,7 @@ class StreamedFile:
     n_frames_used: int
     n_frames_dropped: int
     head_aligned: bool
+    head_means_mm: tuple[tuple[str, tuple[float, float, float]], ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,8 +141,13 @@ def _stream(
         aligned = bool(s.head.report.head_markers)
         out.sums[aligned].add(s.moments)
         m = s.moments
+        head_means = tuple(
+            (h, (float(x), float(y), float(z)))
+            for h in s.head.report.head_markers
+            for x, y, z in [m.mean_mm[:, layout.index_of_name(h)]]
+        )
         out.files.append(StreamedFile(m.name, Path(paths[i]), m.n_frames_used,
-                                      m.n_frames_dropped, aligned))
+                                      m.n_frames_dropped, aligned, head_means))
         if i in rest_from:
             out.heads[i] = s.head
     return out
@@ -214,7 +225,11 @@ def stream_session(
                     p.heads[i] = sub.heads[j]
     heads = [passes[0].heads[i] for i in sorted(passes[0].heads)]
     rest_kw = {"frame_range": rest_frame_range} if rest_frame_range else {"quiet_ms": quiet_ms}
-    rest = np.asarray(estimate_rest_pose(heads, **rest_kw), dtype=np.float64)
+    rest = np.asarray(
+        estimate_rest_pose(heads, frame_mean_mm=_head_frame_mean(passes[0].files, layout),
+                           **rest_kw),
+        dtype=np.float64,
+    )
     grams = [_in_file_order(_merged(p, layout.n_markers).gram(rest), p.files) for p in passes]
     return StreamedSession(
         train=grams[0],
@@ -225,6 +240,23 @@ def stream_session(
         heldout_files=tuple(passes[1].files) if held else (),
         realigned_files=realigned,
     )
+
+
+def _head_frame_mean(files: Sequence[StreamedFile], layout: Layout) -> NDArray[np.float64]:
+    """Head markers' means over all files' complete frames, (n, 3), NaN for other markers.
+
+    The same sums in the same order as the in-memory path's
+    :func:`~facestream.calibration.rest_pose.session_frame_mean_mm`.
+    """
+    out = np.full((layout.n_markers, 3), np.nan)
+    per_file = [dict(f.head_means_mm) for f in files]
+    names = set(per_file[0]).intersection(*per_file[1:]) if per_file else set()
+    for h in names:
+        column = ((f.n_frames_used, np.asarray(d[h]).reshape(3, 1))
+                  for f, d in zip(files, per_file, strict=True))
+        if any(f.n_frames_used for f in files):
+            out[layout.index_of_name(h)] = session_frame_mean_mm(column)[0]
+    return out
 
 
 def _in_file_order(g: StreamedGram, files: Sequence[StreamedFile]) -> StreamedGram:

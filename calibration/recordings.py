@@ -45,9 +45,10 @@ marker is missing. The steps, in order:
    Frames that still hold a NaN are *dropped* from fits (they stay in the
    array as NaN) and counted in ``Recording.dropped_frames``.
 
-``estimate_rest_pose`` then gives the neutral face: the median over a given
-frame range, or over the quiet opening segment (the first ``quiet_ms``) of
-each recording.
+``estimate_rest_pose`` (:mod:`facestream.calibration.rest_pose`) then gives
+the neutral face: the median over a given frame range, or over the quiet
+opening segment (the first ``quiet_ms``) of each recording, each rest frame
+registered rigidly on all markers when the recordings were head-aligned.
 
 Modules. This one holds the public entry points (:func:`load_recording`,
 :func:`load_session`, :func:`sentence_files`, :func:`estimate_rest_pose`)
@@ -67,7 +68,6 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
-import numpy as np
 from facestream.calibration.c3d_io import MarkerFileError, RecordingError
 from facestream.calibration.layout import Layout
 from facestream.calibration.pose_filter import DEFAULT_POSE_CUTOFF_HZ
@@ -87,7 +87,7 @@ from facestream.calibration.recording_session import (
     inspect_file,
     load_files,
 )
-from numpy.typing import NDArray
+from facestream.calibration.rest_pose import estimate_rest_pose as estimate_rest_pose
 
 __all__ = [
     "Recording",
@@ -264,59 +264,3 @@ def load_session(
         raise TypeError(f"load_session: unknown keyword(s) {', '.join(sorted(unknown))}")
     opts.update(kw)
     return load_files(files, layout, **opts)  # type: ignore[arg-type]
-
-
-def estimate_rest_pose(
-    recordings: Recording | Sequence[Recording],
-    *,
-    frame_range: tuple[int, int] | None = None,
-    quiet_ms: float = 250.0,
-) -> NDArray[np.float64]:
-    """The neutral face: a per-marker median over rest frames.
-
-    Parameters
-    ----------
-    recordings : Recording or sequence of Recording
-    frame_range : (start, stop), optional
-        Frames ``start:stop`` (0-based, stop exclusive) of every recording;
-        default: the quiet opening segment, the first ``quiet_ms`` of each.
-    quiet_ms : float
-        Length of the opening segment, ms.
-
-    Returns
-    -------
-    ndarray, shape (n_markers, 3)
-        Median position of each marker over the rest frames, mm (NaN samples
-        ignored).
-
-    Raises
-    ------
-    RecordingError
-        No recordings, an empty range, or a marker with no valid rest sample.
-    """
-    recs = [recordings] if isinstance(recordings, Recording) else list(recordings)
-    if not recs:
-        raise RecordingError("estimate_rest_pose: no recordings given")
-    chunks = []
-    for r in recs:
-        if frame_range is not None:
-            a, b = frame_range
-            if not (0 <= a < b):
-                raise RecordingError(f"{r.name}: bad rest frame range {frame_range}")
-            chunk = r.positions_mm[a:b]
-        else:
-            n = max(1, int(round(quiet_ms * 1e-3 * r.rate_hz)))
-            chunk = r.positions_mm[:n]
-        if chunk.shape[0] == 0:
-            raise RecordingError(
-                f"{r.path or r.name}: rest frame range {frame_range} is past the end "
-                f"({r.n_frames} frames)"
-            )
-        chunks.append(chunk)
-    allf = np.concatenate(chunks)
-    ok = np.any(np.isfinite(allf), axis=0).all(axis=1)
-    if not ok.all():
-        bad = [recs[0].layout.names[i] for i in np.flatnonzero(~ok)]
-        raise RecordingError(f"no valid rest sample for marker(s): {', '.join(bad)}")
-    rest: NDArray[np.float64] = np.nanmedian(allf, axis=0)
-    return rest
