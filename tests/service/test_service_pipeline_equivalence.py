@@ -14,6 +14,8 @@ taken at all, so that the comparison cannot pass by never using it.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from facestream.calibration.model_file import RegionModelFile
@@ -55,7 +57,7 @@ def _random_run(model: RegionModelFile, rng: np.random.Generator, first_frame: i
     elif kind == "head":
         ids += list(HEAD)
     n = int(rng.choice(SIZES))
-    rest = np.array([layout.rest_positions_mm[layout.index_of_id(i)] for i in ids])
+    rest = np.array([model.rest_positions_mm[layout.index_of_id(i)] for i in ids])
     pos = rest + rng.normal(0.0, 3.0, (n, len(ids), 3))
     if rng.random() < 0.15:  # far from rest, yet plausible: a face 1.5 m up in a lab
         pos += np.array([0.0, 1500.0, 0.0])
@@ -136,6 +138,21 @@ def _compare(model: RegionModelFile, seed: int, n_runs: int, **options: object) 
 def test_the_plain_path_gives_the_general_paths_bytes(seed: int, options: dict) -> None:
     model = build_model(head=HEAD)
     assert _compare(model, seed, 150, **options) > 0
+
+
+@pytest.mark.parametrize("min_observed_fraction", [0.5, 0.75])
+def test_the_plain_path_gives_the_general_paths_bytes_far_from_the_origin(
+    min_observed_fraction: float,
+) -> None:
+    # A model calibrated in lab coordinates, 4 m along x and y from the
+    # origin: a live frame's Σ x² is beyond the coordinate test, so it is
+    # tested on its displacements.
+    model = build_model(head=HEAD)
+    lab = dataclasses.replace(
+        model, rest_positions_mm=model.rest_positions_mm + np.array([4000.0, 4000.0, 0.0])
+    )
+    runs = [_compare(lab, s, 300, min_observed_fraction=min_observed_fraction) for s in range(6)]
+    assert sum(runs) > 600
 
 
 @pytest.mark.parametrize("mesh_every_frame", [False, True])
