@@ -12,7 +12,10 @@ it, so it is a handful of calls). No frame carries the mesh vertices: a page ble
 region map with the weights of the MESH message it got once, as the
 pipeline does, so a frame stays small and cheap however dense the mesh. The
 frame goes into every client's one-message slot: the newest frame wins, and a
-message that replaces one not yet sent is counted as dropped. Each client
+message that replaces one not yet sent is counted as dropped. A client that
+asked for fewer frames a second (``/ws?fps=N``) has its writer rest after
+each frame (its slot keeps the newest meanwhile, not counted as dropped), and
+the timer runs at the fastest client's rate. Each client
 has its own writer task, so a stalled browser (its TCP window full,
 ``send_bytes`` waiting) holds up nobody: neither the pipeline, which never
 awaits here, nor the other clients, nor the OSC sink, which is fed before
@@ -39,6 +42,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import math
 import time
 from collections.abc import Callable, Sequence
 from importlib.resources import files
@@ -110,10 +114,13 @@ class _Client:
     at most two long however often the context changes.
     """
 
-    __slots__ = ("ws", "slot", "control", "wake", "sent", "dropped")
+    __slots__ = ("ws", "slot", "control", "wake", "sent", "dropped", "gap_ns", "rest_s", "resting")
 
-    def __init__(self, ws: web.WebSocketResponse) -> None:
+    def __init__(self, ws: web.WebSocketResponse, gap_ns: int, rest_s: float) -> None:
         self.ws = ws
+        self.gap_ns = gap_ns  # at least about this long between two frames it is sent
+        self.rest_s = rest_s  # its writer waits this long after each frame (0: it asked for none)
+        self.resting = False
         self.slot: bytes | None = None
         self.control: list[bytes] = []  # never dropped: the page needs every one
         self.wake = asyncio.Event()
@@ -121,7 +128,7 @@ class _Client:
         self.dropped = 0
 
     def put(self, message: bytes) -> None:
-        if self.slot is not None:
+        if self.slot is not None and not self.resting:  # resting: fewer frames, as it asked
             self.dropped += 1
         self.slot = message
         self.wake.set()
@@ -163,7 +170,8 @@ class WebConsoleSink(BatchSink):
     sources : sequence of str
         The source URLs, shown on the page.
     max_rate_hz : float
-        Most frames a second sent to a browser.
+        Most frames a second sent to a browser (a page may ask for fewer:
+        ``/ws?fps=N``, as one that draws without a GPU does).
     health_interval_s : float
         How often the health values are recomputed, seconds.
     """
@@ -198,6 +206,7 @@ class WebConsoleSink(BatchSink):
         self._sent_closed = 0
         self._dropped_closed = 0
         self._min_gap_ns = int(1e9 / max_rate_hz)
+        self._gap_ns = self._min_gap_ns  # the flush timer's: the fastest client's
         self._last_send_ns = -(1 << 62)
         self._health_interval_s = health_interval_s
         self._health_gap_ns = int(health_interval_s * 1e9)
@@ -321,17 +330,19 @@ class WebConsoleSink(BatchSink):
             if not hmac.compare_digest(given.encode(), self.token.encode()):
                 self.refused += 1
                 raise web.HTTPForbidden(text="wrong or missing token")
+        gap_ns = self._client_gap_ns(request.query.get("fps"))
         # No permessage-deflate: float32 coordinates barely compress, and
         # deflating 120 kB of mesh 60 times a second would cost the server's core.
         ws = web.WebSocketResponse(max_msg_size=4096, compress=False)
         await ws.prepare(request)
-        client = _Client(ws)
+        client = _Client(ws, gap_ns, gap_ns * 1e-9 if gap_ns > self._min_gap_ns else 0.0)
         if not self.clients:  # the first browser: the counters of now, not of when the last left
             self._refresh_health()
         client.put_control(self._info)
         if self._mesh is not None:
             client.put_control(self._mesh)
         self.clients.add(client)
+        self._gap_ns = min(c.gap_ns for c in self.clients)
         writer = asyncio.create_task(self._write(client))
         try:
             async for msg in ws:  # read-only: whatever the page sends is ignored
@@ -341,12 +352,29 @@ class WebConsoleSink(BatchSink):
             pass
         finally:
             self.clients.discard(client)
+            self._gap_ns = min((c.gap_ns for c in self.clients), default=self._min_gap_ns)
             writer.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await writer
             self._sent_closed += client.sent
             self._dropped_closed += client.dropped
         return ws
+
+    def _client_gap_ns(self, fps: str | None) -> int:
+        """The least time between two frames for a client that asks ``/ws?fps=N``.
+
+        A page that draws at most N frames a second (without a GPU) asks for no
+        more: each message is a send on the server's loop. At most ``max_rate_hz``.
+        """
+        if fps is None:
+            return self._min_gap_ns
+        try:
+            rate_hz = float(fps)
+        except ValueError:
+            rate_hz = math.nan
+        if not 0 < rate_hz < math.inf:
+            raise web.HTTPBadRequest(text=f"fps must be frames a second > 0, not {fps!r}")
+        return max(self._min_gap_ns, int(1e9 / rate_hz))
 
     async def _write(self, client: _Client) -> None:
         while True:
@@ -363,6 +391,10 @@ class WebConsoleSink(BatchSink):
                 self.errors += 1
                 return
             client.sent += 1
+            if client.rest_s:  # the newest frame put meanwhile goes after the rest
+                client.resting = True
+                await asyncio.sleep(client.rest_s)
+                client.resting = False
 
     # ------------------------------------------------------------ the sink
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
@@ -379,7 +411,7 @@ class WebConsoleSink(BatchSink):
             return
         self._batch = batch
         if self._flush_handle is None and self._loop is not None:
-            wait_ns = self._last_send_ns + self._min_gap_ns - time.perf_counter_ns()
+            wait_ns = self._last_send_ns + self._gap_ns - time.perf_counter_ns()
             self._flush_handle = self._loop.call_later(max(0.0, wait_ns * 1e-9), self._flush)
 
     def _flush(self) -> None:

@@ -243,6 +243,8 @@ function connect(token) {
   const url = new URL("ws", window.location.href);
   url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
   if (token) url.searchParams.set("token", token);
+  // Frames the view cannot draw are not sent: each is a send on the server's loop.
+  if (Number.isFinite(MAX_FPS)) url.searchParams.set("fps", String(MAX_FPS));
   const ws = new WebSocket(url);
   ws.binaryType = "arraybuffer";
   let opened = false;

@@ -298,6 +298,9 @@ async def test_the_console_in_headless_chromium(tmp_path: Path, mesh: bool) -> N
             seconds = (t1 - t0) / 1000
             assert m1 - m0 > 0 and r1 - r0 > 0
             assert (r1 - r0) / seconds <= 30 * 1.1, (r1 - r0, m1 - m0, seconds)
+            # ... and asks the server for no more frames than it draws (/ws?fps=30).
+            assert [c.gap_ns for c in srv.server.web.clients] == [int(1e9 / 30)]
+            assert (m1 - m0) / seconds <= 30 * 1.1, (m1 - m0, seconds)
             # Offline: everything the page loaded came from the server itself (no CDN).
             foreign = [u for u in requested if not u.startswith(url)]
             assert requested and not foreign, foreign

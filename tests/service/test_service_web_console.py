@@ -209,6 +209,36 @@ async def test_a_120_hz_stream_reaches_the_browser_at_60_hz_at_most(model, web_c
 
 
 @pytest.mark.asyncio
+async def test_a_page_that_asks_for_fewer_frames_gets_fewer(model, web_console) -> None:
+    # A page drawing without a GPU asks for at most 20 (here) frames a second;
+    # a page beside it still gets up to 60, and both get the stream's last frame.
+    c = await web_console(model)
+    async with c.ws("?fps=20") as slow, c.ws() as fast:
+        await _next_of(slow, ConsoleInfo)
+        await _next_of(fast, ConsoleInfo)
+        n = 240  # two seconds at 120 Hz
+        t0 = time.perf_counter()
+        for i in range(n):
+            await c.send(make_frame(model, i))
+            await asyncio.sleep(max(0.0, t0 + (i + 1) / 120 - time.perf_counter()))
+        got: dict[str, list[int]] = {"slow": [], "fast": []}
+        for name, ws in (("slow", slow), ("fast", fast)):
+            while not got[name] or got[name][-1] != n - 1:
+                got[name].append((await _next_frame(ws)).frame_number)
+        seconds = time.perf_counter() - t0
+        assert len(got["slow"]) <= 20 * seconds + 2, (len(got["slow"]), seconds)
+        assert len(got["slow"]) >= 5 and got["slow"] == sorted(got["slow"])
+        assert len(got["fast"]) > 1.5 * len(got["slow"]), got
+        # The frames it did not ask for are not counted as dropped.
+        (slow_client,) = [cl for cl in c.sink.clients if cl.rest_s > 0]
+        assert slow_client.dropped == 0 and slow_client.sent >= len(got["slow"])
+    for bad in ("0", "-5", "nan", "inf", "many"):
+        with pytest.raises(aiohttp.WSServerHandshakeError) as info:
+            await c.ws(f"?fps={bad}")
+        assert info.value.status == 400
+
+
+@pytest.mark.asyncio
 async def test_the_console_is_read_only(model, web_console) -> None:
     c = await web_console(model)
     async with c.ws() as ws:
