@@ -192,8 +192,24 @@ def _register_frames(
     src = np.where(mask[..., None], frames_mm, 0.0)
     for _ in range(REST_REGISTRATION_PASSES):
         fits = solve_rigid(src, rest_mm, mask=mask)
-        moved = np.einsum("nij,nmj->nmi", fits.rotation, src) + fits.translation_mm[:, None]
+        moved = src @ fits.rotation.transpose(0, 2, 1) + fits.translation_mm[:, None]
         # A frame with under three valid markers has no fit: it is left out.
         moved[~(mask & fits.ok[:, None])] = np.nan
-        rest_mm = np.nanmedian(moved, axis=0)
+        rest_mm = _median_over_frames(moved)
     return rest_mm
+
+
+def _median_over_frames(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.nanmedian(x, axis=0)`` by one sort (numpy's goes element by element past 600 rows).
+
+    NaN sorts last, so each column's median is the middle of its first
+    ``count`` values; a column with no value is NaN.
+    """
+    ordered = np.sort(x, axis=0)
+    count = np.count_nonzero(~np.isnan(x), axis=0)
+    lo = np.maximum((count - 1) // 2, 0)[None]
+    hi = np.maximum(count // 2, 0)[None]
+    low = np.take_along_axis(ordered, lo, axis=0)[0]
+    high = np.take_along_axis(ordered, hi, axis=0)[0]
+    out: NDArray[np.float64] = np.where(count > 0, (low + high) / 2, np.nan)
+    return out

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
+
+import hypothesis.strategies as st
 import numpy as np
 import pytest
 from facestream.calibration.layout import default_layout
 from facestream.calibration.recording_labels import LabelMatch
 from facestream.calibration.recording_report import LoadReport
 from facestream.calibration.recordings import Recording, estimate_rest_pose
-from facestream.calibration.rest_pose import _gauge_markers
+from facestream.calibration.rest_pose import _gauge_markers, _median_over_frames
+from hypothesis import given, settings
 from scipy.spatial.transform import Rotation
 
 LAYOUT = default_layout()
@@ -146,3 +150,22 @@ def test_missing_samples_and_frames_with_too_few_markers_are_left_out() -> None:
     assert np.isfinite(out).all()
     assert _rms(out, estimate_rest_pose(truths)) < 0.01
     assert _rms(out, clean) < 0.005
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(1, 1300),
+    st.integers(1, 4),
+    st.floats(0.0, 1.0),
+    st.integers(0, 2**32 - 1),
+)
+def test_the_median_over_frames_is_numpys_nanmedian(
+    n_frames: int, n_markers: int, missing: float, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0.0, 50.0, (n_frames, n_markers, 3)).round(rng.integers(0, 3))
+    x[rng.random(x.shape) < missing] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+        expected = np.nanmedian(x, axis=0)
+    np.testing.assert_array_equal(_median_over_frames(x), expected)
