@@ -182,7 +182,7 @@ class FramePipeline:
         plain_path: bool = True,
     ) -> None:
         layout = model.layout
-        self.plain_path = bool(plain_path)
+        self._plain_path = bool(plain_path)  # read as marker sets are met: fixed
         self.head_filter = head_filter
         self.max_abs_mm = float(max_abs_mm)
         self.model = model
@@ -349,7 +349,7 @@ class FramePipeline:
             ignored = tuple(i for i in ids if i not in used)
             report = MarkerSetReport(frame_number, ids, missing, len(head_present), ignored)
             mapping = _Mapping(
-                ids, sel_rows, head_rows, head_rest, len(missing), report, self.plain_path
+                ids, sel_rows, head_rows, head_rest, len(missing), report, self._plain_path
             )
             if len(self._mappings) >= 64:  # a stream cycling marker sets: keep the cache small
                 self._mappings.clear()
