@@ -24,8 +24,6 @@ from facestream.service.replay_source import ReplaySource
 from facestream.service.sources import SourceSpec
 from service_helpers import make_frame, running_server
 
-pytestmark = pytest.mark.asyncio
-
 TIMEOUT_S = 20.0
 
 
@@ -37,6 +35,7 @@ def test_frozen_heap_freezes_for_the_block_and_gives_it_back() -> None:
     assert gc.get_freeze_count() == 0
 
 
+@pytest.mark.asyncio
 async def test_the_heap_is_frozen_while_the_server_streams(model) -> None:
     async with asyncio.timeout(TIMEOUT_S), running_server(model) as srv:
         tx = await srv.udp_sender()
@@ -70,6 +69,7 @@ class _TimingHandler:
         pass
 
 
+@pytest.mark.asyncio
 async def test_the_replay_warms_just_before_each_deadline() -> None:
     loop = asyncio.get_running_loop()
     handler = _TimingHandler(loop)
