@@ -29,6 +29,12 @@ Figures (issue 10, "What it must show"):
   often CPQR on the truth plus fresh white noise of 0.1 mm (the size of the
   alignment error) still equals the truth's. The variant "plain rest" is
   the default loading with the plain-median rest pose (``register=False``).
+* **against the true face** - the same comparison cancels the rest
+  estimator's own error (both sides share the marker noise), so beside it:
+  each rest pose's RMS distance from the talker's noise-free rest (the
+  manifest's ``rest_positions_mm``), and whether CPQR on the cleaned data
+  equals CPQR on the truth about that true rest (a stricter reference: an
+  oracle rest no calibration has).
 * **margin** - how near-tied the truth's own CPQR is: at each of its K
   pivot steps, the relative gap ``(|R_ii| - n2) / |R_ii|`` between the
   chosen column's projected norm and the runner-up's ``n2`` (the largest
@@ -176,6 +182,11 @@ def _measure(folder: Path, lay: Any, register: bool = True, **load_kw: Any) -> d
     # difference is the rest pose alone (the opening frames' alignment error).
     sel_true_rest = _cpqr(moved[:TRAIN], rest_true)
     rest_diff = rest_clean - rest_true
+    # Against the talker's true face (the manifest's noise-free rest, in the
+    # truth's frame): the estimator's own error, which the comparison above
+    # cancels, and the selection on the truth about that true rest.
+    face = np.asarray(json.loads((folder / "manifest.json").read_text())["rest_positions_mm"])
+    sel_oracle = _cpqr(truth[:TRAIN], face)
     # The selection's own sensitivity: the truth with fresh white noise of
     # RENOISE_MM added (the alignment's error is of that size).
     steps = _pivot_steps(truth[:TRAIN], rest_true, list(lay.names))
@@ -208,6 +219,9 @@ def _measure(folder: Path, lay: Any, register: bool = True, **load_kw: Any) -> d
         "same_cpqr": sel_clean == sel_true,
         "same_with_true_rest": sel_true_rest == sel_true,
         "rest_diff_mm": float(np.sqrt(np.mean(np.sum(rest_diff**2, axis=1)))),
+        "rest_face_mm": float(np.sqrt(np.mean(np.sum((rest_clean - face) ** 2, axis=1)))),
+        "truth_rest_face_mm": float(np.sqrt(np.mean(np.sum((rest_true - face) ** 2, axis=1)))),
+        "same_oracle": sel_clean == sel_oracle,
         "n_common": len(set(sel_clean) & set(sel_true)),
         "differ": (
             f"+{','.join(sorted(took))} -{','.join(sorted(lost))} "
@@ -271,9 +285,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "\n| variant | align RMS/marker mm (worst) | fill RMS mm | dropped % | "
         f"CPQR = truth (sessions) | same, truth's rest pose | rest pose off by, mm | "
-        f"truth + {RENOISE_MM:g} mm noise = truth (draws) |"
+        f"truth + {RENOISE_MM:g} mm noise = truth (draws) | rest pose off the true face, mm "
+        "(cleaned / truth) | CPQR = CPQR(truth, true face) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in variants:
         sel = [r for _, _, n, r in rows if n == name]
         print(
@@ -286,7 +301,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{sum(r['same_cpqr'] for r in sel)} of {len(sel)} | "
             f"{sum(r['same_with_true_rest'] for r in sel)} of {len(sel)} | "
             f"{np.mean([r['rest_diff_mm'] for r in sel]):.3f} | "
-            f"{sum(r['renoised_same'] for r in sel)} of {RENOISE_DRAWS * len(sel)} |"
+            f"{sum(r['renoised_same'] for r in sel)} of {RENOISE_DRAWS * len(sel)} | "
+            f"{np.mean([r['rest_face_mm'] for r in sel]):.4f} / "
+            f"{np.mean([r['truth_rest_face_mm'] for r in sel]):.4f} | "
+            f"{sum(r['same_oracle'] for r in sel)} of {len(sel)} |"
         )
     print("\nPer seed (this code; both sessions; CPQR = truth needs both):\n")
     print(
@@ -312,6 +330,7 @@ def main(argv: list[str] | None = None) -> int:
         for key, what in (
             ("same_cpqr", "CPQR on cleaned data = CPQR on the truth"),
             ("same_with_true_rest", "the same with the truth's rest pose"),
+            ("same_oracle", "CPQR on cleaned data = CPQR on the truth about the true face"),
         ):
             ok = sorted(
                 s

@@ -92,6 +92,9 @@ class StreamedSession:
     realigned_files : int
         Files streamed a second time to follow the session's head-alignment
         decision.
+    rest_note : str
+        How the rest pose was taken (``notes`` of
+        :func:`~facestream.calibration.recordings.estimate_rest_pose`).
     """
 
     train: StreamedGram
@@ -101,6 +104,7 @@ class StreamedSession:
     train_files: tuple[StreamedFile, ...]
     heldout_files: tuple[StreamedFile, ...]
     realigned_files: int
+    rest_note: str = ""
 
 
 def rest_sample(n_files: int, rest_files: int = REST_FILES) -> list[int]:
@@ -161,6 +165,7 @@ def stream_session(
     load_kwargs: Mapping[str, Any] | None = None,
     rest_frame_range: tuple[int, int] | None = None,
     quiet_ms: float = 250.0,
+    rest_register: bool = True,
     rest_files: int = REST_FILES,
     max_workers: int | None = None,
     window: int | None = None,
@@ -177,6 +182,8 @@ def stream_session(
     rest_frame_range : (start, stop), optional
         Rest frames of each file (default: its first ``quiet_ms``).
     quiet_ms : float
+    rest_register : bool
+        ``register`` of :func:`~facestream.calibration.recordings.estimate_rest_pose`.
     rest_files : int
         Training files the rest pose is taken from, at most (default
         :data:`REST_FILES`).
@@ -225,9 +232,10 @@ def stream_session(
                     p.heads[i] = sub.heads[j]
     heads = [passes[0].heads[i] for i in sorted(passes[0].heads)]
     rest_kw = {"frame_range": rest_frame_range} if rest_frame_range else {"quiet_ms": quiet_ms}
+    notes: list[str] = []
     rest = np.asarray(
         estimate_rest_pose(heads, frame_mean_mm=_head_frame_mean(passes[0].files, layout),
-                           **rest_kw),
+                           register=rest_register, notes=notes, **rest_kw),
         dtype=np.float64,
     )
     grams = [_in_file_order(_merged(p, layout.n_markers).gram(rest), p.files) for p in passes]
@@ -239,6 +247,7 @@ def stream_session(
         train_files=tuple(passes[0].files),
         heldout_files=tuple(passes[1].files) if held else (),
         realigned_files=realigned,
+        rest_note=" ".join(notes),
     )
 
 

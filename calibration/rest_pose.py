@@ -18,6 +18,7 @@ coordinates) keep the plain median.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -28,15 +29,29 @@ from numpy.typing import NDArray
 
 __all__ = [
     "estimate_rest_pose",
+    "RestPoseWarning",
+    "NOT_RIGID_MAD",
+    "NOT_RIGID_FLOOR_MM",
     "complete_frame_means",
     "session_frame_mean_mm",
     "REST_REGISTRATION_PASSES",
 ]
 
 #: Procrustes passes over the rest frames: the first moves each frame by its
-#: pose error (about 0.1 mm), the next ones by what that changed in the
-#: median (under 0.001 mm on generator-2.0 sessions after the third).
+#: pose error (about 0.1 mm) and finds the frames that are not rigid, the
+#: next ones move the median by under 0.001 mm on generator-2.0 sessions.
 REST_REGISTRATION_PASSES = 3
+
+#: A rest frame whose rigid-fit RMS after the first pass exceeds the median
+#: by more than this many robust standard deviations (1.4826 MAD), and by
+#: more than NOT_RIGID_FLOOR_MM, is not at rest (speech onset, a blink, a
+#: swallow: the fit would tilt the whole face to follow it) and is left out.
+NOT_RIGID_MAD = 5.0
+NOT_RIGID_FLOOR_MM = 0.05
+
+
+class RestPoseWarning(UserWarning):
+    """The rest pose left frames out, or fell back to the plain median; the text says why."""
 
 
 def estimate_rest_pose(
@@ -46,6 +61,7 @@ def estimate_rest_pose(
     quiet_ms: float = 250.0,
     register: bool = True,
     frame_mean_mm: NDArray[np.float64] | None = None,
+    notes: list[str] | None = None,
 ) -> NDArray[np.float64]:
     """The neutral face: a per-marker median over rest frames.
 
@@ -69,6 +85,11 @@ def estimate_rest_pose(
         fine): what places the registered median. Default: computed from
         ``recordings`` (:func:`session_frame_mean_mm`); the streamed
         calibration passes it because its ``recordings`` hold the openings only.
+    notes : list of str, optional
+        Receives one line that says how the rest pose was taken (registered
+        and placed by which markers, frames left out, or the plain median
+        and why). Without it, what the caller should hear (frames left out,
+        a fallback the caller did not ask for) is a :class:`RestPoseWarning`.
 
     Returns
     -------
@@ -106,24 +127,74 @@ def estimate_rest_pose(
         bad = [recs[0].layout.names[i] for i in np.flatnonzero(~ok)]
         raise RecordingError(f"no valid rest sample for marker(s): {', '.join(bad)}")
     rest: NDArray[np.float64] = np.nanmedian(rest_frames, axis=0)
-    head = _gauge_markers(recs) if register else []
+    n_rest = rest_frames.shape[0]
+    plain = f"rest pose: plain median of {n_rest} rest frames"
+    if not register:
+        return _said(rest, notes, plain + " (registration off)")
+    if not all(r.report.head_markers for r in recs):
+        return _said(rest, notes, plain + " (not all recordings were head-aligned)")
+    head = _gauge_markers(recs)
     if len(head) < 3:
-        return rest
-    registered = _register_frames(rest_frames, rest)
+        return _said(
+            rest,
+            notes,
+            plain + " (fewer than 3 head markers common to every file "
+            "and not down-weighted to place a registered one by)",
+            warn=True,
+        )
+    owner = np.concatenate([np.full(len(c), i) for i, c in enumerate(chunks)])
+    registered, left_out = _register_frames(rest_frames, rest)
     if not np.isfinite(registered).all():
-        return rest
+        return _said(
+            rest,
+            notes,
+            plain + " (a marker has no rest sample in a frame that could be registered)",
+            warn=True,
+        )
     # The head markers' mean over every frame is the session's head frame as
     # the moving frames have it; the registered median is put there.
     if frame_mean_mm is None:
-        frame_mean_mm = session_frame_mean_mm(complete_frame_means(r.positions_mm) for r in recs)
+        try:
+            frame_mean_mm = session_frame_mean_mm(
+                complete_frame_means(r.positions_mm) for r in recs
+            )
+        except RecordingError:
+            frame_mean_mm = np.full_like(rest, np.nan)
     head_mean = np.asarray(frame_mean_mm, dtype=np.float64)[head]
-    if not np.isfinite(head_mean).all() or not np.isfinite(registered[head]).all():
-        return rest
+    if not np.isfinite(head_mean).all():
+        return _said(
+            rest,
+            notes,
+            plain + f" (no complete frame, every marker present, in the "
+            f"{len(recs)} recordings to place a registered one by)",
+            warn=True,
+        )
     place = solve_rigid(registered[head][None], head_mean)
     if not place.ok[0]:
-        return rest
+        return _said(rest, notes, plain + " (the head markers are degenerate)", warn=True)
     out: NDArray[np.float64] = registered @ place.rotation[0].T + place.translation_mm[0]
-    return out
+    names = ", ".join(recs[0].layout.names[i] for i in head)
+    line = f"rest pose: median of {n_rest} rest frames registered on all markers, placed by {names}"
+    if left_out.any():
+        files = sorted({recs[int(i)].name for i in owner[left_out]})
+        line += (
+            f"; {int(left_out.sum())} frames left out, not at rest (rigid-fit RMS above "
+            f"the others'), in {len(files)} files: {', '.join(files[:8])}"
+            + (", ..." if len(files) > 8 else "")
+        )
+        return _said(out, notes, line, warn=True)
+    return _said(out, notes, line)
+
+
+def _said(
+    rest: NDArray[np.float64], notes: list[str] | None, line: str, warn: bool = False
+) -> NDArray[np.float64]:
+    """Hand ``line`` to the caller's notes, or warn with it when it is news."""
+    if notes is not None:
+        notes.append(line)
+    elif warn:
+        warnings.warn(line, RestPoseWarning, stacklevel=3)
+    return rest
 
 
 def complete_frame_means(positions_mm: NDArray[np.float64]) -> tuple[int, NDArray[np.float64]]:
@@ -186,17 +257,28 @@ def _gauge_markers(recs: Sequence[Recording]) -> list[int]:
 
 def _register_frames(
     frames_mm: NDArray[np.float64], rest_mm: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Median of ``frames_mm`` (N, m, 3) after each frame's rigid fit onto the running median."""
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Median of ``frames_mm`` (N, m, 3) after each frame's rigid fit onto the running median.
+
+    Returns the median and which frames were left out as not rigid (after
+    the first pass: :data:`NOT_RIGID_MAD`, :data:`NOT_RIGID_FLOOR_MM`).
+    """
     mask: NDArray[np.bool_] = np.asarray(np.isfinite(frames_mm).all(axis=2))
     src = np.where(mask[..., None], frames_mm, 0.0)
-    for _ in range(REST_REGISTRATION_PASSES):
+    left_out = np.zeros(frames_mm.shape[0], dtype=bool)
+    for i in range(REST_REGISTRATION_PASSES):
         fits = solve_rigid(src, rest_mm, mask=mask)
+        if i == 0:
+            rms = np.where(fits.ok, fits.rms_mm, np.nan)
+            centre = np.nanmedian(rms)
+            spread = 1.4826 * np.nanmedian(np.abs(rms - centre))
+            left_out = rms > centre + max(NOT_RIGID_MAD * spread, NOT_RIGID_FLOOR_MM)
         moved = src @ fits.rotation.transpose(0, 2, 1) + fits.translation_mm[:, None]
         # A frame with under three valid markers has no fit: it is left out.
         moved[~(mask & fits.ok[:, None])] = np.nan
+        moved[left_out] = np.nan
         rest_mm = _median_over_frames(moved)
-    return rest_mm
+    return rest_mm, left_out
 
 
 def _median_over_frames(x: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -89,6 +89,9 @@ class LoaderOptions:
         ``"model"`` (low-rank fill beyond a few frames) or ``"spline"``.
     robust_head : bool
         Down-weight a sliding head marker (``--head-weighting robust``).
+    rest_register : bool
+        Register the rest frames of head-aligned sessions before the median
+        (``--rest-pose registered``, the default; ``median``: off).
     """
 
     layout: Layout
@@ -102,6 +105,7 @@ class LoaderOptions:
     pose_cutoff_hz: float = DEFAULT_POSE_CUTOFF_HZ
     gap_fill: str = "model"
     robust_head: bool = True
+    rest_register: bool = True
 
     def load_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``load_session`` / ``load_recording``."""
@@ -123,7 +127,10 @@ class LoaderOptions:
 
     def rest_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``estimate_rest_pose``."""
-        return {"frame_range": self.rest_frame_range} if self.rest_frame_range else {}
+        kw: dict[str, Any] = {"register": self.rest_register}
+        if self.rest_frame_range:
+            kw["frame_range"] = self.rest_frame_range
+        return kw
 
 
 def add_loader_arguments(
@@ -164,8 +171,13 @@ def add_loader_arguments(
                         "spline per marker)")
     if rest_frames:
         g.add_argument("--rest-frames", default=None, metavar="START:END",
-                       help="rest pose = median over frames START:END (0-based, END exclusive) "
-                            "of every training sentence (default: the first 250 ms)")
+                       help="rest pose from frames START:END (0-based, END exclusive) of every "
+                            "training sentence (default: the first 250 ms)")
+        g.add_argument("--rest-pose", choices=("registered", "median"), default="registered",
+                       help="registered (default): for head-aligned sessions, fit each rest "
+                            "frame rigidly on all markers before the median, leave out frames "
+                            "that are not at rest, and place the result by the head markers' "
+                            "mean over all frames; median: the plain per-marker median")
     if head_markers:
         g.add_argument("--head-markers", default=None, metavar="NAMES",
                        help="comma-separated head-fixed markers for rigid (Kabsch) head "
@@ -368,4 +380,5 @@ def loader_options(
         pose_cutoff_hz=cutoff,
         gap_fill=str(getattr(args, "gap_fill", "model")),
         robust_head=getattr(args, "head_weighting", "robust") == "robust",
+        rest_register=getattr(args, "rest_pose", "registered") == "registered",
     )

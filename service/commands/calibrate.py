@@ -198,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
         train: Any = st.train
         heldout: Any = st.heldout
         tr_nums, ho_nums, rest = st.train_numbers, st.heldout_numbers, st.rest_positions_mm
+        rest_note = st.rest_note
         train_items, heldout_items = st.train_files, st.heldout_files
         aligned, n_files = st.head_aligned_files, len(train_items) + len(heldout_items)
         loading: list[str] = []
@@ -205,7 +206,10 @@ def run(args: argparse.Namespace) -> int:
         recs = load_sentences(args.train, layout, **opts.load_kwargs())
         train, heldout, tr_nums, ho_nums = split_recordings(recs, args.train_range,
                                                             args.heldout_range)
-        rest = np.asarray(estimate_rest_pose(train, **opts.rest_kwargs()), dtype=np.float64)
+        rest_notes: list[str] = []
+        rest = np.asarray(estimate_rest_pose(train, notes=rest_notes, **opts.rest_kwargs()),
+                          dtype=np.float64)
+        rest_note = " ".join(rest_notes)
         train_items, heldout_items = train, heldout
         aligned, n_files = sum(1 for r in recs if r.report.head_markers), len(recs)
         # What loading did (pose filter, rigid-fit RMS, gap model), as clean reports it.
@@ -254,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
         "k_rule": str(rule),
         "rest_pose": "estimate_rest_pose(training sentences"
                      + (f", frames {opts.rest_frame_range[0]}:{opts.rest_frame_range[1]})"
-                        if opts.rest_frame_range else ", first 250 ms)"),
+                        if opts.rest_frame_range else ", first 250 ms)") + f": {rest_note}",
         "loader": {
             "label_map": args.label_map, "max_gap_ms": opts.max_gap_ms,
             "resample": opts.resample, "head_markers": list(heads),
@@ -311,6 +315,7 @@ def run(args: argparse.Namespace) -> int:
               f"{aligned} of {n_files} files aligned")
     for line in loading:
         print(f"loading: {line}")
+    print(rest_note)
     return 0
 
 

@@ -62,6 +62,7 @@ class StreamedTraining:
     head_aligned_files: int
     realigned_files: int
     rest_files: tuple[str, ...]
+    rest_note: str
 
 
 def stream_training(
@@ -82,7 +83,7 @@ def stream_training(
               "is much faster on large corpora")
     s = stream_session(
         train, heldout, opts.layout, load_kwargs=opts.load_kwargs(),
-        rest_frame_range=opts.rest_frame_range,
+        rest_frame_range=opts.rest_frame_range, rest_register=opts.rest_register,
     )
     every = (*s.train_files, *s.heldout_files)
     return StreamedTraining(
@@ -96,4 +97,5 @@ def stream_training(
         head_aligned_files=sum(1 for f in every if f.head_aligned),
         realigned_files=s.realigned_files,
         rest_files=s.rest_files,
+        rest_note=s.rest_note,
     )

@@ -11,7 +11,7 @@ from facestream.calibration.layout import default_layout
 from facestream.calibration.recording_labels import LabelMatch
 from facestream.calibration.recording_report import LoadReport
 from facestream.calibration.recordings import Recording, estimate_rest_pose
-from facestream.calibration.rest_pose import _gauge_markers, _median_over_frames
+from facestream.calibration.rest_pose import RestPoseWarning, _gauge_markers, _median_over_frames
 from hypothesis import given, settings
 from scipy.spatial.transform import Rotation
 
@@ -19,6 +19,7 @@ LAYOUT = default_layout()
 HEADS = ("FH_R", "FH_C", "FH_L", "NBR")
 HEAD_IDX = [LAYOUT.index_of_name(n) for n in HEADS]
 RATE_HZ = 120.0
+JAW = LAYOUT.rest_positions_mm[:, 1] < -55.0  # lips, jaw and chin
 QUIET = 30  # 250 ms at 120 Hz
 
 
@@ -57,8 +58,8 @@ def _recording(
 
 
 def _session(
-    seed: int, heads: tuple[str, ...], n_files: int = 30
-) -> tuple[list[Recording], np.ndarray]:
+    seed: int, heads: tuple[str, ...], n_files: int = 30, onset_files: int = 0
+) -> tuple[list[Recording], list[Recording]]:
     """Files whose quiet openings carry one pose error each (the smoothed pose's), as loaded.
 
     Each file: QUIET frames of the rest face moved by that file's small rigid
@@ -67,7 +68,10 @@ def _session(
     deformation of the face below the forehead, the head markers still)
     with independent per-frame pose errors of the same size, which average
     out over the session. Returns the files as loaded and the same files in
-    the true head frame (the same noise, no pose error).
+    the true head frame (the same noise, no pose error). In the first
+    ``onset_files`` files the talker starts speaking inside the opening: its
+    last 10 frames open the jaw (1-3 mm at the chin); the true files stay
+    at rest.
     """
     rng = np.random.default_rng(seed)
     rest = LAYOUT.rest_positions_mm.astype(np.float64)
@@ -88,7 +92,14 @@ def _session(
         true = np.repeat(rest[None], QUIET + 300, axis=0)
         true[QUIET:, moving] += rng.normal(0.0, 2.0, (300, int(moving.sum()), 3))
         true += rng.normal(0.0, 0.1, true.shape)
-        frames = np.concatenate([posed(true[:QUIET], 1), posed(true[QUIET:], 300)])
+        seen = true.copy()
+        if i < onset_files:
+            seen[QUIET - 10 : QUIET, JAW] += np.linspace(0.3, 1.0, 10)[:, None, None] * [
+                0.0,
+                -3.0,
+                -1.0,
+            ]
+        frames = np.concatenate([posed(seen[:QUIET], 1), posed(seen[QUIET:], 300)])
         recs.append(_recording(f"s{i:02d}", frames, heads))
         truths.append(_recording(f"s{i:02d}", true, heads))
     return recs, truths
@@ -135,9 +146,11 @@ def test_the_placement_uses_the_head_markers_every_file_was_aligned_on_and_none_
         "s01", recs[1].positions_mm, HEADS[:3] + ("TMP_R",), downweighted=("FH_L",)
     )
     assert _gauge_markers(recs) == sorted(LAYOUT.index_of_name(n) for n in ("FH_R", "FH_C"))
-    # Under three markers to place it by: the plain median.
+    # Under three markers to place it by: the plain median, and a warning.
     opening = np.concatenate([r.positions_mm[:QUIET] for r in recs])
-    np.testing.assert_array_equal(estimate_rest_pose(recs), np.nanmedian(opening, axis=0))
+    with pytest.warns(RestPoseWarning, match="fewer than 3 head markers"):
+        got = estimate_rest_pose(recs)
+    np.testing.assert_array_equal(got, np.nanmedian(opening, axis=0))
 
 
 def test_missing_samples_and_frames_with_too_few_markers_are_left_out() -> None:
@@ -169,3 +182,39 @@ def test_the_median_over_frames_is_numpys_nanmedian(
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
         expected = np.nanmedian(x, axis=0)
     np.testing.assert_array_equal(_median_over_frames(x), expected)
+
+
+def test_clean_openings_lose_no_frame() -> None:
+    recs, _ = _session(2, HEADS)
+    notes: list[str] = []
+    estimate_rest_pose(recs, notes=notes)
+    assert notes == [
+        "rest pose: median of 900 rest frames registered on all markers, placed by "
+        "FH_R, FH_C, FH_L, NBR"
+    ]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_frames_that_are_not_at_rest_are_left_out_and_named(seed: int) -> None:
+    # The jaw opens in the last 10 frames of 12 openings: fitted rigidly on
+    # all markers, those frames would tilt the whole face.
+    recs, truths = _session(seed, HEADS, onset_files=12)
+    notes: list[str] = []
+    got = estimate_rest_pose(recs, notes=notes)
+    (line,) = notes
+    assert "frames left out, not at rest" in line and "in 12 files: s00, s01," in line, line
+    want = estimate_rest_pose(truths, register=False)
+    assert _rms(got, want) < 0.02
+    assert _rms(got, want) < 0.6 * _rms(estimate_rest_pose(recs, register=False), want)
+    with pytest.warns(RestPoseWarning, match="frames left out"):
+        estimate_rest_pose(recs)
+
+
+def test_a_fallback_is_said() -> None:
+    recs, _ = _session(0, HEADS, n_files=3)
+    recs[1] = _recording("s01", recs[1].positions_mm, HEADS, downweighted=("FH_L", "NBR"))
+    with pytest.warns(RestPoseWarning, match="plain median .*fewer than 3 head markers"):
+        estimate_rest_pose(recs)
+    notes: list[str] = []
+    estimate_rest_pose(recs, register=False, notes=notes)
+    assert notes == ["rest pose: plain median of 90 rest frames (registration off)"]
