@@ -245,8 +245,10 @@ class KinematicRegions:
             )
         rule = parse_k_rule(self.k_rule)
         is_recs = not isinstance(x, (np.ndarray, DisplacementMatrix, StreamedGram))
+        if is_recs:
+            x = list(x)  # type: ignore[arg-type]  # a generator is read once, here
         if is_recs and rest_positions_mm is None:
-            rest_positions_mm = np.asarray(estimate_rest_pose(list(x)), dtype=np.float64)  # type: ignore[arg-type]
+            rest_positions_mm = np.asarray(estimate_rest_pose(x), dtype=np.float64)  # type: ignore[arg-type]
         rest = None if rest_positions_mm is None else np.asarray(rest_positions_mm, np.float64)
         t0 = time.perf_counter()
         train = self._factor(x, rest, "training")

@@ -131,7 +131,9 @@ def estimate_rest_pose(
     plain = f"rest pose: plain median of {n_rest} rest frames"
     if not register:
         return _said(rest, notes, plain + " (registration off)")
-    if not all(r.report.head_markers for r in recs):
+    # Objects without a load report (test doubles, other loaders) are taken as
+    # not head-aligned.
+    if not all(getattr(getattr(r, "report", None), "head_markers", ()) for r in recs):
         return _said(rest, notes, plain + " (not all recordings were head-aligned)")
     head = _gauge_markers(recs)
     if len(head) < 3:

@@ -182,7 +182,7 @@ def _seconds(value: object, key: str, where: str) -> float:
 
 def run_fit(args: argparse.Namespace) -> int:
     # Lazy: recordings imports scipy.interpolate (~0.4 s), which --help must not pay.
-    from facestream.calibration.recordings import estimate_rest_pose, load_recording
+    from facestream.calibration.recordings import estimate_rest_pose, load_session
     from facestream.calibration.rig import ARKIT_NAMES, RigFileError
     from facestream.calibration.rig_fit import RigFit
 
@@ -194,10 +194,13 @@ def run_fit(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         raise RigCommandError("takes must have distinct file names (the poses file names them)")
     opts = loader_options(args)
-    recordings: list[Recording] = [
-        load_recording(t, opts.layout, **opts.load_kwargs()) for t in args.takes
-    ]
-    rest = estimate_rest_pose(recordings, **opts.rest_kwargs())
+    # The takes are one session: one head-alignment decision for all (a take
+    # in lab coordinates beside takes in head coordinates would mix frames).
+    recordings: list[Recording] = load_session(
+        [Path(t) for t in args.takes], opts.layout, **opts.load_kwargs()
+    )
+    rest_notes: list[str] = []
+    rest = estimate_rest_pose(recordings, notes=rest_notes, **opts.rest_kwargs())
     poses = read_poses(
         args.poses, args.takes, [r.rate_hz for r in recordings], [r.n_frames for r in recordings]
     )
@@ -226,7 +229,12 @@ def run_fit(args: argparse.Namespace) -> int:
     except RigFileError as exc:
         raise RigCommandError(str(exc)) from None
     width = max(len(p.name) for p in shifted)
-    lines = [f"pose fit residual (RMS over the span, mm), {len(shifted)} poses:"]
+    aligned = sum(1 for r in recordings if r.report.head_markers)
+    lines = [
+        f"head alignment: {aligned} of {len(recordings)} takes aligned",
+        *rest_notes,
+        f"pose fit residual (RMS over the span, mm), {len(shifted)} poses:",
+    ]
     for (t, p), q in zip(poses, shifted, strict=True):
         rate = recordings[t].rate_hz
         span = f"{names[t]} {p.start / rate:.2f}-{p.stop / rate:.2f} s"

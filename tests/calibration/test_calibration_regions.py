@@ -282,3 +282,14 @@ def test_gap_rule_with_one_dominant_motion_finds_the_rank_gap():
     assert parse_k_rule("gap:3").k_min == 3
     with pytest.raises(CalibrationError, match="KMIN must be"):
         parse_k_rule("gap:x")
+
+
+def test_fit_reads_a_generator_of_recordings_once():
+    recs, rest, s, _ = known_recordings()
+    for r in recs:
+        r.rate_hz = 120.0  # the rest pose is taken from each one's first 250 ms
+    est = KinematicRegions(k=4).fit(r for r in recs)
+    assert sorted(est.selected_indices_) == s
+    np.testing.assert_array_equal(
+        est.rest_positions_mm_, KinematicRegions(k=4).fit(recs).rest_positions_mm_
+    )

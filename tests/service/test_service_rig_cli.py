@@ -127,3 +127,32 @@ def test_usage_errors_are_exit_2(tmp_path, argv_tail, capsys) -> None:
     else:
         assert main([*base, "--out", "r.npz", *argv_tail]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_takes_are_one_session_for_head_alignment(tmp_path, capsys) -> None:
+    # One take moves its head in a lab frame, the other is in head
+    # coordinates: with the default head markers (auto) both are aligned,
+    # so the rig never mixes the two frames (before, the second was left as
+    # it was and the rest pose fell back to the plain median).
+    from scipy.spatial.transform import Rotation
+
+    truth = default_rig()
+    seen = [n for n in ARKIT_NAMES if n not in UNSEEN_NAMES]
+    rng = np.random.default_rng(5)
+    pos1, spans1 = _take(truth, [(n, {n: 1.0}) for n in seen[:6]], rng)
+    pos2, spans2 = _take(truth, [(n, {n: 1.0}) for n in seen[6:12]], rng)
+    t = np.arange(pos1.shape[0]) / RATE_HZ
+    rot = Rotation.from_rotvec(np.outer(np.sin(2 * np.pi * 0.3 * t), [0.0, 0.05, 0.02]))
+    centre = pos1[0].mean(axis=0)
+    pos1 = np.einsum("tij,tmj->tmi", rot.as_matrix(), pos1 - centre) + centre
+    pos1 += np.outer(3.0 * np.sin(2 * np.pi * 0.2 * t), [1.0, 0.0, 0.0])[:, None]
+    write_c3d(tmp_path / "rom1.c3d", truth.marker_names, pos1, RATE_HZ)
+    write_c3d(tmp_path / "rom2.c3d", truth.marker_names, pos2, RATE_HZ)
+    poses = tmp_path / "poses.toml"
+    poses.write_text(_toml(spans1, "rom1.c3d") + "\n" + _toml(spans2, "rom2.c3d"))
+    rc = main(["rig", "fit", str(tmp_path / "rom1.c3d"), str(tmp_path / "rom2.c3d"),
+               "--poses", str(poses), "--out", str(tmp_path / "rig.npz")])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "head alignment: 2 of 2 takes aligned" in out, out
+    assert "rest pose: median of" in out and "registered on all markers" in out, out
