@@ -102,6 +102,11 @@ def test_render_refuses_a_video_without_force(
         reader.close()
 
 
+def _render_argv(model_path: Path, sentence: Path, folder: Path) -> list[str]:
+    return ["render", "--model", str(model_path), "--input", str(sentence), "--out",
+            str(folder), "--size", "32", "--fps", "120", "--quiet"]  # fmt: skip
+
+
 def test_render_replaces_an_earlier_renders_frames_only_with_force(
     tmp_path: Path, model_path: Path, sentence: Path, gl_session: object, capsys
 ) -> None:
@@ -112,20 +117,7 @@ def test_render_replaces_an_earlier_renders_frames_only_with_force(
         p.write_bytes(EARLIER)
     keep = folder / "notes.txt"  # not a frame: never refused, never removed
     keep.write_bytes(b"mine")
-    argv = [
-        "render",
-        "--model",
-        str(model_path),
-        "--input",
-        str(sentence),
-        "--out",
-        str(folder),
-        "--size",
-        "32",
-        "--fps",
-        "120",
-        "--quiet",
-    ]
+    argv = _render_argv(model_path, sentence, folder)
     assert main(argv) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert f"{earlier[0]}, {earlier[1]}, {earlier[2]} and 37 more already exist" in err, err
@@ -146,20 +138,7 @@ def test_render_into_a_new_or_frameless_folder_needs_no_force(
     folder = tmp_path / "frames"
     folder.mkdir()
     (folder / "notes.txt").write_bytes(b"mine")
-    argv = [
-        "render",
-        "--model",
-        str(model_path),
-        "--input",
-        str(sentence),
-        "--out",
-        str(folder),
-        "--size",
-        "32",
-        "--fps",
-        "120",
-        "--quiet",
-    ]
+    argv = _render_argv(model_path, sentence, folder)
     assert main(argv) == 0, capsys.readouterr().err
     assert len(list(folder.glob("frame_*.png"))) == N_FRAMES
 
