@@ -9,6 +9,13 @@ by then is removed when the process exits (``atexit``: a normal exit, an
 uncaught exception, ``sys.exit``; ``serve`` stops on SIGINT and SIGTERM and
 closes its sink). A process killed by a signal it does not handle (SIGKILL,
 or SIGTERM outside ``serve``) runs no exit code and leaves its file behind.
+
+Several users in one process (two sinks, a sink and a Markers source, a
+test's own inlet) share one file: each :func:`use_local_lsl_config` counts
+one more user and each release one fewer, and the file goes with its last
+user. Without the count, the first user to close removed the file and
+``LSLAPICFG`` while another had not yet made its first outlet, and that one
+then read liblsl's default (LAN) configuration.
 """
 
 from __future__ import annotations
@@ -33,8 +40,10 @@ ListenAddress = 127.0.0.1
 KnownPeers = {127.0.0.1}
 """
 
-_written: dict[str, int] = {}
-"""Files written and not yet released, with the writer's pid: removed at its exit."""
+_written: dict[str, tuple[int, int]] = {}
+"""Files written and not yet released: (writer's pid, users not yet released).
+
+Removed at the writer's exit whatever the count."""
 
 
 def use_local_lsl_config() -> tuple[str, str | None]:
@@ -48,7 +57,9 @@ def use_local_lsl_config() -> tuple[str, str | None]:
     ``ListenAddress``), IPv6 is off, and the only known peer is this machine.
     liblsl 1.18 still binds its data ports (TCP and UDP, 16572 and up) on all
     interfaces (docs/service.md says so and how to firewall them). A
-    ``LSLAPICFG`` the operator set is kept.
+    ``LSLAPICFG`` the operator set (or a parent process) is kept and never
+    removed. If ``LSLAPICFG`` names a file this process wrote and has not
+    released, that file is shared: the caller becomes one more user of it.
 
     Returns
     -------
@@ -56,13 +67,19 @@ def use_local_lsl_config() -> tuple[str, str | None]:
         What was done, for the status line.
     path : str or None
         The file written, or None. Pass it to :func:`release_local_lsl_config`
-        once liblsl has read it (the sink does when it closes); at the latest
-        it is removed when the process exits.
+        once liblsl has read it (the sink does when it closes); the file is
+        removed when its last user releases it, at the latest when the
+        process exits. A shared file is returned to each of its users.
     """
-    if os.environ.get("LSLAPICFG"):
-        return f"LSLAPICFG={os.environ['LSLAPICFG']} (kept)", None
+    named = os.environ.get("LSLAPICFG")
+    if named:
+        pid, users = _written.get(named, (None, 0))
+        if pid != os.getpid():  # the operator's, or a parent's (a forked child)
+            return f"LSLAPICFG={named} (kept)", None
+        _written[named] = (pid, users + 1)
+        return f"local-only LSL config {named}", named
     fd, path = tempfile.mkstemp(prefix="facestream-lsl-", suffix=".cfg")
-    _written[path] = os.getpid()  # before the write: a failed write is removed at exit too
+    _written[path] = (os.getpid(), 1)  # before the write: a failed write is removed at exit too
     with os.fdopen(fd, "w") as f:
         f.write(LOCAL_LSL_CONFIG)
     os.environ["LSLAPICFG"] = path
@@ -70,13 +87,22 @@ def use_local_lsl_config() -> tuple[str, str | None]:
 
 
 def release_local_lsl_config(path: str | None) -> None:
-    """Remove a file :func:`use_local_lsl_config` wrote, and ``LSLAPICFG`` if it names it.
+    """Count one user of a file :func:`use_local_lsl_config` gave out as gone.
 
-    liblsl read the file at its first use in the process and does not read
-    it again. None (nothing was written) and a path released before are
-    no-ops.
+    The last user removes the file, and ``LSLAPICFG`` if it names it (liblsl
+    read the file at its first use in the process and does not read it
+    again). While another user may still make its first outlet or inlet the
+    file stays, or that one would read liblsl's default configuration.
+    None (nothing was written), a path released by all its users and a file
+    another process wrote are no-ops; each user releases once.
     """
     if path is None:
+        return
+    pid, users = _written.get(path, (None, 0))
+    if pid != os.getpid():  # released before, or a parent's file (a forked child)
+        return
+    if users > 1:
+        _written[path] = (pid, users - 1)
         return
     _written.pop(path, None)
     with contextlib.suppress(OSError):
@@ -88,6 +114,7 @@ def release_local_lsl_config(path: str | None) -> None:
 @atexit.register
 def _release_at_exit() -> None:
     # A forked child that exits through atexit must not take its parent's file.
-    for path, pid in list(_written.items()):
+    for path, (pid, _users) in list(_written.items()):
         if pid == os.getpid():
+            _written[path] = (pid, 1)  # every user goes with the process
             release_local_lsl_config(path)

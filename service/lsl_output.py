@@ -496,7 +496,8 @@ class LslSink(BatchSink):
     def close(self) -> None:
         self.outlet = None  # liblsl destroys an outlet with its last reference
         self.info_outlet = None
-        # liblsl read the file at its first use; it is not needed again.
+        # One user of the file fewer: it goes with the last (another sink or an
+        # inlet in this process may not have made its first liblsl call yet).
         release_local_lsl_config(self._config_path)
         self._config_path = None
 

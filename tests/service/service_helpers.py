@@ -473,7 +473,8 @@ def local_lsl_config() -> Iterator[None]:
     """liblsl kept on this machine inside the block (``LSLAPICFG``), its file removed after.
 
     For a test that makes its own outlets or inlets, or starts a recorder
-    that inherits the variable; the server's sink keeps a config set here.
+    that inherits the variable; the server's sink shares a config set here
+    (:func:`use_local_lsl_config` counts its users).
     """
     from facestream.service.lsl_config import release_local_lsl_config, use_local_lsl_config
 

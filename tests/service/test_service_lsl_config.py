@@ -153,3 +153,71 @@ def test_the_synthetic_sentence_of_the_tests_is_removed_when_the_process_exits(
     )
     assert proc.stdout.startswith(str(tmp_path)), proc.stderr
     assert list(tmp_path.glob("facestream-synth-*")) == []
+
+
+def test_a_second_user_shares_the_file_until_both_release_it(private_tmp: Path) -> None:
+    _note_a, path_a = use_local_lsl_config()
+    note_b, path_b = use_local_lsl_config()
+    assert path_b == path_a and note_b == f"local-only LSL config {path_a}"
+    release_local_lsl_config(path_a)  # the first user goes: the second still needs the file
+    assert os.environ["LSLAPICFG"] == path_a and _leftovers(private_tmp) == [Path(path_a).name]
+    release_local_lsl_config(path_b)
+    assert _leftovers(private_tmp) == [] and "LSLAPICFG" not in os.environ
+
+
+def test_a_sink_closed_before_liblsl_was_used_leaves_the_file_to_the_other_sink(
+    private_tmp: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # R2's race: sink A closes (its live stream ended before its rate was known),
+    # then sink B makes its outlets, liblsl's first use in the process.
+    pylsl = pytest.importorskip("pylsl")
+    from facestream.service.lsl_output import LslSink
+
+    seen: list[tuple[str | None, bool]] = []
+    real_outlet = pylsl.StreamOutlet
+
+    def outlet(info: object) -> object:
+        named = os.environ.get("LSLAPICFG")
+        seen.append((named, named is not None and os.path.exists(named)))
+        return real_outlet(info)
+
+    monkeypatch.setattr(pylsl, "StreamOutlet", outlet)
+    a = LslSink(["M_x", "M_y", "M_z"], None, name="p4a", frame_info=False)
+    b = LslSink(["M_x", "M_y", "M_z"], None, name="p4b", frame_info=False)
+    path = a._config_path
+    a.close()
+    b.announce_rate(120.0, "the test")
+    assert b.outlet is not None and seen == [(path, True)]
+    assert b.config_note == f"local-only LSL config {path}"
+    b.close()
+    assert _leftovers(private_tmp) == [] and "LSLAPICFG" not in os.environ
+
+
+def test_the_second_sinks_outlet_is_made_with_the_local_config(tmp_path: Path) -> None:
+    # liblsl reads its config once per process: a fresh one, whose local config
+    # moves the data ports (BasePort) so the outlet's port says which file was read.
+    proc = _run(
+        """
+        import re
+        import facestream.service.lsl_config as cfg
+        ports = "[ports]\\n"
+        cfg.LOCAL_LSL_CONFIG = cfg.LOCAL_LSL_CONFIG.replace(ports, ports + "BasePort = 23456\\n")
+        try:
+            from facestream.service.lsl_output import LslSink
+            a = LslSink(["M_x", "M_y", "M_z"], None, name="p4a", frame_info=False)
+        except ImportError as exc:
+            raise SystemExit(f"unusable {exc}")
+        b = LslSink(["M_x", "M_y", "M_z"], None, name="p4b", frame_info=False)
+        a.close()
+        b.announce_rate(120.0, "the test")
+        xml = b.outlet.get_info().as_xml()
+        print(re.search(r"<v4data_port>(\\d+)</v4data_port>", xml).group(1))
+        b.close()
+    """,
+        tmp_path,
+    )
+    if "unusable" in proc.stderr:
+        pytest.skip(f"pylsl/liblsl unusable: {proc.stderr}")
+    assert proc.returncode == 0, proc.stderr
+    assert int(proc.stdout.strip()) >= 23456, proc.stderr  # liblsl's default is 16572
+    assert _leftovers(tmp_path) == []
