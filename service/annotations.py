@@ -5,7 +5,9 @@ An experiment marks its trials: PsychoPy pushes strings into an LSL
 hub handles them:
 
 * ``serve --lsl-markers NAME`` (:class:`LslMarkerSource`): an LSL inlet on
-  the stream called NAME. liblsl's calls block (resolving, opening, pulling),
+  the stream called NAME, kept to this machine as ``--lsl``'s outlet is
+  unless ``--allow-remote`` (:func:`use_local_lsl_config`, one file shared
+  with the outlet). liblsl's calls block (resolving, opening, pulling),
   so they run in one daemon thread, which hands each sample to the loop with
   ``call_soon_threadsafe``; the loop never waits on liblsl. A sample's time
   is its LSL time stamp (plus the inlet's clock correction), moved onto the
@@ -43,6 +45,7 @@ from facestream.protocol.osc_input import decode_osc_event, is_osc_event
 from facestream.protocol.osc_output import encode_osc_event
 from facestream.protocol.replay_log import MAX_ANNOTATION_BYTES, LogAnnotation
 from facestream.service.logfile import LogWriter
+from facestream.service.lsl_config import release_local_lsl_config, use_local_lsl_config
 from facestream.service.osc_output import OscTargetSink
 from facestream.service.sinks import RecorderSink
 from facestream.service.sources import PacketHandler
@@ -268,6 +271,11 @@ class LslMarkerSource:
         Operator messages.
     resolve_s : float
         How long each resolve attempt waits before trying again, s.
+    allow_remote : bool
+        Keep liblsl's own configuration (the lab's ``lsl_api.cfg``: a
+        PsychoPy on another machine); by default the stream is looked for
+        on this machine only (:func:`use_local_lsl_config`, from :meth:`run`
+        until it ends).
     """
 
     def __init__(
@@ -277,8 +285,10 @@ class LslMarkerSource:
         *,
         say: Callable[[str], None] = lambda _t: None,
         resolve_s: float = 1.0,
+        allow_remote: bool = False,
     ) -> None:
         self.stream_name = name
+        self.allow_remote = allow_remote
         self.name = f"lsl-markers {name}"
         self.hub = hub
         self.say = say
@@ -293,17 +303,26 @@ class LslMarkerSource:
         """Run the reader thread until cancelled (a source task of the server's group)."""
         self._loop = asyncio.get_running_loop()
         done: asyncio.Future[None] = self._loop.create_future()
+        # Set here, before the thread's first liblsl call (liblsl reads its
+        # configuration once, then); the --lsl outlet may share the file.
+        config_path: str | None = None
+        if self.allow_remote:
+            note = "lab LSL config"
+        else:
+            note, config_path = use_local_lsl_config()
+        self.say(f"{self.name}: {note}")
         thread = threading.Thread(
             target=self._thread, args=(done,), name="facestream-lsl-markers", daemon=True
         )
-        thread.start()
         try:
+            thread.start()
             await done
         finally:
             self._stop.set()  # the thread notices within one pull timeout (0.1 s)
             # Let it close its inlet before the server goes on shutting down (bounded).
             with contextlib.suppress(BaseException):
                 await asyncio.to_thread(thread.join, 1.0)
+            release_local_lsl_config(config_path)
 
     def _post(self, fn: Callable[..., None], *args: Any) -> None:
         loop = self._loop

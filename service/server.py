@@ -199,7 +199,9 @@ class StreamServer:
             config, (self.ingest, self.annotations), self.say
         )
         self.lsl_markers = (
-            LslMarkerSource(config.lsl_markers, self.annotations, say=self.say)
+            LslMarkerSource(
+                config.lsl_markers, self.annotations, say=self.say, allow_remote=config.allow_remote
+            )
             if config.lsl_markers
             else None
         )
