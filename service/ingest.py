@@ -109,9 +109,12 @@ class Ingest:
     def add_sink(self, sink: BatchSink) -> None:
         """Offer every batch to ``sink`` too, after the sinks before it."""
         self.sinks += (sink,)
-        own = getattr(type(sink), "warm_batch", BatchSink.warm_batch)
-        if own is not BatchSink.warm_batch:
-            self._warm_batches += (sink.warm_batch,)
+        # Looked up on the sink itself, not its class: a duck-typed sink or a
+        # mock may set warm_batch on the instance. Only the protocol's no-op is left out.
+        warm_batch = getattr(sink, "warm_batch", None)
+        no_op = getattr(warm_batch, "__func__", None) is BatchSink.warm_batch
+        if callable(warm_batch) and not no_op:
+            self._warm_batches += (warm_batch,)
 
     def restart_clock(self) -> None:
         """Count receive times from now (the recorder's header is stamped now)."""

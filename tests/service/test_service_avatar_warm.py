@@ -10,6 +10,8 @@ repeated over a lost head, the names repeat and the counters all stay.
 
 from __future__ import annotations
 
+import unittest.mock
+
 import numpy as np
 from facestream.calibration.rig_default import default_rig
 from facestream.protocol.frames import MarkerFrame
@@ -203,3 +205,30 @@ def test_a_sink_added_later_is_warmed_beside_one_that_has_nothing_to_warm() -> N
     ingest.warm()
     assert quiet.offered == 1
     assert [len(s.warmed) for s in (first, later)] == [1, 1]
+
+
+class InstanceWarmedSink:
+    """A duck-typed sink whose warm_batch is set on the instance, as a mock's would be."""
+
+    def __init__(self) -> None:
+        self.warmed = 0
+        self.warm_batch = self._count
+
+    def _count(self, batch) -> None:
+        self.warmed += 1
+
+    def offer_batch(self, batch, receive_ns) -> None:
+        pass
+
+
+def test_a_warm_batch_set_on_the_instance_is_warmed_too() -> None:
+    model = build_model(head=())
+    probe, mock = InstanceWarmedSink(), unittest.mock.Mock(spec=["offer_batch", "warm_batch"])
+    stats = ServerStats()
+    ingest = Ingest(FramePipeline(model, stats=stats), stats, sinks=[probe], say=lambda _m: None)
+    ingest.add_sink(mock)
+    ingest.add_sink(QuietSink())  # the protocol's no-op: not in the warm list
+    ingest.on_data("udp", encode_packet(make_frame(model, 0)), 0, "test")
+    ingest.warm()
+    assert probe.warmed == 1 and mock.warm_batch.call_count == 1
+    assert len(ingest._warm_batches) == 2
