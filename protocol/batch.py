@@ -26,7 +26,14 @@ from numpy.typing import NDArray
 
 from .errors import CorruptReason, RemoteProtocolError
 from .frames import CorruptFrame, FrameRun
-from .marker_packet import CRC_RESIDUE, HEADER_SIZE, RECORD_SIZE, check_packet, packet_dtype
+from .marker_packet import (
+    CRC_RESIDUE,
+    DEVICE_TIME_TOP_BYTE,
+    HEADER_SIZE,
+    RECORD_SIZE,
+    check_packet,
+    packet_dtype,
+)
 
 __all__ = ["BatchEvent", "FrameRun", "decode_datagrams"]
 
@@ -71,8 +78,9 @@ class _RunBuilder:
 
     The first packet of a run, and any packet that does not fit the run, goes
     through :func:`check_packet`. A packet with the length and the first four
-    bytes (version, type, k) of the run's checked packet and a good CRC
-    residue has passed the same checks but the id check; that one is made per
+    bytes (version, type, k) of the run's checked packet, a good CRC residue
+    and a device time below 2**63 (its top byte below 0x80) has passed the
+    same checks but the id check; that one is made per
     stretch of equal ids when the run is emitted, against the last checked
     marker set. This shortcut state outlives a call (a decoder fed one packet
     at a time keeps it), and holds only facts about checked bytes.
@@ -115,8 +123,14 @@ class _RunBuilder:
         size, prefix = self._size, self._prefix
         start = 0  # the run being collected is packets[start:i]
         checked = False  # packets[start] went through check_packet
+        top = DEVICE_TIME_TOP_BYTE
         for i, packet in enumerate(packets):
-            if len(packet) == size and packet.startswith(prefix) and _crc32(packet) == CRC_RESIDUE:
+            if (
+                len(packet) == size
+                and packet.startswith(prefix)
+                and packet[top] < 0x80
+                and _crc32(packet) == CRC_RESIDUE
+            ):
                 continue
             if i > start:
                 self._emit(packets, index, skips, start, i, checked)

@@ -6,8 +6,8 @@ model's selected markers, maybe plus head-fixed reference markers), each named
 by its *layout id*, so the device never needs to know the model's order.
 
 Frames validate themselves when built: the field ranges are exactly the ones
-the version-1 packet can carry (``frame_number`` u32, ``device_time_us`` u64,
-at most 255 markers, ids u16 and unique). A frame that exists can therefore
+the version-1 packet can carry (``frame_number`` u32, ``device_time_us`` a
+u64 below 2**63, at most 255 markers, ids u16 and unique). A frame that exists can therefore
 always be encoded; encoding can only fail on a coordinate too large for f32.
 
 NaN in a coordinate means "occluded". NaN never equals itself, so
@@ -39,13 +39,26 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import CorruptReason, LocalProtocolError
 
-__all__ = ["MAX_MARKERS", "CorruptFrame", "FrameRun", "MarkerFrame", "Position", "frames_equal"]
+__all__ = [
+    "MAX_DEVICE_TIME_US",
+    "MAX_MARKERS",
+    "CorruptFrame",
+    "FrameRun",
+    "MarkerFrame",
+    "Position",
+    "frames_equal",
+]
 
 MAX_MARKERS = 255
 """Largest marker count a version-1 packet may carry."""
+MAX_DEVICE_TIME_US = 2**63 - 1
+"""Largest device time, µs: the u64 field's top bit is 0 (292,000 years from any epoch).
+
+The service computes with device times as int64; a larger one would wrap
+negative in a run and overflow in a single frame, so the decoders refuse it
+(a corrupt packet) and :class:`MarkerFrame` does not build it."""
 _U16_MAX = 0xFFFF
 _U32_MAX = 0xFFFFFFFF
-_U64_MAX = 0xFFFFFFFFFFFFFFFF
 
 Position = tuple[float, float, float]
 
@@ -61,8 +74,9 @@ class MarkerFrame:
         4294967295; :class:`facestream.protocol.sequence.FrameSequenceTracker` tells wraps
         from gaps and resets.
     device_time_us : int
-        Capture time on the device clock, microseconds, u64. Its epoch is the
-        device's own (time since power-on is fine).
+        Capture time on the device clock, microseconds, 0..2**63 - 1
+        (:data:`MAX_DEVICE_TIME_US`; a u64 on the wire whose top bit is 0).
+        Its epoch is the device's own (time since power-on is fine).
     marker_ids : tuple of int, length k
         Layout ids of the markers in this frame, unique, each in 0..65535.
         0 <= k <= 255.
@@ -100,8 +114,11 @@ class MarkerFrame:
             ) from None
         if not 0 <= frame_number <= _U32_MAX:
             raise LocalProtocolError(f"frame_number {frame_number} is outside u32 (0..{_U32_MAX})")
-        if not 0 <= device_time_us <= _U64_MAX:
-            raise LocalProtocolError(f"device_time_us {device_time_us} is outside u64")
+        if not 0 <= device_time_us <= MAX_DEVICE_TIME_US:
+            raise LocalProtocolError(
+                f"frame {frame_number}: device_time_us {device_time_us} is outside "
+                f"0..2**63 - 1 ({MAX_DEVICE_TIME_US})"
+            )
         positions: list[Position] = []
         for j, p in enumerate(self.positions_mm):
             try:
@@ -165,7 +182,7 @@ class MarkerFrame:
         frame_number : int
             u32 frame counter.
         device_time_us : int
-            u64 capture time, microseconds.
+            Capture time, microseconds, 0..2**63 - 1.
         marker_ids : array_like of int, shape (k,)
             Layout ids.
         positions_mm : array_like of float, shape (k, 3)
@@ -221,7 +238,8 @@ class FrameRun:
     frame_numbers : ndarray of int64, shape (n_frames,)
         u32 device frame counters.
     device_times_us : ndarray of uint64, shape (n_frames,)
-        Capture times on the device clock, microseconds.
+        Capture times on the device clock, microseconds, each at most
+        :data:`MAX_DEVICE_TIME_US` (the decoders refuse larger ones).
     positions_mm : ndarray of float64, shape (n_frames, k, 3)
         x, y, z of each marker in mm; NaN (any bit pattern on the wire) = occluded.
     payload_index : ndarray of intp, shape (n_frames,)

@@ -7,7 +7,7 @@ Byte layout (little-endian; ``docs/protocol.md`` section 1 is normative)::
     1       1     type = 1 (marker frame)
     2       2     k, marker count, u16, 0..255
     4       4     frame_number, u32
-    8       8     device_time_us, u64
+    8       8     device_time_us, u64 below 2**63
     16      14*k  k records: u16 marker_id, f32 x_mm, f32 y_mm, f32 z_mm
     16+14k  4     CRC-32 (ISO-HDLC, zlib.crc32) of bytes 0 .. 15+14k
 
@@ -16,11 +16,12 @@ UDP carries this packet as the whole datagram. Serial carries
 
 The checks a received packet must pass exist once, in :func:`check_packet`,
 in this order: length >= 20, version, type, k <= 255, length = 20 + 14k, CRC,
-unique marker ids. :func:`decode_packet` (one :class:`MarkerFrame`) and the
+device time below 2**63, unique marker ids. :func:`decode_packet` (one :class:`MarkerFrame`) and the
 batch decoders of :mod:`facestream.protocol.stream` (numpy runs) both call it;
 the batch decoders call it for the first packet of a run and take a shortcut
 for the packets that follow, which implies the same checks (same length and
-first four bytes as a checked packet, CRC residue, same marker ids).
+first four bytes as a checked packet, CRC residue, a clear top bit in the
+device time's last byte, same marker ids).
 
 Speed matters: the service decodes every frame in Python and must keep up
 with 20,000 frames/s. Checking is one ``Struct.unpack_from`` for the header,
@@ -42,7 +43,7 @@ import numpy as np
 
 from .cobs import cobs_decode, cobs_encode, max_encoded_length
 from .errors import CorruptReason, LocalProtocolError, RemoteProtocolError
-from .frames import MAX_MARKERS, MarkerFrame, Position
+from .frames import MAX_DEVICE_TIME_US, MAX_MARKERS, MarkerFrame, Position
 
 __all__ = [
     "CANONICAL_NAN_F32",
@@ -54,6 +55,7 @@ __all__ = [
     "RECORD_DTYPE",
     "RECORD_SIZE",
     "CRC_SIZE",
+    "DEVICE_TIME_TOP_BYTE",
     "check_packet",
     "decode_packet",
     "decode_serial",
@@ -76,6 +78,8 @@ CANONICAL_NAN_F32 = b"\x00\x00\xc0\x7f"
 """The little-endian bytes of the quiet NaN 0x7FC00000 that encoders emit."""
 
 _HEADER = struct.Struct("<BBHIQ")  # version, type, k, frame_number, device_time_us
+DEVICE_TIME_TOP_BYTE = 15
+"""Offset of the device time's most significant byte: below 0x80 in a valid packet."""
 _CRC = struct.Struct("<I")
 RECORD_DTYPE = np.dtype([("id", "<u2"), ("xyz", "<f4", (3,))])
 """One wire record as a numpy dtype: u16 marker id, then x, y, z as f32 (14 bytes)."""
@@ -203,7 +207,7 @@ def check_packet(data: bytes | bytearray | memoryview) -> tuple[int, int, int, t
     frame_number : int
         u32 frame counter.
     device_time_us : int
-        u64 capture time on the device clock, microseconds.
+        Capture time on the device clock, microseconds, 0..2**63 - 1.
     marker_ids : tuple of int, length k
         The ids, unique.
 
@@ -211,7 +215,8 @@ def check_packet(data: bytes | bytearray | memoryview) -> tuple[int, int, int, t
     ------
     RemoteProtocolError
         With ``reason`` LENGTH (too short, or not ``20 + 14k`` bytes), VERSION,
-        TYPE (unknown type, k > 255, duplicate marker ids) or CRC.
+        TYPE (unknown type, k > 255, a device time of 2**63 or more, duplicate
+        marker ids) or CRC.
     """
     n = len(data)
     if n < HEADER_SIZE + CRC_SIZE:
@@ -245,6 +250,11 @@ def check_packet(data: bytes | bytearray | memoryview) -> tuple[int, int, int, t
             f"CRC mismatch in frame {frame_number}: packet says 0x{crc:08x}, "
             f"bytes give 0x{computed:08x}",
             CorruptReason.CRC,
+        )
+    if device_time_us > MAX_DEVICE_TIME_US:  # the service's int64 times would overflow
+        raise RemoteProtocolError(
+            f"frame {frame_number}: device_time_us {device_time_us} is not below 2**63",
+            CorruptReason.TYPE,
         )
     ids: tuple[int, ...] = (_IDS_STRUCTS.get(k) or _ids_struct(k)).unpack_from(data, HEADER_SIZE)
     if len(set(ids)) != k:

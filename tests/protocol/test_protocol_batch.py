@@ -63,6 +63,13 @@ def _repeated_id_packet(frame: MarkerFrame) -> bytes:
     return _with_crc(bytes(body))
 
 
+def _late_time_packet(frame: MarkerFrame) -> bytes:
+    # A well-formed packet (length, header, CRC, ids) whose device time is 2**63 + its own.
+    body = bytearray(encode_packet(frame)[:-4])
+    body[15] |= 0x80
+    return _with_crc(bytes(body))
+
+
 def _bad_crc_packet(frame: MarkerFrame) -> bytes:
     packet = bytearray(encode_packet(frame))
     packet[20] ^= 0x10
@@ -90,8 +97,12 @@ STREAMS: dict[str, bytes] = {
     "marker-sets-change": _serial(*FRAMES[:3], *OTHER, *FRAMES[3:5], *SHORT, EMPTY, *FRAMES[5:]),
     # The case the former service fast path got wrong: part of a packet and
     # 5000 junk bytes in one chunk (two OVERFLOW reports when chunked so).
-    "packet-then-junk": _serial(*FRAMES[:2]) + encode_serial(FRAMES[2])[:30] + JUNK
-    + b"\x07" * 77 + b"\x00" + _serial(*FRAMES[3:]),
+    "packet-then-junk": _serial(*FRAMES[:2])
+    + encode_serial(FRAMES[2])[:30]
+    + JUNK
+    + b"\x07" * 77
+    + b"\x00"
+    + _serial(*FRAMES[3:]),
     "overlong-piece": b"\x09" * 5000 + b"\x00" + _serial(*FRAMES[:3]),
     "junk-three-caps": b"\x07" * (3 * MAX_SERIAL_FRAME_SIZE) + b"\x00" + _serial(*FRAMES[:3]),
     "two-overflows": JUNK + b"\x00" + JUNK + b"\x00" + _serial(*FRAMES[:2]),
@@ -261,6 +272,25 @@ def test_one_packet_per_call_keeps_checking_ids() -> None:
     assert dec.decode_chunks([_serial(FRAMES[3])])[0].frame_numbers.tolist() == [3]
 
 
+def test_a_device_time_of_2_63_is_corrupt_on_every_path() -> None:
+    # The packet has the run's length and header and a good CRC: the batch
+    # decoders' shortcut must not let it through (the service's times are int64).
+    late = _late_time_packet(FRAMES[1])
+    detail = f"frame 1: device_time_us {2**63 + 8333} is not below 2**63"
+    datagrams = [encode_packet(FRAMES[0]), late, encode_packet(FRAMES[2])]
+    stream = b"".join(cobs_encode(d) + b"\x00" for d in datagrams)
+    dec = StreamDecoder()
+    live = [e for d in datagrams for e in dec.decode_chunks([cobs_encode(d) + b"\x00"])]
+    for got in (decode_datagrams(datagrams), StreamDecoder().decode_chunks([stream]), live):
+        assert [type(e) for e in got] == [FrameRun, CorruptFrame, FrameRun]
+        assert got[1].reason is CorruptReason.TYPE and got[1].detail == detail
+        assert [e.device_times_us.tolist() for e in (got[0], got[2])] == [[0], [16666]]
+    assert decode_datagram(late).detail == detail
+    dec = StreamDecoder()
+    dec.feed(stream)
+    assert [type(e) for e in dec.events()] == [MarkerFrame, CorruptFrame, MarkerFrame]
+
+
 # ------------------------------------------------------------------ datagrams
 
 
@@ -300,7 +330,7 @@ def test_one_datagram_is_a_run_of_one() -> None:
     assert decode_datagrams([]) == []
 
 
-KINDS = ("a", "b", "short", "empty", "repeat", "crc", "cut")
+KINDS = ("a", "b", "short", "empty", "repeat", "crc", "cut", "time")
 
 
 def _datagram(kind: str, n: int) -> bytes:
@@ -315,6 +345,8 @@ def _datagram(kind: str, n: int) -> bytes:
         return _repeated_id_packet(frame)
     elif kind == "crc":
         return _bad_crc_packet(frame)
+    elif kind == "time":
+        return _late_time_packet(frame)
     elif kind == "cut":
         return encode_packet(frame)[: n % 40]
     return encode_packet(frame)
@@ -343,8 +375,9 @@ def test_mixed_packets_agree_on_both_framings(kinds: list[str], splits: list[int
 def test_decode_chunks_never_raises_and_accounts_for_every_byte(parts, sizes, cap) -> None:
     data = b"".join(STREAMS[p][:1500] if isinstance(p, str) else p for p in parts)
     events, dec = by_batches(chunked(data, sizes), cap)
-    frame_bytes = sum(len(cobs_encode(p)) for e in events if isinstance(e, FrameRun)
-                      for p in e.packets)
+    frame_bytes = sum(
+        len(cobs_encode(p)) for e in events if isinstance(e, FrameRun) for p in e.packets
+    )
     skipped = sum(e.skipped_bytes for e in events if isinstance(e, CorruptFrame))
     assert dec.bytes_received == len(data)
     held = dec.buffered_bytes + dec.unreported_bytes

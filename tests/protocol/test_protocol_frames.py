@@ -32,8 +32,12 @@ def test_frame_is_frozen_and_slotted() -> None:
     [
         ({"frame_number": -1}, "frame_number -1 is outside u32"),
         ({"frame_number": 2**32}, "outside u32"),
-        ({"device_time_us": 2**64}, "device_time_us .* outside u64"),
-        ({"device_time_us": -5}, "outside u64"),
+        (
+            {"device_time_us": 2**63},
+            r"frame 1: device_time_us 9223372036854775808 is outside 0\.\.2\*\*63 - 1",
+        ),
+        ({"device_time_us": 2**64}, r"device_time_us .* outside 0\.\.2\*\*63 - 1"),
+        ({"device_time_us": -5}, r"outside 0\.\.2\*\*63 - 1"),
         ({"marker_ids": (1, 2)}, "2 marker ids but 1 positions"),
         ({"marker_ids": (70000,)}, r"marker id\(s\) \[70000\] outside u16"),
         ({"marker_ids": (-1,)}, "outside u16"),

@@ -32,7 +32,7 @@ def frames(draw: st.DrawFn, max_markers: int = 40) -> MarkerFrame:
     ids = draw(st.lists(st.integers(0, 0xFFFF), unique=True, max_size=max_markers))
     pos = draw(st.lists(positions, min_size=len(ids), max_size=len(ids)))
     return MarkerFrame(
-        draw(st.integers(0, 2**32 - 1)), draw(st.integers(0, 2**64 - 1)), tuple(ids), tuple(pos)
+        draw(st.integers(0, 2**32 - 1)), draw(st.integers(0, 2**63 - 1)), tuple(ids), tuple(pos)
     )
 
 
@@ -69,6 +69,11 @@ def test_crc_residue() -> None:
             lambda p: _with_crc(p[:30] + p[16:18] + p[32:-4]),
             CorruptReason.TYPE,
             "repeats a marker id",
+        ),
+        (  # the device time's top bit: 2**63 + its own time
+            lambda p: _with_crc(p[:15] + bytes([p[15] | 0x80]) + p[16:-4]),
+            CorruptReason.TYPE,
+            r"frame 5: device_time_us 9223372036854776808 is not below 2\*\*63",
         ),
     ],
 )

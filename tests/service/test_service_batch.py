@@ -157,7 +157,8 @@ def test_batch_decoder_matches_protocol_decoder_with_corruption(serial):
     else:
         want = [decode_datagram(p) for p in payloads]
     expect = [
-        ("corrupt", ev.reason.value) if type(ev) is CorruptFrame
+        ("corrupt", ev.reason.value)
+        if type(ev) is CorruptFrame
         else ("frame", ev.frame_number, ev.device_time_us)
         for ev in want
     ]
@@ -239,3 +240,41 @@ def test_latency_recorder_batch_add_equals_one_by_one():
     assert one.max_us == pytest.approx(many.max_us)
     np.testing.assert_allclose(one.recent_percentiles()[:2], many.recent_percentiles()[:2])
     assert one.session_percentiles() == many.session_percentiles()
+
+
+@pytest.mark.parametrize("serial", [True, False])
+def test_device_times_of_2_63_are_corrupt_packets_live_and_in_a_batch(serial):
+    # R2: such a time raised OverflowError for a live frame (a processing error)
+    # and wrapped negative in a burst; the decoder now refuses it on both paths.
+    import struct
+    import zlib
+
+    from facestream.protocol.cobs import cobs_encode
+    from facestream.protocol.marker_packet import encode_packet
+    from facestream.service.ingest import Ingest
+    from facestream.service.status import ServerStats
+
+    model = build_model()
+
+    def packet(i: int, top_bit: bool) -> bytes:
+        body = bytearray(encode_packet(make_frame(model, i))[:-4])
+        body[8:16] = struct.pack("<Q", (2**63 if top_bit else 0) + i * 8333)
+        data = bytes(body) + struct.pack("<I", zlib.crc32(body))
+        return cobs_encode(data) + b"\x00" if serial else data
+
+    late = {2, 3, 6}  # a burst of two, then one alone
+    payloads = [packet(i, i in late) for i in range(9)]
+    kind = "serial" if serial else "udp"
+    for feed in ("one by one", "all at once"):
+        stats = ServerStats()
+        probe = _Probe(stats)
+        ingest = Ingest(FramePipeline(model, stats=stats), stats, sinks=[probe], say=print)
+        if feed == "one by one":
+            for p in payloads:
+                ingest.on_data(kind, p, 123, "test")
+        else:
+            ingest.on_batch(kind, payloads, 123, "test")
+        good = [i for i in range(9) if i not in late]
+        assert probe.events == [("frame", i, i * 8333) for i in good], feed
+        assert stats.corrupt == 3 and stats.corrupt_by_reason == {"type": 3}, feed
+        assert stats.processing_errors == 0, feed
