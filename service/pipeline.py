@@ -56,6 +56,8 @@ from facestream.service.results import (
     FLAG_HELD,
     BatchResult,
     MarkerSetReport,
+    ResultBuffers,
+    read_only_view,
 )
 from facestream.service.runs import ArrayRun, MarkerRun, run_of_frame
 from facestream.service.status import ServerStats
@@ -278,6 +280,8 @@ class FramePipeline:
         self._disp_aug[:, k3] = 1.0
         batch.disp_selected_mm = self._disp_aug[:, :k3].reshape(capacity, self.k, 3)
         assert np.shares_memory(batch.disp_selected_mm, self._disp_aug)
+        # Sinks get read-only views; the pipeline writes through these.
+        self._w = batch.seal()
         self._views = {}
         self._dirty = self._filled = 0  # a new BatchResult holds a plain frame's values
         # The count of the last run if it was plain: rows [:count] hold a
@@ -291,6 +295,7 @@ class FramePipeline:
             lhs[:, 0, self.k] = lhs[:, 1, self.k + 1] = lhs[:, 2, self.k + 2] = 1.0
             self._mesh_lhs = lhs
             self._mesh_t = np.empty((capacity * 3, self.n_vertices))
+            self._mesh_t_out = read_only_view(self._mesh_t)
         return batch
 
     def _plain_bound_sq(self) -> float:
@@ -321,15 +326,15 @@ class FramePipeline:
         """
         if len(self._views) >= 64:
             self._views.clear()
-        b = self._batch
+        w = self._w
         disp_aug = self._disp_aug[:count]
         views = (
             self._sel[:count],
-            b.disp_selected_mm[:count],
+            w.disp_selected_mm[:count],
             self.rest_sel_mm[None] if count == 1 else self.rest_sel_mm,
             disp_aug,
             disp_aug.reshape(-1),
-            b.positions_mm[:count].reshape(count, -1),
+            w.positions_mm[:count].reshape(count, -1),
         )
         self._views[count] = views
         return views
@@ -403,16 +408,17 @@ class FramePipeline:
                     f"positions of {inp.shape[1]} markers"
                 )
             route &= _GATHER  # positions of more markers than ids: gather the selected ones
-        b = self._batch
+        b, w = self._batch, self._w
         if count == 1:  # a live frame: scalar copies cost less than slice assignments
-            b.frame_numbers[0] = frame_numbers.item(0)
-            b.device_times_us[0] = run.device_times_us.item(0)
+            w.frame_numbers[0] = frame_numbers.item(0)
+            w.device_times_us[0] = run.device_times_us.item(0)
             views = self._live
         else:
             if count > self._capacity:
                 b = self._allocate(max(count, 2 * self._capacity))
-            b.frame_numbers[:count] = frame_numbers
-            b.device_times_us[:count] = run.device_times_us
+                w = self._w
+            w.frame_numbers[:count] = frame_numbers
+            w.device_times_us[:count] = run.device_times_us
             views = self._views.get(count) or self._views_of(count)
         if route:
             sel, disp, rest, disp_aug, aug_flat, positions = views
@@ -445,7 +451,7 @@ class FramePipeline:
         self._plain_count = -1
         b.count = count  # flags and counts are rewritten: new wire flags
         stats = self.stats if stats is None else stats
-        self._process_general(inp, mapping, count, b, stats, views)
+        self._process_general(inp, mapping, count, w, stats, views)
         if self.mesh_every_frame:
             self._compute_mesh(b, count)
         return b
@@ -457,18 +463,18 @@ class FramePipeline:
         count clears its cached wire flags; a plain run of as many frames
         as the plain run before it needs neither (its wire flags are all 0).
         """
-        d, b = self._dirty, self._batch
+        d, w = self._dirty, self._w
         if d:
-            b.flags[:d] = 0
-            b.head_rms_mm[:d] = np.nan
-            b.n_missing[:d] = 0
-            b.unobserved[:d] = False
+            w.flags[:d] = 0
+            w.head_rms_mm[:d] = np.nan
+            w.n_missing[:d] = 0
+            w.unobserved[:d] = False
             self._dirty = self._filled = 0
-        self._plain_count = b.count = count
+        self._plain_count = self._batch.count = count
 
     def _last_good(self) -> None:
         """Copy the last good frame's displacements out of the result buffers."""
-        self._last_disp[...] = self._batch.disp_selected_mm[self._last_row]
+        self._last_disp[...] = self._w.disp_selected_mm[self._last_row]
         self._last_row = -1
         self._good = True
 
@@ -477,7 +483,7 @@ class FramePipeline:
         inp: FloatArray,
         mapping: _Mapping,
         count: int,
-        b: BatchResult,
+        w: ResultBuffers,
         stats: ServerStats,
         views: _RunViews,
     ) -> None:
@@ -485,7 +491,7 @@ class FramePipeline:
         sel, disp_view, rest, disp_aug, _aug_flat, positions = views
         if self._last_row >= 0:  # before this run's displacements overwrite it
             self._last_good()
-        disp = b.disp_selected_mm[:count]
+        disp = w.disp_selected_mm[:count]
         self._dirty = max(self._dirty, count)
         bound = self.max_abs_mm
         # One test for the common case: max propagates NaN, so every value
@@ -500,7 +506,7 @@ class FramePipeline:
             inp = np.concatenate((inp, np.full((count, 1, 3), np.nan)), axis=1)
             finite = False
         inp.take(mapping.sel_rows, 1, sel, "clip")
-        flags = b.flags[:count]
+        flags = w.flags[:count]
         if count == 1:
             flags[0] = 0
         else:
@@ -512,21 +518,21 @@ class FramePipeline:
                 mapping.head_rest,
                 sel,
                 flags,
-                b.head_pose[:count],
-                b.head_rms_mm[:count],
+                w.head_pose[:count],
+                w.head_rms_mm[:count],
                 finite,
                 self.head_filter,
             )
         else:
-            b.head_rms_mm[:count] = np.nan
+            w.head_rms_mm[:count] = np.nan
             if mapping.head_rows.size:  # some reference markers, too few for a pose
                 flags |= FLAG_HEAD_LOST
         np.subtract(sel, rest, disp_view)
-        n_missing = b.n_missing[:count]
+        n_missing = w.n_missing[:count]
         if finite or np.isfinite(disp.sum()):
             if self._filled:
-                b.n_missing[: self._filled] = 0
-                b.unobserved[: self._filled] = False
+                w.n_missing[: self._filled] = 0
+                w.unobserved[: self._filled] = False
                 self._filled = 0
             self._last_row = count - 1
         else:
@@ -538,10 +544,9 @@ class FramePipeline:
         """The whole run's mesh (``mesh_every_frame``): one GEMM."""
         k3 = count * 3
         lhs = self._mesh_lhs[:count]
-        lhs[:, :, : self.k] = b.disp_selected_mm[:count].transpose(0, 2, 1)
-        mesh = self._mesh_t[:k3]
-        np.dot(lhs.reshape(k3, self.k + 3), self._w_aug, out=mesh)
-        b.mesh_t_mm = mesh.reshape(count, 3, -1)
+        lhs[:, :, : self.k] = self._w.disp_selected_mm[:count].transpose(0, 2, 1)
+        np.dot(lhs.reshape(k3, self.k + 3), self._w_aug, out=self._mesh_t[:k3])
+        b.mesh_t_mm = self._mesh_t_out[:k3].reshape(count, 3, -1)
 
     def process_frame(self, frame: MarkerFrame, stats: ServerStats | None = None) -> BatchResult:
         """:meth:`process_batch` of one decoded frame (a run of one)."""
@@ -556,7 +561,7 @@ class FramePipeline:
     ) -> None:
         """Fill (or hold) the frames of a run with non-finite selected markers, in order."""
         hidden = np.asarray(~np.isfinite(disp).all(axis=2), dtype=bool)  # (N, k)
-        self._batch.unobserved[: disp.shape[0]] = hidden
+        self._w.unobserved[: disp.shape[0]] = hidden
         n_missing[:] = hidden.sum(axis=1)
         last = self._last_disp
         good = self._good

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from facestream.protocol.frame_flags import (
@@ -37,11 +38,14 @@ __all__ = [
     "UNTRACKED_FLAGS",
     "BatchResult",
     "MarkerSetReport",
+    "ResultBuffers",
     "hold_untracked",
+    "read_only_view",
 ]
 
 
 FloatArray = NDArray[np.float64]
+_A = TypeVar("_A", bound=np.ndarray)
 
 UNTRACKED_FLAGS = FLAG_HELD | FLAG_HEAD_LOST
 """Flags of a frame that says nothing new about the face: held (too few
@@ -135,8 +139,17 @@ class MarkerSetReport:
 class BatchResult:
     """The reconstruction of N consecutive frames (reused buffers, valid until the next batch).
 
-    Sinks that keep data beyond ``offer_batch`` copy it. Whoever fills the
-    buffers sets ``count`` whenever ``flags`` or ``n_missing`` may change:
+    **Read-only for sinks: copy what you keep, never write.** Sinks that
+    keep data beyond ``offer_batch`` copy it. No sink writes into the
+    arrays: the pipeline reads them again (a held frame repeats the last
+    good frame from these buffers, and the cached :meth:`wire_flags` serve
+    the next batches), so a write would change frames still to come and
+    what the other sinks see. The pipeline's batches are sealed
+    (:meth:`seal`): their arrays are read-only views, and a write raises
+    numpy's ``ValueError`` (assignment destination is read-only); the
+    pipeline fills them through the writable arrays it keeps.
+
+    Whoever fills the buffers sets ``count`` whenever ``flags`` or ``n_missing`` may change:
     that is what clears the cached :meth:`wire_flags`. The pipeline sets it
     for every run but one kind: a plain run (every flag and count 0) of as
     many frames as the plain run before it, whose wire flags, all 0, the
@@ -187,6 +200,7 @@ class BatchResult:
         "mesh_t_mm",
         "_mesh_fn",
         "_wire",
+        "_wire_view",
         "_wire_count",
         "_wire_last",
     )
@@ -199,6 +213,7 @@ class BatchResult:
         mesh_fn: Callable[[FloatArray], FloatArray] | None = None,
     ) -> None:
         self._wire = np.zeros(capacity, dtype=np.int64)
+        self._wire_view = read_only_view(self._wire)  # shared by every sink and the next batches
         self._wire_count = -1  # frames of _wire that hold this batch's wire flags; -1: none
         self._wire_last = 0  # the last frame's, as a Python int
         self.count = 0
@@ -214,6 +229,24 @@ class BatchResult:
         self.unobserved = np.zeros((capacity, k), dtype=bool)
         self.mesh_t_mm: FloatArray | None = None
         self._mesh_fn = mesh_fn
+
+    def seal(self) -> ResultBuffers:
+        """Make the arrays read-only views and return the writable arrays, for the producer.
+
+        The pipeline calls it once per allocation (no cost per frame), after
+        it has placed ``disp_selected_mm``, and fills every batch through the
+        returned buffers; sinks get the read-only views. ``mesh_t_mm``, set
+        per batch, is the producer's to hand out read-only too.
+
+        Returns
+        -------
+        ResultBuffers
+            The arrays as they were, writable.
+        """
+        buffers = ResultBuffers(*(getattr(self, name) for name in ResultBuffers.__slots__))
+        for name in ResultBuffers.__slots__:
+            setattr(self, name, read_only_view(getattr(self, name)))
+        return buffers
 
     @property
     def count(self) -> int:
@@ -241,7 +274,7 @@ class BatchResult:
         n = self._count
         if self._wire_count != n:
             self._fill_wire(n)
-        return self._wire[:n]
+        return self._wire_view[:n]
 
     def wire_flag(self, i: int) -> int:
         """``wire_flags()[i]`` as a Python int, for a sink that sends one frame.
@@ -287,3 +320,52 @@ class BatchResult:
         else:
             return None
         return mesh_t.T
+
+
+class ResultBuffers:
+    """The writable arrays behind a sealed :class:`BatchResult` (:meth:`BatchResult.seal`).
+
+    Only the producer (the pipeline) holds one; the fields are those of
+    :class:`BatchResult`, same shapes and dtypes.
+    """
+
+    __slots__ = (
+        "frame_numbers",
+        "device_times_us",
+        "flags",
+        "positions_mm",
+        "disp_selected_mm",
+        "head_pose",
+        "head_rms_mm",
+        "n_missing",
+        "unobserved",
+    )
+
+    def __init__(
+        self,
+        frame_numbers: NDArray[np.int64],
+        device_times_us: NDArray[np.int64],
+        flags: NDArray[np.int64],
+        positions_mm: FloatArray,
+        disp_selected_mm: FloatArray,
+        head_pose: FloatArray,
+        head_rms_mm: FloatArray,
+        n_missing: NDArray[np.int64],
+        unobserved: NDArray[np.bool_],
+    ) -> None:
+        self.frame_numbers = frame_numbers
+        self.device_times_us = device_times_us
+        self.flags = flags
+        self.positions_mm = positions_mm
+        self.disp_selected_mm = disp_selected_mm
+        self.head_pose = head_pose
+        self.head_rms_mm = head_rms_mm
+        self.n_missing = n_missing
+        self.unobserved = unobserved
+
+
+def read_only_view(array: _A) -> _A:
+    """A view of ``array`` that cannot be written through (``array`` itself stays writable)."""
+    view = array.view()
+    view.flags.writeable = False
+    return view

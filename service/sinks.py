@@ -9,8 +9,13 @@ Rules every sink follows
   nothing; a sink with nothing to warm inherits the protocol's no-op.
 * **Its own bounded queue** (:class:`facestream.service.queues.DropOldestQueue`):
   when a sink cannot keep up, the oldest frames are dropped and counted.
-* **Copies, not views.** The pipeline reuses its buffers; a sink that keeps
-  data past ``offer_batch`` keeps its own copy.
+* **Read-only: copy what you keep, never write.** The pipeline reuses its
+  buffers; a sink that keeps data past ``offer_batch`` keeps its own copy.
+  No sink writes into a batch's arrays (nor into :meth:`wire_flags`): a
+  held frame repeats the last good frame from those buffers, and the other
+  sinks read them after you, so a write would change frames still to come.
+  The pipeline's batches hold read-only views (``BatchResult.seal``): a
+  write raises ``ValueError``. Compute into your own arrays instead.
 * **Faults are counted, never raised.** A renderer without GL, a full disk:
   the sink counts the error, notes the last one for the status line, and
   keeps going.
@@ -64,7 +69,10 @@ class BatchSink(Protocol):
     """
 
     def offer_batch(self, batch: BatchResult, receive_ns: NDArray[np.int64]) -> None:
-        """Take the batch's N frames (``receive_ns``: their receive times, shape (N,) or ())."""
+        """Take the batch's N frames (``receive_ns``: their receive times, shape (N,) or ()).
+
+        ``batch`` is read-only: copy what you keep, never write into it.
+        """
         ...
 
     def warm_batch(self, batch: BatchResult) -> None:

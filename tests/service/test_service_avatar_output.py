@@ -19,7 +19,7 @@ from facestream.service.config import (
 )
 from facestream.service.osc_output import OscTargetSink
 from facestream.service.pipeline import FramePipeline
-from facestream.service.results import FLAG_HELD
+from facestream.service.results import FLAG_HELD, BatchResult, ResultBuffers
 from pythonosc.osc_bundle import OscBundle
 from service_helpers import (
     build_model,
@@ -32,7 +32,12 @@ def _batch_with_held_frame(model):
     batch = pipeline.process_frame(make_frame(model, 5))
     first = np.array(batch.positions_mm[0])
     batch = pipeline.process_frame(make_frame(model, 6))
-    return first, batch
+    # The pipeline's batch is read-only (sinks must not write): the test edits a copy.
+    copy = BatchResult(1, batch.positions_mm.shape[1], batch.disp_selected_mm.shape[1])
+    for name in ResultBuffers.__slots__:
+        getattr(copy, name)[...] = getattr(batch, name)[:1]
+    copy.count = 1
+    return first, copy
 
 
 def test_held_frames_repeat_the_last_weights_and_report_tracking_lost() -> None:

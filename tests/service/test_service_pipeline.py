@@ -179,3 +179,41 @@ def test_head_fit_rms_is_reported_per_frame(model):
     # Without head markers there is no fit, and no RMS.
     b = pipe.process_frame(make_frame(model, 9))
     assert np.isnan(b.head_rms_mm[0])
+
+
+class _WritingSink:
+    """R2's sink: it scales the displacements it is offered, in place."""
+
+    def offer_batch(self, batch, receive_ns) -> None:
+        batch.disp_selected_mm[: batch.count] *= 0.5
+
+
+def test_a_sink_cannot_write_into_the_batches_it_is_offered():
+    # Held frames repeat the last good frame from these buffers: a sink that
+    # wrote there would change frames still to come, so every array is read-only.
+    model = build_model(mesh_vertices=12)
+    pipe = FramePipeline(model, mesh_every_frame=True)
+    batch = pipe.process_frame(make_frame(model, 1))
+    with pytest.raises(ValueError, match="read-only"):
+        _WritingSink().offer_batch(batch, np.zeros(1, dtype=np.int64))
+    names = ("frame_numbers", "device_times_us", "flags", "positions_mm", "disp_selected_mm")
+    names += ("head_pose", "head_rms_mm", "n_missing", "unobserved", "mesh_t_mm")
+    assert [n for n in names if getattr(batch, n).flags.writeable] == []
+    assert not batch.wire_flags().flags.writeable
+    # The pipeline itself still writes: a held frame repeats frame 1's displacements.
+    held = pipe.process_frame(make_frame(model, 2, occlude=None, drop_ids=model.selected_ids[1:]))
+    assert held is batch and held.flags[0] & FLAG_HELD
+    np.testing.assert_allclose(held.disp_selected_mm[0], disp_at(1, model.k), atol=1e-9)
+    run = pipe.process_batch(_run_of(model, range(3, 70)))  # more rows: a new allocation
+    assert run.count == 67 and not run.positions_mm.flags.writeable
+    np.testing.assert_allclose(run.disp_selected_mm[66], disp_at(69, model.k), atol=1e-9)
+
+
+def _run_of(model, numbers) -> ArrayRun:
+    frames = [make_frame(model, i) for i in numbers]
+    return ArrayRun(
+        frames[0].marker_ids,
+        np.array([f.frame_number for f in frames], dtype=np.int64),
+        np.array([f.device_time_us for f in frames], dtype=np.int64),
+        np.array([f.positions_mm for f in frames], dtype=np.float64),
+    )
