@@ -165,7 +165,8 @@ def register(subparsers: Any) -> None:
         "--lsl-markers",
         metavar="NAME",
         help="read annotations (trial markers) from the LSL Markers stream NAME: they go into "
-        "the recording and out as /face/event",
+        "the recording and out as /face/event; looked for on this machine only unless "
+        "--allow-remote",
     )
     p.add_argument("--config", metavar="TOML", help="read options from a TOML file")
     _add_ranged(p, "status_interval", "seconds between status lines (default 2)", metavar="S")
@@ -178,7 +179,8 @@ def register(subparsers: Any) -> None:
         "--allow-remote",
         action="store_const",
         const=True,
-        help="let udp:// and osc:// sources bind interfaces other than 127.0.0.1",
+        help="let udp:// and osc:// sources bind interfaces other than 127.0.0.1, and let "
+        "--lsl and --lsl-markers use the lab's LSL configuration instead of the local-only one",
     )
     p.add_argument(
         "--allow-sender",
