@@ -39,6 +39,7 @@ __all__ = [
     "BatchResult",
     "MarkerSetReport",
     "ResultBuffers",
+    "ARRAY_FIELDS",
     "hold_untracked",
     "read_only_view",
 ]
@@ -136,6 +137,21 @@ class MarkerSetReport:
         return text
 
 
+#: The per-frame arrays of a :class:`BatchResult`, in slot order: what
+#: :meth:`BatchResult.seal` makes read-only and :class:`ResultBuffers` holds.
+ARRAY_FIELDS = (
+        "frame_numbers",
+        "device_times_us",
+        "flags",
+        "positions_mm",
+        "disp_selected_mm",
+        "head_pose",
+        "head_rms_mm",
+        "n_missing",
+        "unobserved",
+)
+
+
 class BatchResult:
     """The reconstruction of N consecutive frames (reused buffers, valid until the next batch).
 
@@ -188,15 +204,7 @@ class BatchResult:
 
     __slots__ = (
         "_count",
-        "frame_numbers",
-        "device_times_us",
-        "flags",
-        "positions_mm",
-        "disp_selected_mm",
-        "head_pose",
-        "head_rms_mm",
-        "n_missing",
-        "unobserved",
+        *ARRAY_FIELDS,
         "mesh_t_mm",
         "_mesh_fn",
         "_wire",
@@ -243,9 +251,11 @@ class BatchResult:
         ResultBuffers
             The arrays as they were, writable.
         """
-        buffers = ResultBuffers(*(getattr(self, name) for name in ResultBuffers.__slots__))
-        for name in ResultBuffers.__slots__:
-            setattr(self, name, read_only_view(getattr(self, name)))
+        buffers = ResultBuffers()
+        for name in ARRAY_FIELDS:
+            array = getattr(self, name)
+            setattr(buffers, name, array)
+            setattr(self, name, read_only_view(array))
         return buffers
 
     @property
@@ -325,43 +335,20 @@ class BatchResult:
 class ResultBuffers:
     """The writable arrays behind a sealed :class:`BatchResult` (:meth:`BatchResult.seal`).
 
-    Only the producer (the pipeline) holds one; the fields are those of
-    :class:`BatchResult`, same shapes and dtypes.
+    Only the producer (the pipeline) holds one; the fields are
+    :data:`ARRAY_FIELDS` of :class:`BatchResult`, same shapes and dtypes.
     """
 
-    __slots__ = (
-        "frame_numbers",
-        "device_times_us",
-        "flags",
-        "positions_mm",
-        "disp_selected_mm",
-        "head_pose",
-        "head_rms_mm",
-        "n_missing",
-        "unobserved",
-    )
-
-    def __init__(
-        self,
-        frame_numbers: NDArray[np.int64],
-        device_times_us: NDArray[np.int64],
-        flags: NDArray[np.int64],
-        positions_mm: FloatArray,
-        disp_selected_mm: FloatArray,
-        head_pose: FloatArray,
-        head_rms_mm: FloatArray,
-        n_missing: NDArray[np.int64],
-        unobserved: NDArray[np.bool_],
-    ) -> None:
-        self.frame_numbers = frame_numbers
-        self.device_times_us = device_times_us
-        self.flags = flags
-        self.positions_mm = positions_mm
-        self.disp_selected_mm = disp_selected_mm
-        self.head_pose = head_pose
-        self.head_rms_mm = head_rms_mm
-        self.n_missing = n_missing
-        self.unobserved = unobserved
+    __slots__ = ARRAY_FIELDS
+    frame_numbers: NDArray[np.int64]
+    device_times_us: NDArray[np.int64]
+    flags: NDArray[np.int64]
+    positions_mm: FloatArray
+    disp_selected_mm: FloatArray
+    head_pose: FloatArray
+    head_rms_mm: FloatArray
+    n_missing: NDArray[np.int64]
+    unobserved: NDArray[np.bool_]
 
 
 def read_only_view(array: _A) -> _A:

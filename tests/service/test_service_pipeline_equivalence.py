@@ -21,12 +21,12 @@ import pytest
 from facestream.calibration.model_file import RegionModelFile
 from facestream.protocol.frame_flags import wire_flags
 from facestream.service.pipeline import ArrayRun, FramePipeline
-from facestream.service.results import BatchResult, MarkerSetReport
+from facestream.service.results import ARRAY_FIELDS, BatchResult, MarkerSetReport
 from service_helpers import build_model
 
-# Every public per-frame array of a result (the mesh is compared below), read
-# from the class so that a field added later is compared too.
-FIELDS = tuple(f for f in BatchResult.__slots__ if not f.startswith("_") and f != "mesh_t_mm")
+# Every per-frame array of a result (the mesh is compared below), the one list
+# the class itself uses, so that a field added later is compared too.
+FIELDS = ARRAY_FIELDS
 assert {"positions_mm", "disp_selected_mm", "unobserved", "head_pose"} <= set(FIELDS)
 CORRUPT = (np.nan, np.inf, -np.inf, 1e30, -1e30, 1e154, 1e200, 9_999.0, -10_000.5, 1e-300)
 SIZES = (1, 1, 1, 1, 2, 3, 8, 64, 65)  # 65: past the buffers' first capacity (64)
