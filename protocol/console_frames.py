@@ -300,26 +300,10 @@ def encode_console_frame(
 ) -> bytes:
     """The bytes of one FRAME message (a :class:`ConsoleFrameEncoder` used once).
 
-    Parameters
-    ----------
-    frame_number, device_time_us : int
-    flags : int
-        Wire flags (0..2**32-1).
-    markers_mm : array_like, shape (n, 3)
-        Marker positions, mm (sent as float32).
-    states : array_like of int, shape (k,)
-        ``MEASURED``, ``FILLED`` or ``HELD`` per selected marker.
-    health : array_like, shape (h,)
-        Health values (float64).
-    head_rms_mm : float
-        NaN when not known.
-    regions_mm : array_like, shape (k, 3), optional
-        The region drivers' displacements from rest, mm (NaN when not given).
-
-    Raises
-    ------
-    LocalProtocolError
-        A count or field outside its range.
+    The parameters are those of :meth:`ConsoleFrameEncoder.encode`, plus
+    ``health``, array_like of shape (h,): the health values (float64), as
+    :meth:`ConsoleFrameEncoder.set_health` takes them. Raises
+    ``LocalProtocolError`` for a count or field outside its range.
     """
     markers = np.asarray(markers_mm, dtype=np.float64).reshape(-1, 3)
     st = np.asarray(states).reshape(-1)
