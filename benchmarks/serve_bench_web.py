@@ -58,6 +58,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -304,6 +305,25 @@ def _load() -> str:
     return f"load average {one:.2f} {five:.2f} {fifteen:.2f}"
 
 
+def _play_rounds(
+    cases: list[tuple[str, str | None]],
+    rounds: int,
+    labels: dict[str | None, str],
+    play: Callable[[str, str | None], Run],
+    count: Callable[[Run], int],
+) -> tuple[dict[tuple[str, str], list[Run]], dict[tuple[str, str], int]]:
+    """Each case once a round, every other round backwards; each run's Run and ``count`` summed."""
+    runs: dict[tuple[str, str], list[Run]] = {}
+    counted: dict[tuple[str, str], int] = {}
+    for i in range(rounds):
+        for mode, kind in cases[:: 1 if i % 2 == 0 else -1]:
+            r = play(mode, kind)
+            key = (mode, labels[kind])
+            runs.setdefault(key, []).append(r)
+            counted[key] = counted.get(key, 0) + count(r)
+    return runs, counted
+
+
 def web_part(
     model: Any,
     log: Path,
@@ -337,21 +357,21 @@ def web_part(
             f"p99, largest max, ms); {_load()} ...",
             flush=True,
         )
-        lost: dict[tuple[str, str], int] = {}
-        for i in range(rounds):
-            for mode, kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
-                r = run(
-                    model,
-                    short,
-                    rx.port,
-                    speed=1.0,
-                    mesh=True,
-                    clients=opened.get(kind or ""),
-                    placement=where[mode],
-                )
-                key = (mode, labels[kind])
-                out["latency"].setdefault(key, []).append(r)
-                lost[key] = lost.get(key, 0) + r.frames_out - rx.take_count()
+        out["latency"], lost = _play_rounds(
+            cases,
+            rounds,
+            labels,
+            lambda mode, kind: run(
+                model,
+                short,
+                rx.port,
+                speed=1.0,
+                mesh=True,
+                clients=opened.get(kind or ""),
+                placement=where[mode],
+            ),
+            lambda r: r.frames_out - rx.take_count(),
+        )
         p99_of = {}
         for mode in placements:
             print(f"    {PLACEMENTS[mode]}:")
@@ -382,22 +402,22 @@ def web_part(
             f"rounds of {len(cases)} runs (frames/s); {_load()} ...",
             flush=True,
         )
-        received: dict[tuple[str, str], int] = {}
-        for i in range(rounds):
-            for mode, kind in cases[:: 1 if i % 2 == 0 else -1]:  # every other round backwards
-                r = run(
-                    model,
-                    log,
-                    rx.port,
-                    speed=0,
-                    mesh=False,
-                    clients=opened.get(kind or ""),
-                    placement=where[mode],
-                    repeat=laps,
-                )
-                key = (mode, labels[kind])
-                received[key] = received.get(key, 0) + rx.take_count(0.2)
-                out["throughput"].setdefault(key, []).append(r)
+        out["throughput"], received = _play_rounds(
+            cases,
+            rounds,
+            labels,
+            lambda mode, kind: run(
+                model,
+                log,
+                rx.port,
+                speed=0,
+                mesh=False,
+                clients=opened.get(kind or ""),
+                placement=where[mode],
+                repeat=laps,
+            ),
+            lambda r: rx.take_count(0.2),
+        )
         for (mode, label), runs in out["throughput"].items():
             console = f"; {_console_time(runs)}" if runs[0].counts is not None else ""
             print(
